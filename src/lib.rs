@@ -1,0 +1,6 @@
+//! aobake: bake ambient occlusion into point sets.
+//!
+//! See README.md for use and SPEC (shared/SPEC.md in the project) for the contract.
+
+pub mod io;
+pub mod scene;

@@ -1,0 +1,185 @@
+//! The in-memory scene every reader produces and every stage consumes.
+//!
+//! Positions arrive in f64 world coordinates and are recentred on the bounding-box centre before
+//! they become f32: a scan at 1e6 m keeps millimetres, and the offset travels to the output (the
+//! glTF node translation) so nothing is moved in world space.
+
+use glam::{DVec3, Vec3, Vec4};
+
+/// Errors found while assembling a scene from decoded data.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SceneError {
+    #[error("the model has no points")]
+    Empty,
+    #[error("point {index} has a non-finite coordinate ({value})")]
+    NonFinitePosition { index: usize, value: String },
+    #[error("triangle {triangle} refers to vertex {vertex}, but the model has {count} vertices")]
+    IndexOutOfRange {
+        triangle: usize,
+        vertex: u64,
+        count: usize,
+    },
+    #[error("{attribute} has {got} entries for {expected} points")]
+    AttributeLength {
+        attribute: &'static str,
+        got: usize,
+        expected: usize,
+    },
+}
+
+/// Points (and, for a mesh, the triangles over them) with optional per-vertex attributes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scene {
+    /// World position of local (0, 0, 0): add it to `positions` to get input coordinates.
+    pub origin: DVec3,
+    /// Vertex (or point) positions relative to `origin`.
+    pub positions: Vec<Vec3>,
+    /// Per-vertex normals as given by the input (not necessarily unit length; may contain zeros).
+    pub normals: Option<Vec<Vec3>>,
+    /// Per-vertex linear RGBA colours.
+    pub colors: Option<Vec<Vec4>>,
+    /// Triangles as vertex indices; empty for a point cloud.
+    pub triangles: Vec<[u32; 3]>,
+}
+
+impl Scene {
+    /// Validates decoded data and recentres it.
+    ///
+    /// Rejects non-finite coordinates, out-of-range indices and attributes of the wrong length,
+    /// so that no later stage ever sees a NaN or indexes out of bounds.
+    pub fn from_world(
+        world: Vec<DVec3>,
+        normals: Option<Vec<Vec3>>,
+        colors: Option<Vec<Vec4>>,
+        triangles: Vec<[u64; 3]>,
+    ) -> Result<Scene, SceneError> {
+        if world.is_empty() {
+            return Err(SceneError::Empty);
+        }
+        if let Some((index, p)) = world.iter().enumerate().find(|(_, p)| !p.is_finite()) {
+            return Err(SceneError::NonFinitePosition {
+                index,
+                value: format!("{} {} {}", p.x, p.y, p.z),
+            });
+        }
+        let count = world.len();
+        for (attribute, len) in [
+            ("normals", normals.as_ref().map(Vec::len)),
+            ("colors", colors.as_ref().map(Vec::len)),
+        ] {
+            if let Some(got) = len {
+                if got != count {
+                    return Err(SceneError::AttributeLength {
+                        attribute,
+                        got,
+                        expected: count,
+                    });
+                }
+            }
+        }
+        let mut tris = Vec::with_capacity(triangles.len());
+        for (t, tri) in triangles.iter().enumerate() {
+            for &v in tri {
+                if v >= count as u64 {
+                    return Err(SceneError::IndexOutOfRange {
+                        triangle: t,
+                        vertex: v,
+                        count,
+                    });
+                }
+            }
+            tris.push([tri[0] as u32, tri[1] as u32, tri[2] as u32]);
+        }
+        let (lo, hi) = world.iter().fold(
+            (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
+            |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+        );
+        let origin = (lo + hi) * 0.5;
+        let positions = world.iter().map(|p| (*p - origin).as_vec3()).collect();
+        // Normals and colours from files may hold NaN; a NaN normal is as good as none (it is
+        // re-estimated), a NaN colour becomes white, so neither can reach the output.
+        let normals = normals.map(|ns| {
+            ns.into_iter()
+                .map(|n| if n.is_finite() { n } else { Vec3::ZERO })
+                .collect()
+        });
+        let colors = colors.map(|cs| {
+            cs.into_iter()
+                .map(|c| {
+                    if c.is_finite() {
+                        c.clamp(Vec4::ZERO, Vec4::ONE)
+                    } else {
+                        Vec4::ONE
+                    }
+                })
+                .collect()
+        });
+        Ok(Scene {
+            origin,
+            positions,
+            normals,
+            colors,
+            triangles: tris,
+        })
+    }
+
+    /// True when the scene is a triangle mesh (it will be sampled into points).
+    pub fn is_mesh(&self) -> bool {
+        !self.triangles.is_empty()
+    }
+
+    /// Number of vertices (points for a point cloud).
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// Never true for a scene built by [`Scene::from_world`].
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+}
+
+/// Converts an sRGB-encoded channel in [0, 1] to linear light (PLY and OBJ colours are sRGB;
+/// glTF's COLOR_0 is linear).
+pub fn srgb_to_linear(c: f32) -> f32 {
+    if c <= 0.04045 {
+        c / 12.92
+    } else {
+        ((c + 0.055) / 1.055).powf(2.4)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recentres_far_coordinates_without_losing_millimetres() {
+        let world = vec![
+            DVec3::new(1.0e6, 2.0e6, 10.0),
+            DVec3::new(1.0e6 + 0.001, 2.0e6, 10.0),
+        ];
+        let scene = Scene::from_world(world, None, None, vec![]).unwrap();
+        let d = scene.positions[1] - scene.positions[0];
+        assert!((d.x - 0.001).abs() < 1e-7, "{d}");
+        assert_eq!(scene.origin, DVec3::new(1.0e6 + 0.0005, 2.0e6, 10.0));
+    }
+
+    #[test]
+    fn rejects_nan_and_bad_indices() {
+        let nan = vec![DVec3::new(0.0, f64::NAN, 0.0)];
+        assert!(matches!(
+            Scene::from_world(nan, None, None, vec![]),
+            Err(SceneError::NonFinitePosition { index: 0, .. })
+        ));
+        let pts = vec![DVec3::ZERO; 3];
+        assert!(matches!(
+            Scene::from_world(pts, None, None, vec![[0, 1, 3]]),
+            Err(SceneError::IndexOutOfRange { vertex: 3, .. })
+        ));
+        assert_eq!(
+            Scene::from_world(vec![], None, None, vec![]),
+            Err(SceneError::Empty)
+        );
+    }
+}
