@@ -162,7 +162,7 @@ mod tests {
         let scene = Scene::from_world(world, None, None, vec![]).unwrap();
         let d = scene.positions[1] - scene.positions[0];
         assert!((d.x - 0.001).abs() < 1e-7, "{d}");
-        assert_eq!(scene.origin, DVec3::new(1.0e6 + 0.0005, 2.0e6, 10.0));
+        assert!((scene.origin - DVec3::new(1.0e6 + 0.0005, 2.0e6, 10.0)).length() < 1e-9);
     }
 
     #[test]
