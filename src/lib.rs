@@ -4,3 +4,6 @@
 
 pub mod io;
 pub mod scene;
+pub mod index;
+pub mod geometry;
+pub mod normals;

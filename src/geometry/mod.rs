@@ -1,0 +1,20 @@
+//! Geometry helpers: mesh sampling, bounds, point spacing, small linear algebra.
+
+pub mod eigen;
+pub mod sampling;
+pub mod spacing;
+
+use glam::Vec3;
+
+/// Axis-aligned bounds of a point set (`None` when it is empty).
+pub fn bounds(points: &[Vec3]) -> Option<(Vec3, Vec3)> {
+    points.iter().fold(None, |acc, p| match acc {
+        None => Some((*p, *p)),
+        Some((lo, hi)) => Some((lo.min(*p), hi.max(*p))),
+    })
+}
+
+/// Length of the bounding-box diagonal (0 for an empty or single-point set).
+pub fn diagonal(points: &[Vec3]) -> f32 {
+    bounds(points).map_or(0.0, |(lo, hi)| (hi - lo).length())
+}

@@ -1,0 +1,460 @@
+//! A sparse uniform grid over a point set.
+//!
+//! Points are stored in cell order (sorted by a 64-bit cell key, x fastest), so the three cells
+//! `ix-1..=ix+1` of one row are contiguous in memory: a radius query over the 3x3x3 cells around
+//! a point is nine contiguous runs, found by nine binary searches that a whole cell shares.
+//!
+//! Why sorted keys and not a dense counting sort: on a surface sampled at spacing s, a cell of a
+//! few s leaves most cells of the bounding box empty (about 100 cells per point at r = 2 s on the
+//! bunny), and clearing and scanning a dense array costs ten times the AO scan itself. Only
+//! occupied cells are stored here.
+//!
+//! Cells per axis are capped at 2^21 (so the key fits 63 bits); when the extent would need more,
+//! the cell grows. Queries stay exact because a cell is never smaller than the query radius.
+
+use std::ops::Range;
+
+use glam::Vec3;
+use rayon::prelude::*;
+
+/// Bits of the cell key per axis.
+const AXIS_BITS: u32 = 21;
+/// Most cells along one axis (two spare for the clamped neighbours at both ends).
+const MAX_CELLS_PER_AXIS: f64 = ((1u64 << AXIS_BITS) - 3) as f64;
+/// Rings of cells a k-nearest query walks before it scans all points instead: an isolated point
+/// far from the rest would otherwise walk millions of empty shells.
+const MAX_KNN_RINGS: i64 = 6;
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum GridError {
+    #[error("grid over an empty point set")]
+    Empty,
+    #[error("grid cell size must be positive and finite, got {0}")]
+    BadCell(f32),
+    #[error("point {0} has a non-finite coordinate")]
+    NonFinite(usize),
+}
+
+/// Points in cell order, with the occupied cells' keys and ranges.
+#[derive(Debug, Clone)]
+pub struct Grid {
+    cell: f32,
+    inv_cell: f32,
+    min: Vec3,
+    dims: [i64; 3],
+    /// `order[j]` is the input index of the j-th point in cell order.
+    order: Vec<u32>,
+    /// Positions in cell order.
+    sorted: Vec<Vec3>,
+    /// Keys of occupied cells, ascending.
+    keys: Vec<u64>,
+    /// `starts[c]..starts[c + 1]` are the points (in cell order) of cell `c`.
+    starts: Vec<u32>,
+}
+
+impl Grid {
+    /// Builds a grid of cell size at least `cell` over `points`.
+    pub fn build(points: &[Vec3], cell: f32) -> Result<Grid, GridError> {
+        if points.is_empty() {
+            return Err(GridError::Empty);
+        }
+        if !(cell.is_finite() && cell > 0.0) {
+            return Err(GridError::BadCell(cell));
+        }
+        if let Some(i) = points.iter().position(|p| !p.is_finite()) {
+            return Err(GridError::NonFinite(i));
+        }
+        let (min, max) = points
+            .par_iter()
+            .fold(
+                || (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
+                |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+            )
+            .reduce(
+                || (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
+                |a, b| (a.0.min(b.0), a.1.max(b.1)),
+            );
+        let extent = (max - min).max_element() as f64;
+        // Grow the cell when the extent would need more cells than the key holds; a cell is
+        // also kept above f32 resolution of the coordinates so that keys are stable.
+        let resolution = (min.abs().max(max.abs()).max_element() as f64 * 1e-6).max(f64::MIN_POSITIVE);
+        let cell = (cell as f64).max(extent / MAX_CELLS_PER_AXIS).max(resolution) as f32;
+        let inv_cell = 1.0 / cell;
+        let dims_f = ((max - min) * inv_cell).floor() + Vec3::ONE;
+        let dims = [dims_f.x as i64, dims_f.y as i64, dims_f.z as i64];
+
+        let mut keyed: Vec<(u64, u32)> = points
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let c = cell_coords(*p, min, inv_cell, dims);
+                (key_of(c), i as u32)
+            })
+            .collect();
+        // Stable within a cell by input index, so the layout (and every result) is the same
+        // whatever the number of threads.
+        keyed.par_sort_unstable();
+
+        let order: Vec<u32> = keyed.par_iter().map(|&(_, i)| i).collect();
+        let sorted: Vec<Vec3> = order.par_iter().map(|&i| points[i as usize]).collect();
+        let mut keys = Vec::new();
+        let mut starts = Vec::new();
+        for (j, &(k, _)) in keyed.iter().enumerate() {
+            if keys.last() != Some(&k) {
+                keys.push(k);
+                starts.push(j as u32);
+            }
+        }
+        starts.push(keyed.len() as u32);
+        Ok(Grid {
+            cell,
+            inv_cell,
+            min,
+            dims,
+            order,
+            sorted,
+            keys,
+            starts,
+        })
+    }
+
+    /// The cell size actually used (at least the one asked for).
+    pub fn cell_size(&self) -> f32 {
+        self.cell
+    }
+
+    pub fn len(&self) -> usize {
+        self.sorted.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.sorted.is_empty()
+    }
+
+    /// Number of occupied cells.
+    pub fn cell_count(&self) -> usize {
+        self.keys.len()
+    }
+
+    /// Positions in cell order.
+    pub fn sorted_positions(&self) -> &[Vec3] {
+        &self.sorted
+    }
+
+    /// Input index of each point in cell order.
+    pub fn order(&self) -> &[u32] {
+        &self.order
+    }
+
+    /// Range (in cell order) of the points of occupied cell `c`.
+    pub fn cell_points(&self, c: usize) -> Range<usize> {
+        self.starts[c] as usize..self.starts[c + 1] as usize
+    }
+
+    /// Up to nine contiguous runs (in cell order) covering the 3x3x3 cells around occupied
+    /// cell `c`. Every point within one cell size of any point of `c` lies in these runs.
+    pub fn neighbour_runs(&self, c: usize) -> NeighbourRuns {
+        let coords = decode_key(self.keys[c]);
+        self.runs_around(coords)
+    }
+
+    /// The runs covering the 3x3x3 cells around the cell that holds `p`.
+    pub fn neighbour_runs_of_point(&self, p: Vec3) -> NeighbourRuns {
+        self.runs_around(cell_coords(p, self.min, self.inv_cell, self.dims))
+    }
+
+    fn runs_around(&self, [x, y, z]: [i64; 3]) -> NeighbourRuns {
+        let mut runs = NeighbourRuns::default();
+        for dz in -1..=1 {
+            let cz = z + dz;
+            if cz < 0 || cz >= self.dims[2] {
+                continue;
+            }
+            for dy in -1..=1 {
+                let cy = y + dy;
+                if cy < 0 || cy >= self.dims[1] {
+                    continue;
+                }
+                let lo = [(x - 1).max(0), cy, cz];
+                let hi = [(x + 1).min(self.dims[0] - 1), cy, cz];
+                let r = self.row_range(key_of(lo), key_of(hi));
+                if !r.is_empty() {
+                    runs.push(r);
+                }
+            }
+        }
+        runs
+    }
+
+    /// Points (in cell order) of the occupied cells with keys in `lo..=hi`.
+    fn row_range(&self, lo: u64, hi: u64) -> Range<usize> {
+        let first = self.keys.partition_point(|&k| k < lo);
+        let mut last = first;
+        while last < self.keys.len() && self.keys[last] <= hi {
+            last += 1;
+        }
+        self.starts[first] as usize..self.starts[last] as usize
+    }
+
+    /// Calls `f(j, d2)` for every point (by cell-order index `j`) with squared distance
+    /// `d2 < radius^2` from `p`. `radius` must not exceed the cell size.
+    pub fn for_each_within(&self, p: Vec3, radius: f32, mut f: impl FnMut(usize, f32)) {
+        debug_assert!(radius <= self.cell * (1.0 + 1e-6));
+        let r2 = radius * radius;
+        for run in self.neighbour_runs_of_point(p).iter() {
+            for j in run.clone() {
+                let d2 = (self.sorted[j] - p).length_squared();
+                if d2 < r2 {
+                    f(j, d2);
+                }
+            }
+        }
+    }
+
+    /// The `k` nearest points to `p` (cell-order indices, ascending squared distance), among
+    /// those with squared distance greater than `min_d2` (pass -1 to include coincident
+    /// points, 0 to skip points at the very same position). Ties break by cell-order index.
+    pub fn knn(&self, p: Vec3, k: usize, min_d2: f32, out: &mut Vec<(f32, u32)>) {
+        out.clear();
+        if k == 0 {
+            return;
+        }
+        let c = cell_coords(p, self.min, self.inv_cell, self.dims);
+        let max_ring = self.dims.iter().copied().max().unwrap_or(1);
+        let mut ring = 0i64;
+        loop {
+            if ring > MAX_KNN_RINGS {
+                self.knn_scan_all(p, k, min_d2, out);
+                return;
+            }
+            self.visit_shell(c, ring, |range| {
+                for j in range {
+                    let d2 = (self.sorted[j] - p).length_squared();
+                    if d2 > min_d2 {
+                        insert_sorted(out, k, (d2, j as u32));
+                    }
+                }
+            });
+            // Distance from p to the faces of the block of cells visited so far: any point not
+            // visited yet is at least that far away.
+            let lo = self.min + Vec3::new((c[0] - ring) as f32, (c[1] - ring) as f32, (c[2] - ring) as f32) * self.cell;
+            let hi = lo + Vec3::splat((2 * ring + 1) as f32 * self.cell);
+            let bound = (p - lo).min(hi - p).min_element().max(0.0);
+            if (out.len() == k && out[k - 1].0 <= bound * bound) || ring >= max_ring {
+                return;
+            }
+            ring += 1;
+        }
+    }
+
+    fn knn_scan_all(&self, p: Vec3, k: usize, min_d2: f32, out: &mut Vec<(f32, u32)>) {
+        out.clear();
+        for (j, q) in self.sorted.iter().enumerate() {
+            let d2 = (*q - p).length_squared();
+            if d2 > min_d2 {
+                insert_sorted(out, k, (d2, j as u32));
+            }
+        }
+    }
+
+    /// Calls `f` with the point ranges of the occupied cells at Chebyshev distance exactly
+    /// `ring` from cell `c`.
+    fn visit_shell(&self, c: [i64; 3], ring: i64, mut f: impl FnMut(Range<usize>)) {
+        for dz in -ring..=ring {
+            let z = c[2] + dz;
+            if z < 0 || z >= self.dims[2] {
+                continue;
+            }
+            for dy in -ring..=ring {
+                let y = c[1] + dy;
+                if y < 0 || y >= self.dims[1] {
+                    continue;
+                }
+                if dz.abs() == ring || dy.abs() == ring {
+                    let lo = [(c[0] - ring).max(0), y, z];
+                    let hi = [(c[0] + ring).min(self.dims[0] - 1), y, z];
+                    if lo[0] <= hi[0] {
+                        f(self.row_range(key_of(lo), key_of(hi)));
+                    }
+                } else {
+                    for x in [c[0] - ring, c[0] + ring] {
+                        if x >= 0 && x < self.dims[0] {
+                            let k = key_of([x, y, z]);
+                            f(self.row_range(k, k));
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Insert into a list kept sorted by (distance, index), truncated to `k` entries.
+fn insert_sorted(out: &mut Vec<(f32, u32)>, k: usize, item: (f32, u32)) {
+    if out.len() == k {
+        match out.last() {
+            Some(last) if item < *last => {
+                out.pop();
+            }
+            _ => return,
+        }
+    }
+    let at = out.partition_point(|x| *x < item);
+    out.insert(at, item);
+}
+
+/// Up to nine point ranges, without allocating.
+#[derive(Debug, Clone, Default)]
+pub struct NeighbourRuns {
+    runs: [Range<usize>; 9],
+    len: usize,
+}
+
+impl NeighbourRuns {
+    fn push(&mut self, r: Range<usize>) {
+        self.runs[self.len] = r;
+        self.len += 1;
+    }
+
+    pub fn iter(&self) -> impl Iterator<Item = &Range<usize>> {
+        self.runs[..self.len].iter()
+    }
+}
+
+fn cell_coords(p: Vec3, min: Vec3, inv_cell: f32, dims: [i64; 3]) -> [i64; 3] {
+    let c = ((p - min) * inv_cell).floor();
+    [
+        (c.x as i64).clamp(0, dims[0] - 1),
+        (c.y as i64).clamp(0, dims[1] - 1),
+        (c.z as i64).clamp(0, dims[2] - 1),
+    ]
+}
+
+fn key_of([x, y, z]: [i64; 3]) -> u64 {
+    ((z as u64) << (2 * AXIS_BITS)) | ((y as u64) << AXIS_BITS) | x as u64
+}
+
+fn decode_key(k: u64) -> [i64; 3] {
+    let mask = (1u64 << AXIS_BITS) - 1;
+    [
+        (k & mask) as i64,
+        ((k >> AXIS_BITS) & mask) as i64,
+        (k >> (2 * AXIS_BITS)) as i64,
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_points(n: usize, seed: u64, scale: f32, offset: f32) -> Vec<Vec3> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut pts: Vec<Vec3> = (0..n)
+            .map(|_| Vec3::new(rng.random(), rng.random(), rng.random()) * scale + Vec3::splat(offset))
+            .collect();
+        // Duplicates: every tenth point repeats an earlier one.
+        for i in (10..n).step_by(10) {
+            pts[i] = pts[i / 3];
+        }
+        pts
+    }
+
+    fn brute_within(points: &[Vec3], p: Vec3, r: f32) -> Vec<u32> {
+        let mut v: Vec<u32> = (0..points.len() as u32)
+            .filter(|&i| (points[i as usize] - p).length_squared() < r * r)
+            .collect();
+        v.sort();
+        v
+    }
+
+    fn check_radius(points: &[Vec3], r: f32) {
+        let grid = Grid::build(points, r).unwrap();
+        for (i, p) in points.iter().enumerate() {
+            let mut got = Vec::new();
+            grid.for_each_within(*p, r, |j, _| got.push(grid.order()[j]));
+            got.sort();
+            assert_eq!(got, brute_within(points, *p, r), "point {i}");
+        }
+    }
+
+    #[test]
+    fn radius_queries_equal_brute_force_with_duplicates() {
+        for (n, scale, offset) in [(2000, 1.0, 0.0), (1500, 1e-6, 0.0), (1500, 1e7, 0.0), (800, 1.0, 1e3)] {
+            let pts = random_points(n, n as u64, scale, offset);
+            for r in [0.01, 0.05, 0.2, 2.0] {
+                check_radius(&pts, r * scale);
+            }
+        }
+    }
+
+    #[test]
+    fn knn_equals_brute_force_with_duplicates() {
+        let pts = random_points(2000, 7, 1.0, 0.0);
+        for cell in [0.003, 0.05, 0.5, 5.0] {
+            let grid = Grid::build(&pts, cell).unwrap();
+            let mut out = Vec::new();
+            for (i, p) in pts.iter().enumerate().step_by(3) {
+                for (k, min_d2) in [(1, 0.0), (8, -1.0), (16, 0.0)] {
+                    grid.knn(*p, k, min_d2, &mut out);
+                    let got: Vec<f32> = out.iter().map(|x| x.0).collect();
+                    let mut want: Vec<f32> = pts
+                        .iter()
+                        .map(|q| (*q - *p).length_squared())
+                        .filter(|&d2| d2 > min_d2)
+                        .collect();
+                    want.sort_by(f32::total_cmp);
+                    want.truncate(k);
+                    assert_eq!(got, want, "point {i}, k {k}, cell {cell}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn thousands_of_identical_points_share_one_cell() {
+        let pts = vec![Vec3::new(3.0, -2.0, 1e6); 10_000];
+        let grid = Grid::build(&pts, 0.5).unwrap();
+        assert_eq!(grid.cell_count(), 1);
+        let mut n = 0;
+        grid.for_each_within(pts[0], 0.5, |_, _| n += 1);
+        assert_eq!(n, 10_000);
+        let mut out = Vec::new();
+        grid.knn(pts[0], 4, 0.0, &mut out);
+        assert!(out.is_empty(), "no point at a positive distance");
+    }
+
+    #[test]
+    fn tiny_cell_over_huge_extent_stays_exact() {
+        // Two clusters 1e7 apart with a 1e-3 query radius: the key would overflow, so the
+        // cell grows, and the answers must not change.
+        let mut pts = random_points(500, 3, 1e-2, 0.0);
+        pts.extend(random_points(500, 4, 1e-2, 1e7));
+        let grid = Grid::build(&pts, 1e-3).unwrap();
+        assert!(grid.cell_size() >= 1e7 / MAX_CELLS_PER_AXIS as f32);
+        let r = 1e-3;
+        for p in pts.iter().step_by(7) {
+            let mut got = Vec::new();
+            grid.for_each_within(*p, r, |j, _| got.push(grid.order()[j]));
+            got.sort();
+            assert_eq!(got, brute_within(&pts, *p, r));
+        }
+        // An isolated point's nearest neighbours are found across the gap.
+        let mut out = Vec::new();
+        let lone = [Vec3::ZERO, Vec3::splat(1e7)];
+        let g2 = Grid::build(&lone, 1.0).unwrap();
+        g2.knn(lone[0], 1, 0.0, &mut out);
+        assert_eq!(out.len(), 1);
+    }
+
+    #[test]
+    fn rejects_bad_input() {
+        assert_eq!(Grid::build(&[], 1.0).unwrap_err(), GridError::Empty);
+        assert!(matches!(Grid::build(&[Vec3::ZERO], 0.0), Err(GridError::BadCell(_))));
+        assert_eq!(
+            Grid::build(&[Vec3::ZERO, Vec3::NAN], 1.0).unwrap_err(),
+            GridError::NonFinite(1)
+        );
+    }
+}

@@ -1,0 +1,215 @@
+//! Consistent normal orientation, after Hoppe et al. 1992.
+//!
+//! Normals are flipped to agree with their neighbours along a minimum spanning tree of the
+//! symmetric k-nearest graph, with edge weight `1 - |n_i . n_j|`: the tree follows smooth
+//! surface first and crosses creases last, where a flip decision is least reliable.
+//!
+//! Each connected component starts from its point farthest from the cloud's centroid, whose
+//! normal is turned away from the centroid: on a closed surface that point is extreme, so its
+//! outward side is known. Open sheets have no inside; there the rule still gives one consistent
+//! side, and users with a preferred side pass their normals (`--normals keep`).
+//! Points with a fixed normal (given by the input) are seeds that are never flipped.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
+use glam::Vec3;
+
+/// Orients `normals` in place. `neighbours` holds `k` slots per point (`u32::MAX` unused).
+pub fn orient_normals(
+    positions: &[Vec3],
+    normals: &mut [Vec3],
+    neighbours: &[u32],
+    k: usize,
+    fixed: Option<&[bool]>,
+) {
+    let n = positions.len();
+    if n == 0 {
+        return;
+    }
+    let adjacency = symmetric_adjacency(n, neighbours, k);
+    let mut visited = vec![false; n];
+    let mut heap: BinaryHeap<Reverse<(u32, u32, u32)>> = BinaryHeap::new();
+
+    if let Some(fixed) = fixed {
+        for i in (0..n).filter(|&i| fixed[i]) {
+            visited[i] = true;
+            push_edges(&adjacency, normals, &visited, i, &mut heap);
+        }
+        grow(&adjacency, normals, &mut visited, &mut heap);
+    }
+
+    let centroid = positions.iter().copied().sum::<Vec3>() / n as f32;
+    let mut by_distance: Vec<u32> = (0..n as u32).collect();
+    by_distance.sort_by(|&a, &b| {
+        let da = (positions[a as usize] - centroid).length_squared();
+        let db = (positions[b as usize] - centroid).length_squared();
+        db.total_cmp(&da).then(a.cmp(&b))
+    });
+    for seed in by_distance {
+        let seed = seed as usize;
+        if visited[seed] {
+            continue;
+        }
+        let outward = positions[seed] - centroid;
+        let along = normals[seed].dot(outward);
+        if along < -1e-4 * outward.length() || (along.abs() <= 1e-4 * outward.length() && !canonical(normals[seed])) {
+            normals[seed] = -normals[seed];
+        }
+        visited[seed] = true;
+        push_edges(&adjacency, normals, &visited, seed, &mut heap);
+        grow(&adjacency, normals, &mut visited, &mut heap);
+    }
+}
+
+/// True when the largest component of `n` is positive: a sign rule for normals that no
+/// position can orient (a flat sheet through the centroid).
+pub fn canonical(n: Vec3) -> bool {
+    let a = n.abs();
+    if a.x >= a.y && a.x >= a.z {
+        n.x >= 0.0
+    } else if a.y >= a.z {
+        n.y >= 0.0
+    } else {
+        n.z >= 0.0
+    }
+}
+
+/// Lazy Prim: pop the lightest edge to an unvisited point, orient it from its parent.
+fn grow(
+    adjacency: &Csr,
+    normals: &mut [Vec3],
+    visited: &mut [bool],
+    heap: &mut BinaryHeap<Reverse<(u32, u32, u32)>>,
+) {
+    while let Some(Reverse((_, node, parent))) = heap.pop() {
+        let node = node as usize;
+        if visited[node] {
+            continue;
+        }
+        visited[node] = true;
+        if normals[node].dot(normals[parent as usize]) < 0.0 {
+            normals[node] = -normals[node];
+        }
+        push_edges(adjacency, normals, visited, node, heap);
+    }
+}
+
+fn push_edges(
+    adjacency: &Csr,
+    normals: &[Vec3],
+    visited: &[bool],
+    from: usize,
+    heap: &mut BinaryHeap<Reverse<(u32, u32, u32)>>,
+) {
+    for &to in adjacency.row(from) {
+        if !visited[to as usize] {
+            let w = 1.0 - normals[from].dot(normals[to as usize]).abs().min(1.0);
+            // Non-negative floats order like their bit patterns.
+            heap.push(Reverse((w.to_bits(), to, from as u32)));
+        }
+    }
+}
+
+/// Compressed adjacency lists.
+struct Csr {
+    offsets: Vec<u32>,
+    targets: Vec<u32>,
+}
+
+impl Csr {
+    fn row(&self, i: usize) -> &[u32] {
+        &self.targets[self.offsets[i] as usize..self.offsets[i + 1] as usize]
+    }
+}
+
+/// The k-nearest graph with every edge in both directions (a point that no one lists among
+/// its nearest must still be reachable from its own neighbours).
+fn symmetric_adjacency(n: usize, neighbours: &[u32], k: usize) -> Csr {
+    let mut degree = vec![0u32; n + 1];
+    let edges = |i: usize| {
+        neighbours[i * k..(i + 1) * k]
+            .iter()
+            .copied()
+            .filter(move |&j| j != u32::MAX && j as usize != i)
+    };
+    for i in 0..n {
+        for j in edges(i) {
+            degree[i] += 1;
+            degree[j as usize] += 1;
+        }
+    }
+    let mut offsets = vec![0u32; n + 1];
+    for i in 0..n {
+        offsets[i + 1] = offsets[i] + degree[i];
+    }
+    let mut fill = offsets.clone();
+    let mut targets = vec![0u32; offsets[n] as usize];
+    for i in 0..n {
+        for j in edges(i) {
+            targets[fill[i] as usize] = j;
+            fill[i] += 1;
+            targets[fill[j as usize] as usize] = i as u32;
+            fill[j as usize] += 1;
+        }
+    }
+    Csr { offsets, targets }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::index::Grid;
+    use crate::normals::pca::pca_normals;
+
+    fn fibonacci_sphere(n: usize, r: f32) -> Vec<Vec3> {
+        (0..n)
+            .map(|i| {
+                let z = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
+                let s = (1.0 - z * z).sqrt();
+                let phi = i as f32 * 2.399_963;
+                Vec3::new(s * phi.cos(), s * phi.sin(), z) * r
+            })
+            .collect()
+    }
+
+    #[test]
+    fn sphere_and_torus_normals_all_point_outward() {
+        let sphere = fibonacci_sphere(3000, 2.0);
+        let grid = Grid::build(&sphere, 0.3).unwrap();
+        let mut pca = pca_normals(&grid, 12);
+        orient_normals(grid.sorted_positions(), &mut pca.normals, &pca.neighbours, pca.k, None);
+        for (p, n) in grid.sorted_positions().iter().zip(&pca.normals) {
+            assert!(n.dot(*p) > 0.0, "{p} {n}");
+        }
+        // A torus is not star-shaped from its centroid: only propagation gets it right.
+        let (big, small) = (3.0f32, 1.0f32);
+        let mut torus = Vec::new();
+        for i in 0..160 {
+            for j in 0..40 {
+                let (u, v) = (i as f32 / 160.0 * std::f32::consts::TAU, j as f32 / 40.0 * std::f32::consts::TAU);
+                torus.push(Vec3::new((big + small * v.cos()) * u.cos(), (big + small * v.cos()) * u.sin(), small * v.sin()));
+            }
+        }
+        let grid = Grid::build(&torus, 0.4).unwrap();
+        let mut pca = pca_normals(&grid, 12);
+        orient_normals(grid.sorted_positions(), &mut pca.normals, &pca.neighbours, pca.k, None);
+        for (p, n) in grid.sorted_positions().iter().zip(&pca.normals) {
+            let ring = Vec3::new(p.x, p.y, 0.0).normalize() * big;
+            assert!(n.dot(*p - ring) > 0.0, "{p} {n}");
+        }
+    }
+
+    #[test]
+    fn fixed_normals_decide_their_neighbours() {
+        // A flat sheet: with one fixed downward normal, every estimated one follows it.
+        let pts: Vec<Vec3> = (0..400).map(|i| Vec3::new((i % 20) as f32, 0.0, (i / 20) as f32)).collect();
+        let grid = Grid::build(&pts, 1.5).unwrap();
+        let mut pca = pca_normals(&grid, 8);
+        let mut fixed = vec![false; pts.len()];
+        fixed[123] = true;
+        pca.normals[123] = -Vec3::Y;
+        orient_normals(grid.sorted_positions(), &mut pca.normals, &pca.neighbours, pca.k, Some(&fixed));
+        assert!(pca.normals.iter().all(|n| n.y < -0.99));
+    }
+}
