@@ -7,3 +7,6 @@ pub mod scene;
 pub mod index;
 pub mod geometry;
 pub mod normals;
+pub mod ao;
+pub mod progress;
+pub mod plan;

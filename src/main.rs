@@ -1,1 +1,319 @@
-fn main(){}
+//! The `aobake` command line. Errors become one line on stderr and a non-zero exit; this is
+//! the only place that uses `anyhow`.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use aobake::ao::paper::{AngleMax, PaperParams, PlaneBand};
+use aobake::ao::Method;
+use aobake::normals::NormalsMode;
+use aobake::plan::{self, BakeOptions, RadiusSpec};
+use aobake::progress::{Observer, Silent};
+
+#[derive(Parser)]
+#[command(name = "aobake", version, about = "Bake ambient occlusion into point clouds (glTF POINTS)")]
+struct Cli {
+    /// More log output on stderr (-v: stage timings, -vv: debug).
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Bake AO into a point cloud or mesh and write a glTF of POINTS.
+    Bake(BakeArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum MethodArg {
+    Paper,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum NormalsArg {
+    Auto,
+    Keep,
+    Pca,
+    Paper,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DeviceArg {
+    Auto,
+    Cpu,
+    Gpu,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum BandArg {
+    Radius,
+    Literal,
+}
+
+#[derive(Args)]
+struct BakeArgs {
+    /// Input model: .glb .gltf .ply .obj .xyz .txt
+    input: PathBuf,
+    /// Output asset: .glb or .gltf
+    #[arg(short, long)]
+    output: PathBuf,
+    #[arg(long, value_enum, default_value = "paper")]
+    method: MethodArg,
+    /// Neighbourhood radius in world units.
+    #[arg(long, conflicts_with = "radius_scale")]
+    radius: Option<String>,
+    /// Radius as a multiple of the median nearest-neighbour spacing [default: 3 for paper].
+    #[arg(long)]
+    radius_scale: Option<f32>,
+    /// AO intensity in [0, 1]: brightness = 1 - value * (1 - AO).
+    #[arg(long, default_value_t = 1.0)]
+    value: f32,
+    /// Points to sample from a mesh [default: 100000].
+    #[arg(long)]
+    points: Option<usize>,
+    /// Seed of the mesh sampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, value_enum, default_value = "auto")]
+    normals: NormalsArg,
+    /// Neighbours per point for PCA normals.
+    #[arg(long, default_value_t = aobake::normals::DEFAULT_PCA_K)]
+    normals_k: usize,
+    /// Effects, comma separated (ao is always on).
+    #[arg(long, value_delimiter = ',', default_value = "ao")]
+    effects: Vec<String>,
+    #[arg(long, value_enum, default_value = "auto")]
+    device: DeviceArg,
+    /// Write the stage report (JSON) here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// paper: upper bound of the plane test, e <= r (radius) or e <= 1 world unit (literal).
+    #[arg(long, value_enum, default_value = "radius")]
+    plane_band: BandArg,
+    /// paper: the angle that maps to fully open: `data` (the cloud's largest) or degrees.
+    #[arg(long, default_value = "data")]
+    angle_max: String,
+    /// paper: average the k smallest angles.
+    #[arg(long, default_value_t = 1)]
+    k_smallest: usize,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// The paper's timing table: a mesh sampled to several sizes, baked as point clouds
+    /// without normals; median time of the normals and ao stages and of the whole bake.
+    PaperTable {
+        /// Mesh to sample.
+        #[arg(long, default_value = "assets/bunny.ply")]
+        model: PathBuf,
+        /// Point counts, comma separated.
+        #[arg(long, value_delimiter = ',', default_value = "10000,50000,100000,300000")]
+        sizes: Vec<usize>,
+        /// Runs per size (the median is reported).
+        #[arg(long, default_value_t = 7)]
+        runs: usize,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion) {
+                print!("{e}");
+                return ExitCode::SUCCESS;
+            }
+            // One line: clap's message without its usage block.
+            let text = e.to_string();
+            let first = text.lines().next().unwrap_or("invalid arguments");
+            eprintln!("aobake: {}", first.trim_start_matches("error: "));
+            return ExitCode::from(2);
+        }
+    };
+    init_logging(cli.verbose);
+    let result = match cli.command {
+        Command::Bake(args) => run_bake(args),
+        Command::Bench(BenchCommand::PaperTable { model, sizes, runs }) => {
+            bench_paper_table(&model, &sizes, runs)
+        }
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("aobake: {}", format!("{e:#}").replace('\n', " "));
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_logging(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .init();
+}
+
+fn bake_options(args: &BakeArgs) -> anyhow::Result<BakeOptions> {
+    for effect in &args.effects {
+        match effect.trim() {
+            "ao" | "" => {}
+            "bent_normals" | "ground" | "multibounce" => {
+                bail!("effect {effect:?} is not available in this version yet")
+            }
+            other => bail!("unknown effect {other:?} (known: ao, bent_normals, ground, multibounce)"),
+        }
+    }
+    if let DeviceArg::Gpu = args.device {
+        bail!("--device gpu: this build has no GPU path yet (use cpu or auto)");
+    }
+    let radius = match (&args.radius, args.radius_scale) {
+        (Some(r), _) => {
+            let r: f32 = if r.eq_ignore_ascii_case("inf") {
+                f32::INFINITY
+            } else {
+                r.parse().with_context(|| format!("--radius: {r:?} is not a number"))?
+            };
+            Some(RadiusSpec::Absolute(r))
+        }
+        (None, Some(s)) => Some(RadiusSpec::Scale(s)),
+        (None, None) => None,
+    };
+    let angle_max = match args.angle_max.as_str() {
+        "data" => AngleMax::Data,
+        deg => AngleMax::Fixed(
+            deg.parse()
+                .with_context(|| format!("--angle-max: {deg:?} is neither `data` nor degrees"))?,
+        ),
+    };
+    Ok(BakeOptions {
+        method: match args.method {
+            MethodArg::Paper => Method::Paper,
+        },
+        radius,
+        value: args.value,
+        points: args.points,
+        seed: args.seed,
+        normals: match args.normals {
+            NormalsArg::Auto => NormalsMode::Auto,
+            NormalsArg::Keep => NormalsMode::Keep,
+            NormalsArg::Pca => NormalsMode::Pca,
+            NormalsArg::Paper => NormalsMode::Paper,
+        },
+        normals_k: args.normals_k,
+        paper: PaperParams {
+            band: match args.plane_band {
+                BandArg::Radius => PlaneBand::Radius,
+                BandArg::Literal => PlaneBand::Literal,
+            },
+            angle_max,
+            k_smallest: args.k_smallest,
+        },
+    })
+}
+
+/// A progress bar on stderr, shown only when stderr is a terminal.
+struct Bar(ProgressBar);
+
+impl Observer for Bar {
+    fn stage(&self, name: &str) {
+        self.0.set_position(0);
+        self.0.set_message(name.to_string());
+    }
+    fn progress(&self, fraction: f32) {
+        self.0.set_position((fraction.clamp(0.0, 1.0) * 1000.0) as u64);
+    }
+}
+
+fn run_bake(args: BakeArgs) -> anyhow::Result<()> {
+    let opts = bake_options(&args)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads.unwrap_or(0))
+        .build()
+        .context("cannot start worker threads")?;
+    let bar = std::io::stderr().is_terminal().then(|| {
+        let pb = ProgressBar::new(1000);
+        pb.set_style(
+            ProgressStyle::with_template("{msg:>8} [{bar:40}] {percent:>3}%")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        Bar(pb)
+    });
+    let observer: &dyn Observer = match &bar {
+        Some(b) => b,
+        None => &Silent,
+    };
+    let report = pool.install(|| plan::bake_file(&args.input, &args.output, &opts, observer));
+    if let Some(b) = &bar {
+        b.0.finish_and_clear();
+    }
+    let report = report?;
+    if let Some(path) = &args.report {
+        let json = serde_json::to_vec_pretty(&report)?;
+        aobake::io::write_atomic(path, &json)?;
+    }
+    Ok(())
+}
+
+fn bench_paper_table(model: &Path, sizes: &[usize], runs: usize) -> anyhow::Result<()> {
+    use aobake::geometry::sampling::sample_mesh;
+    let scene = aobake::io::read_path(model)?;
+    if !scene.is_mesh() {
+        bail!("{}: the paper table samples a mesh; this model has no triangles", model.display());
+    }
+    let dir = std::env::temp_dir().join(format!("aobake-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let threads = rayon::current_num_threads();
+    println!("aobake bench paper-table: {} sampled, point clouds without normals, {threads} threads, median of {runs} runs", model.display());
+    println!();
+    println!("| points | normals (ms) | ao (ms) | whole bake (ms) | decode (ms) | index (ms) | encode (ms) |");
+    println!("|---:|---:|---:|---:|---:|---:|---:|");
+    for &n in sizes {
+        let samples = sample_mesh(&scene, n, 1)?;
+        let input = dir.join(format!("points-{n}.ply"));
+        let output = dir.join(format!("points-{n}.glb"));
+        std::fs::write(&input, aobake::io::ply_out::write_points(scene.origin, &samples.positions, None))?;
+        let opts = BakeOptions::default();
+        let mut rows: Vec<[f64; 6]> = Vec::new();
+        for _ in 0..runs.max(1) {
+            let start = Instant::now();
+            let report = plan::bake_file(&input, &output, &opts, &Silent)?;
+            let whole = start.elapsed().as_secs_f64();
+            let s = |name| report.seconds(name).unwrap_or(0.0);
+            rows.push([s("normals"), s("ao"), whole, s("decode"), s("index"), s("encode")]);
+        }
+        let median = |c: usize| {
+            let mut v: Vec<f64> = rows.iter().map(|r| r[c]).collect();
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2] * 1e3
+        };
+        println!(
+            "| {n} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            median(0), median(1), median(2), median(3), median(4), median(5)
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}

@@ -8,6 +8,7 @@ pub mod gltf_in;
 pub mod gltf_out;
 pub mod obj;
 pub mod ply;
+pub mod ply_out;
 pub mod xyz;
 
 use std::path::Path;
@@ -144,6 +145,32 @@ pub fn write_bytes(asset: &PointAsset<'_>, format: OutputFormat) -> Result<Vec<u
         OutputFormat::Glb => gltf_out::write_glb(asset),
         OutputFormat::Gltf => gltf_out::write_gltf_embedded(asset),
     }
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same folder, renamed into place:
+/// readers of `path` see the old file or the whole new one, never a part.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
+    use std::io::Write;
+    let file_err = |source| IoError::File {
+        path: path.display().to_string(),
+        source,
+    };
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("output");
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result.map_err(file_err)
 }
 
 /// Helper shared by the readers: a world position from three f64 values.

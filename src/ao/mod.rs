@@ -1,0 +1,43 @@
+//! AO estimators, one file each. All of them produce, per input point, a value in [0, 1]
+//! (1 = open) that the plan turns into a brightness with the intensity `value`.
+
+pub mod paper;
+
+use serde::{Deserialize, Serialize};
+
+/// The estimator of a bake (`--method`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// The source paper's min-max normalised smallest angle (SPEC section 4).
+    #[default]
+    Paper,
+}
+
+impl Method {
+    pub fn parse(s: &str) -> Option<Method> {
+        match s {
+            "paper" => Some(Method::Paper),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Paper => "paper",
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum AoError {
+    #[error("cancelled")]
+    Cancelled,
+    #[error("{0}")]
+    BadParameter(String),
+}
+
+/// Brightness from AO and intensity: `b = 1 - value * (1 - ao)` (SPEC section 2).
+pub fn brightness(ao: f32, value: f32) -> f32 {
+    1.0 - value * (1.0 - ao)
+}

@@ -1,0 +1,495 @@
+//! The plan of a bake: which stages run, in which order, and the report they leave.
+//!
+//! A stage runs only when something needs it (SPEC section 8): `sample` only for mesh input,
+//! `normals` only when the input has none or others are asked for, `index` whenever the
+//! estimator needs neighbours. `decode` and `encode` are run by [`bake_file`] (or the service)
+//! around [`bake`]. Every stage is a `tracing` span and a timed entry of the [`Report`].
+
+use std::path::Path;
+use std::time::Instant;
+
+use glam::{DVec3, Vec3, Vec4};
+use serde::{Deserialize, Serialize};
+
+use crate::ao::{self, paper::PaperParams, AoError, Method};
+use crate::geometry::{sampling, spacing};
+use crate::index::{Grid, GridError};
+use crate::io::{self, IoError, PointAsset};
+use crate::normals::{self, orient::orient_normals, NormalsMode};
+use crate::progress::Observer;
+use crate::scene::Scene;
+
+/// Default multiple of the median spacing for the paper's neighbourhood radius.
+pub const DEFAULT_PAPER_RADIUS_SCALE: f32 = 3.0;
+/// Points sampled from a mesh when `--points` is not given.
+pub const DEFAULT_MESH_POINTS: usize = 100_000;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BakeError {
+    #[error(transparent)]
+    Io(#[from] IoError),
+    #[error(transparent)]
+    Sampling(#[from] sampling::SamplingError),
+    #[error("spatial index: {0}")]
+    Grid(#[from] GridError),
+    #[error("{0}")]
+    Ao(#[from] AoError),
+    #[error("invalid option: {0}")]
+    BadOption(String),
+}
+
+/// How the neighbourhood radius is given.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RadiusSpec {
+    /// World units.
+    Absolute(f32),
+    /// A multiple of the median nearest-neighbour spacing.
+    Scale(f32),
+}
+
+/// Everything a bake needs to know besides the input.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BakeOptions {
+    pub method: Method,
+    /// `None` takes the method's default.
+    pub radius: Option<RadiusSpec>,
+    /// AO intensity in [0, 1].
+    pub value: f32,
+    /// Points to sample from a mesh.
+    pub points: Option<usize>,
+    pub seed: u64,
+    pub normals: NormalsMode,
+    /// Neighbours per point for PCA normals.
+    pub normals_k: usize,
+    pub paper: PaperParams,
+}
+
+impl Default for BakeOptions {
+    fn default() -> Self {
+        BakeOptions {
+            method: Method::Paper,
+            radius: None,
+            value: 1.0,
+            points: None,
+            seed: 0,
+            normals: NormalsMode::Auto,
+            normals_k: normals::DEFAULT_PCA_K,
+            paper: PaperParams::default(),
+        }
+    }
+}
+
+impl BakeOptions {
+    /// Rejects options no bake can run with, before any work is done.
+    pub fn validate(&self) -> Result<(), BakeError> {
+        if !(0.0..=1.0).contains(&self.value) {
+            return Err(BakeError::BadOption(format!("value must be in [0, 1], got {}", self.value)));
+        }
+        match self.radius {
+            Some(RadiusSpec::Absolute(r)) | Some(RadiusSpec::Scale(r)) if !(r > 0.0 && r.is_finite()) => {
+                return Err(BakeError::BadOption(format!(
+                    "radius must be positive and finite for the {} method, got {r}",
+                    self.method.name()
+                )));
+            }
+            _ => {}
+        }
+        if self.points == Some(0) {
+            return Err(BakeError::BadOption("points must be at least 1".into()));
+        }
+        if !(3..=64).contains(&self.normals_k) {
+            return Err(BakeError::BadOption(format!(
+                "normals-k must be in 3..=64, got {}",
+                self.normals_k
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// A stage of the plan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StageName {
+    Decode,
+    Sample,
+    Normals,
+    Index,
+    Ao,
+    Encode,
+}
+
+impl StageName {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StageName::Decode => "decode",
+            StageName::Sample => "sample",
+            StageName::Normals => "normals",
+            StageName::Index => "index",
+            StageName::Ao => "ao",
+            StageName::Encode => "encode",
+        }
+    }
+}
+
+/// What normals the bake will end up with, decided from the input and the options.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum NormalSource {
+    /// Given (or interpolated from the mesh) and complete: no stage.
+    Given,
+    /// Given, with some zero ones to estimate.
+    FillMissing,
+    Pca,
+    Paper,
+}
+
+/// The stages [`bake`] will run for this input, in order (without decode and encode).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Plan {
+    pub stages: Vec<StageName>,
+    normal_source: NormalSource,
+}
+
+impl Plan {
+    pub fn new(scene: &Scene, opts: &BakeOptions) -> Plan {
+        let mesh = scene.is_mesh();
+        // Mesh samples always get a normal (interpolated or the face's); points have what the
+        // file gave.
+        let given = mesh || scene.normals.is_some();
+        let complete = mesh
+            || scene
+                .normals
+                .as_ref()
+                .is_some_and(|ns| ns.iter().all(|n| n.length_squared() > 0.0));
+        let normal_source = match opts.normals {
+            NormalsMode::Auto | NormalsMode::Keep if given && complete => NormalSource::Given,
+            NormalsMode::Auto | NormalsMode::Keep if given => NormalSource::FillMissing,
+            NormalsMode::Keep | NormalsMode::Auto | NormalsMode::Pca => NormalSource::Pca,
+            NormalsMode::Paper => NormalSource::Paper,
+        };
+        let mut stages = Vec::new();
+        if mesh {
+            stages.push(StageName::Sample);
+        }
+        match normal_source {
+            NormalSource::Given => stages.push(StageName::Index),
+            // The paper's normals use the estimator's radius grid: build it first.
+            NormalSource::Paper => stages.extend([StageName::Index, StageName::Normals]),
+            _ => stages.extend([StageName::Normals, StageName::Index]),
+        }
+        stages.push(StageName::Ao);
+        Plan {
+            stages,
+            normal_source,
+        }
+    }
+}
+
+/// One timed stage of the report, with stage-specific details.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageReport {
+    pub name: String,
+    pub seconds: f64,
+    #[serde(flatten)]
+    pub details: serde_json::Map<String, serde_json::Value>,
+}
+
+/// The report of SPEC section 8.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    pub method: String,
+    pub device: String,
+    pub points: usize,
+    pub params: serde_json::Value,
+    pub stages: Vec<StageReport>,
+}
+
+impl Report {
+    fn new(opts: &BakeOptions) -> Report {
+        Report {
+            method: opts.method.name().to_string(),
+            device: "cpu".to_string(),
+            points: 0,
+            params: serde_json::json!({}),
+            stages: Vec::new(),
+        }
+    }
+
+    /// Seconds of the named stage, if it ran.
+    pub fn seconds(&self, name: &str) -> Option<f64> {
+        self.stages.iter().find(|s| s.name == name).map(|s| s.seconds)
+    }
+}
+
+/// The result of a bake: one entry per output point (input order for point input).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Baked {
+    pub origin: DVec3,
+    pub positions: Vec<Vec3>,
+    pub normals: Vec<Vec3>,
+    /// Final linear RGBA: the input colour (white when none) times the brightness.
+    pub colors: Vec<Vec4>,
+    /// AO in [0, 1] before `value` is applied (for `paper`, t).
+    pub ao: Vec<f32>,
+    pub report: Report,
+}
+
+impl Baked {
+    pub fn asset<'a>(&'a self, extras: &'a serde_json::Value) -> PointAsset<'a> {
+        PointAsset {
+            origin: self.origin,
+            positions: &self.positions,
+            normals: &self.normals,
+            colors: &self.colors,
+            ao: &self.ao,
+            extras,
+        }
+    }
+}
+
+/// Runs `f` as the named stage: a tracing span, the observer told, the time recorded.
+fn run_stage<T>(
+    report: &mut Report,
+    name: StageName,
+    observer: &dyn Observer,
+    f: impl FnOnce(&mut serde_json::Map<String, serde_json::Value>) -> Result<T, BakeError>,
+) -> Result<T, BakeError> {
+    let span = tracing::info_span!("stage", name = name.as_str());
+    let _entered = span.enter();
+    observer.stage(name.as_str());
+    if observer.cancelled() {
+        return Err(AoError::Cancelled.into());
+    }
+    let start = Instant::now();
+    let mut details = serde_json::Map::new();
+    let out = f(&mut details)?;
+    let seconds = start.elapsed().as_secs_f64();
+    tracing::info!(seconds, "stage done");
+    report.stages.push(StageReport {
+        name: name.as_str().to_string(),
+        seconds,
+        details,
+    });
+    Ok(out)
+}
+
+/// Bakes AO into a decoded scene, following its [`Plan`].
+pub fn bake(scene: Scene, opts: &BakeOptions, observer: &dyn Observer) -> Result<Baked, BakeError> {
+    let mut report = Report::new(opts);
+    bake_into(scene, opts, observer, &mut report)
+}
+
+fn bake_into(
+    scene: Scene,
+    opts: &BakeOptions,
+    observer: &dyn Observer,
+    report: &mut Report,
+) -> Result<Baked, BakeError> {
+    opts.validate()?;
+    let plan = Plan::new(&scene, opts);
+    let origin = scene.origin;
+
+    // Sample (mesh input) or take the points as they are.
+    let (positions, given_normals, colors) = if scene.is_mesh() {
+        let count = opts.points.unwrap_or(DEFAULT_MESH_POINTS);
+        let s = run_stage(report, StageName::Sample, observer, |d| {
+            let s = sampling::sample_mesh(&scene, count, opts.seed)?;
+            d.insert("triangles".into(), scene.triangles.len().into());
+            d.insert("points".into(), s.positions.len().into());
+            Ok(s)
+        })?;
+        (s.positions, Some(s.normals), s.colors)
+    } else {
+        (scene.positions, scene.normals, scene.colors)
+    };
+    let n = positions.len();
+    report.points = n;
+
+    let mut knn: Option<Grid> = None;
+    let mut normals: Vec<Vec3> = match (plan.normal_source, &given_normals) {
+        (NormalSource::Given | NormalSource::FillMissing, Some(g)) => {
+            g.iter().map(|v| v.normalize_or_zero()).collect()
+        }
+        _ => vec![Vec3::ZERO; n],
+    };
+    let mut radius_grid: Option<(Grid, f32, Option<f32>)> = None;
+
+    for stage in &plan.stages {
+        match stage {
+            StageName::Normals => run_stage(report, StageName::Normals, observer, |d| {
+                match plan.normal_source {
+                    NormalSource::Paper => {
+                        let (grid, radius, _) = radius_grid
+                            .as_ref()
+                            .ok_or_else(|| BakeError::BadOption("internal: paper normals before index".into()))?;
+                        let (sorted, fallbacks) = normals::paper::paper_normals(grid, *radius);
+                        scatter(grid.order(), &sorted, &mut normals);
+                        d.insert("estimator".into(), "paper".into());
+                        d.insert("fallbacks".into(), fallbacks.into());
+                    }
+                    source => {
+                        let grid = spacing::knn_grid(&positions, opts.normals_k)?;
+                        let mut pca = normals::pca::pca_normals(&grid, opts.normals_k);
+                        let fixed: Option<Vec<bool>> = (source == NormalSource::FillMissing).then(|| {
+                            grid.order()
+                                .iter()
+                                .map(|&i| normals[i as usize] != Vec3::ZERO)
+                                .collect()
+                        });
+                        if let Some(fixed) = &fixed {
+                            for (j, &i) in grid.order().iter().enumerate() {
+                                if fixed[j] {
+                                    pca.normals[j] = normals[i as usize];
+                                }
+                            }
+                            d.insert("estimated".into(), fixed.iter().filter(|f| !**f).count().into());
+                        }
+                        orient_normals(grid.sorted_positions(), &mut pca.normals, &pca.neighbours, pca.k, fixed.as_deref());
+                        scatter(grid.order(), &pca.normals, &mut normals);
+                        d.insert("estimator".into(), "pca".into());
+                        d.insert("k".into(), opts.normals_k.into());
+                        knn = Some(grid);
+                    }
+                }
+                Ok(())
+            })?,
+            StageName::Index => {
+                radius_grid = Some(run_stage(report, StageName::Index, observer, |d| {
+                    let (radius, spacing) = resolve_radius(&positions, opts, knn.as_ref())?;
+                    let grid = Grid::build(&positions, radius)?;
+                    d.insert("radius".into(), radius.into());
+                    if let Some(s) = spacing {
+                        d.insert("spacing".into(), s.into());
+                    }
+                    d.insert("cells".into(), grid.cell_count().into());
+                    Ok((grid, radius, spacing))
+                })?);
+            }
+            StageName::Ao => {}
+            StageName::Sample | StageName::Decode | StageName::Encode => {}
+        }
+    }
+
+    let (grid, radius, spacing) = radius_grid
+        .ok_or_else(|| BakeError::BadOption("internal: the plan has no index stage".into()))?;
+    report.params = serde_json::json!({
+        "radius": radius,
+        "spacing": spacing,
+        "radius_spec": opts.radius,
+        "value": opts.value,
+        "normals": opts.normals.name(),
+        "seed": opts.seed,
+        "points": opts.points,
+        "plane_band": opts.paper.band,
+        "angle_max": opts.paper.angle_max,
+        "k_smallest": opts.paper.k_smallest,
+    });
+
+    let ao_values = run_stage(report, StageName::Ao, observer, |d| {
+        let r = ao::paper::paper_ao(&grid, &normals, radius, &opts.paper, observer)?;
+        let open = r.theta.iter().filter(|t| t.is_none()).count();
+        d.insert("open_points".into(), open.into());
+        if let Some((lo, hi)) = r.range {
+            d.insert("angle_min".into(), lo.into());
+            d.insert("angle_max".into(), hi.into());
+        }
+        Ok(r.t)
+    })?;
+
+    let colors: Vec<Vec4> = ao_values
+        .iter()
+        .enumerate()
+        .map(|(i, &a)| {
+            let base = colors.as_ref().map_or(Vec4::ONE, |c| c[i]);
+            let b = ao::brightness(a, opts.value);
+            Vec4::new(base.x * b, base.y * b, base.z * b, 1.0)
+        })
+        .collect();
+    // Normals a stage could not orient or a file left at zero never reach the output.
+    for nrm in &mut normals {
+        *nrm = nrm.normalize_or(Vec3::Z);
+    }
+    Ok(Baked {
+        origin,
+        positions,
+        normals,
+        colors,
+        ao: ao_values,
+        report: report.clone(),
+    })
+}
+
+fn scatter(order: &[u32], sorted: &[Vec3], out: &mut [Vec3]) {
+    for (j, &i) in order.iter().enumerate() {
+        out[i as usize] = sorted[j];
+    }
+}
+
+/// The radius in world units, and the spacing it came from (when it did).
+fn resolve_radius(
+    positions: &[Vec3],
+    opts: &BakeOptions,
+    knn: Option<&Grid>,
+) -> Result<(f32, Option<f32>), BakeError> {
+    let scale = match opts.radius {
+        Some(RadiusSpec::Absolute(r)) => return Ok((r, None)),
+        Some(RadiusSpec::Scale(s)) => s,
+        None => DEFAULT_PAPER_RADIUS_SCALE,
+    };
+    let own;
+    let grid = match knn {
+        Some(g) => g,
+        None => {
+            own = spacing::knn_grid(positions, 8)?;
+            &own
+        }
+    };
+    let spacing = spacing::median_spacing(positions, grid);
+    // All points coincide: any radius gives the same (empty) neighbourhoods; use one that the
+    // grid accepts.
+    let s = spacing.unwrap_or_else(|| {
+        let scale = positions.first().map_or(1.0, |p| p.abs().max_element()).max(1.0);
+        scale * 1e-3
+    });
+    Ok((s * scale, spacing))
+}
+
+/// Reads `input`, bakes it and writes `output` atomically (a temporary file renamed into
+/// place, so a failed bake leaves no partial file).
+pub fn bake_file(
+    input: &Path,
+    output: &Path,
+    opts: &BakeOptions,
+    observer: &dyn Observer,
+) -> Result<Report, BakeError> {
+    opts.validate()?;
+    let out_format = io::OutputFormat::from_path(output)?;
+    let mut report = Report::new(opts);
+    let scene = run_stage(&mut report, StageName::Decode, observer, |d| {
+        let s = io::read_path(input)?;
+        d.insert("vertices".into(), s.len().into());
+        d.insert("triangles".into(), s.triangles.len().into());
+        Ok(s)
+    })?;
+    let baked = bake_into(scene, opts, observer, &mut report)?;
+    let mut report = baked.report.clone();
+    observer.stage(StageName::Encode.as_str());
+    let start = Instant::now();
+    let span = tracing::info_span!("stage", name = "encode");
+    let entered = span.enter();
+    // The encode stage's own time cannot be inside the file it writes; the report embedded in
+    // the asset lists the stages up to ao, the returned report includes encode.
+    let extras = serde_json::to_value(&report).map_err(|e| BakeError::BadOption(e.to_string()))?;
+    let bytes = io::write_bytes(&baked.asset(&extras), out_format)?;
+    io::write_atomic(output, &bytes)?;
+    let seconds = start.elapsed().as_secs_f64();
+    tracing::info!(seconds, "stage done");
+    drop(entered);
+    report.stages.push(StageReport {
+        name: StageName::Encode.as_str().into(),
+        seconds,
+        details: serde_json::Map::from_iter([("bytes".to_string(), bytes.len().into())]),
+    });
+    Ok(report)
+}
