@@ -1,10 +1,496 @@
-//! Placeholder being written.
+//! glTF 2.0 writer for a baked point set (SPEC section 5).
+//!
+//! Layout: one scene, one node (translation = the asset's origin, written as f64 so a large
+//! offset keeps its precision), one mesh with one `POINTS` primitive and an unlit material.
+//! Attributes, each in its own tightly packed, 4-byte aligned buffer view (target
+//! `ARRAY_BUFFER`) of a single buffer:
+//! `POSITION` (VEC3 float, min/max from the data), `NORMAL` (VEC3 float, unit length),
+//! `COLOR_0` (VEC4 float, linear RGBA) and `_AO` (SCALAR float).
+//!
+//! Values are made valid rather than trusted: normals are renormalised (a zero or non-finite
+//! normal becomes +Z, (0, 0, 1), since glTF requires unit normals), colours and AO are clamped
+//! to [0, 1]. Non-finite positions, colours, AO or origin are errors (they would mean a bug
+//! upstream, and glTF cannot hold them), as are slices of different lengths and an empty set.
+//!
+//! The JSON is built with `serde_json` rather than `gltf::json`'s structs because those hold
+//! the node translation as f32; the output is checked by the Khronos glTF-Validator in
+//! `tests/gltf_validator.rs`.
+
+use base64::Engine as _;
+use glam::{Vec3, Vec4};
+use serde_json::{json, Value};
+
 use crate::io::{IoError, PointAsset};
 
-pub fn write_glb(_asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
-    Err(IoError::malformed("glTF", "writer not written yet"))
+const FORMAT: &str = "glTF output";
+const ARRAY_BUFFER: u32 = 34962;
+const FLOAT: u32 = 5126;
+const POINTS: u32 = 0;
+const UNLIT: &str = "KHR_materials_unlit";
+
+fn bad(msg: impl Into<String>) -> IoError {
+    IoError::malformed(FORMAT, msg)
 }
 
-pub fn write_gltf_embedded(_asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
-    Err(IoError::malformed("glTF", "writer not written yet"))
+/// Encodes the asset as binary glTF (`.glb`).
+pub fn write_glb(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
+    let (bin, views) = encode_buffer(asset)?;
+    let doc = document(asset, &views, bin.len(), None)?;
+    let mut json_bytes = serde_json::to_vec(&doc).map_err(|e| bad(e.to_string()))?;
+    while !json_bytes.len().is_multiple_of(4) {
+        json_bytes.push(b' ');
+    }
+    let mut bin_padded = bin;
+    while !bin_padded.len().is_multiple_of(4) {
+        bin_padded.push(0);
+    }
+    let total = 12 + 8 + json_bytes.len() + 8 + bin_padded.len();
+    let total32 = u32::try_from(total).map_err(|_| {
+        bad(format!(
+            "{total} bytes is too large for a GLB (limit 4 GiB)"
+        ))
+    })?;
+    let mut out = Vec::with_capacity(total);
+    out.extend_from_slice(b"glTF");
+    out.extend_from_slice(&2u32.to_le_bytes());
+    out.extend_from_slice(&total32.to_le_bytes());
+    out.extend_from_slice(&(json_bytes.len() as u32).to_le_bytes());
+    out.extend_from_slice(b"JSON");
+    out.extend_from_slice(&json_bytes);
+    out.extend_from_slice(&(bin_padded.len() as u32).to_le_bytes());
+    out.extend_from_slice(b"BIN\0");
+    out.extend_from_slice(&bin_padded);
+    Ok(out)
+}
+
+/// Encodes the asset as glTF JSON (`.gltf`) with its one buffer embedded as a base64 data URI.
+pub fn write_gltf_embedded(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
+    let (bin, views) = encode_buffer(asset)?;
+    let uri = format!(
+        "data:application/octet-stream;base64,{}",
+        base64::engine::general_purpose::STANDARD.encode(&bin)
+    );
+    let doc = document(asset, &views, bin.len(), Some(uri))?;
+    let mut out = serde_json::to_vec_pretty(&doc).map_err(|e| bad(e.to_string()))?;
+    out.push(b'\n');
+    Ok(out)
+}
+
+/// One attribute's place in the buffer.
+struct ViewInfo {
+    offset: usize,
+    length: usize,
+}
+
+/// Checks the asset and packs the four attributes into one little-endian buffer, in the order
+/// POSITION, NORMAL, COLOR_0, _AO.
+fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, [ViewInfo; 4]), IoError> {
+    let n = asset.positions.len();
+    if n == 0 {
+        return Err(bad("no points to write"));
+    }
+    for (name, len) in [
+        ("normals", asset.normals.len()),
+        ("colors", asset.colors.len()),
+        ("ao", asset.ao.len()),
+    ] {
+        if len != n {
+            return Err(bad(format!("{name} has {len} entries for {n} points")));
+        }
+    }
+    if !asset.origin.is_finite() {
+        return Err(bad(format!("the origin {} is not finite", asset.origin)));
+    }
+    if let Some(i) = asset.positions.iter().position(|p| !p.is_finite()) {
+        return Err(bad(format!(
+            "point {i} has a non-finite position {}",
+            asset.positions[i]
+        )));
+    }
+    if let Some(i) = asset.colors.iter().position(|c| !c.is_finite()) {
+        return Err(bad(format!(
+            "point {i} has a non-finite colour {}",
+            asset.colors[i]
+        )));
+    }
+    if let Some(i) = asset.ao.iter().position(|a| !a.is_finite()) {
+        return Err(bad(format!(
+            "point {i} has a non-finite AO {}",
+            asset.ao[i]
+        )));
+    }
+    let bytes = n
+        .checked_mul(12 + 12 + 16 + 4)
+        .filter(|&b| b <= u32::MAX as usize)
+        .ok_or_else(|| bad(format!("{n} points is too many for one glTF buffer")))?;
+    let mut bin = Vec::with_capacity(bytes);
+    let mut views: Vec<ViewInfo> = Vec::with_capacity(4);
+    let mut section = |bin: &mut Vec<u8>, write: &dyn Fn(&mut Vec<u8>)| {
+        let offset = bin.len();
+        write(bin);
+        views.push(ViewInfo {
+            offset,
+            length: bin.len() - offset,
+        });
+    };
+    section(&mut bin, &|b| {
+        for p in asset.positions {
+            put(b, &p.to_array());
+        }
+    });
+    section(&mut bin, &|b| {
+        for nrm in asset.normals {
+            put(b, &unit_normal(*nrm).to_array());
+        }
+    });
+    section(&mut bin, &|b| {
+        for c in asset.colors {
+            put(b, &c.clamp(Vec4::ZERO, Vec4::ONE).to_array());
+        }
+    });
+    section(&mut bin, &|b| {
+        for a in asset.ao {
+            put(b, &[a.clamp(0.0, 1.0)]);
+        }
+    });
+    let views: [ViewInfo; 4] = views
+        .try_into()
+        .map_err(|_| bad("internal error: expected four buffer views"))?;
+    Ok((bin, views))
+}
+
+/// Appends floats little-endian, as glTF stores them.
+fn put(buf: &mut Vec<u8>, values: &[f32]) {
+    for v in values {
+        buf.extend_from_slice(&v.to_le_bytes());
+    }
+}
+
+/// A unit normal: renormalised in f64, with +Z standing in for a zero or non-finite one.
+fn unit_normal(n: Vec3) -> Vec3 {
+    let d = n.as_dvec3();
+    let len = d.length();
+    if len.is_finite() && len > 1e-12 {
+        (d / len).as_vec3()
+    } else {
+        Vec3::Z
+    }
+}
+
+/// Accessor min/max of the positions, as the f32 values stored.
+fn bounds(positions: &[Vec3]) -> (Vec3, Vec3) {
+    positions.iter().fold(
+        (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
+        |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+    )
+}
+
+fn document(
+    asset: &PointAsset<'_>,
+    views: &[ViewInfo; 4],
+    buffer_len: usize,
+    uri: Option<String>,
+) -> Result<Value, IoError> {
+    let n = asset.positions.len();
+    let (lo, hi) = bounds(asset.positions);
+    let f = |x: f32| Value::from(f64::from(x));
+    let buffer_views: Vec<Value> = views
+        .iter()
+        .map(|v| {
+            json!({
+                "buffer": 0,
+                "byteOffset": v.offset,
+                "byteLength": v.length,
+                "target": ARRAY_BUFFER,
+            })
+        })
+        .collect();
+    let accessor = |view: usize, ty: &str| {
+        json!({
+            "bufferView": view,
+            "byteOffset": 0,
+            "componentType": FLOAT,
+            "count": n,
+            "type": ty,
+        })
+    };
+    let mut position = accessor(0, "VEC3");
+    position["min"] = json!([f(lo.x), f(lo.y), f(lo.z)]);
+    position["max"] = json!([f(hi.x), f(hi.y), f(hi.z)]);
+    let accessors = vec![
+        position,
+        accessor(1, "VEC3"),
+        accessor(2, "VEC4"),
+        accessor(3, "SCALAR"),
+    ];
+    let mut buffer = json!({ "byteLength": buffer_len });
+    if let Some(uri) = uri {
+        buffer["uri"] = Value::String(uri);
+    }
+    let o = asset.origin;
+    let mut node = json!({ "mesh": 0 });
+    if o.x != 0.0 || o.y != 0.0 || o.z != 0.0 {
+        node["translation"] = json!([o.x, o.y, o.z]);
+    }
+    Ok(json!({
+        "asset": {
+            "version": "2.0",
+            "generator": concat!("aobake ", env!("CARGO_PKG_VERSION")),
+        },
+        "extensionsUsed": [UNLIT],
+        "scene": 0,
+        "scenes": [{ "nodes": [0] }],
+        "nodes": [node],
+        "meshes": [{
+            "primitives": [{
+                "attributes": {
+                    "POSITION": 0,
+                    "NORMAL": 1,
+                    "COLOR_0": 2,
+                    "_AO": 3,
+                },
+                "material": 0,
+                "mode": POINTS,
+            }],
+            "extras": { "aobake": asset.extras.clone() },
+        }],
+        "materials": [{
+            "name": "aobake unlit",
+            "pbrMetallicRoughness": {
+                "baseColorFactor": [1.0, 1.0, 1.0, 1.0],
+                "metallicFactor": 0.0,
+                "roughnessFactor": 1.0,
+            },
+            "extensions": { UNLIT: {} },
+        }],
+        "accessors": accessors,
+        "bufferViews": buffer_views,
+        "buffers": [buffer],
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DVec3;
+
+    struct Data {
+        positions: Vec<Vec3>,
+        normals: Vec<Vec3>,
+        colors: Vec<Vec4>,
+        ao: Vec<f32>,
+        extras: Value,
+    }
+
+    fn data() -> Data {
+        Data {
+            positions: vec![
+                Vec3::new(-1.0, 0.5, 2.0),
+                Vec3::new(3.0, -4.0, 0.25),
+                Vec3::ZERO,
+            ],
+            normals: vec![
+                Vec3::new(0.0, 0.0, 2.0),
+                Vec3::ZERO,
+                Vec3::new(1.0, 1.0, 0.0),
+            ],
+            colors: vec![
+                Vec4::new(0.5, 0.5, 0.5, 1.0),
+                Vec4::new(2.0, -1.0, 0.0, 1.0),
+                Vec4::ONE,
+            ],
+            ao: vec![0.25, 1.5, 0.0],
+            extras: json!({"method": "paper", "stages": [{"name": "ao", "seconds": 0.5}]}),
+        }
+    }
+
+    fn asset(d: &Data, origin: DVec3) -> PointAsset<'_> {
+        PointAsset {
+            origin,
+            positions: &d.positions,
+            normals: &d.normals,
+            colors: &d.colors,
+            ao: &d.ao,
+            extras: &d.extras,
+        }
+    }
+
+    fn u32_at(b: &[u8], at: usize) -> usize {
+        u32::from_le_bytes(b[at..at + 4].try_into().unwrap()) as usize
+    }
+
+    fn floats(bytes: &[u8]) -> Vec<f32> {
+        bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    }
+
+    /// The JSON and BIN chunks of a GLB, checking the container's layout rules on the way.
+    fn chunks(glb: &[u8]) -> (Value, Vec<u8>) {
+        assert_eq!(&glb[..4], b"glTF");
+        assert_eq!(u32_at(glb, 4), 2);
+        assert_eq!(u32_at(glb, 8), glb.len());
+        let json_len = u32_at(glb, 12);
+        assert_eq!(&glb[16..20], b"JSON");
+        assert_eq!(json_len % 4, 0);
+        let json = &glb[20..20 + json_len];
+        let bin_at = 20 + json_len;
+        let bin_len = u32_at(glb, bin_at);
+        assert_eq!(&glb[bin_at + 4..bin_at + 8], b"BIN\0");
+        assert_eq!(bin_len % 4, 0);
+        assert_eq!(bin_at + 8 + bin_len, glb.len());
+        let doc: Value = serde_json::from_slice(json).unwrap();
+        (doc, glb[bin_at + 8..].to_vec())
+    }
+
+    #[test]
+    fn glb_follows_the_spec_layout() {
+        let d = data();
+        let origin = DVec3::new(1.0e6 + 0.123, -2.0e6 + 0.001, 0.5);
+        let glb = write_glb(&asset(&d, origin)).unwrap();
+        let (doc, bin) = chunks(&glb);
+
+        assert_eq!(doc["asset"]["version"], "2.0");
+        assert_eq!(
+            doc["asset"]["generator"],
+            format!("aobake {}", env!("CARGO_PKG_VERSION"))
+        );
+        assert_eq!(doc["scenes"].as_array().unwrap().len(), 1);
+        assert_eq!(doc["nodes"].as_array().unwrap().len(), 1);
+        assert_eq!(doc["meshes"].as_array().unwrap().len(), 1);
+        let t: Vec<f64> = doc["nodes"][0]["translation"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert_eq!(
+            t,
+            vec![origin.x, origin.y, origin.z],
+            "translation is exact f64"
+        );
+        let prims = doc["meshes"][0]["primitives"].as_array().unwrap();
+        assert_eq!(prims.len(), 1);
+        assert_eq!(prims[0]["mode"], 0);
+        assert_eq!(doc["meshes"][0]["extras"]["aobake"], d.extras);
+        assert_eq!(doc["extensionsUsed"], json!(["KHR_materials_unlit"]));
+        assert_eq!(
+            doc["materials"][0]["extensions"]["KHR_materials_unlit"],
+            json!({})
+        );
+        assert_eq!(doc["buffers"][0]["byteLength"], bin.len());
+        assert!(doc["buffers"][0].get("uri").is_none());
+
+        let attr = |name: &str| -> (Value, Vec<f32>) {
+            let a =
+                doc["accessors"][prims[0]["attributes"][name].as_u64().unwrap() as usize].clone();
+            let v = &doc["bufferViews"][a["bufferView"].as_u64().unwrap() as usize];
+            assert_eq!(v["target"], 34962);
+            let off = v["byteOffset"].as_u64().unwrap() as usize;
+            assert_eq!(off % 4, 0);
+            let len = v["byteLength"].as_u64().unwrap() as usize;
+            assert_eq!(a["componentType"], 5126);
+            assert_eq!(a["count"], 3);
+            (a, floats(&bin[off..off + len]))
+        };
+        let (pa, pos) = attr("POSITION");
+        assert_eq!(pa["type"], "VEC3");
+        assert_eq!(pa["min"], json!([-1.0, -4.0, 0.0]));
+        assert_eq!(pa["max"], json!([3.0, 0.5, 2.0]));
+        assert_eq!(pos, vec![-1.0, 0.5, 2.0, 3.0, -4.0, 0.25, 0.0, 0.0, 0.0]);
+        let (na, nrm) = attr("NORMAL");
+        assert_eq!(na["type"], "VEC3");
+        // (0,0,2) renormalised, zero -> +Z, (1,1,0) renormalised.
+        let s = std::f32::consts::FRAC_1_SQRT_2;
+        let expect = [0.0, 0.0, 1.0, 0.0, 0.0, 1.0, s, s, 0.0];
+        assert!(
+            nrm.iter().zip(expect).all(|(a, b)| (a - b).abs() < 1e-6),
+            "{nrm:?}"
+        );
+        let (ca, col) = attr("COLOR_0");
+        assert_eq!(ca["type"], "VEC4");
+        assert_eq!(
+            &col[4..8],
+            &[1.0, 0.0, 0.0, 1.0],
+            "colours are clamped to [0, 1]"
+        );
+        let (aa, ao) = attr("_AO");
+        assert_eq!(aa["type"], "SCALAR");
+        assert_eq!(ao, vec![0.25, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn json_padding_is_spaces() {
+        // Four extras lengths: every JSON length modulo 4.
+        for extras in ["", "x", "xy", "xyz"] {
+            let d2 = Data {
+                extras: json!(extras),
+                ..data()
+            };
+            let glb = write_glb(&asset(&d2, DVec3::ZERO)).unwrap();
+            let json_len = u32_at(&glb, 12);
+            let json = &glb[20..20 + json_len];
+            let end = json.iter().rposition(|&c| c == b'}').unwrap();
+            assert!(json[end + 1..].iter().all(|&c| c == b' '));
+            chunks(&glb);
+        }
+    }
+
+    #[test]
+    fn embedded_gltf_carries_its_buffer() {
+        let d = data();
+        let bytes = write_gltf_embedded(&asset(&d, DVec3::new(5.0, 6.0, 7.0))).unwrap();
+        let doc: Value = serde_json::from_slice(&bytes).unwrap();
+        let uri = doc["buffers"][0]["uri"].as_str().unwrap();
+        let b64 = uri
+            .strip_prefix("data:application/octet-stream;base64,")
+            .unwrap();
+        let bin = base64::engine::general_purpose::STANDARD
+            .decode(b64)
+            .unwrap();
+        assert_eq!(doc["buffers"][0]["byteLength"], bin.len());
+        assert_eq!(bin.len(), 3 * (12 + 12 + 16 + 4));
+        assert_eq!(doc["nodes"][0]["translation"], json!([5.0, 6.0, 7.0]));
+    }
+
+    #[test]
+    fn the_gltf_crate_accepts_the_output() {
+        let d = data();
+        for bytes in [
+            write_glb(&asset(&d, DVec3::ONE)).unwrap(),
+            write_gltf_embedded(&asset(&d, DVec3::ONE)).unwrap(),
+        ] {
+            let g = gltf::Gltf::from_slice(&bytes).unwrap();
+            let prim = g.meshes().next().unwrap().primitives().next().unwrap();
+            assert_eq!(prim.mode(), gltf::mesh::Mode::Points);
+            assert!(prim.material().unlit());
+        }
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        let d = data();
+        let mut short = data();
+        short.ao.pop();
+        assert!(write_glb(&asset(&short, DVec3::ZERO)).is_err());
+        let mut short = data();
+        short.normals.pop();
+        assert!(write_gltf_embedded(&asset(&short, DVec3::ZERO)).is_err());
+        let empty = Data {
+            positions: vec![],
+            normals: vec![],
+            colors: vec![],
+            ao: vec![],
+            extras: json!(null),
+        };
+        assert!(write_glb(&asset(&empty, DVec3::ZERO)).is_err());
+        let mut nan = data();
+        nan.positions[1].y = f32::NAN;
+        assert!(write_glb(&asset(&nan, DVec3::ZERO)).is_err());
+        let mut nan = data();
+        nan.colors[0].x = f32::INFINITY;
+        assert!(write_glb(&asset(&nan, DVec3::ZERO)).is_err());
+        assert!(write_glb(&asset(&d, DVec3::new(f64::NAN, 0.0, 0.0))).is_err());
+    }
 }

@@ -1,0 +1,164 @@
+//! The library's bake: closed forms (SPEC section 2), invariance to units and offsets,
+//! determinism across thread counts, and the stage plan (SPEC section 8).
+
+mod common;
+
+use aobake::io;
+use aobake::normals::NormalsMode;
+use aobake::plan::{bake, BakeOptions, Baked, Plan, RadiusSpec, StageName};
+use aobake::progress::Silent;
+use aobake::scene::Scene;
+use common::{scenes, stats};
+use glam::DVec3;
+
+fn stage_names(b: &Baked) -> Vec<String> {
+    b.report.stages.iter().map(|s| s.name.clone()).collect()
+}
+
+#[test]
+fn a_plane_is_fully_open_everywhere() {
+    for normals in [NormalsMode::Pca, NormalsMode::Paper] {
+        let scene = scenes::cloud(scenes::plane(60, 0.01), None);
+        let opts = BakeOptions { normals, ..Default::default() };
+        let b = bake(scene, &opts, &Silent).unwrap();
+        assert!(b.ao.iter().all(|a| *a == 1.0), "{normals:?}: {:?}", b.ao.iter().filter(|a| **a != 1.0).count());
+    }
+}
+
+#[test]
+fn the_outside_of_a_sphere_is_fully_open() {
+    let (pts, normals) = scenes::sphere(4000, 2.0);
+    for given in [Some(normals), None] {
+        let b = bake(scenes::cloud(pts.clone(), given), &BakeOptions::default(), &Silent).unwrap();
+        let closed = b.ao.iter().filter(|a| **a < 1.0).count();
+        assert_eq!(closed, 0, "{closed} points shaded on a convex body");
+    }
+}
+
+#[test]
+fn ao_rises_with_the_distance_to_the_wall() {
+    let (pts, normals, dist) = scenes::floor_and_wall(0.02, 0.5, 1.0, 0.5);
+    let opts = BakeOptions { radius: Some(RadiusSpec::Absolute(0.6)), ..Default::default() };
+    let b = bake(scenes::cloud(pts, Some(normals)), &opts, &Silent).unwrap();
+    let (d, ao): (Vec<f64>, Vec<f64>) = dist
+        .iter()
+        .zip(&b.ao)
+        .filter_map(|(d, a)| d.map(|d| (d, *a as f64)))
+        .unzip();
+    let rho = stats::spearman(&d, &ao);
+    assert!(rho > 0.9, "Spearman {rho}");
+    // Right at the wall the floor is the most occluded point of the scene's floor.
+    let nearest = d.iter().zip(&ao).filter(|(d, _)| **d < 0.03).map(|(_, a)| *a).fold(0.0, f64::max);
+    let farthest = d.iter().zip(&ao).filter(|(d, _)| **d > 0.45).map(|(_, a)| *a).fold(1.0, f64::min);
+    assert!(nearest < farthest, "{nearest} {farthest}");
+
+    // With the default radius (a few spacings) the ranking holds where the wall is in reach.
+    let (pts, normals, dist) = scenes::floor_and_wall(0.02, 0.5, 1.0, 0.5);
+    let b = bake(scenes::cloud(pts, Some(normals)), &BakeOptions::default(), &Silent).unwrap();
+    let r = b.report.params["radius"].as_f64().unwrap();
+    let (d, ao): (Vec<f64>, Vec<f64>) = dist
+        .iter()
+        .zip(&b.ao)
+        .filter_map(|(d, a)| d.filter(|d| *d < r).map(|d| (d, *a as f64)))
+        .unzip();
+    assert!(d.len() > 50);
+    let rho = stats::spearman(&d, &ao);
+    assert!(rho > 0.9, "Spearman {rho} at the default radius {r}");
+}
+
+fn bunny_cloud(points: usize) -> Scene {
+    let mesh = io::read_path(&scenes::bunny()).unwrap();
+    let s = aobake::geometry::sampling::sample_mesh(&mesh, points, 3).unwrap();
+    let world = s.positions.iter().map(|p| mesh.origin + p.as_dvec3()).collect();
+    Scene::from_world(world, None, None, vec![]).unwrap()
+}
+
+fn transformed(scene: &Scene, scale: f64, offset: f64) -> Scene {
+    let world = scene
+        .positions
+        .iter()
+        .map(|p| (scene.origin + p.as_dvec3()) * scale + DVec3::splat(offset))
+        .collect();
+    Scene::from_world(world, None, None, vec![]).unwrap()
+}
+
+#[test]
+fn ao_does_not_depend_on_units_or_offsets() {
+    let base = bunny_cloud(20_000);
+    let reference = bake(base.clone(), &BakeOptions::default(), &Silent).unwrap();
+    for (scale, offset) in [(1.0, 1e6), (1e-3, 0.0), (1e3, 0.0), (1e3, 1e6)] {
+        let b = bake(transformed(&base, scale, offset), &BakeOptions::default(), &Silent).unwrap();
+        let mean = reference.ao.iter().zip(&b.ao).map(|(a, c)| (a - c).abs() as f64).sum::<f64>()
+            / b.ao.len() as f64;
+        assert!(mean < 1e-3, "scale {scale}, offset {offset}: mean |dAO| = {mean}");
+        assert!((b.origin - reference.origin * scale - DVec3::splat(offset)).length() < 1e-6 * (scale + offset));
+    }
+}
+
+fn without_timings(mut b: Baked) -> Baked {
+    for s in &mut b.report.stages {
+        s.seconds = 0.0;
+    }
+    b
+}
+
+#[test]
+fn same_input_and_seed_give_identical_attributes_on_1_and_2_threads() {
+    let mesh = io::read_path(&scenes::bunny()).unwrap();
+    let opts = BakeOptions { points: Some(30_000), seed: 9, ..Default::default() };
+    let run = |threads: usize, scene: Scene, opts: &BakeOptions| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        without_timings(pool.install(|| bake(scene, opts, &Silent).unwrap()))
+    };
+    assert_eq!(run(1, mesh.clone(), &opts), run(2, mesh.clone(), &opts));
+    let cloud = bunny_cloud(20_000);
+    for normals in [NormalsMode::Pca, NormalsMode::Paper] {
+        let o = BakeOptions { normals, ..Default::default() };
+        assert_eq!(run(1, cloud.clone(), &o), run(2, cloud.clone(), &o));
+    }
+    // And a different seed gives different points.
+    let other = BakeOptions { seed: 10, ..opts.clone() };
+    assert_ne!(run(2, mesh.clone(), &opts).positions, run(2, mesh, &other).positions);
+}
+
+#[test]
+fn stages_that_nothing_needs_do_not_run() {
+    use StageName::*;
+    let (pts, normals) = scenes::sphere(500, 1.0);
+    let mesh = io::read_path(&scenes::bunny()).unwrap();
+    let cases: Vec<(Scene, NormalsMode, Vec<StageName>)> = vec![
+        (scenes::cloud(pts.clone(), None), NormalsMode::Auto, vec![Normals, Index, Ao]),
+        (scenes::cloud(pts.clone(), Some(normals.clone())), NormalsMode::Auto, vec![Index, Ao]),
+        (scenes::cloud(pts.clone(), Some(normals.clone())), NormalsMode::Keep, vec![Index, Ao]),
+        (scenes::cloud(pts.clone(), Some(normals.clone())), NormalsMode::Pca, vec![Normals, Index, Ao]),
+        (scenes::cloud(pts.clone(), None), NormalsMode::Paper, vec![Index, Normals, Ao]),
+        (mesh.clone(), NormalsMode::Auto, vec![Sample, Index, Ao]),
+        (mesh, NormalsMode::Pca, vec![Sample, Normals, Index, Ao]),
+    ];
+    for (scene, normals, want) in cases {
+        let opts = BakeOptions { normals, points: Some(2000), ..Default::default() };
+        assert_eq!(Plan::new(&scene, &opts).stages, want, "{normals:?}");
+        let b = bake(scene, &opts, &Silent).unwrap();
+        let names: Vec<&str> = want.iter().map(|s| s.as_str()).collect();
+        assert_eq!(stage_names(&b), names);
+        assert!(b.report.stages.iter().all(|s| s.seconds >= 0.0));
+    }
+}
+
+#[test]
+fn zero_given_normals_are_estimated_and_oriented_like_their_neighbours() {
+    let (pts, mut normals) = scenes::sphere(3000, 1.0);
+    for n in normals.iter_mut().step_by(5) {
+        *n = glam::Vec3::ZERO;
+    }
+    let given = normals.clone();
+    let b = bake(scenes::cloud(pts.clone(), Some(normals)), &BakeOptions::default(), &Silent).unwrap();
+    assert_eq!(stage_names(&b), ["normals", "index", "ao"]);
+    assert_eq!(b.report.stages[0].details["estimated"], 600);
+    for (i, (p, n)) in pts.iter().zip(&b.normals).enumerate() {
+        assert!(n.dot(p.normalize().as_vec3()) > 0.9, "{i}");
+        if given[i] != glam::Vec3::ZERO {
+            assert!((*n - given[i].normalize()).length() < 1e-6, "{i}: given normals are kept");
+        }
+    }
+}

@@ -1,0 +1,4 @@
+pub mod glb;
+pub mod scenes;
+pub mod stats;
+pub mod validator;
