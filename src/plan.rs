@@ -329,8 +329,13 @@ fn bake_into(
                         d.insert("fallbacks".into(), fallbacks.into());
                     }
                     source => {
+                        let t0 = Instant::now();
                         let grid = spacing::knn_grid(&positions, opts.normals_k)?;
+                        d.insert("knn_cells".into(), grid.cell_count().into());
+                        d.insert("knn_cell_size".into(), grid.cell_size().into());
+                        d.insert("grid_seconds".into(), t0.elapsed().as_secs_f64().into());
                         let mut pca = normals::pca::pca_normals(&grid, opts.normals_k);
+                        d.insert("pca_seconds".into(), t0.elapsed().as_secs_f64().into());
                         let fixed: Option<Vec<bool>> = (source == NormalSource::FillMissing).then(|| {
                             grid.order()
                                 .iter()
@@ -345,7 +350,9 @@ fn bake_into(
                             }
                             d.insert("estimated".into(), fixed.iter().filter(|f| !**f).count().into());
                         }
+                        let t0 = Instant::now();
                         orient_normals(grid.sorted_positions(), &mut pca.normals, &pca.neighbours, pca.k, fixed.as_deref());
+                        d.insert("orient_seconds".into(), t0.elapsed().as_secs_f64().into());
                         scatter(grid.order(), &pca.normals, &mut normals);
                         d.insert("estimator".into(), "pca".into());
                         d.insert("k".into(), opts.normals_k.into());

@@ -124,8 +124,9 @@ pub fn paper_ao(
             }
             let cell_range = task * CELLS_PER_TASK..((task + 1) * CELLS_PER_TASK).min(cells);
             let mut out = Vec::new();
+            let mut cursor = crate::index::grid::RunCursor::default();
             for c in cell_range {
-                let runs = grid.neighbour_runs(c);
+                let runs = grid.neighbour_runs_sweep(c, &mut cursor);
                 for j in grid.cell_points(c) {
                     let best = smallest_angles(pts, &runs, pts[j], sorted_normals[j], radius, band, k);
                     out.push((order[j], best));

@@ -58,7 +58,7 @@ impl Sym3 {
 /// Eigenvalues in ascending order.
 pub fn eigenvalues(a: &Sym3) -> [f64; 3] {
     let scale = a.max_abs();
-    if !(scale > 0.0) || !scale.is_finite() {
+    if scale <= 0.0 || !scale.is_finite() {
         return [0.0; 3];
     }
     let m = a.scaled(1.0 / scale);
@@ -87,7 +87,7 @@ pub fn eigenvalues(a: &Sym3) -> [f64; 3] {
 pub fn smallest_eigenvector(a: &Sym3) -> (DVec3, [f64; 3]) {
     let ev = eigenvalues(a);
     let spread = ev[2] - ev[0];
-    if !(spread > 1e-12 * ev[2].abs().max(f64::MIN_POSITIVE)) {
+    if spread.is_nan() || spread <= 1e-12 * ev[2].abs().max(f64::MIN_POSITIVE) {
         return (DVec3::Z, ev);
     }
     if let Some(v) = null_vector(a, ev[0], spread) {

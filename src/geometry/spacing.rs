@@ -16,7 +16,7 @@ const MAX_QUERIES: usize = 20_000;
 pub fn knn_grid(points: &[Vec3], k: usize) -> Result<Grid, GridError> {
     let diag = super::diagonal(points);
     let n = points.len().max(1) as f32;
-    if !(diag > 0.0) || !diag.is_finite() {
+    if diag <= 0.0 || !diag.is_finite() {
         return Grid::build(points, 1.0);
     }
     let target = (k.max(4) as f32) * 0.75;

@@ -158,6 +158,39 @@ impl Grid {
         self.runs_around(coords)
     }
 
+    /// Like [`Grid::neighbour_runs`], for cells visited in ascending order with one cursor
+    /// (start each sweep with `RunCursor::default()`).
+    pub fn neighbour_runs_sweep(&self, c: usize, cursor: &mut RunCursor) -> NeighbourRuns {
+        let [x, y, z] = decode_key(self.keys[c]);
+        let mut runs = NeighbourRuns::default();
+        for dz in -1..=1 {
+            let cz = z + dz;
+            if cz < 0 || cz >= self.dims[2] {
+                continue;
+            }
+            for dy in -1..=1 {
+                let cy = y + dy;
+                if cy < 0 || cy >= self.dims[1] {
+                    continue;
+                }
+                let lo = key_of([(x - 1).max(0), cy, cz]);
+                let hi = key_of([(x + 1).min(self.dims[0] - 1), cy, cz]);
+                let slot = &mut cursor.pos[((dz + 1) * 3 + dy + 1) as usize];
+                let first = gallop(&self.keys, *slot, lo);
+                *slot = first;
+                let mut last = first;
+                while last < self.keys.len() && self.keys[last] <= hi {
+                    last += 1;
+                }
+                let r = self.starts[first] as usize..self.starts[last] as usize;
+                if !r.is_empty() {
+                    runs.push(r);
+                }
+            }
+        }
+        runs
+    }
+
     /// The runs covering the 3x3x3 cells around the cell that holds `p`.
     pub fn neighbour_runs_of_point(&self, p: Vec3) -> NeighbourRuns {
         self.runs_around(cell_coords(p, self.min, self.inv_cell, self.dims))
@@ -216,42 +249,132 @@ impl Grid {
     /// points, 0 to skip points at the very same position). Ties break by cell-order index.
     pub fn knn(&self, p: Vec3, k: usize, min_d2: f32, out: &mut Vec<(f32, u32)>) {
         out.clear();
+        self.knn_rings(p, k, min_d2, u32::MAX, 0, out);
+    }
+
+    /// Ring search from `first_ring` on, with `out` holding the best of the rings before it;
+    /// the point with cell-order index `skip` is left out.
+    fn knn_rings(&self, p: Vec3, k: usize, min_d2: f32, skip: u32, first_ring: i64, out: &mut Vec<(f32, u32)>) {
         if k == 0 {
             return;
         }
         let c = cell_coords(p, self.min, self.inv_cell, self.dims);
-        let max_ring = self.dims.iter().copied().max().unwrap_or(1);
-        let mut ring = 0i64;
+        let mut ring = first_ring;
         loop {
             if ring > MAX_KNN_RINGS {
-                self.knn_scan_all(p, k, min_d2, out);
+                self.knn_scan_all(p, k, min_d2, skip, out);
                 return;
             }
             self.visit_shell(c, ring, |range| {
                 for j in range {
                     let d2 = (self.sorted[j] - p).length_squared();
-                    if d2 > min_d2 {
+                    if d2 > min_d2 && j as u32 != skip {
                         insert_sorted(out, k, (d2, j as u32));
                     }
                 }
             });
-            // Distance from p to the faces of the block of cells visited so far: any point not
-            // visited yet is at least that far away.
+            // Any point not visited yet lies beyond a face of the block of cells visited so
+            // far that has cells behind it; faces at the grid's edge bound nothing.
             let lo = self.min + Vec3::new((c[0] - ring) as f32, (c[1] - ring) as f32, (c[2] - ring) as f32) * self.cell;
             let hi = lo + Vec3::splat((2 * ring + 1) as f32 * self.cell);
-            let bound = (p - lo).min(hi - p).min_element().max(0.0);
-            if (out.len() == k && out[k - 1].0 <= bound * bound) || ring >= max_ring {
+            let mut bound = f32::INFINITY;
+            for a in 0..3 {
+                if c[a] - ring > 0 {
+                    bound = bound.min(p[a] - lo[a]);
+                }
+                if c[a] + ring < self.dims[a] - 1 {
+                    bound = bound.min(hi[a] - p[a]);
+                }
+            }
+            if bound == f32::INFINITY || (out.len() == k && out[k - 1].0 <= bound.max(0.0).powi(2)) {
                 return;
             }
             ring += 1;
         }
     }
 
-    fn knn_scan_all(&self, p: Vec3, k: usize, min_d2: f32, out: &mut Vec<(f32, u32)>) {
+    /// The `k` nearest other points of every point, in cell order: `k` slots per point
+    /// (cell-order indices, nearest first, ties by index; the point itself excluded, coincident
+    /// points included), `u32::MAX` where the set has fewer than `k + 1` points.
+    ///
+    /// Cell by cell: the 3x3x3 runs are found once per cell and scanned for each of its points;
+    /// a point whose k-th neighbour may lie outside that block (farther than the block's
+    /// nearest face) is finished by the ring search of [`Grid::knn`].
+    pub fn knn_all(&self, k: usize) -> Vec<u32> {
+        let n = self.len();
+        let mut out = vec![u32::MAX; n * k];
+        if k == 0 {
+            return out;
+        }
+        let cells = self.cell_count();
+        let per_task = 256;
+        // Split the output at task boundaries so each task writes its own points' slots.
+        let mut slices = Vec::with_capacity(cells.div_ceil(per_task));
+        let mut rest = out.as_mut_slice();
+        for c0 in (0..cells).step_by(per_task) {
+            let c1 = (c0 + per_task).min(cells);
+            let len = (self.starts[c1] - self.starts[c0]) as usize * k;
+            let (head, tail) = rest.split_at_mut(len);
+            slices.push((c0..c1, head));
+            rest = tail;
+        }
+        slices.into_par_iter().for_each(|(cell_range, slots)| {
+            let base = self.starts[cell_range.start] as usize;
+            let mut best: Vec<(f32, u32)> = Vec::with_capacity(k + 1);
+            let mut cursor = RunCursor::default();
+            for c in cell_range {
+                let runs = self.neighbour_runs_sweep(c, &mut cursor);
+                let coords = decode_key(self.keys[c]);
+                let lo = self.min + Vec3::new((coords[0] - 1) as f32, (coords[1] - 1) as f32, (coords[2] - 1) as f32) * self.cell;
+                let hi = lo + Vec3::splat(3.0 * self.cell);
+                for j in self.cell_points(c) {
+                    let p = self.sorted[j];
+                    best.clear();
+                    for run in runs.iter() {
+                        for q in run.clone() {
+                            if q != j {
+                                let d2 = (self.sorted[q] - p).length_squared();
+                                if best.len() < k || (d2, q as u32) < best[k - 1] {
+                                    insert_sorted(&mut best, k, (d2, q as u32));
+                                }
+                            }
+                        }
+                    }
+                    let bound = self.block_face_distance(p, coords, lo, hi);
+                    if best.len() < k || best[k - 1].0 > bound * bound {
+                        // The block may miss nearer points: go on with the rings around it.
+                        self.knn_rings(p, k, -1.0, j as u32, 2, &mut best);
+                    }
+                    let at = (j - base) * k;
+                    for (slot, &(_, q)) in slots[at..at + k].iter_mut().zip(best.iter()) {
+                        *slot = q;
+                    }
+                }
+            }
+        });
+        out
+    }
+
+    /// Distance from `p` to the nearest face of the 3x3x3 block `lo..hi` around cell `coords`
+    /// that has cells beyond it (faces at the grid's edge bound nothing).
+    fn block_face_distance(&self, p: Vec3, coords: [i64; 3], lo: Vec3, hi: Vec3) -> f32 {
+        let mut bound = f32::INFINITY;
+        for a in 0..3 {
+            if coords[a] - 1 > 0 {
+                bound = bound.min(p[a] - lo[a]);
+            }
+            if coords[a] + 2 < self.dims[a] {
+                bound = bound.min(hi[a] - p[a]);
+            }
+        }
+        bound.max(0.0)
+    }
+
+    fn knn_scan_all(&self, p: Vec3, k: usize, min_d2: f32, skip: u32, out: &mut Vec<(f32, u32)>) {
         out.clear();
         for (j, q) in self.sorted.iter().enumerate() {
             let d2 = (*q - p).length_squared();
-            if d2 > min_d2 {
+            if d2 > min_d2 && j as u32 != skip {
                 insert_sorted(out, k, (d2, j as u32));
             }
         }
@@ -289,7 +412,10 @@ impl Grid {
     }
 }
 
-/// Insert into a list kept sorted by (distance, index), truncated to `k` entries.
+/// Insert into a list kept sorted by (distance, index), truncated to `k` entries. Linear from
+/// the end: candidates mostly land near the tail, and a shift of a few entries beats a binary
+/// search plus `Vec::insert`.
+#[inline]
 fn insert_sorted(out: &mut Vec<(f32, u32)>, k: usize, item: (f32, u32)) {
     if out.len() == k {
         match out.last() {
@@ -299,8 +425,22 @@ fn insert_sorted(out: &mut Vec<(f32, u32)>, k: usize, item: (f32, u32)) {
             _ => return,
         }
     }
-    let at = out.partition_point(|x| *x < item);
-    out.insert(at, item);
+    out.push(item);
+    let mut i = out.len() - 1;
+    while i > 0 && out[i - 1] > item {
+        out[i] = out[i - 1];
+        i -= 1;
+    }
+    out[i] = item;
+}
+
+/// Positions in the occupied-cell list of the nine neighbour rows, for a sweep over cells in
+/// ascending order: each row's first key only grows from one cell to the next, so the search
+/// gallops forward from where it last stopped instead of starting a binary search over all
+/// cells (which missed the cache on every step).
+#[derive(Debug, Clone, Default)]
+pub struct RunCursor {
+    pos: [usize; 9],
 }
 
 /// Up to nine point ranges, without allocating.
@@ -319,6 +459,22 @@ impl NeighbourRuns {
     pub fn iter(&self) -> impl Iterator<Item = &Range<usize>> {
         self.runs[..self.len].iter()
     }
+}
+
+/// The first index at or after `from` whose key is not below `target` (keys ascending).
+#[inline]
+fn gallop(keys: &[u64], from: usize, target: u64) -> usize {
+    let mut lo = from.min(keys.len());
+    if lo == keys.len() || keys[lo] >= target {
+        return lo;
+    }
+    let mut step = 1;
+    while lo + step < keys.len() && keys[lo + step] < target {
+        lo += step;
+        step *= 2;
+    }
+    let hi = (lo + step).min(keys.len());
+    lo + 1 + keys[lo + 1..hi].partition_point(|&k| k < target)
 }
 
 fn cell_coords(p: Vec3, min: Vec3, inv_cell: f32, dims: [i64; 3]) -> [i64; 3] {
@@ -410,6 +566,49 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn sweep_runs_equal_searched_runs() {
+        let pts = random_points(3000, 5, 1.0, 0.0);
+        for cell in [0.02, 0.1, 0.5] {
+            let grid = Grid::build(&pts, cell).unwrap();
+            let mut cursor = RunCursor::default();
+            for c in 0..grid.cell_count() {
+                let a: Vec<_> = grid.neighbour_runs(c).iter().cloned().collect();
+                let b: Vec<_> = grid.neighbour_runs_sweep(c, &mut cursor).iter().cloned().collect();
+                assert_eq!(a, b, "cell {c}");
+            }
+        }
+    }
+
+    #[test]
+    fn knn_all_equals_brute_force() {
+        let mut pts = random_points(2000, 9, 1.0, 0.0);
+        pts.extend((0..50).map(|i| Vec3::new(5.0 + i as f32 * 0.3, 0.0, 0.0))); // sparse tail
+        for cell in [0.01, 0.05, 0.3] {
+            let grid = Grid::build(&pts, cell).unwrap();
+            let k = 11;
+            let all = grid.knn_all(k);
+            let sorted = grid.sorted_positions();
+            for j in (0..pts.len()).step_by(3) {
+                let mut want: Vec<(f32, u32)> = (0..pts.len())
+                    .filter(|&q| q != j)
+                    .map(|q| ((sorted[q] - sorted[j]).length_squared(), q as u32))
+                    .collect();
+                want.sort_by(|a, b| a.partial_cmp(b).unwrap());
+                let want: Vec<f32> = want[..k].iter().map(|w| w.0).collect();
+                let got: Vec<f32> = all[j * k..(j + 1) * k]
+                    .iter()
+                    .map(|&q| (sorted[q as usize] - sorted[j]).length_squared())
+                    .collect();
+                assert_eq!(got, want, "point {j}, cell {cell}");
+            }
+        }
+        let three = [Vec3::ZERO, Vec3::X, Vec3::Y];
+        let g = Grid::build(&three, 0.5).unwrap();
+        let all = g.knn_all(4);
+        assert_eq!(all.iter().filter(|&&q| q != u32::MAX).count(), 6);
     }
 
     #[test]

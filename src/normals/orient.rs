@@ -9,11 +9,18 @@
 //! outward side is known. Open sheets have no inside; there the rule still gives one consistent
 //! side, and users with a preferred side pass their normals (`--normals keep`).
 //! Points with a fixed normal (given by the input) are seeds that are never flipped.
-
-use std::cmp::Reverse;
-use std::collections::BinaryHeap;
+//!
+//! Prim's queue is a bucket queue over quantised weights rather than a binary heap: the tree is
+//! then minimal up to the quantum (0.1 degree), which no orientation decision depends on, and
+//! each push and pop is O(1) (a heap made this stage 20 times slower than the AO scan).
 
 use glam::Vec3;
+
+/// Nearest neighbours per point that make edges of the graph (before symmetrisation).
+const GRAPH_K: usize = 8;
+/// Buckets of the priority queue: edge weights are quantised, linear in the angle between the
+/// two normals (`sqrt(1 - |cos|)`), about 0.1 degree per bucket.
+const BUCKETS: usize = 1024;
 
 /// Orients `normals` in place. `neighbours` holds `k` slots per point (`u32::MAX` unused).
 pub fn orient_normals(
@@ -27,9 +34,9 @@ pub fn orient_normals(
     if n == 0 {
         return;
     }
-    let adjacency = symmetric_adjacency(n, neighbours, k);
+    let adjacency = symmetric_adjacency(n, neighbours, k, GRAPH_K.min(k));
     let mut visited = vec![false; n];
-    let mut heap: BinaryHeap<Reverse<(u32, u32, u32)>> = BinaryHeap::new();
+    let mut heap = BucketQueue::new();
 
     if let Some(fixed) = fixed {
         for i in (0..n).filter(|&i| fixed[i]) {
@@ -40,13 +47,15 @@ pub fn orient_normals(
     }
 
     let centroid = positions.iter().copied().sum::<Vec3>() / n as f32;
-    let mut by_distance: Vec<u32> = (0..n as u32).collect();
-    by_distance.sort_by(|&a, &b| {
-        let da = (positions[a as usize] - centroid).length_squared();
-        let db = (positions[b as usize] - centroid).length_squared();
-        db.total_cmp(&da).then(a.cmp(&b))
-    });
-    for seed in by_distance {
+    // Farthest first; ties by index. Non-negative floats order like their bit patterns.
+    let mut by_distance: Vec<(std::cmp::Reverse<u32>, u32)> = (0..n)
+        .map(|i| {
+            let d2 = (positions[i] - centroid).length_squared();
+            (std::cmp::Reverse(d2.to_bits()), i as u32)
+        })
+        .collect();
+    by_distance.sort_unstable();
+    for (_, seed) in by_distance {
         let seed = seed as usize;
         if visited[seed] {
             continue;
@@ -80,9 +89,9 @@ fn grow(
     adjacency: &Csr,
     normals: &mut [Vec3],
     visited: &mut [bool],
-    heap: &mut BinaryHeap<Reverse<(u32, u32, u32)>>,
+    heap: &mut BucketQueue,
 ) {
-    while let Some(Reverse((_, node, parent))) = heap.pop() {
+    while let Some((node, parent)) = heap.pop() {
         let node = node as usize;
         if visited[node] {
             continue;
@@ -100,14 +109,44 @@ fn push_edges(
     normals: &[Vec3],
     visited: &[bool],
     from: usize,
-    heap: &mut BinaryHeap<Reverse<(u32, u32, u32)>>,
+    heap: &mut BucketQueue,
 ) {
     for &to in adjacency.row(from) {
         if !visited[to as usize] {
             let w = 1.0 - normals[from].dot(normals[to as usize]).abs().min(1.0);
-            // Non-negative floats order like their bit patterns.
-            heap.push(Reverse((w.to_bits(), to, from as u32)));
+            heap.push(w, to, from as u32);
         }
+    }
+}
+
+/// A monotone priority queue of (node, parent) by quantised weight; LIFO within a bucket.
+struct BucketQueue {
+    buckets: Vec<Vec<(u32, u32)>>,
+    cursor: usize,
+}
+
+impl BucketQueue {
+    fn new() -> BucketQueue {
+        BucketQueue {
+            buckets: vec![Vec::new(); BUCKETS],
+            cursor: BUCKETS,
+        }
+    }
+
+    fn push(&mut self, weight: f32, node: u32, parent: u32) {
+        let b = ((weight.max(0.0).sqrt() * (BUCKETS - 1) as f32) as usize).min(BUCKETS - 1);
+        self.buckets[b].push((node, parent));
+        self.cursor = self.cursor.min(b);
+    }
+
+    fn pop(&mut self) -> Option<(u32, u32)> {
+        while self.cursor < BUCKETS {
+            if let Some(item) = self.buckets[self.cursor].pop() {
+                return Some(item);
+            }
+            self.cursor += 1;
+        }
+        None
     }
 }
 
@@ -125,10 +164,10 @@ impl Csr {
 
 /// The k-nearest graph with every edge in both directions (a point that no one lists among
 /// its nearest must still be reachable from its own neighbours).
-fn symmetric_adjacency(n: usize, neighbours: &[u32], k: usize) -> Csr {
+fn symmetric_adjacency(n: usize, neighbours: &[u32], k: usize, used: usize) -> Csr {
     let mut degree = vec![0u32; n + 1];
     let edges = |i: usize| {
-        neighbours[i * k..(i + 1) * k]
+        neighbours[i * k..i * k + used]
             .iter()
             .copied()
             .filter(move |&j| j != u32::MAX && j as usize != i)

@@ -25,35 +25,26 @@ pub struct PcaNormals {
 /// [`smallest_eigenvector`]).
 pub fn pca_normals(grid: &Grid, k: usize) -> PcaNormals {
     let pts = grid.sorted_positions();
-    let k = k.max(2);
-    let slots = k - 1;
-    let mut neighbours = vec![u32::MAX; pts.len() * slots];
-    let mut normals = vec![Vec3::Z; pts.len()];
-    neighbours
-        .par_chunks_mut(slots)
-        .zip(normals.par_iter_mut())
+    let slots = k.max(2) - 1;
+    let neighbours = grid.knn_all(slots);
+    let normals = neighbours
+        .par_chunks(slots)
         .enumerate()
-        .for_each_init(Vec::new, |knn, (j, (slot, normal))| {
+        .map(|(j, list)| {
             let p = pts[j];
-            grid.knn(p, k, -1.0, knn);
-            let mut mean = DVec3::ZERO;
-            for &(_, q) in knn.iter() {
-                mean += (pts[q as usize] - p).as_dvec3();
-            }
-            mean /= knn.len().max(1) as f64;
+            let others = list.iter().filter(|&&q| q != u32::MAX).map(|&q| pts[q as usize] - p);
+            // Offsets from p (exact in f32 for near points), accumulated in f64 about their
+            // mean; p itself contributes the zero offset.
+            let count = 1 + others.clone().count();
+            let mean = others.clone().map(|d| d.as_dvec3()).sum::<DVec3>() / count as f64;
             let mut cov = Sym3::default();
-            for &(_, q) in knn.iter() {
-                cov.add_outer((pts[q as usize] - p).as_dvec3() - mean);
+            cov.add_outer(-mean);
+            for d in others {
+                cov.add_outer(d.as_dvec3() - mean);
             }
-            *normal = smallest_eigenvector(&cov).0.as_vec3().normalize_or(Vec3::Z);
-            let mut s = 0;
-            for &(_, q) in knn.iter() {
-                if q as usize != j && s < slots {
-                    slot[s] = q;
-                    s += 1;
-                }
-            }
-        });
+            smallest_eigenvector(&cov).0.as_vec3().normalize_or(Vec3::Z)
+        })
+        .collect();
     PcaNormals {
         normals,
         neighbours,
