@@ -331,9 +331,6 @@ fn bake_into(
                     source => {
                         let t0 = Instant::now();
                         let grid = spacing::knn_grid(&positions, opts.normals_k)?;
-                        d.insert("knn_cells".into(), grid.cell_count().into());
-                        d.insert("knn_cell_size".into(), grid.cell_size().into());
-                        d.insert("grid_seconds".into(), t0.elapsed().as_secs_f64().into());
                         let mut pca = normals::pca::pca_normals(&grid, opts.normals_k);
                         d.insert("pca_seconds".into(), t0.elapsed().as_secs_f64().into());
                         let fixed: Option<Vec<bool>> = (source == NormalSource::FillMissing).then(|| {

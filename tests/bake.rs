@@ -98,8 +98,19 @@ fn ao_does_not_depend_on_units_or_offsets() {
 fn without_timings(mut b: Baked) -> Baked {
     for s in &mut b.report.stages {
         s.seconds = 0.0;
+        s.details.retain(|k, _| !k.ends_with("_seconds"));
     }
     b
+}
+
+/// Equal, field by field (so a failure names the field instead of printing every point).
+fn assert_same(a: &Baked, b: &Baked, what: &str) {
+    assert!(a.positions == b.positions, "{what}: positions differ");
+    assert!(a.normals == b.normals, "{what}: normals differ");
+    assert!(a.colors == b.colors, "{what}: colours differ");
+    assert!(a.ao == b.ao, "{what}: AO differs");
+    assert_eq!(a.origin, b.origin, "{what}");
+    assert_eq!(a.report, b.report, "{what}");
 }
 
 #[test]
@@ -110,15 +121,15 @@ fn same_input_and_seed_give_identical_attributes_on_1_and_2_threads() {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         without_timings(pool.install(|| bake(scene, opts, &Silent).unwrap()))
     };
-    assert_eq!(run(1, mesh.clone(), &opts), run(2, mesh.clone(), &opts));
+    assert_same(&run(1, mesh.clone(), &opts), &run(2, mesh.clone(), &opts), "mesh");
     let cloud = bunny_cloud(20_000);
     for normals in [NormalsMode::Pca, NormalsMode::Paper] {
         let o = BakeOptions { normals, ..Default::default() };
-        assert_eq!(run(1, cloud.clone(), &o), run(2, cloud.clone(), &o));
+        assert_same(&run(1, cloud.clone(), &o), &run(2, cloud.clone(), &o), normals.name());
     }
     // And a different seed gives different points.
     let other = BakeOptions { seed: 10, ..opts.clone() };
-    assert_ne!(run(2, mesh.clone(), &opts).positions, run(2, mesh, &other).positions);
+    assert!(run(2, mesh.clone(), &opts).positions != run(2, mesh, &other).positions);
 }
 
 #[test]
