@@ -2,11 +2,11 @@
 //!
 //! See README.md for use and SPEC (shared/SPEC.md in the project) for the contract.
 
-pub mod io;
-pub mod scene;
-pub mod index;
-pub mod geometry;
-pub mod normals;
 pub mod ao;
-pub mod progress;
+pub mod geometry;
+pub mod index;
+pub mod io;
+pub mod normals;
 pub mod plan;
+pub mod progress;
+pub mod scene;

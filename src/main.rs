@@ -17,7 +17,11 @@ use aobake::plan::{self, BakeOptions, RadiusSpec};
 use aobake::progress::{Observer, Silent};
 
 #[derive(Parser)]
-#[command(name = "aobake", version, about = "Bake ambient occlusion into point clouds (glTF POINTS)")]
+#[command(
+    name = "aobake",
+    version,
+    about = "Bake ambient occlusion into point clouds (glTF POINTS)"
+)]
 struct Cli {
     /// More log output on stderr (-v: stage timings, -vv: debug).
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
@@ -121,7 +125,11 @@ enum BenchCommand {
         #[arg(long, default_value = "assets/bunny.ply")]
         model: PathBuf,
         /// Point counts, comma separated.
-        #[arg(long, value_delimiter = ',', default_value = "10000,50000,100000,300000")]
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "10000,50000,100000,300000"
+        )]
         sizes: Vec<usize>,
         /// Runs per size (the median is reported).
         #[arg(long, default_value_t = 7)]
@@ -183,7 +191,9 @@ fn bake_options(args: &BakeArgs) -> anyhow::Result<BakeOptions> {
             "bent_normals" | "ground" | "multibounce" => {
                 bail!("effect {effect:?} is not available in this version yet")
             }
-            other => bail!("unknown effect {other:?} (known: ao, bent_normals, ground, multibounce)"),
+            other => {
+                bail!("unknown effect {other:?} (known: ao, bent_normals, ground, multibounce)")
+            }
         }
     }
     if let DeviceArg::Gpu = args.device {
@@ -194,7 +204,8 @@ fn bake_options(args: &BakeArgs) -> anyhow::Result<BakeOptions> {
             let r: f32 = if r.eq_ignore_ascii_case("inf") {
                 f32::INFINITY
             } else {
-                r.parse().with_context(|| format!("--radius: {r:?} is not a number"))?
+                r.parse()
+                    .with_context(|| format!("--radius: {r:?} is not a number"))?
             };
             Some(RadiusSpec::Absolute(r))
         }
@@ -243,7 +254,8 @@ impl Observer for Bar {
         self.0.set_message(name.to_string());
     }
     fn progress(&self, fraction: f32) {
-        self.0.set_position((fraction.clamp(0.0, 1.0) * 1000.0) as u64);
+        self.0
+            .set_position((fraction.clamp(0.0, 1.0) * 1000.0) as u64);
     }
 }
 
@@ -281,7 +293,10 @@ fn bench_paper_table(model: &Path, sizes: &[usize], runs: usize) -> anyhow::Resu
     use aobake::geometry::sampling::sample_mesh;
     let scene = aobake::io::read_path(model)?;
     if !scene.is_mesh() {
-        bail!("{}: the paper table samples a mesh; this model has no triangles", model.display());
+        bail!(
+            "{}: the paper table samples a mesh; this model has no triangles",
+            model.display()
+        );
     }
     let dir = std::env::temp_dir().join(format!("aobake-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
@@ -294,7 +309,10 @@ fn bench_paper_table(model: &Path, sizes: &[usize], runs: usize) -> anyhow::Resu
         let samples = sample_mesh(&scene, n, 1)?;
         let input = dir.join(format!("points-{n}.ply"));
         let output = dir.join(format!("points-{n}.glb"));
-        std::fs::write(&input, aobake::io::ply_out::write_points(scene.origin, &samples.positions, None))?;
+        std::fs::write(
+            &input,
+            aobake::io::ply_out::write_points(scene.origin, &samples.positions, None),
+        )?;
         let opts = BakeOptions::default();
         let mut rows: Vec<[f64; 6]> = Vec::new();
         for _ in 0..runs.max(1) {
@@ -302,7 +320,14 @@ fn bench_paper_table(model: &Path, sizes: &[usize], runs: usize) -> anyhow::Resu
             let report = plan::bake_file(&input, &output, &opts, &Silent)?;
             let whole = start.elapsed().as_secs_f64();
             let s = |name| report.seconds(name).unwrap_or(0.0);
-            rows.push([s("normals"), s("ao"), whole, s("decode"), s("index"), s("encode")]);
+            rows.push([
+                s("normals"),
+                s("ao"),
+                whole,
+                s("decode"),
+                s("index"),
+                s("encode"),
+            ]);
         }
         let median = |c: usize| {
             let mut v: Vec<f64> = rows.iter().map(|r| r[c]).collect();
@@ -311,7 +336,12 @@ fn bench_paper_table(model: &Path, sizes: &[usize], runs: usize) -> anyhow::Resu
         };
         println!(
             "| {n} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
-            median(0), median(1), median(2), median(3), median(4), median(5)
+            median(0),
+            median(1),
+            median(2),
+            median(3),
+            median(4),
+            median(5)
         );
     }
     let _ = std::fs::remove_dir_all(&dir);

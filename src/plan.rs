@@ -84,10 +84,15 @@ impl BakeOptions {
     /// Rejects options no bake can run with, before any work is done.
     pub fn validate(&self) -> Result<(), BakeError> {
         if !(0.0..=1.0).contains(&self.value) {
-            return Err(BakeError::BadOption(format!("value must be in [0, 1], got {}", self.value)));
+            return Err(BakeError::BadOption(format!(
+                "value must be in [0, 1], got {}",
+                self.value
+            )));
         }
         match self.radius {
-            Some(RadiusSpec::Absolute(r)) | Some(RadiusSpec::Scale(r)) if !(r > 0.0 && r.is_finite()) => {
+            Some(RadiusSpec::Absolute(r)) | Some(RadiusSpec::Scale(r))
+                if !(r > 0.0 && r.is_finite()) =>
+            {
                 return Err(BakeError::BadOption(format!(
                     "radius must be positive and finite for the {} method, got {r}",
                     self.method.name()
@@ -218,7 +223,10 @@ impl Report {
 
     /// Seconds of the named stage, if it ran.
     pub fn seconds(&self, name: &str) -> Option<f64> {
-        self.stages.iter().find(|s| s.name == name).map(|s| s.seconds)
+        self.stages
+            .iter()
+            .find(|s| s.name == name)
+            .map(|s| s.seconds)
     }
 }
 
@@ -320,9 +328,9 @@ fn bake_into(
             StageName::Normals => run_stage(report, StageName::Normals, observer, |d| {
                 match plan.normal_source {
                     NormalSource::Paper => {
-                        let (grid, radius, _) = radius_grid
-                            .as_ref()
-                            .ok_or_else(|| BakeError::BadOption("internal: paper normals before index".into()))?;
+                        let (grid, radius, _) = radius_grid.as_ref().ok_or_else(|| {
+                            BakeError::BadOption("internal: paper normals before index".into())
+                        })?;
                         let (sorted, fallbacks) = normals::paper::paper_normals(grid, *radius);
                         scatter(grid.order(), &sorted, &mut normals);
                         d.insert("estimator".into(), "paper".into());
@@ -333,22 +341,32 @@ fn bake_into(
                         let grid = spacing::knn_grid(&positions, opts.normals_k)?;
                         let mut pca = normals::pca::pca_normals(&grid, opts.normals_k);
                         d.insert("pca_seconds".into(), t0.elapsed().as_secs_f64().into());
-                        let fixed: Option<Vec<bool>> = (source == NormalSource::FillMissing).then(|| {
-                            grid.order()
-                                .iter()
-                                .map(|&i| normals[i as usize] != Vec3::ZERO)
-                                .collect()
-                        });
+                        let fixed: Option<Vec<bool>> =
+                            (source == NormalSource::FillMissing).then(|| {
+                                grid.order()
+                                    .iter()
+                                    .map(|&i| normals[i as usize] != Vec3::ZERO)
+                                    .collect()
+                            });
                         if let Some(fixed) = &fixed {
                             for (j, &i) in grid.order().iter().enumerate() {
                                 if fixed[j] {
                                     pca.normals[j] = normals[i as usize];
                                 }
                             }
-                            d.insert("estimated".into(), fixed.iter().filter(|f| !**f).count().into());
+                            d.insert(
+                                "estimated".into(),
+                                fixed.iter().filter(|f| !**f).count().into(),
+                            );
                         }
                         let t0 = Instant::now();
-                        orient_normals(grid.sorted_positions(), &mut pca.normals, &pca.neighbours, pca.k, fixed.as_deref());
+                        orient_normals(
+                            grid.sorted_positions(),
+                            &mut pca.normals,
+                            &pca.neighbours,
+                            pca.k,
+                            fixed.as_deref(),
+                        );
                         d.insert("orient_seconds".into(), t0.elapsed().as_secs_f64().into());
                         scatter(grid.order(), &pca.normals, &mut normals);
                         d.insert("estimator".into(), "pca".into());
@@ -360,7 +378,9 @@ fn bake_into(
             })?,
             StageName::Index => {
                 radius_grid = Some(run_stage(report, StageName::Index, observer, |d| {
+                    let t0 = Instant::now();
                     let (radius, spacing) = resolve_radius(&positions, opts, knn.as_ref())?;
+                    d.insert("spacing_seconds".into(), t0.elapsed().as_secs_f64().into());
                     let grid = Grid::build(&positions, radius)?;
                     d.insert("radius".into(), radius.into());
                     if let Some(s) = spacing {
@@ -453,7 +473,10 @@ fn resolve_radius(
     // All points coincide: any radius gives the same (empty) neighbourhoods; use one that the
     // grid accepts.
     let s = spacing.unwrap_or_else(|| {
-        let scale = positions.first().map_or(1.0, |p| p.abs().max_element()).max(1.0);
+        let scale = positions
+            .first()
+            .map_or(1.0, |p| p.abs().max_element())
+            .max(1.0);
         scale * 1e-3
     });
     Ok((s * scale, spacing))

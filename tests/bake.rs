@@ -19,9 +19,16 @@ fn stage_names(b: &Baked) -> Vec<String> {
 fn a_plane_is_fully_open_everywhere() {
     for normals in [NormalsMode::Pca, NormalsMode::Paper] {
         let scene = scenes::cloud(scenes::plane(60, 0.01), None);
-        let opts = BakeOptions { normals, ..Default::default() };
+        let opts = BakeOptions {
+            normals,
+            ..Default::default()
+        };
         let b = bake(scene, &opts, &Silent).unwrap();
-        assert!(b.ao.iter().all(|a| *a == 1.0), "{normals:?}: {:?}", b.ao.iter().filter(|a| **a != 1.0).count());
+        assert!(
+            b.ao.iter().all(|a| *a == 1.0),
+            "{normals:?}: {:?}",
+            b.ao.iter().filter(|a| **a != 1.0).count()
+        );
     }
 }
 
@@ -29,7 +36,12 @@ fn a_plane_is_fully_open_everywhere() {
 fn the_outside_of_a_sphere_is_fully_open() {
     let (pts, normals) = scenes::sphere(4000, 2.0);
     for given in [Some(normals), None] {
-        let b = bake(scenes::cloud(pts.clone(), given), &BakeOptions::default(), &Silent).unwrap();
+        let b = bake(
+            scenes::cloud(pts.clone(), given),
+            &BakeOptions::default(),
+            &Silent,
+        )
+        .unwrap();
         let closed = b.ao.iter().filter(|a| **a < 1.0).count();
         assert_eq!(closed, 0, "{closed} points shaded on a convex body");
     }
@@ -38,7 +50,10 @@ fn the_outside_of_a_sphere_is_fully_open() {
 #[test]
 fn ao_rises_with_the_distance_to_the_wall() {
     let (pts, normals, dist) = scenes::floor_and_wall(0.02, 0.5, 1.0, 0.5);
-    let opts = BakeOptions { radius: Some(RadiusSpec::Absolute(0.6)), ..Default::default() };
+    let opts = BakeOptions {
+        radius: Some(RadiusSpec::Absolute(0.6)),
+        ..Default::default()
+    };
     let b = bake(scenes::cloud(pts, Some(normals)), &opts, &Silent).unwrap();
     let (d, ao): (Vec<f64>, Vec<f64>) = dist
         .iter()
@@ -48,13 +63,28 @@ fn ao_rises_with_the_distance_to_the_wall() {
     let rho = stats::spearman(&d, &ao);
     assert!(rho > 0.9, "Spearman {rho}");
     // Right at the wall the floor is the most occluded point of the scene's floor.
-    let nearest = d.iter().zip(&ao).filter(|(d, _)| **d < 0.03).map(|(_, a)| *a).fold(0.0, f64::max);
-    let farthest = d.iter().zip(&ao).filter(|(d, _)| **d > 0.45).map(|(_, a)| *a).fold(1.0, f64::min);
+    let nearest = d
+        .iter()
+        .zip(&ao)
+        .filter(|(d, _)| **d < 0.03)
+        .map(|(_, a)| *a)
+        .fold(0.0, f64::max);
+    let farthest = d
+        .iter()
+        .zip(&ao)
+        .filter(|(d, _)| **d > 0.45)
+        .map(|(_, a)| *a)
+        .fold(1.0, f64::min);
     assert!(nearest < farthest, "{nearest} {farthest}");
 
     // With the default radius (a few spacings) the ranking holds where the wall is in reach.
     let (pts, normals, dist) = scenes::floor_and_wall(0.02, 0.5, 1.0, 0.5);
-    let b = bake(scenes::cloud(pts, Some(normals)), &BakeOptions::default(), &Silent).unwrap();
+    let b = bake(
+        scenes::cloud(pts, Some(normals)),
+        &BakeOptions::default(),
+        &Silent,
+    )
+    .unwrap();
     let r = b.report.params["radius"].as_f64().unwrap();
     let (d, ao): (Vec<f64>, Vec<f64>) = dist
         .iter()
@@ -69,7 +99,11 @@ fn ao_rises_with_the_distance_to_the_wall() {
 fn bunny_cloud(points: usize) -> Scene {
     let mesh = io::read_path(&scenes::bunny()).unwrap();
     let s = aobake::geometry::sampling::sample_mesh(&mesh, points, 3).unwrap();
-    let world = s.positions.iter().map(|p| mesh.origin + p.as_dvec3()).collect();
+    let world = s
+        .positions
+        .iter()
+        .map(|p| mesh.origin + p.as_dvec3())
+        .collect();
     Scene::from_world(world, None, None, vec![]).unwrap()
 }
 
@@ -87,11 +121,27 @@ fn ao_does_not_depend_on_units_or_offsets() {
     let base = bunny_cloud(20_000);
     let reference = bake(base.clone(), &BakeOptions::default(), &Silent).unwrap();
     for (scale, offset) in [(1.0, 1e6), (1e-3, 0.0), (1e3, 0.0), (1e3, 1e6)] {
-        let b = bake(transformed(&base, scale, offset), &BakeOptions::default(), &Silent).unwrap();
-        let mean = reference.ao.iter().zip(&b.ao).map(|(a, c)| (a - c).abs() as f64).sum::<f64>()
+        let b = bake(
+            transformed(&base, scale, offset),
+            &BakeOptions::default(),
+            &Silent,
+        )
+        .unwrap();
+        let mean = reference
+            .ao
+            .iter()
+            .zip(&b.ao)
+            .map(|(a, c)| (a - c).abs() as f64)
+            .sum::<f64>()
             / b.ao.len() as f64;
-        assert!(mean < 1e-3, "scale {scale}, offset {offset}: mean |dAO| = {mean}");
-        assert!((b.origin - reference.origin * scale - DVec3::splat(offset)).length() < 1e-6 * (scale + offset));
+        assert!(
+            mean < 1e-3,
+            "scale {scale}, offset {offset}: mean |dAO| = {mean}"
+        );
+        assert!(
+            (b.origin - reference.origin * scale - DVec3::splat(offset)).length()
+                < 1e-6 * (scale + offset)
+        );
     }
 }
 
@@ -116,19 +166,40 @@ fn assert_same(a: &Baked, b: &Baked, what: &str) {
 #[test]
 fn same_input_and_seed_give_identical_attributes_on_1_and_2_threads() {
     let mesh = io::read_path(&scenes::bunny()).unwrap();
-    let opts = BakeOptions { points: Some(30_000), seed: 9, ..Default::default() };
+    let opts = BakeOptions {
+        points: Some(30_000),
+        seed: 9,
+        ..Default::default()
+    };
     let run = |threads: usize, scene: Scene, opts: &BakeOptions| {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
         without_timings(pool.install(|| bake(scene, opts, &Silent).unwrap()))
     };
-    assert_same(&run(1, mesh.clone(), &opts), &run(2, mesh.clone(), &opts), "mesh");
+    assert_same(
+        &run(1, mesh.clone(), &opts),
+        &run(2, mesh.clone(), &opts),
+        "mesh",
+    );
     let cloud = bunny_cloud(20_000);
     for normals in [NormalsMode::Pca, NormalsMode::Paper] {
-        let o = BakeOptions { normals, ..Default::default() };
-        assert_same(&run(1, cloud.clone(), &o), &run(2, cloud.clone(), &o), normals.name());
+        let o = BakeOptions {
+            normals,
+            ..Default::default()
+        };
+        assert_same(
+            &run(1, cloud.clone(), &o),
+            &run(2, cloud.clone(), &o),
+            normals.name(),
+        );
     }
     // And a different seed gives different points.
-    let other = BakeOptions { seed: 10, ..opts.clone() };
+    let other = BakeOptions {
+        seed: 10,
+        ..opts.clone()
+    };
     assert!(run(2, mesh.clone(), &opts).positions != run(2, mesh, &other).positions);
 }
 
@@ -138,16 +209,40 @@ fn stages_that_nothing_needs_do_not_run() {
     let (pts, normals) = scenes::sphere(500, 1.0);
     let mesh = io::read_path(&scenes::bunny()).unwrap();
     let cases: Vec<(Scene, NormalsMode, Vec<StageName>)> = vec![
-        (scenes::cloud(pts.clone(), None), NormalsMode::Auto, vec![Normals, Index, Ao]),
-        (scenes::cloud(pts.clone(), Some(normals.clone())), NormalsMode::Auto, vec![Index, Ao]),
-        (scenes::cloud(pts.clone(), Some(normals.clone())), NormalsMode::Keep, vec![Index, Ao]),
-        (scenes::cloud(pts.clone(), Some(normals.clone())), NormalsMode::Pca, vec![Normals, Index, Ao]),
-        (scenes::cloud(pts.clone(), None), NormalsMode::Paper, vec![Index, Normals, Ao]),
+        (
+            scenes::cloud(pts.clone(), None),
+            NormalsMode::Auto,
+            vec![Normals, Index, Ao],
+        ),
+        (
+            scenes::cloud(pts.clone(), Some(normals.clone())),
+            NormalsMode::Auto,
+            vec![Index, Ao],
+        ),
+        (
+            scenes::cloud(pts.clone(), Some(normals.clone())),
+            NormalsMode::Keep,
+            vec![Index, Ao],
+        ),
+        (
+            scenes::cloud(pts.clone(), Some(normals.clone())),
+            NormalsMode::Pca,
+            vec![Normals, Index, Ao],
+        ),
+        (
+            scenes::cloud(pts.clone(), None),
+            NormalsMode::Paper,
+            vec![Index, Normals, Ao],
+        ),
         (mesh.clone(), NormalsMode::Auto, vec![Sample, Index, Ao]),
         (mesh, NormalsMode::Pca, vec![Sample, Normals, Index, Ao]),
     ];
     for (scene, normals, want) in cases {
-        let opts = BakeOptions { normals, points: Some(2000), ..Default::default() };
+        let opts = BakeOptions {
+            normals,
+            points: Some(2000),
+            ..Default::default()
+        };
         assert_eq!(Plan::new(&scene, &opts).stages, want, "{normals:?}");
         let b = bake(scene, &opts, &Silent).unwrap();
         let names: Vec<&str> = want.iter().map(|s| s.as_str()).collect();
@@ -163,13 +258,72 @@ fn zero_given_normals_are_estimated_and_oriented_like_their_neighbours() {
         *n = glam::Vec3::ZERO;
     }
     let given = normals.clone();
-    let b = bake(scenes::cloud(pts.clone(), Some(normals)), &BakeOptions::default(), &Silent).unwrap();
+    let b = bake(
+        scenes::cloud(pts.clone(), Some(normals)),
+        &BakeOptions::default(),
+        &Silent,
+    )
+    .unwrap();
     assert_eq!(stage_names(&b), ["normals", "index", "ao"]);
     assert_eq!(b.report.stages[0].details["estimated"], 600);
     for (i, (p, n)) in pts.iter().zip(&b.normals).enumerate() {
         assert!(n.dot(p.normalize().as_vec3()) > 0.9, "{i}");
         if given[i] != glam::Vec3::ZERO {
-            assert!((*n - given[i].normalize()).length() < 1e-6, "{i}: given normals are kept");
+            assert!(
+                (*n - given[i].normalize()).length() < 1e-6,
+                "{i}: given normals are kept"
+            );
         }
+    }
+}
+
+#[test]
+fn pca_normals_agree_with_the_mesh_on_real_models() {
+    // The bunny and the airplane (thin wings, concave joints) sampled with their face normals
+    // as the truth: estimated and oriented normals must point the same way almost everywhere.
+    for (path, min_agree) in [
+        (scenes::bunny(), 0.999),
+        (scenes::shared_model("airplane.ply"), 0.999),
+    ] {
+        let mesh = io::read_path(&path).unwrap();
+        let s = aobake::geometry::sampling::sample_mesh(&mesh, 50_000, 5).unwrap();
+        let world = s
+            .positions
+            .iter()
+            .map(|p| mesh.origin + p.as_dvec3())
+            .collect();
+        let cloud = Scene::from_world(world, None, None, vec![]).unwrap();
+        let b = bake(
+            cloud,
+            &BakeOptions {
+                normals: NormalsMode::Pca,
+                ..Default::default()
+            },
+            &Silent,
+        )
+        .unwrap();
+        let agree = b
+            .normals
+            .iter()
+            .zip(&s.normals)
+            .filter(|(e, t)| e.dot(**t) > 0.0)
+            .count();
+        let frac = agree as f64 / s.normals.len() as f64;
+        let aligned = b
+            .normals
+            .iter()
+            .zip(&s.normals)
+            .filter(|(e, t)| e.dot(**t).abs() > 0.9)
+            .count();
+        eprintln!(
+            "{}: {frac:.4} oriented like the mesh, {:.4} within 25 degrees",
+            path.display(),
+            aligned as f64 / s.normals.len() as f64
+        );
+        assert!(
+            frac >= min_agree,
+            "{}: only {frac:.4} oriented like the mesh",
+            path.display()
+        );
     }
 }

@@ -40,8 +40,12 @@ fn cloud(n: usize, seed: u64) -> (Vec<Vec3>, Vec<Vec3>) {
     }
     let normals = (0..n)
         .map(|_| {
-            Vec3::new(rng.random::<f32>() - 0.5, rng.random::<f32>() - 0.5, rng.random::<f32>())
-                .normalize()
+            Vec3::new(
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>(),
+            )
+            .normalize()
         })
         .collect();
     (pts, normals)
@@ -64,7 +68,9 @@ fn grid_estimator_equals_brute_force() {
                     let want = brute_theta(&pts, &normals, r, band, k);
                     for (i, (g, w)) in got.theta.iter().zip(&want).enumerate() {
                         match (g, w) {
-                            (Some(g), Some(w)) => assert!((g - w).abs() <= 1e-4, "point {i}: {g} vs {w}"),
+                            (Some(g), Some(w)) => {
+                                assert!((g - w).abs() <= 1e-4, "point {i}: {g} vs {w}")
+                            }
                             (None, None) => {}
                             _ => panic!("point {i}: {g:?} vs {w:?} (r {r}, k {k})"),
                         }
@@ -91,7 +97,13 @@ fn coplanar_neighbours_do_not_count_as_above() {
     // A flat grid in f32 far from the origin, with normals a hair off: no neighbour is above the
     // plane, so no point is shaded (regression: rounding noise amplified by min-max).
     let pts: Vec<Vec3> = (0..900)
-        .map(|i| Vec3::new((i % 30) as f32 * 0.01 + 1000.0, 5.0, (i / 30) as f32 * 0.01 - 1000.0))
+        .map(|i| {
+            Vec3::new(
+                (i % 30) as f32 * 0.01 + 1000.0,
+                5.0,
+                (i / 30) as f32 * 0.01 - 1000.0,
+            )
+        })
         .collect();
     let normals = vec![Vec3::new(1e-5, 1.0, -1e-5).normalize(); pts.len()];
     let grid = Grid::build(&pts, 0.03).unwrap();
@@ -106,6 +118,23 @@ fn bad_parameters_are_errors() {
     let grid = Grid::build(&pts, 0.1).unwrap();
     let p = PaperParams::default();
     assert!(paper_ao(&grid, &normals, f32::INFINITY, &p, &Silent).is_err());
-    assert!(paper_ao(&grid, &normals, 0.1, &PaperParams { k_smallest: 0, ..p }, &Silent).is_err());
-    assert!(paper_ao(&grid, &normals, 0.1, &PaperParams { angle_max: AngleMax::Fixed(-3.0), ..p }, &Silent).is_err());
+    assert!(paper_ao(
+        &grid,
+        &normals,
+        0.1,
+        &PaperParams { k_smallest: 0, ..p },
+        &Silent
+    )
+    .is_err());
+    assert!(paper_ao(
+        &grid,
+        &normals,
+        0.1,
+        &PaperParams {
+            angle_max: AngleMax::Fixed(-3.0),
+            ..p
+        },
+        &Silent
+    )
+    .is_err());
 }

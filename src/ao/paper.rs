@@ -112,6 +112,13 @@ pub fn paper_ao(
         PlaneBand::Literal => 1.0,
     };
     let k = params.k_smallest;
+    // Coordinates as three arrays: the k = 1 scan below is a branch-free max over contiguous
+    // runs, which the compiler vectorises only over structure-of-arrays data.
+    let soa = Soa {
+        x: pts.par_iter().map(|p| p.x).collect(),
+        y: pts.par_iter().map(|p| p.y).collect(),
+        z: pts.par_iter().map(|p| p.z).collect(),
+    };
 
     let cells = grid.cell_count();
     let tasks = cells.div_ceil(CELLS_PER_TASK);
@@ -128,7 +135,11 @@ pub fn paper_ao(
             for c in cell_range {
                 let runs = grid.neighbour_runs_sweep(c, &mut cursor);
                 for j in grid.cell_points(c) {
-                    let best = smallest_angles(pts, &runs, pts[j], sorted_normals[j], radius, band, k);
+                    let best = if k == 1 {
+                        smallest_angle(&soa, &runs, pts[j], sorted_normals[j], radius, band)
+                    } else {
+                        smallest_angles(pts, &runs, pts[j], sorted_normals[j], radius, band, k)
+                    };
                     out.push((order[j], best));
                 }
             }
@@ -145,7 +156,9 @@ pub fn paper_ao(
     let (lo, hi) = theta
         .iter()
         .flatten()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &t| (lo.min(t), hi.max(t)));
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &t| {
+            (lo.min(t), hi.max(t))
+        });
     let range = (lo <= hi).then(|| match params.angle_max {
         AngleMax::Data => (lo, hi),
         AngleMax::Fixed(a) => (lo.min(a), a),
@@ -159,6 +172,50 @@ pub fn paper_ao(
         })
         .collect();
     Ok(PaperAo { t, theta, range })
+}
+
+struct Soa {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+}
+
+/// The smallest angle (degrees) from `p` to its valid neighbours, or infinity: the k = 1 case
+/// of [`smallest_angles`], written without branches in the loop (the same tests, combined
+/// with `&`, select the candidate's squared cosine or 0).
+#[inline]
+fn smallest_angle(
+    soa: &Soa,
+    runs: &crate::index::grid::NeighbourRuns,
+    p: Vec3,
+    n: Vec3,
+    radius: f32,
+    band: f32,
+) -> f32 {
+    let r2 = radius * radius;
+    let eps2 = PLANE_EPS * PLANE_EPS;
+    let mut best = 0.0f32;
+    for run in runs.iter() {
+        let (xs, ys, zs) = (
+            &soa.x[run.clone()],
+            &soa.y[run.clone()],
+            &soa.z[run.clone()],
+        );
+        for ((&x, &y), &z) in xs.iter().zip(ys).zip(zs) {
+            let (dx, dy, dz) = (x - p.x, y - p.y, z - p.z);
+            let d2 = dx * dx + dy * dy + dz * dz;
+            let e = n.x * dx + n.y * dy + n.z * dz;
+            let valid = (d2 < r2) & (e > 0.0) & (e <= band) & (e * e > eps2 * d2);
+            // d2 > 0 wherever valid holds (e > 0 needs a non-zero offset).
+            let c2 = if valid { e * e / d2 } else { 0.0 };
+            best = best.max(c2);
+        }
+    }
+    if best > 0.0 {
+        best.sqrt().min(1.0).acos().to_degrees()
+    } else {
+        f32::INFINITY
+    }
 }
 
 /// Mean of the k smallest angles (degrees) from `p` to its valid neighbours, or infinity.

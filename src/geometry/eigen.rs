@@ -129,11 +129,20 @@ mod tests {
 
     #[test]
     fn plane_normal_is_found_in_any_orientation() {
-        for axis in [DVec3::X, DVec3::Y, DVec3::Z, DVec3::new(1.0, 2.0, -3.0).normalize()] {
+        for axis in [
+            DVec3::X,
+            DVec3::Y,
+            DVec3::Z,
+            DVec3::new(1.0, 2.0, -3.0).normalize(),
+        ] {
             let u = axis.any_orthonormal_vector();
             let v = axis.cross(u);
             let pts: Vec<DVec3> = (0..50)
-                .map(|i| u * ((i * 7 % 11) as f64) + v * ((i * 5 % 13) as f64) + axis * 1e-9 * (i % 2) as f64)
+                .map(|i| {
+                    u * ((i * 7 % 11) as f64)
+                        + v * ((i * 5 % 13) as f64)
+                        + axis * 1e-9 * (i % 2) as f64
+                })
                 .collect();
             let (n, ev) = smallest_eigenvector(&cov(&pts));
             assert!(n.dot(axis).abs() > 1.0 - 1e-9, "{n} vs {axis}");
@@ -143,7 +152,12 @@ mod tests {
 
     #[test]
     fn eigenvalues_of_a_diagonal_matrix() {
-        let a = Sym3 { xx: 3.0, yy: 1.0, zz: 2.0, ..Default::default() };
+        let a = Sym3 {
+            xx: 3.0,
+            yy: 1.0,
+            zz: 2.0,
+            ..Default::default()
+        };
         let ev = eigenvalues(&a);
         for (got, want) in ev.iter().zip([1.0, 2.0, 3.0]) {
             assert!((got - want).abs() < 1e-12, "{ev:?}");
@@ -153,13 +167,20 @@ mod tests {
 
     #[test]
     fn collinear_and_isotropic_give_unit_vectors() {
-        let line: Vec<DVec3> = (0..10).map(|i| DVec3::new(1.0, 2.0, 3.0) * i as f64).collect();
+        let line: Vec<DVec3> = (0..10)
+            .map(|i| DVec3::new(1.0, 2.0, 3.0) * i as f64)
+            .collect();
         let (n, _) = smallest_eigenvector(&cov(&line));
         assert!((n.length() - 1.0).abs() < 1e-12);
         assert!(n.dot(DVec3::new(1.0, 2.0, 3.0).normalize()).abs() < 1e-6);
         let (z, _) = smallest_eigenvector(&Sym3::default());
         assert_eq!(z, DVec3::Z);
-        let iso = Sym3 { xx: 1.0, yy: 1.0, zz: 1.0, ..Default::default() };
+        let iso = Sym3 {
+            xx: 1.0,
+            yy: 1.0,
+            zz: 1.0,
+            ..Default::default()
+        };
         assert_eq!(smallest_eigenvector(&iso).0, DVec3::Z);
     }
 }

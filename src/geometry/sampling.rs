@@ -163,8 +163,14 @@ mod tests {
     #[test]
     fn same_seed_same_points_whatever_the_thread_count() {
         let scene = two_triangles(1.0);
-        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-        let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let two = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
         let a = one.install(|| sample_mesh(&scene, 10_000, 42).unwrap());
         let b = two.install(|| sample_mesh(&scene, 10_000, 42).unwrap());
         assert_eq!(a, b);

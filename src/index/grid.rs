@@ -17,9 +17,9 @@ use std::ops::Range;
 use glam::Vec3;
 use rayon::prelude::*;
 
-/// Bits of the cell key per axis.
+/// Most cells along one axis (2^21, two spare for the clamped neighbours at both ends), so the
+/// product of the three fits the 64-bit key.
 const AXIS_BITS: u32 = 21;
-/// Most cells along one axis (two spare for the clamped neighbours at both ends).
 const MAX_CELLS_PER_AXIS: f64 = ((1u64 << AXIS_BITS) - 3) as f64;
 /// Rings of cells a k-nearest query walks before it scans all points instead: an isolated point
 /// far from the rest would otherwise walk millions of empty shells.
@@ -77,8 +77,11 @@ impl Grid {
         let extent = (max - min).max_element() as f64;
         // Grow the cell when the extent would need more cells than the key holds; a cell is
         // also kept above f32 resolution of the coordinates so that keys are stable.
-        let resolution = (min.abs().max(max.abs()).max_element() as f64 * 1e-6).max(f64::MIN_POSITIVE);
-        let cell = (cell as f64).max(extent / MAX_CELLS_PER_AXIS).max(resolution) as f32;
+        let resolution =
+            (min.abs().max(max.abs()).max_element() as f64 * 1e-6).max(f64::MIN_POSITIVE);
+        let cell = (cell as f64)
+            .max(extent / MAX_CELLS_PER_AXIS)
+            .max(resolution) as f32;
         let inv_cell = 1.0 / cell;
         let dims_f = ((max - min) * inv_cell).floor() + Vec3::ONE;
         let dims = [dims_f.x as i64, dims_f.y as i64, dims_f.z as i64];
@@ -88,12 +91,12 @@ impl Grid {
             .enumerate()
             .map(|(i, p)| {
                 let c = cell_coords(*p, min, inv_cell, dims);
-                (key_of(c), i as u32)
+                (key_of(c, dims), i as u32)
             })
             .collect();
         // Stable within a cell by input index, so the layout (and every result) is the same
         // whatever the number of threads.
-        keyed.par_sort_unstable();
+        radix_sort(&mut keyed);
 
         let order: Vec<u32> = keyed.par_iter().map(|&(_, i)| i).collect();
         let sorted: Vec<Vec3> = order.par_iter().map(|&i| points[i as usize]).collect();
@@ -154,14 +157,14 @@ impl Grid {
     /// Up to nine contiguous runs (in cell order) covering the 3x3x3 cells around occupied
     /// cell `c`. Every point within one cell size of any point of `c` lies in these runs.
     pub fn neighbour_runs(&self, c: usize) -> NeighbourRuns {
-        let coords = decode_key(self.keys[c]);
+        let coords = decode_key(self.keys[c], self.dims);
         self.runs_around(coords)
     }
 
     /// Like [`Grid::neighbour_runs`], for cells visited in ascending order with one cursor
     /// (start each sweep with `RunCursor::default()`).
     pub fn neighbour_runs_sweep(&self, c: usize, cursor: &mut RunCursor) -> NeighbourRuns {
-        let [x, y, z] = decode_key(self.keys[c]);
+        let [x, y, z] = decode_key(self.keys[c], self.dims);
         let mut runs = NeighbourRuns::default();
         for dz in -1..=1 {
             let cz = z + dz;
@@ -173,8 +176,8 @@ impl Grid {
                 if cy < 0 || cy >= self.dims[1] {
                     continue;
                 }
-                let lo = key_of([(x - 1).max(0), cy, cz]);
-                let hi = key_of([(x + 1).min(self.dims[0] - 1), cy, cz]);
+                let lo = key_of([(x - 1).max(0), cy, cz], self.dims);
+                let hi = key_of([(x + 1).min(self.dims[0] - 1), cy, cz], self.dims);
                 let slot = &mut cursor.pos[((dz + 1) * 3 + dy + 1) as usize];
                 let first = gallop(&self.keys, *slot, lo);
                 *slot = first;
@@ -210,7 +213,7 @@ impl Grid {
                 }
                 let lo = [(x - 1).max(0), cy, cz];
                 let hi = [(x + 1).min(self.dims[0] - 1), cy, cz];
-                let r = self.row_range(key_of(lo), key_of(hi));
+                let r = self.row_range(key_of(lo, self.dims), key_of(hi, self.dims));
                 if !r.is_empty() {
                     runs.push(r);
                 }
@@ -254,7 +257,15 @@ impl Grid {
 
     /// Ring search from `first_ring` on, with `out` holding the best of the rings before it;
     /// the point with cell-order index `skip` is left out.
-    fn knn_rings(&self, p: Vec3, k: usize, min_d2: f32, skip: u32, first_ring: i64, out: &mut Vec<(f32, u32)>) {
+    fn knn_rings(
+        &self,
+        p: Vec3,
+        k: usize,
+        min_d2: f32,
+        skip: u32,
+        first_ring: i64,
+        out: &mut Vec<(f32, u32)>,
+    ) {
         if k == 0 {
             return;
         }
@@ -275,7 +286,12 @@ impl Grid {
             });
             // Any point not visited yet lies beyond a face of the block of cells visited so
             // far that has cells behind it; faces at the grid's edge bound nothing.
-            let lo = self.min + Vec3::new((c[0] - ring) as f32, (c[1] - ring) as f32, (c[2] - ring) as f32) * self.cell;
+            let lo = self.min
+                + Vec3::new(
+                    (c[0] - ring) as f32,
+                    (c[1] - ring) as f32,
+                    (c[2] - ring) as f32,
+                ) * self.cell;
             let hi = lo + Vec3::splat((2 * ring + 1) as f32 * self.cell);
             let mut bound = f32::INFINITY;
             for a in 0..3 {
@@ -286,7 +302,8 @@ impl Grid {
                     bound = bound.min(hi[a] - p[a]);
                 }
             }
-            if bound == f32::INFINITY || (out.len() == k && out[k - 1].0 <= bound.max(0.0).powi(2)) {
+            if bound == f32::INFINITY || (out.len() == k && out[k - 1].0 <= bound.max(0.0).powi(2))
+            {
                 return;
             }
             ring += 1;
@@ -324,8 +341,13 @@ impl Grid {
             let mut cursor = RunCursor::default();
             for c in cell_range {
                 let runs = self.neighbour_runs_sweep(c, &mut cursor);
-                let coords = decode_key(self.keys[c]);
-                let lo = self.min + Vec3::new((coords[0] - 1) as f32, (coords[1] - 1) as f32, (coords[2] - 1) as f32) * self.cell;
+                let coords = decode_key(self.keys[c], self.dims);
+                let lo = self.min
+                    + Vec3::new(
+                        (coords[0] - 1) as f32,
+                        (coords[1] - 1) as f32,
+                        (coords[2] - 1) as f32,
+                    ) * self.cell;
                 let hi = lo + Vec3::splat(3.0 * self.cell);
                 for j in self.cell_points(c) {
                     let p = self.sorted[j];
@@ -397,12 +419,12 @@ impl Grid {
                     let lo = [(c[0] - ring).max(0), y, z];
                     let hi = [(c[0] + ring).min(self.dims[0] - 1), y, z];
                     if lo[0] <= hi[0] {
-                        f(self.row_range(key_of(lo), key_of(hi)));
+                        f(self.row_range(key_of(lo, self.dims), key_of(hi, self.dims)));
                     }
                 } else {
                     for x in [c[0] - ring, c[0] + ring] {
                         if x >= 0 && x < self.dims[0] {
-                            let k = key_of([x, y, z]);
+                            let k = key_of([x, y, z], self.dims);
                             f(self.row_range(k, k));
                         }
                     }
@@ -486,17 +508,52 @@ fn cell_coords(p: Vec3, min: Vec3, inv_cell: f32, dims: [i64; 3]) -> [i64; 3] {
     ]
 }
 
-fn key_of([x, y, z]: [i64; 3]) -> u64 {
-    ((z as u64) << (2 * AXIS_BITS)) | ((y as u64) << AXIS_BITS) | x as u64
+/// The cell's linear index, z slowest and x fastest: rows of constant (y, z) are contiguous,
+/// and the key is as short as the grid allows (fewer radix passes).
+fn key_of([x, y, z]: [i64; 3], dims: [i64; 3]) -> u64 {
+    ((z as u64 * dims[1] as u64) + y as u64) * dims[0] as u64 + x as u64
 }
 
-fn decode_key(k: u64) -> [i64; 3] {
-    let mask = (1u64 << AXIS_BITS) - 1;
+fn decode_key(k: u64, dims: [i64; 3]) -> [i64; 3] {
+    let (nx, ny) = (dims[0] as u64, dims[1] as u64);
     [
-        (k & mask) as i64,
-        ((k >> AXIS_BITS) & mask) as i64,
-        (k >> (2 * AXIS_BITS)) as i64,
+        (k % nx) as i64,
+        ((k / nx) % ny) as i64,
+        (k / (nx * ny)) as i64,
     ]
+}
+
+/// Bits per radix pass: 2^11 counters stay in L1.
+const RADIX_BITS: u32 = 11;
+
+/// Sorts (key, index) pairs by key with an LSD radix sort (a counting sort per 11-bit digit, as
+/// many digits as the largest key needs). Stable, so equal keys keep their input order: the
+/// result equals sorting the pairs, on any number of threads.
+fn radix_sort(pairs: &mut Vec<(u64, u32)>) {
+    let max = pairs.iter().map(|p| p.0).max().unwrap_or(0);
+    let bits = 64 - max.leading_zeros();
+    let mut scratch = vec![(0u64, 0u32); pairs.len()];
+    let mut shift = 0;
+    while shift < bits {
+        let mask = (1u64 << RADIX_BITS) - 1;
+        let mut counts = vec![0usize; 1 << RADIX_BITS];
+        for p in pairs.iter() {
+            counts[((p.0 >> shift) & mask) as usize] += 1;
+        }
+        let mut total = 0;
+        for c in counts.iter_mut() {
+            let n = *c;
+            *c = total;
+            total += n;
+        }
+        for p in pairs.iter() {
+            let d = ((p.0 >> shift) & mask) as usize;
+            scratch[counts[d]] = *p;
+            counts[d] += 1;
+        }
+        std::mem::swap(pairs, &mut scratch);
+        shift += RADIX_BITS;
+    }
 }
 
 #[cfg(test)]
@@ -508,7 +565,9 @@ mod tests {
     fn random_points(n: usize, seed: u64, scale: f32, offset: f32) -> Vec<Vec3> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut pts: Vec<Vec3> = (0..n)
-            .map(|_| Vec3::new(rng.random(), rng.random(), rng.random()) * scale + Vec3::splat(offset))
+            .map(|_| {
+                Vec3::new(rng.random(), rng.random(), rng.random()) * scale + Vec3::splat(offset)
+            })
             .collect();
         // Duplicates: every tenth point repeats an earlier one.
         for i in (10..n).step_by(10) {
@@ -537,7 +596,12 @@ mod tests {
 
     #[test]
     fn radius_queries_equal_brute_force_with_duplicates() {
-        for (n, scale, offset) in [(2000, 1.0, 0.0), (1500, 1e-6, 0.0), (1500, 1e7, 0.0), (800, 1.0, 1e3)] {
+        for (n, scale, offset) in [
+            (2000, 1.0, 0.0),
+            (1500, 1e-6, 0.0),
+            (1500, 1e7, 0.0),
+            (800, 1.0, 1e3),
+        ] {
             let pts = random_points(n, n as u64, scale, offset);
             for r in [0.01, 0.05, 0.2, 2.0] {
                 check_radius(&pts, r * scale);
@@ -569,6 +633,25 @@ mod tests {
     }
 
     #[test]
+    fn radix_sort_equals_a_comparison_sort() {
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        for bits in [0u32, 5, 11, 12, 33, 63] {
+            let mut pairs: Vec<(u64, u32)> = (0..5000)
+                .map(|i| {
+                    (
+                        rng.random::<u64>() >> (64 - bits.max(1)) >> (bits == 0) as u32,
+                        i,
+                    )
+                })
+                .collect();
+            let mut want = pairs.clone();
+            want.sort();
+            radix_sort(&mut pairs);
+            assert_eq!(pairs, want, "{bits} bits");
+        }
+    }
+
+    #[test]
     fn sweep_runs_equal_searched_runs() {
         let pts = random_points(3000, 5, 1.0, 0.0);
         for cell in [0.02, 0.1, 0.5] {
@@ -576,7 +659,11 @@ mod tests {
             let mut cursor = RunCursor::default();
             for c in 0..grid.cell_count() {
                 let a: Vec<_> = grid.neighbour_runs(c).iter().cloned().collect();
-                let b: Vec<_> = grid.neighbour_runs_sweep(c, &mut cursor).iter().cloned().collect();
+                let b: Vec<_> = grid
+                    .neighbour_runs_sweep(c, &mut cursor)
+                    .iter()
+                    .cloned()
+                    .collect();
                 assert_eq!(a, b, "cell {c}");
             }
         }
@@ -650,7 +737,10 @@ mod tests {
     #[test]
     fn rejects_bad_input() {
         assert_eq!(Grid::build(&[], 1.0).unwrap_err(), GridError::Empty);
-        assert!(matches!(Grid::build(&[Vec3::ZERO], 0.0), Err(GridError::BadCell(_))));
+        assert!(matches!(
+            Grid::build(&[Vec3::ZERO], 0.0),
+            Err(GridError::BadCell(_))
+        ));
         assert_eq!(
             Grid::build(&[Vec3::ZERO, Vec3::NAN], 1.0).unwrap_err(),
             GridError::NonFinite(1)

@@ -17,7 +17,7 @@
 use glam::Vec3;
 
 /// Nearest neighbours per point that make edges of the graph (before symmetrisation).
-const GRAPH_K: usize = 8;
+const GRAPH_K: usize = 6;
 /// Buckets of the priority queue: edge weights are quantised, linear in the angle between the
 /// two normals (`sqrt(1 - |cos|)`), about 0.1 degree per bucket.
 const BUCKETS: usize = 1024;
@@ -62,7 +62,9 @@ pub fn orient_normals(
         }
         let outward = positions[seed] - centroid;
         let along = normals[seed].dot(outward);
-        if along < -1e-4 * outward.length() || (along.abs() <= 1e-4 * outward.length() && !canonical(normals[seed])) {
+        if along < -1e-4 * outward.length()
+            || (along.abs() <= 1e-4 * outward.length() && !canonical(normals[seed]))
+        {
             normals[seed] = -normals[seed];
         }
         visited[seed] = true;
@@ -85,12 +87,7 @@ pub fn canonical(n: Vec3) -> bool {
 }
 
 /// Lazy Prim: pop the lightest edge to an unvisited point, orient it from its parent.
-fn grow(
-    adjacency: &Csr,
-    normals: &mut [Vec3],
-    visited: &mut [bool],
-    heap: &mut BucketQueue,
-) {
+fn grow(adjacency: &Csr, normals: &mut [Vec3], visited: &mut [bool], heap: &mut BucketQueue) {
     while let Some((node, parent)) = heap.pop() {
         let node = node as usize;
         if visited[node] {
@@ -217,7 +214,13 @@ mod tests {
         let sphere = fibonacci_sphere(3000, 2.0);
         let grid = Grid::build(&sphere, 0.3).unwrap();
         let mut pca = pca_normals(&grid, 12);
-        orient_normals(grid.sorted_positions(), &mut pca.normals, &pca.neighbours, pca.k, None);
+        orient_normals(
+            grid.sorted_positions(),
+            &mut pca.normals,
+            &pca.neighbours,
+            pca.k,
+            None,
+        );
         for (p, n) in grid.sorted_positions().iter().zip(&pca.normals) {
             assert!(n.dot(*p) > 0.0, "{p} {n}");
         }
@@ -226,13 +229,26 @@ mod tests {
         let mut torus = Vec::new();
         for i in 0..160 {
             for j in 0..40 {
-                let (u, v) = (i as f32 / 160.0 * std::f32::consts::TAU, j as f32 / 40.0 * std::f32::consts::TAU);
-                torus.push(Vec3::new((big + small * v.cos()) * u.cos(), (big + small * v.cos()) * u.sin(), small * v.sin()));
+                let (u, v) = (
+                    i as f32 / 160.0 * std::f32::consts::TAU,
+                    j as f32 / 40.0 * std::f32::consts::TAU,
+                );
+                torus.push(Vec3::new(
+                    (big + small * v.cos()) * u.cos(),
+                    (big + small * v.cos()) * u.sin(),
+                    small * v.sin(),
+                ));
             }
         }
         let grid = Grid::build(&torus, 0.4).unwrap();
         let mut pca = pca_normals(&grid, 12);
-        orient_normals(grid.sorted_positions(), &mut pca.normals, &pca.neighbours, pca.k, None);
+        orient_normals(
+            grid.sorted_positions(),
+            &mut pca.normals,
+            &pca.neighbours,
+            pca.k,
+            None,
+        );
         for (p, n) in grid.sorted_positions().iter().zip(&pca.normals) {
             let ring = Vec3::new(p.x, p.y, 0.0).normalize() * big;
             assert!(n.dot(*p - ring) > 0.0, "{p} {n}");
@@ -242,13 +258,21 @@ mod tests {
     #[test]
     fn fixed_normals_decide_their_neighbours() {
         // A flat sheet: with one fixed downward normal, every estimated one follows it.
-        let pts: Vec<Vec3> = (0..400).map(|i| Vec3::new((i % 20) as f32, 0.0, (i / 20) as f32)).collect();
+        let pts: Vec<Vec3> = (0..400)
+            .map(|i| Vec3::new((i % 20) as f32, 0.0, (i / 20) as f32))
+            .collect();
         let grid = Grid::build(&pts, 1.5).unwrap();
         let mut pca = pca_normals(&grid, 8);
         let mut fixed = vec![false; pts.len()];
         fixed[123] = true;
         pca.normals[123] = -Vec3::Y;
-        orient_normals(grid.sorted_positions(), &mut pca.normals, &pca.neighbours, pca.k, Some(&fixed));
+        orient_normals(
+            grid.sorted_positions(),
+            &mut pca.normals,
+            &pca.neighbours,
+            pca.k,
+            Some(&fixed),
+        );
         assert!(pca.normals.iter().all(|n| n.y < -0.99));
     }
 }

@@ -94,10 +94,16 @@ mod tests {
             mean += nrm.dot(p.normalize()) / n as f32;
         }
         assert!(mean > 0.97, "{mean}");
-        let flat: Vec<Vec3> = (0..900).map(|i| Vec3::new((i % 30) as f32, 4.0, (i / 30) as f32)).collect();
+        let flat: Vec<Vec3> = (0..900)
+            .map(|i| Vec3::new((i % 30) as f32, 4.0, (i / 30) as f32))
+            .collect();
         let grid = Grid::build(&flat, 1.5).unwrap();
         let (normals, fallbacks) = paper_normals(&grid, 1.5);
         assert_eq!(fallbacks, 900);
-        assert!(normals.iter().all(|n| (n.y - 1.0).abs() < 1e-5), "{:?}", &normals[..4]);
+        assert!(
+            normals.iter().all(|n| (n.y - 1.0).abs() < 1e-5),
+            "{:?}",
+            &normals[..4]
+        );
     }
 }

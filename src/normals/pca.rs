@@ -32,7 +32,10 @@ pub fn pca_normals(grid: &Grid, k: usize) -> PcaNormals {
         .enumerate()
         .map(|(j, list)| {
             let p = pts[j];
-            let others = list.iter().filter(|&&q| q != u32::MAX).map(|&q| pts[q as usize] - p);
+            let others = list
+                .iter()
+                .filter(|&&q| q != u32::MAX)
+                .map(|&q| pts[q as usize] - p);
             // Offsets from p (exact in f32 for near points), accumulated in f64 about their
             // mean; p itself contributes the zero offset.
             let count = 1 + others.clone().count();
@@ -81,12 +84,17 @@ mod tests {
         for pts in [
             vec![Vec3::ONE],
             vec![Vec3::ZERO, Vec3::X],
-            (0..50).map(|i| Vec3::new(i as f32, 2.0 * i as f32, 0.0)).collect(),
+            (0..50)
+                .map(|i| Vec3::new(i as f32, 2.0 * i as f32, 0.0))
+                .collect(),
             vec![Vec3::splat(7.0); 300],
         ] {
             let grid = Grid::build(&pts, 1.0).unwrap();
             let pca = pca_normals(&grid, 12);
-            assert!(pca.normals.iter().all(|n| (n.length() - 1.0).abs() < 1e-5), "{pts:?}");
+            assert!(
+                pca.normals.iter().all(|n| (n.length() - 1.0).abs() < 1e-5),
+                "{pts:?}"
+            );
         }
     }
 }

@@ -1,0 +1,285 @@
+//! The `aobake bake` command on real and hard input: valid glTF (Khronos validator) or one clear
+//! line on stderr, a non-zero exit and no output file. Never a panic, a hang or a NaN.
+
+mod common;
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use common::{glb, scenes, validator};
+
+fn aobake(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_aobake"))
+        .args(args)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("cannot run aobake")
+}
+
+fn bake(input: &Path, output: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "bake",
+        input.to_str().unwrap(),
+        "-o",
+        output.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    aobake(&args)
+}
+
+/// The bake succeeded, the file is valid glTF, and no attribute holds a NaN.
+fn assert_baked(out: &Output, output: &Path, points: usize) -> glb::BakedPoints {
+    assert!(
+        out.status.success(),
+        "bake failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    validator::assert_valid(output);
+    let b = glb::read(output);
+    assert_eq!(b.positions.len(), points);
+    assert_eq!(b.ao.len(), points);
+    assert!(b
+        .ao
+        .iter()
+        .all(|a| a.is_finite() && (0.0..=1.0).contains(a)));
+    assert!(b.normals.iter().flatten().all(|v| v.is_finite()));
+    assert!(b.colors.iter().flatten().all(|v| v.is_finite()));
+    for n in &b.normals {
+        let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+        assert!((len - 1.0).abs() < 1e-4, "normal length {len}");
+    }
+    b
+}
+
+/// The bake failed with one line on stderr, a non-zero exit, no panic, and no output file.
+fn assert_refused(out: &Output, output: &Path, what: &str) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{what}: should fail");
+    assert_ne!(out.status.code(), Some(101), "{what}: panicked: {stderr}");
+    assert!(!stderr.contains("panicked"), "{what}: {stderr}");
+    assert_eq!(
+        stderr.trim_end().lines().count(),
+        1,
+        "{what}: not one line: {stderr:?}"
+    );
+    assert!(stderr.starts_with("aobake: "), "{what}: {stderr}");
+    assert!(!output.exists(), "{what}: left an output file");
+    let leftovers: Vec<PathBuf> = std::fs::read_dir(output.parent().unwrap())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with(".tmp"))
+        .collect();
+    assert!(
+        leftovers.is_empty(),
+        "{what}: temporary files left: {leftovers:?}"
+    );
+}
+
+fn xyz(points: &[[f64; 3]]) -> String {
+    let mut s = String::new();
+    for p in points {
+        writeln!(s, "{} {} {}", p[0], p[1], p[2]).unwrap();
+    }
+    s
+}
+
+#[test]
+fn bakes_the_bunny_mesh_with_a_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bunny.glb");
+    let report = dir.path().join("report.json");
+    let res = bake(
+        &scenes::bunny(),
+        &out,
+        &["--points", "20000", "--report", report.to_str().unwrap()],
+    );
+    let b = assert_baked(&res, &out, 20_000);
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let names: Vec<&str> = r["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["decode", "sample", "index", "ao", "encode"]);
+    assert_eq!(r["method"], "paper");
+    assert_eq!(r["points"], 20_000);
+    // The asset carries the report too (without its own encode time).
+    assert_eq!(b.extras["aobake"]["method"], "paper");
+    assert_eq!(b.extras["aobake"]["stages"].as_array().unwrap().len(), 4);
+    // Some points are occluded and some open: the bake did something.
+    assert!(b.ao.iter().any(|a| *a < 0.5) && b.ao.contains(&1.0));
+    // The .gltf form is valid too.
+    let gltf = dir.path().join("bunny.gltf");
+    let res = bake(&scenes::bunny(), &gltf, &["--points", "2000"]);
+    assert!(res.status.success());
+    validator::assert_valid(&gltf);
+}
+
+#[test]
+fn point_order_units_and_offsets_are_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let pts: Vec<[f64; 3]> = (0..500)
+        .map(|i| {
+            [
+                1.0e6 + (i % 25) as f64 * 0.01,
+                2.0e6 + ((i * 7) % 13) as f64 * 0.003,
+                (i / 25) as f64 * 0.01,
+            ]
+        })
+        .collect();
+    let input = dir.path().join("scan.xyz");
+    std::fs::write(&input, xyz(&pts)).unwrap();
+    let out = dir.path().join("scan.glb");
+    let b = assert_baked(&bake(&input, &out, &[]), &out, pts.len());
+    for (i, (p, q)) in pts.iter().zip(&b.positions).enumerate() {
+        for a in 0..3 {
+            let world = b.translation[a] as f64 + q[a] as f64;
+            // The translation is stored as f32 by gltf's decomposition here, so allow its
+            // rounding (0.06 at 1e6); the offset inside the file is exact f64.
+            assert!(
+                (world - p[a]).abs() < 0.2,
+                "point {i} axis {a}: {world} vs {}",
+                p[a]
+            );
+        }
+    }
+    // Local positions keep sub-millimetre detail relative to each other.
+    let d = b.positions[1][0] - b.positions[0][0];
+    assert!((d - 0.01).abs() < 1e-6, "{d}");
+}
+
+#[test]
+fn degenerate_but_valid_inputs_give_valid_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: Vec<(&str, Vec<[f64; 3]>)> = vec![
+        ("one", vec![[1.0, 2.0, 3.0]]),
+        ("two", vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]),
+        ("identical", vec![[5.0, -1.0, 2.0]; 10_000]),
+        (
+            "collinear",
+            (0..1000)
+                .map(|i| [i as f64 * 0.1, i as f64 * 0.2, -(i as f64) * 0.05])
+                .collect(),
+        ),
+        (
+            "flat",
+            (0..2500)
+                .map(|i| [(i % 50) as f64, 3.0, (i / 50) as f64])
+                .collect(),
+        ),
+        (
+            "tiny",
+            (0..2000)
+                .map(|i| {
+                    [
+                        (i % 40) as f64 * 1e-9,
+                        ((i * 3) % 17) as f64 * 1e-9,
+                        (i / 40) as f64 * 1e-9,
+                    ]
+                })
+                .collect(),
+        ),
+    ];
+    for (name, pts) in cases {
+        let input = dir.path().join(format!("{name}.xyz"));
+        std::fs::write(&input, xyz(&pts)).unwrap();
+        for normals in ["pca", "paper"] {
+            let out = dir.path().join(format!("{name}-{normals}.glb"));
+            let b = assert_baked(
+                &bake(&input, &out, &["--normals", normals]),
+                &out,
+                pts.len(),
+            );
+            if matches!(name, "identical" | "flat" | "one" | "two" | "collinear") {
+                assert!(
+                    b.ao.iter().all(|a| *a == 1.0),
+                    "{name}/{normals}: nothing can occlude"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn bad_input_is_one_line_and_no_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.glb");
+    let write = |name: &str, bytes: &[u8]| {
+        let p = dir.path().join(name);
+        std::fs::write(&p, bytes).unwrap();
+        p
+    };
+    // A valid GLB to truncate.
+    let good = dir.path().join("good.glb");
+    assert!(bake(&scenes::bunny(), &good, &["--points", "3000"])
+        .status
+        .success());
+    let glb_bytes = std::fs::read(&good).unwrap();
+    let ply_bytes = std::fs::read(scenes::bunny()).unwrap();
+    let mut noise = Vec::new();
+    let mut x = 0x2545_f491_4f6c_dd1du64;
+    for _ in 0..4096 {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        noise.push(x as u8);
+    }
+    let cases: Vec<(&str, PathBuf)> = vec![
+        ("empty ply", write("empty.ply", b"")),
+        ("empty xyz", write("empty.xyz", b"")),
+        ("NaN", write("nan.xyz", b"0 0 0\n1 nan 0\n2 0 0\n")),
+        ("Inf", write("inf.xyz", b"0 0 0\n1 0 inf\n2 0 0\n")),
+        ("truncated glb", write("cut.glb", &glb_bytes[..glb_bytes.len() / 2])),
+        ("truncated ply", write("cut.ply", &ply_bytes[..ply_bytes.len() / 2])),
+        ("random ply", write("noise.ply", &noise)),
+        ("random glb", write("noise.glb", &noise)),
+        ("random gltf", write("noise.gltf", &noise)),
+        ("random obj", write("noise.obj", &noise)),
+        (
+            "huge count",
+            write(
+                "huge.ply",
+                b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n\0\0\0\0\0\0\0\0\0\0\0\0",
+            ),
+        ),
+        (
+            "index out of range",
+            write(
+                "badface.ply",
+                b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n",
+            ),
+        ),
+        ("unknown format", write("model.stl", b"solid x\nendsolid x\n")),
+        ("missing file", dir.path().join("does-not-exist.ply")),
+    ];
+    for (what, input) in &cases {
+        let started = std::time::Instant::now();
+        assert_refused(&bake(input, &out, &[]), &out, what);
+        // Not a timing assertion on speed, a guard against a hang or a 10^12 allocation.
+        assert!(
+            started.elapsed().as_secs() < 60,
+            "{what}: took {:?}",
+            started.elapsed()
+        );
+    }
+    // Bad options, also one line each.
+    let input = write("ok.xyz", b"0 0 0\n1 0 0\n0 1 0\n");
+    for opts in [
+        &["--value", "2"][..],
+        &["--radius", "-1"],
+        &["--radius", "inf"],
+        &["--method", "magic"],
+        &["--effects", "ao,sparkle"],
+        &["--k-smallest", "0"],
+        &["--angle-max", "sideways"],
+    ] {
+        assert_refused(&bake(&input, &out, opts), &out, &format!("{opts:?}"));
+    }
+    // A failed bake does not replace an existing output either.
+    std::fs::write(&out, b"previous").unwrap();
+    let res = bake(&cases[2].1, &out, &[]);
+    assert!(!res.status.success());
+    assert_eq!(std::fs::read(&out).unwrap(), b"previous");
+}
