@@ -7,6 +7,7 @@ pub mod geometry;
 pub mod index;
 pub mod io;
 pub mod normals;
+pub mod options;
 pub mod plan;
 pub mod progress;
 pub mod scene;

@@ -10,10 +10,7 @@ use anyhow::{bail, Context};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use aobake::ao::paper::{AngleMax, PaperParams, PlaneBand};
-use aobake::ao::Method;
-use aobake::normals::NormalsMode;
-use aobake::plan::{self, BakeOptions, RadiusSpec};
+use aobake::plan::{self, BakeOptions};
 use aobake::progress::{Observer, Silent};
 
 #[derive(Parser)]
@@ -42,6 +39,8 @@ enum Command {
 #[derive(Clone, Copy, ValueEnum)]
 enum MethodArg {
     Paper,
+    Horizon,
+    Raycast,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -99,6 +98,15 @@ struct BakeArgs {
     effects: Vec<String>,
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceArg,
+    /// Rays per point for raycast [default: 64].
+    #[arg(long)]
+    rays: Option<usize>,
+    /// Azimuth sectors for horizon [default: 8].
+    #[arg(long)]
+    sectors: Option<usize>,
+    /// Up axis for the ground effect: y (glTF's) or z.
+    #[arg(long, default_value = "y")]
+    up: String,
     /// Write the stage report (JSON) here.
     #[arg(long)]
     report: Option<PathBuf>,
@@ -184,65 +192,52 @@ fn init_logging(verbose: u8) {
         .init();
 }
 
+/// The bake options through the same names as the HTTP API's query parameters, so the CLI and
+/// the service cannot drift apart.
 fn bake_options(args: &BakeArgs) -> anyhow::Result<BakeOptions> {
-    for effect in &args.effects {
-        match effect.trim() {
-            "ao" | "" => {}
-            "bent_normals" | "ground" | "multibounce" => {
-                bail!("effect {effect:?} is not available in this version yet")
-            }
-            other => {
-                bail!("unknown effect {other:?} (known: ao, bent_normals, ground, multibounce)")
-            }
-        }
+    let mut pairs: Vec<(&str, String)> = vec![
+        ("method", args.method.to_possible_value_name()),
+        ("value", args.value.to_string()),
+        ("seed", args.seed.to_string()),
+        ("normals", args.normals.to_possible_value_name()),
+        ("normals-k", args.normals_k.to_string()),
+        ("effects", args.effects.join(",")),
+        ("device", args.device.to_possible_value_name()),
+        ("up", args.up.clone()),
+        ("plane-band", args.plane_band.to_possible_value_name()),
+        ("angle-max", args.angle_max.clone()),
+        ("k-smallest", args.k_smallest.to_string()),
+    ];
+    if let Some(r) = &args.radius {
+        pairs.push(("radius", r.clone()));
     }
-    if let DeviceArg::Gpu = args.device {
-        bail!("--device gpu: this build has no GPU path yet (use cpu or auto)");
+    if let Some(s) = args.radius_scale {
+        pairs.push(("radius-scale", s.to_string()));
     }
-    let radius = match (&args.radius, args.radius_scale) {
-        (Some(r), _) => {
-            let r: f32 = if r.eq_ignore_ascii_case("inf") {
-                f32::INFINITY
-            } else {
-                r.parse()
-                    .with_context(|| format!("--radius: {r:?} is not a number"))?
-            };
-            Some(RadiusSpec::Absolute(r))
-        }
-        (None, Some(s)) => Some(RadiusSpec::Scale(s)),
-        (None, None) => None,
-    };
-    let angle_max = match args.angle_max.as_str() {
-        "data" => AngleMax::Data,
-        deg => AngleMax::Fixed(
-            deg.parse()
-                .with_context(|| format!("--angle-max: {deg:?} is neither `data` nor degrees"))?,
-        ),
-    };
-    Ok(BakeOptions {
-        method: match args.method {
-            MethodArg::Paper => Method::Paper,
-        },
-        radius,
-        value: args.value,
-        points: args.points,
-        seed: args.seed,
-        normals: match args.normals {
-            NormalsArg::Auto => NormalsMode::Auto,
-            NormalsArg::Keep => NormalsMode::Keep,
-            NormalsArg::Pca => NormalsMode::Pca,
-            NormalsArg::Paper => NormalsMode::Paper,
-        },
-        normals_k: args.normals_k,
-        paper: PaperParams {
-            band: match args.plane_band {
-                BandArg::Radius => PlaneBand::Radius,
-                BandArg::Literal => PlaneBand::Literal,
-            },
-            angle_max,
-            k_smallest: args.k_smallest,
-        },
-    })
+    if let Some(p) = args.points {
+        pairs.push(("points", p.to_string()));
+    }
+    if let Some(k) = args.rays {
+        pairs.push(("rays", k.to_string()));
+    }
+    if let Some(s) = args.sectors {
+        pairs.push(("sectors", s.to_string()));
+    }
+    let opts = BakeOptions::from_pairs(pairs.iter().map(|(k, v)| (*k, v.as_str())))?;
+    Ok(opts)
+}
+
+/// The name clap shows for a value of an enum argument.
+trait PossibleValueName {
+    fn to_possible_value_name(&self) -> String;
+}
+
+impl<T: ValueEnum> PossibleValueName for T {
+    fn to_possible_value_name(&self) -> String {
+        self.to_possible_value()
+            .map(|v| v.get_name().to_string())
+            .unwrap_or_default()
+    }
 }
 
 /// A progress bar on stderr, shown only when stderr is a terminal.

@@ -16,6 +16,7 @@ use crate::geometry::{sampling, spacing};
 use crate::index::{Grid, GridError};
 use crate::io::{self, IoError, PointAsset};
 use crate::normals::{self, orient::orient_normals, NormalsMode};
+use crate::options::{DeviceChoice, Effects, UpAxis};
 use crate::progress::Observer;
 use crate::scene::Scene;
 
@@ -23,6 +24,10 @@ use crate::scene::Scene;
 pub const DEFAULT_PAPER_RADIUS_SCALE: f32 = 3.0;
 /// Points sampled from a mesh when `--points` is not given.
 pub const DEFAULT_MESH_POINTS: usize = 100_000;
+/// Rays per point for `raycast` when `--rays` is not given.
+pub const DEFAULT_RAYS: usize = 64;
+/// Azimuth sectors for `horizon` when `--sectors` is not given.
+pub const DEFAULT_SECTORS: usize = 8;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BakeError {
@@ -63,6 +68,13 @@ pub struct BakeOptions {
     /// Neighbours per point for PCA normals.
     pub normals_k: usize,
     pub paper: PaperParams,
+    /// Rays per point for `raycast`.
+    pub rays: usize,
+    /// Azimuth sectors for `horizon`.
+    pub sectors: usize,
+    pub effects: Effects,
+    pub up: UpAxis,
+    pub device: DeviceChoice,
 }
 
 impl Default for BakeOptions {
@@ -76,6 +88,11 @@ impl Default for BakeOptions {
             normals: NormalsMode::Auto,
             normals_k: normals::DEFAULT_PCA_K,
             paper: PaperParams::default(),
+            rays: DEFAULT_RAYS,
+            sectors: DEFAULT_SECTORS,
+            effects: Effects::default(),
+            up: UpAxis::Y,
+            device: DeviceChoice::Auto,
         }
     }
 }
@@ -90,15 +107,45 @@ impl BakeOptions {
             )));
         }
         match self.radius {
-            Some(RadiusSpec::Absolute(r)) | Some(RadiusSpec::Scale(r))
-                if !(r > 0.0 && r.is_finite()) =>
+            Some(RadiusSpec::Absolute(r))
+                if !(r > 0.0 && (r.is_finite() || self.method.allows_infinite_radius())) =>
             {
+                return Err(BakeError::BadOption(format!(
+                    "radius must be positive{} for the {} method, got {r}",
+                    if self.method.allows_infinite_radius() {
+                        ""
+                    } else {
+                        " and finite"
+                    },
+                    self.method.name()
+                )));
+            }
+            Some(RadiusSpec::Scale(r)) if !(r > 0.0 && r.is_finite()) => {
                 return Err(BakeError::BadOption(format!(
                     "radius must be positive and finite for the {} method, got {r}",
                     self.method.name()
                 )));
             }
             _ => {}
+        }
+        if !(1..=65_536).contains(&self.rays) {
+            return Err(BakeError::BadOption(format!(
+                "rays must be in 1..=65536, got {}",
+                self.rays
+            )));
+        }
+        if !(1..=256).contains(&self.sectors) {
+            return Err(BakeError::BadOption(format!(
+                "sectors must be in 1..=256, got {}",
+                self.sectors
+            )));
+        }
+        if !(1..=crate::ao::paper::MAX_K_SMALLEST).contains(&self.paper.k_smallest) {
+            return Err(BakeError::BadOption(format!(
+                "k-smallest must be in 1..={}, got {}",
+                crate::ao::paper::MAX_K_SMALLEST,
+                self.paper.k_smallest
+            )));
         }
         if self.points == Some(0) {
             return Err(BakeError::BadOption("points must be at least 1".into()));
@@ -295,6 +342,22 @@ fn bake_into(
     report: &mut Report,
 ) -> Result<Baked, BakeError> {
     opts.validate()?;
+    if opts.method != Method::Paper {
+        return Err(BakeError::BadOption(format!(
+            "method {} is not available in this version yet",
+            opts.method.name()
+        )));
+    }
+    if let Some(name) = opts.effects.names().first() {
+        return Err(BakeError::BadOption(format!(
+            "effect {name} is not available in this version yet"
+        )));
+    }
+    if opts.device == DeviceChoice::Gpu {
+        return Err(BakeError::BadOption(
+            "device gpu: this build has no GPU path yet (use cpu or auto)".into(),
+        ));
+    }
     let plan = Plan::new(&scene, opts);
     let origin = scene.origin;
 
@@ -482,8 +545,51 @@ fn resolve_radius(
     Ok((s * scale, spacing))
 }
 
+/// Decodes `bytes`, bakes them and encodes the asset: the whole job of the CLI and of the
+/// service, with the report of every stage (`decode` to `encode`). `base_dir` resolves external
+/// buffers of a `.gltf` (the service passes `None`: a request holds one file).
+pub fn bake_bytes(
+    bytes: &[u8],
+    in_format: io::InputFormat,
+    base_dir: Option<&Path>,
+    out_format: io::OutputFormat,
+    opts: &BakeOptions,
+    observer: &dyn Observer,
+) -> Result<(Vec<u8>, Report), BakeError> {
+    opts.validate()?;
+    let mut report = Report::new(opts);
+    let scene = run_stage(&mut report, StageName::Decode, observer, |d| {
+        let s = io::read_bytes(bytes, in_format, base_dir)?;
+        d.insert("vertices".into(), s.len().into());
+        d.insert("triangles".into(), s.triangles.len().into());
+        Ok(s)
+    })?;
+    let baked = bake_into(scene, opts, observer, &mut report)?;
+    let mut report = baked.report.clone();
+    observer.stage(StageName::Encode.as_str());
+    if observer.cancelled() {
+        return Err(AoError::Cancelled.into());
+    }
+    let start = Instant::now();
+    let span = tracing::info_span!("stage", name = "encode");
+    let entered = span.enter();
+    // The encode stage's own time cannot be inside the file it writes; the report embedded in
+    // the asset lists the stages up to the last effect, the returned report includes encode.
+    let extras = serde_json::to_value(&report).map_err(|e| BakeError::BadOption(e.to_string()))?;
+    let out = io::write_bytes(&baked.asset(&extras), out_format)?;
+    let seconds = start.elapsed().as_secs_f64();
+    tracing::info!(seconds, "stage done");
+    drop(entered);
+    report.stages.push(StageReport {
+        name: StageName::Encode.as_str().into(),
+        seconds,
+        details: serde_json::Map::from_iter([("bytes".to_string(), out.len().into())]),
+    });
+    Ok((out, report))
+}
+
 /// Reads `input`, bakes it and writes `output` atomically (a temporary file renamed into
-/// place, so a failed bake leaves no partial file).
+/// place, so a failed bake leaves no partial file). The encode stage's time includes the write.
 pub fn bake_file(
     input: &Path,
     output: &Path,
@@ -492,31 +598,29 @@ pub fn bake_file(
 ) -> Result<Report, BakeError> {
     opts.validate()?;
     let out_format = io::OutputFormat::from_path(output)?;
-    let mut report = Report::new(opts);
-    let scene = run_stage(&mut report, StageName::Decode, observer, |d| {
-        let s = io::read_path(input)?;
-        d.insert("vertices".into(), s.len().into());
-        d.insert("triangles".into(), s.triangles.len().into());
-        Ok(s)
-    })?;
-    let baked = bake_into(scene, opts, observer, &mut report)?;
-    let mut report = baked.report.clone();
-    observer.stage(StageName::Encode.as_str());
+    let in_format = io::InputFormat::from_path(input)?;
     let start = Instant::now();
-    let span = tracing::info_span!("stage", name = "encode");
-    let entered = span.enter();
-    // The encode stage's own time cannot be inside the file it writes; the report embedded in
-    // the asset lists the stages up to ao, the returned report includes encode.
-    let extras = serde_json::to_value(&report).map_err(|e| BakeError::BadOption(e.to_string()))?;
-    let bytes = io::write_bytes(&baked.asset(&extras), out_format)?;
-    io::write_atomic(output, &bytes)?;
-    let seconds = start.elapsed().as_secs_f64();
-    tracing::info!(seconds, "stage done");
-    drop(entered);
-    report.stages.push(StageReport {
-        name: StageName::Encode.as_str().into(),
-        seconds,
-        details: serde_json::Map::from_iter([("bytes".to_string(), bytes.len().into())]),
-    });
+    let bytes = std::fs::read(input).map_err(|source| IoError::File {
+        path: input.display().to_string(),
+        source,
+    })?;
+    let read_seconds = start.elapsed().as_secs_f64();
+    let (out, mut report) = bake_bytes(
+        &bytes,
+        in_format,
+        input.parent(),
+        out_format,
+        opts,
+        observer,
+    )?;
+    let start = Instant::now();
+    io::write_atomic(output, &out)?;
+    let write_seconds = start.elapsed().as_secs_f64();
+    if let Some(decode) = report.stages.first_mut() {
+        decode.seconds += read_seconds;
+    }
+    if let Some(encode) = report.stages.last_mut() {
+        encode.seconds += write_seconds;
+    }
     Ok(report)
 }

@@ -12,19 +12,34 @@ pub enum Method {
     /// The source paper's min-max normalised smallest angle (SPEC section 4).
     #[default]
     Paper,
+    /// Highest neighbour elevation in S tangent-plane sectors (SPEC section 3).
+    Horizon,
+    /// Monte-Carlo cosine-weighted rays against triangles or splats (SPEC section 3).
+    Raycast,
 }
 
 impl Method {
+    pub const NAMES: &'static str = "paper, horizon, raycast";
+
     pub fn parse(s: &str) -> Option<Method> {
         match s {
             "paper" => Some(Method::Paper),
+            "horizon" => Some(Method::Horizon),
+            "raycast" => Some(Method::Raycast),
             _ => None,
         }
+    }
+
+    /// Whether `--radius inf` means something for this method (it does for ray-like ones).
+    pub fn allows_infinite_radius(self) -> bool {
+        matches!(self, Method::Horizon | Method::Raycast)
     }
 
     pub fn name(self) -> &'static str {
         match self {
             Method::Paper => "paper",
+            Method::Horizon => "horizon",
+            Method::Raycast => "raycast",
         }
     }
 }
