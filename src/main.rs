@@ -30,7 +30,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Bake AO into a point cloud or mesh and write a glTF of POINTS.
-    Bake(BakeArgs),
+    Bake(Box<BakeArgs>),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -163,7 +163,7 @@ fn main() -> ExitCode {
     };
     init_logging(cli.verbose);
     let result = match cli.command {
-        Command::Bake(args) => run_bake(args),
+        Command::Bake(args) => run_bake(*args),
         Command::Bench(BenchCommand::PaperTable { model, sizes, runs }) => {
             bench_paper_table(&model, &sizes, runs)
         }
