@@ -2,7 +2,9 @@
 //!
 //! See README.md for use and SPEC (shared/SPEC.md in the project) for the contract.
 
+pub mod accuracy;
 pub mod ao;
+pub mod effects;
 pub mod geometry;
 pub mod index;
 pub mod io;

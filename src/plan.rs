@@ -11,9 +11,11 @@ use std::time::Instant;
 use glam::{DVec3, Vec3, Vec4};
 use serde::{Deserialize, Serialize};
 
+use crate::ao::raycast::RayScene;
 use crate::ao::{self, paper::PaperParams, AoError, Method};
+use crate::effects;
 use crate::geometry::{sampling, spacing};
-use crate::index::{Grid, GridError};
+use crate::index::{Grid, GridError, Pyramid};
 use crate::io::{self, IoError, PointAsset};
 use crate::normals::{self, orient::orient_normals, NormalsMode};
 use crate::options::{DeviceChoice, Effects, UpAxis};
@@ -28,6 +30,8 @@ pub const DEFAULT_MESH_POINTS: usize = 100_000;
 pub const DEFAULT_RAYS: usize = 64;
 /// Azimuth sectors for `horizon` when `--sectors` is not given.
 pub const DEFAULT_SECTORS: usize = 8;
+/// Default radius of horizon and raycast, as a fraction of the bounding-box diagonal.
+pub const DEFAULT_SCENE_RADIUS: f32 = 0.25;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BakeError {
@@ -169,7 +173,17 @@ pub enum StageName {
     Normals,
     Index,
     Ao,
+    Effect(Effect),
     Encode,
+}
+
+/// An extra effect's stage (SPEC section 8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Effect {
+    BentNormals,
+    Ground,
+    Multibounce,
 }
 
 impl StageName {
@@ -180,6 +194,9 @@ impl StageName {
             StageName::Normals => "normals",
             StageName::Index => "index",
             StageName::Ao => "ao",
+            StageName::Effect(Effect::BentNormals) => "bent_normals",
+            StageName::Effect(Effect::Ground) => "ground",
+            StageName::Effect(Effect::Multibounce) => "multibounce",
             StageName::Encode => "encode",
         }
     }
@@ -226,11 +243,22 @@ impl Plan {
         }
         match normal_source {
             NormalSource::Given => stages.push(StageName::Index),
-            // The paper's normals use the estimator's radius grid: build it first.
-            NormalSource::Paper => stages.extend([StageName::Index, StageName::Normals]),
+            // The paper's normals use the paper estimator's radius grid: build it first.
+            NormalSource::Paper if opts.method == Method::Paper => {
+                stages.extend([StageName::Index, StageName::Normals])
+            }
             _ => stages.extend([StageName::Normals, StageName::Index]),
         }
         stages.push(StageName::Ao);
+        for (on, effect) in [
+            (opts.effects.bent_normals, Effect::BentNormals),
+            (opts.effects.ground, Effect::Ground),
+            (opts.effects.multibounce, Effect::Multibounce),
+        ] {
+            if on {
+                stages.push(StageName::Effect(effect));
+            }
+        }
         Plan {
             stages,
             normal_source,
@@ -287,6 +315,8 @@ pub struct Baked {
     pub colors: Vec<Vec4>,
     /// AO in [0, 1] before `value` is applied (for `paper`, t).
     pub ao: Vec<f32>,
+    /// The `bent_normals` effect's directions, when asked for.
+    pub bent_normals: Option<Vec<Vec3>>,
     pub report: Report,
 }
 
@@ -298,6 +328,7 @@ impl Baked {
             normals: &self.normals,
             colors: &self.colors,
             ao: &self.ao,
+            bent_normals: self.bent_normals.as_deref(),
             extras,
         }
     }
@@ -342,17 +373,6 @@ fn bake_into(
     report: &mut Report,
 ) -> Result<Baked, BakeError> {
     opts.validate()?;
-    if opts.method != Method::Paper {
-        return Err(BakeError::BadOption(format!(
-            "method {} is not available in this version yet",
-            opts.method.name()
-        )));
-    }
-    if let Some(name) = opts.effects.names().first() {
-        return Err(BakeError::BadOption(format!(
-            "effect {name} is not available in this version yet"
-        )));
-    }
     if opts.device == DeviceChoice::Gpu {
         return Err(BakeError::BadOption(
             "device gpu: this build has no GPU path yet (use cpu or auto)".into(),
@@ -361,8 +381,9 @@ fn bake_into(
     let plan = Plan::new(&scene, opts);
     let origin = scene.origin;
 
-    // Sample (mesh input) or take the points as they are.
-    let (positions, given_normals, colors) = if scene.is_mesh() {
+    // Sample (mesh input) or take the points as they are; raycast keeps the mesh to hit.
+    let keep_mesh = opts.method == Method::Raycast || opts.effects.bent_normals;
+    let (positions, given_normals, colors, mesh) = if scene.is_mesh() {
         let count = opts.points.unwrap_or(DEFAULT_MESH_POINTS);
         let s = run_stage(report, StageName::Sample, observer, |d| {
             let s = sampling::sample_mesh(&scene, count, opts.seed)?;
@@ -370,9 +391,14 @@ fn bake_into(
             d.insert("points".into(), s.positions.len().into());
             Ok(s)
         })?;
-        (s.positions, Some(s.normals), s.colors)
+        let mesh = if keep_mesh {
+            Some((scene.positions, scene.triangles))
+        } else {
+            None
+        };
+        (s.positions, Some(s.normals), s.colors, mesh)
     } else {
-        (scene.positions, scene.normals, scene.colors)
+        (scene.positions, scene.normals, scene.colors, None)
     };
     let n = positions.len();
     report.points = n;
@@ -384,17 +410,26 @@ fn bake_into(
         }
         _ => vec![Vec3::ZERO; n],
     };
-    let mut radius_grid: Option<(Grid, f32, Option<f32>)> = None;
+    let mut index: Option<Index> = None;
+    let mut spacing: Option<f32> = None;
 
     for stage in &plan.stages {
         match stage {
             StageName::Normals => run_stage(report, StageName::Normals, observer, |d| {
                 match plan.normal_source {
                     NormalSource::Paper => {
-                        let (grid, radius, _) = radius_grid.as_ref().ok_or_else(|| {
-                            BakeError::BadOption("internal: paper normals before index".into())
-                        })?;
-                        let (sorted, fallbacks) = normals::paper::paper_normals(grid, *radius);
+                        let own;
+                        let (grid, radius) = match &index {
+                            Some(Index::Paper { grid, radius }) => (grid, *radius),
+                            _ => {
+                                // Another estimator: the paper's neighbourhood at its default.
+                                let (r, _) =
+                                    resolve_radius(&positions, opts, Method::Paper, knn.as_ref())?;
+                                own = Grid::build(&positions, r)?;
+                                (&own, r)
+                            }
+                        };
+                        let (sorted, fallbacks) = normals::paper::paper_normals(grid, radius);
                         scatter(grid.order(), &sorted, &mut normals);
                         d.insert("estimator".into(), "paper".into());
                         d.insert("fallbacks".into(), fallbacks.into());
@@ -440,57 +475,119 @@ fn bake_into(
                 Ok(())
             })?,
             StageName::Index => {
-                radius_grid = Some(run_stage(report, StageName::Index, observer, |d| {
+                index = Some(run_stage(report, StageName::Index, observer, |d| {
                     let t0 = Instant::now();
-                    let (radius, spacing) = resolve_radius(&positions, opts, knn.as_ref())?;
+                    let (radius, s) = resolve_radius(&positions, opts, opts.method, knn.as_ref())?;
+                    spacing = s;
                     d.insert("spacing_seconds".into(), t0.elapsed().as_secs_f64().into());
-                    let grid = Grid::build(&positions, radius)?;
                     d.insert("radius".into(), radius.into());
-                    if let Some(s) = spacing {
+                    if let Some(s) = s {
                         d.insert("spacing".into(), s.into());
                     }
-                    d.insert("cells".into(), grid.cell_count().into());
-                    Ok((grid, radius, spacing))
+                    let index = build_index(
+                        opts.method,
+                        &positions,
+                        &normals,
+                        mesh.as_ref(),
+                        radius,
+                        s,
+                        d,
+                    )?;
+                    Ok(index)
                 })?);
             }
-            StageName::Ao => {}
+            StageName::Ao | StageName::Effect(_) => {}
             StageName::Sample | StageName::Decode | StageName::Encode => {}
         }
     }
 
-    let (grid, radius, spacing) = radius_grid
+    let index = index
         .ok_or_else(|| BakeError::BadOption("internal: the plan has no index stage".into()))?;
+    let radius = index.radius();
     report.params = serde_json::json!({
-        "radius": radius,
+        "radius": if radius.is_finite() { serde_json::json!(radius) } else { serde_json::json!("inf") },
         "spacing": spacing,
         "radius_spec": opts.radius,
         "value": opts.value,
         "normals": opts.normals.name(),
         "seed": opts.seed,
         "points": opts.points,
-        "plane_band": opts.paper.band,
-        "angle_max": opts.paper.angle_max,
-        "k_smallest": opts.paper.k_smallest,
+        "effects": opts.effects.names(),
+        "up": opts.up,
     });
-
-    let ao_values = run_stage(report, StageName::Ao, observer, |d| {
-        let r = ao::paper::paper_ao(&grid, &normals, radius, &opts.paper, observer)?;
-        let open = r.theta.iter().filter(|t| t.is_none()).count();
-        d.insert("open_points".into(), open.into());
-        if let Some((lo, hi)) = r.range {
-            d.insert("angle_min".into(), lo.into());
-            d.insert("angle_max".into(), hi.into());
+    if let Some(params) = report.params.as_object_mut() {
+        match opts.method {
+            Method::Paper => {
+                params.insert("plane_band".into(), serde_json::json!(opts.paper.band));
+                params.insert("angle_max".into(), serde_json::json!(opts.paper.angle_max));
+                params.insert("k_smallest".into(), opts.paper.k_smallest.into());
+            }
+            Method::Horizon => {
+                params.insert("sectors".into(), opts.sectors.into());
+            }
+            Method::Raycast => {
+                params.insert("rays".into(), opts.rays.into());
+            }
         }
-        Ok(r.t)
+    }
+
+    let mut ao_values = run_stage(report, StageName::Ao, observer, |d| {
+        estimate(&index, &positions, &normals, opts, false, observer, d).map(|(ao, _)| ao)
     })?;
+
+    // Effects, each its own stage, in the order SPEC section 8 lists them.
+    let mut bent_normals = None;
+    if opts.effects.bent_normals {
+        bent_normals = Some(run_stage(
+            report,
+            StageName::Effect(Effect::BentNormals),
+            observer,
+            |d| bent_normals_of(&index, &positions, &normals, opts, observer, d),
+        )?);
+    }
+    if opts.effects.ground {
+        run_stage(report, StageName::Effect(Effect::Ground), observer, |d| {
+            let floor = mesh
+                .as_ref()
+                .map_or(positions.as_slice(), |m| m.0.as_slice());
+            effects::ground(
+                &index.view(),
+                &positions,
+                &normals,
+                floor,
+                &mut ao_values,
+                opts,
+                observer,
+                d,
+            )
+        })?;
+    }
+    let albedo_bounce = opts.effects.multibounce;
+    if albedo_bounce {
+        run_stage(
+            report,
+            StageName::Effect(Effect::Multibounce),
+            observer,
+            |d| {
+                d.insert("has_colours".into(), colors.is_some().into());
+                Ok(())
+            },
+        )?;
+    }
 
     let colors: Vec<Vec4> = ao_values
         .iter()
         .enumerate()
         .map(|(i, &a)| {
             let base = colors.as_ref().map_or(Vec4::ONE, |c| c[i]);
-            let b = ao::brightness(a, opts.value);
-            Vec4::new(base.x * b, base.y * b, base.z * b, 1.0)
+            if albedo_bounce {
+                let ao3 = effects::multibounce(a, base.truncate());
+                let b = ao3.map(|x| ao::brightness(x, opts.value));
+                Vec4::new(base.x * b.x, base.y * b.y, base.z * b.z, 1.0)
+            } else {
+                let b = ao::brightness(a, opts.value);
+                Vec4::new(base.x * b, base.y * b, base.z * b, 1.0)
+            }
         })
         .collect();
     // Normals a stage could not orient or a file left at zero never reach the output.
@@ -503,6 +600,7 @@ fn bake_into(
         normals,
         colors,
         ao: ao_values,
+        bent_normals,
         report: report.clone(),
     })
 }
@@ -513,36 +611,222 @@ fn scatter(order: &[u32], sorted: &[Vec3], out: &mut [Vec3]) {
     }
 }
 
-/// The radius in world units, and the spacing it came from (when it did).
+/// The radius of `method` in world units, and the median spacing when it was measured.
+///
+/// Defaults (SPEC section 6) never depend on the unit of length: the paper's method is a
+/// neighbourhood method, `DEFAULT_PAPER_RADIUS_SCALE` spacings; horizon and raycast see
+/// occluders at scene scale, `DEFAULT_SCENE_RADIUS` times the bounding-box diagonal.
 fn resolve_radius(
     positions: &[Vec3],
     opts: &BakeOptions,
+    method: Method,
     knn: Option<&Grid>,
 ) -> Result<(f32, Option<f32>), BakeError> {
-    let scale = match opts.radius {
-        Some(RadiusSpec::Absolute(r)) => return Ok((r, None)),
-        Some(RadiusSpec::Scale(s)) => s,
-        None => DEFAULT_PAPER_RADIUS_SCALE,
+    // Horizon needs the spacing for its finest level whatever the radius; otherwise only a
+    // radius given in spacings (or the paper's default) does.
+    let needs_spacing = matches!(
+        (opts.radius, method),
+        (_, Method::Horizon) | (Some(RadiusSpec::Scale(_)), _) | (None, Method::Paper)
+    );
+    let spacing = if needs_spacing {
+        let own;
+        let grid = match knn {
+            Some(g) => g,
+            None => {
+                own = spacing::knn_grid(positions, 8)?;
+                &own
+            }
+        };
+        spacing::median_spacing(positions, grid)
+    } else {
+        None
     };
-    let own;
-    let grid = match knn {
-        Some(g) => g,
-        None => {
-            own = spacing::knn_grid(positions, 8)?;
-            &own
-        }
-    };
-    let spacing = spacing::median_spacing(positions, grid);
     // All points coincide: any radius gives the same (empty) neighbourhoods; use one that the
     // grid accepts.
-    let s = spacing.unwrap_or_else(|| {
+    let unit = spacing.unwrap_or_else(|| {
         let scale = positions
             .first()
             .map_or(1.0, |p| p.abs().max_element())
             .max(1.0);
         scale * 1e-3
     });
-    Ok((s * scale, spacing))
+    let diag = crate::geometry::diagonal(positions);
+    let radius = match (opts.radius, method) {
+        (Some(RadiusSpec::Absolute(r)), _) => r,
+        (Some(RadiusSpec::Scale(s)), _) => s * unit,
+        (None, Method::Paper) => DEFAULT_PAPER_RADIUS_SCALE * unit,
+        (None, _) if diag > 0.0 => DEFAULT_SCENE_RADIUS * diag,
+        (None, _) => unit,
+    };
+    Ok((radius, spacing))
+}
+
+/// What the index stage builds for each estimator.
+enum Index {
+    /// A grid of cell r for the paper's 3x3x3 neighbourhoods.
+    Paper { grid: Grid, radius: f32 },
+    /// The level-of-detail pyramid for scene-scale horizons.
+    Horizon { pyramid: Pyramid, radius: f32 },
+    /// Triangles (mesh input) or splats, in a BVH.
+    Raycast { scene: RayScene, radius: f32 },
+}
+
+/// What the effects need to know of the index: the radius, and the rays' scene if any.
+pub(crate) struct IndexRef<'a> {
+    pub radius: f32,
+    pub rays: Option<&'a RayScene>,
+}
+
+impl Index {
+    fn view(&self) -> IndexRef<'_> {
+        IndexRef {
+            radius: self.radius(),
+            rays: match self {
+                Index::Raycast { scene, .. } => Some(scene),
+                _ => None,
+            },
+        }
+    }
+
+    fn radius(&self) -> f32 {
+        match self {
+            Index::Paper { radius, .. }
+            | Index::Horizon { radius, .. }
+            | Index::Raycast { radius, .. } => *radius,
+        }
+    }
+}
+
+type Details = serde_json::Map<String, serde_json::Value>;
+
+fn build_index(
+    method: Method,
+    positions: &[Vec3],
+    normals: &[Vec3],
+    mesh: Option<&(Vec<Vec3>, Vec<[u32; 3]>)>,
+    radius: f32,
+    spacing: Option<f32>,
+    d: &mut Details,
+) -> Result<Index, BakeError> {
+    Ok(match method {
+        Method::Paper => {
+            let grid = Grid::build(positions, radius)?;
+            d.insert("cells".into(), grid.cell_count().into());
+            Index::Paper { grid, radius }
+        }
+        Method::Horizon => {
+            let base = spacing.unwrap_or(radius.min(1.0));
+            let pyramid = Pyramid::build(positions, base, radius)?;
+            d.insert("levels".into(), pyramid.levels.len().into());
+            Index::Horizon { pyramid, radius }
+        }
+        Method::Raycast => {
+            let scene = ray_scene(positions, normals, mesh)?;
+            d.insert(
+                "occluders".into(),
+                if scene.is_mesh() {
+                    "triangles"
+                } else {
+                    "splats"
+                }
+                .into(),
+            );
+            d.insert("primitives".into(), scene.len().into());
+            d.insert("bvh_nodes".into(), scene.nodes().into());
+            Index::Raycast { scene, radius }
+        }
+    })
+}
+
+/// The input triangles when there are some, else splats over the points.
+fn ray_scene(
+    positions: &[Vec3],
+    normals: &[Vec3],
+    mesh: Option<&(Vec<Vec3>, Vec<[u32; 3]>)>,
+) -> Result<RayScene, BakeError> {
+    Ok(match mesh {
+        Some((verts, tris)) => RayScene::triangles(verts, tris)?,
+        None => {
+            let grid = spacing::knn_grid(positions, ao::raycast::SPLAT_K + 1)?;
+            let radii = ao::raycast::splat_radii(positions, &grid);
+            RayScene::splats(positions, normals, &radii)
+        }
+    })
+}
+
+/// Runs the estimator of `index`; bent normals too when `want_bent` (horizon and raycast).
+fn estimate(
+    index: &Index,
+    positions: &[Vec3],
+    normals: &[Vec3],
+    opts: &BakeOptions,
+    want_bent: bool,
+    observer: &dyn Observer,
+    d: &mut Details,
+) -> Result<(Vec<f32>, Option<Vec<Vec3>>), BakeError> {
+    Ok(match index {
+        Index::Paper { grid, radius } => {
+            let r = ao::paper::paper_ao(grid, normals, *radius, &opts.paper, observer)?;
+            let open = r.theta.iter().filter(|t| t.is_none()).count();
+            d.insert("open_points".into(), open.into());
+            if let Some((lo, hi)) = r.range {
+                d.insert("angle_min".into(), lo.into());
+                d.insert("angle_max".into(), hi.into());
+            }
+            (r.t, None)
+        }
+        Index::Horizon { pyramid, radius } => {
+            let r = ao::horizon::horizon_ao(
+                pyramid,
+                positions,
+                normals,
+                *radius,
+                opts.sectors,
+                want_bent,
+                observer,
+            )?;
+            (r.ao, r.bent_normals)
+        }
+        Index::Raycast { scene, radius } => {
+            let r = ao::raycast::raycast_ao(
+                scene, positions, normals, *radius, opts.rays, opts.seed, want_bent, observer,
+            )?;
+            d.insert("rays_total".into(), (opts.rays * positions.len()).into());
+            (r.ao, r.bent_normals)
+        }
+    })
+}
+
+/// The `bent_normals` effect: the estimator's mean open direction (horizon and raycast run a
+/// second pass that tracks directions); the paper's method has none, so its bent normals come
+/// from a horizon pass over the same neighbourhood radius.
+fn bent_normals_of(
+    index: &Index,
+    positions: &[Vec3],
+    normals: &[Vec3],
+    opts: &BakeOptions,
+    observer: &dyn Observer,
+    d: &mut Details,
+) -> Result<Vec<Vec3>, BakeError> {
+    let pass = |index: &Index, d: &mut Details| {
+        estimate(index, positions, normals, opts, true, observer, d)?
+            .1
+            .ok_or_else(|| BakeError::BadOption("internal: no bent normals".into()))
+    };
+    match index {
+        Index::Paper { grid, radius } => {
+            d.insert("from".into(), "horizon".into());
+            let pyramid = Pyramid::build(positions, grid.cell_size() / 4.0, *radius)?;
+            pass(
+                &Index::Horizon {
+                    pyramid,
+                    radius: *radius,
+                },
+                d,
+            )
+        }
+        other => pass(other, d),
+    }
 }
 
 /// Decodes `bytes`, bakes them and encodes the asset: the whole job of the CLI and of the

@@ -283,3 +283,96 @@ fn bad_input_is_one_line_and_no_file() {
     assert!(!res.status.success());
     assert_eq!(std::fs::read(&out).unwrap(), b"previous");
 }
+
+#[test]
+fn every_method_and_effect_bakes_a_valid_asset_with_its_stages() {
+    let dir = tempfile::tempdir().unwrap();
+    for (method, extra) in [
+        ("paper", vec![]),
+        ("horizon", vec!["--sectors", "6"]),
+        ("raycast", vec!["--rays", "16"]),
+        ("raycast", vec!["--rays", "8", "--radius", "inf"]),
+    ] {
+        // The mesh (raycast hits triangles) and its vertices as a point cloud (splats).
+        for input in [scenes::bunny(), scenes::shared_model("airplane.ply")] {
+            let out = dir.path().join(format!("{method}.glb"));
+            let report = dir.path().join("report.json");
+            let mut args = vec![
+                "--method",
+                method,
+                "--points",
+                "3000",
+                "--effects",
+                "bent_normals,ground,multibounce",
+                "--report",
+                report.to_str().unwrap(),
+            ];
+            args.extend(&extra);
+            let res = bake(&input, &out, &args);
+            let b = assert_baked(&res, &out, 3000);
+            let r: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+            let names: Vec<&str> = r["stages"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|s| s["name"].as_str().unwrap())
+                .collect();
+            assert_eq!(
+                names,
+                [
+                    "decode",
+                    "sample",
+                    "index",
+                    "ao",
+                    "bent_normals",
+                    "ground",
+                    "multibounce",
+                    "encode"
+                ],
+                "{method}"
+            );
+            assert_eq!(r["method"], method);
+            // Occlusion somewhere, openness somewhere.
+            assert!(b.ao.iter().any(|a| *a < 0.9) && b.ao.iter().any(|a| *a > 0.9));
+            let doc = gltf::Gltf::open(&out).unwrap();
+            let prim = doc.meshes().next().unwrap().primitives().next().unwrap();
+            assert!(
+                prim.attributes()
+                    .any(|(s, _)| s == gltf::Semantic::Extras("BENT_NORMAL".into())),
+                "{method}: no _BENT_NORMAL"
+            );
+        }
+    }
+    // A point cloud input gets splats for raycast.
+    let xyz_in = dir.path().join("pts.xyz");
+    let grid: Vec<[f64; 3]> = (0..900)
+        .map(|i| [(i % 30) as f64, 0.0, (i / 30) as f64])
+        .chain((0..900).map(|i| [0.0, (i % 30) as f64 + 1.0, (i / 30) as f64]))
+        .collect();
+    std::fs::write(&xyz_in, xyz(&grid)).unwrap();
+    let out = dir.path().join("pts.glb");
+    let report = dir.path().join("pts.json");
+    let res = bake(
+        &xyz_in,
+        &out,
+        &[
+            "--method",
+            "raycast",
+            "--rays",
+            "32",
+            "--report",
+            report.to_str().unwrap(),
+        ],
+    );
+    let b = assert_baked(&res, &out, 1800);
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(r["stages"][2]["occluders"], "splats", "{r}");
+    assert!(b.ao.iter().any(|a| *a < 0.7));
+    // Unknown effects and methods are one-line errors.
+    for bad in [["--effects", "ao,sparkles"], ["--method", "magic"]] {
+        let res = bake(&xyz_in, &out, &bad);
+        assert!(!res.status.success());
+        assert_eq!(String::from_utf8_lossy(&res.stderr).lines().count(), 1);
+    }
+}

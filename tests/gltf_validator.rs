@@ -48,6 +48,7 @@ impl Points {
             normals: &self.normals,
             colors: &self.colors,
             ao: &self.ao,
+            bent_normals: None,
             extras: &self.extras,
         }
     }

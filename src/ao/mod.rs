@@ -1,7 +1,9 @@
 //! AO estimators, one file each. All of them produce, per input point, a value in [0, 1]
 //! (1 = open) that the plan turns into a brightness with the intensity `value`.
 
+pub mod horizon;
 pub mod paper;
+pub mod raycast;
 
 use serde::{Deserialize, Serialize};
 

@@ -1,5 +1,6 @@
 //! Geometry helpers: mesh sampling, bounds, point spacing, small linear algebra.
 
+pub mod closed_form;
 pub mod eigen;
 pub mod sampling;
 pub mod spacing;

@@ -1,5 +1,11 @@
-//! Spatial index: a sparse uniform grid for radius and k-nearest queries.
+//! Spatial index: a sparse uniform grid for radius and k-nearest queries, a level-of-detail
+//! pyramid of it for scene-scale radii, and a BVH over triangles and splats for rays.
 
+pub mod bvh;
 pub mod grid;
 
+pub use bvh::Bvh;
 pub use grid::{Grid, GridError};
+pub mod pyramid;
+
+pub use pyramid::Pyramid;

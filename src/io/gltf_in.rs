@@ -1005,6 +1005,7 @@ mod tests {
             normals: &normals,
             colors: &colors,
             ao: &ao,
+            bent_normals: None,
             extras: &extras,
         };
         for bytes in [
@@ -1270,6 +1271,7 @@ mod tests {
             normals: &normals,
             colors: &colors,
             ao: &ao,
+            bent_normals: None,
             extras: &extras,
         })
         .unwrap()

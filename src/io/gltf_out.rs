@@ -84,7 +84,7 @@ struct ViewInfo {
 
 /// Checks the asset and packs the four attributes into one little-endian buffer, in the order
 /// POSITION, NORMAL, COLOR_0, _AO.
-fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, [ViewInfo; 4]), IoError> {
+fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, Vec<ViewInfo>), IoError> {
     let n = asset.positions.len();
     if n == 0 {
         return Err(bad("no points to write"));
@@ -93,6 +93,7 @@ fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, [ViewInfo; 4]), IoE
         ("normals", asset.normals.len()),
         ("colors", asset.colors.len()),
         ("ao", asset.ao.len()),
+        ("bent normals", asset.bent_normals.map_or(n, |b| b.len())),
     ] {
         if len != n {
             return Err(bad(format!("{name} has {len} entries for {n} points")));
@@ -120,7 +121,7 @@ fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, [ViewInfo; 4]), IoE
         )));
     }
     let bytes = n
-        .checked_mul(12 + 12 + 16 + 4)
+        .checked_mul(12 + 12 + 16 + 4 + if asset.bent_normals.is_some() { 12 } else { 0 })
         .filter(|&b| b <= u32::MAX as usize)
         .ok_or_else(|| bad(format!("{n} points is too many for one glTF buffer")))?;
     let mut bin = Vec::with_capacity(bytes);
@@ -153,9 +154,13 @@ fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, [ViewInfo; 4]), IoE
             put(b, &[a.clamp(0.0, 1.0)]);
         }
     });
-    let views: [ViewInfo; 4] = views
-        .try_into()
-        .map_err(|_| bad("internal error: expected four buffer views"))?;
+    if let Some(bent) = asset.bent_normals {
+        section(&mut bin, &|b| {
+            for d in bent {
+                put(b, &unit_normal(*d).to_array());
+            }
+        });
+    }
     Ok((bin, views))
 }
 
@@ -187,7 +192,7 @@ fn bounds(positions: &[Vec3]) -> (Vec3, Vec3) {
 
 fn document(
     asset: &PointAsset<'_>,
-    views: &[ViewInfo; 4],
+    views: &[ViewInfo],
     buffer_len: usize,
     uri: Option<String>,
 ) -> Result<Value, IoError> {
@@ -217,12 +222,22 @@ fn document(
     let mut position = accessor(0, "VEC3");
     position["min"] = json!([f(lo.x), f(lo.y), f(lo.z)]);
     position["max"] = json!([f(hi.x), f(hi.y), f(hi.z)]);
-    let accessors = vec![
+    let mut accessors = vec![
         position,
         accessor(1, "VEC3"),
         accessor(2, "VEC4"),
         accessor(3, "SCALAR"),
     ];
+    let mut attributes = json!({
+        "POSITION": 0,
+        "NORMAL": 1,
+        "COLOR_0": 2,
+        "_AO": 3,
+    });
+    if views.len() > 4 {
+        accessors.push(accessor(4, "VEC3"));
+        attributes["_BENT_NORMAL"] = json!(4);
+    }
     let mut buffer = json!({ "byteLength": buffer_len });
     if let Some(uri) = uri {
         buffer["uri"] = Value::String(uri);
@@ -243,12 +258,7 @@ fn document(
         "nodes": [node],
         "meshes": [{
             "primitives": [{
-                "attributes": {
-                    "POSITION": 0,
-                    "NORMAL": 1,
-                    "COLOR_0": 2,
-                    "_AO": 3,
-                },
+                "attributes": attributes,
                 "material": 0,
                 "mode": POINTS,
             }],
@@ -311,6 +321,7 @@ mod tests {
             normals: &d.normals,
             colors: &d.colors,
             ao: &d.ao,
+            bent_normals: None,
             extras: &d.extras,
         }
     }

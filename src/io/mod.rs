@@ -135,6 +135,8 @@ pub struct PointAsset<'a> {
     pub colors: &'a [Vec4],
     /// AO in [0, 1] before `value` is applied.
     pub ao: &'a [f32],
+    /// The `bent_normals` effect's unit directions, written as `_BENT_NORMAL` when present.
+    pub bent_normals: Option<&'a [Vec3]>,
     /// Recorded under `extras.aobake` on the mesh: method, parameters, stage report.
     pub extras: &'a serde_json::Value,
 }

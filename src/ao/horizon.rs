@@ -1,0 +1,253 @@
+//! The horizon estimator (SPEC section 3): per point, S azimuth sectors of the tangent plane;
+//! in each, the highest elevation h of an occluder within r; AO = mean over sectors of cos^2 h.
+//!
+//! Why cos^2: with elevation e measured from the tangent plane, a sector's cosine-weighted
+//! solid angle above its horizon is `int_h^{pi/2} sin e cos e de = cos^2 h / 2`, against 1/2
+//! for the open sector. That is exact for a height field seen through S sectors, and cheap:
+//! the loop keeps, per sector, the largest `sin^2 e = e_n^2 / d^2` (no square root, no trig).
+//!
+//! Occluders come from a [`Pyramid`]: the points themselves near P, cell centroids farther out,
+//! so a scene-scale radius costs a few hundred candidates per point instead of thousands.
+
+use glam::Vec3;
+use rayon::prelude::*;
+
+use crate::ao::AoError;
+use crate::index::Pyramid;
+use crate::progress::Observer;
+
+/// A neighbour counts as above the tangent plane only beyond this elevation (as the paper's
+/// estimator, so coplanar f32 neighbours do not shade a flat region).
+pub const PLANE_EPS: f32 = 1e-3;
+/// Most sectors.
+pub const MAX_SECTORS: usize = 256;
+/// Points per parallel task (and per progress report).
+const POINTS_PER_TASK: usize = 2048;
+
+/// The estimator's output, in the order of the points given.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HorizonAo {
+    pub ao: Vec<f32>,
+    /// Mean unoccluded direction per point (unit), when asked for.
+    pub bent_normals: Option<Vec<Vec3>>,
+}
+
+/// An orthonormal tangent basis of unit `n` (Duff et al. 2017, branch-free).
+#[inline]
+pub fn tangent_basis(n: Vec3) -> (Vec3, Vec3) {
+    let sign = 1.0f32.copysign(n.z);
+    let a = -1.0 / (sign + n.z);
+    let b = n.x * n.y * a;
+    (
+        Vec3::new(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x),
+        Vec3::new(b, sign + n.y * n.y * a, -n.y),
+    )
+}
+
+/// atan2 to about 1e-4 radians, a fraction of what one of 256 sectors spans.
+#[inline]
+fn fast_atan2(y: f32, x: f32) -> f32 {
+    use std::f32::consts::{FRAC_PI_2, PI};
+    let ax = x.abs();
+    let ay = y.abs();
+    let mx = ax.max(ay);
+    if mx == 0.0 {
+        return 0.0;
+    }
+    let a = ax.min(ay) / mx;
+    let s = a * a;
+    let mut r = ((-0.046_496_474 * s + 0.159_314_22) * s - 0.327_622_77) * s * a + a;
+    if ay > ax {
+        r = FRAC_PI_2 - r;
+    }
+    if x < 0.0 {
+        r = PI - r;
+    }
+    if y < 0.0 {
+        -r
+    } else {
+        r
+    }
+}
+
+/// Horizon AO of `points` (unit `normals`, same order) within `radius`, over `pyramid`.
+pub fn horizon_ao(
+    pyramid: &Pyramid,
+    points: &[Vec3],
+    normals: &[Vec3],
+    radius: f32,
+    sectors: usize,
+    want_bent: bool,
+    observer: &dyn Observer,
+) -> Result<HorizonAo, AoError> {
+    if !(1..=MAX_SECTORS).contains(&sectors) {
+        return Err(AoError::BadParameter(format!(
+            "sectors must be in 1..={MAX_SECTORS}, got {sectors}"
+        )));
+    }
+    if radius.is_nan() || radius <= 0.0 {
+        return Err(AoError::BadParameter(format!(
+            "horizon needs a positive radius, got {radius}"
+        )));
+    }
+    let tasks = points.len().div_ceil(POINTS_PER_TASK);
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let scale = sectors as f32 / std::f32::consts::TAU;
+    let results: Vec<Vec<(f32, Vec3)>> = (0..tasks)
+        .into_par_iter()
+        .map(|task| {
+            if observer.cancelled() {
+                return Err(AoError::Cancelled);
+            }
+            let range = task * POINTS_PER_TASK..((task + 1) * POINTS_PER_TASK).min(points.len());
+            let mut best = vec![0.0f32; sectors];
+            let mut out = Vec::with_capacity(range.len());
+            for i in range {
+                let p = points[i];
+                let n = normals[i];
+                let (t1, t2) = tangent_basis(n);
+                best.iter_mut().for_each(|b| *b = 0.0);
+                pyramid.for_each_candidate(p, radius, |v, d2| {
+                    let e = v.dot(n);
+                    // Above the plane, beyond the tolerance relative to the distance (this
+                    // also drops the point itself and coincident points, d2 = 0).
+                    if e <= 0.0 || e * e <= PLANE_EPS * PLANE_EPS * d2 {
+                        return;
+                    }
+                    let s2 = e * e / d2;
+                    let az = fast_atan2(v.dot(t2), v.dot(t1)) + std::f32::consts::PI;
+                    let k = ((az * scale) as usize).min(sectors - 1);
+                    if s2 > best[k] {
+                        best[k] = s2;
+                    }
+                });
+                let ao = 1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / sectors as f32;
+                let bent = if want_bent {
+                    bent_from_sectors(&best, n, t1, t2)
+                } else {
+                    Vec3::ZERO
+                };
+                out.push((ao.clamp(0.0, 1.0), bent));
+            }
+            let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            observer.progress(finished as f32 / tasks.max(1) as f32);
+            Ok(out)
+        })
+        .collect::<Result<_, _>>()?;
+    let flat: Vec<(f32, Vec3)> = results.into_iter().flatten().collect();
+    Ok(HorizonAo {
+        ao: flat.iter().map(|r| r.0).collect(),
+        bent_normals: want_bent.then(|| flat.iter().map(|r| r.1).collect()),
+    })
+}
+
+/// The cosine-weighted mean direction of the open part of each sector, summed over sectors.
+/// In a sector of azimuth phi with horizon h, the open directions have elevations h..pi/2;
+/// their cosine-weighted mean has normal component `int sin^2 e cos e` and tangential component
+/// `int sin e cos^2 e` (times the sector's mean azimuth direction).
+fn bent_from_sectors(best: &[f32], n: Vec3, t1: Vec3, t2: Vec3) -> Vec3 {
+    let s = best.len() as f32;
+    let mut sum = Vec3::ZERO;
+    for (k, &s2) in best.iter().enumerate() {
+        let sh = s2.min(1.0).sqrt();
+        let ch = (1.0 - sh * sh).max(0.0).sqrt();
+        let up = (1.0 - sh * sh * sh) / 3.0;
+        let side = ch * ch * ch / 3.0;
+        let phi = (k as f32 + 0.5) / s * std::f32::consts::TAU - std::f32::consts::PI;
+        let dir = t1 * phi.cos() + t2 * phi.sin();
+        // The azimuth average of cos over a sector of width 2pi/S.
+        let wedge = if best.len() > 1 {
+            (std::f32::consts::PI / s).sin() / (std::f32::consts::PI / s)
+        } else {
+            0.0
+        };
+        sum += n * up + dir * side * wedge;
+    }
+    sum.normalize_or(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_atan2_is_close() {
+        for i in 0..1000 {
+            let a = i as f32 * 0.0131 - 6.5;
+            let (y, x) = (a.sin() * 3.0, a.cos() * 3.0);
+            assert!((fast_atan2(y, x) - y.atan2(x)).abs() < 2e-4, "{a}");
+        }
+        assert_eq!(fast_atan2(0.0, 0.0), 0.0);
+    }
+
+    #[test]
+    fn tangent_basis_is_orthonormal() {
+        for n in [
+            Vec3::Z,
+            -Vec3::Z,
+            Vec3::X,
+            Vec3::new(0.3, -0.5, 0.8).normalize(),
+        ] {
+            let (a, b) = tangent_basis(n);
+            for (u, v) in [(a, b), (a, n), (b, n)] {
+                assert!(u.dot(v).abs() < 1e-5);
+            }
+            assert!((a.length() - 1.0).abs() < 1e-5 && (b.length() - 1.0).abs() < 1e-5);
+        }
+    }
+
+    /// Brute force: every point within r, no pyramid, exact atan2.
+    fn brute(points: &[Vec3], normals: &[Vec3], r: f32, s: usize) -> Vec<f32> {
+        points
+            .iter()
+            .zip(normals)
+            .map(|(&p, &n)| {
+                let (t1, t2) = tangent_basis(n);
+                let mut best = vec![0.0f32; s];
+                for &q in points {
+                    let v = q - p;
+                    let d2 = v.length_squared();
+                    let e = v.dot(n);
+                    if d2 >= r * r || e <= 0.0 || e * e <= PLANE_EPS * PLANE_EPS * d2 {
+                        continue;
+                    }
+                    let az = v.dot(t2).atan2(v.dot(t1)) + std::f32::consts::PI;
+                    let k = ((az / std::f32::consts::TAU * s as f32) as usize).min(s - 1);
+                    best[k] = best[k].max(e * e / d2);
+                }
+                1.0 - best.iter().sum::<f32>() / s as f32
+            })
+            .collect()
+    }
+
+    /// With the radius inside the near field, the pyramid is exact: equal to brute force.
+    #[test]
+    fn near_field_equals_brute_force() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut pts: Vec<Vec3> = (0..1500)
+            .map(|_| Vec3::new(rng.random(), rng.random::<f32>() * 0.3, rng.random()))
+            .collect();
+        let dup = pts[..100].to_vec();
+        pts.extend(dup);
+        let normals: Vec<Vec3> = (0..pts.len())
+            .map(|_| {
+                Vec3::new(rng.random::<f32>() - 0.5, 1.0, rng.random::<f32>() - 0.5).normalize()
+            })
+            .collect();
+        let r = 0.05;
+        let pyr = Pyramid::build(&pts, r, r).unwrap();
+        assert!(pyr.levels.is_empty());
+        let got = horizon_ao(&pyr, &pts, &normals, r, 8, false, &crate::progress::Silent)
+            .unwrap()
+            .ao;
+        let want = brute(&pts, &normals, r, 8);
+        let mismatches = got
+            .iter()
+            .zip(&want)
+            .filter(|(a, b)| (**a - **b).abs() > 1e-4)
+            .count();
+        // fast_atan2 may put a neighbour lying exactly on a sector border in the next sector.
+        assert!(mismatches <= 3, "{mismatches} points differ");
+    }
+}

@@ -1,0 +1,542 @@
+//! The raycast estimator (SPEC section 3): K cosine-weighted rays per point up to distance r,
+//! against the input triangles (mesh input) or against oriented disks ("splats") sized from
+//! the local point spacing (point input), through a [`Bvh`] built once per bake.
+//!
+//! - **Rays.** A Hammersley set of K points mapped to the cosine-weighted hemisphere, shifted
+//!   per point by a hash of (seed, point index) (a Cranley-Patterson rotation): stratified, so
+//!   the error at K rays is well under the binomial `sqrt(AO (1 - AO) / K)` of plain random
+//!   rays, decorrelated between neighbours, and deterministic for a seed whatever the threads.
+//! - **Self-hits.** Origins move off the surface along the normal by a fraction of the scene's
+//!   diagonal (triangles) or of the point's own splat radius (splats), and a point's own splat
+//!   is skipped: both scale with the scene, so nothing depends on the unit of length.
+//! - **AO** is the fraction of rays that reach distance r unblocked: with cosine-weighted
+//!   directions that is the estimator of SPEC section 2's integral.
+
+use glam::Vec3;
+use rayon::prelude::*;
+
+use crate::ao::horizon::tangent_basis;
+use crate::ao::AoError;
+use crate::index::{Bvh, Grid};
+use crate::progress::Observer;
+
+/// Origin offset along the normal for mesh samples, as a fraction of the scene diagonal.
+pub const TRIANGLE_OFFSET: f32 = 1e-5;
+/// Origin offset along the normal for splats, as a fraction of the point's splat radius.
+pub const SPLAT_OFFSET: f32 = 0.05;
+/// Splat radius = this times the distance to the `SPLAT_K`-th nearest neighbour: large enough
+/// that a sampled surface has almost no holes for rays to leak through (under 1% uncovered for
+/// a Poisson sampling), small enough not to stick out far past edges.
+pub const SPLAT_SCALE: f32 = 1.2;
+pub const SPLAT_K: usize = 4;
+/// Points per parallel task (and per progress report).
+const POINTS_PER_TASK: usize = 512;
+/// Most rays per point.
+pub const MAX_RAYS: usize = 65_536;
+
+/// What rays can hit.
+#[derive(Debug, Clone)]
+enum Prims {
+    /// Per triangle: a vertex and two edges (Moller-Trumbore).
+    Triangles {
+        v0: Vec<Vec3>,
+        e1: Vec<Vec3>,
+        e2: Vec<Vec3>,
+    },
+    /// Per splat: centre, unit normal, radius.
+    Splats {
+        centre: Vec<Vec3>,
+        normal: Vec<Vec3>,
+        radius: Vec<f32>,
+    },
+}
+
+/// A virtual infinite floor (the `ground` effect): the plane `up . x = height`, seen from above.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ground {
+    pub up: Vec3,
+    pub height: f32,
+}
+
+/// The occluders of a bake and their BVH.
+#[derive(Debug, Clone)]
+pub struct RayScene {
+    bvh: Bvh,
+    prims: Prims,
+    diagonal: f32,
+    pub ground: Option<Ground>,
+}
+
+/// The estimator's output, in the order of the points given.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RayAo {
+    pub ao: Vec<f32>,
+    /// Mean unoccluded direction per point (unit), when asked for.
+    pub bent_normals: Option<Vec<Vec3>>,
+}
+
+impl RayScene {
+    /// The triangles of a mesh (indices into `positions`, checked).
+    pub fn triangles(positions: &[Vec3], triangles: &[[u32; 3]]) -> Result<RayScene, AoError> {
+        let n = positions.len();
+        if let Some(t) = triangles
+            .iter()
+            .find(|t| t.iter().any(|&i| i as usize >= n))
+        {
+            return Err(AoError::BadParameter(format!(
+                "triangle {t:?} refers past the {n} vertices"
+            )));
+        }
+        let corner = |t: &[u32; 3], k: usize| positions[t[k] as usize];
+        let v0: Vec<Vec3> = triangles.iter().map(|t| corner(t, 0)).collect();
+        let e1: Vec<Vec3> = triangles
+            .iter()
+            .map(|t| corner(t, 1) - corner(t, 0))
+            .collect();
+        let e2: Vec<Vec3> = triangles
+            .iter()
+            .map(|t| corner(t, 2) - corner(t, 0))
+            .collect();
+        let bounds: Vec<(Vec3, Vec3)> = triangles
+            .iter()
+            .map(|t| {
+                let (a, b, c) = (corner(t, 0), corner(t, 1), corner(t, 2));
+                (a.min(b).min(c), a.max(b).max(c))
+            })
+            .collect();
+        Ok(RayScene {
+            bvh: Bvh::build(&bounds),
+            prims: Prims::Triangles { v0, e1, e2 },
+            diagonal: crate::geometry::diagonal(positions),
+            ground: None,
+        })
+    }
+
+    /// Oriented disks at `points` with unit `normals` and the given radii.
+    pub fn splats(points: &[Vec3], normals: &[Vec3], radii: &[f32]) -> RayScene {
+        let bounds: Vec<(Vec3, Vec3)> = points
+            .iter()
+            .zip(normals)
+            .zip(radii)
+            .map(|((&c, &m), &r)| {
+                // The exact box of a disk: half-extent r sqrt(1 - m_axis^2) per axis.
+                let h = (Vec3::ONE - m * m).max(Vec3::ZERO).powf(0.5) * r;
+                (c - h, c + h)
+            })
+            .collect();
+        RayScene {
+            bvh: Bvh::build(&bounds),
+            prims: Prims::Splats {
+                centre: points.to_vec(),
+                normal: normals.to_vec(),
+                radius: radii.to_vec(),
+            },
+            diagonal: crate::geometry::diagonal(points),
+            ground: None,
+        }
+    }
+
+    /// Primitives in the BVH.
+    pub fn len(&self) -> usize {
+        self.bvh.order.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.bvh.order.is_empty()
+    }
+
+    /// Nodes of the BVH.
+    pub fn nodes(&self) -> usize {
+        self.bvh.nodes.len()
+    }
+
+    pub fn is_mesh(&self) -> bool {
+        matches!(self.prims, Prims::Triangles { .. })
+    }
+
+    /// Whether anything (but primitive `skip`) blocks `origin + t dir` for `0 < t < t_max`.
+    #[inline]
+    pub fn occluded(&self, origin: Vec3, dir: Vec3, t_max: f32, skip: u32) -> bool {
+        if let Some(g) = self.ground {
+            let down = -dir.dot(g.up);
+            if down > 0.0 {
+                let t = (origin.dot(g.up) - g.height) / down;
+                if t > 0.0 && t < t_max {
+                    return true;
+                }
+            }
+        }
+        match &self.prims {
+            Prims::Triangles { v0, e1, e2 } => self.bvh.any_hit(origin, dir, t_max, |i| {
+                let i = i as usize;
+                hit_triangle(origin, dir, t_max, v0[i], e1[i], e2[i])
+            }),
+            Prims::Splats {
+                centre,
+                normal,
+                radius,
+            } => self.bvh.any_hit(origin, dir, t_max, |i| {
+                i != skip && {
+                    let i = i as usize;
+                    hit_disk(origin, dir, t_max, centre[i], normal[i], radius[i])
+                }
+            }),
+        }
+    }
+}
+
+#[inline]
+fn hit_triangle(o: Vec3, d: Vec3, t_max: f32, v0: Vec3, e1: Vec3, e2: Vec3) -> bool {
+    let p = d.cross(e2);
+    let det = e1.dot(p);
+    // Zero-area or edge-on triangles: no hit (their area is zero).
+    if det.abs() <= f32::MIN_POSITIVE {
+        return false;
+    }
+    let inv = 1.0 / det;
+    let s = o - v0;
+    let u = s.dot(p) * inv;
+    if !(0.0..=1.0).contains(&u) {
+        return false;
+    }
+    let q = s.cross(e1);
+    let v = d.dot(q) * inv;
+    if v < 0.0 || u + v > 1.0 {
+        return false;
+    }
+    let t = e2.dot(q) * inv;
+    t > 0.0 && t < t_max
+}
+
+#[inline]
+fn hit_disk(o: Vec3, d: Vec3, t_max: f32, c: Vec3, m: Vec3, r: f32) -> bool {
+    let denom = d.dot(m);
+    if denom.abs() <= 1e-9 {
+        return false;
+    }
+    let t = (c - o).dot(m) / denom;
+    if !(t > 0.0 && t < t_max) {
+        return false;
+    }
+    (o + d * t - c).length_squared() <= r * r
+}
+
+/// Splat radii for a point cloud: [`SPLAT_SCALE`] times the distance to the [`SPLAT_K`]-th
+/// nearest distinct neighbour, capped at four times the median so a stray point does not
+/// become a wall.
+pub fn splat_radii(points: &[Vec3], knn: &Grid) -> Vec<f32> {
+    let order = knn.order();
+    let sorted = knn.sorted_positions();
+    let mut by_sorted: Vec<f32> = (0..sorted.len())
+        .into_par_iter()
+        .map_init(Vec::new, |out, j| {
+            knn.knn(sorted[j], SPLAT_K, 0.0, out);
+            out.last().map_or(0.0, |(d2, _)| d2.sqrt())
+        })
+        .collect();
+    let mut radii = vec![0.0f32; points.len()];
+    for (j, &i) in order.iter().enumerate() {
+        radii[i as usize] = by_sorted[j];
+    }
+    let positive: Vec<f32> = {
+        by_sorted.retain(|r| *r > 0.0);
+        by_sorted
+    };
+    let median = if positive.is_empty() {
+        (crate::geometry::diagonal(points) * 1e-3).max(f32::MIN_POSITIVE)
+    } else {
+        let mut v = positive;
+        let mid = v.len() / 2;
+        *v.select_nth_unstable_by(mid, f32::total_cmp).1
+    };
+    for r in &mut radii {
+        let base = if *r > 0.0 { *r } else { median };
+        *r = SPLAT_SCALE * base.min(4.0 * median);
+    }
+    radii
+}
+
+/// Van der Corput radical inverse in base 2.
+#[inline]
+fn radical_inverse(i: u32) -> f32 {
+    (i.reverse_bits() as f64 / 4_294_967_296.0) as f32
+}
+
+/// A 64-bit mix (SplitMix64's finaliser): the per-point rotation of the ray set.
+#[inline]
+fn mix(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// The j-th of K cosine-weighted directions around `n` for point `i`.
+#[inline]
+pub fn ray_direction(n: Vec3, t1: Vec3, t2: Vec3, j: usize, k: usize, rot: (f32, f32)) -> Vec3 {
+    let u1 = ((j as f32 + 0.5) / k as f32 + rot.0).fract();
+    let u2 = (radical_inverse(j as u32) + rot.1).fract();
+    let r = u1.sqrt();
+    let phi = std::f32::consts::TAU * u2;
+    let z = (1.0 - u1).max(0.0).sqrt();
+    (t1 * (r * phi.cos()) + t2 * (r * phi.sin()) + n * z).normalize_or(n)
+}
+
+/// The per-point rotation of the ray set.
+#[inline]
+pub fn rotation(seed: u64, i: usize) -> (f32, f32) {
+    let h = mix(seed ^ mix(i as u64 + 0x9e37_79b9_7f4a_7c15));
+    (
+        (h >> 40) as f32 / (1u64 << 24) as f32,
+        ((h >> 16) & 0xff_ffff) as f32 / (1u64 << 24) as f32,
+    )
+}
+
+/// Raycast AO of `points` (unit `normals`) with `rays` rays each, up to `radius` (may be inf).
+/// For a splat scene built from these same points, `points[i]` owns splat i.
+#[allow(clippy::too_many_arguments)]
+pub fn raycast_ao(
+    scene: &RayScene,
+    points: &[Vec3],
+    normals: &[Vec3],
+    radius: f32,
+    rays: usize,
+    seed: u64,
+    want_bent: bool,
+    observer: &dyn Observer,
+) -> Result<RayAo, AoError> {
+    if !(1..=MAX_RAYS).contains(&rays) {
+        return Err(AoError::BadParameter(format!(
+            "rays must be in 1..={MAX_RAYS}, got {rays}"
+        )));
+    }
+    if radius.is_nan() || radius <= 0.0 {
+        return Err(AoError::BadParameter(format!(
+            "raycast needs a positive radius, got {radius}"
+        )));
+    }
+    let splat_radius = match &scene.prims {
+        Prims::Splats { radius, .. } if radius.len() == points.len() => Some(radius),
+        _ => None,
+    };
+    let tasks = points.len().div_ceil(POINTS_PER_TASK);
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<Vec<(f32, Vec3)>> = (0..tasks)
+        .into_par_iter()
+        .map(|task| {
+            if observer.cancelled() {
+                return Err(AoError::Cancelled);
+            }
+            let range = task * POINTS_PER_TASK..((task + 1) * POINTS_PER_TASK).min(points.len());
+            let mut out = Vec::with_capacity(range.len());
+            for i in range {
+                let n = normals[i];
+                let (offset, skip) = match splat_radius {
+                    Some(r) => (r[i] * SPLAT_OFFSET, i as u32),
+                    None => (scene.diagonal * TRIANGLE_OFFSET, u32::MAX),
+                };
+                let origin = points[i] + n * offset;
+                let (t1, t2) = tangent_basis(n);
+                let rot = rotation(seed, i);
+                let mut open = 0usize;
+                let mut bent = Vec3::ZERO;
+                for j in 0..rays {
+                    let d = ray_direction(n, t1, t2, j, rays, rot);
+                    if !scene.occluded(origin, d, radius, skip) {
+                        open += 1;
+                        bent += d;
+                    }
+                }
+                out.push((open as f32 / rays as f32, bent.normalize_or(n)));
+            }
+            let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            observer.progress(finished as f32 / tasks.max(1) as f32);
+            Ok(out)
+        })
+        .collect::<Result<_, _>>()?;
+    let flat: Vec<(f32, Vec3)> = results.into_iter().flatten().collect();
+    Ok(RayAo {
+        ao: flat.iter().map(|r| r.0).collect(),
+        bent_normals: want_bent.then(|| flat.iter().map(|r| r.1).collect()),
+    })
+}
+
+/// For the `ground` effect: per point, the fraction of the AO pass's rays that the geometry
+/// let through but the floor `ground` stops within `radius` (same rays: same seed, same
+/// rotation, same origins).
+#[allow(clippy::too_many_arguments)]
+pub fn floor_losses(
+    scene: &RayScene,
+    points: &[Vec3],
+    normals: &[Vec3],
+    radius: f32,
+    rays: usize,
+    seed: u64,
+    ground: Ground,
+    observer: &dyn Observer,
+) -> Result<Vec<f32>, AoError> {
+    let splat_radius = match &scene.prims {
+        Prims::Splats { radius, .. } if radius.len() == points.len() => Some(radius),
+        _ => None,
+    };
+    let floor_only = RayScene {
+        bvh: Bvh::build(&[]),
+        prims: Prims::Triangles {
+            v0: Vec::new(),
+            e1: Vec::new(),
+            e2: Vec::new(),
+        },
+        diagonal: scene.diagonal,
+        ground: Some(ground),
+    };
+    let tasks = points.len().div_ceil(POINTS_PER_TASK);
+    let out: Vec<Vec<f32>> = (0..tasks)
+        .into_par_iter()
+        .map(|task| {
+            if observer.cancelled() {
+                return Err(AoError::Cancelled);
+            }
+            let range = task * POINTS_PER_TASK..((task + 1) * POINTS_PER_TASK).min(points.len());
+            Ok(range
+                .map(|i| {
+                    let n = normals[i];
+                    let (offset, skip) = match splat_radius {
+                        Some(r) => (r[i] * SPLAT_OFFSET, i as u32),
+                        None => (scene.diagonal * TRIANGLE_OFFSET, u32::MAX),
+                    };
+                    let origin = points[i] + n * offset;
+                    let (t1, t2) = tangent_basis(n);
+                    let rot = rotation(seed, i);
+                    let lost = (0..rays)
+                        .filter(|&j| {
+                            let d = ray_direction(n, t1, t2, j, rays, rot);
+                            floor_only.occluded(origin, d, radius, u32::MAX)
+                                && !scene.occluded(origin, d, radius, skip)
+                        })
+                        .count();
+                    lost as f32 / rays as f32
+                })
+                .collect())
+        })
+        .collect::<Result<_, _>>()?;
+    Ok(out.into_iter().flatten().collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn quad(lo: Vec3, u: Vec3, v: Vec3) -> ([Vec3; 4], [[u32; 3]; 2]) {
+        ([lo, lo + u, lo + u + v, lo + v], [[0, 1, 2], [0, 2, 3]])
+    }
+
+    #[test]
+    fn the_directions_are_cosine_weighted() {
+        // E[cos] under cosine weighting is 2/3; E[cos^2] = 1/2.
+        let n = Vec3::new(0.2, 0.9, -0.3).normalize();
+        let (t1, t2) = tangent_basis(n);
+        let k = 4096;
+        let (mut c1, mut c2) = (0.0f64, 0.0f64);
+        for j in 0..k {
+            let d = ray_direction(n, t1, t2, j, k, rotation(7, 3));
+            assert!((d.length() - 1.0).abs() < 1e-5 && d.dot(n) >= 0.0);
+            c1 += d.dot(n) as f64;
+            c2 += (d.dot(n) as f64).powi(2);
+        }
+        assert!(
+            (c1 / k as f64 - 2.0 / 3.0).abs() < 2e-3,
+            "{}",
+            c1 / k as f64
+        );
+        assert!((c2 / k as f64 - 0.5).abs() < 2e-3);
+    }
+
+    /// A brute-force oracle (every triangle, no BVH) equals the BVH path.
+    #[test]
+    fn bvh_equals_every_triangle() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let verts: Vec<Vec3> = (0..600)
+            .map(|_| Vec3::new(rng.random(), rng.random(), rng.random()))
+            .collect();
+        let tris: Vec<[u32; 3]> = (0..200)
+            .map(|t| [3 * t, 3 * t + 1, 3 * t + 2])
+            .map(|t: [u32; 3]| t)
+            .collect();
+        // Shrink each triangle around its first corner so the scene is not a solid wall.
+        let verts: Vec<Vec3> = verts
+            .chunks(3)
+            .flat_map(|c| [c[0], c[0] + (c[1] - c[0]) * 0.2, c[0] + (c[2] - c[0]) * 0.2])
+            .collect();
+        let scene = RayScene::triangles(&verts, &tris).unwrap();
+        let Prims::Triangles { v0, e1, e2 } = &scene.prims else {
+            unreachable!()
+        };
+        let mut hits = 0;
+        for _ in 0..3000 {
+            let o = Vec3::new(rng.random(), rng.random(), rng.random());
+            let d = Vec3::new(
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>() - 0.5,
+            )
+            .normalize();
+            let t_max = if rng.random::<bool>() {
+                f32::INFINITY
+            } else {
+                rng.random()
+            };
+            let want = (0..tris.len()).any(|i| hit_triangle(o, d, t_max, v0[i], e1[i], e2[i]));
+            assert_eq!(scene.occluded(o, d, t_max, u32::MAX), want);
+            hits += want as usize;
+        }
+        assert!(hits > 300 && hits < 2700, "{hits}");
+    }
+
+    /// Floor and wall meshes: raycast against the mesh matches the closed form of SPEC 2.
+    #[test]
+    fn floor_beside_a_wall_matches_the_closed_form() {
+        let big = 1000.0;
+        let (f, ft) = quad(
+            Vec3::new(-big, 0.0, -big),
+            Vec3::new(2.0 * big, 0.0, 0.0),
+            Vec3::new(0.0, 0.0, 2.0 * big),
+        );
+        let (w, wt) = quad(
+            Vec3::new(0.0, 0.0, -big),
+            Vec3::new(0.0, 0.0, 2.0 * big),
+            Vec3::new(0.0, big, 0.0),
+        );
+        let mut verts = f.to_vec();
+        verts.extend(w);
+        let mut tris = ft.to_vec();
+        tris.extend(wt.iter().map(|t| t.map(|i| i + 4)));
+        let scene = RayScene::triangles(&verts, &tris).unwrap();
+        let r = 1.0f32;
+        let pts: Vec<Vec3> = (0..50)
+            .map(|i| Vec3::new(-(i as f32) * 0.025 - 0.001, 0.0, 0.3))
+            .collect();
+        let normals = vec![Vec3::Y; pts.len()];
+        let got = raycast_ao(
+            &scene,
+            &pts,
+            &normals,
+            r,
+            1024,
+            1,
+            false,
+            &crate::progress::Silent,
+        )
+        .unwrap();
+        let mut err = 0.0;
+        for (p, ao) in pts.iter().zip(&got.ao) {
+            let a = (-p.x / r).min(1.0);
+            let want = 1.0 - (a.acos() - a * (1.0 - a * a).sqrt()) / std::f32::consts::PI;
+            err += (ao - want).abs();
+        }
+        assert!(
+            err / (pts.len() as f32) < 0.01,
+            "MAE {}",
+            err / pts.len() as f32
+        );
+    }
+}

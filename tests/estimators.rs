@@ -1,0 +1,172 @@
+//! Horizon and raycast against the closed forms of SPEC section 2, the BVH against every
+//! triangle, and the hard cases of ray geometry.
+
+use aobake::accuracy::{run_setting, Errors, Setting};
+use aobake::ao::raycast::{raycast_ao, RayScene};
+use aobake::geometry::closed_form::{self, ClosedFormScene};
+use aobake::progress::Silent;
+use glam::Vec3;
+
+/// The estimate and the truth over the points that have one.
+fn errors(scene: &ClosedFormScene, setting: Setting) -> (Errors, f64) {
+    let (ao, _) = run_setting(
+        setting,
+        &scene.points,
+        &scene.normals,
+        Some((&scene.vertices, &scene.triangles)),
+        scene.radius,
+        1,
+    )
+    .unwrap();
+    assert!(ao.iter().all(|a| a.is_finite() && (0.0..=1.0).contains(a)));
+    let idx = scene.evaluated();
+    let got: Vec<f32> = idx.iter().map(|&i| ao[i]).collect();
+    let truth: Vec<f32> = idx.iter().map(|&i| scene.truth[i].unwrap()).collect();
+    // The mean binomial standard deviation of plain random rays at this K, if a ray setting.
+    let k = match setting {
+        Setting::RaycastMesh { rays } | Setting::RaycastSplats { rays } => rays as f64,
+        _ => f64::INFINITY,
+    };
+    let binomial = truth
+        .iter()
+        .map(|&t| (t as f64 * (1.0 - t as f64) / k).sqrt())
+        .sum::<f64>()
+        / truth.len() as f64;
+    (Errors::of(&got, &truth), binomial)
+}
+
+fn scenes() -> Vec<ClosedFormScene> {
+    let mut v = Vec::new();
+    for r in [0.5f32, 1.0, 2.0] {
+        v.push(closed_form::floor_and_wall(r, 4000, 3).unwrap());
+    }
+    for r in [0.5f32, 1.0, 1.6, 2.0] {
+        v.push(closed_form::sphere_inside(r, 3000, 4).unwrap());
+    }
+    v.push(closed_form::sphere_outside(1.0, 2000, 5).unwrap());
+    v.push(closed_form::plane(1.0, 2000, 6).unwrap());
+    v
+}
+
+#[test]
+fn raycast_against_the_mesh_meets_the_closed_forms() {
+    for scene in scenes() {
+        let (e, binomial) = errors(&scene, Setting::RaycastMesh { rays: 1024 });
+        println!(
+            "{}: MAE {:.4} (binomial sd of random rays {:.4})",
+            scene.name, e.mae, binomial
+        );
+        assert!(e.mae <= 0.01, "{}: MAE {}", scene.name, e.mae);
+        // Stratified rays sit at or below the noise of plain random rays; the faceted sphere
+        // adds a bias of its own (a few 1e-3), allowed for here.
+        assert!(
+            e.mae <= binomial + 0.004,
+            "{}: MAE {} vs {binomial}",
+            scene.name,
+            e.mae
+        );
+    }
+}
+
+#[test]
+fn raycast_against_splats_meets_the_closed_forms() {
+    for r in [0.5f32, 1.0] {
+        let scene = closed_form::floor_and_wall(r, 60_000, 7).unwrap();
+        let (e, _) = errors(&scene, Setting::RaycastSplats { rays: 256 });
+        println!("{}: splats MAE {:.4}", scene.name, e.mae);
+        assert!(e.mae <= 0.03, "{}: MAE {}", scene.name, e.mae);
+    }
+    let scene = closed_form::sphere_inside(1.0, 40_000, 8).unwrap();
+    let (e, _) = errors(&scene, Setting::RaycastSplats { rays: 256 });
+    println!("{}: splats MAE {:.4}", scene.name, e.mae);
+    assert!(e.mae <= 0.03, "{}: MAE {}", scene.name, e.mae);
+}
+
+#[test]
+fn horizon_meets_the_floor_and_wall() {
+    for r in [0.25f32, 0.5, 1.0] {
+        let scene = closed_form::floor_and_wall(r, 60_000, 9).unwrap();
+        let (e, _) = errors(&scene, Setting::Horizon { sectors: 8 });
+        println!("{}: horizon MAE {:.4}", scene.name, e.mae);
+        assert!(e.mae <= 0.08, "{}: MAE {}", scene.name, e.mae);
+    }
+    // Open scenes stay open.
+    for scene in [
+        closed_form::plane(1.0, 20_000, 10).unwrap(),
+        closed_form::sphere_outside(1.0, 20_000, 11).unwrap(),
+    ] {
+        let (e, _) = errors(&scene, Setting::Horizon { sectors: 8 });
+        assert!(e.mae <= 0.02, "{}: MAE {}", scene.name, e.mae);
+    }
+}
+
+/// Rays along edges, through vertices, grazing, zero-area triangles, points on a wall, r -> 0,
+/// r = inf and K = 1: finite AO in [0, 1], no panic.
+#[test]
+fn ray_geometry_hard_cases_stay_finite() {
+    // A unit cube's faces, plus zero-area triangles (a repeated vertex and collinear corners).
+    let v: Vec<Vec3> = (0..8)
+        .map(|i| Vec3::new((i & 1) as f32, ((i >> 1) & 1) as f32, ((i >> 2) & 1) as f32))
+        .chain([Vec3::new(0.5, 0.5, 0.5), Vec3::new(0.6, 0.5, 0.5)])
+        .collect();
+    let mut t: Vec<[u32; 3]> = vec![
+        [0, 1, 3],
+        [0, 3, 2],
+        [4, 7, 5],
+        [4, 6, 7],
+        [0, 4, 5],
+        [0, 5, 1],
+        [2, 3, 7],
+        [2, 7, 6],
+        [0, 2, 6],
+        [0, 6, 4],
+        [1, 5, 7],
+        [1, 7, 3],
+    ];
+    t.push([8, 8, 9]);
+    t.push([0, 1, 1]);
+    let scene = RayScene::triangles(&v, &t).unwrap();
+    // Points at vertices, on edges, on faces and at the cube's centre, with normals along
+    // axes and diagonals (grazing the faces).
+    let points = vec![
+        Vec3::ZERO,
+        Vec3::new(0.5, 0.0, 0.0),
+        Vec3::new(0.5, 0.5, 0.0),
+        Vec3::splat(0.5),
+        Vec3::new(1.0, 1.0, 1.0),
+    ];
+    let normals = vec![
+        Vec3::X,
+        Vec3::new(0.0, 1.0, 1.0).normalize(),
+        Vec3::Z,
+        Vec3::ONE.normalize(),
+        -Vec3::ONE.normalize(),
+    ];
+    for radius in [1e-9f32, 1e-3, 1.0, f32::INFINITY] {
+        for rays in [1usize, 7, 64] {
+            let ao = raycast_ao(&scene, &points, &normals, radius, rays, 3, true, &Silent).unwrap();
+            assert!(ao
+                .ao
+                .iter()
+                .all(|a| a.is_finite() && (0.0..=1.0).contains(a)));
+            assert!(ao.bent_normals.unwrap().iter().all(|b| b.is_finite()));
+        }
+    }
+    // Inside the closed cube with r = inf every ray is blocked.
+    let inside = raycast_ao(
+        &scene,
+        &[Vec3::splat(0.5)],
+        &[Vec3::Y],
+        f32::INFINITY,
+        64,
+        1,
+        false,
+        &Silent,
+    )
+    .unwrap();
+    assert_eq!(inside.ao, vec![0.0]);
+    // Bad parameters are errors, not panics.
+    assert!(raycast_ao(&scene, &points, &normals, 1.0, 0, 1, false, &Silent).is_err());
+    assert!(raycast_ao(&scene, &points, &normals, f32::NAN, 8, 1, false, &Silent).is_err());
+    assert!(RayScene::triangles(&v, &[[0, 1, 99]]).is_err());
+}
