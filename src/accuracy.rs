@@ -187,3 +187,297 @@ pub fn spearman(a: &[f32], b: &[f32]) -> f64 {
         sab / (saa * sbb).sqrt()
     }
 }
+
+/// One case of the bench: points with normals, the mesh they lie on, the radius, the truth.
+pub struct Case {
+    pub name: String,
+    pub points: Vec<Vec3>,
+    pub normals: Vec<Vec3>,
+    pub vertices: Vec<Vec3>,
+    pub triangles: Vec<[u32; 3]>,
+    pub radius: f32,
+    /// Indices evaluated, and their reference AO.
+    pub evaluated: Vec<usize>,
+    pub reference: Vec<f32>,
+    /// "closed form" or "raycast mesh K=4096".
+    pub reference_name: String,
+}
+
+impl Case {
+    pub fn from_closed_form(s: crate::geometry::closed_form::ClosedFormScene) -> Case {
+        let evaluated = s.evaluated();
+        let reference = evaluated.iter().filter_map(|&i| s.truth[i]).collect();
+        Case {
+            name: s.name,
+            points: s.points,
+            normals: s.normals,
+            vertices: s.vertices,
+            triangles: s.triangles,
+            radius: s.radius,
+            evaluated,
+            reference,
+            reference_name: "closed form".into(),
+        }
+    }
+
+    /// A real mesh sampled to `points` points (normals from the mesh), at the scene-scale
+    /// default radius, against raycast on the mesh with [`REFERENCE_RAYS`] rays.
+    pub fn from_mesh(
+        name: &str,
+        scene: &crate::scene::Scene,
+        points: usize,
+        seed: u64,
+    ) -> Result<Case, BakeError> {
+        let s = crate::geometry::sampling::sample_mesh(scene, points, seed)?;
+        let radius = crate::plan::DEFAULT_SCENE_RADIUS * crate::geometry::diagonal(&s.positions);
+        let normals: Vec<Vec3> = s.normals.iter().map(|n| n.normalize_or(Vec3::Z)).collect();
+        let (reference, _) = run_setting(
+            Setting::RaycastMesh {
+                rays: REFERENCE_RAYS,
+            },
+            &s.positions,
+            &normals,
+            Some((&scene.positions, &scene.triangles)),
+            radius,
+            seed ^ 0xabcd,
+        )?;
+        Ok(Case {
+            name: format!("{name}, r = {} diagonal", crate::plan::DEFAULT_SCENE_RADIUS),
+            evaluated: (0..s.positions.len()).collect(),
+            points: s.positions,
+            normals,
+            vertices: scene.positions.clone(),
+            triangles: scene.triangles.clone(),
+            radius,
+            reference,
+            reference_name: format!("raycast mesh K={REFERENCE_RAYS}"),
+        })
+    }
+}
+
+/// One row of the table.
+#[derive(Debug, Clone)]
+pub struct Row {
+    pub case: String,
+    pub setting: Setting,
+    pub errors: Errors,
+    /// For `paper`: errors after the best affine fit.
+    pub affine: Option<Errors>,
+    pub seconds_per_million: f64,
+}
+
+/// Runs every setting on every case.
+pub fn measure(cases: &[Case], settings: &[Setting], seed: u64) -> Result<Vec<Row>, BakeError> {
+    let mut rows = Vec::new();
+    for case in cases {
+        for &setting in settings {
+            let (ao, seconds) = run_setting(
+                setting,
+                &case.points,
+                &case.normals,
+                Some((&case.vertices, &case.triangles)),
+                case.radius,
+                seed,
+            )?;
+            let est: Vec<f32> = case.evaluated.iter().map(|&i| ao[i]).collect();
+            rows.push(Row {
+                case: case.name.clone(),
+                setting,
+                errors: Errors::of(&est, &case.reference),
+                affine: (setting == Setting::Paper)
+                    .then(|| Errors::after_affine_fit(&est, &case.reference)),
+                seconds_per_million: seconds / case.points.len().max(1) as f64 * 1e6,
+            });
+            tracing::info!(case = %case.name, setting = %setting.label(), "measured");
+        }
+    }
+    Ok(rows)
+}
+
+/// Per setting: mean MAE over the cases (after the affine fit for `paper`), mean Spearman,
+/// mean seconds per million points, and whether it is on the Pareto front (no other setting
+/// is both faster and more accurate).
+pub fn summary(rows: &[Row], settings: &[Setting]) -> Vec<(Setting, f64, f64, f64, bool)> {
+    let mut s: Vec<(Setting, f64, f64, f64, bool)> = settings
+        .iter()
+        .map(|&setting| {
+            let mine: Vec<&Row> = rows.iter().filter(|r| r.setting == setting).collect();
+            let n = mine.len().max(1) as f64;
+            let mae = mine
+                .iter()
+                .map(|r| r.affine.unwrap_or(r.errors).mae)
+                .sum::<f64>()
+                / n;
+            let rho = mine.iter().map(|r| r.errors.spearman).sum::<f64>() / n;
+            let t = mine.iter().map(|r| r.seconds_per_million).sum::<f64>() / n;
+            (setting, mae, rho, t, false)
+        })
+        .collect();
+    let copy = s.clone();
+    for row in &mut s {
+        row.4 = !copy
+            .iter()
+            .any(|o| o.3 <= row.3 && o.1 <= row.1 && (o.3 < row.3 || o.1 < row.1));
+    }
+    s
+}
+
+/// The Markdown report.
+pub fn markdown(rows: &[Row], settings: &[Setting], cases: &[Case], machine: &str) -> String {
+    use std::fmt::Write as _;
+    let mut md = String::new();
+    let _ = writeln!(md, "# aobake bench accuracy\n");
+    let _ = writeln!(
+        md,
+        "Machine: {machine}. Time is index + estimator per million points (normals given).\n"
+    );
+    let _ = writeln!(
+        md,
+        "## Summary (mean over the cases; `paper` after the best affine fit)\n"
+    );
+    let _ = writeln!(
+        md,
+        "| setting | mean MAE | mean Spearman | s per M points | Pareto |"
+    );
+    let _ = writeln!(md, "|---|---:|---:|---:|:---:|");
+    for (setting, mae, rho, t, pareto) in summary(rows, settings) {
+        let _ = writeln!(
+            md,
+            "| {} | {mae:.4} | {rho:.3} | {t:.2} | {} |",
+            setting.label(),
+            if pareto { "yes" } else { "" }
+        );
+    }
+    let _ = writeln!(md, "\n## Every case\n");
+    for case in cases {
+        let _ = writeln!(
+            md,
+            "### {} ({} points, {} evaluated, reference: {})\n",
+            case.name,
+            case.points.len(),
+            case.evaluated.len(),
+            case.reference_name
+        );
+        let _ = writeln!(
+            md,
+            "| setting | MAE | RMSE | max | Spearman | MAE after affine fit | s per M points |"
+        );
+        let _ = writeln!(md, "|---|---:|---:|---:|---:|---:|---:|");
+        for r in rows.iter().filter(|r| r.case == case.name) {
+            let e = r.errors;
+            let _ = writeln!(
+                md,
+                "| {} | {:.4} | {:.4} | {:.3} | {:.3} | {} | {:.2} |",
+                r.setting.label(),
+                e.mae,
+                e.rmse,
+                e.max,
+                e.spearman,
+                r.affine.map_or("".into(), |a| format!("{:.4}", a.mae)),
+                r.seconds_per_million
+            );
+        }
+        let _ = writeln!(md);
+    }
+    md
+}
+
+/// The plot: mean MAE against time per million points, log axes, the Pareto front joined.
+pub fn plot(rows: &[Row], settings: &[Setting], path: &std::path::Path) -> Result<(), BakeError> {
+    use plotters::prelude::*;
+    static FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSansMono.ttf");
+    let err = |e: &dyn std::fmt::Display| BakeError::BadOption(format!("plot: {e}"));
+    // Registering twice (a second bench in one process) is harmless.
+    let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    let s = summary(rows, settings);
+    let floor = 1e-4;
+    let pts: Vec<(f64, f64, String, bool)> = s
+        .iter()
+        .map(|(st, mae, _, t, p)| (t.max(1e-3), mae.max(floor), st.label(), *p))
+        .collect();
+    let (tmin, tmax) = pts
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
+    let (emin, emax) = pts
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let root = BitMapBackend::new(path, (1000, 700)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("aobake: AO error against time", ("sans-serif", 26))
+        .margin(20)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(
+            (tmin / 2.0..tmax * 2.0).log_scale(),
+            (emin / 2.0..emax * 2.0).log_scale(),
+        )
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("seconds per million points (2-core CPU)")
+        .y_desc("mean absolute error")
+        .label_style(("sans-serif", 15))
+        .draw()
+        .map_err(|e| err(&e))?;
+    let mut front: Vec<(f64, f64)> = pts.iter().filter(|p| p.3).map(|p| (p.0, p.1)).collect();
+    front.sort_by(|a, b| a.0.total_cmp(&b.0));
+    chart
+        .draw_series(LineSeries::new(front, RED.stroke_width(2)))
+        .map_err(|e| err(&e))?
+        .label("Pareto front")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
+    for (t, e, label, pareto) in &pts {
+        let colour = if *pareto { RED } else { BLUE };
+        chart
+            .draw_series(std::iter::once(Circle::new((*t, *e), 5, colour.filled())))
+            .map_err(|e| err(&e))?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                label.clone(),
+                (*t * 1.08, *e),
+                ("sans-serif", 14),
+            )))
+            .map_err(|e| err(&e))?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE)
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
+
+/// The whole bench: closed-form scenes and the given meshes, every setting; writes
+/// `out/accuracy.md` and `out/accuracy.png` and returns the Markdown.
+pub fn bench(
+    out: &std::path::Path,
+    meshes: &[(String, crate::scene::Scene)],
+    points: usize,
+    seed: u64,
+    machine: &str,
+) -> Result<String, BakeError> {
+    use crate::geometry::closed_form as cf;
+    let mut cases = vec![
+        Case::from_closed_form(cf::floor_and_wall(1.0, points, seed)?),
+        Case::from_closed_form(cf::sphere_inside(1.0, points, seed)?),
+        Case::from_closed_form(cf::sphere_outside(1.0, points / 2, seed)?),
+        Case::from_closed_form(cf::plane(1.0, points / 2, seed)?),
+    ];
+    for (name, scene) in meshes {
+        cases.push(Case::from_mesh(name, scene, points, seed)?);
+    }
+    let settings = Setting::table();
+    let rows = measure(&cases, &settings, seed)?;
+    let md = markdown(&rows, &settings, &cases, machine);
+    std::fs::create_dir_all(out).map_err(|source| crate::io::IoError::File {
+        path: out.display().to_string(),
+        source,
+    })?;
+    crate::io::write_atomic(&out.join("accuracy.md"), md.as_bytes())?;
+    plot(&rows, &settings, &out.join("accuracy.png"))?;
+    Ok(md)
+}

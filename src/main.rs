@@ -126,6 +126,25 @@ struct BakeArgs {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// What accuracy costs in time: every estimator setting against closed forms and against
+    /// raycast on the mesh; writes DIR/accuracy.md and DIR/accuracy.png.
+    Accuracy {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Meshes to sample, comma separated (missing files are skipped with a warning).
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "assets/bunny.ply,../shared/data/airplane.ply"
+        )]
+        models: Vec<PathBuf>,
+        /// Points per case.
+        #[arg(long, default_value_t = 20_000)]
+        points: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// The paper's timing table: a mesh sampled to several sizes, baked as point clouds
     /// without normals; median time of the normals and ao stages and of the whole bake.
     PaperTable {
@@ -167,6 +186,12 @@ fn main() -> ExitCode {
         Command::Bench(BenchCommand::PaperTable { model, sizes, runs }) => {
             bench_paper_table(&model, &sizes, runs)
         }
+        Command::Bench(BenchCommand::Accuracy {
+            out,
+            models,
+            points,
+            seed,
+        }) => bench_accuracy(&out, &models, points, seed),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -341,4 +366,42 @@ fn bench_paper_table(model: &Path, sizes: &[usize], runs: usize) -> anyhow::Resu
     }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
+}
+
+fn bench_accuracy(out: &Path, models: &[PathBuf], points: usize, seed: u64) -> anyhow::Result<()> {
+    let mut meshes = Vec::new();
+    for path in models {
+        if !path.exists() {
+            eprintln!("aobake: skipping {} (not found)", path.display());
+            continue;
+        }
+        let scene = aobake::io::read_path(path)?;
+        if !scene.is_mesh() {
+            bail!("{}: the accuracy bench needs a mesh", path.display());
+        }
+        let name = path
+            .file_stem()
+            .map_or("model".into(), |s| s.to_string_lossy().into_owned());
+        meshes.push((name, scene));
+    }
+    let md = aobake::accuracy::bench(out, &meshes, points, seed, &machine())?;
+    print!("{md}");
+    Ok(())
+}
+
+/// The CPU model and thread count, for benchmark reports.
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    format!(
+        "{cpu}, {} threads, no GPU used",
+        rayon::current_num_threads()
+    )
 }

@@ -346,11 +346,15 @@ fn every_method_and_effect_bakes_a_valid_asset_with_its_stages() {
     }
     // A point cloud input gets splats for raycast.
     let xyz_in = dir.path().join("pts.xyz");
-    let grid: Vec<[f64; 3]> = (0..900)
-        .map(|i| [(i % 30) as f64, 0.0, (i / 30) as f64])
-        .chain((0..900).map(|i| [0.0, (i % 30) as f64 + 1.0, (i / 30) as f64]))
-        .collect();
-    std::fs::write(&xyz_in, xyz(&grid)).unwrap();
+    // A floor and a wall, with normals facing into the corner (PCA would orient an open
+    // sheet's normals away from the centroid: an open L has no inside).
+    let mut text = String::new();
+    for i in 0..900 {
+        let (a, b) = ((i % 30) as f64, (i / 30) as f64);
+        writeln!(text, "{a} 0 {b} 0 1 0").unwrap();
+        writeln!(text, "0 {} {b} 1 0 0", a + 1.0).unwrap();
+    }
+    std::fs::write(&xyz_in, text).unwrap();
     let out = dir.path().join("pts.glb");
     let report = dir.path().join("pts.json");
     let res = bake(
@@ -367,7 +371,8 @@ fn every_method_and_effect_bakes_a_valid_asset_with_its_stages() {
     );
     let b = assert_baked(&res, &out, 1800);
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
-    assert_eq!(r["stages"][2]["occluders"], "splats", "{r}");
+    assert_eq!(r["stages"][1]["name"], "index", "{r}");
+    assert_eq!(r["stages"][1]["occluders"], "splats", "{r}");
     assert!(b.ao.iter().any(|a| *a < 0.7));
     // Unknown effects and methods are one-line errors.
     for bad in [["--effects", "ao,sparkles"], ["--method", "magic"]] {

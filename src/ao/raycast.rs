@@ -24,6 +24,12 @@ use crate::progress::Observer;
 pub const TRIANGLE_OFFSET: f32 = 1e-5;
 /// Origin offset along the normal for splats, as a fraction of the point's splat radius.
 pub const SPLAT_OFFSET: f32 = 0.05;
+/// Splat hits closer than this many own splat radii are ignored. Splats are larger than the
+/// spacing so that they close the surface, which means that on a convex surface the
+/// neighbours' disks overlap the space just above the point (at a height of about
+/// `radius^2 / 2R` for curvature radius R) and would block every ray; nothing closer than the
+/// splat size is resolved by the samples anyway.
+pub const SPLAT_T_MIN: f32 = 1.0;
 /// Splat radius = this times the distance to the `SPLAT_K`-th nearest neighbour: large enough
 /// that a sampled surface has almost no holes for rays to leak through (under 1% uncovered for
 /// a Poisson sampling), small enough not to stick out far past edges.
@@ -154,9 +160,10 @@ impl RayScene {
         matches!(self.prims, Prims::Triangles { .. })
     }
 
-    /// Whether anything (but primitive `skip`) blocks `origin + t dir` for `0 < t < t_max`.
+    /// Whether anything (but primitive `skip`) blocks `origin + t dir` for `0 < t < t_max`;
+    /// splats only count beyond `t_min`.
     #[inline]
-    pub fn occluded(&self, origin: Vec3, dir: Vec3, t_max: f32, skip: u32) -> bool {
+    pub fn occluded(&self, origin: Vec3, dir: Vec3, t_max: f32, skip: u32, t_min: f32) -> bool {
         if let Some(g) = self.ground {
             let down = -dir.dot(g.up);
             if down > 0.0 {
@@ -178,7 +185,7 @@ impl RayScene {
             } => self.bvh.any_hit(origin, dir, t_max, |i| {
                 i != skip && {
                     let i = i as usize;
-                    hit_disk(origin, dir, t_max, centre[i], normal[i], radius[i])
+                    hit_disk(origin, dir, t_min, t_max, centre[i], normal[i], radius[i])
                 }
             }),
         }
@@ -209,13 +216,13 @@ fn hit_triangle(o: Vec3, d: Vec3, t_max: f32, v0: Vec3, e1: Vec3, e2: Vec3) -> b
 }
 
 #[inline]
-fn hit_disk(o: Vec3, d: Vec3, t_max: f32, c: Vec3, m: Vec3, r: f32) -> bool {
+fn hit_disk(o: Vec3, d: Vec3, t_min: f32, t_max: f32, c: Vec3, m: Vec3, r: f32) -> bool {
     let denom = d.dot(m);
     if denom.abs() <= 1e-9 {
         return false;
     }
     let t = (c - o).dot(m) / denom;
-    if !(t > 0.0 && t < t_max) {
+    if !(t > t_min && t < t_max) {
         return false;
     }
     (o + d * t - c).length_squared() <= r * r
@@ -330,9 +337,9 @@ pub fn raycast_ao(
             let mut out = Vec::with_capacity(range.len());
             for i in range {
                 let n = normals[i];
-                let (offset, skip) = match splat_radius {
-                    Some(r) => (r[i] * SPLAT_OFFSET, i as u32),
-                    None => (scene.diagonal * TRIANGLE_OFFSET, u32::MAX),
+                let (offset, skip, t_min) = match splat_radius {
+                    Some(r) => (r[i] * SPLAT_OFFSET, i as u32, r[i] * SPLAT_T_MIN),
+                    None => (scene.diagonal * TRIANGLE_OFFSET, u32::MAX, 0.0),
                 };
                 let origin = points[i] + n * offset;
                 let (t1, t2) = tangent_basis(n);
@@ -341,7 +348,7 @@ pub fn raycast_ao(
                 let mut bent = Vec3::ZERO;
                 for j in 0..rays {
                     let d = ray_direction(n, t1, t2, j, rays, rot);
-                    if !scene.occluded(origin, d, radius, skip) {
+                    if !scene.occluded(origin, d, radius, skip, t_min) {
                         open += 1;
                         bent += d;
                     }
@@ -399,9 +406,9 @@ pub fn floor_losses(
             Ok(range
                 .map(|i| {
                     let n = normals[i];
-                    let (offset, skip) = match splat_radius {
-                        Some(r) => (r[i] * SPLAT_OFFSET, i as u32),
-                        None => (scene.diagonal * TRIANGLE_OFFSET, u32::MAX),
+                    let (offset, skip, t_min) = match splat_radius {
+                        Some(r) => (r[i] * SPLAT_OFFSET, i as u32, r[i] * SPLAT_T_MIN),
+                        None => (scene.diagonal * TRIANGLE_OFFSET, u32::MAX, 0.0),
                     };
                     let origin = points[i] + n * offset;
                     let (t1, t2) = tangent_basis(n);
@@ -409,8 +416,8 @@ pub fn floor_losses(
                     let lost = (0..rays)
                         .filter(|&j| {
                             let d = ray_direction(n, t1, t2, j, rays, rot);
-                            floor_only.occluded(origin, d, radius, u32::MAX)
-                                && !scene.occluded(origin, d, radius, skip)
+                            floor_only.occluded(origin, d, radius, u32::MAX, 0.0)
+                                && !scene.occluded(origin, d, radius, skip, t_min)
                         })
                         .count();
                     lost as f32 / rays as f32
@@ -486,7 +493,7 @@ mod tests {
                 rng.random()
             };
             let want = (0..tris.len()).any(|i| hit_triangle(o, d, t_max, v0[i], e1[i], e2[i]));
-            assert_eq!(scene.occluded(o, d, t_max, u32::MAX), want);
+            assert_eq!(scene.occluded(o, d, t_max, u32::MAX, 0.0), want);
             hits += want as usize;
         }
         assert!(hits > 300 && hits < 2700, "{hits}");
