@@ -71,7 +71,8 @@ struct BakeArgs {
     /// Output asset: .glb or .gltf
     #[arg(short, long)]
     output: PathBuf,
-    #[arg(long, value_enum, default_value = "paper")]
+    /// AO estimator [horizon: the accuracy bench's choice for AO that means something, fast].
+    #[arg(long, value_enum, default_value = "horizon")]
     method: MethodArg,
     /// Neighbourhood radius in world units.
     #[arg(long, conflicts_with = "radius_scale")]
@@ -333,7 +334,10 @@ fn bench_paper_table(model: &Path, sizes: &[usize], runs: usize) -> anyhow::Resu
             &input,
             aobake::io::ply_out::write_points(scene.origin, &samples.positions, None),
         )?;
-        let opts = BakeOptions::default();
+        let opts = BakeOptions {
+            method: aobake::ao::Method::Paper,
+            ..Default::default()
+        };
         let mut rows: Vec<[f64; 6]> = Vec::new();
         for _ in 0..runs.max(1) {
             let start = Instant::now();

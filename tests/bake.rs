@@ -11,6 +11,15 @@ use aobake::scene::Scene;
 use common::{scenes, stats};
 use glam::DVec3;
 
+/// The paper's method: these tests check issue 2's contract for it (the CLI default is
+/// horizon, chosen from the accuracy bench).
+fn paper_opts() -> BakeOptions {
+    BakeOptions {
+        method: aobake::ao::Method::Paper,
+        ..Default::default()
+    }
+}
+
 fn stage_names(b: &Baked) -> Vec<String> {
     b.report.stages.iter().map(|s| s.name.clone()).collect()
 }
@@ -21,7 +30,7 @@ fn a_plane_is_fully_open_everywhere() {
         let scene = scenes::cloud(scenes::plane(60, 0.01), None);
         let opts = BakeOptions {
             normals,
-            ..Default::default()
+            ..paper_opts()
         };
         let b = bake(scene, &opts, &Silent).unwrap();
         assert!(
@@ -36,12 +45,7 @@ fn a_plane_is_fully_open_everywhere() {
 fn the_outside_of_a_sphere_is_fully_open() {
     let (pts, normals) = scenes::sphere(4000, 2.0);
     for given in [Some(normals), None] {
-        let b = bake(
-            scenes::cloud(pts.clone(), given),
-            &BakeOptions::default(),
-            &Silent,
-        )
-        .unwrap();
+        let b = bake(scenes::cloud(pts.clone(), given), &paper_opts(), &Silent).unwrap();
         let closed = b.ao.iter().filter(|a| **a < 1.0).count();
         assert_eq!(closed, 0, "{closed} points shaded on a convex body");
     }
@@ -52,7 +56,7 @@ fn ao_rises_with_the_distance_to_the_wall() {
     let (pts, normals, dist) = scenes::floor_and_wall(0.02, 0.5, 1.0, 0.5);
     let opts = BakeOptions {
         radius: Some(RadiusSpec::Absolute(0.6)),
-        ..Default::default()
+        ..paper_opts()
     };
     let b = bake(scenes::cloud(pts, Some(normals)), &opts, &Silent).unwrap();
     let (d, ao): (Vec<f64>, Vec<f64>) = dist
@@ -79,12 +83,7 @@ fn ao_rises_with_the_distance_to_the_wall() {
 
     // With the default radius (a few spacings) the ranking holds where the wall is in reach.
     let (pts, normals, dist) = scenes::floor_and_wall(0.02, 0.5, 1.0, 0.5);
-    let b = bake(
-        scenes::cloud(pts, Some(normals)),
-        &BakeOptions::default(),
-        &Silent,
-    )
-    .unwrap();
+    let b = bake(scenes::cloud(pts, Some(normals)), &paper_opts(), &Silent).unwrap();
     let r = b.report.params["radius"].as_f64().unwrap();
     let (d, ao): (Vec<f64>, Vec<f64>) = dist
         .iter()
@@ -119,14 +118,9 @@ fn transformed(scene: &Scene, scale: f64, offset: f64) -> Scene {
 #[test]
 fn ao_does_not_depend_on_units_or_offsets() {
     let base = bunny_cloud(20_000);
-    let reference = bake(base.clone(), &BakeOptions::default(), &Silent).unwrap();
+    let reference = bake(base.clone(), &paper_opts(), &Silent).unwrap();
     for (scale, offset) in [(1.0, 1e6), (1e-3, 0.0), (1e3, 0.0), (1e3, 1e6)] {
-        let b = bake(
-            transformed(&base, scale, offset),
-            &BakeOptions::default(),
-            &Silent,
-        )
-        .unwrap();
+        let b = bake(transformed(&base, scale, offset), &paper_opts(), &Silent).unwrap();
         let mean = reference
             .ao
             .iter()
@@ -169,7 +163,7 @@ fn same_input_and_seed_give_identical_attributes_on_1_and_2_threads() {
     let opts = BakeOptions {
         points: Some(30_000),
         seed: 9,
-        ..Default::default()
+        ..paper_opts()
     };
     let run = |threads: usize, scene: Scene, opts: &BakeOptions| {
         let pool = rayon::ThreadPoolBuilder::new()
@@ -187,7 +181,7 @@ fn same_input_and_seed_give_identical_attributes_on_1_and_2_threads() {
     for normals in [NormalsMode::Pca, NormalsMode::Paper] {
         let o = BakeOptions {
             normals,
-            ..Default::default()
+            ..paper_opts()
         };
         assert_same(
             &run(1, cloud.clone(), &o),
@@ -241,7 +235,7 @@ fn stages_that_nothing_needs_do_not_run() {
         let opts = BakeOptions {
             normals,
             points: Some(2000),
-            ..Default::default()
+            ..paper_opts()
         };
         assert_eq!(Plan::new(&scene, &opts).stages, want, "{normals:?}");
         let b = bake(scene, &opts, &Silent).unwrap();
@@ -260,7 +254,7 @@ fn zero_given_normals_are_estimated_and_oriented_like_their_neighbours() {
     let given = normals.clone();
     let b = bake(
         scenes::cloud(pts.clone(), Some(normals)),
-        &BakeOptions::default(),
+        &paper_opts(),
         &Silent,
     )
     .unwrap();
@@ -297,7 +291,7 @@ fn pca_normals_agree_with_the_mesh_on_real_models() {
             cloud,
             &BakeOptions {
                 normals: NormalsMode::Pca,
-                ..Default::default()
+                ..paper_opts()
             },
             &Silent,
         )

@@ -92,7 +92,14 @@ fn bakes_the_bunny_mesh_with_a_report() {
     let res = bake(
         &scenes::bunny(),
         &out,
-        &["--points", "20000", "--report", report.to_str().unwrap()],
+        &[
+            "--method",
+            "paper",
+            "--points",
+            "20000",
+            "--report",
+            report.to_str().unwrap(),
+        ],
     );
     let b = assert_baked(&res, &out, 20_000);
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
@@ -269,7 +276,8 @@ fn bad_input_is_one_line_and_no_file() {
     for opts in [
         &["--value", "2"][..],
         &["--radius", "-1"],
-        &["--radius", "inf"],
+        // The paper's method is a neighbourhood method: no infinite radius.
+        &["--method", "paper", "--radius", "inf"],
         &["--method", "magic"],
         &["--effects", "ao,sparkle"],
         &["--k-smallest", "0"],

@@ -12,9 +12,11 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     /// The source paper's min-max normalised smallest angle (SPEC section 4).
-    #[default]
     Paper,
-    /// Highest neighbour elevation in S tangent-plane sectors (SPEC section 3).
+    /// Highest neighbour elevation in S tangent-plane sectors (SPEC section 3). The default:
+    /// on the accuracy bench's Pareto front, AO that means something at a few seconds per
+    /// million points.
+    #[default]
     Horizon,
     /// Monte-Carlo cosine-weighted rays against triangles or splats (SPEC section 3).
     Raycast,
