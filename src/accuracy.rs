@@ -79,7 +79,7 @@ pub fn run_setting(
             let knn = spacing::knn_grid(points, 8)?;
             let s = spacing::median_spacing(points, &knn).unwrap_or(radius * 1e-3);
             let pyramid = Pyramid::build(points, s, radius)?;
-            horizon::horizon_ao(&pyramid, points, normals, radius, sectors, false, &Silent)?.ao
+            horizon::horizon_ao(&pyramid, normals, radius, sectors, false, &Silent)?.ao
         }
         Setting::RaycastSplats { rays } => {
             let knn = spacing::knn_grid(points, ao::raycast::SPLAT_K + 1)?;

@@ -778,7 +778,6 @@ fn estimate(
         Index::Horizon { pyramid, radius } => {
             let r = ao::horizon::horizon_ao(
                 pyramid,
-                positions,
                 normals,
                 *radius,
                 opts.sectors,

@@ -13,6 +13,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 
 use crate::ao::AoError;
+use crate::index::pyramid::Candidates;
 use crate::index::Pyramid;
 use crate::progress::Observer;
 
@@ -21,8 +22,8 @@ use crate::progress::Observer;
 pub const PLANE_EPS: f32 = 1e-3;
 /// Most sectors.
 pub const MAX_SECTORS: usize = 256;
-/// Points per parallel task (and per progress report).
-const POINTS_PER_TASK: usize = 2048;
+/// Near cells per parallel task (and per progress report).
+const CELLS_PER_TASK: usize = 128;
 
 /// The estimator's output, in the order of the points given.
 #[derive(Debug, Clone, PartialEq)]
@@ -70,10 +71,12 @@ fn fast_atan2(y: f32, x: f32) -> f32 {
     }
 }
 
-/// Horizon AO of `points` (unit `normals`, same order) within `radius`, over `pyramid`.
+/// Horizon AO of the pyramid's points (unit `normals` in input order) within `radius`.
+///
+/// Points are visited cell by cell of the pyramid's near grid, and each cell gathers its
+/// candidates once ([`Pyramid::candidates_of_cell`]); the per-point loop then only measures.
 pub fn horizon_ao(
     pyramid: &Pyramid,
-    points: &[Vec3],
     normals: &[Vec3],
     radius: f32,
     sectors: usize,
@@ -90,54 +93,83 @@ pub fn horizon_ao(
             "horizon needs a positive radius, got {radius}"
         )));
     }
-    let tasks = points.len().div_ceil(POINTS_PER_TASK);
+    let grid = &pyramid.near;
+    if normals.len() != grid.len() {
+        return Err(AoError::BadParameter(format!(
+            "{} normals for {} points",
+            normals.len(),
+            grid.len()
+        )));
+    }
+    let pts = grid.sorted_positions();
+    let order = grid.order();
+    let cells = grid.cell_count();
+    let tasks = cells.div_ceil(CELLS_PER_TASK);
     let done = std::sync::atomic::AtomicUsize::new(0);
     let scale = sectors as f32 / std::f32::consts::TAU;
-    let results: Vec<Vec<(f32, Vec3)>> = (0..tasks)
+    let eps2 = PLANE_EPS * PLANE_EPS;
+    let results: Vec<Vec<(u32, f32, Vec3)>> = (0..tasks)
         .into_par_iter()
         .map(|task| {
             if observer.cancelled() {
                 return Err(AoError::Cancelled);
             }
-            let range = task * POINTS_PER_TASK..((task + 1) * POINTS_PER_TASK).min(points.len());
             let mut best = vec![0.0f32; sectors];
-            let mut out = Vec::with_capacity(range.len());
-            for i in range {
-                let p = points[i];
-                let n = normals[i];
-                let (t1, t2) = tangent_basis(n);
-                best.iter_mut().for_each(|b| *b = 0.0);
-                pyramid.for_each_candidate(p, radius, |v, d2| {
-                    let e = v.dot(n);
-                    // Above the plane, beyond the tolerance relative to the distance (this
-                    // also drops the point itself and coincident points, d2 = 0).
-                    if e <= 0.0 || e * e <= PLANE_EPS * PLANE_EPS * d2 {
-                        return;
+            let mut cands = Candidates::default();
+            let mut out = Vec::new();
+            for c in task * CELLS_PER_TASK..((task + 1) * CELLS_PER_TASK).min(cells) {
+                pyramid.candidates_of_cell(c, radius, &mut cands);
+                for j in grid.cell_points(c) {
+                    let p = pts[j];
+                    let i = order[j];
+                    let n = normals[i as usize];
+                    let (t1, t2) = tangent_basis(n);
+                    best.iter_mut().for_each(|b| *b = 0.0);
+                    for k in 0..cands.len() {
+                        let v = Vec3::new(cands.x[k] - p.x, cands.y[k] - p.y, cands.z[k] - p.z);
+                        let d2 = v.length_squared();
+                        let e = v.dot(n);
+                        // In this candidate's shell, above the plane beyond the tolerance
+                        // relative to the distance (which also drops the point itself).
+                        if (d2 < cands.lo2[k])
+                            | (d2 >= cands.hi2[k])
+                            | (e <= 0.0)
+                            | (e * e <= eps2 * d2)
+                        {
+                            continue;
+                        }
+                        let s2 = e * e / d2;
+                        let az = fast_atan2(v.dot(t2), v.dot(t1)) + std::f32::consts::PI;
+                        let s = ((az * scale) as usize).min(sectors - 1);
+                        if s2 > best[s] {
+                            best[s] = s2;
+                        }
                     }
-                    let s2 = e * e / d2;
-                    let az = fast_atan2(v.dot(t2), v.dot(t1)) + std::f32::consts::PI;
-                    let k = ((az * scale) as usize).min(sectors - 1);
-                    if s2 > best[k] {
-                        best[k] = s2;
-                    }
-                });
-                let ao = 1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / sectors as f32;
-                let bent = if want_bent {
-                    bent_from_sectors(&best, n, t1, t2)
-                } else {
-                    Vec3::ZERO
-                };
-                out.push((ao.clamp(0.0, 1.0), bent));
+                    let ao = 1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / sectors as f32;
+                    let bent = if want_bent {
+                        bent_from_sectors(&best, n, t1, t2)
+                    } else {
+                        Vec3::ZERO
+                    };
+                    out.push((i, ao.clamp(0.0, 1.0), bent));
+                }
             }
             let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             observer.progress(finished as f32 / tasks.max(1) as f32);
             Ok(out)
         })
         .collect::<Result<_, _>>()?;
-    let flat: Vec<(f32, Vec3)> = results.into_iter().flatten().collect();
+    let mut ao = vec![1.0f32; grid.len()];
+    let mut bent = want_bent.then(|| vec![Vec3::ZERO; grid.len()]);
+    for (i, a, b) in results.into_iter().flatten() {
+        ao[i as usize] = a;
+        if let Some(bent) = &mut bent {
+            bent[i as usize] = b;
+        }
+    }
     Ok(HorizonAo {
-        ao: flat.iter().map(|r| r.0).collect(),
-        bent_normals: want_bent.then(|| flat.iter().map(|r| r.1).collect()),
+        ao,
+        bent_normals: bent,
     })
 }
 
@@ -238,7 +270,7 @@ mod tests {
         let r = 0.05;
         let pyr = Pyramid::build(&pts, r, r).unwrap();
         assert!(pyr.levels.is_empty());
-        let got = horizon_ao(&pyr, &pts, &normals, r, 8, false, &crate::progress::Silent)
+        let got = horizon_ao(&pyr, &normals, r, 8, false, &crate::progress::Silent)
             .unwrap()
             .ao;
         let want = brute(&pts, &normals, r, 8);

@@ -22,6 +22,8 @@ use crate::index::{Grid, GridError};
 
 /// Shell radius in cells of its level (see the module documentation).
 pub const RATIO: f32 = 2.0;
+/// A near cell's centre to its farthest corner, in near cells (sqrt 3, with a margin).
+const NEAR_CELL_REACH: f32 = 0.87 * 2.0 + 0.01;
 /// Most levels; a radius beyond `near_radius 2^MAX_LEVELS` is capped by the scene's extent.
 const MAX_LEVELS: usize = 24;
 
@@ -55,7 +57,8 @@ impl Pyramid {
         let near_radius = (RATIO * 2.0 * base_cell).min(reach.max(base_cell));
         let near = Grid::build(points, near_radius)?;
         let mut levels = Vec::new();
-        let mut cell = 2.0 * base_cell;
+        // The first level's shell starts where the near field ends.
+        let mut cell = near_radius * 2.0 / RATIO;
         let mut covered = near_radius;
         // Representatives of the level below: (position, weight).
         let mut reps: Vec<(Vec3, f32)> = points.iter().map(|p| (*p, 1.0)).collect();
@@ -65,7 +68,9 @@ impl Pyramid {
             let inner = (covered - 0.87 * cell).max(0.0);
             let positions: Vec<Vec3> = reps.iter().map(|r| r.0).collect();
             levels.push(Level {
-                reps: Grid::build(&positions, outer)?,
+                // The cell also covers a near cell's extent, so that one 3x3x3 block around
+                // a near cell's centre holds the shell of every point in that near cell.
+                reps: Grid::build(&positions, outer + NEAR_CELL_REACH * near_radius)?,
                 inner,
                 outer,
             });
@@ -100,6 +105,75 @@ impl Pyramid {
                     f(reps[j] - p, d2)
                 }
             });
+        }
+    }
+}
+
+/// Occluder candidates shared by the points of one near cell, as arrays (structure of
+/// arrays, so the per-point loop streams them): a candidate counts for a point only when its
+/// squared distance lies in `[lo2, hi2)`.
+#[derive(Debug, Default, Clone)]
+pub struct Candidates {
+    pub x: Vec<f32>,
+    pub y: Vec<f32>,
+    pub z: Vec<f32>,
+    pub lo2: Vec<f32>,
+    pub hi2: Vec<f32>,
+}
+
+impl Candidates {
+    fn clear(&mut self) {
+        self.x.clear();
+        self.y.clear();
+        self.z.clear();
+        self.lo2.clear();
+        self.hi2.clear();
+    }
+
+    fn push(&mut self, p: Vec3, lo2: f32, hi2: f32) {
+        self.x.push(p.x);
+        self.y.push(p.y);
+        self.z.push(p.z);
+        self.lo2.push(lo2);
+        self.hi2.push(hi2);
+    }
+
+    pub fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.x.is_empty()
+    }
+}
+
+impl Pyramid {
+    /// Fills `out` with the candidates of every point of near cell `c` (within `radius`):
+    /// the grid lookups are done once per cell instead of once per point.
+    pub fn candidates_of_cell(&self, c: usize, radius: f32, out: &mut Candidates) {
+        out.clear();
+        let near = self.near_radius.min(radius);
+        let pts = self.near.sorted_positions();
+        for run in self.near.neighbour_runs(c).iter() {
+            for &q in &pts[run.clone()] {
+                out.push(q, -1.0, near * near);
+            }
+        }
+        let cell = self.near.cell_points(c);
+        let centre =
+            pts[cell.clone()].iter().fold(Vec3::ZERO, |a, p| a + *p) / cell.len().max(1) as f32;
+        for level in &self.levels {
+            if level.inner >= radius {
+                break;
+            }
+            let outer = level.outer.min(radius);
+            let (lo2, hi2) = (level.inner * level.inner, outer * outer);
+            let reps = level.reps.sorted_positions();
+            for run in level.reps.neighbour_runs_of_point(centre).iter() {
+                for &q in &reps[run.clone()] {
+                    out.push(q, lo2, hi2);
+                }
+            }
         }
     }
 }
