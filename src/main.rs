@@ -127,6 +127,22 @@ struct BakeArgs {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Raycast throughput: occlusion rays per second against a mesh (BVH built before the
+    /// clock starts), the figure compared with Embree by scripts/bench_embree.py.
+    Rays {
+        #[arg(long, default_value = "assets/bunny.ply")]
+        model: PathBuf,
+        #[arg(long, default_value_t = 100_000)]
+        points: usize,
+        #[arg(long, default_value_t = 64)]
+        rays: usize,
+        /// Ray length as a fraction of the bounding-box diagonal (`inf` for unbounded).
+        #[arg(long, default_value = "0.25")]
+        radius: String,
+        /// Runs (the best is reported).
+        #[arg(long, default_value_t = 3)]
+        runs: usize,
+    },
     /// What accuracy costs in time: every estimator setting against closed forms and against
     /// raycast on the mesh; writes DIR/accuracy.md and DIR/accuracy.png.
     Accuracy {
@@ -187,6 +203,13 @@ fn main() -> ExitCode {
         Command::Bench(BenchCommand::PaperTable { model, sizes, runs }) => {
             bench_paper_table(&model, &sizes, runs)
         }
+        Command::Bench(BenchCommand::Rays {
+            model,
+            points,
+            rays,
+            radius,
+            runs,
+        }) => bench_rays(&model, points, rays, &radius, runs),
         Command::Bench(BenchCommand::Accuracy {
             out,
             models,
@@ -408,4 +431,65 @@ fn machine() -> String {
         "{cpu}, {} threads, no GPU used",
         rayon::current_num_threads()
     )
+}
+
+fn bench_rays(
+    model: &Path,
+    points: usize,
+    rays: usize,
+    radius: &str,
+    runs: usize,
+) -> anyhow::Result<()> {
+    use aobake::ao::raycast::{raycast_ao, RayScene};
+    let scene = aobake::io::read_path(model)?;
+    if !scene.is_mesh() {
+        bail!("{}: the ray bench needs a mesh", model.display());
+    }
+    let samples = aobake::geometry::sampling::sample_mesh(&scene, points, 1)?;
+    let diag = aobake::geometry::diagonal(&scene.positions);
+    let r = if radius == "inf" {
+        f32::INFINITY
+    } else {
+        radius
+            .parse::<f32>()
+            .with_context(|| format!("--radius: {radius:?} is not a number"))?
+            * diag
+    };
+    let build = Instant::now();
+    let rs = RayScene::triangles(&scene.positions, &scene.triangles)?;
+    let build_s = build.elapsed().as_secs_f64();
+    let mut best = f64::INFINITY;
+    let mut mean_ao = 0.0;
+    for _ in 0..runs.max(1) {
+        let start = Instant::now();
+        let out = raycast_ao(
+            &rs,
+            &samples.positions,
+            &samples.normals,
+            r,
+            rays,
+            1,
+            false,
+            &Silent,
+        )?;
+        best = best.min(start.elapsed().as_secs_f64());
+        mean_ao = out.ao.iter().map(|a| *a as f64).sum::<f64>() / out.ao.len() as f64;
+    }
+    let total = (points * rays) as f64;
+    println!(
+        "{}",
+        serde_json::json!({
+            "model": model.display().to_string(),
+            "triangles": scene.triangles.len(),
+            "points": points,
+            "rays_per_point": rays,
+            "radius": if r.is_finite() { serde_json::json!(r) } else { serde_json::json!("inf") },
+            "bvh_build_seconds": build_s,
+            "seconds": best,
+            "rays_per_second": total / best,
+            "mean_ao": mean_ao,
+            "threads": rayon::current_num_threads(),
+        })
+    );
+    Ok(())
 }

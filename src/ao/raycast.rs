@@ -43,16 +43,13 @@ pub const MAX_RAYS: usize = 65_536;
 /// What rays can hit.
 #[derive(Debug, Clone)]
 enum Prims {
-    /// Per triangle: a vertex and two edges (Moller-Trumbore).
-    Triangles {
-        v0: Vec<Vec3>,
-        e1: Vec<Vec3>,
-        e2: Vec<Vec3>,
-    },
-    /// Per splat: centre, unit normal, radius.
+    /// Per triangle, in the BVH's leaf order: a vertex and two edges (Moller-Trumbore).
+    Triangles { tri: Vec<[Vec3; 3]> },
+    /// Per splat, in the BVH's leaf order: centre, unit normal, radius, and the point it
+    /// belongs to (its index in the caller's order). `radius` keeps the caller's order too,
+    /// for the ray origins.
     Splats {
-        centre: Vec<Vec3>,
-        normal: Vec<Vec3>,
+        disk: Vec<(Vec3, Vec3, f32, u32)>,
         radius: Vec<f32>,
     },
 }
@@ -94,15 +91,6 @@ impl RayScene {
             )));
         }
         let corner = |t: &[u32; 3], k: usize| positions[t[k] as usize];
-        let v0: Vec<Vec3> = triangles.iter().map(|t| corner(t, 0)).collect();
-        let e1: Vec<Vec3> = triangles
-            .iter()
-            .map(|t| corner(t, 1) - corner(t, 0))
-            .collect();
-        let e2: Vec<Vec3> = triangles
-            .iter()
-            .map(|t| corner(t, 2) - corner(t, 0))
-            .collect();
         let bounds: Vec<(Vec3, Vec3)> = triangles
             .iter()
             .map(|t| {
@@ -110,9 +98,19 @@ impl RayScene {
                 (a.min(b).min(c), a.max(b).max(c))
             })
             .collect();
+        let bvh = Bvh::build(&bounds);
+        let tri = bvh
+            .order
+            .iter()
+            .map(|&i| {
+                let t = &triangles[i as usize];
+                let a = corner(t, 0);
+                [a, corner(t, 1) - a, corner(t, 2) - a]
+            })
+            .collect();
         Ok(RayScene {
-            bvh: Bvh::build(&bounds),
-            prims: Prims::Triangles { v0, e1, e2 },
+            bvh,
+            prims: Prims::Triangles { tri },
             diagonal: crate::geometry::diagonal(positions),
             ground: None,
         })
@@ -130,11 +128,19 @@ impl RayScene {
                 (c - h, c + h)
             })
             .collect();
+        let bvh = Bvh::build(&bounds);
+        let disk = bvh
+            .order
+            .iter()
+            .map(|&i| {
+                let i = i as usize;
+                (points[i], normals[i], radii[i], i as u32)
+            })
+            .collect();
         RayScene {
-            bvh: Bvh::build(&bounds),
+            bvh,
             prims: Prims::Splats {
-                centre: points.to_vec(),
-                normal: normals.to_vec(),
+                disk,
                 radius: radii.to_vec(),
             },
             diagonal: crate::geometry::diagonal(points),
@@ -174,19 +180,13 @@ impl RayScene {
             }
         }
         match &self.prims {
-            Prims::Triangles { v0, e1, e2 } => self.bvh.any_hit(origin, dir, t_max, |i| {
-                let i = i as usize;
-                hit_triangle(origin, dir, t_max, v0[i], e1[i], e2[i])
+            Prims::Triangles { tri } => self.bvh.any_hit(origin, dir, t_max, |k| {
+                let [v0, e1, e2] = tri[k];
+                hit_triangle(origin, dir, t_max, v0, e1, e2)
             }),
-            Prims::Splats {
-                centre,
-                normal,
-                radius,
-            } => self.bvh.any_hit(origin, dir, t_max, |i| {
-                i != skip && {
-                    let i = i as usize;
-                    hit_disk(origin, dir, t_min, t_max, centre[i], normal[i], radius[i])
-                }
+            Prims::Splats { disk, .. } => self.bvh.any_hit(origin, dir, t_max, |k| {
+                let (c, m, r, owner) = disk[k];
+                owner != skip && hit_disk(origin, dir, t_min, t_max, c, m, r)
             }),
         }
     }
@@ -387,11 +387,7 @@ pub fn floor_losses(
     };
     let floor_only = RayScene {
         bvh: Bvh::build(&[]),
-        prims: Prims::Triangles {
-            v0: Vec::new(),
-            e1: Vec::new(),
-            e2: Vec::new(),
-        },
+        prims: Prims::Triangles { tri: Vec::new() },
         diagonal: scene.diagonal,
         ground: Some(ground),
     };
@@ -475,9 +471,14 @@ mod tests {
             .flat_map(|c| [c[0], c[0] + (c[1] - c[0]) * 0.2, c[0] + (c[2] - c[0]) * 0.2])
             .collect();
         let scene = RayScene::triangles(&verts, &tris).unwrap();
-        let Prims::Triangles { v0, e1, e2 } = &scene.prims else {
-            unreachable!()
-        };
+        // The oracle keeps the caller's order: every triangle, straight from the vertices.
+        let all: Vec<[Vec3; 3]> = tris
+            .iter()
+            .map(|t| {
+                let a = verts[t[0] as usize];
+                [a, verts[t[1] as usize] - a, verts[t[2] as usize] - a]
+            })
+            .collect();
         let mut hits = 0;
         for _ in 0..3000 {
             let o = Vec3::new(rng.random(), rng.random(), rng.random());
@@ -492,7 +493,9 @@ mod tests {
             } else {
                 rng.random()
             };
-            let want = (0..tris.len()).any(|i| hit_triangle(o, d, t_max, v0[i], e1[i], e2[i]));
+            let want = all
+                .iter()
+                .any(|&[v0, e1, e2]| hit_triangle(o, d, t_max, v0, e1, e2));
             assert_eq!(scene.occluded(o, d, t_max, u32::MAX, 0.0), want);
             hits += want as usize;
         }

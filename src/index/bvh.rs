@@ -9,7 +9,7 @@
 //! same flat arrays, and the only query needed is "is anything hit closer than t_max"; a
 //! binned-SAH builder and a stack traversal are a couple of hundred lines, measured in the README.
 
-use glam::Vec3;
+use glam::{Vec3, Vec3A};
 
 /// Bins per axis of the SAH sweep.
 const BINS: usize = 16;
@@ -93,39 +93,46 @@ impl Bvh {
         }
     }
 
-    /// True when `hit(prim)` holds for a primitive whose leaf box the ray meets within
-    /// `[0, t_max]`; `hit` gets the caller's primitive index and decides the exact test.
+    /// True when `hit(k)` holds for a primitive whose leaf box the ray meets within
+    /// `[0, t_max]`. `k` is the primitive's position in leaf order (`order[k]` is the caller's
+    /// index): callers keep their primitive data in leaf order so a leaf is one contiguous
+    /// read. Children are tested before they are pushed, so a missed box costs no stack trip.
     #[inline]
     pub fn any_hit(
         &self,
         origin: Vec3,
         dir: Vec3,
         t_max: f32,
-        mut hit: impl FnMut(u32) -> bool,
+        mut hit: impl FnMut(usize) -> bool,
     ) -> bool {
         if self.order.is_empty() {
             return false;
         }
-        let inv = dir.recip();
+        let inv = safe_inverse(dir);
+        let origin = Vec3A::from(origin);
+        if !slab(&self.nodes[0], origin, inv, t_max) {
+            return false;
+        }
         let mut stack = [0u32; MAX_DEPTH + 4];
         let mut top = 1usize;
         while top > 0 {
             top -= 1;
             let node = &self.nodes[stack[top] as usize];
-            if !slab(node, origin, inv, t_max) {
-                continue;
-            }
             if node.count > 0 {
                 let first = node.first as usize;
-                for &prim in &self.order[first..first + node.count as usize] {
-                    if hit(prim) {
+                for k in first..first + node.count as usize {
+                    if hit(k) {
                         return true;
                     }
                 }
-            } else if top + 2 <= stack.len() {
-                stack[top] = node.first;
-                stack[top + 1] = node.first + 1;
-                top += 2;
+                continue;
+            }
+            let left = node.first as usize;
+            for child in [left + 1, left] {
+                if top < stack.len() && slab(&self.nodes[child], origin, inv, t_max) {
+                    stack[top] = child as u32;
+                    top += 1;
+                }
             }
         }
         false
@@ -133,16 +140,26 @@ impl Bvh {
 }
 
 #[inline]
-fn slab(node: &BvhNode, o: Vec3, inv: Vec3, t_max: f32) -> bool {
-    let t0 = (Vec3::from(node.min) - o) * inv;
-    let t1 = (Vec3::from(node.max) - o) * inv;
-    let lo = t0.min(t1);
-    let hi = t0.max(t1);
-    // NaN (a zero direction component with the origin on a slab) compares false in min/max
-    // of glam's per-lane f32::min/max, which return the other operand: the axis is ignored.
-    let enter = lo.max_element().max(0.0);
-    let exit = hi.min_element().min(t_max);
+fn slab(node: &BvhNode, o: Vec3A, inv: Vec3A, t_max: f32) -> bool {
+    let t0 = (Vec3A::from_array(node.min) - o) * inv;
+    let t1 = (Vec3A::from_array(node.max) - o) * inv;
+    let enter = t0.min(t1).max_element().max(0.0);
+    let exit = t0.max(t1).min_element().min(t_max);
     enter <= exit
+}
+
+/// `1 / dir` without infinities: a zero component becomes a huge finite slope, so that a box
+/// face through the origin gives 0 * slope = 0 instead of NaN (SIMD min/max do not skip NaN).
+#[inline]
+fn safe_inverse(dir: Vec3) -> Vec3A {
+    let tiny = 1e-30f32;
+    let d = Vec3A::from(dir);
+    let fixed = Vec3A::select(
+        d.abs().cmplt(Vec3A::splat(tiny)),
+        Vec3A::splat(tiny).copysign(d),
+        d,
+    );
+    fixed.recip()
 }
 
 fn split(
@@ -320,10 +337,13 @@ mod tests {
                     max: hi.into(),
                     count: 1,
                 };
-                slab(&node, o, d.recip(), t_max)
+                slab(&node, Vec3A::from(o), safe_inverse(d), t_max)
             };
             let want = (0..=target).any(enters);
-            let got = bvh.any_hit(o, d, t_max, |i| i <= target && enters(i));
+            let got = bvh.any_hit(o, d, t_max, |k| {
+                let i = bvh.order[k];
+                i <= target && enters(i)
+            });
             assert_eq!(got, want);
         }
     }
