@@ -264,6 +264,8 @@ pub struct Row {
     /// For `paper`: errors after the best affine fit.
     pub affine: Option<Errors>,
     pub seconds_per_million: f64,
+    /// Whether the reference varies, so that a rank correlation means something.
+    pub ranked: bool,
 }
 
 /// Runs every setting on every case.
@@ -287,6 +289,10 @@ pub fn measure(cases: &[Case], settings: &[Setting], seed: u64) -> Result<Vec<Ro
                 affine: (setting == Setting::Paper)
                     .then(|| Errors::after_affine_fit(&est, &case.reference)),
                 seconds_per_million: seconds / case.points.len().max(1) as f64 * 1e6,
+                ranked: case
+                    .reference
+                    .iter()
+                    .any(|r| (r - case.reference[0]).abs() > 1e-6),
             });
             tracing::info!(case = %case.name, setting = %setting.label(), "measured");
         }
@@ -308,7 +314,13 @@ pub fn summary(rows: &[Row], settings: &[Setting]) -> Vec<(Setting, f64, f64, f6
                 .map(|r| r.affine.unwrap_or(r.errors).mae)
                 .sum::<f64>()
                 / n;
-            let rho = mine.iter().map(|r| r.errors.spearman).sum::<f64>() / n;
+            // Rank correlation means nothing against a constant truth (the sphere, the plane).
+            let ranked: Vec<f64> = mine
+                .iter()
+                .filter(|r| r.ranked)
+                .map(|r| r.errors.spearman)
+                .collect();
+            let rho = ranked.iter().sum::<f64>() / ranked.len().max(1) as f64;
             let t = mine.iter().map(|r| r.seconds_per_million).sum::<f64>() / n;
             (setting, mae, rho, t, false)
         })
@@ -333,7 +345,7 @@ pub fn markdown(rows: &[Row], settings: &[Setting], cases: &[Case], machine: &st
     );
     let _ = writeln!(
         md,
-        "## Summary (mean over the cases; `paper` after the best affine fit)\n"
+        "## Summary (mean over the cases; `paper` after the best affine fit; Spearman over the cases whose truth varies)\n"
     );
     let _ = writeln!(
         md,

@@ -21,7 +21,7 @@ use rayon::prelude::*;
 use crate::index::{Grid, GridError};
 
 /// Shell radius in cells of its level (see the module documentation).
-pub const RATIO: f32 = 2.0;
+pub const RATIO: f32 = 3.0;
 /// A near cell's centre to its farthest corner, in near cells (sqrt 3, with a margin).
 const NEAR_CELL_REACH: f32 = 0.87 * 2.0 + 0.01;
 /// Most levels; a radius beyond `near_radius 2^MAX_LEVELS` is capped by the scene's extent.
@@ -178,7 +178,10 @@ impl Pyramid {
     }
 }
 
-/// One representative (the weighted centroid) per occupied cell of size `cell`.
+/// One representative per occupied cell of size `cell`: the member nearest the cell's weighted
+/// centroid, carrying the cell's weight. A real surface point, not the centroid itself: the
+/// centroid of a curved patch lies off the surface, on the concave side, where it would stand
+/// in front of a viewer inside the curve and add occlusion that is not there.
 fn coarsen(reps: &[(Vec3, f32)], cell: f32) -> Result<Vec<(Vec3, f32)>, GridError> {
     let positions: Vec<Vec3> = reps.iter().map(|r| r.0).collect();
     let grid = Grid::build(&positions, cell)?;
@@ -193,7 +196,17 @@ fn coarsen(reps: &[(Vec3, f32)], cell: f32) -> Result<Vec<(Vec3, f32)>, GridErro
                 sum += p.as_dvec3() * wj as f64;
                 w += wj as f64;
             }
-            ((sum / w).as_vec3(), w as f32)
+            let centroid = (sum / w).as_vec3();
+            let nearest = grid
+                .cell_points(c)
+                .map(|j| reps[order[j] as usize].0)
+                .min_by(|a, b| {
+                    (*a - centroid)
+                        .length_squared()
+                        .total_cmp(&(*b - centroid).length_squared())
+                })
+                .unwrap_or(centroid);
+            (nearest, w as f32)
         })
         .collect())
 }
