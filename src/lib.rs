@@ -11,3 +11,4 @@ pub mod options;
 pub mod plan;
 pub mod progress;
 pub mod scene;
+pub mod service;

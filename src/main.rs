@@ -34,6 +34,53 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Serve the HTTP API (jobs, health, metrics, OpenAPI at /openapi.json).
+    Serve(ServeArgs),
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// Address to listen on. Without --auth-tokens keep it on loopback.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    listen: std::net::SocketAddr,
+    /// Workers [default: one per device found].
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Jobs that may wait for a worker; more get 429.
+    #[arg(long, default_value_t = 64)]
+    queue_capacity: usize,
+    /// Largest model (request body) in bytes; larger gets 413.
+    #[arg(long, default_value_t = 64 << 20)]
+    max_body: usize,
+    /// Most points of one job (input points, or samples of a mesh); more gets 413.
+    #[arg(long, default_value_t = 5_000_000)]
+    max_points: usize,
+    /// Most bytes of inputs of queued and running jobs together; more gets 429.
+    #[arg(long, default_value_t = 512 << 20)]
+    max_queued_bytes: usize,
+    /// Most bytes of results kept; past it the oldest finished jobs go before their TTL.
+    #[arg(long, default_value_t = 1 << 30)]
+    max_result_bytes: usize,
+    /// Seconds a finished job and its result are kept.
+    #[arg(long, default_value_t = 600)]
+    result_ttl: u64,
+    /// Seconds running jobs may take to finish after SIGTERM before they are cancelled.
+    #[arg(long, default_value_t = 30)]
+    shutdown_grace: u64,
+    /// Bearer tokens, one per line (re-read on SIGHUP); required on every /v1 route.
+    #[arg(long)]
+    auth_tokens: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "text")]
+    log_format: LogFormat,
+    /// Tests only: lets requests name the `test-hook` parameter (a worker panic, a held job).
+    #[arg(long, hide = true)]
+    test_hooks: bool,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -161,8 +208,13 @@ fn main() -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    init_logging(cli.verbose);
+    let log_format = match &cli.command {
+        Command::Serve(args) => Some(args.log_format),
+        _ => None,
+    };
+    init_logging(cli.verbose, log_format);
     let result = match cli.command {
+        Command::Serve(args) => run_serve(args),
         Command::Bake(args) => run_bake(*args),
         Command::Bench(BenchCommand::PaperTable { model, sizes, runs }) => {
             bench_paper_table(&model, &sizes, runs)
@@ -177,19 +229,42 @@ fn main() -> ExitCode {
     }
 }
 
-fn init_logging(verbose: u8) {
-    let default = match verbose {
-        0 => "warn",
-        1 => "info",
+/// Logs on stderr. The service (`log_format` set) logs requests and jobs at info by default,
+/// as text or as JSON lines for a log collector.
+fn init_logging(verbose: u8, log_format: Option<LogFormat>) {
+    let default = match (verbose, log_format) {
+        (0, None) => "warn",
+        (0 | 1, _) => "info",
         _ => "debug",
     };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    tracing_subscriber::fmt()
+    let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .init();
+        .with_writer(std::io::stderr);
+    match log_format {
+        Some(LogFormat::Json) => builder.json().init(),
+        _ => builder.with_ansi(std::io::stderr().is_terminal()).init(),
+    }
+}
+
+fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
+    use std::time::Duration;
+    let config = aobake::service::ServiceConfig {
+        listen: args.listen,
+        workers: args.workers,
+        queue_capacity: args.queue_capacity,
+        max_body: args.max_body,
+        max_points: args.max_points,
+        max_queued_bytes: args.max_queued_bytes,
+        max_result_bytes: args.max_result_bytes,
+        result_ttl: Duration::from_secs(args.result_ttl),
+        shutdown_grace: Duration::from_secs(args.shutdown_grace),
+        auth_tokens: args.auth_tokens,
+        test_hooks: args.test_hooks,
+    };
+    aobake::service::run(config)?;
+    Ok(())
 }
 
 /// The bake options through the same names as the HTTP API's query parameters, so the CLI and

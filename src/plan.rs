@@ -41,6 +41,9 @@ pub enum BakeError {
     Ao(#[from] AoError),
     #[error("invalid option: {0}")]
     BadOption(String),
+    /// The input (or the sample count asked of a mesh) exceeds the caller's point limit.
+    #[error("{points} points exceed the limit of {limit}")]
+    TooManyPoints { points: usize, limit: usize },
 }
 
 /// How the neighbourhood radius is given.
@@ -556,10 +559,44 @@ pub fn bake_bytes(
     opts: &BakeOptions,
     observer: &dyn Observer,
 ) -> Result<(Vec<u8>, Report), BakeError> {
+    bake_bytes_limited(
+        bytes,
+        in_format,
+        base_dir,
+        out_format,
+        opts,
+        usize::MAX,
+        observer,
+    )
+}
+
+/// [`bake_bytes`] that refuses, right after decoding, a job of more than `max_points` points
+/// (the input's points, or the samples asked of a mesh) with [`BakeError::TooManyPoints`]: the
+/// service bounds a worker's memory this way before any per-point stage allocates.
+pub fn bake_bytes_limited(
+    bytes: &[u8],
+    in_format: io::InputFormat,
+    base_dir: Option<&Path>,
+    out_format: io::OutputFormat,
+    opts: &BakeOptions,
+    max_points: usize,
+    observer: &dyn Observer,
+) -> Result<(Vec<u8>, Report), BakeError> {
     opts.validate()?;
     let mut report = Report::new(opts);
     let scene = run_stage(&mut report, StageName::Decode, observer, |d| {
         let s = io::read_bytes(bytes, in_format, base_dir)?;
+        let points = if s.is_mesh() {
+            opts.points.unwrap_or(DEFAULT_MESH_POINTS)
+        } else {
+            s.len()
+        };
+        if points > max_points {
+            return Err(BakeError::TooManyPoints {
+                points,
+                limit: max_points,
+            });
+        }
         d.insert("vertices".into(), s.len().into());
         d.insert("triangles".into(), s.triangles.len().into());
         Ok(s)

@@ -1,0 +1,725 @@
+openapi: 3.1.0
+info:
+  title: aobake
+  description: 'Bake ambient occlusion into point clouds: glTF POINTS with the AO in vertex colours. Errors are application/problem+json (RFC 9457).'
+  version: 0.1.0
+paths:
+  /healthz:
+    get:
+      tags:
+      - ops
+      summary: The same as `/livez`.
+      operationId: healthz
+      responses:
+        '200':
+          description: Alive
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Alive'
+  /livez:
+    get:
+      tags:
+      - ops
+      summary: Alive (the process answers).
+      operationId: livez
+      responses:
+        '200':
+          description: Alive
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Alive'
+  /metrics:
+    get:
+      tags:
+      - ops
+      summary: Prometheus metrics (text exposition format).
+      operationId: metrics
+      responses:
+        '200':
+          description: Prometheus text
+          content:
+            text/plain; version=0.0.4:
+              schema:
+                type: string
+  /openapi.json:
+    get:
+      tags:
+      - ops
+      summary: This document.
+      operationId: openapi_json
+      responses:
+        '200':
+          description: The OpenAPI 3.1 document
+          content:
+            application/json:
+              schema:
+                type: object
+  /readyz:
+    get:
+      tags:
+      - ops
+      summary: 'Ready: a worker is up and jobs are accepted. Lists the devices and their workers.'
+      operationId: readyz
+      responses:
+        '200':
+          description: Ready
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Ready'
+        '503':
+          description: No worker is up, or shutting down
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Ready'
+  /v1/bake:
+    post:
+      tags:
+      - jobs
+      summary: 'Bake synchronously: the same queue (and 429) as `/v1/jobs`, the asset as the response.'
+      operationId: bake_sync
+      parameters:
+      - name: method
+        in: query
+        description: 'The estimator: `paper`, `horizon` or `raycast`.'
+        required: false
+        schema:
+          type: string
+      - name: radius
+        in: query
+        description: Neighbourhood radius in world units (`inf` where the method allows it).
+        required: false
+        schema:
+          type: string
+      - name: radius-scale
+        in: query
+        description: Radius as a multiple of the median nearest-neighbour spacing.
+        required: false
+        schema:
+          type: number
+          format: float
+      - name: value
+        in: query
+        description: 'AO intensity in [0, 1]: brightness = 1 - value * (1 - AO).'
+        required: false
+        schema:
+          type: number
+          format: float
+      - name: points
+        in: query
+        description: Points to sample from a mesh (default 100000).
+        required: false
+        schema:
+          type: integer
+          format: int64
+          minimum: 0
+      - name: seed
+        in: query
+        description: Seed of the mesh sampling.
+        required: false
+        schema:
+          type: integer
+          format: int64
+          minimum: 0
+      - name: rays
+        in: query
+        description: Rays per point for `raycast`.
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: sectors
+        in: query
+        description: Azimuth sectors for `horizon`.
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: normals
+        in: query
+        description: 'Normals: `auto`, `keep`, `pca` or `paper`.'
+        required: false
+        schema:
+          type: string
+      - name: normals-k
+        in: query
+        description: Neighbours per point for PCA normals.
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: effects
+        in: query
+        description: 'Effects, comma separated: `ao`, `bent_normals`, `ground`, `multibounce`.'
+        required: false
+        schema:
+          type: string
+      - name: up
+        in: query
+        description: 'Up axis for the ground effect: `y` or `z`.'
+        required: false
+        schema:
+          type: string
+      - name: device
+        in: query
+        description: '`auto`, `cpu` or `gpu`: the kind of worker that may run the job.'
+        required: false
+        schema:
+          type: string
+      - name: plane-band
+        in: query
+        description: 'paper: plane test bound, `radius` or `literal`.'
+        required: false
+        schema:
+          type: string
+      - name: angle-max
+        in: query
+        description: 'paper: the angle that maps to fully open, `data` or degrees.'
+        required: false
+        schema:
+          type: string
+      - name: k-smallest
+        in: query
+        description: 'paper: average the k smallest angles.'
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: output
+        in: query
+        description: |-
+          The result's format: `glb` (default, `model/gltf-binary`) or `gltf` (`model/gltf+json`,
+          buffer embedded).
+        required: false
+        schema:
+          type: string
+      requestBody:
+        description: The model; `Content-Type` names its format.
+        content:
+          application/x-ply: {}
+          model/gltf+json: {}
+          model/gltf-binary: {}
+          model/obj: {}
+          model/vnd.usda: {}
+          model/vnd.usdz+zip: {}
+          text/plain: {}
+      responses:
+        '200':
+          description: The baked asset
+          content:
+            model/gltf-binary: {}
+            model/gltf+json: {}
+        '400':
+          description: Bad option
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '401':
+          description: Missing or unknown bearer token
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Body or point count over the limit
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unknown format
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: The model cannot be read or is invalid
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: Queue full
+          headers:
+            Retry-After:
+              schema:
+                type: integer
+                format: int64
+                minimum: 0
+              description: Seconds
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '500':
+          description: The worker failed
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: No worker, or shutting down
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+  /v1/jobs:
+    post:
+      tags:
+      - jobs
+      summary: Submit a bake job.
+      operationId: create_job
+      parameters:
+      - name: method
+        in: query
+        description: 'The estimator: `paper`, `horizon` or `raycast`.'
+        required: false
+        schema:
+          type: string
+      - name: radius
+        in: query
+        description: Neighbourhood radius in world units (`inf` where the method allows it).
+        required: false
+        schema:
+          type: string
+      - name: radius-scale
+        in: query
+        description: Radius as a multiple of the median nearest-neighbour spacing.
+        required: false
+        schema:
+          type: number
+          format: float
+      - name: value
+        in: query
+        description: 'AO intensity in [0, 1]: brightness = 1 - value * (1 - AO).'
+        required: false
+        schema:
+          type: number
+          format: float
+      - name: points
+        in: query
+        description: Points to sample from a mesh (default 100000).
+        required: false
+        schema:
+          type: integer
+          format: int64
+          minimum: 0
+      - name: seed
+        in: query
+        description: Seed of the mesh sampling.
+        required: false
+        schema:
+          type: integer
+          format: int64
+          minimum: 0
+      - name: rays
+        in: query
+        description: Rays per point for `raycast`.
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: sectors
+        in: query
+        description: Azimuth sectors for `horizon`.
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: normals
+        in: query
+        description: 'Normals: `auto`, `keep`, `pca` or `paper`.'
+        required: false
+        schema:
+          type: string
+      - name: normals-k
+        in: query
+        description: Neighbours per point for PCA normals.
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: effects
+        in: query
+        description: 'Effects, comma separated: `ao`, `bent_normals`, `ground`, `multibounce`.'
+        required: false
+        schema:
+          type: string
+      - name: up
+        in: query
+        description: 'Up axis for the ground effect: `y` or `z`.'
+        required: false
+        schema:
+          type: string
+      - name: device
+        in: query
+        description: '`auto`, `cpu` or `gpu`: the kind of worker that may run the job.'
+        required: false
+        schema:
+          type: string
+      - name: plane-band
+        in: query
+        description: 'paper: plane test bound, `radius` or `literal`.'
+        required: false
+        schema:
+          type: string
+      - name: angle-max
+        in: query
+        description: 'paper: the angle that maps to fully open, `data` or degrees.'
+        required: false
+        schema:
+          type: string
+      - name: k-smallest
+        in: query
+        description: 'paper: average the k smallest angles.'
+        required: false
+        schema:
+          type: integer
+          format: int32
+          minimum: 0
+      - name: output
+        in: query
+        description: |-
+          The result's format: `glb` (default, `model/gltf-binary`) or `gltf` (`model/gltf+json`,
+          buffer embedded).
+        required: false
+        schema:
+          type: string
+      requestBody:
+        description: The model; `Content-Type` names its format.
+        content:
+          application/x-ply: {}
+          model/gltf+json: {}
+          model/gltf-binary: {}
+          model/obj: {}
+          model/vnd.usda: {}
+          model/vnd.usdz+zip: {}
+          text/plain: {}
+      responses:
+        '202':
+          description: Queued; `Location` is the job's URL.
+          headers:
+            Location:
+              schema:
+                type: string
+              description: /v1/jobs/{id}
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobCreated'
+        '400':
+          description: Bad option
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '401':
+          description: Missing or unknown bearer token
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Body or point count over the limit
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unknown format
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: Queue full
+          headers:
+            Retry-After:
+              schema:
+                type: integer
+                format: int64
+                minimum: 0
+              description: Seconds
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: No worker, or shutting down
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+  /v1/jobs/{id}:
+    get:
+      tags:
+      - jobs
+      summary: A job's status and progress.
+      operationId: get_job
+      parameters:
+      - name: id
+        in: path
+        description: The job id (UUID)
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: The job
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobView'
+        '401':
+          description: Missing or unknown bearer token
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: No such job (or its result expired)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+    delete:
+      tags:
+      - jobs
+      summary: Cancel a job (queued or running), or delete a finished one and its result.
+      operationId: delete_job
+      parameters:
+      - name: id
+        in: path
+        description: The job id (UUID)
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: 'Was queued: now cancelled'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobView'
+        '202':
+          description: 'Running: cancel requested, it ends `cancelled` at the bake''s next check'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobView'
+        '204':
+          description: 'Was finished: the job and its result are deleted'
+        '401':
+          description: Missing or unknown bearer token
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: No such job
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+  /v1/jobs/{id}/result:
+    get:
+      tags:
+      - jobs
+      summary: A succeeded job's baked asset.
+      operationId: get_result
+      parameters:
+      - name: id
+        in: path
+        description: The job id (UUID)
+        required: true
+        schema:
+          type: string
+      responses:
+        '200':
+          description: The baked asset
+          content:
+            model/gltf-binary: {}
+            model/gltf+json: {}
+        '401':
+          description: Missing or unknown bearer token
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: No such job (or its result expired)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '409':
+          description: 'Not done: queued, running, failed or cancelled'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - {}
+      - bearer: []
+components:
+  schemas:
+    Alive:
+      type: object
+      description: '`/livez`''s answer.'
+      required:
+      - status
+      properties:
+        status:
+          type: string
+          description: Always `ok`.
+    DeviceView:
+      type: object
+      description: A device in `/readyz`.
+      required:
+      - name
+      - workers
+      - threads
+      properties:
+        name:
+          type: string
+          description: '`cpu` (GPU adapters will be named after the adapter).'
+        threads:
+          type: integer
+          description: rayon threads per worker (CPU).
+          minimum: 0
+        workers:
+          type: integer
+          description: Workers bound to this device that are up.
+          minimum: 0
+    JobCreated:
+      type: object
+      description: '`POST /v1/jobs`''s answer.'
+      required:
+      - id
+      - status
+      properties:
+        id:
+          type: string
+          format: uuid
+        status:
+          $ref: '#/components/schemas/Status'
+    JobView:
+      type: object
+      description: The JSON of `GET /v1/jobs/{id}`.
+      required:
+      - id
+      - status
+      - progress
+      properties:
+        error:
+          oneOf:
+          - $ref: '#/components/schemas/Problem'
+            description: Why the job failed (or was cancelled by the service), as a problem object.
+          - type: 'null'
+        id:
+          type: string
+          format: uuid
+        progress:
+          type: number
+          format: float
+          description: Fraction of the bake done, in [0, 1].
+        report:
+          type:
+          - object
+          - 'null'
+          description: The stage report (SPEC section 8) of a succeeded job.
+        status:
+          $ref: '#/components/schemas/Status'
+    Problem:
+      type: object
+      description: The RFC 9457 body.
+      required:
+      - type
+      - title
+      - status
+      - detail
+      properties:
+        detail:
+          type: string
+          description: This occurrence, in words.
+        status:
+          type: integer
+          format: int32
+          description: The HTTP status.
+          minimum: 0
+        title:
+          type: string
+          description: The kind, in words.
+        type:
+          type: string
+          description: A URI naming the kind of problem (`urn:aobake:problem:...`; not meant to be fetched).
+    QueueView:
+      type: object
+      description: The queue in `/readyz`.
+      required:
+      - queued
+      - running
+      - capacity
+      properties:
+        capacity:
+          type: integer
+          minimum: 0
+        queued:
+          type: integer
+          minimum: 0
+        running:
+          type: integer
+          minimum: 0
+    Ready:
+      type: object
+      description: '`/readyz`''s answer.'
+      required:
+      - ready
+      - devices
+      - queue
+      properties:
+        devices:
+          type: array
+          items:
+            $ref: '#/components/schemas/DeviceView'
+        queue:
+          $ref: '#/components/schemas/QueueView'
+        ready:
+          type: boolean
+          description: Whether a worker is up and the service accepts jobs.
+    Status:
+      type: string
+      description: Where a job is in its life.
+      enum:
+      - queued
+      - running
+      - succeeded
+      - failed
+      - cancelled
+  securitySchemes:
+    bearer:
+      type: http
+      scheme: bearer

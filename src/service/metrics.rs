@@ -1,0 +1,146 @@
+//! Prometheus metrics (SPEC section 7): jobs by outcome, queue depth, bake duration by method and
+//! device, points baked.
+//!
+//! Each service owns its recorder instead of installing a process-global one, so several services
+//! in one process (the tests run many) neither clash at start nor mix their numbers.
+
+use metrics::{Key, Label, Metadata, Recorder, Unit};
+use metrics_exporter_prometheus::{
+    Matcher, PrometheusBuilder, PrometheusHandle, PrometheusRecorder,
+};
+
+pub const JOBS_TOTAL: &str = "aobake_jobs_total";
+pub const JOB_DURATION: &str = "aobake_job_duration_seconds";
+pub const QUEUE_DEPTH: &str = "aobake_queue_depth";
+pub const POINTS_TOTAL: &str = "aobake_points_total";
+pub const WORKERS: &str = "aobake_workers";
+
+/// Explicit buckets (seconds): from a 10k-point bake (a few ms) to a multi-million-point one.
+const DURATION_BUCKETS: &[f64] = &[
+    0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0,
+];
+
+static METADATA: Metadata<'static> =
+    Metadata::new(module_path!(), metrics::Level::INFO, Some(module_path!()));
+
+#[derive(Debug, thiserror::Error)]
+pub enum MetricsError {
+    #[error("metrics: {0}")]
+    Build(#[from] metrics_exporter_prometheus::BuildError),
+}
+
+/// How a job (or a submission) ended, the `outcome` label of `aobake_jobs_total`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JobOutcome {
+    Succeeded,
+    Failed,
+    Cancelled,
+    /// Refused at submission: queue full (429) or no worker (503).
+    Rejected,
+}
+
+impl JobOutcome {
+    fn label(self) -> &'static str {
+        match self {
+            JobOutcome::Succeeded => "succeeded",
+            JobOutcome::Failed => "failed",
+            JobOutcome::Cancelled => "cancelled",
+            JobOutcome::Rejected => "rejected",
+        }
+    }
+}
+
+pub struct Metrics {
+    recorder: PrometheusRecorder,
+    handle: PrometheusHandle,
+}
+
+impl std::fmt::Debug for Metrics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Metrics")
+    }
+}
+
+impl Metrics {
+    pub fn new() -> Result<Metrics, MetricsError> {
+        let recorder = PrometheusBuilder::new()
+            .set_buckets_for_metric(Matcher::Full(JOB_DURATION.into()), DURATION_BUCKETS)?
+            .build_recorder();
+        let handle = recorder.handle();
+        recorder.describe_counter(
+            JOBS_TOTAL.into(),
+            None,
+            "Jobs by outcome (rejected: refused with 429 or 503 at submission)".into(),
+        );
+        recorder.describe_histogram(
+            JOB_DURATION.into(),
+            Some(Unit::Seconds),
+            "Bake duration on a worker, by method and device".into(),
+        );
+        recorder.describe_gauge(QUEUE_DEPTH.into(), None, "Jobs waiting for a worker".into());
+        recorder.describe_counter(POINTS_TOTAL.into(), None, "Points baked".into());
+        recorder.describe_gauge(WORKERS.into(), None, "Live workers by device".into());
+        let m = Metrics { recorder, handle };
+        // Every outcome from the start, so a dashboard sees zeros rather than no series.
+        for o in [
+            JobOutcome::Succeeded,
+            JobOutcome::Failed,
+            JobOutcome::Cancelled,
+            JobOutcome::Rejected,
+        ] {
+            m.counter(JOBS_TOTAL, vec![Label::new("outcome", o.label())])
+                .increment(0);
+        }
+        m.set_queue_depth(0);
+        m.counter(POINTS_TOTAL, vec![]).increment(0);
+        Ok(m)
+    }
+
+    fn counter(&self, name: &'static str, labels: Vec<Label>) -> metrics::Counter {
+        self.recorder
+            .register_counter(&Key::from_parts(name, labels), &METADATA)
+    }
+
+    pub fn job_finished(&self, outcome: JobOutcome) {
+        self.counter(JOBS_TOTAL, vec![Label::new("outcome", outcome.label())])
+            .increment(1);
+    }
+
+    pub fn job_duration(&self, method: &str, device: &str, seconds: f64) {
+        let key = Key::from_parts(
+            JOB_DURATION,
+            vec![
+                Label::new("method", method.to_string()),
+                Label::new("device", device.to_string()),
+            ],
+        );
+        self.recorder
+            .register_histogram(&key, &METADATA)
+            .record(seconds);
+    }
+
+    pub fn points(&self, n: usize) {
+        self.counter(POINTS_TOTAL, vec![]).increment(n as u64);
+    }
+
+    pub fn set_queue_depth(&self, depth: usize) {
+        self.recorder
+            .register_gauge(&Key::from_name(QUEUE_DEPTH), &METADATA)
+            .set(depth as f64);
+    }
+
+    pub fn set_workers(&self, device: &str, n: usize) {
+        let key = Key::from_parts(WORKERS, vec![Label::new("device", device.to_string())]);
+        self.recorder.register_gauge(&key, &METADATA).set(n as f64);
+    }
+
+    /// The Prometheus text exposition.
+    pub fn render(&self) -> String {
+        self.handle.render()
+    }
+
+    /// Drains histogram samples into their buckets so memory does not grow between scrapes.
+    pub fn upkeep(&self) {
+        self.handle.run_upkeep();
+    }
+}

@@ -1,0 +1,489 @@
+//! The HTTP service (`aobake serve`, SPEC section 7): bake jobs over HTTP, queued to a pool of
+//! workers bound to devices, with health, metrics and the OpenAPI document.
+//!
+//! - [`routes`]: the endpoints and their OpenAPI description,
+//! - [`jobs`]: jobs, their progress and cancellation, the store with its TTL,
+//! - [`pool`]: the bounded queue and the workers,
+//! - [`problem`]: every error as `application/problem+json`,
+//! - [`metrics`]: the Prometheus metrics,
+//! - [`auth`]: bearer tokens.
+
+pub mod auth;
+pub mod jobs;
+pub mod metrics;
+pub mod pool;
+pub mod problem;
+pub mod routes;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::extract::Request;
+use axum::http::{HeaderName, HeaderValue};
+use axum::middleware::{self, Next};
+use axum::response::Response;
+use axum::Router;
+use tokio::net::TcpListener;
+use tracing::Instrument;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::openapi::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use self::auth::{Auth, AuthError};
+use self::jobs::JobStore;
+use self::metrics::{Metrics, MetricsError};
+use self::pool::{Pool, PoolConfig};
+
+/// Everything `aobake serve` can be told.
+#[derive(Debug, Clone)]
+pub struct ServiceConfig {
+    pub listen: SocketAddr,
+    /// Workers; `None`: one per device found.
+    pub workers: Option<usize>,
+    /// Jobs that may wait for a worker; one more is a 429.
+    pub queue_capacity: usize,
+    /// Largest request body (model) in bytes; larger is a 413.
+    pub max_body: usize,
+    /// Most points of one job (input points, or samples of a mesh); more is a 413.
+    pub max_points: usize,
+    /// Most bytes of inputs of queued and running jobs together; more is a 429.
+    pub max_queued_bytes: usize,
+    /// Most bytes of finished jobs' results kept; past it the oldest go before their TTL.
+    pub max_result_bytes: usize,
+    /// How long a finished job and its result are kept.
+    pub result_ttl: Duration,
+    /// On SIGTERM, how long running jobs may take to finish before they are cancelled.
+    pub shutdown_grace: Duration,
+    /// Bearer tokens, one per line; `None`: no authentication.
+    pub auth_tokens: Option<PathBuf>,
+    /// Lets requests name test hooks (`test-hook=panic|hold`). Off in production: the CLI
+    /// flag that sets it is hidden, and without it the parameter is an unknown option.
+    pub test_hooks: bool,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            workers: None,
+            queue_capacity: 64,
+            max_body: 64 << 20,
+            max_points: 5_000_000,
+            max_queued_bytes: 512 << 20,
+            max_result_bytes: 1 << 30,
+            result_ttl: Duration::from_secs(600),
+            shutdown_grace: Duration::from_secs(30),
+            auth_tokens: None,
+            test_hooks: false,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        addr: SocketAddr,
+        source: std::io::Error,
+    },
+    #[error("server: {0}")]
+    Serve(std::io::Error),
+    #[error("cannot start the async runtime: {0}")]
+    Runtime(std::io::Error),
+    #[error(transparent)]
+    Auth(#[from] AuthError),
+    #[error(transparent)]
+    Metrics(#[from] MetricsError),
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error("openapi: {0}")]
+    OpenApi(String),
+}
+
+/// What every handler shares.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    pub pool: Pool,
+    pub jobs: Arc<JobStore>,
+    pub metrics: Arc<Metrics>,
+    pub auth: Option<Arc<Auth>>,
+    pub max_body: usize,
+    pub max_points: usize,
+    pub test_hooks: bool,
+    pub openapi_json: Arc<String>,
+}
+
+/// The routes with their OpenAPI description; `auth` guards the `/v1` ones.
+fn api_router(auth: Option<Arc<Auth>>) -> OpenApiRouter<AppState> {
+    let mut v1 = OpenApiRouter::new()
+        .routes(routes!(routes::create_job))
+        .routes(routes!(routes::get_job, routes::delete_job))
+        .routes(routes!(routes::get_result))
+        .routes(routes!(routes::bake_sync));
+    if let Some(auth) = auth {
+        v1 = v1.route_layer(middleware::from_fn_with_state(auth, auth::require_bearer));
+    }
+    let ops = OpenApiRouter::new()
+        .routes(routes!(routes::livez))
+        .routes(routes!(routes::healthz))
+        .routes(routes!(routes::readyz))
+        .routes(routes!(routes::metrics))
+        .routes(routes!(routes::openapi_json));
+    OpenApiRouter::new().merge(v1).merge(ops)
+}
+
+/// The OpenAPI 3.1 document of the service (committed as openapi/openapi.yaml; a test keeps
+/// the two equal).
+pub fn openapi() -> OpenApi {
+    let mut api = api_router(None).into_openapi();
+    api.info.title = "aobake".into();
+    api.info.version = env!("CARGO_PKG_VERSION").into();
+    api.info.description = Some(
+        "Bake ambient occlusion into point clouds: glTF POINTS with the AO in vertex colours. \
+         Errors are application/problem+json (RFC 9457)."
+            .into(),
+    );
+    api.info.license = None;
+    api.info.contact = None;
+    let components = api.components.get_or_insert_with(Default::default);
+    components.add_security_scheme(
+        "bearer",
+        SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+    );
+    api
+}
+
+static REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
+
+/// Gives every request an id (the client's `X-Request-Id` when it is short and plain, else a
+/// new UUID), logs the request in a span carrying it, and returns it on the response.
+async fn request_id(req: Request, next: Next) -> Response {
+    let id = req
+        .headers()
+        .get(&REQUEST_ID)
+        .and_then(|v| v.to_str().ok())
+        .filter(|v| {
+            !v.is_empty()
+                && v.len() <= 64
+                && v.bytes()
+                    .all(|b| b.is_ascii_alphanumeric() || b"-_.".contains(&b))
+        })
+        .map(str::to_string)
+        .unwrap_or_else(|| uuid::Uuid::new_v4().to_string());
+    let span =
+        tracing::info_span!("request", id = %id, method = %req.method(), path = %req.uri().path());
+    let start = Instant::now();
+    let mut resp = next.run(req).instrument(span.clone()).await;
+    let status = resp.status().as_u16();
+    span.in_scope(|| tracing::info!(status, ms = start.elapsed().as_secs_f64() * 1e3, "response"));
+    if let Ok(v) = HeaderValue::from_str(&id) {
+        resp.headers_mut().insert(REQUEST_ID.clone(), v);
+    }
+    resp
+}
+
+/// A running service's parts, before it serves.
+struct Built {
+    app: Router,
+    state: AppState,
+}
+
+fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
+    if config.queue_capacity == 0 {
+        return Err(ServiceError::Config(
+            "queue-capacity must be at least 1".into(),
+        ));
+    }
+    let metrics = Arc::new(Metrics::new()?);
+    let auth = match &config.auth_tokens {
+        Some(path) => Some(Arc::new(Auth::load(path)?)),
+        None => None,
+    };
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let devices = pool::discover_devices();
+    let workers = pool::plan_workers(&devices, config.workers, cores);
+    let pool = Pool::start(
+        PoolConfig {
+            workers,
+            queue_capacity: config.queue_capacity,
+            max_queued_bytes: config.max_queued_bytes,
+            max_points: config.max_points,
+        },
+        metrics.clone(),
+    );
+    let openapi_json = openapi()
+        .to_json()
+        .map_err(|e| ServiceError::OpenApi(e.to_string()))?;
+    let state = AppState {
+        pool,
+        jobs: Arc::new(JobStore::new(config.result_ttl, config.max_result_bytes)),
+        metrics,
+        auth: auth.clone(),
+        max_body: config.max_body,
+        max_points: config.max_points,
+        test_hooks: config.test_hooks,
+        openapi_json: Arc::new(openapi_json),
+    };
+    let (router, _) = api_router(auth).split_for_parts();
+    let app = router
+        .fallback(routes::no_route)
+        .method_not_allowed_fallback(routes::method_not_allowed)
+        .layer(middleware::from_fn(request_id))
+        .with_state(state.clone());
+    Ok(Built { app, state })
+}
+
+/// Drops expired jobs and keeps the metrics' histograms drained.
+async fn housekeeping(state: AppState, ttl: Duration) {
+    let tick = (ttl / 4).clamp(Duration::from_millis(100), Duration::from_secs(5));
+    loop {
+        tokio::time::sleep(tick).await;
+        let dropped = state.jobs.expire(Instant::now());
+        if dropped > 0 {
+            tracing::debug!(dropped, "expired finished jobs");
+        }
+        state.metrics.upkeep();
+    }
+}
+
+/// A handle to reload the bearer tokens of a running service (SIGHUP does this for
+/// `aobake serve`).
+#[derive(Debug, Clone)]
+pub struct Reloader(Option<Arc<Auth>>);
+
+impl Reloader {
+    pub fn reload(&self) {
+        if let Some(auth) = &self.0 {
+            match auth.reload() {
+                Ok(n) => tracing::info!(tokens = n, "reloaded the bearer tokens"),
+                Err(e) => tracing::error!(error = %e, "token reload failed; the old tokens stay"),
+            }
+        }
+    }
+}
+
+/// Serves on `listener` until `shutdown` resolves, then shuts down gracefully: stops accepting
+/// connections and jobs (queued jobs are cancelled), lets running jobs finish within the grace
+/// period, cancels those still running, and returns once the workers have stopped.
+pub async fn serve(
+    listener: TcpListener,
+    config: ServiceConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    on_ready: impl FnOnce(SocketAddr, Reloader),
+) -> Result<(), ServiceError> {
+    let Built { app, state } = build(&config)?;
+    let addr = listener.local_addr().map_err(ServiceError::Serve)?;
+    if state.auth.is_none() {
+        if addr.ip().is_loopback() {
+            tracing::warn!(%addr, "no --auth-tokens: the API is unauthenticated (loopback only)");
+        } else {
+            tracing::warn!(%addr, "no --auth-tokens: the API is unauthenticated and reachable from the network");
+        }
+    }
+    tracing::info!(
+        %addr,
+        workers = state.pool.live_workers(),
+        devices = ?state.pool.devices().iter().map(|d| d.name.clone()).collect::<Vec<_>>(),
+        "listening"
+    );
+    on_ready(addr, Reloader(state.auth.clone()));
+    let housekeeping = tokio::spawn(housekeeping(state.clone(), config.result_ttl));
+
+    // The shutdown sequence runs beside the server's own drain of connections: a synchronous
+    // bake holds its connection until its job ends, so the grace timer cannot wait for it.
+    let (drain_tx, drain_rx) = tokio::sync::watch::channel(false);
+    let pool = state.pool.clone();
+    let grace = config.shutdown_grace;
+    let sequence = tokio::spawn(async move {
+        shutdown.await;
+        tracing::info!(grace_s = grace.as_secs_f64(), "shutting down: no new jobs");
+        pool.stop_accepting();
+        let _ = drain_tx.send(true);
+        if !pool::wait_idle(&pool, grace).await {
+            tracing::warn!("grace period over: cancelling the running jobs");
+            pool.cancel_running();
+        }
+    });
+    let mut drain = drain_rx;
+    let served = axum::serve(listener, app)
+        .with_graceful_shutdown(async move {
+            let _ = drain.wait_for(|d| *d).await;
+        })
+        .await;
+    let _ = sequence.await;
+    housekeeping.abort();
+    // Cancelled bakes stop at their next check; give them a bounded moment to do so.
+    if !pool::wait_stopped(&state.pool, Duration::from_secs(10)).await {
+        tracing::warn!("workers still busy after shutdown; exiting anyway");
+    }
+    tracing::info!("stopped");
+    served.map_err(ServiceError::Serve)
+}
+
+/// `aobake serve`: binds, serves, and shuts down gracefully on SIGTERM or Ctrl-C; SIGHUP
+/// re-reads the bearer tokens.
+pub fn run(config: ServiceConfig) -> Result<(), ServiceError> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        // The bakes run on the workers' own threads; the runtime only moves bytes.
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(ServiceError::Runtime)?;
+    runtime.block_on(async move {
+        let listener =
+            TcpListener::bind(config.listen)
+                .await
+                .map_err(|source| ServiceError::Bind {
+                    addr: config.listen,
+                    source,
+                })?;
+        let (reload_tx, reload_rx) = tokio::sync::oneshot::channel::<Reloader>();
+        tokio::spawn(async move {
+            if let Ok(reloader) = reload_rx.await {
+                on_sighup(reloader).await;
+            }
+        });
+        serve(listener, config, termination(), move |addr, reloader| {
+            // Scripts (the benchmark) read the bound address from stdout.
+            println!("aobake serve: listening on http://{addr}");
+            let _ = reload_tx.send(reloader);
+        })
+        .await
+    })
+}
+
+#[cfg(unix)]
+async fn termination() {
+    use tokio::signal::unix::{signal, SignalKind};
+    match signal(SignalKind::terminate()) {
+        Ok(mut term) => {
+            tokio::select! {
+                _ = term.recv() => {}
+                _ = tokio::signal::ctrl_c() => {}
+            }
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "cannot watch SIGTERM; Ctrl-C only");
+            let _ = tokio::signal::ctrl_c().await;
+        }
+    }
+}
+
+#[cfg(not(unix))]
+async fn termination() {
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+#[cfg(unix)]
+async fn on_sighup(reloader: Reloader) {
+    use tokio::signal::unix::{signal, SignalKind};
+    match signal(SignalKind::hangup()) {
+        Ok(mut hup) => {
+            while hup.recv().await.is_some() {
+                reloader.reload();
+            }
+        }
+        Err(e) => tracing::error!(error = %e, "cannot watch SIGHUP: tokens will not reload"),
+    }
+}
+
+#[cfg(not(unix))]
+async fn on_sighup(_reloader: Reloader) {}
+
+/// A service running on its own thread and runtime: for tests and embedding.
+pub struct Server {
+    pub addr: SocketAddr,
+    reloader: Reloader,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<Result<(), ServiceError>>>,
+}
+
+impl Server {
+    /// Starts a service on `config.listen` (port 0 picks a free one) and returns once it
+    /// accepts connections.
+    pub fn start(config: ServiceConfig) -> Result<Server, ServiceError> {
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let thread = std::thread::Builder::new()
+            .name("aobake-service".into())
+            .spawn(move || {
+                let runtime = tokio::runtime::Builder::new_multi_thread()
+                    .worker_threads(2)
+                    .enable_all()
+                    .build()
+                    .map_err(ServiceError::Runtime)?;
+                runtime.block_on(async move {
+                    let listener = TcpListener::bind(config.listen).await.map_err(|source| {
+                        ServiceError::Bind {
+                            addr: config.listen,
+                            source,
+                        }
+                    })?;
+                    let ready = ready_tx.clone();
+                    serve(
+                        listener,
+                        config,
+                        async move {
+                            let _ = stop_rx.await;
+                        },
+                        move |addr, reloader| {
+                            let _ = ready.send(Ok((addr, reloader)));
+                        },
+                    )
+                    .await
+                    .inspect_err(|e| {
+                        let _ = ready_tx.send(Err(e.to_string()));
+                    })
+                })
+            })
+            .map_err(ServiceError::Runtime)?;
+        match ready_rx.recv() {
+            Ok(Ok((addr, reloader))) => Ok(Server {
+                addr,
+                reloader,
+                stop: Some(stop_tx),
+                thread: Some(thread),
+            }),
+            Ok(Err(e)) => Err(ServiceError::Config(e)),
+            Err(_) => match thread.join() {
+                Ok(Err(e)) => Err(e),
+                _ => Err(ServiceError::Config("the service thread ended".into())),
+            },
+        }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("http://{}{path}", self.addr)
+    }
+
+    /// Re-reads the bearer tokens (what SIGHUP does).
+    pub fn reload_tokens(&self) {
+        self.reloader.reload();
+    }
+
+    /// Graceful shutdown, as on SIGTERM; returns when the service has stopped.
+    pub fn shutdown(mut self) -> Result<(), ServiceError> {
+        self.stop_and_join()
+    }
+
+    fn stop_and_join(&mut self) -> Result<(), ServiceError> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        match self.thread.take().map(|t| t.join()) {
+            Some(Ok(r)) => r,
+            Some(Err(_)) => Err(ServiceError::Config("the service thread panicked".into())),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.stop_and_join();
+    }
+}

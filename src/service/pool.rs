@@ -1,0 +1,527 @@
+//! The bounded job queue and the workers that drain it.
+//!
+//! Each worker is an OS thread bound to one [`Device`] and takes the oldest queued job that its
+//! device can run, so CPU and (later) GPU workers share one queue and a job asking for
+//! `device=cpu` never lands on a GPU. A CPU worker runs the CLI's plan inside its own rayon
+//! pool. A worker that panics fails its job with a 500 problem and is replaced by a fresh
+//! thread (with a fresh rayon pool): no job stays `running` and none is lost.
+//!
+//! Memory is bounded by the queue's capacity and by the bytes of the inputs of queued and
+//! running jobs (`max_queued_bytes`); each job's own size by the body and point limits.
+
+use std::collections::VecDeque;
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread;
+use std::time::{Duration, Instant};
+
+use axum::body::Bytes;
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use super::jobs::{lock, Job, JobObserver, Outcome, Status};
+use super::metrics::{JobOutcome, Metrics};
+use super::problem::ApiError;
+use crate::ao::AoError;
+use crate::options::DeviceChoice;
+use crate::plan::{self, BakeError};
+
+/// What a worker computes on. GPU adapters join as new variants (one worker per adapter).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Device {
+    /// The CPU path: rayon over `threads` threads.
+    Cpu,
+}
+
+impl Device {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Device::Cpu => "cpu",
+        }
+    }
+
+    /// Whether a worker on this device may run a job that asked for `choice`.
+    pub fn accepts(&self, choice: DeviceChoice) -> bool {
+        match self {
+            Device::Cpu => matches!(choice, DeviceChoice::Auto | DeviceChoice::Cpu),
+        }
+    }
+}
+
+/// The devices found on this machine. Today the CPU only; the GPU issue adds one entry per
+/// wgpu adapter here.
+pub fn discover_devices() -> Vec<Device> {
+    vec![Device::Cpu]
+}
+
+/// One worker to start.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WorkerSpec {
+    pub device: Device,
+    /// rayon threads of a CPU worker.
+    pub threads: usize,
+}
+
+/// The workers for `devices`: one per device by default, else `count` spread over the devices
+/// in turn. CPU workers share the cores between them, so two workers on two cores get one
+/// thread each rather than four threads fighting.
+pub fn plan_workers(devices: &[Device], count: Option<usize>, cores: usize) -> Vec<WorkerSpec> {
+    let n = count.unwrap_or(devices.len());
+    let devs: Vec<Device> = (0..n)
+        .filter_map(|i| devices.get(i % devices.len().max(1)).cloned())
+        .collect();
+    let cpu_workers = devs.iter().filter(|d| **d == Device::Cpu).count().max(1);
+    let threads = (cores / cpu_workers).max(1);
+    devs.into_iter()
+        .map(|device| WorkerSpec { device, threads })
+        .collect()
+}
+
+/// Limits of the pool.
+#[derive(Debug, Clone)]
+pub struct PoolConfig {
+    pub workers: Vec<WorkerSpec>,
+    pub queue_capacity: usize,
+    pub max_queued_bytes: usize,
+    pub max_points: usize,
+}
+
+/// A device in `/readyz`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct DeviceView {
+    /// `cpu` (GPU adapters will be named after the adapter).
+    pub name: String,
+    /// Workers bound to this device that are up.
+    pub workers: usize,
+    /// rayon threads per worker (CPU).
+    pub threads: usize,
+}
+
+#[derive(Debug)]
+struct QueueState {
+    queue: VecDeque<Arc<Job>>,
+    running: Vec<Arc<Job>>,
+    /// Input bytes of queued and running jobs.
+    bytes: usize,
+    /// Per worker slot: whether its thread is up.
+    live: Vec<bool>,
+    accepting: bool,
+    /// Workers exit instead of taking another job.
+    stopping: bool,
+    /// Moving average of bake seconds, for Retry-After.
+    avg_seconds: f64,
+}
+
+#[derive(Debug)]
+struct Inner {
+    state: Mutex<QueueState>,
+    wake: Condvar,
+    config: PoolConfig,
+    metrics: Arc<Metrics>,
+}
+
+/// The queue and its workers.
+#[derive(Debug, Clone)]
+pub struct Pool {
+    inner: Arc<Inner>,
+}
+
+impl Pool {
+    /// Starts the workers. A worker that cannot start is logged and stays down (`/readyz`
+    /// shows it, and a job no worker can run gets 503).
+    pub fn start(config: PoolConfig, metrics: Arc<Metrics>) -> Pool {
+        let slots = config.workers.len();
+        let inner = Arc::new(Inner {
+            state: Mutex::new(QueueState {
+                queue: VecDeque::new(),
+                running: Vec::new(),
+                bytes: 0,
+                live: vec![false; slots],
+                accepting: true,
+                stopping: false,
+                avg_seconds: 0.05,
+            }),
+            wake: Condvar::new(),
+            config,
+            metrics,
+        });
+        for slot in 0..slots {
+            spawn_worker(&inner, slot);
+        }
+        inner.publish_workers(&lock(&inner.state));
+        Pool { inner }
+    }
+
+    /// Queues a job, or says why not: 503 when no worker can run it or the service is
+    /// stopping, 429 (with a retry delay) when the queue or its byte budget is full.
+    pub fn submit(&self, job: Arc<Job>) -> Result<(), ApiError> {
+        let inner = &self.inner;
+        let mut st = lock(&inner.state);
+        let refused = |e: ApiError| {
+            inner.metrics.job_finished(JobOutcome::Rejected);
+            Err(e)
+        };
+        if !st.accepting {
+            return refused(ApiError::ShuttingDown);
+        }
+        let choice = job.spec.options.device;
+        let able = inner
+            .config
+            .workers
+            .iter()
+            .zip(&st.live)
+            .filter(|(w, live)| **live && w.device.accepts(choice))
+            .count();
+        if able == 0 {
+            return refused(ApiError::NoWorker(format!(
+                "no worker is up that can run device={}",
+                match choice {
+                    DeviceChoice::Auto => "auto",
+                    DeviceChoice::Cpu => "cpu",
+                    DeviceChoice::Gpu => "gpu",
+                }
+            )));
+        }
+        if st.queue.len() >= inner.config.queue_capacity
+            || st.bytes + job.input_len > inner.config.max_queued_bytes
+        {
+            // The time the jobs ahead need on the workers that can take this one.
+            let ahead = (st.queue.len() + st.running.len()) as f64;
+            let secs = (st.avg_seconds * ahead / able as f64)
+                .ceil()
+                .clamp(1.0, 60.0);
+            return refused(ApiError::QueueFull {
+                retry_after_secs: secs as u64,
+            });
+        }
+        st.bytes += job.input_len;
+        st.queue.push_back(job);
+        inner.metrics.set_queue_depth(st.queue.len());
+        drop(st);
+        // Workers differ by device: wake them all, the able ones take it.
+        inner.wake.notify_all();
+        Ok(())
+    }
+
+    /// Cancels a job: at once when queued (it leaves the queue), by its flag when running.
+    pub fn cancel(&self, job: &Arc<Job>) {
+        if job.cancel() {
+            self.inner.metrics.job_finished(JobOutcome::Cancelled);
+            let mut st = lock(&self.inner.state);
+            // A worker that took it meanwhile found it cancelled and released it instead.
+            if let Some(pos) = st.queue.iter().position(|j| Arc::ptr_eq(j, job)) {
+                st.queue.remove(pos);
+                st.bytes = st.bytes.saturating_sub(job.input_len);
+                self.inner.metrics.set_queue_depth(st.queue.len());
+            }
+        }
+    }
+
+    /// The devices with their live workers, for `/readyz`.
+    pub fn devices(&self) -> Vec<DeviceView> {
+        let st = lock(&self.inner.state);
+        let mut out: Vec<DeviceView> = Vec::new();
+        for (w, live) in self.inner.config.workers.iter().zip(&st.live) {
+            let name = w.device.name();
+            let i = match out.iter().position(|d| d.name == name) {
+                Some(i) => i,
+                None => {
+                    out.push(DeviceView {
+                        name: name.to_string(),
+                        workers: 0,
+                        threads: w.threads,
+                    });
+                    out.len() - 1
+                }
+            };
+            out[i].workers += usize::from(*live);
+        }
+        out
+    }
+
+    pub fn live_workers(&self) -> usize {
+        lock(&self.inner.state).live.iter().filter(|l| **l).count()
+    }
+
+    pub fn accepting(&self) -> bool {
+        lock(&self.inner.state).accepting
+    }
+
+    /// (queued, running) jobs.
+    pub fn depth(&self) -> (usize, usize) {
+        let st = lock(&self.inner.state);
+        (st.queue.len(), st.running.len())
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.inner.config.queue_capacity
+    }
+
+    /// Shutdown, step 1: refuse new jobs and cancel the queued ones (they would not start
+    /// before the grace period ends); running jobs go on.
+    pub fn stop_accepting(&self) {
+        let mut st = lock(&self.inner.state);
+        st.accepting = false;
+        let queued: Vec<Arc<Job>> = st.queue.drain(..).collect();
+        for job in &queued {
+            st.bytes = st.bytes.saturating_sub(job.input_len);
+            job.cancel_with(ApiError::ShuttingDown);
+            self.inner.metrics.job_finished(JobOutcome::Cancelled);
+        }
+        self.inner.metrics.set_queue_depth(0);
+        st.stopping = true;
+        drop(st);
+        // Idle workers exit now; busy ones after their job.
+        self.inner.wake.notify_all();
+    }
+
+    /// Shutdown, step 2 (the grace period is over): flag the running jobs; each bake stops at
+    /// its next check and the job ends `cancelled`.
+    pub fn cancel_running(&self) {
+        let st = lock(&self.inner.state);
+        for job in &st.running {
+            job.cancel_with(ApiError::ShuttingDown);
+        }
+    }
+}
+
+impl Inner {
+    fn publish_workers(&self, st: &QueueState) {
+        let mut names: Vec<&str> = self
+            .config
+            .workers
+            .iter()
+            .map(|w| w.device.name())
+            .collect();
+        names.dedup();
+        for name in names {
+            let n = self
+                .config
+                .workers
+                .iter()
+                .zip(&st.live)
+                .filter(|(w, live)| **live && w.device.name() == name)
+                .count();
+            self.metrics.set_workers(name, n);
+        }
+    }
+
+    /// Blocks until a job this device can run is queued (and hands over its input), or
+    /// returns `None` when the pool stops.
+    fn next_job(&self, device: &Device) -> Option<(Arc<Job>, Bytes)> {
+        let mut st = lock(&self.state);
+        loop {
+            if st.stopping {
+                return None;
+            }
+            if let Some(pos) = st
+                .queue
+                .iter()
+                .position(|j| device.accepts(j.spec.options.device))
+            {
+                let job = st.queue.remove(pos)?;
+                self.metrics.set_queue_depth(st.queue.len());
+                match job.start() {
+                    Some(input) => {
+                        st.running.push(job.clone());
+                        return Some((job, input));
+                    }
+                    // Cancelled between the check and here: it was the queue's to release.
+                    None => st.bytes = st.bytes.saturating_sub(job.input_len),
+                }
+                continue;
+            }
+            st = self
+                .wake
+                .wait(st)
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+        }
+    }
+
+    /// A job left the worker (done or failed by a panic): release its bytes and slot.
+    fn job_done(&self, job: &Arc<Job>, seconds: Option<f64>) {
+        let mut st = lock(&self.state);
+        st.running.retain(|j| !Arc::ptr_eq(j, job));
+        st.bytes = st.bytes.saturating_sub(job.input_len);
+        if let Some(s) = seconds {
+            st.avg_seconds = 0.8 * st.avg_seconds + 0.2 * s;
+        }
+    }
+
+    /// Runs one job on this worker's rayon pool: the CLI's plan, with the point limit.
+    fn run(&self, job: &Arc<Job>, input: Bytes, pool: &rayon::ThreadPool, device: &Device) {
+        let start = Instant::now();
+        let observer = JobObserver::new(job);
+        let spec = &job.spec;
+        let result = pool.install(|| {
+            plan::bake_bytes_limited(
+                &input,
+                spec.input_format,
+                // A request is one file: external buffers of a .gltf are refused.
+                None,
+                spec.output_format,
+                &spec.options,
+                self.config.max_points,
+                &observer,
+            )
+        });
+        drop(input);
+        let seconds = start.elapsed().as_secs_f64();
+        let outcome = match result {
+            Ok((bytes, mut report)) => {
+                report.device = device.name().to_string();
+                self.metrics
+                    .job_duration(spec.options.method.name(), device.name(), seconds);
+                self.metrics.points(report.points);
+                Outcome::Succeeded {
+                    result: bytes,
+                    report,
+                }
+            }
+            Err(BakeError::Ao(AoError::Cancelled)) => {
+                let stopping = lock(&self.state).stopping;
+                Outcome::Cancelled(stopping.then_some(ApiError::ShuttingDown))
+            }
+            Err(e) => Outcome::Failed(ApiError::from(e)),
+        };
+        if let Some(status) = job.finish(outcome) {
+            self.metrics.job_finished(match status {
+                Status::Succeeded => JobOutcome::Succeeded,
+                Status::Cancelled => JobOutcome::Cancelled,
+                _ => JobOutcome::Failed,
+            });
+            tracing::info!(job = %job.id, status = status.as_str(), seconds, device = device.name(), "job finished");
+        }
+        self.job_done(job, Some(seconds));
+    }
+}
+
+fn spawn_worker(inner: &Arc<Inner>, slot: usize) {
+    let me = inner.clone();
+    let spawned = thread::Builder::new()
+        .name(format!("aobake-worker-{slot}"))
+        .spawn(move || worker_main(me, slot));
+    let mut st = lock(&inner.state);
+    match spawned {
+        Ok(_) => st.live[slot] = true,
+        Err(e) => {
+            st.live[slot] = false;
+            tracing::error!(slot, error = %e, "cannot start a worker thread");
+        }
+    }
+    inner.publish_workers(&st);
+}
+
+/// Marks the worker's slot down when its thread ends, and when it ends by a panic fails the job
+/// it was running (500) and starts a replacement in the same slot.
+struct WorkerGuard {
+    inner: Arc<Inner>,
+    slot: usize,
+    job: Option<Arc<Job>>,
+}
+
+impl Drop for WorkerGuard {
+    fn drop(&mut self) {
+        if thread::panicking() {
+            if let Some(job) = self.job.take() {
+                tracing::error!(job = %job.id, slot = self.slot, "a worker panicked during the job; the job fails and the worker is replaced");
+                let failed = job.finish(Outcome::Failed(ApiError::Internal(
+                    "the worker running this job failed (an internal error); the job was not \
+                     completed and the worker has been replaced"
+                        .into(),
+                )));
+                if failed.is_some() {
+                    self.inner.metrics.job_finished(JobOutcome::Failed);
+                }
+                self.inner.job_done(&job, None);
+            }
+            let stopping = lock(&self.inner.state).stopping;
+            if !stopping {
+                spawn_worker(&self.inner, self.slot);
+                return;
+            }
+        }
+        let mut st = lock(&self.inner.state);
+        st.live[self.slot] = false;
+        self.inner.publish_workers(&st);
+    }
+}
+
+fn worker_main(inner: Arc<Inner>, slot: usize) {
+    let spec = inner.config.workers[slot].clone();
+    let mut guard = WorkerGuard {
+        inner: inner.clone(),
+        slot,
+        job: None,
+    };
+    let pool = match rayon::ThreadPoolBuilder::new()
+        .num_threads(spec.threads)
+        .thread_name(move |i| format!("aobake-w{slot}-rayon-{i}"))
+        .build()
+    {
+        Ok(p) => p,
+        Err(e) => {
+            tracing::error!(slot, error = %e, "cannot start the worker's threads");
+            return;
+        }
+    };
+    tracing::debug!(
+        slot,
+        device = spec.device.name(),
+        threads = spec.threads,
+        "worker up"
+    );
+    while let Some((job, input)) = inner.next_job(&spec.device) {
+        guard.job = Some(job.clone());
+        inner.run(&job, input, &pool, &spec.device);
+        guard.job = None;
+    }
+}
+
+/// Waits (polling, from async code) until no job runs or `timeout` passes; true when idle.
+pub async fn wait_idle(pool: &Pool, timeout: Duration) -> bool {
+    let until = Instant::now() + timeout;
+    loop {
+        if pool.depth().1 == 0 {
+            return true;
+        }
+        if Instant::now() >= until {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Waits until every worker thread has ended or `timeout` passes; true when all ended.
+pub async fn wait_stopped(pool: &Pool, timeout: Duration) -> bool {
+    let until = Instant::now() + timeout;
+    loop {
+        if pool.live_workers() == 0 {
+            return true;
+        }
+        if Instant::now() >= until {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn workers_are_one_per_device_by_default_and_share_the_cores() {
+        let d = [Device::Cpu];
+        assert_eq!(
+            plan_workers(&d, None, 2),
+            vec![WorkerSpec {
+                device: Device::Cpu,
+                threads: 2
+            }]
+        );
+        let w = plan_workers(&d, Some(2), 2);
+        assert_eq!(w.len(), 2);
+        assert!(w.iter().all(|w| w.threads == 1));
+        assert!(plan_workers(&d, Some(0), 2).is_empty());
+    }
+}

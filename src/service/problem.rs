@@ -1,0 +1,200 @@
+//! Every error the HTTP API returns, as one enum that renders RFC 9457 `application/problem+json`
+//! (SPEC section 7). A failed job keeps its [`ApiError`] so that its status shows the same problem
+//! a synchronous bake would have answered with.
+
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use crate::ao::AoError;
+use crate::io::IoError;
+use crate::plan::BakeError;
+
+/// The media type of every error body.
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+/// An error of the API, with the HTTP status it maps to.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ApiError {
+    /// A bake option (query parameter) with an unknown name or a bad value.
+    #[error("{0}")]
+    BadOption(String),
+    /// A request the API cannot read (a broken body stream, a malformed id).
+    #[error("{0}")]
+    BadRequest(String),
+    #[error("missing or unknown bearer token")]
+    Unauthorized,
+    #[error("no job {0}")]
+    JobNotFound(String),
+    /// No route matches the path: distinct from an unknown job, so clients (and the OpenAPI
+    /// agreement test) can tell a wrong URL from an expired job.
+    #[error("no route for {0}")]
+    NoRoute(String),
+    #[error("method not allowed")]
+    MethodNotAllowed,
+    /// The job's result is not there (yet, or at all): the job is in this state.
+    #[error("job is {0}: no result")]
+    NotDone(&'static str),
+    #[error("{0}")]
+    TooLarge(String),
+    #[error("{0}")]
+    UnsupportedFormat(String),
+    /// A model that cannot be read or is invalid (NaN coordinates, out-of-range indices, ...).
+    #[error("{0}")]
+    Unprocessable(String),
+    /// The queue (or the bytes of queued inputs) is at its limit: retry after this many seconds.
+    #[error("the job queue is full")]
+    QueueFull { retry_after_secs: u64 },
+    /// No worker can run the job (none is up, or none is bound to the device asked for).
+    #[error("{0}")]
+    NoWorker(String),
+    #[error("the service is shutting down")]
+    ShuttingDown,
+    /// A bug: a worker panicked or an invariant broke. The detail never carries user data.
+    #[error("{0}")]
+    Internal(String),
+}
+
+/// The RFC 9457 body.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct Problem {
+    /// A URI naming the kind of problem (`urn:aobake:problem:...`; not meant to be fetched).
+    #[serde(rename = "type")]
+    pub kind: String,
+    /// The kind, in words.
+    pub title: String,
+    /// The HTTP status.
+    pub status: u16,
+    /// This occurrence, in words.
+    pub detail: String,
+}
+
+impl ApiError {
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ApiError::BadOption(_) | ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
+            ApiError::JobNotFound(_) | ApiError::NoRoute(_) => StatusCode::NOT_FOUND,
+            ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
+            ApiError::NotDone(_) => StatusCode::CONFLICT,
+            ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::UnsupportedFormat(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::Unprocessable(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::NoWorker(_) | ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    fn slug(&self) -> &'static str {
+        match self {
+            ApiError::BadOption(_) => "bad-option",
+            ApiError::BadRequest(_) => "bad-request",
+            ApiError::Unauthorized => "unauthorized",
+            ApiError::JobNotFound(_) => "job-not-found",
+            ApiError::NoRoute(_) => "no-route",
+            ApiError::MethodNotAllowed => "method-not-allowed",
+            ApiError::NotDone(_) => "not-done",
+            ApiError::TooLarge(_) => "too-large",
+            ApiError::UnsupportedFormat(_) => "unsupported-format",
+            ApiError::Unprocessable(_) => "invalid-model",
+            ApiError::QueueFull { .. } => "queue-full",
+            ApiError::NoWorker(_) => "no-worker",
+            ApiError::ShuttingDown => "shutting-down",
+            ApiError::Internal(_) => "internal",
+        }
+    }
+
+    pub fn problem(&self) -> Problem {
+        let status = self.status();
+        Problem {
+            kind: format!("urn:aobake:problem:{}", self.slug()),
+            title: status.canonical_reason().unwrap_or("Error").to_string(),
+            status: status.as_u16(),
+            detail: self.to_string(),
+        }
+    }
+}
+
+impl From<BakeError> for ApiError {
+    fn from(e: BakeError) -> ApiError {
+        let detail = e.to_string();
+        match e {
+            BakeError::BadOption(_) | BakeError::Ao(AoError::BadParameter(_)) => {
+                ApiError::BadOption(detail)
+            }
+            BakeError::TooManyPoints { .. } => ApiError::TooLarge(detail),
+            BakeError::Io(IoError::UnknownInputFormat(_)) => ApiError::UnsupportedFormat(detail),
+            // Only a worker's own cancel flag makes a bake stop; the caller decides what a
+            // cancelled job means, this is the fallback.
+            BakeError::Ao(AoError::Cancelled) => ApiError::ShuttingDown,
+            // Decoding, sampling and indexing fail only on what the model holds.
+            BakeError::Io(_) | BakeError::Sampling(_) | BakeError::Grid(_) => {
+                ApiError::Unprocessable(detail)
+            }
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let problem = self.problem();
+        // Serialising four plain fields cannot fail; the fallback keeps this path panic-free.
+        let body = serde_json::to_vec(&problem).unwrap_or_else(|_| b"{}".to_vec());
+        let mut resp = (self.status(), body).into_response();
+        let headers = resp.headers_mut();
+        headers.insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+        match &self {
+            ApiError::QueueFull { retry_after_secs } => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_secs));
+            }
+            ApiError::Unauthorized => {
+                headers.insert(
+                    header::WWW_AUTHENTICATE,
+                    HeaderValue::from_static("Bearer realm=\"aobake\""),
+                );
+            }
+            _ => {}
+        }
+        resp
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bake_errors_map_to_the_spec_statuses() {
+        let cases = [
+            (BakeError::BadOption("x".into()), 400),
+            (
+                BakeError::TooManyPoints {
+                    points: 2,
+                    limit: 1,
+                },
+                413,
+            ),
+            (BakeError::Io(IoError::UnknownInputFormat("x".into())), 415),
+            (
+                BakeError::Io(IoError::Malformed {
+                    format: "PLY",
+                    message: "x".into(),
+                }),
+                422,
+            ),
+        ];
+        for (e, status) in cases {
+            assert_eq!(ApiError::from(e).status().as_u16(), status);
+        }
+        let p = ApiError::QueueFull {
+            retry_after_secs: 3,
+        }
+        .problem();
+        assert_eq!(
+            (p.status, p.kind.as_str()),
+            (429, "urn:aobake:problem:queue-full")
+        );
+    }
+}

@@ -1,0 +1,526 @@
+//! The endpoints of SPEC section 7. Each handler carries its OpenAPI description
+//! (`#[utoipa::path]`); the router is built from the same annotations (utoipa-axum), so the
+//! served document cannot list a route the server lacks or miss one it has.
+
+use std::future::poll_fn;
+use std::pin::Pin;
+use std::sync::Arc;
+
+use axum::body::{Body, Bytes, HttpBody};
+use axum::extract::{Path, Query, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+use uuid::Uuid;
+
+use super::jobs::{Job, JobSpec, JobView, Status, TestHook};
+use super::pool::DeviceView;
+use super::problem::{ApiError, Problem};
+use super::AppState;
+use crate::io::{InputFormat, OutputFormat};
+use crate::plan::BakeOptions;
+
+pub const GLB: &str = "model/gltf-binary";
+pub const GLTF: &str = "model/gltf+json";
+
+/// The bake options, as query parameters with the CLI's names (`aobake bake --help` has the
+/// same list). Documentation only: requests are parsed by `BakeOptions::from_pairs`, the
+/// parser the CLI uses, and a test checks that this list equals `BakeOptions::NAMES`.
+#[allow(dead_code)]
+#[derive(Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(rename_all = "kebab-case")]
+pub struct BakeParams {
+    /// The estimator: `paper`, `horizon` or `raycast`.
+    method: Option<String>,
+    /// Neighbourhood radius in world units (`inf` where the method allows it).
+    radius: Option<String>,
+    /// Radius as a multiple of the median nearest-neighbour spacing.
+    radius_scale: Option<f32>,
+    /// AO intensity in [0, 1]: brightness = 1 - value * (1 - AO).
+    value: Option<f32>,
+    /// Points to sample from a mesh (default 100000).
+    points: Option<u64>,
+    /// Seed of the mesh sampling.
+    seed: Option<u64>,
+    /// Rays per point for `raycast`.
+    rays: Option<u32>,
+    /// Azimuth sectors for `horizon`.
+    sectors: Option<u32>,
+    /// Normals: `auto`, `keep`, `pca` or `paper`.
+    normals: Option<String>,
+    /// Neighbours per point for PCA normals.
+    normals_k: Option<u32>,
+    /// Effects, comma separated: `ao`, `bent_normals`, `ground`, `multibounce`.
+    effects: Option<String>,
+    /// Up axis for the ground effect: `y` or `z`.
+    up: Option<String>,
+    /// `auto`, `cpu` or `gpu`: the kind of worker that may run the job.
+    device: Option<String>,
+    /// paper: plane test bound, `radius` or `literal`.
+    plane_band: Option<String>,
+    /// paper: the angle that maps to fully open, `data` or degrees.
+    angle_max: Option<String>,
+    /// paper: average the k smallest angles.
+    k_smallest: Option<u32>,
+    /// The result's format: `glb` (default, `model/gltf-binary`) or `gltf` (`model/gltf+json`,
+    /// buffer embedded).
+    output: Option<String>,
+}
+
+/// The query parameters that are not bake options.
+const OUTPUT_PARAM: &str = "output";
+const HOOK_PARAM: &str = "test-hook";
+
+/// `POST /v1/jobs`'s answer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobCreated {
+    #[schema(value_type = String, format = "uuid")]
+    pub id: Uuid,
+    pub status: Status,
+}
+
+/// `/livez`'s answer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Alive {
+    /// Always `ok`.
+    pub status: String,
+}
+
+/// The queue in `/readyz`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct QueueView {
+    pub queued: usize,
+    pub running: usize,
+    pub capacity: usize,
+}
+
+/// `/readyz`'s answer.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Ready {
+    /// Whether a worker is up and the service accepts jobs.
+    pub ready: bool,
+    pub devices: Vec<DeviceView>,
+    pub queue: QueueView,
+}
+
+/// The input format named by a request's `Content-Type` (parameters such as `charset` ignored).
+fn input_format(headers: &HeaderMap) -> Result<InputFormat, ApiError> {
+    let raw = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .ok_or_else(|| {
+            ApiError::UnsupportedFormat(
+                "no Content-Type: name the model's format (model/gltf-binary, model/gltf+json, \
+                 application/x-ply, model/obj, text/plain)"
+                    .into(),
+            )
+        })?;
+    let media = raw
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
+    match media.as_str() {
+        GLB => Ok(InputFormat::Glb),
+        GLTF => Ok(InputFormat::Gltf),
+        "application/x-ply" | "application/ply" => Ok(InputFormat::Ply),
+        "model/obj" => Ok(InputFormat::Obj),
+        "text/plain" => Ok(InputFormat::Xyz),
+        "model/vnd.usda" | "model/vnd.usdz+zip" => Err(ApiError::UnsupportedFormat(format!(
+            "{media}: USD input is not supported by this build"
+        ))),
+        _ => Err(ApiError::UnsupportedFormat(format!(
+            "unsupported Content-Type {media:?} (expected model/gltf-binary, model/gltf+json, \
+             application/x-ply, model/obj or text/plain)"
+        ))),
+    }
+}
+
+/// Reads the body up to `max` bytes; more is a 413, before the rest is read.
+async fn read_body(headers: &HeaderMap, body: Body, max: usize) -> Result<Bytes, ApiError> {
+    let too_large = || ApiError::TooLarge(format!("the model exceeds the limit of {max} bytes"));
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > max as u64) {
+        return Err(too_large());
+    }
+    let mut body = body;
+    // The declared length is only a hint (bounded by `max`); the loop enforces the limit.
+    let mut buf = Vec::with_capacity(declared.map_or(0, |n| n as usize).min(max));
+    while let Some(frame) = poll_fn(|cx| Pin::new(&mut body).poll_frame(cx)).await {
+        let frame =
+            frame.map_err(|e| ApiError::BadRequest(format!("cannot read the body: {e}")))?;
+        if let Ok(data) = frame.into_data() {
+            if buf.len() + data.len() > max {
+                return Err(too_large());
+            }
+            buf.extend_from_slice(&data);
+        }
+    }
+    Ok(Bytes::from(buf))
+}
+
+/// A job from a submission: format, options and body, all checked before it is queued.
+async fn new_job(
+    state: &AppState,
+    headers: &HeaderMap,
+    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    body: Body,
+) -> Result<Arc<Job>, ApiError> {
+    let Query(pairs) = query.map_err(|e| ApiError::BadOption(e.body_text()))?;
+    let input_format = input_format(headers)?;
+    let mut output_format = OutputFormat::Glb;
+    let mut hook = TestHook::None;
+    let mut options = Vec::with_capacity(pairs.len());
+    for (k, v) in &pairs {
+        match k.as_str() {
+            OUTPUT_PARAM => {
+                output_format = match v.as_str() {
+                    "glb" => OutputFormat::Glb,
+                    "gltf" => OutputFormat::Gltf,
+                    _ => {
+                        return Err(ApiError::BadOption(format!(
+                            "output: {v:?} is not glb or gltf"
+                        )))
+                    }
+                }
+            }
+            // Without `test_hooks` the name falls through to the options parser, which
+            // refuses it as an unknown option like any other.
+            HOOK_PARAM if state.test_hooks => {
+                hook = match v.as_str() {
+                    "panic" => TestHook::Panic,
+                    "hold" => TestHook::Hold,
+                    _ => return Err(ApiError::BadOption(format!("test-hook: {v:?}"))),
+                }
+            }
+            _ => options.push((k.as_str(), v.as_str())),
+        }
+    }
+    let options = BakeOptions::from_pairs(options)?;
+    if let Some(n) = options.points.filter(|&n| n > state.max_points) {
+        return Err(ApiError::TooLarge(format!(
+            "points={n} exceeds the limit of {} points",
+            state.max_points
+        )));
+    }
+    let input = read_body(headers, body, state.max_body).await?;
+    Ok(Job::new(
+        JobSpec {
+            input_format,
+            output_format,
+            options,
+            hook,
+        },
+        input,
+    ))
+}
+
+fn parse_id(id: &str) -> Result<Uuid, ApiError> {
+    Uuid::parse_str(id).map_err(|_| ApiError::JobNotFound(id.to_string()))
+}
+
+fn find(state: &AppState, id: &str) -> Result<Arc<Job>, ApiError> {
+    let uuid = parse_id(id)?;
+    state
+        .jobs
+        .get(&uuid)
+        .ok_or_else(|| ApiError::JobNotFound(id.to_string()))
+}
+
+fn asset_response(bytes: Bytes, format: OutputFormat) -> Response {
+    let media = match format {
+        OutputFormat::Glb => GLB,
+        OutputFormat::Gltf => GLTF,
+    };
+    ([(header::CONTENT_TYPE, media)], bytes).into_response()
+}
+
+/// Submit a bake job.
+#[utoipa::path(
+    post,
+    path = "/v1/jobs",
+    tag = "jobs",
+    params(BakeParams),
+    request_body(
+        description = "The model; `Content-Type` names its format.",
+        content(
+            ("model/gltf-binary"), ("model/gltf+json"), ("application/x-ply"), ("model/obj"),
+            ("text/plain"), ("model/vnd.usda"), ("model/vnd.usdz+zip")
+        )
+    ),
+    responses(
+        (status = 202, description = "Queued; `Location` is the job's URL.", body = JobCreated,
+            headers(("Location" = String, description = "/v1/jobs/{id}"))),
+        (status = 400, description = "Bad option", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or unknown bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body or point count over the limit", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Unknown format", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "Queue full", body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds"))),
+        (status = 503, description = "No worker, or shutting down", body = Problem, content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn create_job(
+    State(state): State<AppState>,
+    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Response, ApiError> {
+    let job = new_job(&state, &headers, query, body).await?;
+    let id = job.id;
+    state.jobs.insert(job.clone());
+    if let Err(e) = state.pool.submit(job) {
+        state.jobs.remove(&id);
+        return Err(e);
+    }
+    let location = HeaderValue::from_str(&format!("/v1/jobs/{id}"))
+        .map_err(|e| ApiError::Internal(e.to_string()))?;
+    let mut resp = (
+        StatusCode::ACCEPTED,
+        Json(JobCreated {
+            id,
+            status: Status::Queued,
+        }),
+    )
+        .into_response();
+    resp.headers_mut().insert(header::LOCATION, location);
+    Ok(resp)
+}
+
+/// A job's status and progress.
+#[utoipa::path(
+    get,
+    path = "/v1/jobs/{id}",
+    tag = "jobs",
+    params(("id" = String, Path, description = "The job id (UUID)")),
+    responses(
+        (status = 200, description = "The job", body = JobView),
+        (status = 401, description = "Missing or unknown bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such job (or its result expired)", body = Problem, content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn get_job(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<JobView>, ApiError> {
+    Ok(Json(find(&state, &id)?.view()))
+}
+
+/// Cancel a job (queued or running), or delete a finished one and its result.
+#[utoipa::path(
+    delete,
+    path = "/v1/jobs/{id}",
+    tag = "jobs",
+    params(("id" = String, Path, description = "The job id (UUID)")),
+    responses(
+        (status = 200, description = "Was queued: now cancelled", body = JobView),
+        (status = 202, description = "Running: cancel requested, it ends `cancelled` at the bake's next check", body = JobView),
+        (status = 204, description = "Was finished: the job and its result are deleted"),
+        (status = 401, description = "Missing or unknown bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn delete_job(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let job = find(&state, &id)?;
+    match job.status() {
+        Status::Queued | Status::Running => {
+            state.pool.cancel(&job);
+            let view = job.view();
+            let code = if view.status == Status::Running {
+                StatusCode::ACCEPTED
+            } else {
+                StatusCode::OK
+            };
+            Ok((code, Json(view)).into_response())
+        }
+        _ => {
+            state.jobs.remove(&job.id);
+            Ok(StatusCode::NO_CONTENT.into_response())
+        }
+    }
+}
+
+/// A succeeded job's baked asset.
+#[utoipa::path(
+    get,
+    path = "/v1/jobs/{id}/result",
+    tag = "jobs",
+    params(("id" = String, Path, description = "The job id (UUID)")),
+    responses(
+        (status = 200, description = "The baked asset", content(("model/gltf-binary"), ("model/gltf+json"))),
+        (status = 401, description = "Missing or unknown bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such job (or its result expired)", body = Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Not done: queued, running, failed or cancelled", body = Problem, content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn get_result(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let (bytes, format) = find(&state, &id)?.result()?;
+    Ok(asset_response(bytes, format))
+}
+
+/// Cancels the job of a synchronous bake whose client went away (the handler future is
+/// dropped): nobody would fetch its result.
+struct CancelOnDrop {
+    state: AppState,
+    job: Option<Arc<Job>>,
+}
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        if let Some(job) = self.job.take() {
+            if !job.status().is_finished() {
+                self.state.pool.cancel(&job);
+            }
+        }
+    }
+}
+
+/// Bake synchronously: the same queue (and 429) as `/v1/jobs`, the asset as the response.
+#[utoipa::path(
+    post,
+    path = "/v1/bake",
+    tag = "jobs",
+    params(BakeParams),
+    request_body(
+        description = "The model; `Content-Type` names its format.",
+        content(
+            ("model/gltf-binary"), ("model/gltf+json"), ("application/x-ply"), ("model/obj"),
+            ("text/plain"), ("model/vnd.usda"), ("model/vnd.usdz+zip")
+        )
+    ),
+    responses(
+        (status = 200, description = "The baked asset", content(("model/gltf-binary"), ("model/gltf+json"))),
+        (status = 400, description = "Bad option", body = Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Missing or unknown bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body or point count over the limit", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Unknown format", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "The model cannot be read or is invalid", body = Problem, content_type = "application/problem+json"),
+        (status = 429, description = "Queue full", body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds"))),
+        (status = 500, description = "The worker failed", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "No worker, or shutting down", body = Problem, content_type = "application/problem+json"),
+    ),
+    security((), ("bearer" = []))
+)]
+pub async fn bake_sync(
+    State(state): State<AppState>,
+    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Response, ApiError> {
+    let job = new_job(&state, &headers, query, body).await?;
+    let mut status = job.subscribe();
+    state.pool.submit(job.clone())?;
+    let guard = CancelOnDrop {
+        state: state.clone(),
+        job: Some(job.clone()),
+    };
+    // The sender lives in the job, which this handler holds: the wait ends with the job.
+    let _ = status.wait_for(|s| s.is_finished()).await;
+    drop(guard);
+    match job.status() {
+        Status::Succeeded => {
+            let (bytes, format) = job.result()?;
+            Ok(asset_response(bytes, format))
+        }
+        Status::Cancelled => Err(job.error().unwrap_or(ApiError::ShuttingDown)),
+        _ => Err(job
+            .error()
+            .unwrap_or_else(|| ApiError::Internal("the job failed".into()))),
+    }
+}
+
+/// Alive (the process answers).
+#[utoipa::path(get, path = "/livez", tag = "ops",
+    responses((status = 200, description = "Alive", body = Alive)))]
+pub async fn livez() -> Json<Alive> {
+    Json(Alive {
+        status: "ok".into(),
+    })
+}
+
+/// The same as `/livez`.
+#[utoipa::path(get, path = "/healthz", tag = "ops",
+    responses((status = 200, description = "Alive", body = Alive)))]
+pub async fn healthz() -> Json<Alive> {
+    livez().await
+}
+
+/// Ready: a worker is up and jobs are accepted. Lists the devices and their workers.
+#[utoipa::path(get, path = "/readyz", tag = "ops",
+    responses(
+        (status = 200, description = "Ready", body = Ready),
+        (status = 503, description = "No worker is up, or shutting down", body = Ready),
+    ))]
+pub async fn readyz(State(state): State<AppState>) -> Response {
+    let devices = state.pool.devices();
+    let (queued, running) = state.pool.depth();
+    let ready = state.pool.accepting() && devices.iter().any(|d| d.workers > 0);
+    let body = Ready {
+        ready,
+        devices,
+        queue: QueueView {
+            queued,
+            running,
+            capacity: state.pool.capacity(),
+        },
+    };
+    let code = if ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (code, Json(body)).into_response()
+}
+
+/// Prometheus metrics (text exposition format).
+#[utoipa::path(get, path = "/metrics", tag = "ops",
+    responses((status = 200, description = "Prometheus text", body = String,
+        content_type = "text/plain; version=0.0.4")))]
+pub async fn metrics(State(state): State<AppState>) -> Response {
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        state.metrics.render(),
+    )
+        .into_response()
+}
+
+/// This document.
+#[utoipa::path(get, path = "/openapi.json", tag = "ops",
+    responses((status = 200, description = "The OpenAPI 3.1 document", body = Object)))]
+pub async fn openapi_json(State(state): State<AppState>) -> Response {
+    (
+        [(header::CONTENT_TYPE, "application/json")],
+        state.openapi_json.as_str().to_owned(),
+    )
+        .into_response()
+}
+
+/// Any path no route matches.
+pub async fn no_route(uri: axum::http::Uri) -> ApiError {
+    ApiError::NoRoute(uri.path().to_string())
+}
+
+pub async fn method_not_allowed() -> ApiError {
+    ApiError::MethodNotAllowed
+}

@@ -1,0 +1,792 @@
+//! The HTTP service over real HTTP on loopback (SPEC section 7): a server on 127.0.0.1:0 per
+//! test, a real client (ureq). No test asserts a timing; waits are polls with a generous bound.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use aobake::service::{Server, ServiceConfig};
+use common::{glb, validator};
+use serde_json::Value;
+
+const XYZ: &str = "text/plain";
+const PLY: &str = "application/x-ply";
+
+fn config() -> ServiceConfig {
+    ServiceConfig {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        test_hooks: true,
+        ..ServiceConfig::default()
+    }
+}
+
+fn start(config: ServiceConfig) -> Server {
+    Server::start(config).expect("the service starts")
+}
+
+/// A response, read whole.
+struct Resp {
+    status: u16,
+    headers: ureq::http::HeaderMap,
+    body: Vec<u8>,
+}
+
+impl Resp {
+    fn json(&self) -> Value {
+        serde_json::from_slice(&self.body).unwrap_or_else(|e| {
+            panic!(
+                "{} is not JSON ({e}): {}",
+                self.status,
+                String::from_utf8_lossy(&self.body)
+            )
+        })
+    }
+
+    fn header(&self, name: &str) -> Option<&str> {
+        self.headers.get(name).and_then(|v| v.to_str().ok())
+    }
+
+    /// Asserts an RFC 9457 problem with this status, and returns it.
+    fn problem(&self, status: u16) -> Value {
+        assert_eq!(
+            self.status,
+            status,
+            "expected {status}, got {}: {}",
+            self.status,
+            String::from_utf8_lossy(&self.body)
+        );
+        assert_eq!(
+            self.header("content-type"),
+            Some("application/problem+json")
+        );
+        let p = self.json();
+        assert_eq!(p["status"], status);
+        for key in ["type", "title", "detail"] {
+            assert!(p[key].is_string(), "problem without {key}: {p}");
+        }
+        p
+    }
+}
+
+fn agent() -> ureq::Agent {
+    ureq::Agent::config_builder()
+        .http_status_as_error(false)
+        .timeout_global(Some(Duration::from_secs(180)))
+        .build()
+        .into()
+}
+
+fn finish(resp: Result<ureq::http::Response<ureq::Body>, ureq::Error>) -> Resp {
+    let mut resp = resp.expect("the request reaches the service");
+    let status = resp.status().as_u16();
+    let headers = resp.headers().clone();
+    let body = resp
+        .body_mut()
+        .with_config()
+        .limit(256 << 20)
+        .read_to_vec()
+        .expect("the body reads");
+    // Every response carries a request id (SPEC: tracing with a request id on every response).
+    assert!(
+        headers.get("x-request-id").is_some(),
+        "no x-request-id on a {status} response"
+    );
+    Resp {
+        status,
+        headers,
+        body,
+    }
+}
+
+fn get(url: &str) -> Resp {
+    finish(agent().get(url).call())
+}
+
+fn delete(url: &str) -> Resp {
+    finish(agent().delete(url).call())
+}
+
+fn post(url: &str, content_type: Option<&str>, body: &[u8]) -> Resp {
+    let mut req = agent().post(url);
+    if let Some(ct) = content_type {
+        req = req.header("Content-Type", ct);
+    }
+    finish(req.send(body))
+}
+
+fn post_auth(url: &str, token: Option<&str>, body: &[u8]) -> Resp {
+    let mut req = agent().post(url).header("Content-Type", XYZ);
+    if let Some(t) = token {
+        req = req.header("Authorization", &format!("Bearer {t}"));
+    }
+    finish(req.send(body))
+}
+
+/// A bumpy height field of about `n` points, as xyz text (positions only: normals are estimated).
+fn cloud(n: usize) -> Vec<u8> {
+    let side = (n as f64).sqrt().ceil() as usize;
+    let mut s = String::new();
+    for i in 0..n {
+        let (x, z) = ((i % side) as f64 * 0.01, (i / side) as f64 * 0.01);
+        let y = 0.05 * (x * 9.0).sin() * (z * 7.0).cos() + 0.001 * ((i * 7919) % 13) as f64;
+        s.push_str(&format!("{x} {y} {z}\n"));
+    }
+    s.into_bytes()
+}
+
+fn bunny() -> Vec<u8> {
+    std::fs::read(common::scenes::bunny()).unwrap()
+}
+
+/// Submits a job and returns its id.
+fn submit(server: &Server, query: &str, ct: &str, body: &[u8]) -> String {
+    let r = post(&server.url(&format!("/v1/jobs{query}")), Some(ct), body);
+    assert_eq!(
+        r.status,
+        202,
+        "submit: {}",
+        String::from_utf8_lossy(&r.body)
+    );
+    let v = r.json();
+    let id = v["id"].as_str().unwrap().to_string();
+    assert_eq!(v["status"], "queued");
+    assert_eq!(
+        r.header("location"),
+        Some(format!("/v1/jobs/{id}").as_str())
+    );
+    // UUID v4: version nibble 4, variant 10xx.
+    let u = uuid::Uuid::parse_str(&id).unwrap();
+    assert_eq!(u.get_version_num(), 4, "{id} is not a UUID v4");
+    id
+}
+
+/// Polls the job until `done(status)` holds (at most two minutes); returns its last view.
+fn poll(server: &Server, id: &str, done: impl Fn(&str) -> bool) -> Value {
+    let until = Instant::now() + Duration::from_secs(120);
+    let mut last_progress = 0.0;
+    loop {
+        let r = get(&server.url(&format!("/v1/jobs/{id}")));
+        assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+        let v = r.json();
+        let p = v["progress"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&p), "progress {p}");
+        assert!(
+            p >= last_progress,
+            "progress went back: {last_progress} -> {p}"
+        );
+        last_progress = p;
+        if done(v["status"].as_str().unwrap()) {
+            return v;
+        }
+        assert!(Instant::now() < until, "job {id} stuck: {v}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn finished(s: &str) -> bool {
+    matches!(s, "succeeded" | "failed" | "cancelled")
+}
+
+fn write_tmp(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, bytes).unwrap();
+    p
+}
+
+/// The asset is a valid glTF of `points` points (Khronos validator, then our reader for GLB,
+/// the POSITION accessor's count for glTF JSON).
+fn assert_asset(bytes: &[u8], name: &str, points: usize) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_tmp(dir.path(), name, bytes);
+    validator::assert_valid(&path);
+    if name.ends_with(".glb") {
+        let b = glb::read(&path);
+        assert_eq!(b.positions.len(), points);
+        assert!(b
+            .ao
+            .iter()
+            .all(|a| a.is_finite() && (0.0..=1.0).contains(a)));
+    } else {
+        let doc: Value = serde_json::from_slice(bytes).unwrap();
+        let position = &doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"];
+        let count = &doc["accessors"][position.as_u64().unwrap() as usize]["count"];
+        assert_eq!(count.as_u64(), Some(points as u64));
+    }
+}
+
+/// Sends raw bytes (for bodies a well-behaved client would not send) and reads the answer to
+/// the end: (status, the whole response as text).
+fn raw(server: &Server, request: &[u8]) -> (u16, String) {
+    use std::io::{Read, Write};
+    let mut tcp = std::net::TcpStream::connect(server.addr).unwrap();
+    tcp.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    // The server may answer and close before taking all of it: that is the point.
+    let _ = tcp.write_all(request);
+    let mut out = Vec::new();
+    let _ = tcp.read_to_end(&mut out);
+    let text = String::from_utf8_lossy(&out).to_string();
+    let status = text
+        .split(' ')
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    assert!(
+        text.to_ascii_lowercase().contains("x-request-id:"),
+        "no request id: {text}"
+    );
+    (status, text)
+}
+
+#[test]
+fn ops_endpoints_answer() {
+    let s = start(config());
+    for path in ["/livez", "/healthz"] {
+        let r = get(&s.url(path));
+        assert_eq!(r.status, 200);
+        assert_eq!(r.json()["status"], "ok");
+    }
+    let r = get(&s.url("/readyz"));
+    assert_eq!(r.status, 200);
+    let v = r.json();
+    assert_eq!(v["ready"], true);
+    assert_eq!(v["devices"][0]["name"], "cpu");
+    assert!(v["devices"][0]["workers"].as_u64().unwrap() >= 1);
+
+    // One job, so the duration histogram and the points counter have samples.
+    let r = post(&s.url("/v1/bake"), Some(XYZ), &cloud(500));
+    assert_eq!(r.status, 200);
+    let r = get(&s.url("/metrics"));
+    assert_eq!(r.status, 200);
+    let text = String::from_utf8(r.body).unwrap();
+    for needle in [
+        "aobake_jobs_total{outcome=\"succeeded\"} 1",
+        "aobake_job_duration_seconds_bucket{method=\"paper\",device=\"cpu\",le=\"0.005\"}",
+        "aobake_job_duration_seconds_count{method=\"paper\",device=\"cpu\"} 1",
+        "aobake_queue_depth 0",
+        "aobake_points_total 500",
+    ] {
+        assert!(text.contains(needle), "no {needle:?} in:\n{text}");
+    }
+
+    let r = get(&s.url("/openapi.json"));
+    assert_eq!(r.status, 200);
+    let doc = r.json();
+    assert_eq!(doc["openapi"], "3.1.0");
+
+    // Unknown routes and methods are problems too.
+    get(&s.url("/v2/nothing")).problem(404);
+    finish(agent().put(&s.url("/livez")).send(&b""[..])).problem(405);
+    s.shutdown().unwrap();
+}
+
+#[test]
+fn the_committed_openapi_document_is_the_generated_one() {
+    let generated = aobake::service::openapi().to_yaml().unwrap();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("openapi/openapi.yaml");
+    if std::env::var("AOBAKE_UPDATE_OPENAPI").is_ok_and(|v| v == "1") {
+        std::fs::write(&path, &generated).unwrap();
+    }
+    let committed = std::fs::read_to_string(&path).unwrap_or_default();
+    assert!(
+        committed == generated,
+        "openapi/openapi.yaml differs from the routes' annotations; regenerate it with \
+         AOBAKE_UPDATE_OPENAPI=1 cargo test --test service the_committed_openapi"
+    );
+}
+
+/// Every operation of the served document exists on the live server and answers one of the
+/// statuses the document lists for it; and the document's query parameters are the CLI's
+/// option names.
+#[test]
+fn the_live_routes_and_the_document_agree() {
+    let s = start(config());
+    let doc = get(&s.url("/openapi.json")).json();
+    let paths = doc["paths"].as_object().unwrap();
+    let expected = [
+        "/v1/jobs",
+        "/v1/jobs/{id}",
+        "/v1/jobs/{id}/result",
+        "/v1/bake",
+        "/livez",
+        "/healthz",
+        "/readyz",
+        "/metrics",
+        "/openapi.json",
+    ];
+    let mut listed: Vec<&str> = paths.keys().map(String::as_str).collect();
+    listed.sort_unstable();
+    let mut want = expected.to_vec();
+    want.sort_unstable();
+    assert_eq!(listed, want);
+
+    // A real job id, so the id routes answer from a job rather than 404.
+    let id = submit(&s, "", XYZ, &cloud(300));
+    poll(&s, &id, finished);
+    let mut operations = 0;
+    for (path, item) in paths {
+        for (method, op) in item.as_object().unwrap() {
+            let url = s.url(&path.replace("{id}", &id));
+            let r = match method.as_str() {
+                "get" => get(&url),
+                "post" => post(&url, Some(XYZ), &cloud(300)),
+                // Last: it deletes the job the other routes use.
+                "delete" => continue,
+                other => panic!("unexpected method {other} for {path}"),
+            };
+            let documented: Vec<&String> = op["responses"].as_object().unwrap().keys().collect();
+            assert!(
+                documented.iter().any(|c| **c == r.status.to_string()),
+                "{method} {path} answered {}, documented: {documented:?}",
+                r.status
+            );
+            operations += 1;
+        }
+    }
+    let r = delete(&s.url(&format!("/v1/jobs/{id}")));
+    let documented = doc["paths"]["/v1/jobs/{id}"]["delete"]["responses"]
+        .as_object()
+        .unwrap();
+    assert!(documented.contains_key(&r.status.to_string()));
+    assert_eq!(operations + 1, 10);
+
+    let mut params: Vec<String> = doc["paths"]["/v1/jobs"]["post"]["parameters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            assert_eq!(p["in"], "query");
+            p["name"].as_str().unwrap().to_string()
+        })
+        .collect();
+    params.sort();
+    let mut names: Vec<String> = aobake::plan::BakeOptions::NAMES
+        .iter()
+        .map(|s| s.to_string())
+        .chain(["output".to_string()])
+        .collect();
+    names.sort();
+    assert_eq!(params, names);
+}
+
+#[test]
+fn a_job_is_polled_to_succeeded_and_its_result_is_valid_gltf() {
+    let s = start(config());
+    let id = submit(&s, "?points=4000&seed=3", PLY, &bunny());
+    let v = poll(&s, &id, finished);
+    assert_eq!(v["status"], "succeeded", "{v}");
+    assert_eq!(v["progress"], 1.0);
+    let report = &v["report"];
+    assert_eq!(report["method"], "paper");
+    assert_eq!(report["device"], "cpu");
+    assert_eq!(report["points"], 4000);
+    let stages: Vec<&str> = report["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(stages.first(), Some(&"decode"));
+    assert_eq!(stages.last(), Some(&"encode"));
+    assert!(v.get("error").is_none());
+
+    let r = get(&s.url(&format!("/v1/jobs/{id}/result")));
+    assert_eq!(r.status, 200);
+    assert_eq!(r.header("content-type"), Some("model/gltf-binary"));
+    assert_asset(&r.body, "job.glb", 4000);
+
+    // The same through the synchronous route, as embedded-buffer glTF JSON.
+    let r = post(
+        &s.url("/v1/bake?points=3000&output=gltf"),
+        Some(PLY),
+        &bunny(),
+    );
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.header("content-type"), Some("model/gltf+json"));
+    assert_asset(&r.body, "sync.gltf", 3000);
+
+    // Point input keeps its points.
+    let r = post(&s.url("/v1/bake"), Some(XYZ), &cloud(2000));
+    assert_eq!(r.status, 200);
+    assert_asset(&r.body, "cloud.glb", 2000);
+}
+
+#[test]
+fn bad_requests_get_the_spec_statuses_as_problem_json() {
+    let s = start(ServiceConfig {
+        max_body: 64 << 10,
+        max_points: 3000,
+        ..config()
+    });
+    let body = cloud(400);
+    let bake = |query: &str, ct: Option<&str>, body: &[u8]| {
+        post(&s.url(&format!("/v1/bake{query}")), ct, body)
+    };
+    // 400: unknown method or effect, negative radius, value outside [0, 1], unknown option.
+    for q in [
+        "?method=magic",
+        "?effects=ao,sparkles",
+        "?radius=-1",
+        "?value=1.5",
+        "?value=-0.1",
+        "?colour=red",
+        "?output=png",
+        "?test-hook=explode",
+    ] {
+        let p = bake(q, Some(XYZ), &body).problem(400);
+        assert_eq!(p["type"], "urn:aobake:problem:bad-option", "{q}");
+        // The jobs route checks the same before queueing.
+        post(&s.url(&format!("/v1/jobs{q}")), Some(XYZ), &body).problem(400);
+    }
+    // 413: a body over --max-body, declared (refused before it is read) or streamed
+    // (refused once past the limit); points over --max-points, asked or decoded.
+    let (status, text) = raw(
+        &s,
+        format!(
+            "POST /v1/bake HTTP/1.1\r\nHost: x\r\nContent-Type: text/plain\r\n\
+             Content-Length: {}\r\nConnection: close\r\n\r\n",
+            1u64 << 40
+        )
+        .as_bytes(),
+    );
+    assert_eq!(status, 413, "{text}");
+    assert!(text.contains("urn:aobake:problem:too-large"), "{text}");
+    let mut chunked = b"POST /v1/bake HTTP/1.1\r\nHost: x\r\nContent-Type: text/plain\r\n\
+        Transfer-Encoding: chunked\r\nConnection: close\r\n\r\n"
+        .to_vec();
+    let chunk = vec![b' '; (64 << 10) + 1];
+    chunked.extend_from_slice(format!("{:x}\r\n", chunk.len()).as_bytes());
+    chunked.extend_from_slice(&chunk);
+    chunked.extend_from_slice(b"\r\n0\r\n\r\n");
+    let (status, text) = raw(&s, &chunked);
+    assert_eq!(status, 413, "{text}");
+    bake("?points=3001", Some(PLY), &bunny()).problem(413);
+    bake("", Some(XYZ), &cloud(3001)).problem(413);
+    // 415: no Content-Type, an unknown one, USD (not in this build).
+    bake("", None, &body).problem(415);
+    bake("", Some("image/png"), &body).problem(415);
+    bake("", Some("model/vnd.usda"), &body).problem(415);
+    // 422: unreadable bytes, NaN coordinates, out-of-range indices.
+    bake("", Some(PLY), b"ply\nformat nonsense\n").problem(422);
+    bake("", Some("model/gltf-binary"), b"glTF\x02\0\0\0garbage").problem(422);
+    bake("", Some(XYZ), b"0 0 0\n1 nan 0\n0 1 0\n").problem(422);
+    bake(
+        "",
+        Some("model/obj"),
+        b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n",
+    )
+    .problem(422);
+    // The same model failing as a job: the job fails with the problem in `error`.
+    let id = submit(&s, "", XYZ, b"0 0 0\n1 inf 0\n0 1 0\n");
+    let v = poll(&s, &id, finished);
+    assert_eq!(v["status"], "failed");
+    assert_eq!(v["error"]["status"], 422);
+    get(&s.url(&format!("/v1/jobs/{id}/result"))).problem(409);
+    // 404: unknown and malformed ids.
+    let unknown = uuid::Uuid::new_v4();
+    get(&s.url(&format!("/v1/jobs/{unknown}"))).problem(404);
+    get(&s.url(&format!("/v1/jobs/{unknown}/result"))).problem(404);
+    delete(&s.url(&format!("/v1/jobs/{unknown}"))).problem(404);
+    get(&s.url("/v1/jobs/1")).problem(404);
+    // A bad request never takes a worker down.
+    let r = bake("", Some(XYZ), &body);
+    assert_eq!(r.status, 200);
+}
+
+#[test]
+fn test_hooks_are_unknown_options_in_production() {
+    let s = start(ServiceConfig {
+        test_hooks: false,
+        ..config()
+    });
+    let p = post(&s.url("/v1/bake?test-hook=panic"), Some(XYZ), &cloud(300)).problem(400);
+    assert!(
+        p["detail"].as_str().unwrap().contains("unknown option"),
+        "{p}"
+    );
+}
+
+/// Waits until the job is running (a held job stays so until cancelled).
+fn wait_running(s: &Server, id: &str) {
+    let v = poll(s, id, |st| st != "queued");
+    assert_eq!(v["status"], "running", "{v}");
+}
+
+#[test]
+fn queue_overflow_gets_429_with_retry_after_and_accepted_jobs_complete() {
+    let s = start(ServiceConfig {
+        workers: Some(1),
+        queue_capacity: 1,
+        ..config()
+    });
+    let body = cloud(400);
+    let held = submit(&s, "?test-hook=hold", XYZ, &body);
+    wait_running(&s, &held);
+    let queued = submit(&s, "", XYZ, &body);
+    for route in ["/v1/jobs", "/v1/bake"] {
+        let r = post(&s.url(route), Some(XYZ), &body);
+        let p = r.problem(429);
+        assert_eq!(p["type"], "urn:aobake:problem:queue-full");
+        let after: u64 = r.header("retry-after").unwrap().parse().unwrap();
+        assert!(after >= 1);
+    }
+    let m = String::from_utf8(get(&s.url("/metrics")).body).unwrap();
+    assert!(m.contains("aobake_queue_depth 1"), "{m}");
+    assert!(
+        m.contains("aobake_jobs_total{outcome=\"rejected\"} 2"),
+        "{m}"
+    );
+    // Free the worker: the queued job runs to the end.
+    delete(&s.url(&format!("/v1/jobs/{held}")));
+    assert_eq!(poll(&s, &held, finished)["status"], "cancelled");
+    assert_eq!(poll(&s, &queued, finished)["status"], "succeeded");
+}
+
+#[test]
+fn queued_input_bytes_are_bounded() {
+    let body = cloud(2000);
+    let s = start(ServiceConfig {
+        workers: Some(1),
+        max_queued_bytes: body.len() * 3 / 2,
+        ..config()
+    });
+    let held = submit(&s, "?test-hook=hold", XYZ, &body);
+    wait_running(&s, &held);
+    // The running job's input still counts: a second one would pass the byte budget.
+    post(&s.url("/v1/jobs"), Some(XYZ), &body).problem(429);
+    delete(&s.url(&format!("/v1/jobs/{held}")));
+    poll(&s, &held, finished);
+    let id = submit(&s, "", XYZ, &body);
+    assert_eq!(poll(&s, &id, finished)["status"], "succeeded");
+}
+
+#[test]
+fn jobs_are_cancelled_while_queued_and_while_running() {
+    let s = start(ServiceConfig {
+        workers: Some(1),
+        ..config()
+    });
+    let body = cloud(400);
+    let running = submit(&s, "?test-hook=hold", XYZ, &body);
+    wait_running(&s, &running);
+    let queued = submit(&s, "", XYZ, &body);
+    get(&s.url(&format!("/v1/jobs/{running}/result"))).problem(409);
+
+    let r = delete(&s.url(&format!("/v1/jobs/{queued}")));
+    assert_eq!(r.status, 200);
+    assert_eq!(r.json()["status"], "cancelled");
+    let r = delete(&s.url(&format!("/v1/jobs/{running}")));
+    assert_eq!(r.status, 202);
+    // The held bake sees its flag at the next chunk and stops.
+    let v = poll(&s, &running, finished);
+    assert_eq!(v["status"], "cancelled", "{v}");
+    assert!(
+        v.get("error").is_none(),
+        "a client's cancel is no error: {v}"
+    );
+    get(&s.url(&format!("/v1/jobs/{running}/result"))).problem(409);
+    get(&s.url(&format!("/v1/jobs/{queued}/result"))).problem(409);
+    // Deleting a finished job deletes it.
+    assert_eq!(delete(&s.url(&format!("/v1/jobs/{running}"))).status, 204);
+    get(&s.url(&format!("/v1/jobs/{running}"))).problem(404);
+    // The worker is free again.
+    let id = submit(&s, "", XYZ, &body);
+    assert_eq!(poll(&s, &id, finished)["status"], "succeeded");
+    let m = String::from_utf8(get(&s.url("/metrics")).body).unwrap();
+    assert!(
+        m.contains("aobake_jobs_total{outcome=\"cancelled\"} 2"),
+        "{m}"
+    );
+}
+
+#[test]
+fn finished_jobs_expire_after_the_ttl() {
+    let s = start(ServiceConfig {
+        result_ttl: Duration::from_secs(1),
+        ..config()
+    });
+    let id = submit(&s, "", XYZ, &cloud(300));
+    assert_eq!(poll(&s, &id, finished)["status"], "succeeded");
+    let until = Instant::now() + Duration::from_secs(60);
+    loop {
+        let r = get(&s.url(&format!("/v1/jobs/{id}")));
+        if r.status == 404 {
+            r.problem(404);
+            break;
+        }
+        assert_eq!(r.status, 200);
+        assert!(
+            Instant::now() < until,
+            "the job outlived its TTL by a minute"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    get(&s.url(&format!("/v1/jobs/{id}/result"))).problem(404);
+}
+
+#[test]
+fn a_panicking_worker_fails_its_job_with_500_and_is_replaced() {
+    let s = start(ServiceConfig {
+        workers: Some(1),
+        ..config()
+    });
+    let body = cloud(400);
+    let id = submit(&s, "?test-hook=panic", XYZ, &body);
+    let v = poll(&s, &id, finished);
+    assert_eq!(v["status"], "failed", "{v}");
+    assert_eq!(v["error"]["status"], 500);
+    assert_eq!(v["error"]["type"], "urn:aobake:problem:internal");
+    post(&s.url("/v1/bake?test-hook=panic"), Some(XYZ), &body).problem(500);
+    // The one worker was replaced: the next jobs succeed.
+    let next = submit(&s, "", XYZ, &body);
+    assert_eq!(poll(&s, &next, finished)["status"], "succeeded");
+    assert_eq!(post(&s.url("/v1/bake"), Some(XYZ), &body).status, 200);
+    let ready = get(&s.url("/readyz")).json();
+    assert_eq!(ready["devices"][0]["workers"], 1);
+    assert_eq!(ready["queue"]["running"], 0);
+}
+
+#[test]
+fn sixteen_concurrent_clients_all_get_their_asset() {
+    let s = start(config());
+    let url = s.url("/v1/bake");
+    let clients: Vec<_> = (0..16)
+        .map(|c| {
+            let url = url.clone();
+            std::thread::spawn(move || {
+                let n = 500 + 37 * c;
+                let body = cloud(n);
+                for _ in 0..2 {
+                    let r = post(&url, Some(XYZ), &body);
+                    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+                    assert_eq!(&r.body[..4], b"glTF");
+                }
+                (n, post(&url, Some(XYZ), &body).body)
+            })
+        })
+        .collect();
+    for c in clients {
+        let (n, asset) = c.join().expect("a client thread");
+        let dir = tempfile::tempdir().unwrap();
+        let b = glb::read(&write_tmp(dir.path(), "c.glb", &asset));
+        assert_eq!(b.positions.len(), n, "a client got another client's asset");
+    }
+    let m = String::from_utf8(get(&s.url("/metrics")).body).unwrap();
+    assert!(
+        m.contains("aobake_jobs_total{outcome=\"succeeded\"} 48"),
+        "{m}"
+    );
+}
+
+#[test]
+fn no_worker_for_the_job_is_503() {
+    let s = start(ServiceConfig {
+        workers: Some(0),
+        ..config()
+    });
+    let r = get(&s.url("/readyz"));
+    assert_eq!(r.status, 503);
+    assert_eq!(r.json()["ready"], false);
+    let p = post(&s.url("/v1/jobs"), Some(XYZ), &cloud(300)).problem(503);
+    assert_eq!(p["type"], "urn:aobake:problem:no-worker");
+    drop(s);
+    // No GPU worker on this build: a job that needs one cannot be served.
+    let s = start(config());
+    post(&s.url("/v1/bake?device=gpu"), Some(XYZ), &cloud(300)).problem(503);
+    assert_eq!(
+        post(&s.url("/v1/bake?device=cpu"), Some(XYZ), &cloud(300)).status,
+        200
+    );
+}
+
+#[test]
+fn bearer_tokens_guard_the_v1_routes_and_reload() {
+    let dir = tempfile::tempdir().unwrap();
+    let tokens = write_tmp(dir.path(), "tokens", b"# ops\nsecret-one\n");
+    let s = start(ServiceConfig {
+        auth_tokens: Some(tokens.clone()),
+        ..config()
+    });
+    let body = cloud(300);
+    let url = s.url("/v1/bake");
+    let r = post_auth(&url, None, &body);
+    r.problem(401);
+    assert!(r.header("www-authenticate").is_some());
+    post_auth(&url, Some("secret-on"), &body).problem(401);
+    assert_eq!(post_auth(&url, Some("secret-one"), &body).status, 200);
+    get(&s.url(&format!("/v1/jobs/{}", uuid::Uuid::new_v4()))).problem(401);
+    for open in ["/livez", "/healthz", "/readyz", "/metrics", "/openapi.json"] {
+        assert_eq!(get(&s.url(open)).status, 200, "{open}");
+    }
+    std::fs::write(&tokens, "secret-two\n").unwrap();
+    s.reload_tokens();
+    post_auth(&url, Some("secret-one"), &body).problem(401);
+    assert_eq!(post_auth(&url, Some("secret-two"), &body).status, 200);
+}
+
+/// The binary: SIGHUP re-reads the tokens; SIGTERM lets the running job go on for the grace
+/// period, then cancels it cleanly (its client gets a 503 problem) and the process exits 0.
+#[cfg(unix)]
+#[test]
+fn the_binary_reloads_on_sighup_and_shuts_down_gracefully_on_sigterm() {
+    let dir = tempfile::tempdir().unwrap();
+    let tokens = write_tmp(dir.path(), "tokens", b"old\n");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_aobake"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--test-hooks"])
+        .args(["--shutdown-grace", "1", "--log-format", "json"])
+        .arg("--auth-tokens")
+        .arg(&tokens)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let base = line.trim().rsplit(' ').next().unwrap().to_string();
+    assert!(base.starts_with("http://127.0.0.1:"), "{line}");
+    let signal = |sig: &str| {
+        let ok = Command::new("kill")
+            .args([sig, &child.id().to_string()])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "kill {sig}");
+    };
+    let url = format!("{base}/v1/bake");
+    assert_eq!(post_auth(&url, Some("old"), &cloud(300)).status, 200);
+    std::fs::write(&tokens, "new\n").unwrap();
+    signal("-HUP");
+    let until = Instant::now() + Duration::from_secs(30);
+    while post_auth(&url, Some("new"), &cloud(300)).status != 200 {
+        assert!(Instant::now() < until, "SIGHUP did not reload the tokens");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    post_auth(&url, Some("old"), &cloud(300)).problem(401);
+
+    let held_url = format!("{url}?test-hook=hold");
+    let client = std::thread::spawn(move || post_auth(&held_url, Some("new"), &cloud(300)));
+    let until = Instant::now() + Duration::from_secs(60);
+    while get(&format!("{base}/readyz")).json()["queue"]["running"] != 1 {
+        assert!(Instant::now() < until, "the held job never ran");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    signal("-TERM");
+    let p = client.join().unwrap().problem(503);
+    assert_eq!(p["type"], "urn:aobake:problem:shutting-down");
+    let until = Instant::now() + Duration::from_secs(60);
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            assert!(status.success(), "exit {status}");
+            break;
+        }
+        assert!(
+            Instant::now() < until,
+            "the service did not exit after SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
