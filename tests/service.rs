@@ -462,7 +462,10 @@ fn bad_requests_get_the_spec_statuses_as_problem_json() {
     chunked.extend_from_slice(b"\r\n0\r\n\r\n");
     let (status, text) = raw(&s, &chunked);
     assert_eq!(status, 413, "{text}");
-    bake("?points=3001", Some(PLY), &bunny()).problem(413);
+    let triangle = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n";
+    bake("?points=3001", Some("model/obj"), triangle).problem(413);
+    // Errors found before the body is used still let a large body be sent whole.
+    bake("?method=magic", Some(PLY), &vec![b' '; 60 << 10]).problem(400);
     bake("", Some(XYZ), &cloud(3001)).problem(413);
     // 415: no Content-Type, an unknown one, USD (not in this build).
     bake("", None, &body).problem(415);

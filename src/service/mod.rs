@@ -328,8 +328,9 @@ pub async fn serve(
 /// re-reads the bearer tokens.
 pub fn run(config: ServiceConfig) -> Result<(), ServiceError> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
-        // The bakes run on the workers' own threads; the runtime only moves bytes.
-        .worker_threads(2)
+        // The bakes run on the workers' own threads; the runtime only moves bytes, and one
+        // thread does that for hundreds of requests a second without taking a core from them.
+        .worker_threads(1)
         .enable_all()
         .build()
         .map_err(ServiceError::Runtime)?;

@@ -173,6 +173,10 @@ async fn new_job(
     query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
     body: Body,
 ) -> Result<Arc<Job>, ApiError> {
+    // The body first: a client still sending when the server answers and closes gets a broken
+    // pipe instead of the answer, so every check waits until it has sent everything (bounded
+    // by the body limit; a declared oversize body is refused at once, unread).
+    let input = read_body(headers, body, state.max_body).await?;
     let Query(pairs) = query.map_err(|e| ApiError::BadOption(e.body_text()))?;
     let input_format = input_format(headers)?;
     let mut output_format = OutputFormat::Glb;
@@ -210,7 +214,6 @@ async fn new_job(
             state.max_points
         )));
     }
-    let input = read_body(headers, body, state.max_body).await?;
     Ok(Job::new(
         JobSpec {
             input_format,
