@@ -557,8 +557,18 @@ fn queued_input_bytes_are_bounded() {
     });
     let held = submit(&s, "?test-hook=hold", XYZ, &body);
     wait_running(&s, &held);
-    // The running job's input still counts: a second one would pass the byte budget.
+    // The running job's input still counts: a second one would pass the byte budget, whether
+    // its length is declared (refused before it is stored) or not (refused as it arrives).
     post(&s.url("/v1/jobs"), Some(XYZ), &body).problem(429);
+    let mut chunked = b"POST /v1/jobs HTTP/1.1\r\nHost: x\r\nContent-Type: text/plain\r\n\
+        Transfer-Encoding: chunked\r\nConnection: close\r\n\r\n"
+        .to_vec();
+    chunked.extend_from_slice(format!("{:x}\r\n", body.len()).as_bytes());
+    chunked.extend_from_slice(&body);
+    chunked.extend_from_slice(b"\r\n0\r\n\r\n");
+    let (status, text) = raw(&s, &chunked);
+    assert_eq!(status, 429, "{text}");
+    assert!(text.to_ascii_lowercase().contains("retry-after:"), "{text}");
     delete(&s.url(&format!("/v1/jobs/{held}")));
     poll(&s, &held, finished);
     let id = submit(&s, "", XYZ, &body);

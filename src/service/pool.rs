@@ -96,6 +96,40 @@ pub struct DeviceView {
     pub threads: usize,
 }
 
+/// Input bytes counted against the byte budget for an upload not yet queued; released on drop.
+#[derive(Debug)]
+pub struct Reservation {
+    inner: Arc<Inner>,
+    bytes: usize,
+}
+
+impl Reservation {
+    /// Counts `more` bytes (a body longer than declared, or one sent without a length);
+    /// 429 when the budget has no room.
+    pub fn grow(&mut self, more: usize) -> Result<(), ApiError> {
+        let mut st = lock(&self.inner.state);
+        if st.bytes.saturating_add(more) > self.inner.config.max_queued_bytes {
+            drop(st);
+            self.inner.metrics.job_finished(JobOutcome::Rejected);
+            return Err(ApiError::QueueFull {
+                retry_after_secs: 1,
+            });
+        }
+        st.bytes += more;
+        self.bytes += more;
+        Ok(())
+    }
+}
+
+impl Drop for Reservation {
+    fn drop(&mut self) {
+        if self.bytes > 0 {
+            let mut st = lock(&self.inner.state);
+            st.bytes = st.bytes.saturating_sub(self.bytes);
+        }
+    }
+}
+
 #[derive(Debug)]
 struct QueueState {
     queue: VecDeque<Arc<Job>>,
@@ -151,19 +185,14 @@ impl Pool {
         Pool { inner }
     }
 
-    /// Queues a job, or says why not: 503 when no worker can run it or the service is
-    /// stopping, 429 (with a retry delay) when the queue or its byte budget is full.
-    pub fn submit(&self, job: Arc<Job>) -> Result<(), ApiError> {
+    /// Why a job asking for `choice` cannot be admitted now, if it cannot: 503 when the
+    /// service is stopping or no live worker can run it, 429 (with a retry delay) when the
+    /// queue is full or `extra` more input bytes would pass the byte budget.
+    fn refusal(&self, st: &QueueState, choice: DeviceChoice, extra: usize) -> Option<ApiError> {
         let inner = &self.inner;
-        let mut st = lock(&inner.state);
-        let refused = |e: ApiError| {
-            inner.metrics.job_finished(JobOutcome::Rejected);
-            Err(e)
-        };
         if !st.accepting {
-            return refused(ApiError::ShuttingDown);
+            return Some(ApiError::ShuttingDown);
         }
-        let choice = job.spec.options.device;
         let able = inner
             .config
             .workers
@@ -172,7 +201,7 @@ impl Pool {
             .filter(|(w, live)| **live && w.device.accepts(choice))
             .count();
         if able == 0 {
-            return refused(ApiError::NoWorker(format!(
+            return Some(ApiError::NoWorker(format!(
                 "no worker is up that can run device={}",
                 match choice {
                     DeviceChoice::Auto => "auto",
@@ -182,18 +211,53 @@ impl Pool {
             )));
         }
         if st.queue.len() >= inner.config.queue_capacity
-            || st.bytes + job.input_len > inner.config.max_queued_bytes
+            || st.bytes.saturating_add(extra) > inner.config.max_queued_bytes
         {
             // The time the jobs ahead need on the workers that can take this one.
             let ahead = (st.queue.len() + st.running.len()) as f64;
             let secs = (st.avg_seconds * ahead / able as f64)
                 .ceil()
                 .clamp(1.0, 60.0);
-            return refused(ApiError::QueueFull {
+            return Some(ApiError::QueueFull {
                 retry_after_secs: secs as u64,
             });
         }
-        st.bytes += job.input_len;
+        None
+    }
+
+    fn refused<T>(&self, e: ApiError) -> Result<T, ApiError> {
+        self.inner.metrics.job_finished(JobOutcome::Rejected);
+        Err(e)
+    }
+
+    /// Admits an upload of `bytes` (its declared length; [`Reservation::grow`] adds to it as
+    /// it arrives) for a job asking for `choice`, or says why not. The bytes count against
+    /// `max_queued_bytes` from now until the job ends, so bodies being received are bounded
+    /// with the queued and running inputs.
+    pub fn reserve(&self, bytes: usize, choice: DeviceChoice) -> Result<Reservation, ApiError> {
+        let mut st = lock(&self.inner.state);
+        if let Some(e) = self.refusal(&st, choice, bytes) {
+            return self.refused(e);
+        }
+        st.bytes += bytes;
+        Ok(Reservation {
+            inner: self.inner.clone(),
+            bytes,
+        })
+    }
+
+    /// Queues a job whose input was received under `reservation`, or says why not (as
+    /// [`Pool::reserve`]; the bytes were checked then).
+    pub fn submit(&self, job: Arc<Job>, mut reservation: Reservation) -> Result<(), ApiError> {
+        let inner = &self.inner;
+        let mut st = lock(&inner.state);
+        if let Some(e) = self.refusal(&st, job.spec.options.device, 0) {
+            drop(st);
+            return self.refused(e);
+        }
+        // The reservation becomes the job's: released when the job ends.
+        st.bytes = st.bytes - reservation.bytes.min(st.bytes) + job.input_len;
+        reservation.bytes = 0;
         st.queue.push_back(job);
         inner.metrics.set_queue_depth(st.queue.len());
         drop(st);

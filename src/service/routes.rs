@@ -16,7 +16,7 @@ use utoipa::{IntoParams, ToSchema};
 use uuid::Uuid;
 
 use super::jobs::{Job, JobSpec, JobView, Status, TestHook};
-use super::pool::DeviceView;
+use super::pool::{DeviceView, Reservation};
 use super::problem::{ApiError, Problem};
 use super::AppState;
 use crate::io::{InputFormat, OutputFormat};
@@ -140,25 +140,57 @@ fn input_format(headers: &HeaderMap) -> Result<InputFormat, ApiError> {
     }
 }
 
-/// Reads the body up to `max` bytes; more is a 413, before the rest is read.
-async fn read_body(headers: &HeaderMap, body: Body, max: usize) -> Result<Bytes, ApiError> {
-    let too_large = || ApiError::TooLarge(format!("the model exceeds the limit of {max} bytes"));
-    let declared = headers
+fn declared_length(headers: &HeaderMap) -> Option<u64> {
+    headers
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<u64>().ok());
-    if declared.is_some_and(|n| n > max as u64) {
-        return Err(too_large());
+        .and_then(|v| v.parse::<u64>().ok())
+}
+
+fn too_large(max: usize) -> ApiError {
+    ApiError::TooLarge(format!("the model exceeds the limit of {max} bytes"))
+}
+
+/// Reads and discards the rest of a body (at most `max` bytes), so that a client still sending
+/// gets the answer rather than a broken pipe when the server closes.
+async fn drain(mut body: Body, max: usize) {
+    let mut seen = 0usize;
+    while let Some(Ok(frame)) = poll_fn(|cx| Pin::new(&mut body).poll_frame(cx)).await {
+        if let Ok(data) = frame.into_data() {
+            seen += data.len();
+            if seen > max {
+                return;
+            }
+        }
     }
-    let mut body = body;
-    // The declared length is only a hint (bounded by `max`); the loop enforces the limit.
+}
+
+/// Reads the body up to `max` bytes, counting what exceeds the reservation against the byte
+/// budget as it arrives; past `max` is a 413, past the budget a 429.
+async fn read_body(
+    mut body: Body,
+    declared: Option<u64>,
+    max: usize,
+    reservation: &mut Reservation,
+) -> Result<Bytes, ApiError> {
+    // The declared length is only a hint (bounded by `max`); the loop enforces the limits.
     let mut buf = Vec::with_capacity(declared.map_or(0, |n| n as usize).min(max));
+    let mut reserved = declared.map_or(0, |n| n as usize);
     while let Some(frame) = poll_fn(|cx| Pin::new(&mut body).poll_frame(cx)).await {
         let frame =
             frame.map_err(|e| ApiError::BadRequest(format!("cannot read the body: {e}")))?;
         if let Ok(data) = frame.into_data() {
             if buf.len() + data.len() > max {
-                return Err(too_large());
+                drain(body, max).await;
+                return Err(too_large(max));
+            }
+            let need = (buf.len() + data.len()).saturating_sub(reserved);
+            if need > 0 {
+                if let Err(e) = reservation.grow(need) {
+                    drain(body, max).await;
+                    return Err(e);
+                }
+                reserved += need;
             }
             buf.extend_from_slice(&data);
         }
@@ -166,17 +198,12 @@ async fn read_body(headers: &HeaderMap, body: Body, max: usize) -> Result<Bytes,
     Ok(Bytes::from(buf))
 }
 
-/// A job from a submission: format, options and body, all checked before it is queued.
-async fn new_job(
+/// What a submission asks for, from its headers and query alone.
+fn parse_submission(
     state: &AppState,
     headers: &HeaderMap,
     query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
-    body: Body,
-) -> Result<Arc<Job>, ApiError> {
-    // The body first: a client still sending when the server answers and closes gets a broken
-    // pipe instead of the answer, so every check waits until it has sent everything (bounded
-    // by the body limit; a declared oversize body is refused at once, unread).
-    let input = read_body(headers, body, state.max_body).await?;
+) -> Result<(InputFormat, OutputFormat, BakeOptions, TestHook), ApiError> {
     let Query(pairs) = query.map_err(|e| ApiError::BadOption(e.body_text()))?;
     let input_format = input_format(headers)?;
     let mut output_format = OutputFormat::Glb;
@@ -214,7 +241,38 @@ async fn new_job(
             state.max_points
         )));
     }
-    Ok(Job::new(
+    Ok((input_format, output_format, options, hook))
+}
+
+/// A job from a submission, checked and received under a byte reservation, ready to queue.
+///
+/// A refusal found before the body is read still reads (and discards) the body first: a
+/// client still sending when the server answers and closes gets a broken pipe instead of the
+/// answer. Only a declared oversize body is refused unread.
+async fn new_job(
+    state: &AppState,
+    headers: &HeaderMap,
+    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    body: Body,
+) -> Result<(Arc<Job>, Reservation), ApiError> {
+    let declared = declared_length(headers);
+    if declared.is_some_and(|n| n > state.max_body as u64) {
+        return Err(too_large(state.max_body));
+    }
+    let admitted = parse_submission(state, headers, query).and_then(|parsed| {
+        let bytes = declared.map_or(0, |n| n as usize);
+        let reservation = state.pool.reserve(bytes, parsed.2.device)?;
+        Ok((parsed, reservation))
+    });
+    let ((input_format, output_format, options, hook), mut reservation) = match admitted {
+        Ok(a) => a,
+        Err(e) => {
+            drain(body, state.max_body).await;
+            return Err(e);
+        }
+    };
+    let input = read_body(body, declared, state.max_body, &mut reservation).await?;
+    let job = Job::new(
         JobSpec {
             input_format,
             output_format,
@@ -222,7 +280,8 @@ async fn new_job(
             hook,
         },
         input,
-    ))
+    );
+    Ok((job, reservation))
 }
 
 fn parse_id(id: &str) -> Result<Uuid, ApiError> {
@@ -277,10 +336,10 @@ pub async fn create_job(
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, ApiError> {
-    let job = new_job(&state, &headers, query, body).await?;
+    let (job, reservation) = new_job(&state, &headers, query, body).await?;
     let id = job.id;
     state.jobs.insert(job.clone());
-    if let Err(e) = state.pool.submit(job) {
+    if let Err(e) = state.pool.submit(job, reservation) {
         state.jobs.remove(&id);
         return Err(e);
     }
@@ -428,9 +487,9 @@ pub async fn bake_sync(
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, ApiError> {
-    let job = new_job(&state, &headers, query, body).await?;
+    let (job, reservation) = new_job(&state, &headers, query, body).await?;
     let mut status = job.subscribe();
-    state.pool.submit(job.clone())?;
+    state.pool.submit(job.clone(), reservation)?;
     let guard = CancelOnDrop {
         state: state.clone(),
         job: Some(job.clone()),
