@@ -608,7 +608,7 @@ components:
           description: '`cpu` (GPU adapters will be named after the adapter).'
         threads:
           type: integer
-          description: rayon threads per worker (CPU).
+          description: rayon threads per worker (CPU); 0 when the device has no worker.
           minimum: 0
         workers:
           type: integer

@@ -701,7 +701,10 @@ fn no_worker_for_the_job_is_503() {
     });
     let r = get(&s.url("/readyz"));
     assert_eq!(r.status, 503);
-    assert_eq!(r.json()["ready"], false);
+    let v = r.json();
+    assert_eq!(v["ready"], false);
+    assert_eq!(v["devices"][0]["name"], "cpu");
+    assert_eq!(v["devices"][0]["workers"], 0);
     let p = post(&s.url("/v1/jobs"), Some(XYZ), &cloud(300)).problem(503);
     assert_eq!(p["type"], "urn:aobake:problem:no-worker");
     drop(s);

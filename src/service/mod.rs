@@ -208,6 +208,7 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
     let workers = pool::plan_workers(&devices, config.workers, cores);
     let pool = Pool::start(
         PoolConfig {
+            devices,
             workers,
             queue_capacity: config.queue_capacity,
             max_queued_bytes: config.max_queued_bytes,

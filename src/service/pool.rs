@@ -18,7 +18,7 @@ use axum::body::Bytes;
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use super::jobs::{lock, Job, JobObserver, Outcome, Status};
+use super::jobs::{lock, Job, JobObserver, Outcome};
 use super::metrics::{JobOutcome, Metrics};
 use super::problem::ApiError;
 use crate::ao::AoError;
@@ -79,6 +79,8 @@ pub fn plan_workers(devices: &[Device], count: Option<usize>, cores: usize) -> V
 /// Limits of the pool.
 #[derive(Debug, Clone)]
 pub struct PoolConfig {
+    /// The devices found (those without a worker are listed too).
+    pub devices: Vec<Device>,
     pub workers: Vec<WorkerSpec>,
     pub queue_capacity: usize,
     pub max_queued_bytes: usize,
@@ -92,7 +94,7 @@ pub struct DeviceView {
     pub name: String,
     /// Workers bound to this device that are up.
     pub workers: usize,
-    /// rayon threads per worker (CPU).
+    /// rayon threads per worker (CPU); 0 when the device has no worker.
     pub threads: usize,
 }
 
@@ -283,7 +285,18 @@ impl Pool {
     /// The devices with their live workers, for `/readyz`.
     pub fn devices(&self) -> Vec<DeviceView> {
         let st = lock(&self.inner.state);
-        let mut out: Vec<DeviceView> = Vec::new();
+        // Every device found, with or without workers, so /readyz shows what is missing.
+        let mut out: Vec<DeviceView> = self
+            .inner
+            .config
+            .devices
+            .iter()
+            .map(|d| DeviceView {
+                name: d.name().to_string(),
+                workers: 0,
+                threads: 0,
+            })
+            .collect();
         for (w, live) in self.inner.config.workers.iter().zip(&st.live) {
             let name = w.device.name();
             let i = match out.iter().position(|d| d.name == name) {
@@ -298,6 +311,7 @@ impl Pool {
                 }
             };
             out[i].workers += usize::from(*live);
+            out[i].threads = w.threads;
         }
         out
     }
@@ -447,15 +461,19 @@ impl Inner {
             }
             Err(e) => Outcome::Failed(ApiError::from(e)),
         };
+        // The slot and bytes first: whoever the outcome wakes sees the pool without this job.
+        self.job_done(job, Some(seconds));
+        // Counted before the outcome is published, so a client that has its answer also
+        // finds it in /metrics. A running job's outcome is never refused (only a worker
+        // finishes a running job).
+        self.metrics.job_finished(match &outcome {
+            Outcome::Succeeded { .. } => JobOutcome::Succeeded,
+            Outcome::Cancelled(_) => JobOutcome::Cancelled,
+            Outcome::Failed(_) => JobOutcome::Failed,
+        });
         if let Some(status) = job.finish(outcome) {
-            self.metrics.job_finished(match status {
-                Status::Succeeded => JobOutcome::Succeeded,
-                Status::Cancelled => JobOutcome::Cancelled,
-                _ => JobOutcome::Failed,
-            });
             tracing::info!(job = %job.id, status = status.as_str(), seconds, device = device.name(), "job finished");
         }
-        self.job_done(job, Some(seconds));
     }
 }
 
@@ -488,15 +506,13 @@ impl Drop for WorkerGuard {
         if thread::panicking() {
             if let Some(job) = self.job.take() {
                 tracing::error!(job = %job.id, slot = self.slot, "a worker panicked during the job; the job fails and the worker is replaced");
-                let failed = job.finish(Outcome::Failed(ApiError::Internal(
+                self.inner.job_done(&job, None);
+                self.inner.metrics.job_finished(JobOutcome::Failed);
+                job.finish(Outcome::Failed(ApiError::Internal(
                     "the worker running this job failed (an internal error); the job was not \
                      completed and the worker has been replaced"
                         .into(),
                 )));
-                if failed.is_some() {
-                    self.inner.metrics.job_finished(JobOutcome::Failed);
-                }
-                self.inner.job_done(&job, None);
             }
             let stopping = lock(&self.inner.state).stopping;
             if !stopping {
