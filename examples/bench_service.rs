@@ -88,6 +88,11 @@ impl Server {
             .map_or(f64::NAN, |kb| kb / 1024.0)
     }
 
+    /// CPU seconds (user + system) the server has used.
+    fn cpu_seconds(&self) -> f64 {
+        cpu_seconds(&format!("/proc/{}/stat", self.child.id()))
+    }
+
     fn alive(&mut self) -> bool {
         self.child.try_wait().ok().flatten().is_none()
     }
@@ -116,6 +121,68 @@ impl Server {
         }
         let _ = self.child.kill();
         let _ = self.child.wait();
+    }
+}
+
+/// utime + stime of a /proc/.../stat file, in seconds (clock ticks of 1/100 s on Linux).
+fn cpu_seconds(stat_path: &str) -> f64 {
+    let stat = std::fs::read_to_string(stat_path).unwrap_or_default();
+    // Fields after the command name, which is in parentheses and may hold spaces.
+    let rest = stat.rsplit_once(')').map_or("", |r| r.1);
+    let f: Vec<f64> = rest
+        .split_whitespace()
+        .filter_map(|v| v.parse().ok())
+        .collect();
+    // utime and stime are fields 14 and 15 of the line, 12 and 13 after the name and state.
+    f.get(10)
+        .zip(f.get(11))
+        .map_or(f64::NAN, |(u, s)| (u + s) / 100.0)
+}
+
+/// Busy CPU seconds of the whole machine so far (all cores; /proc/stat, 1/100 s ticks).
+fn machine_busy_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let f: Vec<f64> = stat
+        .lines()
+        .next()
+        .unwrap_or("")
+        .split_whitespace()
+        .skip(1)
+        .filter_map(|v| v.parse().ok())
+        .collect();
+    // user nice system idle iowait irq softirq steal: all but idle and iowait.
+    [0, 1, 2, 5, 6, 7]
+        .iter()
+        .filter_map(|&i| f.get(i))
+        .sum::<f64>()
+        / 100.0
+}
+
+/// CPU accounting of a run: who used the cores.
+struct CpuUse {
+    server: f64,
+    client: f64,
+    machine: f64,
+}
+
+impl CpuUse {
+    fn now(server: &Server) -> CpuUse {
+        CpuUse {
+            server: server.cpu_seconds(),
+            client: cpu_seconds("/proc/self/stat"),
+            machine: machine_busy_seconds(),
+        }
+    }
+
+    /// "server S s, clients C s, other processes O s of T core-seconds" since `start`.
+    fn since(&self, start: &CpuUse, seconds: u64, cores: usize) -> String {
+        let server = self.server - start.server;
+        let client = self.client - start.client;
+        let others = (self.machine - start.machine - server - client).max(0.0);
+        format!(
+            "CPU: server {server:.1} s, clients {client:.1} s, other processes {others:.1} s of {} core-s",
+            seconds as usize * cores
+        )
     }
 }
 
@@ -236,6 +303,7 @@ fn main() {
             .header("Content-Type", "application/x-ply")
             .send(&body[..]);
     }
+    let cpu0 = CpuUse::now(&server);
     let samples = load(
         &server.base,
         &body,
@@ -243,12 +311,13 @@ fn main() {
         args.seconds,
         Duration::from_millis(100),
     );
+    let cpu = CpuUse::now(&server).since(&cpu0, args.seconds, cores);
     let (ok, rejected, other, p50, p99) = summarize(&samples);
     let label = args
         .workers
         .map_or("default workers".to_string(), |w| format!("--workers {w}"));
     println!(
-        "| {} clients, {label} | {:.1} bakes/s | p50 {:.1} ms | p99 {:.1} ms | {} ok, {} 429, {} other errors | peak RSS {:.0} MiB |",
+        "| {} clients, {label} | {:.1} bakes/s | p50 {:.1} ms | p99 {:.1} ms | {} ok, {} 429, {} other errors | peak RSS {:.0} MiB | {cpu} |",
         args.clients,
         ok as f64 / args.seconds as f64,
         p50,
@@ -274,6 +343,7 @@ fn main() {
     ];
     extra.extend(workers);
     let mut server = Server::start(&args.server, &extra);
+    let cpu0 = CpuUse::now(&server);
     let samples = load(
         &server.base,
         &body,
@@ -281,6 +351,7 @@ fn main() {
         args.seconds,
         Duration::from_millis(10),
     );
+    let cpu = CpuUse::now(&server).since(&cpu0, args.seconds, cores);
     let (ok, rejected, other, p50, p99) = summarize(&samples);
     let alive = server.alive()
         && probe
@@ -294,7 +365,7 @@ fn main() {
         .metric(&probe, "aobake_jobs_total{outcome=\"failed\"}")
         .unwrap_or(f64::NAN);
     println!(
-        "| overload: {clients} clients, queue {}, max-queued-bytes {} MiB | {:.1} bakes/s | p50 {:.1} ms | p99 {:.1} ms | {ok} ok, {rejected} 429, {other} other errors | peak RSS {:.0} MiB | alive after: {alive} | server counted {succeeded} succeeded, {failed} failed (clients got {ok} assets) |",
+        "| overload: {clients} clients, queue {}, max-queued-bytes {} MiB | {:.1} bakes/s | p50 {:.1} ms | p99 {:.1} ms | {ok} ok, {rejected} 429, {other} other errors | peak RSS {:.0} MiB | alive after: {alive} | server counted {succeeded} succeeded, {failed} failed (clients got {ok} assets) | {cpu} |",
         args.overload_queue,
         args.overload_queued_bytes >> 20,
         ok as f64 / args.seconds as f64,
