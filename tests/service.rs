@@ -772,6 +772,9 @@ fn the_binary_reloads_on_sighup_and_shuts_down_gracefully_on_sigterm() {
             .success();
         assert!(ok, "kill {sig}");
     };
+    // The handlers are in place once the address is announced: a SIGHUP at once must not
+    // end the process (the default action).
+    signal("-HUP");
     let url = format!("{base}/v1/bake");
     assert_eq!(post_auth(&url, Some("old"), &cloud(300)).status, 200);
     std::fs::write(&tokens, "new\n").unwrap();

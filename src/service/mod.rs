@@ -343,13 +343,20 @@ pub fn run(config: ServiceConfig) -> Result<(), ServiceError> {
                     addr: config.listen,
                     source,
                 })?;
+        // The handlers are installed before the address is announced: a signal that arrives
+        // once a supervisor knows the service is up must not meet the default action (exit).
+        let signals = Signals::install().map_err(ServiceError::Runtime)?;
         let (reload_tx, reload_rx) = tokio::sync::oneshot::channel::<Reloader>();
+        let Signals {
+            termination,
+            hangup,
+        } = signals;
         tokio::spawn(async move {
             if let Ok(reloader) = reload_rx.await {
-                on_sighup(reloader).await;
+                hangup(reloader).await;
             }
         });
-        serve(listener, config, termination(), move |addr, reloader| {
+        serve(listener, config, termination, move |addr, reloader| {
             // Scripts (the benchmark) read the bound address from stdout.
             println!("aobake serve: listening on http://{addr}");
             let _ = reload_tx.send(reloader);
@@ -358,43 +365,48 @@ pub fn run(config: ServiceConfig) -> Result<(), ServiceError> {
     })
 }
 
-#[cfg(unix)]
-async fn termination() {
-    use tokio::signal::unix::{signal, SignalKind};
-    match signal(SignalKind::terminate()) {
-        Ok(mut term) => {
-            tokio::select! {
-                _ = term.recv() => {}
-                _ = tokio::signal::ctrl_c() => {}
-            }
-        }
-        Err(e) => {
-            tracing::error!(error = %e, "cannot watch SIGTERM; Ctrl-C only");
-            let _ = tokio::signal::ctrl_c().await;
-        }
+type BoxFuture = std::pin::Pin<Box<dyn Future<Output = ()> + Send>>;
+
+/// The process's signal handlers: a future that resolves on SIGTERM or Ctrl-C, and a loop
+/// that reloads the tokens on each SIGHUP.
+struct Signals {
+    termination: BoxFuture,
+    hangup: Box<dyn FnOnce(Reloader) -> BoxFuture + Send>,
+}
+
+impl Signals {
+    #[cfg(unix)]
+    fn install() -> std::io::Result<Signals> {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut term = signal(SignalKind::terminate())?;
+        let mut hup = signal(SignalKind::hangup())?;
+        Ok(Signals {
+            termination: Box::pin(async move {
+                tokio::select! {
+                    _ = term.recv() => {}
+                    _ = tokio::signal::ctrl_c() => {}
+                }
+            }),
+            hangup: Box::new(move |reloader: Reloader| -> BoxFuture {
+                Box::pin(async move {
+                    while hup.recv().await.is_some() {
+                        reloader.reload();
+                    }
+                })
+            }),
+        })
+    }
+
+    #[cfg(not(unix))]
+    fn install() -> std::io::Result<Signals> {
+        Ok(Signals {
+            termination: Box::pin(async {
+                let _ = tokio::signal::ctrl_c().await;
+            }),
+            hangup: Box::new(|_reloader: Reloader| -> BoxFuture { Box::pin(async {}) }),
+        })
     }
 }
-
-#[cfg(not(unix))]
-async fn termination() {
-    let _ = tokio::signal::ctrl_c().await;
-}
-
-#[cfg(unix)]
-async fn on_sighup(reloader: Reloader) {
-    use tokio::signal::unix::{signal, SignalKind};
-    match signal(SignalKind::hangup()) {
-        Ok(mut hup) => {
-            while hup.recv().await.is_some() {
-                reloader.reload();
-            }
-        }
-        Err(e) => tracing::error!(error = %e, "cannot watch SIGHUP: tokens will not reload"),
-    }
-}
-
-#[cfg(not(unix))]
-async fn on_sighup(_reloader: Reloader) {}
 
 /// A service running on its own thread and runtime: for tests and embedding.
 pub struct Server {
