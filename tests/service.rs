@@ -742,6 +742,31 @@ fn bearer_tokens_guard_the_v1_routes_and_reload() {
     assert_eq!(post_auth(&url, Some("secret-two"), &body).status, 200);
 }
 
+#[test]
+fn shutdown_lets_a_running_job_finish_within_the_grace_period() {
+    let s = start(ServiceConfig {
+        workers: Some(1),
+        shutdown_grace: Duration::from_secs(120),
+        ..config()
+    });
+    let url = s.url("/v1/bake?test-hook=pause");
+    let client = std::thread::spawn(move || post(&url, Some(XYZ), &cloud(2000)));
+    let until = Instant::now() + Duration::from_secs(60);
+    while get(&s.url("/readyz")).json()["queue"]["running"] != 1 {
+        assert!(
+            Instant::now() < until,
+            "the paused job was never seen running"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // Shutdown begins while the job runs; the job still completes and its client gets it.
+    let stopping = std::thread::spawn(move || s.shutdown());
+    let r = client.join().unwrap();
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_asset(&r.body, "grace.glb", 2000);
+    stopping.join().unwrap().unwrap();
+}
+
 /// The binary: SIGHUP re-reads the tokens; SIGTERM lets the running job go on for the grace
 /// period, then cancels it cleanly (its client gets a 503 problem) and the process exits 0.
 #[cfg(unix)]

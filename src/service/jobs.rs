@@ -63,6 +63,9 @@ pub enum TestHook {
     /// The bake stops at its first progress report until the job is cancelled (at most a
     /// minute): a job that is reliably `running`, for cancellation and queue tests.
     Hold,
+    /// The bake pauses one second at its first progress report, then goes on: a job that
+    /// is `running` long enough to be seen, and still ends by itself (shutdown tests).
+    Pause,
 }
 
 /// What a job bakes.
@@ -284,6 +287,7 @@ pub struct JobObserver<'a> {
     job: &'a Job,
     /// (progress at the start of the current stage, weight of the current stage).
     stage: Mutex<(f32, f32)>,
+    paused: AtomicBool,
 }
 
 impl<'a> JobObserver<'a> {
@@ -291,6 +295,7 @@ impl<'a> JobObserver<'a> {
         JobObserver {
             job,
             stage: Mutex::new((0.0, 0.0)),
+            paused: AtomicBool::new(false),
         }
     }
 }
@@ -323,6 +328,9 @@ impl Observer for JobObserver<'_> {
         let (start, weight) = *lock(&self.stage);
         self.job
             .set_progress((start + weight * fraction.clamp(0.0, 1.0)).min(0.99));
+        if self.job.spec.hook == TestHook::Pause && !self.paused.swap(true, Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_secs(1));
+        }
         if self.job.spec.hook == TestHook::Hold {
             // Bounded: a forgotten held job frees its worker after a minute.
             let until = Instant::now() + Duration::from_secs(60);

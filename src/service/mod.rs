@@ -60,7 +60,7 @@ pub struct ServiceConfig {
     pub shutdown_grace: Duration,
     /// Bearer tokens, one per line; `None`: no authentication.
     pub auth_tokens: Option<PathBuf>,
-    /// Lets requests name test hooks (`test-hook=panic|hold`). Off in production: the CLI
+    /// Lets requests name test hooks (`test-hook=panic|hold|pause`). Off in production: the CLI
     /// flag that sets it is hidden, and without it the parameter is an unknown option.
     pub test_hooks: bool,
 }

@@ -228,6 +228,7 @@ fn parse_submission(
                 hook = match v.as_str() {
                     "panic" => TestHook::Panic,
                     "hold" => TestHook::Hold,
+                    "pause" => TestHook::Pause,
                     _ => return Err(ApiError::BadOption(format!("test-hook: {v:?}"))),
                 }
             }
