@@ -116,6 +116,7 @@ pub fn horizon_ao(
             }
             let mut best = vec![0.0f32; sectors];
             let mut cands = Candidates::default();
+            let mut elevation: Vec<f32> = Vec::new();
             let mut out = Vec::new();
             for c in task * CELLS_PER_TASK..((task + 1) * CELLS_PER_TASK).min(cells) {
                 pyramid.candidates_of_cell(c, radius, &mut cands);
@@ -125,20 +126,38 @@ pub fn horizon_ao(
                     let n = normals[i as usize];
                     let (t1, t2) = tangent_basis(n);
                     best.iter_mut().for_each(|b| *b = 0.0);
-                    for k in 0..cands.len() {
-                        let v = Vec3::new(cands.x[k] - p.x, cands.y[k] - p.y, cands.z[k] - p.z);
-                        let d2 = v.length_squared();
-                        let e = v.dot(n);
-                        // In this candidate's shell, above the plane beyond the tolerance
-                        // relative to the distance (which also drops the point itself).
-                        if (d2 < cands.lo2[k])
-                            | (d2 >= cands.hi2[k])
-                            | (e <= 0.0)
-                            | (e * e <= eps2 * d2)
-                        {
+                    // Two passes: the tests and sin^2 of every candidate as straight-line
+                    // arithmetic the compiler vectorises (a rejected candidate gets -1), then
+                    // the sector (the atan2) only for those above the plane.
+                    elevation.clear();
+                    elevation.extend(
+                        cands
+                            .x
+                            .iter()
+                            .zip(&cands.y)
+                            .zip(&cands.z)
+                            .zip(cands.lo2.iter().zip(&cands.hi2))
+                            .map(|(((&x, &y), &z), (&lo2, &hi2))| {
+                                let (vx, vy, vz) = (x - p.x, y - p.y, z - p.z);
+                                let d2 = vx * vx + vy * vy + vz * vz;
+                                let e = vx * n.x + vy * n.y + vz * n.z;
+                                // In this candidate's shell, above the plane beyond the
+                                // tolerance relative to the distance (which also drops the
+                                // point itself).
+                                let valid =
+                                    (d2 >= lo2) & (d2 < hi2) & (e > 0.0) & (e * e > eps2 * d2);
+                                if valid {
+                                    e * e / d2
+                                } else {
+                                    -1.0
+                                }
+                            }),
+                    );
+                    for (k, &s2) in elevation.iter().enumerate() {
+                        if s2 <= 0.0 {
                             continue;
                         }
-                        let s2 = e * e / d2;
+                        let v = Vec3::new(cands.x[k] - p.x, cands.y[k] - p.y, cands.z[k] - p.z);
                         let az = fast_atan2(v.dot(t2), v.dot(t1)) + std::f32::consts::PI;
                         let s = ((az * scale) as usize).min(sectors - 1);
                         if s2 > best[s] {
