@@ -6,6 +6,7 @@ pub mod accuracy;
 pub mod ao;
 pub mod effects;
 pub mod geometry;
+pub mod gpu;
 pub mod index;
 pub mod io;
 pub mod normals;

@@ -15,6 +15,7 @@ use crate::ao::raycast::RayScene;
 use crate::ao::{self, paper::PaperParams, AoError, Method};
 use crate::effects;
 use crate::geometry::{sampling, spacing};
+use crate::gpu;
 use crate::index::{Grid, GridError, Pyramid};
 use crate::io::{self, IoError, PointAsset};
 use crate::normals::{self, orient::orient_normals, NormalsMode};
@@ -373,11 +374,6 @@ fn bake_into(
     report: &mut Report,
 ) -> Result<Baked, BakeError> {
     opts.validate()?;
-    if opts.device == DeviceChoice::Gpu {
-        return Err(BakeError::BadOption(
-            "device gpu: this build has no GPU path yet (use cpu or auto)".into(),
-        ));
-    }
     let plan = Plan::new(&scene, opts);
     let origin = scene.origin;
 
@@ -531,9 +527,42 @@ fn bake_into(
         }
     }
 
+    // Decided before the stage so that opening the device (once per process) is not timed as
+    // the first job's AO.
+    let selection = gpu::select(opts.device, opts.method, n);
+    let mut device_used = None;
     let mut ao_values = run_stage(report, StageName::Ao, observer, |d| {
+        match (&selection, &index) {
+            (gpu::Selection::Gpu(ctx), Index::Paper { grid, radius }) => {
+                match gpu::paper::paper_ao(ctx, grid, &normals, *radius, &opts.paper, observer) {
+                    Ok((r, stats)) => {
+                        paper_details(&r, d);
+                        d.insert("device".into(), "gpu".into());
+                        d.insert("adapter".into(), ctx.adapter_name().into());
+                        d.insert("chunks".into(), stats.chunks.into());
+                        d.insert("upload_seconds".into(), stats.upload_seconds.into());
+                        d.insert("kernel_seconds".into(), stats.kernel_seconds.into());
+                        d.insert("readback_seconds".into(), stats.readback_seconds.into());
+                        device_used = Some(ctx.describe());
+                        return Ok(r.t);
+                    }
+                    // Bad parameters or a cancel would be the same on the CPU.
+                    Err(gpu::GpuError::Ao(e)) => return Err(e.into()),
+                    Err(e) => {
+                        tracing::warn!(error = %e, adapter = ctx.adapter_name(), "GPU job failed: running it on the CPU");
+                        d.insert("fallback".into(), format!("{e}: ran on the CPU").into());
+                    }
+                }
+            }
+            (gpu::Selection::Cpu { note: Some(note) }, _) => {
+                d.insert("fallback".into(), note.clone().into());
+            }
+            _ => {}
+        }
+        d.insert("device".into(), "cpu".into());
         estimate(&index, &positions, &normals, opts, false, observer, d).map(|(ao, _)| ao)
     })?;
+    report.device = device_used.unwrap_or_else(|| "cpu".to_string());
 
     // Effects, each its own stage, in the order SPEC section 8 lists them.
     let mut bent_normals = None;
@@ -767,12 +796,7 @@ fn estimate(
     Ok(match index {
         Index::Paper { grid, radius } => {
             let r = ao::paper::paper_ao(grid, normals, *radius, &opts.paper, observer)?;
-            let open = r.theta.iter().filter(|t| t.is_none()).count();
-            d.insert("open_points".into(), open.into());
-            if let Some((lo, hi)) = r.range {
-                d.insert("angle_min".into(), lo.into());
-                d.insert("angle_max".into(), hi.into());
-            }
+            paper_details(&r, d);
             (r.t, None)
         }
         Index::Horizon { pyramid, radius } => {
@@ -795,6 +819,16 @@ fn estimate(
             (r.ao, r.bent_normals)
         }
     })
+}
+
+/// The paper estimator's report details, whichever device ran it.
+fn paper_details(r: &ao::paper::PaperAo, d: &mut Details) {
+    let open = r.theta.iter().filter(|t| t.is_none()).count();
+    d.insert("open_points".into(), open.into());
+    if let Some((lo, hi)) = r.range {
+        d.insert("angle_min".into(), lo.into());
+        d.insert("angle_max".into(), hi.into());
+    }
 }
 
 /// The `bent_normals` effect: the estimator's mean open direction (horizon and raycast run a

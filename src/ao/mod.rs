@@ -48,7 +48,7 @@ impl Method {
     }
 }
 
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, Clone, thiserror::Error, PartialEq)]
 pub enum AoError {
     #[error("cancelled")]
     Cancelled,

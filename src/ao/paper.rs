@@ -85,32 +85,12 @@ pub fn paper_ao(
     params: &PaperParams,
     observer: &dyn Observer,
 ) -> Result<PaperAo, AoError> {
-    if !(radius > 0.0 && radius.is_finite()) {
-        return Err(AoError::BadParameter(format!(
-            "the paper's method needs a finite positive radius, got {radius}"
-        )));
-    }
-    if params.k_smallest == 0 || params.k_smallest > MAX_K_SMALLEST {
-        return Err(AoError::BadParameter(format!(
-            "k-smallest must be in 1..={MAX_K_SMALLEST}, got {}",
-            params.k_smallest
-        )));
-    }
-    if let AngleMax::Fixed(a) = params.angle_max {
-        if !(a > 0.0 && a <= 90.0) {
-            return Err(AoError::BadParameter(format!(
-                "angle max must be in (0, 90] degrees, got {a}"
-            )));
-        }
-    }
+    check_params(radius, params)?;
     debug_assert!(radius <= grid.cell_size() * (1.0 + 1e-6));
     let pts = grid.sorted_positions();
     let order = grid.order();
     let sorted_normals: Vec<Vec3> = order.par_iter().map(|&i| normals[i as usize]).collect();
-    let band = match params.band {
-        PlaneBand::Radius => radius,
-        PlaneBand::Literal => 1.0,
-    };
+    let band = band_of(params, radius);
     let k = params.k_smallest;
     // Coordinates as three arrays: the k = 1 scan below is a branch-free max over contiguous
     // runs, which the compiler vectorises only over structure-of-arrays data.
@@ -153,6 +133,52 @@ pub fn paper_ao(
     for (i, best) in per_task.into_iter().flatten() {
         theta[i as usize] = best.is_finite().then_some(best);
     }
+    Ok(normalise(theta, params))
+}
+
+/// Rejects a radius or parameters the estimator cannot run with (CPU and GPU paths alike).
+pub(crate) fn check_params(radius: f32, params: &PaperParams) -> Result<(), AoError> {
+    if !(radius > 0.0 && radius.is_finite()) {
+        return Err(AoError::BadParameter(format!(
+            "the paper's method needs a finite positive radius, got {radius}"
+        )));
+    }
+    if params.k_smallest == 0 || params.k_smallest > MAX_K_SMALLEST {
+        return Err(AoError::BadParameter(format!(
+            "k-smallest must be in 1..={MAX_K_SMALLEST}, got {}",
+            params.k_smallest
+        )));
+    }
+    if let AngleMax::Fixed(a) = params.angle_max {
+        if !(a > 0.0 && a <= 90.0) {
+            return Err(AoError::BadParameter(format!(
+                "angle max must be in (0, 90] degrees, got {a}"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The plane test's upper bound `e <= band` in world units.
+pub(crate) fn band_of(params: &PaperParams, radius: f32) -> f32 {
+    match params.band {
+        PlaneBand::Radius => radius,
+        PlaneBand::Literal => 1.0,
+    }
+}
+
+/// Mean angle (degrees) of neighbours given by their squared cosines (at least one).
+#[inline]
+pub(crate) fn mean_angle(cos2: &[f32]) -> f32 {
+    let sum: f32 = cos2
+        .iter()
+        .map(|c2| c2.sqrt().min(1.0).acos().to_degrees())
+        .sum();
+    sum / cos2.len() as f32
+}
+
+/// Min-max normalisation of the angles (input order) into t, SPEC section 4.
+pub(crate) fn normalise(theta: Vec<Option<f32>>, params: &PaperParams) -> PaperAo {
     let (lo, hi) = theta
         .iter()
         .flatten()
@@ -171,7 +197,7 @@ pub fn paper_ao(
             _ => 1.0,
         })
         .collect();
-    Ok(PaperAo { t, theta, range })
+    PaperAo { t, theta, range }
 }
 
 struct Soa {
@@ -212,7 +238,7 @@ fn smallest_angle(
         }
     }
     if best > 0.0 {
-        best.sqrt().min(1.0).acos().to_degrees()
+        mean_angle(&[best])
     } else {
         f32::INFINITY
     }
@@ -258,9 +284,5 @@ fn smallest_angles(
     if count == 0 {
         return f32::INFINITY;
     }
-    let sum: f32 = best[..count]
-        .iter()
-        .map(|c2| c2.sqrt().min(1.0).acos().to_degrees())
-        .sum();
-    sum / count as f32
+    mean_angle(&best[..count])
 }

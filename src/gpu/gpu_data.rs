@@ -1,0 +1,58 @@
+//! Plain-old-data structs shared with the WGSL kernels, byte for byte.
+//!
+//! Each matches a struct of the same name in `shaders/*.wgsl`; the `const` asserts pin the
+//! sizes that WGSL's layout rules give (a `vec3<f32>` is 16-byte aligned, so a position and a
+//! `u32` share 16 bytes). A change on one side without the other fails to compile here or is
+//! caught by the naga layout test in tests/gpu.rs.
+
+use bytemuck::{Pod, Zeroable};
+
+/// `PaperParams` of shaders/paper.wgsl (a uniform).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct PaperParams {
+    /// Squared neighbourhood radius.
+    pub radius2: f32,
+    /// Upper bound of the plane test `e <= band`.
+    pub band: f32,
+    /// `PLANE_EPS^2`: a neighbour counts only when `e^2 > eps2 * d^2`.
+    pub eps2: f32,
+    /// Points this dispatch computes (the chunk's own points).
+    pub points: u32,
+    /// Where the chunk's own points start in its window of points.
+    pub own_base: u32,
+    /// Workgroups along x: the dispatch is a 2-D grid to stay under the per-dimension limit.
+    pub groups_x: u32,
+    /// Slots per point in the output (k of k-smallest).
+    pub k: u32,
+    pub _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<PaperParams>() == 32);
+
+/// `Point` of shaders/paper.wgsl: a position and, for the chunk's own points, the chunk-local
+/// index of its cell (`u32::MAX` for neighbours outside the chunk).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct Point {
+    pub position: [f32; 3],
+    pub cell: u32,
+}
+const _: () = assert!(std::mem::size_of::<Point>() == 16);
+
+/// `CellRuns` of shaders/paper.wgsl: the up to nine contiguous runs (start, end) of points in
+/// the chunk's window covering the 3x3x3 cells around one cell; unused runs are (0, 0).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct CellRuns {
+    pub runs: [[u32; 2]; 9],
+}
+const _: () = assert!(std::mem::size_of::<CellRuns>() == 72);
+
+/// A normal padded to WGSL's `vec4<f32>` (the kernel reads `.xyz`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct Normal {
+    pub normal: [f32; 3],
+    pub _pad: f32,
+}
+const _: () = assert!(std::mem::size_of::<Normal>() == 16);

@@ -1,0 +1,297 @@
+//! The wgpu compute path (SPEC section 3): estimators as WGSL compute shaders (`shaders/`),
+//! with results equal to the CPU path within a stated tolerance (README, "GPU path").
+//!
+//! One [`GpuContext`] (adapter, device, queue, compiled pipelines) lives for the whole process
+//! and is shared by every job ([`GpuContext::shared`]): opening a Vulkan device and compiling
+//! shaders costs far more than a small bake. A job that fails on the GPU (device lost, out of
+//! memory, a validation error) never fails the bake: the plan runs it again on the CPU and says
+//! so in the report.
+
+pub mod gpu_data;
+pub mod paper;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+
+use crate::ao::{AoError, Method};
+use crate::options::DeviceChoice;
+
+/// Smallest job `--device auto` sends to a hardware GPU: below it the fixed cost of a job
+/// (buffers, upload, one submit and readback: a few milliseconds) is a large share of the CPU's
+/// whole time. Not measured on a hardware GPU yet (scripts/device_bench.sh does); software
+/// adapters (lavapipe) are never chosen by `auto`, see [`select`].
+pub const AUTO_MIN_POINTS: usize = 50_000;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum GpuError {
+    #[error("no GPU adapter: {0}")]
+    NoAdapter(String),
+    #[error("the GPU device could not be opened: {0}")]
+    Device(String),
+    #[error("the GPU device was lost: {0}")]
+    Lost(String),
+    #[error("the GPU ran out of memory: {0}")]
+    OutOfMemory(String),
+    #[error("GPU validation error: {0}")]
+    Validation(String),
+    #[error("GPU internal error: {0}")]
+    Internal(String),
+    #[error("reading results back from the GPU failed: {0}")]
+    Readback(String),
+    #[error("the job does not fit the GPU's buffers: {0}")]
+    TooLarge(String),
+    /// The estimator's own errors (bad parameters, cancelled): the same on the CPU, so the
+    /// plan passes them on instead of falling back.
+    #[error(transparent)]
+    Ao(#[from] AoError),
+}
+
+/// The process's GPU: adapter, device and queue, and the pipelines compiled for it.
+pub struct GpuContext {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: wgpu::AdapterInfo,
+    /// Set by the device-lost callback: the context is then dropped and a new one opened.
+    lost: Arc<AtomicBool>,
+    /// The paper's pipeline, compiled on first use.
+    paper: OnceLock<Result<paper::PaperPipeline, GpuError>>,
+}
+
+impl std::fmt::Debug for GpuContext {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuContext")
+            .field("adapter", &self.info.name)
+            .field("backend", &self.info.backend)
+            .field("device_type", &self.info.device_type)
+            .finish()
+    }
+}
+
+/// The shared context, or why there is none. A missing adapter is remembered (probing the
+/// Vulkan loader again for every job would cost each job that much); a lost device is not.
+static SHARED: Mutex<Option<Result<Arc<GpuContext>, GpuError>>> = Mutex::new(None);
+
+impl GpuContext {
+    /// Opens the preferred adapter (a high-performance one where there is a choice; Vulkan, or
+    /// what `WGPU_BACKEND` names) and a device with the adapter's buffer-size limits.
+    pub fn new() -> Result<GpuContext, GpuError> {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+        desc.backends = wgpu::Backends::all().with_env();
+        // No validation layers by default (they are for debugging wgpu, and slow);
+        // WGPU_VALIDATION=1 and friends still switch them on.
+        desc.flags = wgpu::InstanceFlags::empty().with_env();
+        let instance = wgpu::Instance::new(desc);
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|e| GpuError::NoAdapter(e.to_string()))?;
+        let info = adapter.get_info();
+        let supported = adapter.limits();
+        // The defaults clamped to the adapter, then the adapter's own buffer sizes: the defaults
+        // (128 MiB bindings, 256 MiB buffers) would chunk large clouds for nothing.
+        let required_limits = wgpu::Limits {
+            max_storage_buffer_binding_size: supported.max_storage_buffer_binding_size,
+            max_buffer_size: supported.max_buffer_size,
+            ..wgpu::Limits::default().or_worse_values_from(&supported)
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("aobake"),
+            required_features: wgpu::Features::empty(),
+            required_limits,
+            ..Default::default()
+        }))
+        .map_err(|e| GpuError::Device(e.to_string()))?;
+        let lost = Arc::new(AtomicBool::new(false));
+        let flag = lost.clone();
+        device.set_device_lost_callback(move |reason, message| {
+            flag.store(true, Ordering::SeqCst);
+            tracing::warn!(?reason, message, "GPU device lost");
+        });
+        // wgpu's default handler panics on an error no scope caught; a bake must not.
+        device.on_uncaptured_error(Arc::new(|e: wgpu::Error| {
+            tracing::error!(error = %e, "uncaptured GPU error");
+        }));
+        tracing::info!(adapter = info.name, backend = %info.backend, device_type = ?info.device_type, "GPU context opened");
+        Ok(GpuContext {
+            device,
+            queue,
+            info,
+            lost,
+            paper: OnceLock::new(),
+        })
+    }
+
+    /// The process-wide context, opened on first use and again after a device loss.
+    pub fn shared() -> Result<Arc<GpuContext>, GpuError> {
+        let mut slot = SHARED
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        match slot.as_ref() {
+            Some(Ok(ctx)) if !ctx.is_lost() => return Ok(ctx.clone()),
+            Some(Err(e)) if matches!(e, GpuError::NoAdapter(_)) => return Err(e.clone()),
+            _ => {}
+        }
+        let opened = GpuContext::new().map(Arc::new);
+        *slot = Some(opened.clone());
+        opened
+    }
+
+    pub fn adapter_name(&self) -> &str {
+        &self.info.name
+    }
+
+    /// The backend's name ("vulkan", ...).
+    pub fn backend(&self) -> &'static str {
+        self.info.backend.to_str()
+    }
+
+    /// Whether the adapter is a hardware GPU, not a software rasteriser on the CPU (lavapipe,
+    /// SwiftShader, WARP report `DeviceType::Cpu`).
+    pub fn is_hardware(&self) -> bool {
+        matches!(
+            self.info.device_type,
+            wgpu::DeviceType::DiscreteGpu
+                | wgpu::DeviceType::IntegratedGpu
+                | wgpu::DeviceType::VirtualGpu
+        )
+    }
+
+    /// The report's `device`: `gpu: ADAPTER (BACKEND)`.
+    pub fn describe(&self) -> String {
+        format!("gpu: {} ({})", self.info.name, self.backend())
+    }
+
+    /// Destroys the device and what it holds; the context then counts as lost (a service
+    /// shutting a worker down, or a test of the loss path).
+    pub fn destroy(&self) {
+        self.device.destroy();
+        self.lost.store(true, Ordering::SeqCst);
+    }
+
+    pub fn is_lost(&self) -> bool {
+        self.lost.load(Ordering::SeqCst)
+    }
+
+    pub(crate) fn device(&self) -> &wgpu::Device {
+        &self.device
+    }
+
+    pub(crate) fn queue(&self) -> &wgpu::Queue {
+        &self.queue
+    }
+
+    /// Largest storage buffer one binding may hold, in bytes.
+    pub fn max_binding_bytes(&self) -> u64 {
+        let limits = self.device.limits();
+        limits
+            .max_buffer_size
+            .min(limits.max_storage_buffer_binding_size)
+    }
+
+    /// Most workgroups along one dimension of a dispatch.
+    pub(crate) fn max_workgroups_per_dimension(&self) -> u32 {
+        self.device.limits().max_compute_workgroups_per_dimension
+    }
+
+    pub(crate) fn paper_pipeline(&self) -> Result<&paper::PaperPipeline, GpuError> {
+        self.paper
+            .get_or_init(|| paper::PaperPipeline::new(self))
+            .as_ref()
+            .map_err(Clone::clone)
+    }
+
+    /// Runs `f` inside out-of-memory, validation and internal error scopes, so that what the
+    /// device rejects comes back as an error instead of reaching the uncaptured handler.
+    pub(crate) fn scoped<T>(&self, f: impl FnOnce() -> Result<T, GpuError>) -> Result<T, GpuError> {
+        if self.is_lost() {
+            return Err(GpuError::Lost("lost before the job started".into()));
+        }
+        let internal = self.device.push_error_scope(wgpu::ErrorFilter::Internal);
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let out = f();
+        let errors = [
+            pollster::block_on(validation.pop()),
+            pollster::block_on(oom.pop()),
+            pollster::block_on(internal.pop()),
+        ];
+        if self.is_lost() {
+            return Err(GpuError::Lost("lost during the job".into()));
+        }
+        match errors.into_iter().flatten().next() {
+            Some(e @ wgpu::Error::OutOfMemory { .. }) => Err(GpuError::OutOfMemory(e.to_string())),
+            Some(e @ wgpu::Error::Validation { .. }) => Err(GpuError::Validation(e.to_string())),
+            Some(e @ wgpu::Error::Internal { .. }) => Err(GpuError::Internal(e.to_string())),
+            None => out,
+        }
+    }
+
+    /// Blocks until the queue's work is done.
+    pub(crate) fn wait(&self) -> Result<(), GpuError> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| {
+                if self.is_lost() {
+                    GpuError::Lost(e.to_string())
+                } else {
+                    GpuError::Internal(e.to_string())
+                }
+            })
+    }
+}
+
+/// Where the estimator of one job runs.
+#[derive(Debug, Clone)]
+pub enum Selection {
+    /// On the CPU; `note` says why when the GPU was asked for (or the fallback of a failure).
+    Cpu {
+        note: Option<String>,
+    },
+    Gpu(Arc<GpuContext>),
+}
+
+/// Whether `method` has a GPU kernel yet.
+pub fn has_kernel(method: Method) -> bool {
+    matches!(method, Method::Paper)
+}
+
+/// Picks the device of a job of `points` points.
+///
+/// - `cpu`: the CPU.
+/// - `gpu`: the GPU wherever the method has a kernel and an adapter opens (a software one
+///   included: that is how CI tests the path); else the CPU, with a note.
+/// - `auto`: the GPU only when the method has a kernel, the job has at least
+///   [`AUTO_MIN_POINTS`] points and the adapter is a hardware GPU. On a software adapter
+///   (lavapipe: Vulkan on the same CPU cores) the kernel was slower than the CPU path at every
+///   size measured (README, "GPU path"), so `auto` keeps the CPU there.
+pub fn select(choice: DeviceChoice, method: Method, points: usize) -> Selection {
+    match choice {
+        DeviceChoice::Cpu => Selection::Cpu { note: None },
+        DeviceChoice::Gpu if !has_kernel(method) => Selection::Cpu {
+            note: Some(format!(
+                "no GPU kernel for {} yet: ran on the CPU",
+                method.name()
+            )),
+        },
+        DeviceChoice::Gpu => match GpuContext::shared() {
+            Ok(ctx) => Selection::Gpu(ctx),
+            Err(e) => {
+                tracing::warn!(error = %e, "device gpu asked for, none usable: running on the CPU");
+                Selection::Cpu {
+                    note: Some(format!("{e}: ran on the CPU")),
+                }
+            }
+        },
+        DeviceChoice::Auto if !has_kernel(method) || points < AUTO_MIN_POINTS => {
+            Selection::Cpu { note: None }
+        }
+        DeviceChoice::Auto => match GpuContext::shared() {
+            Ok(ctx) if ctx.is_hardware() => Selection::Gpu(ctx),
+            _ => Selection::Cpu { note: None },
+        },
+    }
+}

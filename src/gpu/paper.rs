@@ -1,0 +1,451 @@
+//! The paper's estimator on the GPU: drives `shaders/paper.wgsl`.
+//!
+//! The grid (src/index/grid.rs) is built on the CPU as for the CPU path; what is uploaded is
+//! what the kernel reads, per chunk of cells: its window of points (every point the chunk's
+//! neighbour runs reach, in cell order), the normals of its own points and, per cell, the nine
+//! runs rebased into the window. One invocation per own point writes its k largest squared
+//! cosines; angles and the min-max normalisation are computed here with the CPU path's own
+//! functions (src/ao/paper.rs), so both paths share everything but the neighbour loop.
+//!
+//! Chunks exist because one binding holds at most `max_storage_buffer_binding_size` bytes
+//! (128 MiB on lavapipe: 8M points); a cloud that fits is one chunk, one dispatch.
+
+use std::ops::Range;
+use std::time::Instant;
+
+use glam::Vec3;
+use rayon::prelude::*;
+use wgpu::util::DeviceExt;
+
+use super::gpu_data::{self, CellRuns, Normal, Point};
+use super::{GpuContext, GpuError};
+use crate::ao::paper::{self as cpu, PaperAo, PaperParams, PLANE_EPS};
+use crate::ao::AoError;
+use crate::index::grid::RunCursor;
+use crate::index::Grid;
+use crate::progress::Observer;
+
+/// Invocations per workgroup; `WORKGROUP` in shaders/paper.wgsl.
+const WORKGROUP: u32 = 64;
+/// Cells per parallel task when the runs are gathered (as in the CPU path).
+const CELLS_PER_TASK: usize = 512;
+
+/// What a GPU run measured, for the report.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GpuStats {
+    pub chunks: usize,
+    /// Building the chunks' arrays on the CPU and creating the buffers with them.
+    pub upload_seconds: f64,
+    /// From submit to the results mapped (the kernels run here).
+    pub kernel_seconds: f64,
+    pub readback_seconds: f64,
+}
+
+/// The compiled kernels (k = 1 and k > 1) and their bind group layout: made once per
+/// [`GpuContext`], shared by every job.
+pub struct PaperPipeline {
+    layout: wgpu::BindGroupLayout,
+    smallest: wgpu::ComputePipeline,
+    k_smallest: wgpu::ComputePipeline,
+}
+
+impl PaperPipeline {
+    pub(crate) fn new(ctx: &GpuContext) -> Result<PaperPipeline, GpuError> {
+        let device = ctx.device();
+        ctx.scoped(|| {
+            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some("paper.wgsl"),
+                source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/paper.wgsl").into()),
+            });
+            let storage = |binding, read_only| wgpu::BindGroupLayoutEntry {
+                binding,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage { read_only },
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            };
+            let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some("paper"),
+                entries: &[
+                    wgpu::BindGroupLayoutEntry {
+                        binding: 0,
+                        visibility: wgpu::ShaderStages::COMPUTE,
+                        ty: wgpu::BindingType::Buffer {
+                            ty: wgpu::BufferBindingType::Uniform,
+                            has_dynamic_offset: false,
+                            min_binding_size: None,
+                        },
+                        count: None,
+                    },
+                    storage(1, true),
+                    storage(2, true),
+                    storage(3, true),
+                    storage(4, false),
+                ],
+            });
+            let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some("paper"),
+                bind_group_layouts: &[Some(&layout)],
+                immediate_size: 0,
+            });
+            let pipeline = |entry: &str| {
+                device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(entry),
+                    layout: Some(&pipeline_layout),
+                    module: &module,
+                    entry_point: Some(entry),
+                    compilation_options: Default::default(),
+                    cache: None,
+                })
+            };
+            Ok(PaperPipeline {
+                smallest: pipeline("smallest"),
+                k_smallest: pipeline("k_smallest"),
+                layout,
+            })
+        })
+    }
+}
+
+/// [`crate::ao::paper::paper_ao`] on the GPU: the same contract and output.
+pub fn paper_ao(
+    ctx: &GpuContext,
+    grid: &Grid,
+    normals: &[Vec3],
+    radius: f32,
+    params: &PaperParams,
+    observer: &dyn Observer,
+) -> Result<(PaperAo, GpuStats), GpuError> {
+    paper_ao_chunked(
+        ctx,
+        grid,
+        normals,
+        radius,
+        params,
+        observer,
+        ctx.max_binding_bytes(),
+    )
+}
+
+/// [`paper_ao`] with chunks of at most `max_binding_bytes` per buffer (tests use small ones to
+/// check that chunking changes nothing).
+pub fn paper_ao_chunked(
+    ctx: &GpuContext,
+    grid: &Grid,
+    normals: &[Vec3],
+    radius: f32,
+    params: &PaperParams,
+    observer: &dyn Observer,
+    max_binding_bytes: u64,
+) -> Result<(PaperAo, GpuStats), GpuError> {
+    cpu::check_params(radius, params)?;
+    if normals.len() != grid.len() {
+        return Err(AoError::BadParameter(format!(
+            "{} normals for {} points",
+            normals.len(),
+            grid.len()
+        ))
+        .into());
+    }
+    let pipeline = ctx.paper_pipeline()?;
+    let k = params.k_smallest;
+    let band = cpu::band_of(params, radius);
+    let order = grid.order();
+    let mut stats = GpuStats::default();
+
+    let t0 = Instant::now();
+    let cells = cell_runs(grid);
+    let chunks = plan_chunks(grid, &cells, k, max_binding_bytes)?;
+    stats.upload_seconds += t0.elapsed().as_secs_f64();
+    stats.chunks = chunks.len();
+
+    let mut theta: Vec<Option<f32>> = vec![None; grid.len()];
+    for (done, chunk) in chunks.iter().enumerate() {
+        if observer.cancelled() {
+            return Err(AoError::Cancelled.into());
+        }
+        let slots = run_chunk(
+            ctx, pipeline, grid, normals, &cells, chunk, radius, band, k, &mut stats,
+        )?;
+        let own = grid.cell_points(chunk.cells.start).start;
+        for (i, best) in slots.chunks_exact(k).enumerate() {
+            // Slots are descending with zeros for missing neighbours (a valid one has
+            // c2 > PLANE_EPS^2 > 0).
+            let count = best.iter().take_while(|c2| **c2 > 0.0).count();
+            theta[order[own + i] as usize] = (count > 0).then(|| cpu::mean_angle(&best[..count]));
+        }
+        observer.progress((done + 1) as f32 / chunks.len() as f32);
+    }
+    Ok((cpu::normalise(theta, params), stats))
+}
+
+/// The nine runs `[start, end)` of one cell (absolute point indices in cell order; unused
+/// ones are `[0, 0]`).
+type Runs = [[u32; 2]; 9];
+
+/// The runs of every occupied cell, and the window `lo..hi` of points they span.
+struct Cells {
+    runs: Vec<Runs>,
+    window: Vec<Range<u32>>,
+}
+
+fn cell_runs(grid: &Grid) -> Cells {
+    let count = grid.cell_count();
+    let per_task: Vec<Vec<(Runs, Range<u32>)>> = (0..count.div_ceil(CELLS_PER_TASK))
+        .into_par_iter()
+        .map(|task| {
+            let range = task * CELLS_PER_TASK..((task + 1) * CELLS_PER_TASK).min(count);
+            let mut cursor = RunCursor::default();
+            range
+                .map(|c| {
+                    let mut runs = [[0u32; 2]; 9];
+                    let (mut lo, mut hi) = (u32::MAX, 0u32);
+                    for (slot, run) in runs
+                        .iter_mut()
+                        .zip(grid.neighbour_runs_sweep(c, &mut cursor).iter())
+                    {
+                        *slot = [run.start as u32, run.end as u32];
+                        lo = lo.min(run.start as u32);
+                        hi = hi.max(run.end as u32);
+                    }
+                    (runs, lo..hi)
+                })
+                .collect()
+        })
+        .collect();
+    let (runs, window) = per_task.into_iter().flatten().unzip();
+    Cells { runs, window }
+}
+
+/// A chunk: a range of cells, and the window of points their runs reach.
+#[derive(Debug)]
+struct Chunk {
+    cells: Range<usize>,
+    window: Range<u32>,
+}
+
+/// Greedy chunks in cell order, each buffer within `max_bytes`.
+fn plan_chunks(
+    grid: &Grid,
+    cells: &Cells,
+    k: usize,
+    max_bytes: u64,
+) -> Result<Vec<Chunk>, GpuError> {
+    let fits = |c: &Range<usize>, window: &Range<u32>| {
+        let own = (grid.cell_points(c.end - 1).end - grid.cell_points(c.start).start) as u64;
+        let window_bytes = (window.end - window.start) as u64 * size_of::<Point>() as u64;
+        let cell_bytes = c.len() as u64 * size_of::<CellRuns>() as u64;
+        let normal_bytes = own * size_of::<Normal>() as u64;
+        let out_bytes = own * k as u64 * 4;
+        window_bytes
+            .max(cell_bytes)
+            .max(normal_bytes)
+            .max(out_bytes)
+            <= max_bytes
+    };
+    let mut chunks: Vec<Chunk> = Vec::new();
+    for c in 0..cells.runs.len() {
+        let w = cells.window[c].clone();
+        if let Some(last) = chunks.last_mut() {
+            let window = last.window.start.min(w.start)..last.window.end.max(w.end);
+            if fits(&(last.cells.start..c + 1), &window) {
+                last.cells.end = c + 1;
+                last.window = window;
+                continue;
+            }
+        }
+        if !fits(&(c..c + 1), &w) {
+            return Err(GpuError::TooLarge(format!(
+                "one cell's neighbourhood holds {} points, over the {max_bytes}-byte binding limit",
+                w.end - w.start
+            )));
+        }
+        chunks.push(Chunk {
+            cells: c..c + 1,
+            window: w,
+        });
+    }
+    Ok(chunks)
+}
+
+/// Uploads one chunk, runs its kernel and reads back `k` slots per own point.
+#[allow(clippy::too_many_arguments)]
+fn run_chunk(
+    ctx: &GpuContext,
+    pipeline: &PaperPipeline,
+    grid: &Grid,
+    normals: &[Vec3],
+    cells: &Cells,
+    chunk: &Chunk,
+    radius: f32,
+    band: f32,
+    k: usize,
+    stats: &mut GpuStats,
+) -> Result<Vec<f32>, GpuError> {
+    let device = ctx.device();
+    let t0 = Instant::now();
+    let lo = chunk.window.start;
+    let own = grid.cell_points(chunk.cells.start).start..grid.cell_points(chunk.cells.end - 1).end;
+    let sorted = grid.sorted_positions();
+    let order = grid.order();
+    let mut window: Vec<Point> = sorted[chunk.window.start as usize..chunk.window.end as usize]
+        .par_iter()
+        .map(|p| Point {
+            position: p.to_array(),
+            cell: u32::MAX,
+        })
+        .collect();
+    for (local, c) in chunk.cells.clone().enumerate() {
+        for j in grid.cell_points(c) {
+            window[j - lo as usize].cell = local as u32;
+        }
+    }
+    let own_normals: Vec<Normal> = order[own.clone()]
+        .par_iter()
+        .map(|&i| Normal {
+            normal: normals[i as usize].to_array(),
+            _pad: 0.0,
+        })
+        .collect();
+    let runs: Vec<CellRuns> = cells.runs[chunk.cells.clone()]
+        .iter()
+        .map(|runs| CellRuns {
+            runs: runs.map(|[s, e]| if e > s { [s - lo, e - lo] } else { [0, 0] }),
+        })
+        .collect();
+    let points = own.len() as u32;
+    let groups = points.div_ceil(WORKGROUP);
+    let groups_x = groups.min(ctx.max_workgroups_per_dimension());
+    let groups_y = groups.div_ceil(groups_x);
+    let uniform = gpu_data::PaperParams {
+        radius2: radius * radius,
+        band,
+        eps2: PLANE_EPS * PLANE_EPS,
+        points,
+        own_base: own.start as u32 - lo,
+        groups_x,
+        k: k as u32,
+        _pad: 0,
+    };
+    let out_bytes = own.len() as u64 * k as u64 * 4;
+
+    let staging = ctx.scoped(|| {
+        let init = |label, contents: &[u8], usage| {
+            device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents,
+                usage,
+            })
+        };
+        let params_buf = init(
+            "paper params",
+            bytemuck::bytes_of(&uniform),
+            wgpu::BufferUsages::UNIFORM,
+        );
+        let window_buf = init(
+            "paper window",
+            bytemuck::cast_slice(&window),
+            wgpu::BufferUsages::STORAGE,
+        );
+        let normals_buf = init(
+            "paper normals",
+            bytemuck::cast_slice(&own_normals),
+            wgpu::BufferUsages::STORAGE,
+        );
+        let cells_buf = init(
+            "paper cells",
+            bytemuck::cast_slice(&runs),
+            wgpu::BufferUsages::STORAGE,
+        );
+        let out_buf = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("paper best"),
+            size: out_bytes,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let staging = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("paper readback"),
+            size: out_bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("paper"),
+            layout: &pipeline.layout,
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: params_buf.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: window_buf.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 2,
+                    resource: normals_buf.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 3,
+                    resource: cells_buf.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 4,
+                    resource: out_buf.as_entire_binding(),
+                },
+            ],
+        });
+        let mut encoder = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+            label: Some("paper"),
+        });
+        {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("paper"),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(if k == 1 {
+                &pipeline.smallest
+            } else {
+                &pipeline.k_smallest
+            });
+            pass.set_bind_group(0, &bind_group, &[]);
+            pass.dispatch_workgroups(groups_x, groups_y, 1);
+        }
+        encoder.copy_buffer_to_buffer(&out_buf, 0, &staging, 0, out_bytes);
+        ctx.queue().submit([encoder.finish()]);
+        Ok(staging)
+    })?;
+    stats.upload_seconds += t0.elapsed().as_secs_f64();
+
+    let t1 = Instant::now();
+    let (tx, rx) = std::sync::mpsc::channel();
+    staging.map_async(wgpu::MapMode::Read, .., move |r| {
+        // The receiver waits below; if it is gone the job has already failed.
+        let _ = tx.send(r);
+    });
+    ctx.wait()?;
+    rx.recv()
+        .map_err(|e| GpuError::Readback(e.to_string()))?
+        .map_err(|e| {
+            if ctx.is_lost() {
+                GpuError::Lost(e.to_string())
+            } else {
+                GpuError::Readback(e.to_string())
+            }
+        })?;
+    stats.kernel_seconds += t1.elapsed().as_secs_f64();
+    let t2 = Instant::now();
+    let slots = {
+        let view = staging
+            .get_mapped_range(..)
+            .map_err(|e| GpuError::Readback(e.to_string()))?;
+        // Copied out rather than cast in place: the mapping's alignment is the driver's.
+        bytemuck::pod_collect_to_vec::<u8, f32>(&view)
+    };
+    staging.unmap();
+    stats.readback_seconds += t2.elapsed().as_secs_f64();
+    Ok(slots)
+}

@@ -1,0 +1,366 @@
+//! The GPU path (issue 5): every shader validates without a GPU; the paper kernel equals the
+//! CPU path within the tolerance stated in README ("GPU path"); `--device` decides as
+//! documented and a failing device never fails a job.
+//!
+//! Tests that need an adapter skip, saying so, only when there is none at all (CI installs
+//! lavapipe, a Vulkan driver on the CPU, so they run there).
+
+mod common;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use aobake::ao::paper::{self, PaperAo, PaperParams};
+use aobake::ao::Method;
+use aobake::geometry::{sampling, spacing};
+use aobake::gpu::{self, GpuContext, GpuError};
+use aobake::index::Grid;
+use aobake::options::DeviceChoice;
+use aobake::plan::{bake, BakeOptions, Baked};
+use aobake::progress::Silent;
+use common::scenes;
+use glam::{DVec3, Vec3};
+
+/// The shared context, or `None` (with the reason printed) when no adapter exists.
+fn gpu() -> Option<Arc<GpuContext>> {
+    match GpuContext::shared() {
+        Ok(ctx) => Some(ctx),
+        Err(GpuError::NoAdapter(e)) => {
+            eprintln!("skipping: no GPU adapter on this machine ({e})");
+            None
+        }
+        Err(e) => panic!("an adapter exists but the device failed: {e}"),
+    }
+}
+
+fn shaders() -> Vec<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("shaders");
+    let mut out: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "wgsl"))
+        .collect();
+    out.sort();
+    out
+}
+
+fn parse(path: &std::path::Path) -> naga::Module {
+    let src = std::fs::read_to_string(path).unwrap();
+    naga::front::wgsl::parse_str(&src)
+        .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)))
+}
+
+#[test]
+fn every_shader_passes_naga_validation() {
+    let files = shaders();
+    assert!(!files.is_empty(), "no shaders/*.wgsl");
+    for path in files {
+        let module = parse(&path);
+        naga::valid::Validator::new(
+            naga::valid::ValidationFlags::all(),
+            naga::valid::Capabilities::default(),
+        )
+        .validate(&module)
+        .unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
+    }
+}
+
+#[test]
+fn wgsl_structs_have_the_sizes_of_the_rust_ones() {
+    let module = parse(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("shaders/paper.wgsl"));
+    let size = |name: &str| {
+        module
+            .types
+            .iter()
+            .find(|(_, t)| t.name.as_deref() == Some(name))
+            .map(|(_, t)| t.inner.size(module.to_ctx()) as usize)
+            .unwrap_or_else(|| panic!("no struct {name} in paper.wgsl"))
+    };
+    use aobake::gpu::gpu_data;
+    assert_eq!(
+        size("PaperParams"),
+        size_of::<gpu_data::PaperParams>(),
+        "PaperParams"
+    );
+    assert_eq!(size("Point"), size_of::<gpu_data::Point>(), "Point");
+    assert_eq!(
+        size("CellRuns"),
+        size_of::<gpu_data::CellRuns>(),
+        "CellRuns"
+    );
+}
+
+/// The bunny sampled to `n` points with the mesh's normals, and the paper's default radius
+/// (3 median spacings).
+fn bunny(n: usize) -> (Vec<Vec3>, Vec<Vec3>, f32) {
+    let scene = aobake::io::read_path(&scenes::bunny()).unwrap();
+    let s = sampling::sample_mesh(&scene, n, 7).unwrap();
+    let knn = spacing::knn_grid(&s.positions, 8).unwrap();
+    let spacing = spacing::median_spacing(&s.positions, &knn).unwrap();
+    (s.positions, s.normals, 3.0 * spacing)
+}
+
+/// The tolerance of README's "GPU path": per point, theta within `THETA_DEG` degrees plus
+/// what a few ULP of the squared cosine become through acos (the conversion's slope grows
+/// as 1 / sin(theta) near 0); t within `T_ABS`; and at most `TIE_FRACTION` of the points may
+/// differ more, for neighbours that sit on a test's boundary (d = r, e = band, e = eps d)
+/// within rounding and so count on one side only.
+const THETA_DEG: f32 = 1e-3;
+const T_ABS: f32 = 1e-4;
+const TIE_FRACTION: f64 = 1e-3;
+
+fn theta_tolerance(theta: f32) -> f32 {
+    // 8 ULP of c2 = cos^2: d(theta) = d(c2) / (2 cos sin) = 8 eps cos^2 / (2 cos sin).
+    let rad = theta.to_radians();
+    let slope = 4.0 * f32::EPSILON * rad.cos() / rad.sin().max(1e-6);
+    THETA_DEG + slope.to_degrees()
+}
+
+/// Counts the points outside the tolerance, and the largest theta difference seen.
+fn compare(cpu: &PaperAo, gpu: &PaperAo) -> (usize, f32) {
+    assert_eq!(cpu.theta.len(), gpu.theta.len());
+    let mut off = 0;
+    let mut worst = 0.0f32;
+    for i in 0..cpu.theta.len() {
+        let theta_ok = match (cpu.theta[i], gpu.theta[i]) {
+            (None, None) => true,
+            (Some(a), Some(b)) => {
+                worst = worst.max((a - b).abs());
+                (a - b).abs() <= theta_tolerance(a)
+            }
+            _ => false,
+        };
+        if !theta_ok || (cpu.t[i] - gpu.t[i]).abs() > T_ABS {
+            off += 1;
+        }
+    }
+    (off, worst)
+}
+
+fn assert_parity(label: &str, cpu: &PaperAo, gpu: &PaperAo) {
+    let (off, worst) = compare(cpu, gpu);
+    let allowed = (cpu.theta.len() as f64 * TIE_FRACTION).floor() as usize;
+    eprintln!(
+        "{label}: {} points, {off} outside the tolerance (allowed {allowed}), largest |d theta| {worst:e} deg, range cpu {:?} gpu {:?}",
+        cpu.theta.len(),
+        cpu.range,
+        gpu.range
+    );
+    assert!(off <= allowed, "{label}: {off} points differ");
+    match (cpu.range, gpu.range) {
+        (Some((a0, a1)), Some((b0, b1))) => {
+            assert!(
+                (a0 - b0).abs() <= theta_tolerance(a0) && (a1 - b1).abs() <= theta_tolerance(a1),
+                "{label}: ranges {:?} vs {:?}",
+                cpu.range,
+                gpu.range
+            );
+        }
+        (a, b) => assert_eq!(a, b, "{label}: ranges"),
+    }
+}
+
+fn run_both(
+    ctx: &GpuContext,
+    positions: &[Vec3],
+    normals: &[Vec3],
+    radius: f32,
+    params: &PaperParams,
+) -> (PaperAo, PaperAo) {
+    let grid = Grid::build(positions, radius).unwrap();
+    let cpu = paper::paper_ao(&grid, normals, radius, params, &Silent).unwrap();
+    let (gpu, stats) = gpu::paper::paper_ao(ctx, &grid, normals, radius, params, &Silent).unwrap();
+    assert_eq!(stats.chunks, 1);
+    (cpu, gpu)
+}
+
+#[test]
+fn paper_kernel_matches_the_cpu_on_the_bunny() {
+    let Some(ctx) = gpu() else { return };
+    let (positions, normals, radius) = bunny(100_000);
+    for k in [1, 4] {
+        let params = PaperParams {
+            k_smallest: k,
+            ..Default::default()
+        };
+        let (cpu, gpu) = run_both(&ctx, &positions, &normals, radius, &params);
+        let closed = cpu.theta.iter().filter(|t| t.is_some()).count();
+        assert!(closed > 10_000, "the bunny has occluded points ({closed})");
+        assert_parity(&format!("bunny k={k}"), &cpu, &gpu);
+    }
+}
+
+#[test]
+fn chunks_change_nothing() {
+    let Some(ctx) = gpu() else { return };
+    let (positions, normals, radius) = bunny(20_000);
+    let grid = Grid::build(&positions, radius).unwrap();
+    for k in [1, 3] {
+        let params = PaperParams {
+            k_smallest: k,
+            ..Default::default()
+        };
+        let (whole, one) =
+            gpu::paper::paper_ao(&ctx, &grid, &normals, radius, &params, &Silent).unwrap();
+        assert_eq!(one.chunks, 1);
+        // 64 KiB per buffer: 4096 window points, dozens of chunks.
+        let (split, many) =
+            gpu::paper::paper_ao_chunked(&ctx, &grid, &normals, radius, &params, &Silent, 65_536)
+                .unwrap();
+        assert!(many.chunks > 10, "{} chunks", many.chunks);
+        // Every point sees the same neighbours in the same order: bit for bit.
+        assert_eq!(whole, split, "k={k}");
+    }
+}
+
+#[test]
+fn a_cell_over_the_binding_limit_is_an_error_not_a_panic() {
+    let Some(ctx) = gpu() else { return };
+    let positions = vec![Vec3::ONE; 1000];
+    let normals = vec![Vec3::Y; 1000];
+    let grid = Grid::build(&positions, 0.1).unwrap();
+    let r = gpu::paper::paper_ao_chunked(
+        &ctx,
+        &grid,
+        &normals,
+        0.1,
+        &PaperParams::default(),
+        &Silent,
+        1024,
+    );
+    assert!(matches!(r, Err(GpuError::TooLarge(_))), "{r:?}");
+}
+
+/// SPEC's hard cases: the points, and normals chosen so that some neighbours are above the
+/// plane where geometry allows (collinear points with a normal across the line, a tilted
+/// normal on the flat grid).
+fn hard_cases() -> Vec<(&'static str, Vec<Vec3>, Vec<Vec3>)> {
+    let one = vec![Vec3::new(1.0, 2.0, 3.0)];
+    let two = vec![Vec3::ZERO, Vec3::new(1.0, 0.0, 0.0)];
+    let identical = vec![Vec3::new(5.0, -1.0, 2.0); 10_000];
+    let collinear: Vec<Vec3> = (0..1000)
+        .map(|i| Vec3::new(i as f32 * 0.1, i as f32 * 0.2, -(i as f32) * 0.05))
+        .collect();
+    let flat: Vec<Vec3> = (0..2500)
+        .map(|i| Vec3::new((i % 50) as f32, 3.0, (i / 50) as f32))
+        .collect();
+    let tilted = Vec3::new(0.3, 1.0, 0.1).normalize();
+    vec![
+        ("one", one.clone(), vec![Vec3::Y; 1]),
+        (
+            "two",
+            two.clone(),
+            vec![Vec3::new(1.0, 1.0, 0.0).normalize(); 2],
+        ),
+        ("identical", identical.clone(), vec![Vec3::Y; 10_000]),
+        (
+            "collinear",
+            collinear.clone(),
+            vec![Vec3::new(0.0, 0.3, 1.0).normalize(); 1000],
+        ),
+        ("flat", flat.clone(), vec![Vec3::Y; 2500]),
+        ("flat tilted", flat, vec![tilted; 2500]),
+    ]
+}
+
+#[test]
+fn paper_kernel_matches_the_cpu_on_the_hard_cases() {
+    let Some(ctx) = gpu() else { return };
+    for (name, positions, normals) in hard_cases() {
+        let knn = spacing::knn_grid(&positions, 8).unwrap();
+        let radius = spacing::median_spacing(&positions, &knn).map_or(1.0, |s| 3.0 * s);
+        for k in [1, 4] {
+            let params = PaperParams {
+                k_smallest: k,
+                ..Default::default()
+            };
+            let (cpu, gpu) = run_both(&ctx, &positions, &normals, radius, &params);
+            // So few points that not one may differ.
+            let (off, worst) = compare(&cpu, &gpu);
+            assert_eq!(off, 0, "{name} k={k}: {off} differ (worst {worst})");
+            assert_parity(&format!("{name} k={k}"), &cpu, &gpu);
+        }
+    }
+}
+
+fn paper_bake(points: Vec<DVec3>, device: DeviceChoice, method: Method) -> Baked {
+    let opts = BakeOptions {
+        method,
+        device,
+        ..Default::default()
+    };
+    bake(scenes::cloud(points, None), &opts, &Silent).unwrap()
+}
+
+fn ao_stage(b: &Baked) -> &serde_json::Map<String, serde_json::Value> {
+    &b.report
+        .stages
+        .iter()
+        .find(|s| s.name == "ao")
+        .expect("an ao stage")
+        .details
+}
+
+#[test]
+fn device_gpu_bakes_on_the_gpu_and_names_it() {
+    let Some(ctx) = gpu() else { return };
+    let (pts, _) = scenes::sphere(3000, 2.0);
+    let on_gpu = paper_bake(pts.clone(), DeviceChoice::Gpu, Method::Paper);
+    let on_cpu = paper_bake(pts, DeviceChoice::Cpu, Method::Paper);
+    assert_eq!(on_gpu.report.device, ctx.describe());
+    assert!(on_gpu.report.device.starts_with("gpu: "));
+    assert_eq!(ao_stage(&on_gpu)["device"], "gpu");
+    assert_eq!(on_cpu.report.device, "cpu");
+    let worst = on_gpu
+        .ao
+        .iter()
+        .zip(&on_cpu.ao)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst <= T_ABS, "ao differs by {worst}");
+}
+
+#[test]
+fn device_gpu_without_a_kernel_runs_on_the_cpu_with_a_note() {
+    let (pts, _) = scenes::sphere(2000, 2.0);
+    let b = paper_bake(pts, DeviceChoice::Gpu, Method::Horizon);
+    assert_eq!(b.report.device, "cpu");
+    let note = ao_stage(&b)["fallback"].as_str().unwrap().to_string();
+    assert!(note.contains("horizon"), "{note}");
+}
+
+#[test]
+fn auto_keeps_small_jobs_and_software_adapters_on_the_cpu() {
+    let (pts, _) = scenes::sphere(2000, 2.0);
+    let b = paper_bake(pts, DeviceChoice::Auto, Method::Paper);
+    assert_eq!(b.report.device, "cpu");
+    assert!(!ao_stage(&b).contains_key("fallback"));
+    let Some(ctx) = gpu() else { return };
+    let big = gpu::select(DeviceChoice::Auto, Method::Paper, gpu::AUTO_MIN_POINTS);
+    match big {
+        gpu::Selection::Gpu(_) => assert!(ctx.is_hardware()),
+        gpu::Selection::Cpu { note } => {
+            assert!(!ctx.is_hardware());
+            assert_eq!(note, None);
+        }
+    }
+}
+
+#[test]
+fn a_lost_device_is_an_error_not_a_panic() {
+    // A context of its own: destroying the shared one would fail the other tests.
+    if gpu().is_none() {
+        return;
+    }
+    let ctx = GpuContext::new().unwrap();
+    let (positions, normals, radius) = bunny(2000);
+    let grid = Grid::build(&positions, radius).unwrap();
+    let params = PaperParams::default();
+    assert!(gpu::paper::paper_ao(&ctx, &grid, &normals, radius, &params, &Silent).is_ok());
+    ctx.destroy();
+    let r = gpu::paper::paper_ao(&ctx, &grid, &normals, radius, &params, &Silent);
+    assert!(
+        matches!(r, Err(GpuError::Lost(_) | GpuError::Validation(_))),
+        "{r:?}"
+    );
+}
