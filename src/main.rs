@@ -162,6 +162,9 @@ enum BenchCommand {
         /// Runs per size (the median is reported).
         #[arg(long, default_value_t = 7)]
         runs: usize,
+        /// Where the estimator runs (gpu: the kernel, its upload and readback in `ao`).
+        #[arg(long, value_enum, default_value = "auto")]
+        device: DeviceArg,
     },
 }
 
@@ -184,9 +187,12 @@ fn main() -> ExitCode {
     init_logging(cli.verbose);
     let result = match cli.command {
         Command::Bake(args) => run_bake(*args),
-        Command::Bench(BenchCommand::PaperTable { model, sizes, runs }) => {
-            bench_paper_table(&model, &sizes, runs)
-        }
+        Command::Bench(BenchCommand::PaperTable {
+            model,
+            sizes,
+            runs,
+            device,
+        }) => bench_paper_table(&model, &sizes, runs, device),
         Command::Bench(BenchCommand::Accuracy {
             out,
             models,
@@ -310,7 +316,12 @@ fn run_bake(args: BakeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn bench_paper_table(model: &Path, sizes: &[usize], runs: usize) -> anyhow::Result<()> {
+fn bench_paper_table(
+    model: &Path,
+    sizes: &[usize],
+    runs: usize,
+    device: DeviceArg,
+) -> anyhow::Result<()> {
     use aobake::geometry::sampling::sample_mesh;
     let scene = aobake::io::read_path(model)?;
     if !scene.is_mesh() {
@@ -324,8 +335,8 @@ fn bench_paper_table(model: &Path, sizes: &[usize], runs: usize) -> anyhow::Resu
     let threads = rayon::current_num_threads();
     println!("aobake bench paper-table: {} sampled, point clouds without normals, {threads} threads, median of {runs} runs", model.display());
     println!();
-    println!("| points | normals (ms) | ao (ms) | whole bake (ms) | decode (ms) | index (ms) | encode (ms) |");
-    println!("|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| points | device | normals (ms) | ao (ms) | whole bake (ms) | decode (ms) | index (ms) | encode (ms) |");
+    println!("|---:|---|---:|---:|---:|---:|---:|---:|");
     for &n in sizes {
         let samples = sample_mesh(&scene, n, 1)?;
         let input = dir.join(format!("points-{n}.ply"));
@@ -334,15 +345,18 @@ fn bench_paper_table(model: &Path, sizes: &[usize], runs: usize) -> anyhow::Resu
             &input,
             aobake::io::ply_out::write_points(scene.origin, &samples.positions, None),
         )?;
-        let opts = BakeOptions {
+        let mut opts = BakeOptions {
             method: aobake::ao::Method::Paper,
             ..Default::default()
         };
+        opts.set("device", &device.to_possible_value_name())?;
         let mut rows: Vec<[f64; 6]> = Vec::new();
+        let mut used = String::new();
         for _ in 0..runs.max(1) {
             let start = Instant::now();
             let report = plan::bake_file(&input, &output, &opts, &Silent)?;
             let whole = start.elapsed().as_secs_f64();
+            used = report.device.clone();
             let s = |name| report.seconds(name).unwrap_or(0.0);
             rows.push([
                 s("normals"),
@@ -359,7 +373,7 @@ fn bench_paper_table(model: &Path, sizes: &[usize], runs: usize) -> anyhow::Resu
             v[v.len() / 2] * 1e3
         };
         println!(
-            "| {n} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            "| {n} | {used} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
             median(0),
             median(1),
             median(2),
