@@ -532,32 +532,48 @@ fn bake_into(
     let selection = gpu::select(opts.device, opts.method, n);
     let mut device_used = None;
     let mut ao_values = run_stage(report, StageName::Ao, observer, |d| {
-        match (&selection, &index) {
-            (gpu::Selection::Gpu(ctx), Index::Paper { grid, radius }) => {
-                match gpu::paper::paper_ao(ctx, grid, &normals, *radius, &opts.paper, observer) {
-                    Ok((r, stats)) => {
-                        paper_details(&r, d);
-                        d.insert("device".into(), "gpu".into());
-                        d.insert("adapter".into(), ctx.adapter_name().into());
-                        d.insert("chunks".into(), stats.chunks.into());
-                        d.insert("upload_seconds".into(), stats.upload_seconds.into());
-                        d.insert("kernel_seconds".into(), stats.kernel_seconds.into());
-                        d.insert("readback_seconds".into(), stats.readback_seconds.into());
-                        device_used = Some(ctx.describe());
-                        return Ok(r.t);
-                    }
-                    // Bad parameters or a cancel would be the same on the CPU.
-                    Err(gpu::GpuError::Ao(e)) => return Err(e.into()),
-                    Err(e) => {
-                        tracing::warn!(error = %e, adapter = ctx.adapter_name(), "GPU job failed: running it on the CPU");
-                        d.insert("fallback".into(), format!("{e}: ran on the CPU").into());
-                    }
+        if let gpu::Selection::Gpu(ctx) = &selection {
+            let run = match &index {
+                Index::Paper { grid, radius } => Some(
+                    gpu::paper::paper_ao(ctx, grid, &normals, *radius, &opts.paper, observer).map(
+                        |(r, stats)| {
+                            paper_details(&r, d);
+                            (r.t, stats)
+                        },
+                    ),
+                ),
+                Index::Raycast { scene, radius } => Some(
+                    gpu::raycast::raycast_ao(
+                        ctx, scene, &positions, &normals, *radius, opts.rays, opts.seed, observer,
+                    )
+                    .map(|(r, stats)| {
+                        d.insert("rays_total".into(), (opts.rays * positions.len()).into());
+                        (r.ao, stats)
+                    }),
+                ),
+                Index::Horizon { .. } => None,
+            };
+            match run {
+                Some(Ok((ao, stats))) => {
+                    d.insert("device".into(), "gpu".into());
+                    d.insert("adapter".into(), ctx.adapter_name().into());
+                    d.insert("chunks".into(), stats.chunks.into());
+                    d.insert("upload_seconds".into(), stats.upload_seconds.into());
+                    d.insert("kernel_seconds".into(), stats.kernel_seconds.into());
+                    d.insert("readback_seconds".into(), stats.readback_seconds.into());
+                    device_used = Some(ctx.describe());
+                    return Ok(ao);
                 }
+                // Bad parameters or a cancel would be the same on the CPU.
+                Some(Err(gpu::GpuError::Ao(e))) => return Err(e.into()),
+                Some(Err(e)) => {
+                    tracing::warn!(error = %e, adapter = ctx.adapter_name(), "GPU job failed: running it on the CPU");
+                    d.insert("fallback".into(), format!("{e}: ran on the CPU").into());
+                }
+                None => {}
             }
-            (gpu::Selection::Cpu { note: Some(note) }, _) => {
-                d.insert("fallback".into(), note.clone().into());
-            }
-            _ => {}
+        } else if let gpu::Selection::Cpu { note: Some(note) } = &selection {
+            d.insert("fallback".into(), note.clone().into());
         }
         d.insert("device".into(), "cpu".into());
         estimate(&index, &positions, &normals, opts, false, observer, d).map(|(ao, _)| ao)

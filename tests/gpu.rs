@@ -283,7 +283,7 @@ fn paper_kernel_matches_the_cpu_on_the_hard_cases() {
     }
 }
 
-fn paper_bake(points: Vec<DVec3>, device: DeviceChoice, method: Method) -> Baked {
+fn bake_with(points: Vec<DVec3>, device: DeviceChoice, method: Method) -> Baked {
     let opts = BakeOptions {
         method,
         device,
@@ -305,8 +305,8 @@ fn ao_stage(b: &Baked) -> &serde_json::Map<String, serde_json::Value> {
 fn device_gpu_bakes_on_the_gpu_and_names_it() {
     let Some(ctx) = gpu() else { return };
     let (pts, _) = scenes::sphere(3000, 2.0);
-    let on_gpu = paper_bake(pts.clone(), DeviceChoice::Gpu, Method::Paper);
-    let on_cpu = paper_bake(pts, DeviceChoice::Cpu, Method::Paper);
+    let on_gpu = bake_with(pts.clone(), DeviceChoice::Gpu, Method::Paper);
+    let on_cpu = bake_with(pts, DeviceChoice::Cpu, Method::Paper);
     assert_eq!(on_gpu.report.device, ctx.describe());
     assert!(on_gpu.report.device.starts_with("gpu: "));
     assert_eq!(ao_stage(&on_gpu)["device"], "gpu");
@@ -323,7 +323,7 @@ fn device_gpu_bakes_on_the_gpu_and_names_it() {
 #[test]
 fn device_gpu_without_a_kernel_runs_on_the_cpu_with_a_note() {
     let (pts, _) = scenes::sphere(2000, 2.0);
-    let b = paper_bake(pts, DeviceChoice::Gpu, Method::Horizon);
+    let b = bake_with(pts, DeviceChoice::Gpu, Method::Horizon);
     assert_eq!(b.report.device, "cpu");
     let note = ao_stage(&b)["fallback"].as_str().unwrap().to_string();
     assert!(note.contains("horizon"), "{note}");
@@ -332,7 +332,7 @@ fn device_gpu_without_a_kernel_runs_on_the_cpu_with_a_note() {
 #[test]
 fn auto_keeps_small_jobs_and_software_adapters_on_the_cpu() {
     let (pts, _) = scenes::sphere(2000, 2.0);
-    let b = paper_bake(pts, DeviceChoice::Auto, Method::Paper);
+    let b = bake_with(pts, DeviceChoice::Auto, Method::Paper);
     assert_eq!(b.report.device, "cpu");
     assert!(!ao_stage(&b).contains_key("fallback"));
     let Some(ctx) = gpu() else { return };
@@ -363,4 +363,101 @@ fn a_lost_device_is_an_error_not_a_panic() {
         matches!(r, Err(GpuError::Lost(_) | GpuError::Validation(_))),
         "{r:?}"
     );
+}
+
+/// Raycast's tolerance (README, "GPU path"): the rays start from the same numbers, but WGSL's
+/// sin and cos are less exact than the CPU's (absolute error up to 2^-11 near +-pi), so a ray
+/// that grazes an edge may hit on one side and miss on the other: per point, AO may differ by
+/// a few rays out of K; over the cloud the mean difference stays far below one ray.
+fn assert_ray_parity(label: &str, rays: usize, cpu: &[f32], gpu: &[f32]) {
+    assert_eq!(cpu.len(), gpu.len());
+    let diffs: Vec<f32> = cpu.iter().zip(gpu).map(|(a, b)| (a - b).abs()).collect();
+    let one_ray = 1.0 / rays as f32;
+    let differing = diffs.iter().filter(|d| **d > 0.0).count();
+    let over_two_rays = diffs.iter().filter(|d| **d > 2.5 * one_ray).count();
+    let mean = diffs.iter().sum::<f32>() / diffs.len().max(1) as f32;
+    eprintln!(
+        "{label}: {} points, {differing} differ at all, {over_two_rays} by more than two rays, mean |d ao| {mean:e} (one ray {one_ray:e})",
+        cpu.len()
+    );
+    assert!(
+        differing as f64 <= 0.05 * cpu.len() as f64,
+        "{label}: {differing} differ"
+    );
+    assert!(
+        over_two_rays as f64 <= 0.002 * cpu.len() as f64,
+        "{label}: {over_two_rays} by > 2 rays"
+    );
+    assert!(mean <= 0.05 * one_ray, "{label}: mean {mean}");
+}
+
+#[test]
+fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
+    use aobake::ao::raycast::{self, RayScene};
+    let Some(ctx) = gpu() else { return };
+    let mesh = aobake::io::read_path(&scenes::bunny()).unwrap();
+    let s = sampling::sample_mesh(&mesh, 4000, 3).unwrap();
+    let verts: Vec<Vec3> = mesh.positions.clone();
+    let diag = aobake::geometry::diagonal(&s.positions);
+    let radius = 0.25 * diag;
+    let rays = 32;
+    let triangles = RayScene::triangles(&verts, &mesh.triangles).unwrap();
+    let knn = spacing::knn_grid(&s.positions, raycast::SPLAT_K + 1).unwrap();
+    let radii = raycast::splat_radii(&s.positions, &knn);
+    let splats = RayScene::splats(&s.positions, &s.normals, &radii);
+    for (label, scene) in [("triangles", &triangles), ("splats", &splats)] {
+        let cpu = raycast::raycast_ao(
+            scene,
+            &s.positions,
+            &s.normals,
+            radius,
+            rays,
+            9,
+            false,
+            &Silent,
+        )
+        .unwrap();
+        let (gpu, stats) = gpu::raycast::raycast_ao(
+            &ctx,
+            scene,
+            &s.positions,
+            &s.normals,
+            radius,
+            rays,
+            9,
+            &Silent,
+        )
+        .unwrap();
+        assert_eq!(stats.chunks, 1);
+        let shaded = cpu.ao.iter().filter(|a| **a < 1.0).count();
+        assert!(shaded > 1000, "{label}: the bunny shades ({shaded})");
+        assert_ray_parity(label, rays, &cpu.ao, &gpu.ao);
+        // Chunks of 64 KiB (1024 points) change nothing.
+        let (split, many) = gpu::raycast::raycast_ao_chunked(
+            &ctx,
+            scene,
+            &s.positions,
+            &s.normals,
+            radius,
+            rays,
+            9,
+            &Silent,
+            65_536,
+        )
+        .unwrap();
+        assert_eq!(many.chunks, 4);
+        assert_eq!(split.ao, gpu.ao, "{label}: chunked");
+    }
+}
+
+#[test]
+fn raycast_on_the_gpu_matches_the_cpu_on_the_hard_cases_through_the_plan() {
+    let Some(ctx) = gpu() else { return };
+    for (name, positions, _) in hard_cases() {
+        let world: Vec<DVec3> = positions.iter().map(|p| p.as_dvec3()).collect();
+        let on_gpu = bake_with(world.clone(), DeviceChoice::Gpu, Method::Raycast);
+        let on_cpu = bake_with(world, DeviceChoice::Cpu, Method::Raycast);
+        assert_eq!(on_gpu.report.device, ctx.describe(), "{name}");
+        assert_ray_parity(name, aobake::plan::DEFAULT_RAYS, &on_cpu.ao, &on_gpu.ao);
+    }
 }

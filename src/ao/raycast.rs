@@ -42,7 +42,7 @@ pub const MAX_RAYS: usize = 65_536;
 
 /// What rays can hit.
 #[derive(Debug, Clone)]
-enum Prims {
+pub(crate) enum Prims {
     /// Per triangle: a vertex and two edges (Moller-Trumbore).
     Triangles {
         v0: Vec<Vec3>,
@@ -67,9 +67,9 @@ pub struct Ground {
 /// The occluders of a bake and their BVH.
 #[derive(Debug, Clone)]
 pub struct RayScene {
-    bvh: Bvh,
-    prims: Prims,
-    diagonal: f32,
+    pub(crate) bvh: Bvh,
+    pub(crate) prims: Prims,
+    pub(crate) diagonal: f32,
     pub ground: Option<Ground>,
 }
 
@@ -265,7 +265,7 @@ pub fn splat_radii(points: &[Vec3], knn: &Grid) -> Vec<f32> {
 
 /// Van der Corput radical inverse in base 2.
 #[inline]
-fn radical_inverse(i: u32) -> f32 {
+pub(crate) fn radical_inverse(i: u32) -> f32 {
     (i.reverse_bits() as f64 / 4_294_967_296.0) as f32
 }
 

@@ -56,3 +56,48 @@ pub struct Normal {
     pub _pad: f32,
 }
 const _: () = assert!(std::mem::size_of::<Normal>() == 16);
+
+/// `RayParams` of shaders/raycast.wgsl (a uniform).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct RayParams {
+    /// How far rays reach (the radius; may be +inf).
+    pub t_max: f32,
+    pub rays: u32,
+    /// Points of this dispatch.
+    pub points: u32,
+    /// Workgroups along x of the 2-D dispatch.
+    pub groups_x: u32,
+    /// 1 for splats, 0 for triangles.
+    pub splats: u32,
+    /// Primitives in the BVH (0: nothing is hit).
+    pub prims: u32,
+    pub _pad: [u32; 2],
+}
+const _: () = assert!(std::mem::size_of::<RayParams>() == 32);
+
+/// `RayPoint` of shaders/raycast.wgsl: what the CPU prepares per point (see there).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct RayPoint {
+    /// Origin off the surface, and the splat hits' t_min.
+    pub origin: [f32; 4],
+    /// Unit normal, and the ray set's rotation (first component).
+    pub normal: [f32; 4],
+    /// Tangent t1, and the rotation's second component.
+    pub t1: [f32; 4],
+    /// Tangent t2, and the bits of the primitive to skip (`u32::MAX`: none).
+    pub t2: [f32; 4],
+}
+const _: () = assert!(std::mem::size_of::<RayPoint>() == 64);
+
+/// One primitive of shaders/raycast.wgsl's `prims` (three `vec4<f32>`): a triangle's vertex
+/// and two edges, or a splat's (centre, radius) and (normal, 0).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct Prim {
+    pub a: [f32; 4],
+    pub b: [f32; 4],
+    pub c: [f32; 4],
+}
+const _: () = assert!(std::mem::size_of::<Prim>() == 48);

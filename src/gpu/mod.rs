@@ -9,6 +9,7 @@
 
 pub mod gpu_data;
 pub mod paper;
+pub mod raycast;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
@@ -40,6 +41,8 @@ pub enum GpuError {
     Readback(String),
     #[error("the job does not fit the GPU's buffers: {0}")]
     TooLarge(String),
+    #[error("not supported on the GPU yet: {0}")]
+    Unsupported(String),
     /// The estimator's own errors (bad parameters, cancelled): the same on the CPU, so the
     /// plan passes them on instead of falling back.
     #[error(transparent)]
@@ -53,8 +56,9 @@ pub struct GpuContext {
     info: wgpu::AdapterInfo,
     /// Set by the device-lost callback: the context is then dropped and a new one opened.
     lost: Arc<AtomicBool>,
-    /// The paper's pipeline, compiled on first use.
+    /// The pipelines, each compiled on first use.
     paper: OnceLock<Result<paper::PaperPipeline, GpuError>>,
+    raycast: OnceLock<Result<raycast::RayPipeline, GpuError>>,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -121,6 +125,7 @@ impl GpuContext {
             info,
             lost,
             paper: OnceLock::new(),
+            raycast: OnceLock::new(),
         })
     }
 
@@ -175,14 +180,6 @@ impl GpuContext {
         self.lost.load(Ordering::SeqCst)
     }
 
-    pub(crate) fn device(&self) -> &wgpu::Device {
-        &self.device
-    }
-
-    pub(crate) fn queue(&self) -> &wgpu::Queue {
-        &self.queue
-    }
-
     /// Largest storage buffer one binding may hold, in bytes.
     pub fn max_binding_bytes(&self) -> u64 {
         let limits = self.device.limits();
@@ -201,6 +198,187 @@ impl GpuContext {
             .get_or_init(|| paper::PaperPipeline::new(self))
             .as_ref()
             .map_err(Clone::clone)
+    }
+
+    pub(crate) fn ray_pipeline(&self) -> Result<&raycast::RayPipeline, GpuError> {
+        self.raycast
+            .get_or_init(|| raycast::RayPipeline::new(self))
+            .as_ref()
+            .map_err(Clone::clone)
+    }
+
+    /// A compute pipeline of `entry` in the WGSL `source`, with bind group 0 of `uniform`
+    /// (binding 0), `inputs` read-only storage buffers (1..) and one read-write output after
+    /// them.
+    pub(crate) fn compute_pipeline(
+        &self,
+        label: &str,
+        source: &str,
+        entries: &[&str],
+        inputs: u32,
+    ) -> Result<(wgpu::BindGroupLayout, Vec<wgpu::ComputePipeline>), GpuError> {
+        let device = &self.device;
+        self.scoped(|| {
+            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(label),
+                source: wgpu::ShaderSource::Wgsl(source.into()),
+            });
+            let entry = |binding, ty| wgpu::BindGroupLayoutEntry {
+                binding,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty,
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            };
+            let mut layout_entries = vec![entry(0, wgpu::BufferBindingType::Uniform)];
+            for b in 1..=inputs {
+                layout_entries.push(entry(
+                    b,
+                    wgpu::BufferBindingType::Storage { read_only: true },
+                ));
+            }
+            layout_entries.push(entry(
+                inputs + 1,
+                wgpu::BufferBindingType::Storage { read_only: false },
+            ));
+            let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some(label),
+                entries: &layout_entries,
+            });
+            let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some(label),
+                bind_group_layouts: &[Some(&layout)],
+                immediate_size: 0,
+            });
+            let module = &module;
+            let pipelines = entries
+                .iter()
+                .map(|entry| {
+                    device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                        label: Some(entry),
+                        layout: Some(&pipeline_layout),
+                        module,
+                        entry_point: Some(entry),
+                        compilation_options: Default::default(),
+                        cache: None,
+                    })
+                })
+                .collect();
+            Ok((layout, pipelines))
+        })
+    }
+
+    /// One dispatch of `pipeline` over `invocations` (2-D workgroup grid under the
+    /// per-dimension limit; `groups_x` is written at `groups_x_at` in the uniform, so the
+    /// kernel can rebuild its index), then the output's `out_bytes` read back.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn dispatch(
+        &self,
+        layout: &wgpu::BindGroupLayout,
+        pipeline: &wgpu::ComputePipeline,
+        uniform: &mut [u8],
+        groups_x_at: usize,
+        inputs: &[&[u8]],
+        out_bytes: u64,
+        invocations: u32,
+        workgroup: u32,
+        stats: &mut GpuStats,
+    ) -> Result<Vec<u8>, GpuError> {
+        let device = &self.device;
+        let t0 = std::time::Instant::now();
+        let groups = invocations.div_ceil(workgroup).max(1);
+        let groups_x = groups.min(self.max_workgroups_per_dimension());
+        let groups_y = groups.div_ceil(groups_x);
+        uniform[groups_x_at..groups_x_at + 4].copy_from_slice(&groups_x.to_le_bytes());
+        let staging = self.scoped(|| {
+            use wgpu::util::DeviceExt;
+            let init = |contents: &[u8], usage| {
+                device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: None,
+                    contents,
+                    usage,
+                })
+            };
+            let mut buffers = vec![init(uniform, wgpu::BufferUsages::UNIFORM)];
+            for data in inputs {
+                buffers.push(init(data, wgpu::BufferUsages::STORAGE));
+            }
+            // A zero-sized binding is invalid: outputs hold at least one word.
+            let out_bytes = out_bytes.max(4);
+            buffers.push(device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("output"),
+                size: out_bytes,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+                mapped_at_creation: false,
+            }));
+            let staging = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("readback"),
+                size: out_bytes,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let entries: Vec<wgpu::BindGroupEntry> = buffers
+                .iter()
+                .enumerate()
+                .map(|(b, buf)| wgpu::BindGroupEntry {
+                    binding: b as u32,
+                    resource: buf.as_entire_binding(),
+                })
+                .collect();
+            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: None,
+                layout,
+                entries: &entries,
+            });
+            let mut encoder =
+                device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+            {
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: None,
+                    timestamp_writes: None,
+                });
+                pass.set_pipeline(pipeline);
+                pass.set_bind_group(0, &bind_group, &[]);
+                pass.dispatch_workgroups(groups_x, groups_y, 1);
+            }
+            if let Some(out) = buffers.last() {
+                encoder.copy_buffer_to_buffer(out, 0, &staging, 0, out_bytes);
+            }
+            self.queue.submit([encoder.finish()]);
+            Ok(staging)
+        })?;
+        stats.upload_seconds += t0.elapsed().as_secs_f64();
+
+        let t1 = std::time::Instant::now();
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            // The receiver waits below; if it is gone the job has already failed.
+            let _ = tx.send(r);
+        });
+        self.wait()?;
+        rx.recv()
+            .map_err(|e| GpuError::Readback(e.to_string()))?
+            .map_err(|e| {
+                if self.is_lost() {
+                    GpuError::Lost(e.to_string())
+                } else {
+                    GpuError::Readback(e.to_string())
+                }
+            })?;
+        stats.kernel_seconds += t1.elapsed().as_secs_f64();
+        let t2 = std::time::Instant::now();
+        let bytes = {
+            let view = staging
+                .get_mapped_range(..out_bytes)
+                .map_err(|e| GpuError::Readback(e.to_string()))?;
+            view.to_vec()
+        };
+        staging.unmap();
+        stats.readback_seconds += t2.elapsed().as_secs_f64();
+        Ok(bytes)
     }
 
     /// Runs `f` inside out-of-memory, validation and internal error scopes, so that what the
@@ -244,6 +422,17 @@ impl GpuContext {
     }
 }
 
+/// What a GPU run measured, for the report.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GpuStats {
+    pub chunks: usize,
+    /// Building the chunks' arrays on the CPU and creating the buffers with them.
+    pub upload_seconds: f64,
+    /// From submit to the results mapped (the kernels run here).
+    pub kernel_seconds: f64,
+    pub readback_seconds: f64,
+}
+
 /// Where the estimator of one job runs.
 #[derive(Debug, Clone)]
 pub enum Selection {
@@ -256,7 +445,7 @@ pub enum Selection {
 
 /// Whether `method` has a GPU kernel yet.
 pub fn has_kernel(method: Method) -> bool {
-    matches!(method, Method::Paper)
+    matches!(method, Method::Paper | Method::Raycast)
 }
 
 /// Picks the device of a job of `points` points.

@@ -15,10 +15,9 @@ use std::time::Instant;
 
 use glam::Vec3;
 use rayon::prelude::*;
-use wgpu::util::DeviceExt;
 
 use super::gpu_data::{self, CellRuns, Normal, Point};
-use super::{GpuContext, GpuError};
+use super::{GpuContext, GpuError, GpuStats};
 use crate::ao::paper::{self as cpu, PaperAo, PaperParams, PLANE_EPS};
 use crate::ao::AoError;
 use crate::index::grid::RunCursor;
@@ -30,17 +29,6 @@ const WORKGROUP: u32 = 64;
 /// Cells per parallel task when the runs are gathered (as in the CPU path).
 const CELLS_PER_TASK: usize = 512;
 
-/// What a GPU run measured, for the report.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct GpuStats {
-    pub chunks: usize,
-    /// Building the chunks' arrays on the CPU and creating the buffers with them.
-    pub upload_seconds: f64,
-    /// From submit to the results mapped (the kernels run here).
-    pub kernel_seconds: f64,
-    pub readback_seconds: f64,
-}
-
 /// The compiled kernels (k = 1 and k > 1) and their bind group layout: made once per
 /// [`GpuContext`], shared by every job.
 pub struct PaperPipeline {
@@ -51,62 +39,22 @@ pub struct PaperPipeline {
 
 impl PaperPipeline {
     pub(crate) fn new(ctx: &GpuContext) -> Result<PaperPipeline, GpuError> {
-        let device = ctx.device();
-        ctx.scoped(|| {
-            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some("paper.wgsl"),
-                source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/paper.wgsl").into()),
-            });
-            let storage = |binding, read_only| wgpu::BindGroupLayoutEntry {
-                binding,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Storage { read_only },
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-                count: None,
-            };
-            let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some("paper"),
-                entries: &[
-                    wgpu::BindGroupLayoutEntry {
-                        binding: 0,
-                        visibility: wgpu::ShaderStages::COMPUTE,
-                        ty: wgpu::BindingType::Buffer {
-                            ty: wgpu::BufferBindingType::Uniform,
-                            has_dynamic_offset: false,
-                            min_binding_size: None,
-                        },
-                        count: None,
-                    },
-                    storage(1, true),
-                    storage(2, true),
-                    storage(3, true),
-                    storage(4, false),
-                ],
-            });
-            let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some("paper"),
-                bind_group_layouts: &[Some(&layout)],
-                immediate_size: 0,
-            });
-            let pipeline = |entry: &str| {
-                device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                    label: Some(entry),
-                    layout: Some(&pipeline_layout),
-                    module: &module,
-                    entry_point: Some(entry),
-                    compilation_options: Default::default(),
-                    cache: None,
-                })
-            };
-            Ok(PaperPipeline {
-                smallest: pipeline("smallest"),
-                k_smallest: pipeline("k_smallest"),
+        let (layout, mut pipelines) = ctx.compute_pipeline(
+            "paper.wgsl",
+            include_str!("../../shaders/paper.wgsl"),
+            &["smallest", "k_smallest"],
+            3,
+        )?;
+        let k_smallest = pipelines.pop();
+        let smallest = pipelines.pop();
+        match (smallest, k_smallest) {
+            (Some(smallest), Some(k_smallest)) => Ok(PaperPipeline {
                 layout,
-            })
-        })
+                smallest,
+                k_smallest,
+            }),
+            _ => Err(GpuError::Internal("paper pipelines missing".into())),
+        }
     }
 }
 
@@ -285,7 +233,6 @@ fn run_chunk(
     k: usize,
     stats: &mut GpuStats,
 ) -> Result<Vec<f32>, GpuError> {
-    let device = ctx.device();
     let t0 = Instant::now();
     let lo = chunk.window.start;
     let own = grid.cell_points(chunk.cells.start).start..grid.cell_points(chunk.cells.end - 1).end;
@@ -317,135 +264,36 @@ fn run_chunk(
         })
         .collect();
     let points = own.len() as u32;
-    let groups = points.div_ceil(WORKGROUP);
-    let groups_x = groups.min(ctx.max_workgroups_per_dimension());
-    let groups_y = groups.div_ceil(groups_x);
-    let uniform = gpu_data::PaperParams {
+    let mut uniform = gpu_data::PaperParams {
         radius2: radius * radius,
         band,
         eps2: PLANE_EPS * PLANE_EPS,
         points,
         own_base: own.start as u32 - lo,
-        groups_x,
+        groups_x: 0,
         k: k as u32,
         _pad: 0,
     };
-    let out_bytes = own.len() as u64 * k as u64 * 4;
-
-    let staging = ctx.scoped(|| {
-        let init = |label, contents: &[u8], usage| {
-            device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents,
-                usage,
-            })
-        };
-        let params_buf = init(
-            "paper params",
-            bytemuck::bytes_of(&uniform),
-            wgpu::BufferUsages::UNIFORM,
-        );
-        let window_buf = init(
-            "paper window",
-            bytemuck::cast_slice(&window),
-            wgpu::BufferUsages::STORAGE,
-        );
-        let normals_buf = init(
-            "paper normals",
-            bytemuck::cast_slice(&own_normals),
-            wgpu::BufferUsages::STORAGE,
-        );
-        let cells_buf = init(
-            "paper cells",
-            bytemuck::cast_slice(&runs),
-            wgpu::BufferUsages::STORAGE,
-        );
-        let out_buf = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("paper best"),
-            size: out_bytes,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        let staging = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("paper readback"),
-            size: out_bytes,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("paper"),
-            layout: &pipeline.layout,
-            entries: &[
-                wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: params_buf.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 1,
-                    resource: window_buf.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 2,
-                    resource: normals_buf.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 3,
-                    resource: cells_buf.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 4,
-                    resource: out_buf.as_entire_binding(),
-                },
-            ],
-        });
-        let mut encoder = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
-            label: Some("paper"),
-        });
-        {
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("paper"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(if k == 1 {
-                &pipeline.smallest
-            } else {
-                &pipeline.k_smallest
-            });
-            pass.set_bind_group(0, &bind_group, &[]);
-            pass.dispatch_workgroups(groups_x, groups_y, 1);
-        }
-        encoder.copy_buffer_to_buffer(&out_buf, 0, &staging, 0, out_bytes);
-        ctx.queue().submit([encoder.finish()]);
-        Ok(staging)
-    })?;
     stats.upload_seconds += t0.elapsed().as_secs_f64();
-
-    let t1 = Instant::now();
-    let (tx, rx) = std::sync::mpsc::channel();
-    staging.map_async(wgpu::MapMode::Read, .., move |r| {
-        // The receiver waits below; if it is gone the job has already failed.
-        let _ = tx.send(r);
-    });
-    ctx.wait()?;
-    rx.recv()
-        .map_err(|e| GpuError::Readback(e.to_string()))?
-        .map_err(|e| {
-            if ctx.is_lost() {
-                GpuError::Lost(e.to_string())
-            } else {
-                GpuError::Readback(e.to_string())
-            }
-        })?;
-    stats.kernel_seconds += t1.elapsed().as_secs_f64();
-    let t2 = Instant::now();
-    let slots = {
-        let view = staging
-            .get_mapped_range(..)
-            .map_err(|e| GpuError::Readback(e.to_string()))?;
-        // Copied out rather than cast in place: the mapping's alignment is the driver's.
-        bytemuck::pod_collect_to_vec::<u8, f32>(&view)
-    };
-    staging.unmap();
-    stats.readback_seconds += t2.elapsed().as_secs_f64();
-    Ok(slots)
+    let out = ctx.dispatch(
+        &pipeline.layout,
+        if k == 1 {
+            &pipeline.smallest
+        } else {
+            &pipeline.k_smallest
+        },
+        bytemuck::bytes_of_mut(&mut uniform),
+        std::mem::offset_of!(gpu_data::PaperParams, groups_x),
+        &[
+            bytemuck::cast_slice(&window),
+            bytemuck::cast_slice(&own_normals),
+            bytemuck::cast_slice(&runs),
+        ],
+        own.len() as u64 * k as u64 * 4,
+        points,
+        WORKGROUP,
+        stats,
+    )?;
+    // Copied out rather than cast in place: the mapping's alignment is the driver's.
+    Ok(bytemuck::pod_collect_to_vec::<u8, f32>(&out))
 }
