@@ -534,27 +534,34 @@ fn bake_into(
     let mut ao_values = run_stage(report, StageName::Ao, observer, |d| {
         if let gpu::Selection::Gpu(ctx) = &selection {
             let run = match &index {
-                Index::Paper { grid, radius } => Some(
+                Index::Paper { grid, radius } => {
                     gpu::paper::paper_ao(ctx, grid, &normals, *radius, &opts.paper, observer).map(
                         |(r, stats)| {
                             paper_details(&r, d);
                             (r.t, stats)
                         },
-                    ),
-                ),
-                Index::Raycast { scene, radius } => Some(
-                    gpu::raycast::raycast_ao(
-                        ctx, scene, &positions, &normals, *radius, opts.rays, opts.seed, observer,
                     )
-                    .map(|(r, stats)| {
-                        d.insert("rays_total".into(), (opts.rays * positions.len()).into());
-                        (r.ao, stats)
-                    }),
-                ),
-                Index::Horizon { .. } => None,
+                }
+                Index::Raycast { scene, radius } => gpu::raycast::raycast_ao(
+                    ctx, scene, &positions, &normals, *radius, opts.rays, opts.seed, observer,
+                )
+                .map(|(r, stats)| {
+                    d.insert("rays_total".into(), (opts.rays * positions.len()).into());
+                    (r.ao, stats)
+                }),
+                Index::Horizon { pyramid, radius } => gpu::horizon::horizon_ao(
+                    ctx,
+                    pyramid,
+                    &positions,
+                    &normals,
+                    *radius,
+                    opts.sectors,
+                    observer,
+                )
+                .map(|(r, stats)| (r.ao, stats)),
             };
             match run {
-                Some(Ok((ao, stats))) => {
+                Ok((ao, stats)) => {
                     d.insert("device".into(), "gpu".into());
                     d.insert("adapter".into(), ctx.adapter_name().into());
                     d.insert("chunks".into(), stats.chunks.into());
@@ -565,12 +572,11 @@ fn bake_into(
                     return Ok(ao);
                 }
                 // Bad parameters or a cancel would be the same on the CPU.
-                Some(Err(gpu::GpuError::Ao(e))) => return Err(e.into()),
-                Some(Err(e)) => {
+                Err(gpu::GpuError::Ao(e)) => return Err(e.into()),
+                Err(e) => {
                     tracing::warn!(error = %e, adapter = ctx.adapter_name(), "GPU job failed: running it on the CPU");
                     d.insert("fallback".into(), format!("{e}: ran on the CPU").into());
                 }
-                None => {}
             }
         } else if let gpu::Selection::Cpu { note: Some(note) } = &selection {
             d.insert("fallback".into(), note.clone().into());

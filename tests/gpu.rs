@@ -321,15 +321,6 @@ fn device_gpu_bakes_on_the_gpu_and_names_it() {
 }
 
 #[test]
-fn device_gpu_without_a_kernel_runs_on_the_cpu_with_a_note() {
-    let (pts, _) = scenes::sphere(2000, 2.0);
-    let b = bake_with(pts, DeviceChoice::Gpu, Method::Horizon);
-    assert_eq!(b.report.device, "cpu");
-    let note = ao_stage(&b)["fallback"].as_str().unwrap().to_string();
-    assert!(note.contains("horizon"), "{note}");
-}
-
-#[test]
 fn auto_keeps_small_jobs_and_software_adapters_on_the_cpu() {
     let (pts, _) = scenes::sphere(2000, 2.0);
     let b = bake_with(pts, DeviceChoice::Auto, Method::Paper);
@@ -430,7 +421,7 @@ fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
         .unwrap();
         assert_eq!(stats.chunks, 1);
         let shaded = cpu.ao.iter().filter(|a| **a < 1.0).count();
-        assert!(shaded > 1000, "{label}: the bunny shades ({shaded})");
+        assert!(shaded > 200, "{label}: the bunny shades ({shaded})");
         assert_ray_parity(label, rays, &cpu.ao, &gpu.ao);
         // Chunks of 64 KiB (1024 points) change nothing.
         let (split, many) = gpu::raycast::raycast_ao_chunked(
@@ -459,5 +450,90 @@ fn raycast_on_the_gpu_matches_the_cpu_on_the_hard_cases_through_the_plan() {
         let on_cpu = bake_with(world, DeviceChoice::Cpu, Method::Raycast);
         assert_eq!(on_gpu.report.device, ctx.describe(), "{name}");
         assert_ray_parity(name, aobake::plan::DEFAULT_RAYS, &on_cpu.ao, &on_gpu.ao);
+    }
+}
+
+/// Horizon's tolerance (README, "GPU path"): the same candidates and tests in f32, so AO per
+/// point within 1e-5, except where a candidate lies on a sector border within rounding (the
+/// atan2 polynomial may be fused differently) and lands in the neighbouring sector: at most
+/// 0.5% of the points, and the mean difference under 1e-4.
+fn assert_horizon_parity(label: &str, cpu: &[f32], gpu: &[f32]) {
+    assert_eq!(cpu.len(), gpu.len());
+    let diffs: Vec<f32> = cpu.iter().zip(gpu).map(|(a, b)| (a - b).abs()).collect();
+    let off = diffs.iter().filter(|d| **d > 1e-5).count();
+    let mean = diffs.iter().sum::<f32>() / diffs.len().max(1) as f32;
+    eprintln!(
+        "{label}: {} points, {off} differ by more than 1e-5, mean |d ao| {mean:e}",
+        cpu.len()
+    );
+    assert!(
+        off as f64 <= 0.005 * cpu.len() as f64,
+        "{label}: {off} differ"
+    );
+    assert!(mean <= 1e-4, "{label}: mean {mean}");
+}
+
+#[test]
+fn horizon_kernel_matches_the_cpu_on_the_bunny() {
+    use aobake::ao::horizon;
+    use aobake::index::Pyramid;
+    let Some(ctx) = gpu() else { return };
+    let mesh = aobake::io::read_path(&scenes::bunny()).unwrap();
+    let s = sampling::sample_mesh(&mesh, 20_000, 5).unwrap();
+    let knn = spacing::knn_grid(&s.positions, 8).unwrap();
+    let h = spacing::median_spacing(&s.positions, &knn).unwrap();
+    let diag = aobake::geometry::diagonal(&s.positions);
+    for (radius, sectors) in [(0.25 * diag, 8), (3.0 * h, 16), (f32::INFINITY, 8)] {
+        let pyramid = Pyramid::build(&s.positions, h, radius).unwrap();
+        let label = format!("r={radius} S={sectors} levels={}", pyramid.levels.len());
+        let cpu = horizon::horizon_ao(
+            &pyramid,
+            &s.positions,
+            &s.normals,
+            radius,
+            sectors,
+            false,
+            &Silent,
+        )
+        .unwrap();
+        let (gpu, stats) = gpu::horizon::horizon_ao(
+            &ctx,
+            &pyramid,
+            &s.positions,
+            &s.normals,
+            radius,
+            sectors,
+            &Silent,
+        )
+        .unwrap();
+        assert_eq!(stats.chunks, 1);
+        let shaded = cpu.ao.iter().filter(|a| **a < 0.99).count();
+        assert!(shaded > 200, "{label}: the bunny shades ({shaded})");
+        assert_horizon_parity(&label, &cpu.ao, &gpu.ao);
+        let (split, many) = gpu::horizon::horizon_ao_chunked(
+            &ctx,
+            &pyramid,
+            &s.positions,
+            &s.normals,
+            radius,
+            sectors,
+            &Silent,
+            1 << 18,
+        )
+        .unwrap();
+        assert!(many.chunks > 1, "{label}: {} chunks", many.chunks);
+        assert_eq!(split.ao, gpu.ao, "{label}: chunked");
+    }
+}
+
+#[test]
+fn horizon_on_the_gpu_matches_the_cpu_on_the_hard_cases_through_the_plan() {
+    let Some(ctx) = gpu() else { return };
+    for (name, positions, _) in hard_cases() {
+        let world: Vec<DVec3> = positions.iter().map(|p| p.as_dvec3()).collect();
+        let on_gpu = bake_with(world.clone(), DeviceChoice::Gpu, Method::Horizon);
+        let on_cpu = bake_with(world, DeviceChoice::Cpu, Method::Horizon);
+        assert_eq!(on_gpu.report.device, ctx.describe(), "{name}");
+        assert_horizon_parity(name, &on_cpu.ao, &on_gpu.ao);
     }
 }

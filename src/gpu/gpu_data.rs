@@ -101,3 +101,33 @@ pub struct Prim {
     pub c: [f32; 4],
 }
 const _: () = assert!(std::mem::size_of::<Prim>() == 48);
+
+/// `HorizonParams` of shaders/horizon.wgsl (a uniform).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct HorizonParams {
+    /// Points of this dispatch.
+    pub points: u32,
+    /// Tiers of candidates per point (near field, then levels).
+    pub tiers: u32,
+    pub sectors: u32,
+    /// Workgroups along x of the 2-D dispatch.
+    pub groups_x: u32,
+    /// `sectors / (2 pi)`.
+    pub scale: f32,
+    /// `PLANE_EPS^2`.
+    pub eps2: f32,
+    pub _pad: [u32; 2],
+}
+const _: () = assert!(std::mem::size_of::<HorizonParams>() == 32);
+
+/// `HorizonPoint` of shaders/horizon.wgsl: position, normal and the CPU's tangent basis.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct HorizonPoint {
+    pub position: [f32; 4],
+    pub normal: [f32; 4],
+    pub t1: [f32; 4],
+    pub t2: [f32; 4],
+}
+const _: () = assert!(std::mem::size_of::<HorizonPoint>() == 64);

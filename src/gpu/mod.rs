@@ -8,6 +8,7 @@
 //! so in the report.
 
 pub mod gpu_data;
+pub mod horizon;
 pub mod paper;
 pub mod raycast;
 
@@ -59,6 +60,7 @@ pub struct GpuContext {
     /// The pipelines, each compiled on first use.
     paper: OnceLock<Result<paper::PaperPipeline, GpuError>>,
     raycast: OnceLock<Result<raycast::RayPipeline, GpuError>>,
+    horizon: OnceLock<Result<horizon::HorizonPipeline, GpuError>>,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -126,6 +128,7 @@ impl GpuContext {
             lost,
             paper: OnceLock::new(),
             raycast: OnceLock::new(),
+            horizon: OnceLock::new(),
         })
     }
 
@@ -196,6 +199,13 @@ impl GpuContext {
     pub(crate) fn paper_pipeline(&self) -> Result<&paper::PaperPipeline, GpuError> {
         self.paper
             .get_or_init(|| paper::PaperPipeline::new(self))
+            .as_ref()
+            .map_err(Clone::clone)
+    }
+
+    pub(crate) fn horizon_pipeline(&self) -> Result<&horizon::HorizonPipeline, GpuError> {
+        self.horizon
+            .get_or_init(|| horizon::HorizonPipeline::new(self))
             .as_ref()
             .map_err(Clone::clone)
     }
@@ -443,16 +453,16 @@ pub enum Selection {
     Gpu(Arc<GpuContext>),
 }
 
-/// Whether `method` has a GPU kernel yet.
+/// Whether `method` has a GPU kernel (a new estimator may start without one).
 pub fn has_kernel(method: Method) -> bool {
-    matches!(method, Method::Paper | Method::Raycast)
+    matches!(method, Method::Paper | Method::Horizon | Method::Raycast)
 }
 
 /// Picks the device of a job of `points` points.
 ///
 /// - `cpu`: the CPU.
-/// - `gpu`: the GPU wherever the method has a kernel and an adapter opens (a software one
-///   included: that is how CI tests the path); else the CPU, with a note.
+/// - `gpu`: the GPU wherever the method has a kernel (all three have one) and an adapter
+///   opens (a software one included: that is how CI tests the path); else the CPU, with a note.
 /// - `auto`: the GPU only when the method has a kernel, the job has at least
 ///   [`AUTO_MIN_POINTS`] points and the adapter is a hardware GPU. On a software adapter
 ///   (lavapipe: Vulkan on the same CPU cores) the kernel was slower than the CPU path at every

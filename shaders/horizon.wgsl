@@ -1,0 +1,119 @@
+// The horizon estimator (src/ao/horizon.rs), one invocation per point, S sectors.
+//
+// Driven by src/gpu/horizon.rs. The level-of-detail pyramid (src/index/pyramid.rs) is the
+// CPU's: the near grid's points and every level's representatives go up as one window, and
+// per point and tier (near field, then each level whose shell starts inside the radius) the
+// nine runs that the CPU's query of that point visits, found on the CPU with the grid's own
+// binary searches. So the kernel takes exactly the CPU's candidates, with the CPU's tests:
+// d^2 < outer^2 and d^2 >= inner^2 per tier, then e > 0 and e^2 > eps^2 d^2, the sector from
+// the same polynomial atan2, and the largest e^2 / d^2 per sector.
+
+struct HorizonParams {
+    points: u32,
+    tiers: u32,
+    sectors: u32,
+    groups_x: u32,
+    // sectors / (2 pi)
+    scale: f32,
+    eps2: f32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+struct HorizonPoint {
+    position: vec4<f32>,
+    normal: vec4<f32>,
+    t1: vec4<f32>,
+    t2: vec4<f32>,
+}
+
+struct CellRuns {
+    runs: array<vec2<u32>, 9>,
+}
+
+const WORKGROUP: u32 = 64u;
+// src/ao/horizon.rs MAX_SECTORS.
+const MAX_SECTORS: u32 = 256u;
+const PI: f32 = 3.141592653589793;
+const FRAC_PI_2: f32 = 1.5707963267948966;
+
+@group(0) @binding(0) var<uniform> params: HorizonParams;
+@group(0) @binding(1) var<storage, read> window: array<vec4<f32>>;
+// Per tier: (inner^2, outer^2, 0, 0).
+@group(0) @binding(2) var<storage, read> tiers: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> points: array<HorizonPoint>;
+// Runs of point i in tier t at i * tiers + t, indices into the window.
+@group(0) @binding(4) var<storage, read> runs: array<CellRuns>;
+@group(0) @binding(5) var<storage, read_write> ao: array<f32>;
+
+// src/ao/horizon.rs fast_atan2, term for term.
+fn fast_atan2(y: f32, x: f32) -> f32 {
+    let ax = abs(x);
+    let ay = abs(y);
+    let mx = max(ax, ay);
+    if (mx == 0.0) {
+        return 0.0;
+    }
+    let a = min(ax, ay) / mx;
+    let s = a * a;
+    var r = ((-0.046496474 * s + 0.15931422) * s - 0.32762277) * s * a + a;
+    if (ay > ax) {
+        r = FRAC_PI_2 - r;
+    }
+    if (x < 0.0) {
+        r = PI - r;
+    }
+    if (y < 0.0) {
+        return -r;
+    }
+    return r;
+}
+
+@compute @workgroup_size(64)
+fn horizon(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(local_invocation_index) local: u32,
+) {
+    let i = (wg.y * params.groups_x + wg.x) * WORKGROUP + local;
+    if (i >= params.points) {
+        return;
+    }
+    let pt = points[i];
+    let p = pt.position.xyz;
+    let n = pt.normal.xyz;
+    let t1 = pt.t1.xyz;
+    let t2 = pt.t2.xyz;
+    let sectors = min(params.sectors, MAX_SECTORS);
+    var best: array<f32, 256>;
+    for (var t = 0u; t < params.tiers; t += 1u) {
+        let tier = tiers[t];
+        let cell = runs[i * params.tiers + t];
+        for (var r = 0u; r < 9u; r += 1u) {
+            let run = cell.runs[r];
+            for (var j = run.x; j < run.y; j += 1u) {
+                let q = window[j].xyz;
+                let v = q - p;
+                let d2 = v.x * v.x + v.y * v.y + v.z * v.z;
+                if (!(d2 < tier.y) || !(d2 >= tier.x)) {
+                    continue;
+                }
+                let e = v.x * n.x + v.y * n.y + v.z * n.z;
+                if (e <= 0.0 || e * e <= params.eps2 * d2) {
+                    continue;
+                }
+                let s2 = e * e / d2;
+                let az = fast_atan2(v.x * t2.x + v.y * t2.y + v.z * t2.z,
+                                    v.x * t1.x + v.y * t1.y + v.z * t1.z) + PI;
+                let k = min(u32(az * params.scale), sectors - 1u);
+                if (s2 > best[k]) {
+                    best[k] = s2;
+                }
+            }
+        }
+    }
+    var sum = 0.0;
+    for (var k = 0u; k < sectors; k += 1u) {
+        sum += min(best[k], 1.0);
+    }
+    ao[i] = clamp(1.0 - sum / f32(sectors), 0.0, 1.0);
+}
