@@ -1,17 +1,35 @@
 #!/usr/bin/env bash
-# The GPU path on a machine with a real GPU (issue 5): builds, checks parity with the CPU on
-# that GPU, and times the paper table (10k..300k points) on --device gpu and --device cpu.
-# Everything it prints is also written under ${OUT:-bench-out}/ (the device tool fetches $OUT).
+# The GPU path on a machine with a real GPU (issue 5): checks parity with the CPU on that GPU
+# (tests/gpu.rs) and times the paper table (10k..300k points) and horizon and raycast bakes on
+# --device gpu and --device cpu. Everything it prints is also written under ${OUT:-bench-out}/.
 #
-#   bash scripts/device_bench.sh            # about 5 minutes on 16 cores, most of it the build
-#
-# Needs the GPU's Vulkan driver (NVIDIA's ships it) and cargo; nothing is downloaded besides
-# the crates of a fresh build.
+# The device machine reaches no registry, so the binaries are built here first:
+#   bash scripts/device_bench.sh build   # here: release aobake and tests/gpu.rs, stripped, into
+#                                        # target/device-bench/ (carry that path to the device)
+#   bash scripts/device_bench.sh run     # there: needs only the GPU's Vulkan driver
+# `run` without target/device-bench/ builds with cargo (for a machine that has the crates).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+mode="${1:-run}"
+bin=target/device-bench
+export CARGO_TERM_COLOR=never
+
+if [ "$mode" = build ] || [ ! -x "$bin/aobake" ]; then
+  echo "== build (release)"
+  cargo build --release --bin aobake 2>&1 | tail -1
+  test_bin=$(cargo test --release --test gpu --no-run --message-format=json 2>/dev/null \
+    | sed -n 's/.*"executable":"\([^"]*\)".*/\1/p' | tail -1)
+  [ -n "$test_bin" ] || { echo "no test binary for tests/gpu.rs"; exit 1; }
+  mkdir -p "$bin"
+  cp target/release/aobake "$bin/aobake"
+  cp "$test_bin" "$bin/gpu-tests"
+  strip "$bin/aobake" "$bin/gpu-tests" 2>/dev/null || true
+  du -sh "$bin"
+  [ "$mode" = build ] && exit 0
+fi
+
 out="${OUT:-bench-out}"
 mkdir -p "$out"
-export CARGO_TERM_COLOR=never
 # Vulkan only: the build has no other backend, and a stray lavapipe must not be picked.
 export WGPU_BACKEND=vulkan
 
@@ -24,13 +42,10 @@ export WGPU_BACKEND=vulkan
   ls /usr/share/vulkan/icd.d/ /etc/vulkan/icd.d/ 2>/dev/null || true
 } 2>&1 | tee "$out/machine.txt"
 
-echo "== build (release)"
-cargo build --release --bin aobake 2>&1 | tail -3
-
-echo "== parity on this GPU (tests/gpu.rs, release)"
-# The tests print the adapter's comparison lines (points outside the tolerance, largest
-# difference) with --nocapture.
-cargo test --release --test gpu -- --nocapture --test-threads=1 2>&1 | tee "$out/parity.txt" | grep -E 'test result|outside the tolerance|skipping|panicked|FAILED' || true
+echo "== parity on this GPU (tests/gpu.rs)"
+# From the checkout's root: the tests find assets/ and shaders/ relative to it.
+AOBAKE_BIN="$bin/aobake" "$bin/gpu-tests" --nocapture --test-threads=1 2>&1 | tee "$out/parity.txt" \
+  | grep -E 'test result|outside the tolerance|differ|skipping|panicked|FAILED' || true
 grep -q 'test result: ok' "$out/parity.txt" || { echo "parity tests failed: see $out/parity.txt"; exit 1; }
 if grep -q 'skipping' "$out/parity.txt"; then
   echo "no adapter was found: the GPU numbers below would be the CPU's"; exit 1
@@ -38,6 +53,28 @@ fi
 
 for device in gpu cpu; do
   echo "== paper table, --device $device"
-  ./target/release/aobake bench paper-table --device "$device" --sizes 10000,50000,100000,300000 --runs 7 \
+  "$bin/aobake" bench paper-table --device "$device" --sizes 10000,50000,100000,300000 --runs 7 \
     2>&1 | tee "$out/paper-table-$device.md"
+done
+
+echo "== horizon and raycast: ao stage of one bake of the bunny"
+for method in horizon raycast; do
+  for n in 100000 300000; do
+    for device in gpu cpu; do
+      "$bin/aobake" bake assets/bunny.ply -o "$out/$method-$n-$device.glb" \
+        --method "$method" --points "$n" --device "$device" --report "$out/$method-$n-$device.json"
+      if command -v python3 >/dev/null; then
+        python3 - "$out/$method-$n-$device.json" "$method" "$n" <<'PY' | tee -a "$out/methods.md"
+import json, sys
+r = json.load(open(sys.argv[1]))
+ao = next(s for s in r["stages"] if s["name"] == "ao")
+extra = {k: round(v, 4) for k, v in ao.items() if k.endswith("_seconds")}
+print(f"| {sys.argv[2]} | {sys.argv[3]} | {r['device']} | {ao['seconds'] * 1e3:.1f} ms | {extra} | {ao.get('fallback', '')} |")
+PY
+      else
+        cat "$out/$method-$n-$device.json"
+      fi
+      rm -f "$out/$method-$n-$device.glb"
+    done
+  done
 done

@@ -33,8 +33,24 @@ fn gpu() -> Option<Arc<GpuContext>> {
     }
 }
 
+/// A file of the checkout: relative to the working directory when it is there (cargo runs
+/// tests from the package root; scripts/device_bench.sh runs the prebuilt binary from the
+/// root of a checkout elsewhere), else where this test was built.
+fn repo_path(rel: &str) -> PathBuf {
+    let here = PathBuf::from(rel);
+    if here.exists() {
+        here
+    } else {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
+    }
+}
+
+fn bunny_path() -> PathBuf {
+    repo_path("assets/bunny.ply")
+}
+
 fn shaders() -> Vec<PathBuf> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("shaders");
+    let dir = repo_path("shaders");
     let mut out: Vec<PathBuf> = std::fs::read_dir(&dir)
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -67,7 +83,7 @@ fn every_shader_passes_naga_validation() {
 
 #[test]
 fn wgsl_structs_have_the_sizes_of_the_rust_ones() {
-    let module = parse(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("shaders/paper.wgsl"));
+    let module = parse(&repo_path("shaders/paper.wgsl"));
     let size = |name: &str| {
         module
             .types
@@ -93,7 +109,7 @@ fn wgsl_structs_have_the_sizes_of_the_rust_ones() {
 /// The bunny sampled to `n` points with the mesh's normals, and the paper's default radius
 /// (3 median spacings).
 fn bunny(n: usize) -> (Vec<Vec3>, Vec<Vec3>, f32) {
-    let scene = aobake::io::read_path(&scenes::bunny()).unwrap();
+    let scene = aobake::io::read_path(&bunny_path()).unwrap();
     let s = sampling::sample_mesh(&scene, n, 7).unwrap();
     let knn = spacing::knn_grid(&s.positions, 8).unwrap();
     let spacing = spacing::median_spacing(&s.positions, &knn).unwrap();
@@ -386,7 +402,7 @@ fn assert_ray_parity(label: &str, rays: usize, cpu: &[f32], gpu: &[f32]) {
 fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
     use aobake::ao::raycast::{self, RayScene};
     let Some(ctx) = gpu() else { return };
-    let mesh = aobake::io::read_path(&scenes::bunny()).unwrap();
+    let mesh = aobake::io::read_path(&bunny_path()).unwrap();
     let s = sampling::sample_mesh(&mesh, 4000, 3).unwrap();
     let verts: Vec<Vec3> = mesh.positions.clone();
     let diag = aobake::geometry::diagonal(&s.positions);
@@ -478,7 +494,7 @@ fn horizon_kernel_matches_the_cpu_on_the_bunny() {
     use aobake::ao::horizon;
     use aobake::index::Pyramid;
     let Some(ctx) = gpu() else { return };
-    let mesh = aobake::io::read_path(&scenes::bunny()).unwrap();
+    let mesh = aobake::io::read_path(&bunny_path()).unwrap();
     let s = sampling::sample_mesh(&mesh, 20_000, 5).unwrap();
     let knn = spacing::knn_grid(&s.positions, 8).unwrap();
     let h = spacing::median_spacing(&s.positions, &knn).unwrap();
@@ -535,5 +551,42 @@ fn horizon_on_the_gpu_matches_the_cpu_on_the_hard_cases_through_the_plan() {
         let on_cpu = bake_with(world, DeviceChoice::Cpu, Method::Horizon);
         assert_eq!(on_gpu.report.device, ctx.describe(), "{name}");
         assert_horizon_parity(name, &on_cpu.ao, &on_gpu.ao);
+    }
+}
+
+#[test]
+fn the_cli_bakes_every_method_on_the_gpu_into_valid_gltf() {
+    let Some(ctx) = gpu() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    for method in ["paper", "horizon", "raycast"] {
+        let out = dir.path().join(format!("{method}.glb"));
+        let report = dir.path().join(format!("{method}.json"));
+        // AOBAKE_BIN: the prebuilt binary beside a prebuilt test (scripts/device_bench.sh).
+        let exe = std::env::var_os("AOBAKE_BIN").map_or_else(
+            || PathBuf::from(env!("CARGO_BIN_EXE_aobake")),
+            PathBuf::from,
+        );
+        let run = std::process::Command::new(exe)
+            .args(["bake", bunny_path().to_str().unwrap(), "-o"])
+            .arg(&out)
+            .args([
+                "--method", method, "--points", "3000", "--rays", "16", "--device", "gpu",
+            ])
+            .arg("--report")
+            .arg(&report)
+            .output()
+            .unwrap();
+        assert!(
+            run.status.success(),
+            "{method}: {}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+        assert_eq!(report["device"], ctx.describe(), "{method}");
+        common::validator::assert_valid(&out);
+        let baked = common::glb::read(&out);
+        assert_eq!(baked.ao.len(), 3000);
+        assert!(baked.ao.iter().all(|a| (0.0..=1.0).contains(a)), "{method}");
     }
 }
