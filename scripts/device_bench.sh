@@ -18,6 +18,7 @@ if [ "$mode" = build ] || [ ! -x "$bin/aobake" ]; then
   echo "== build (release)"
   cargo build --release --bin aobake 2>&1 | tail -1
   test_bin=$(cargo test --release --test gpu --no-run --message-format=json 2>/dev/null \
+    | grep '"kind":\["test"\]' | grep '"name":"gpu"' \
     | sed -n 's/.*"executable":"\([^"]*\)".*/\1/p' | tail -1)
   [ -n "$test_bin" ] || { echo "no test binary for tests/gpu.rs"; exit 1; }
   mkdir -p "$bin"
