@@ -15,6 +15,7 @@ use crate::ao::raycast::RayScene;
 use crate::ao::{self, paper::PaperParams, AoError, Method};
 use crate::effects;
 use crate::geometry::{sampling, spacing};
+use crate::gpu;
 use crate::index::{Grid, GridError, Pyramid};
 use crate::io::{self, IoError, PointAsset};
 use crate::normals::{self, orient::orient_normals, NormalsMode};
@@ -376,11 +377,6 @@ fn bake_into(
     report: &mut Report,
 ) -> Result<Baked, BakeError> {
     opts.validate()?;
-    if opts.device == DeviceChoice::Gpu {
-        return Err(BakeError::BadOption(
-            "device gpu: this build has no GPU path yet (use cpu or auto)".into(),
-        ));
-    }
     let plan = Plan::new(&scene, opts);
     let origin = scene.origin;
 
@@ -534,9 +530,64 @@ fn bake_into(
         }
     }
 
+    // Decided before the stage so that opening the device (once per process) is not timed as
+    // the first job's AO.
+    let selection = gpu::select(opts.device, opts.method, n);
+    let mut device_used = None;
     let mut ao_values = run_stage(report, StageName::Ao, observer, |d| {
+        if let gpu::Selection::Gpu(ctx) = &selection {
+            let run = match &index {
+                Index::Paper { grid, radius } => {
+                    gpu::paper::paper_ao(ctx, grid, &normals, *radius, &opts.paper, observer).map(
+                        |(r, stats)| {
+                            paper_details(&r, d);
+                            (r.t, stats)
+                        },
+                    )
+                }
+                Index::Raycast { scene, radius } => gpu::raycast::raycast_ao(
+                    ctx, scene, &positions, &normals, *radius, opts.rays, opts.seed, observer,
+                )
+                .map(|(r, stats)| {
+                    d.insert("rays_total".into(), (opts.rays * positions.len()).into());
+                    (r.ao, stats)
+                }),
+                Index::Horizon { pyramid, radius } => gpu::horizon::horizon_ao(
+                    ctx,
+                    pyramid,
+                    &positions,
+                    &normals,
+                    *radius,
+                    opts.sectors,
+                    observer,
+                )
+                .map(|(r, stats)| (r.ao, stats)),
+            };
+            match run {
+                Ok((ao, stats)) => {
+                    d.insert("device".into(), "gpu".into());
+                    d.insert("adapter".into(), ctx.adapter_name().into());
+                    d.insert("chunks".into(), stats.chunks.into());
+                    d.insert("upload_seconds".into(), stats.upload_seconds.into());
+                    d.insert("kernel_seconds".into(), stats.kernel_seconds.into());
+                    d.insert("readback_seconds".into(), stats.readback_seconds.into());
+                    device_used = Some(ctx.describe());
+                    return Ok(ao);
+                }
+                // Bad parameters or a cancel would be the same on the CPU.
+                Err(gpu::GpuError::Ao(e)) => return Err(e.into()),
+                Err(e) => {
+                    tracing::warn!(error = %e, adapter = ctx.adapter_name(), "GPU job failed: running it on the CPU");
+                    d.insert("fallback".into(), format!("{e}: ran on the CPU").into());
+                }
+            }
+        } else if let gpu::Selection::Cpu { note: Some(note) } = &selection {
+            d.insert("fallback".into(), note.clone().into());
+        }
+        d.insert("device".into(), "cpu".into());
         estimate(&index, &positions, &normals, opts, false, observer, d).map(|(ao, _)| ao)
     })?;
+    report.device = device_used.unwrap_or_else(|| "cpu".to_string());
 
     // Effects, each its own stage, in the order SPEC section 8 lists them.
     let mut bent_normals = None;
@@ -770,12 +821,7 @@ fn estimate(
     Ok(match index {
         Index::Paper { grid, radius } => {
             let r = ao::paper::paper_ao(grid, normals, *radius, &opts.paper, observer)?;
-            let open = r.theta.iter().filter(|t| t.is_none()).count();
-            d.insert("open_points".into(), open.into());
-            if let Some((lo, hi)) = r.range {
-                d.insert("angle_min".into(), lo.into());
-                d.insert("angle_max".into(), hi.into());
-            }
+            paper_details(&r, d);
             (r.t, None)
         }
         Index::Horizon { pyramid, radius } => {
@@ -797,6 +843,16 @@ fn estimate(
             (r.ao, r.bent_normals)
         }
     })
+}
+
+/// The paper estimator's report details, whichever device ran it.
+fn paper_details(r: &ao::paper::PaperAo, d: &mut Details) {
+    let open = r.theta.iter().filter(|t| t.is_none()).count();
+    d.insert("open_points".into(), open.into());
+    if let Some((lo, hi)) = r.range {
+        d.insert("angle_min".into(), lo.into());
+        d.insert("angle_max".into(), hi.into());
+    }
 }
 
 /// The `bent_normals` effect: the estimator's mean open direction (horizon and raycast run a
