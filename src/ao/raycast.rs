@@ -298,6 +298,60 @@ pub fn rotation(seed: u64, i: usize) -> (f32, f32) {
     )
 }
 
+/// Where point i's rays start and what they ignore: the one definition shared by the AO pass,
+/// the ground effect and the GPU kernel's setup, so that all three trace the same rays.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct RayFrame {
+    pub origin: Vec3,
+    pub n: Vec3,
+    pub t1: Vec3,
+    pub t2: Vec3,
+    /// The per-point rotation of the ray set.
+    pub rot: (f32, f32),
+    /// The point's own splat (`u32::MAX`: none).
+    pub skip: u32,
+    /// Splat hits nearer than this are ignored.
+    pub t_min: f32,
+}
+
+impl RayScene {
+    /// The splat radii in the points' order when the splats are these points' own (point i
+    /// owns splat i), else `None` (triangles, or other points).
+    pub(crate) fn own_splat_radii(&self, points: usize) -> Option<&[f32]> {
+        match &self.prims {
+            Prims::Splats { radius, .. } if radius.len() == points => Some(radius),
+            _ => None,
+        }
+    }
+
+    /// The frame of point `p` (index `i`, unit normal `n`); `own` from
+    /// [`RayScene::own_splat_radii`].
+    #[inline]
+    pub(crate) fn frame(
+        &self,
+        own: Option<&[f32]>,
+        i: usize,
+        p: Vec3,
+        n: Vec3,
+        seed: u64,
+    ) -> RayFrame {
+        let (offset, skip, t_min) = match own {
+            Some(r) => (r[i] * SPLAT_OFFSET, i as u32, r[i] * SPLAT_T_MIN),
+            None => (self.diagonal * TRIANGLE_OFFSET, u32::MAX, 0.0),
+        };
+        let (t1, t2) = tangent_basis(n);
+        RayFrame {
+            origin: p + n * offset,
+            n,
+            t1,
+            t2,
+            rot: rotation(seed, i),
+            skip,
+            t_min,
+        }
+    }
+}
+
 /// Raycast AO of `points` (unit `normals`) with `rays` rays each, up to `radius` (may be inf).
 /// For a splat scene built from these same points, `points[i]` owns splat i.
 #[allow(clippy::too_many_arguments)]
@@ -321,10 +375,7 @@ pub fn raycast_ao(
             "raycast needs a positive radius, got {radius}"
         )));
     }
-    let splat_radius = match &scene.prims {
-        Prims::Splats { radius, .. } if radius.len() == points.len() => Some(radius),
-        _ => None,
-    };
+    let own = scene.own_splat_radii(points.len());
     let tasks = points.len().div_ceil(POINTS_PER_TASK);
     let done = std::sync::atomic::AtomicUsize::new(0);
     let results: Vec<Vec<(f32, Vec3)>> = (0..tasks)
@@ -336,24 +387,17 @@ pub fn raycast_ao(
             let range = task * POINTS_PER_TASK..((task + 1) * POINTS_PER_TASK).min(points.len());
             let mut out = Vec::with_capacity(range.len());
             for i in range {
-                let n = normals[i];
-                let (offset, skip, t_min) = match splat_radius {
-                    Some(r) => (r[i] * SPLAT_OFFSET, i as u32, r[i] * SPLAT_T_MIN),
-                    None => (scene.diagonal * TRIANGLE_OFFSET, u32::MAX, 0.0),
-                };
-                let origin = points[i] + n * offset;
-                let (t1, t2) = tangent_basis(n);
-                let rot = rotation(seed, i);
+                let f = scene.frame(own, i, points[i], normals[i], seed);
                 let mut open = 0usize;
                 let mut bent = Vec3::ZERO;
                 for j in 0..rays {
-                    let d = ray_direction(n, t1, t2, j, rays, rot);
-                    if !scene.occluded(origin, d, radius, skip, t_min) {
+                    let d = ray_direction(f.n, f.t1, f.t2, j, rays, f.rot);
+                    if !scene.occluded(f.origin, d, radius, f.skip, f.t_min) {
                         open += 1;
                         bent += d;
                     }
                 }
-                out.push((open as f32 / rays as f32, bent.normalize_or(n)));
+                out.push((open as f32 / rays as f32, bent.normalize_or(f.n)));
             }
             let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             observer.progress(finished as f32 / tasks.max(1) as f32);
@@ -381,10 +425,7 @@ pub fn floor_losses(
     ground: Ground,
     observer: &dyn Observer,
 ) -> Result<Vec<f32>, AoError> {
-    let splat_radius = match &scene.prims {
-        Prims::Splats { radius, .. } if radius.len() == points.len() => Some(radius),
-        _ => None,
-    };
+    let own = scene.own_splat_radii(points.len());
     let floor_only = RayScene {
         bvh: Bvh::build(&[]),
         prims: Prims::Triangles { tri: Vec::new() },
@@ -401,19 +442,12 @@ pub fn floor_losses(
             let range = task * POINTS_PER_TASK..((task + 1) * POINTS_PER_TASK).min(points.len());
             Ok(range
                 .map(|i| {
-                    let n = normals[i];
-                    let (offset, skip, t_min) = match splat_radius {
-                        Some(r) => (r[i] * SPLAT_OFFSET, i as u32, r[i] * SPLAT_T_MIN),
-                        None => (scene.diagonal * TRIANGLE_OFFSET, u32::MAX, 0.0),
-                    };
-                    let origin = points[i] + n * offset;
-                    let (t1, t2) = tangent_basis(n);
-                    let rot = rotation(seed, i);
+                    let f = scene.frame(own, i, points[i], normals[i], seed);
                     let lost = (0..rays)
                         .filter(|&j| {
-                            let d = ray_direction(n, t1, t2, j, rays, rot);
-                            floor_only.occluded(origin, d, radius, u32::MAX, 0.0)
-                                && !scene.occluded(origin, d, radius, skip, t_min)
+                            let d = ray_direction(f.n, f.t1, f.t2, j, rays, f.rot);
+                            floor_only.occluded(f.origin, d, radius, u32::MAX, 0.0)
+                                && !scene.occluded(f.origin, d, radius, f.skip, f.t_min)
                         })
                         .count();
                     lost as f32 / rays as f32

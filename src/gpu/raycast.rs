@@ -12,10 +12,7 @@ use rayon::prelude::*;
 
 use super::gpu_data::{Prim, RayParams, RayPoint};
 use super::{GpuContext, GpuError, GpuStats};
-use crate::ao::horizon::tangent_basis;
-use crate::ao::raycast::{
-    self as cpu, Prims, RayAo, RayScene, MAX_RAYS, SPLAT_OFFSET, SPLAT_T_MIN, TRIANGLE_OFFSET,
-};
+use crate::ao::raycast::{self as cpu, Prims, RayAo, RayScene, MAX_RAYS};
 use crate::ao::AoError;
 use crate::progress::Observer;
 
@@ -119,7 +116,7 @@ pub fn raycast_ao_chunked(
     let mut stats = GpuStats::default();
     let t0 = std::time::Instant::now();
 
-    let (prims, splat_radius): (Vec<Prim>, Option<&Vec<f32>>) = match &scene.prims {
+    let (prims, splat_radius): (Vec<Prim>, Option<&[f32]>) = match &scene.prims {
         // The CPU keeps primitives in the BVH's leaf order; they go up as they are, and the
         // kernel indexes them by leaf position (`order` only names a splat's owner).
         Prims::Triangles { tri } => (
@@ -132,7 +129,7 @@ pub fn raycast_ao_chunked(
                 .collect(),
             None,
         ),
-        Prims::Splats { disk, radius } => (
+        Prims::Splats { disk, .. } => (
             disk.iter()
                 .map(|(c, m, r, _)| Prim {
                     a: c.extend(*r).to_array(),
@@ -141,7 +138,7 @@ pub fn raycast_ao_chunked(
                 })
                 .collect(),
             // Point i owns splat i only when the splats are these points' (as on the CPU).
-            (radius.len() == points.len()).then_some(radius),
+            scene.own_splat_radii(points.len()),
         ),
     };
     let nodes = &scene.bvh.nodes;
@@ -182,19 +179,12 @@ pub fn raycast_ao_chunked(
             .clone()
             .into_par_iter()
             .map(|i| {
-                let n = normals[i];
-                let (offset, skip, t_min) = match splat_radius {
-                    Some(r) => (r[i] * SPLAT_OFFSET, i as u32, r[i] * SPLAT_T_MIN),
-                    None => (scene.diagonal * TRIANGLE_OFFSET, u32::MAX, 0.0),
-                };
-                let origin = points[i] + n * offset;
-                let (t1, t2) = tangent_basis(n);
-                let rot = cpu::rotation(seed, i);
+                let f = scene.frame(splat_radius, i, points[i], normals[i], seed);
                 RayPoint {
-                    origin: origin.extend(t_min).to_array(),
-                    normal: n.extend(rot.0).to_array(),
-                    t1: t1.extend(rot.1).to_array(),
-                    t2: t2.extend(f32::from_bits(skip)).to_array(),
+                    origin: f.origin.extend(f.t_min).to_array(),
+                    normal: f.n.extend(f.rot.0).to_array(),
+                    t1: f.t1.extend(f.rot.1).to_array(),
+                    t2: f.t2.extend(f32::from_bits(f.skip)).to_array(),
                 }
             })
             .collect();
