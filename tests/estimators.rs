@@ -169,4 +169,6 @@ fn ray_geometry_hard_cases_stay_finite() {
     assert!(raycast_ao(&scene, &points, &normals, 1.0, 0, 1, false, &Silent).is_err());
     assert!(raycast_ao(&scene, &points, &normals, f32::NAN, 8, 1, false, &Silent).is_err());
     assert!(RayScene::triangles(&v, &[[0, 1, 99]]).is_err());
+    // Fewer normals than points: an error (it used to index out of bounds).
+    assert!(raycast_ao(&scene, &points, &normals[..2], 1.0, 8, 1, false, &Silent).is_err());
 }

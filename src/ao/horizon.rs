@@ -71,6 +71,31 @@ fn fast_atan2(y: f32, x: f32) -> f32 {
     }
 }
 
+/// The parameter checks of horizon, shared by the CPU and GPU paths.
+pub(crate) fn check_params(
+    sectors: usize,
+    radius: f32,
+    points: usize,
+    normals: usize,
+) -> Result<(), AoError> {
+    if !(1..=MAX_SECTORS).contains(&sectors) {
+        return Err(AoError::BadParameter(format!(
+            "sectors must be in 1..={MAX_SECTORS}, got {sectors}"
+        )));
+    }
+    if radius.is_nan() || radius <= 0.0 {
+        return Err(AoError::BadParameter(format!(
+            "horizon needs a positive radius, got {radius}"
+        )));
+    }
+    if normals != points {
+        return Err(AoError::BadParameter(format!(
+            "{normals} normals for {points} points"
+        )));
+    }
+    Ok(())
+}
+
 /// Horizon AO of the pyramid's points (unit `normals` in input order) within `radius`.
 ///
 /// Points are visited cell by cell of the pyramid's near grid, and each cell gathers its
@@ -83,24 +108,8 @@ pub fn horizon_ao(
     want_bent: bool,
     observer: &dyn Observer,
 ) -> Result<HorizonAo, AoError> {
-    if !(1..=MAX_SECTORS).contains(&sectors) {
-        return Err(AoError::BadParameter(format!(
-            "sectors must be in 1..={MAX_SECTORS}, got {sectors}"
-        )));
-    }
-    if radius.is_nan() || radius <= 0.0 {
-        return Err(AoError::BadParameter(format!(
-            "horizon needs a positive radius, got {radius}"
-        )));
-    }
     let grid = &pyramid.near;
-    if normals.len() != grid.len() {
-        return Err(AoError::BadParameter(format!(
-            "{} normals for {} points",
-            normals.len(),
-            grid.len()
-        )));
-    }
+    check_params(sectors, radius, grid.len(), normals.len())?;
     let pts = grid.sorted_positions();
     let order = grid.order();
     let cells = grid.cell_count();

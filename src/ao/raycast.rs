@@ -352,6 +352,31 @@ impl RayScene {
     }
 }
 
+/// The parameter checks of raycast, shared by the CPU and GPU paths.
+pub(crate) fn check_params(
+    rays: usize,
+    radius: f32,
+    points: usize,
+    normals: usize,
+) -> Result<(), AoError> {
+    if !(1..=MAX_RAYS).contains(&rays) {
+        return Err(AoError::BadParameter(format!(
+            "rays must be in 1..={MAX_RAYS}, got {rays}"
+        )));
+    }
+    if radius.is_nan() || radius <= 0.0 {
+        return Err(AoError::BadParameter(format!(
+            "raycast needs a positive radius, got {radius}"
+        )));
+    }
+    if normals != points {
+        return Err(AoError::BadParameter(format!(
+            "{normals} normals for {points} points"
+        )));
+    }
+    Ok(())
+}
+
 /// Raycast AO of `points` (unit `normals`) with `rays` rays each, up to `radius` (may be inf).
 /// For a splat scene built from these same points, `points[i]` owns splat i.
 #[allow(clippy::too_many_arguments)]
@@ -365,16 +390,7 @@ pub fn raycast_ao(
     want_bent: bool,
     observer: &dyn Observer,
 ) -> Result<RayAo, AoError> {
-    if !(1..=MAX_RAYS).contains(&rays) {
-        return Err(AoError::BadParameter(format!(
-            "rays must be in 1..={MAX_RAYS}, got {rays}"
-        )));
-    }
-    if radius.is_nan() || radius <= 0.0 {
-        return Err(AoError::BadParameter(format!(
-            "raycast needs a positive radius, got {radius}"
-        )));
-    }
+    check_params(rays, radius, points.len(), normals.len())?;
     let own = scene.own_splat_radii(points.len());
     let tasks = points.len().div_ceil(POINTS_PER_TASK);
     let done = std::sync::atomic::AtomicUsize::new(0);

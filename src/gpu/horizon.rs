@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 use super::gpu_data::{CellRuns, HorizonParams, HorizonPoint};
 use super::{GpuContext, GpuError, GpuStats};
-use crate::ao::horizon::{tangent_basis, HorizonAo, MAX_SECTORS, PLANE_EPS};
+use crate::ao::horizon::{tangent_basis, HorizonAo, PLANE_EPS};
 use crate::ao::AoError;
 use crate::index::{Grid, Pyramid};
 use crate::progress::Observer;
@@ -83,26 +83,7 @@ pub fn horizon_ao_chunked(
     observer: &dyn Observer,
     max_binding_bytes: u64,
 ) -> Result<(HorizonAo, GpuStats), GpuError> {
-    if !(1..=MAX_SECTORS).contains(&sectors) {
-        return Err(AoError::BadParameter(format!(
-            "sectors must be in 1..={MAX_SECTORS}, got {sectors}"
-        ))
-        .into());
-    }
-    if radius.is_nan() || radius <= 0.0 {
-        return Err(AoError::BadParameter(format!(
-            "horizon needs a positive radius, got {radius}"
-        ))
-        .into());
-    }
-    if normals.len() != points.len() {
-        return Err(AoError::BadParameter(format!(
-            "{} normals for {} points",
-            normals.len(),
-            points.len()
-        ))
-        .into());
-    }
+    crate::ao::horizon::check_params(sectors, radius, points.len(), normals.len())?;
     let mut stats = GpuStats::default();
     if points.is_empty() {
         let ao = HorizonAo {

@@ -12,7 +12,7 @@ use rayon::prelude::*;
 
 use super::gpu_data::{Prim, RayParams, RayPoint};
 use super::{GpuContext, GpuError, GpuStats};
-use crate::ao::raycast::{self as cpu, Prims, RayAo, RayScene, MAX_RAYS};
+use crate::ao::raycast::{self as cpu, Prims, RayAo, RayScene};
 use crate::ao::AoError;
 use crate::progress::Observer;
 
@@ -81,25 +81,7 @@ pub fn raycast_ao_chunked(
     observer: &dyn Observer,
     max_binding_bytes: u64,
 ) -> Result<(RayAo, GpuStats), GpuError> {
-    if !(1..=MAX_RAYS).contains(&rays) {
-        return Err(
-            AoError::BadParameter(format!("rays must be in 1..={MAX_RAYS}, got {rays}")).into(),
-        );
-    }
-    if radius.is_nan() || radius <= 0.0 {
-        return Err(AoError::BadParameter(format!(
-            "raycast needs a positive radius, got {radius}"
-        ))
-        .into());
-    }
-    if normals.len() != points.len() {
-        return Err(AoError::BadParameter(format!(
-            "{} normals for {} points",
-            normals.len(),
-            points.len()
-        ))
-        .into());
-    }
+    cpu::check_params(rays, radius, points.len(), normals.len())?;
     if points.is_empty() {
         return Ok((
             RayAo {
