@@ -32,6 +32,19 @@ pub struct ClosedFormScene {
 }
 
 impl ClosedFormScene {
+    fn new(name: String, radius: f32, sampled: Sampled, truth: Vec<Option<f32>>) -> Self {
+        let (vertices, triangles, points, normals) = sampled;
+        ClosedFormScene {
+            name,
+            radius,
+            vertices,
+            triangles,
+            points,
+            normals,
+            truth,
+        }
+    }
+
     /// Indices of the points with a known truth.
     pub fn evaluated(&self) -> Vec<usize> {
         (0..self.points.len())
@@ -93,15 +106,12 @@ pub fn floor_and_wall(r: f32, points: usize, seed: u64) -> Result<ClosedFormScen
             inside.then(|| floor_wall_ao(d.max(0.0) as f64, r as f64) as f32)
         })
         .collect();
-    Ok(ClosedFormScene {
-        name: format!("floor and wall, r = {r}"),
-        radius: r,
-        vertices,
-        triangles,
-        points: pts,
-        normals,
+    Ok(ClosedFormScene::new(
+        format!("floor and wall, r = {r}"),
+        r,
+        (vertices, triangles, pts, normals),
         truth,
-    })
+    ))
 }
 
 /// A UV sphere of radius `big_r` (`rings` x 2 `rings` quads), facing in or out.
@@ -142,15 +152,12 @@ pub fn sphere_inside(r: f32, points: usize, seed: u64) -> Result<ClosedFormScene
     let (v, t) = uv_sphere(1.0, 64, true);
     let (vertices, triangles, pts, normals) = sampled(v, t, points, seed)?;
     let truth = vec![Some(sphere_inside_ao(r as f64, 1.0) as f32); pts.len()];
-    Ok(ClosedFormScene {
-        name: format!("inside a sphere, r/2R = {}", r / 2.0),
-        radius: r,
-        vertices,
-        triangles,
-        points: pts,
-        normals,
+    Ok(ClosedFormScene::new(
+        format!("inside a sphere, r/2R = {}", r / 2.0),
+        r,
+        (vertices, triangles, pts, normals),
         truth,
-    })
+    ))
 }
 
 /// Points on the outside of a sphere (AO = 1 for any r).
@@ -158,15 +165,12 @@ pub fn sphere_outside(r: f32, points: usize, seed: u64) -> Result<ClosedFormScen
     let (v, t) = uv_sphere(1.0, 64, false);
     let (vertices, triangles, pts, normals) = sampled(v, t, points, seed)?;
     let truth = vec![Some(1.0); pts.len()];
-    Ok(ClosedFormScene {
-        name: format!("outside a sphere, r = {r}"),
-        radius: r,
-        vertices,
-        triangles,
-        points: pts,
-        normals,
+    Ok(ClosedFormScene::new(
+        format!("outside a sphere, r = {r}"),
+        r,
+        (vertices, triangles, pts, normals),
         truth,
-    })
+    ))
 }
 
 /// A square plane (AO = 1 everywhere).
@@ -180,15 +184,12 @@ pub fn plane(r: f32, points: usize, seed: u64) -> Result<ClosedFormScene, Sampli
     ];
     let (vertices, triangles, pts, normals) = sampled(v, vec![[0, 1, 2], [0, 2, 3]], points, seed)?;
     let truth = vec![Some(1.0); pts.len()];
-    Ok(ClosedFormScene {
-        name: format!("plane, r = {r}"),
-        radius: r,
-        vertices,
-        triangles,
-        points: pts,
-        normals,
+    Ok(ClosedFormScene::new(
+        format!("plane, r = {r}"),
+        r,
+        (vertices, triangles, pts, normals),
         truth,
-    })
+    ))
 }
 
 #[cfg(test)]
