@@ -84,7 +84,7 @@ paths:
       parameters:
       - name: method
         in: query
-        description: 'The estimator: `paper`, `horizon` or `raycast`.'
+        description: 'The estimator: `paper`, `horizon` (the default, as in the CLI) or `raycast`.'
         required: false
         schema:
           type: string
@@ -283,7 +283,7 @@ paths:
       parameters:
       - name: method
         in: query
-        description: 'The estimator: `paper`, `horizon` or `raycast`.'
+        description: 'The estimator: `paper`, `horizon` (the default, as in the CLI) or `raycast`.'
         required: false
         schema:
           type: string
@@ -603,9 +603,28 @@ components:
       - workers
       - threads
       properties:
+        adapter:
+          type:
+          - string
+          - 'null'
+          description: The GPU adapter's name, e.g. `NVIDIA H100 80GB HBM3` (absent for the CPU).
+        backend:
+          type:
+          - string
+          - 'null'
+          description: The graphics API the adapter runs on, e.g. `vulkan` (absent for the CPU).
+        device_type:
+          type:
+          - string
+          - 'null'
+          description: |-
+            `discrete`, `integrated`, `virtual`, `cpu` (a software adapter such as lavapipe) or
+            `other` (absent for the CPU).
         name:
           type: string
-          description: '`cpu` (GPU adapters will be named after the adapter).'
+          description: |-
+            `cpu`, or `gpu0`, `gpu1`, ... (the adapter's place in wgpu's enumeration): the `device`
+            label of the metrics.
         threads:
           type: integer
           description: rayon threads per worker (CPU); 0 when the device has no worker.

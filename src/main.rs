@@ -39,6 +39,13 @@ enum Command {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
+enum GpuWorkersArg {
+    Hardware,
+    All,
+    None,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
 enum LogFormat {
     Text,
     Json,
@@ -49,9 +56,13 @@ struct ServeArgs {
     /// Address to listen on. Without --auth-tokens keep it on loopback.
     #[arg(long, default_value = "127.0.0.1:8080")]
     listen: std::net::SocketAddr,
-    /// Workers [default: one per device found].
+    /// CPU workers [default: 1]; each GPU adapter gets its own worker beside them.
     #[arg(long)]
     workers: Option<usize>,
+    /// Which GPU adapters get a worker: `hardware` (real GPUs), `all` (software adapters such
+    /// as lavapipe too, which are slower than the CPU path) or `none`.
+    #[arg(long, value_enum, default_value = "hardware")]
+    gpu_workers: GpuWorkersArg,
     /// Jobs that may wait for a worker; more get 429.
     #[arg(long, default_value_t = 64)]
     queue_capacity: usize,
@@ -308,6 +319,11 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
     let config = aobake::service::ServiceConfig {
         listen: args.listen,
         workers: args.workers,
+        gpu_workers: match args.gpu_workers {
+            GpuWorkersArg::Hardware => aobake::service::pool::GpuWorkers::Hardware,
+            GpuWorkersArg::All => aobake::service::pool::GpuWorkers::All,
+            GpuWorkersArg::None => aobake::service::pool::GpuWorkers::None,
+        },
         queue_capacity: args.queue_capacity,
         max_body: args.max_body,
         max_points: args.max_points,

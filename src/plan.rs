@@ -83,12 +83,16 @@ pub struct BakeOptions {
     pub effects: Effects,
     pub up: UpAxis,
     pub device: DeviceChoice,
+    /// Which GPU the bake may use: set by the caller (the service pins each worker's adapter),
+    /// never by a request.
+    #[serde(skip)]
+    pub gpu: gpu::GpuAccess,
 }
 
 impl Default for BakeOptions {
     fn default() -> Self {
         BakeOptions {
-            method: Method::Paper,
+            method: Method::default(),
             radius: None,
             value: 1.0,
             points: None,
@@ -101,6 +105,7 @@ impl Default for BakeOptions {
             effects: Effects::default(),
             up: UpAxis::Y,
             device: DeviceChoice::Auto,
+            gpu: gpu::GpuAccess::Preferred,
         }
     }
 }
@@ -532,7 +537,7 @@ fn bake_into(
 
     // Decided before the stage so that opening the device (once per process) is not timed as
     // the first job's AO.
-    let selection = gpu::select(opts.device, opts.method, n);
+    let selection = gpu::select(opts.device, opts.method, n, opts.gpu);
     let mut device_used = None;
     let mut ao_values = run_stage(report, StageName::Ao, observer, |d| {
         if let gpu::Selection::Gpu(ctx) = &selection {

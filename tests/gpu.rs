@@ -343,7 +343,12 @@ fn auto_keeps_small_jobs_and_software_adapters_on_the_cpu() {
     assert_eq!(b.report.device, "cpu");
     assert!(!ao_stage(&b).contains_key("fallback"));
     let Some(ctx) = gpu() else { return };
-    let big = gpu::select(DeviceChoice::Auto, Method::Paper, gpu::AUTO_MIN_POINTS);
+    let big = gpu::select(
+        DeviceChoice::Auto,
+        Method::Paper,
+        gpu::AUTO_MIN_POINTS,
+        gpu::GpuAccess::Preferred,
+    );
     match big {
         gpu::Selection::Gpu(_) => assert!(ctx.is_hardware()),
         gpu::Selection::Cpu { note } => {

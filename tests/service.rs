@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use aobake::service::pool::GpuWorkers;
 use aobake::service::{Server, ServiceConfig};
 use common::{glb, validator};
 use serde_json::Value;
@@ -19,6 +20,8 @@ fn config() -> ServiceConfig {
     ServiceConfig {
         listen: "127.0.0.1:0".parse().unwrap(),
         test_hooks: true,
+        // The same pool whatever GPUs the machine has; the GPU workers have their own tests.
+        gpu_workers: GpuWorkers::None,
         ..ServiceConfig::default()
     }
 }
@@ -263,8 +266,9 @@ fn ops_endpoints_answer() {
     let text = String::from_utf8(r.body).unwrap();
     for needle in [
         "aobake_jobs_total{outcome=\"succeeded\"} 1",
-        "aobake_job_duration_seconds_bucket{method=\"paper\",device=\"cpu\",le=\"0.005\"}",
-        "aobake_job_duration_seconds_count{method=\"paper\",device=\"cpu\"} 1",
+        // No method named: the CLI's default, horizon.
+        "aobake_job_duration_seconds_bucket{method=\"horizon\",device=\"cpu\",le=\"0.005\"}",
+        "aobake_job_duration_seconds_count{method=\"horizon\",device=\"cpu\"} 1",
         "aobake_queue_depth 0",
         "aobake_points_total 500",
     ] {
@@ -379,7 +383,8 @@ fn a_job_is_polled_to_succeeded_and_its_result_is_valid_gltf() {
     assert_eq!(v["status"], "succeeded", "{v}");
     assert_eq!(v["progress"], 1.0);
     let report = &v["report"];
-    assert_eq!(report["method"], "paper");
+    // The service's defaults are the CLI's (a regression: the service defaulted to paper).
+    assert_eq!(report["method"], "horizon");
     assert_eq!(report["device"], "cpu");
     assert_eq!(report["points"], 4000);
     let stages: Vec<&str> = report["stages"]
@@ -833,4 +838,156 @@ fn the_binary_reloads_on_sighup_and_shuts_down_gracefully_on_sigterm() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
+}
+
+/// The ao stage of a job's report (its details are fields of the stage).
+fn ao_details(report: &Value) -> &Value {
+    report["stages"]
+        .as_array()
+        .and_then(|st| st.iter().find(|s| s["name"] == "ao"))
+        .unwrap_or_else(|| panic!("no ao stage in {report}"))
+}
+
+/// The GPU tests share the process's device per adapter, and one of them destroys it: they
+/// take turns.
+static GPU_TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// The adapters wgpu finds, or `None` (with the reason printed) where there is none at all.
+fn gpu_adapters() -> Option<Vec<aobake::gpu::AdapterSummary>> {
+    let found = aobake::gpu::adapters();
+    if found.is_empty() {
+        eprintln!(
+            "skipped: no GPU adapter at all (Debian's mesa-vulkan-drivers gives lavapipe, which \
+             .ci/run installs)"
+        );
+        return None;
+    }
+    Some(found)
+}
+
+#[test]
+fn every_adapter_gets_a_worker_that_readyz_names_and_device_gpu_jobs_run_on() {
+    let _turn = GPU_TURN.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(adapters) = gpu_adapters() else {
+        return;
+    };
+    let s = start(ServiceConfig {
+        gpu_workers: GpuWorkers::All,
+        ..config()
+    });
+    let v = get(&s.url("/readyz")).json();
+    let devices = v["devices"].as_array().unwrap();
+    assert_eq!(devices.len(), 1 + adapters.len(), "{v}");
+    assert_eq!(devices[0]["name"], "cpu");
+    assert!(devices[0].get("adapter").is_none(), "{v}");
+    for a in &adapters {
+        let name = format!("gpu{}", a.index);
+        let d = devices
+            .iter()
+            .find(|d| d["name"] == name.as_str())
+            .unwrap_or_else(|| panic!("no {name} in {v}"));
+        assert_eq!(d["adapter"], a.name.as_str(), "{v}");
+        assert_eq!(d["backend"], a.backend, "{v}");
+        assert_eq!(d["device_type"], a.device_type, "{v}");
+        assert_eq!(d["workers"], 1, "{v}");
+    }
+
+    // device=gpu runs on a GPU worker, and the report names its adapter.
+    let id = submit(&s, "?device=gpu&method=paper", XYZ, &cloud(3000));
+    let v = poll(&s, &id, finished);
+    assert_eq!(v["status"], "succeeded", "{v}");
+    let report = &v["report"];
+    let device = report["device"].as_str().unwrap();
+    assert!(
+        adapters
+            .iter()
+            .any(|a| device == format!("gpu: {} ({})", a.name, a.backend)),
+        "{device}"
+    );
+    assert_eq!(ao_details(report)["device"], "gpu", "{report}");
+    assert!(ao_details(report).get("fallback").is_none(), "{report}");
+
+    // auto stays off software adapters: on lavapipe it runs on the CPU worker.
+    if adapters.iter().all(|a| !a.hardware) {
+        let id = submit(&s, "?method=paper", XYZ, &cloud(3000));
+        let v = poll(&s, &id, finished);
+        assert_eq!(v["report"]["device"], "cpu", "{v}");
+    }
+
+    let m = String::from_utf8(get(&s.url("/metrics")).body).unwrap();
+    for a in &adapters {
+        let needle = format!("aobake_workers{{device=\"gpu{}\"}} 1", a.index);
+        assert!(m.contains(&needle), "no {needle:?} in:\n{m}");
+        let needle = format!("aobake_gpu_fallbacks_total{{device=\"gpu{}\"}} 0", a.index);
+        assert!(m.contains(&needle), "no {needle:?} in:\n{m}");
+    }
+    assert!(
+        m.contains("aobake_job_duration_seconds_count{method=\"paper\",device=\"gpu"),
+        "{m}"
+    );
+}
+
+#[test]
+fn a_gpu_lost_mid_job_falls_back_to_the_cpu_and_the_next_job_gets_a_fresh_device() {
+    let _turn = GPU_TURN.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(adapters) = gpu_adapters() else {
+        return;
+    };
+    // One GPU worker and no CPU worker, so every job below runs on that worker.
+    let s = start(ServiceConfig {
+        workers: Some(0),
+        gpu_workers: GpuWorkers::All,
+        ..config()
+    });
+    let gpu0 = format!("gpu{}", adapters[0].index);
+    let body = cloud(3000);
+    let id = submit(
+        &s,
+        "?device=gpu&method=paper&test-hook=lose-gpu",
+        XYZ,
+        &body,
+    );
+    let lost = poll(&s, &id, finished);
+    assert_eq!(lost["status"], "succeeded", "the job must not fail: {lost}");
+    assert_eq!(lost["report"]["device"], "cpu", "{lost}");
+    let note = ao_details(&lost["report"])["fallback"]
+        .as_str()
+        .unwrap_or_else(|| panic!("no fallback note: {lost}"));
+    assert!(note.contains("ran on the CPU"), "{note}");
+
+    let id = submit(&s, "?device=gpu&method=paper", XYZ, &body);
+    let again = poll(&s, &id, finished);
+    assert_eq!(again["status"], "succeeded", "{again}");
+    assert_eq!(ao_details(&again["report"])["device"], "gpu", "{again}");
+    assert!(
+        again["report"]["device"]
+            .as_str()
+            .unwrap()
+            .starts_with("gpu: "),
+        "{again}"
+    );
+
+    // The same bake either way: the paper's values are within the parity tolerance, and the
+    // point count and order are the input's.
+    let glb_lost = get(&s.url(&format!("/v1/jobs/{}/result", lost["id"].as_str().unwrap())));
+    let glb_again = get(&s.url(&format!(
+        "/v1/jobs/{}/result",
+        again["id"].as_str().unwrap()
+    )));
+    let (a, b) = (
+        glb::read_bytes(&glb_lost.body).ao,
+        glb::read_bytes(&glb_again.body).ao,
+    );
+    assert_eq!(a.len(), 3000);
+    assert_eq!(a.len(), b.len());
+    let worst = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst <= 1e-3, "cpu vs gpu differ by {worst}");
+
+    let m = String::from_utf8(get(&s.url("/metrics")).body).unwrap();
+    let needle = format!("aobake_gpu_fallbacks_total{{device=\"{gpu0}\"}} 1");
+    assert!(m.contains(&needle), "no {needle:?} in:\n{m}");
 }

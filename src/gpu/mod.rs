@@ -12,6 +12,7 @@ pub mod horizon;
 pub mod paper;
 pub mod raycast;
 
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
@@ -77,23 +78,93 @@ impl std::fmt::Debug for GpuContext {
 /// Vulkan loader again for every job would cost each job that much); a lost device is not.
 static SHARED: Mutex<Option<Result<Arc<GpuContext>, GpuError>>> = Mutex::new(None);
 
+/// The contexts of adapters opened by index ([`GpuContext::for_adapter`]).
+static BY_ADAPTER: Mutex<BTreeMap<usize, Arc<GpuContext>>> = Mutex::new(BTreeMap::new());
+
+/// The backends wgpu may use: all it was built with (Vulkan), or what `WGPU_BACKEND` names.
+fn backends() -> wgpu::Backends {
+    wgpu::Backends::all().with_env()
+}
+
+fn instance() -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+    desc.backends = backends();
+    // No validation layers by default (they are for debugging wgpu, and slow);
+    // WGPU_VALIDATION=1 and friends still switch them on.
+    desc.flags = wgpu::InstanceFlags::empty().with_env();
+    wgpu::Instance::new(desc)
+}
+
+/// One adapter found on this machine, as the service lists it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AdapterSummary {
+    /// Its place in wgpu's enumeration, for [`GpuContext::for_adapter`].
+    pub index: usize,
+    pub name: String,
+    /// "vulkan", ...
+    pub backend: &'static str,
+    /// "discrete", "integrated", "virtual", "cpu" (a software rasteriser) or "other".
+    pub device_type: &'static str,
+    /// A real GPU, not a software adapter running on the CPU cores.
+    pub hardware: bool,
+}
+
+/// Every adapter wgpu finds, in its enumeration order.
+pub fn adapters() -> Vec<AdapterSummary> {
+    pollster::block_on(instance().enumerate_adapters(backends()))
+        .iter()
+        .enumerate()
+        .map(|(index, a)| {
+            let info = a.get_info();
+            AdapterSummary {
+                index,
+                backend: info.backend.to_str(),
+                device_type: device_type_name(info.device_type),
+                hardware: is_hardware(info.device_type),
+                name: info.name,
+            }
+        })
+        .collect()
+}
+
+fn device_type_name(t: wgpu::DeviceType) -> &'static str {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => "discrete",
+        wgpu::DeviceType::IntegratedGpu => "integrated",
+        wgpu::DeviceType::VirtualGpu => "virtual",
+        wgpu::DeviceType::Cpu => "cpu",
+        wgpu::DeviceType::Other => "other",
+    }
+}
+
+/// Whether `t` is a hardware GPU, not a software rasteriser on the CPU (lavapipe, SwiftShader,
+/// WARP report `DeviceType::Cpu`).
+fn is_hardware(t: wgpu::DeviceType) -> bool {
+    matches!(
+        t,
+        wgpu::DeviceType::DiscreteGpu
+            | wgpu::DeviceType::IntegratedGpu
+            | wgpu::DeviceType::VirtualGpu
+    )
+}
+
 impl GpuContext {
     /// Opens the preferred adapter (a high-performance one where there is a choice; Vulkan, or
     /// what `WGPU_BACKEND` names) and a device with the adapter's buffer-size limits.
     pub fn new() -> Result<GpuContext, GpuError> {
-        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
-        desc.backends = wgpu::Backends::all().with_env();
-        // No validation layers by default (they are for debugging wgpu, and slow);
-        // WGPU_VALIDATION=1 and friends still switch them on.
-        desc.flags = wgpu::InstanceFlags::empty().with_env();
-        let instance = wgpu::Instance::new(desc);
-        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
-            power_preference: wgpu::PowerPreference::HighPerformance,
-            force_fallback_adapter: false,
-            compatible_surface: None,
-            apply_limit_buckets: false,
-        }))
-        .map_err(|e| GpuError::NoAdapter(e.to_string()))?;
+        let adapter =
+            pollster::block_on(instance().request_adapter(&wgpu::RequestAdapterOptions {
+                power_preference: wgpu::PowerPreference::HighPerformance,
+                force_fallback_adapter: false,
+                compatible_surface: None,
+                apply_limit_buckets: false,
+            }))
+            .map_err(|e| GpuError::NoAdapter(e.to_string()))?;
+        GpuContext::open(adapter)
+    }
+
+    /// Opens a device on `adapter`, with the adapter's buffer-size limits.
+    fn open(adapter: wgpu::Adapter) -> Result<GpuContext, GpuError> {
         let info = adapter.get_info();
         let supported = adapter.limits();
         // The defaults clamped to the adapter, then the adapter's own buffer sizes: the defaults
@@ -132,6 +203,24 @@ impl GpuContext {
         })
     }
 
+    /// The context of adapter `index` of [`adapters`], opened on first use and again after a
+    /// device loss: a service worker bound to one GPU of several uses it.
+    pub fn for_adapter(index: usize) -> Result<Arc<GpuContext>, GpuError> {
+        let mut slots = BY_ADAPTER
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some(ctx) = slots.get(&index).filter(|c| !c.is_lost()) {
+            return Ok(ctx.clone());
+        }
+        let adapter = pollster::block_on(instance().enumerate_adapters(backends()))
+            .into_iter()
+            .nth(index)
+            .ok_or_else(|| GpuError::NoAdapter(format!("no adapter number {index}")))?;
+        let ctx = Arc::new(GpuContext::open(adapter)?);
+        slots.insert(index, ctx.clone());
+        Ok(ctx)
+    }
+
     /// The process-wide context, opened on first use and again after a device loss.
     pub fn shared() -> Result<Arc<GpuContext>, GpuError> {
         let mut slot = SHARED
@@ -159,12 +248,7 @@ impl GpuContext {
     /// Whether the adapter is a hardware GPU, not a software rasteriser on the CPU (lavapipe,
     /// SwiftShader, WARP report `DeviceType::Cpu`).
     pub fn is_hardware(&self) -> bool {
-        matches!(
-            self.info.device_type,
-            wgpu::DeviceType::DiscreteGpu
-                | wgpu::DeviceType::IntegratedGpu
-                | wgpu::DeviceType::VirtualGpu
-        )
+        is_hardware(self.info.device_type)
     }
 
     /// The report's `device`: `gpu: ADAPTER (BACKEND)`.
@@ -458,7 +542,31 @@ pub fn has_kernel(method: Method) -> bool {
     matches!(method, Method::Paper | Method::Horizon | Method::Raycast)
 }
 
-/// Picks the device of a job of `points` points.
+/// Which GPU a bake may use. Not a user option: the CLI uses the process's preferred adapter,
+/// and the service pins each worker to its own (a CPU worker to none), so a job that asked for
+/// `auto` on a CPU worker never takes a GPU from under its worker.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum GpuAccess {
+    /// The process's preferred adapter ([`GpuContext::shared`]).
+    #[default]
+    Preferred,
+    /// Adapter `index` of [`adapters`] ([`GpuContext::for_adapter`]).
+    Adapter(usize),
+    /// No GPU: everything on the CPU.
+    None,
+}
+
+impl GpuAccess {
+    fn context(self) -> Result<Arc<GpuContext>, GpuError> {
+        match self {
+            GpuAccess::Preferred => GpuContext::shared(),
+            GpuAccess::Adapter(index) => GpuContext::for_adapter(index),
+            GpuAccess::None => Err(GpuError::NoAdapter("this worker has no GPU".into())),
+        }
+    }
+}
+
+/// Picks the device of a job of `points` points, among the GPUs `access` allows.
 ///
 /// - `cpu`: the CPU.
 /// - `gpu`: the GPU wherever the method has a kernel (all three have one) and an adapter
@@ -467,7 +575,7 @@ pub fn has_kernel(method: Method) -> bool {
 ///   [`AUTO_MIN_POINTS`] points and the adapter is a hardware GPU. On a software adapter
 ///   (lavapipe: Vulkan on the same CPU cores) the kernel was slower than the CPU path at every
 ///   size measured (README, "GPU path"), so `auto` keeps the CPU there.
-pub fn select(choice: DeviceChoice, method: Method, points: usize) -> Selection {
+pub fn select(choice: DeviceChoice, method: Method, points: usize, access: GpuAccess) -> Selection {
     match choice {
         DeviceChoice::Cpu => Selection::Cpu { note: None },
         DeviceChoice::Gpu if !has_kernel(method) => Selection::Cpu {
@@ -476,7 +584,7 @@ pub fn select(choice: DeviceChoice, method: Method, points: usize) -> Selection 
                 method.name()
             )),
         },
-        DeviceChoice::Gpu => match GpuContext::shared() {
+        DeviceChoice::Gpu => match access.context() {
             Ok(ctx) => Selection::Gpu(ctx),
             Err(e) => {
                 tracing::warn!(error = %e, "device gpu asked for, none usable: running on the CPU");
@@ -485,10 +593,12 @@ pub fn select(choice: DeviceChoice, method: Method, points: usize) -> Selection 
                 }
             }
         },
-        DeviceChoice::Auto if !has_kernel(method) || points < AUTO_MIN_POINTS => {
+        DeviceChoice::Auto
+            if !has_kernel(method) || points < AUTO_MIN_POINTS || access == GpuAccess::None =>
+        {
             Selection::Cpu { note: None }
         }
-        DeviceChoice::Auto => match GpuContext::shared() {
+        DeviceChoice::Auto => match access.context() {
             Ok(ctx) if ctx.is_hardware() => Selection::Gpu(ctx),
             _ => Selection::Cpu { note: None },
         },

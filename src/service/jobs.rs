@@ -15,6 +15,7 @@ use utoipa::ToSchema;
 use uuid::Uuid;
 
 use super::problem::{ApiError, Problem};
+use crate::gpu::{GpuAccess, GpuContext};
 use crate::io::{InputFormat, OutputFormat};
 use crate::plan::{BakeOptions, Report};
 use crate::progress::Observer;
@@ -66,6 +67,10 @@ pub enum TestHook {
     /// The bake pauses one second at its first progress report, then goes on: a job that
     /// is `running` long enough to be seen, and still ends by itself (shutdown tests).
     Pause,
+    /// The worker's GPU device is destroyed as the ao stage starts, as a driver reset or a
+    /// removed GPU would: the job must fall back to the CPU, and the next job open a fresh
+    /// device.
+    LoseGpu,
 }
 
 /// What a job bakes.
@@ -288,14 +293,17 @@ pub struct JobObserver<'a> {
     /// (progress at the start of the current stage, weight of the current stage).
     stage: Mutex<(f32, f32)>,
     paused: AtomicBool,
+    /// The GPU of the worker running the job (for [`TestHook::LoseGpu`]).
+    gpu: GpuAccess,
 }
 
 impl<'a> JobObserver<'a> {
-    pub fn new(job: &'a Job) -> JobObserver<'a> {
+    pub fn new(job: &'a Job, gpu: GpuAccess) -> JobObserver<'a> {
         JobObserver {
             job,
             stage: Mutex::new((0.0, 0.0)),
             paused: AtomicBool::new(false),
+            gpu,
         }
     }
 }
@@ -321,6 +329,13 @@ impl Observer for JobObserver<'_> {
         self.job.set_progress(start);
         if self.job.spec.hook == TestHook::Panic && name == "ao" {
             panic!("test hook: a worker panics inside the bake");
+        }
+        if self.job.spec.hook == TestHook::LoseGpu && name == "ao" {
+            if let GpuAccess::Adapter(index) = self.gpu {
+                if let Ok(ctx) = GpuContext::for_adapter(index) {
+                    ctx.destroy();
+                }
+            }
         }
     }
 

@@ -14,6 +14,7 @@ pub const JOB_DURATION: &str = "aobake_job_duration_seconds";
 pub const QUEUE_DEPTH: &str = "aobake_queue_depth";
 pub const POINTS_TOTAL: &str = "aobake_points_total";
 pub const WORKERS: &str = "aobake_workers";
+pub const GPU_FALLBACKS: &str = "aobake_gpu_fallbacks_total";
 
 /// Explicit buckets (seconds): from a 10k-point bake (a few ms) to a multi-million-point one.
 const DURATION_BUCKETS: &[f64] = &[
@@ -80,6 +81,13 @@ impl Metrics {
         recorder.describe_gauge(QUEUE_DEPTH.into(), None, "Jobs waiting for a worker".into());
         recorder.describe_counter(POINTS_TOTAL.into(), None, "Points baked".into());
         recorder.describe_gauge(WORKERS.into(), None, "Live workers by device".into());
+        recorder.describe_counter(
+            GPU_FALLBACKS.into(),
+            None,
+            "Jobs a GPU worker ran on the CPU because the GPU failed (device lost, out of memory, \
+             a validation error) or could not be opened"
+                .into(),
+        );
         let m = Metrics { recorder, handle };
         // Every outcome from the start, so a dashboard sees zeros rather than no series.
         for o in [
@@ -127,6 +135,15 @@ impl Metrics {
         self.recorder
             .register_gauge(&Key::from_name(QUEUE_DEPTH), &METADATA)
             .set(depth as f64);
+    }
+
+    /// `n` more jobs of a GPU worker fell back to the CPU (0 registers the series).
+    pub fn gpu_fallbacks(&self, device: &str, n: u64) {
+        self.counter(
+            GPU_FALLBACKS,
+            vec![Label::new("device", device.to_string())],
+        )
+        .increment(n);
     }
 
     pub fn set_workers(&self, device: &str, n: usize) {

@@ -42,8 +42,10 @@ use self::pool::{Pool, PoolConfig};
 #[derive(Debug, Clone)]
 pub struct ServiceConfig {
     pub listen: SocketAddr,
-    /// Workers; `None`: one per device found.
+    /// CPU workers; `None`: one.
     pub workers: Option<usize>,
+    /// Which GPU adapters get a worker (one each), beside the CPU workers.
+    pub gpu_workers: pool::GpuWorkers,
     /// Jobs that may wait for a worker; one more is a 429.
     pub queue_capacity: usize,
     /// Largest request body (model) in bytes; larger is a 413.
@@ -70,6 +72,7 @@ impl Default for ServiceConfig {
         ServiceConfig {
             listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
             workers: None,
+            gpu_workers: pool::GpuWorkers::Hardware,
             queue_capacity: 64,
             max_body: 64 << 20,
             max_points: 5_000_000,
@@ -204,7 +207,7 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
         None => None,
     };
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let devices = pool::discover_devices();
+    let devices = pool::discover_devices(config.gpu_workers);
     let workers = pool::plan_workers(&devices, config.workers, cores);
     let pool = Pool::start(
         PoolConfig {

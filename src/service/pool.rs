@@ -22,55 +22,107 @@ use super::jobs::{lock, Job, JobObserver, Outcome};
 use super::metrics::{JobOutcome, Metrics};
 use super::problem::ApiError;
 use crate::ao::AoError;
+use crate::gpu::{self, AdapterSummary, GpuAccess};
 use crate::options::DeviceChoice;
-use crate::plan::{self, BakeError};
+use crate::plan::{self, BakeError, BakeOptions};
 
-/// What a worker computes on. GPU adapters join as new variants (one worker per adapter).
+/// What a worker computes on.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Device {
-    /// The CPU path: rayon over `threads` threads.
+    /// The CPU path: rayon over the worker's threads.
     Cpu,
+    /// One wgpu adapter. Its worker runs the CPU stages (decode, normals, index, encode) on its
+    /// own threads and the estimator on this adapter.
+    Gpu(AdapterSummary),
 }
 
 impl Device {
-    pub fn name(&self) -> &'static str {
+    /// The name `/readyz`, the metrics and the logs use: `cpu`, or `gpu` and the adapter's
+    /// place in wgpu's enumeration (`gpu0`, `gpu1`, ...).
+    pub fn name(&self) -> String {
         match self {
-            Device::Cpu => "cpu",
+            Device::Cpu => "cpu".into(),
+            Device::Gpu(a) => format!("gpu{}", a.index),
         }
     }
 
-    /// Whether a worker on this device may run a job that asked for `choice`.
+    /// Whether a worker on this device may run a job that asked for `choice`: `auto` goes to
+    /// the CPU and to hardware GPUs (whose worker still keeps a small job on the CPU, see
+    /// [`gpu::select`]), never to a software adapter, which is slower than the CPU path.
     pub fn accepts(&self, choice: DeviceChoice) -> bool {
         match self {
             Device::Cpu => matches!(choice, DeviceChoice::Auto | DeviceChoice::Cpu),
+            Device::Gpu(a) => {
+                choice == DeviceChoice::Gpu || (choice == DeviceChoice::Auto && a.hardware)
+            }
+        }
+    }
+
+    /// The GPU a bake on this device may use.
+    fn gpu_access(&self) -> GpuAccess {
+        match self {
+            Device::Cpu => GpuAccess::None,
+            Device::Gpu(a) => GpuAccess::Adapter(a.index),
         }
     }
 }
 
-/// The devices found on this machine. Today the CPU only; the GPU issue adds one entry per
-/// wgpu adapter here.
-pub fn discover_devices() -> Vec<Device> {
-    vec![Device::Cpu]
+/// Which GPU adapters get a worker (`aobake serve --gpu-workers`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum GpuWorkers {
+    /// One worker per hardware GPU; software adapters (lavapipe) get none, since they are
+    /// slower than the CPU path on the same cores.
+    #[default]
+    Hardware,
+    /// One worker per adapter, software ones included (how CI tests the GPU workers).
+    All,
+    /// No GPU worker.
+    None,
+}
+
+/// The devices found on this machine: the CPU, then the adapters `gpus` admits, in wgpu's
+/// enumeration order.
+pub fn discover_devices(gpus: GpuWorkers) -> Vec<Device> {
+    let mut devices = vec![Device::Cpu];
+    if gpus != GpuWorkers::None {
+        let found = gpu::adapters();
+        tracing::info!(adapters = ?found.iter().map(|a| &a.name).collect::<Vec<_>>(), "GPU adapters found");
+        devices.extend(
+            found
+                .into_iter()
+                .filter(|a| a.hardware || gpus == GpuWorkers::All)
+                .map(Device::Gpu),
+        );
+    }
+    devices
 }
 
 /// One worker to start.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct WorkerSpec {
     pub device: Device,
-    /// rayon threads of a CPU worker.
+    /// rayon threads of the worker (a GPU worker's CPU stages use them too).
     pub threads: usize,
 }
 
-/// The workers for `devices`: one per device by default, else `count` spread over the devices
-/// in turn. CPU workers share the cores between them, so two workers on two cores get one
-/// thread each rather than four threads fighting.
-pub fn plan_workers(devices: &[Device], count: Option<usize>, cores: usize) -> Vec<WorkerSpec> {
-    let n = count.unwrap_or(devices.len());
-    let devs: Vec<Device> = (0..n)
-        .filter_map(|i| devices.get(i % devices.len().max(1)).cloned())
+/// The workers for `devices`: `cpu_workers` on the CPU (one by default) and one per GPU
+/// adapter. All workers share the cores, so two workers on two cores get one thread each
+/// rather than four threads fighting.
+pub fn plan_workers(
+    devices: &[Device],
+    cpu_workers: Option<usize>,
+    cores: usize,
+) -> Vec<WorkerSpec> {
+    let cpu = cpu_workers.unwrap_or(1);
+    let devs: Vec<Device> = std::iter::repeat_n(Device::Cpu, cpu)
+        .chain(
+            devices
+                .iter()
+                .filter(|d| matches!(d, Device::Gpu(_)))
+                .cloned(),
+        )
         .collect();
-    let cpu_workers = devs.iter().filter(|d| **d == Device::Cpu).count().max(1);
-    let threads = (cores / cpu_workers).max(1);
+    let threads = (cores / devs.len().max(1)).max(1);
     devs.into_iter()
         .map(|device| WorkerSpec { device, threads })
         .collect()
@@ -90,12 +142,39 @@ pub struct PoolConfig {
 /// A device in `/readyz`.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct DeviceView {
-    /// `cpu` (GPU adapters will be named after the adapter).
+    /// `cpu`, or `gpu0`, `gpu1`, ... (the adapter's place in wgpu's enumeration): the `device`
+    /// label of the metrics.
     pub name: String,
+    /// The GPU adapter's name, e.g. `NVIDIA H100 80GB HBM3` (absent for the CPU).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub adapter: Option<String>,
+    /// The graphics API the adapter runs on, e.g. `vulkan` (absent for the CPU).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub backend: Option<String>,
+    /// `discrete`, `integrated`, `virtual`, `cpu` (a software adapter such as lavapipe) or
+    /// `other` (absent for the CPU).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub device_type: Option<String>,
     /// Workers bound to this device that are up.
     pub workers: usize,
     /// rayon threads per worker (CPU); 0 when the device has no worker.
     pub threads: usize,
+}
+
+/// A device without its workers counted yet.
+fn view(device: &Device) -> DeviceView {
+    let gpu = match device {
+        Device::Cpu => None,
+        Device::Gpu(a) => Some(a),
+    };
+    DeviceView {
+        name: device.name(),
+        adapter: gpu.map(|a| a.name.clone()),
+        backend: gpu.map(|a| a.backend.to_string()),
+        device_type: gpu.map(|a| a.device_type.to_string()),
+        workers: 0,
+        threads: 0,
+    }
 }
 
 /// Input bytes counted against the byte budget for an upload not yet queued; released on drop.
@@ -180,6 +259,12 @@ impl Pool {
             config,
             metrics,
         });
+        for d in &inner.config.devices {
+            if matches!(d, Device::Gpu(_)) {
+                // A dashboard sees a zero rather than no series.
+                inner.metrics.gpu_fallbacks(&d.name(), 0);
+            }
+        }
         for slot in 0..slots {
             spawn_worker(&inner, slot);
         }
@@ -286,27 +371,13 @@ impl Pool {
     pub fn devices(&self) -> Vec<DeviceView> {
         let st = lock(&self.inner.state);
         // Every device found, with or without workers, so /readyz shows what is missing.
-        let mut out: Vec<DeviceView> = self
-            .inner
-            .config
-            .devices
-            .iter()
-            .map(|d| DeviceView {
-                name: d.name().to_string(),
-                workers: 0,
-                threads: 0,
-            })
-            .collect();
+        let mut out: Vec<DeviceView> = self.inner.config.devices.iter().map(view).collect();
         for (w, live) in self.inner.config.workers.iter().zip(&st.live) {
             let name = w.device.name();
             let i = match out.iter().position(|d| d.name == name) {
                 Some(i) => i,
                 None => {
-                    out.push(DeviceView {
-                        name: name.to_string(),
-                        workers: 0,
-                        threads: w.threads,
-                    });
+                    out.push(view(&w.device));
                     out.len() - 1
                 }
             };
@@ -364,13 +435,12 @@ impl Pool {
 
 impl Inner {
     fn publish_workers(&self, st: &QueueState) {
-        let mut names: Vec<&str> = self
-            .config
-            .workers
-            .iter()
-            .map(|w| w.device.name())
-            .collect();
-        names.dedup();
+        let mut names: Vec<String> = self.config.devices.iter().map(Device::name).collect();
+        for w in &self.config.workers {
+            if !names.contains(&w.device.name()) {
+                names.push(w.device.name());
+            }
+        }
         for name in names {
             let n = self
                 .config
@@ -379,7 +449,7 @@ impl Inner {
                 .zip(&st.live)
                 .filter(|(w, live)| **live && w.device.name() == name)
                 .count();
-            self.metrics.set_workers(name, n);
+            self.metrics.set_workers(&name, n);
         }
     }
 
@@ -428,8 +498,12 @@ impl Inner {
     /// Runs one job on this worker's rayon pool: the CLI's plan, with the point limit.
     fn run(&self, job: &Arc<Job>, input: Bytes, pool: &rayon::ThreadPool, device: &Device) {
         let start = Instant::now();
-        let observer = JobObserver::new(job);
+        let observer = JobObserver::new(job, device.gpu_access());
         let spec = &job.spec;
+        let options = BakeOptions {
+            gpu: device.gpu_access(),
+            ..spec.options.clone()
+        };
         let result = pool.install(|| {
             plan::bake_bytes_limited(
                 &input,
@@ -437,7 +511,7 @@ impl Inner {
                 // A request is one file: external buffers of a .gltf are refused.
                 None,
                 spec.output_format,
-                &spec.options,
+                &options,
                 self.config.max_points,
                 &observer,
             )
@@ -445,10 +519,20 @@ impl Inner {
         drop(input);
         let seconds = start.elapsed().as_secs_f64();
         let outcome = match result {
-            Ok((bytes, mut report)) => {
-                report.device = device.name().to_string();
+            Ok((bytes, report)) => {
+                // The device that ran the estimator: a GPU worker keeps a small `auto` job on
+                // the CPU, and a failed GPU run falls back to it.
+                let ran_on = if report.device.starts_with("gpu") {
+                    device.name()
+                } else {
+                    "cpu".to_string()
+                };
+                if let Some(reason) = gpu_fallback(&report) {
+                    tracing::warn!(job = %job.id, device = %device.name(), reason, "the GPU failed; the job ran on the CPU");
+                    self.metrics.gpu_fallbacks(&device.name(), 1);
+                }
                 self.metrics
-                    .job_duration(spec.options.method.name(), device.name(), seconds);
+                    .job_duration(spec.options.method.name(), &ran_on, seconds);
                 self.metrics.points(report.points);
                 Outcome::Succeeded {
                     result: bytes,
@@ -472,9 +556,21 @@ impl Inner {
             Outcome::Failed(_) => JobOutcome::Failed,
         });
         if let Some(status) = job.finish(outcome) {
-            tracing::info!(job = %job.id, status = status.as_str(), seconds, device = device.name(), "job finished");
+            tracing::info!(job = %job.id, status = status.as_str(), seconds, device = %device.name(), "job finished");
         }
     }
+}
+
+/// Why the estimator of a job that wanted a GPU ran on the CPU after all: the `fallback` note
+/// of the ao stage, when the report says the job was bound for a GPU (a GPU failure, not a
+/// small `auto` job kept on the CPU, which has no note).
+fn gpu_fallback(report: &plan::Report) -> Option<&str> {
+    report
+        .stages
+        .iter()
+        .find(|s| s.name == "ao")
+        .and_then(|s| s.details.get("fallback"))
+        .and_then(|v| v.as_str())
 }
 
 fn spawn_worker(inner: &Arc<Inner>, slot: usize) {
@@ -546,7 +642,7 @@ fn worker_main(inner: Arc<Inner>, slot: usize) {
     };
     tracing::debug!(
         slot,
-        device = spec.device.name(),
+        device = %spec.device.name(),
         threads = spec.threads,
         "worker up"
     );
@@ -589,19 +685,55 @@ pub async fn wait_stopped(pool: &Pool, timeout: Duration) -> bool {
 mod tests {
     use super::*;
 
+    fn adapter(index: usize, hardware: bool) -> Device {
+        Device::Gpu(AdapterSummary {
+            index,
+            name: format!("test adapter {index}"),
+            backend: "vulkan",
+            device_type: if hardware { "discrete" } else { "cpu" },
+            hardware,
+        })
+    }
+
     #[test]
-    fn workers_are_one_per_device_by_default_and_share_the_cores() {
-        let d = [Device::Cpu];
+    fn one_cpu_worker_by_default_and_one_per_gpu_sharing_the_cores() {
+        let cpu = [Device::Cpu];
         assert_eq!(
-            plan_workers(&d, None, 2),
+            plan_workers(&cpu, None, 2),
             vec![WorkerSpec {
                 device: Device::Cpu,
                 threads: 2
             }]
         );
-        let w = plan_workers(&d, Some(2), 2);
+        let w = plan_workers(&cpu, Some(2), 2);
         assert_eq!(w.len(), 2);
         assert!(w.iter().all(|w| w.threads == 1));
-        assert!(plan_workers(&d, Some(0), 2).is_empty());
+        assert!(plan_workers(&cpu, Some(0), 2).is_empty());
+
+        let two_gpus = [Device::Cpu, adapter(0, true), adapter(1, true)];
+        let w = plan_workers(&two_gpus, None, 16);
+        let names: Vec<String> = w.iter().map(|w| w.device.name()).collect();
+        assert_eq!(names, ["cpu", "gpu0", "gpu1"]);
+        assert!(w.iter().all(|w| w.threads == 5), "{w:?}");
+        // GPU workers without CPU workers.
+        let w = plan_workers(&two_gpus, Some(0), 16);
+        assert_eq!(w.len(), 2);
+        assert!(w.iter().all(|w| w.threads == 8));
+    }
+
+    #[test]
+    fn auto_jobs_go_to_the_cpu_and_hardware_gpus_never_to_a_software_adapter() {
+        use DeviceChoice::*;
+        let cases = [
+            (Device::Cpu, [true, true, false]),
+            (adapter(0, true), [true, false, true]),
+            (adapter(1, false), [false, false, true]),
+        ];
+        for (device, expect) in cases {
+            let got = [Auto, Cpu, Gpu].map(|c| device.accepts(c));
+            assert_eq!(got, expect, "{device:?}");
+        }
+        assert_eq!(Device::Cpu.gpu_access(), GpuAccess::None);
+        assert_eq!(adapter(1, false).gpu_access(), GpuAccess::Adapter(1));
     }
 }

@@ -33,7 +33,7 @@ pub const GLTF: &str = "model/gltf+json";
 #[into_params(parameter_in = Query)]
 #[serde(rename_all = "kebab-case")]
 pub struct BakeParams {
-    /// The estimator: `paper`, `horizon` or `raycast`.
+    /// The estimator: `paper`, `horizon` (the default, as in the CLI) or `raycast`.
     method: Option<String>,
     /// Neighbourhood radius in world units (`inf` where the method allows it).
     radius: Option<String>,
@@ -229,6 +229,7 @@ fn parse_submission(
                     "panic" => TestHook::Panic,
                     "hold" => TestHook::Hold,
                     "pause" => TestHook::Pause,
+                    "lose-gpu" => TestHook::LoseGpu,
                     _ => return Err(ApiError::BadOption(format!("test-hook: {v:?}"))),
                 }
             }

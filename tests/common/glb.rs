@@ -28,8 +28,11 @@ fn floats(doc: &gltf::Document, blob: &[u8], accessor: &gltf::Accessor) -> Vec<f
 }
 
 pub fn read(path: &Path) -> BakedPoints {
-    let bytes = std::fs::read(path).unwrap();
-    let g = gltf::Gltf::from_slice(&bytes).unwrap();
+    read_bytes(&std::fs::read(path).unwrap())
+}
+
+pub fn read_bytes(bytes: &[u8]) -> BakedPoints {
+    let g = gltf::Gltf::from_slice(bytes).unwrap();
     let blob = g.blob.clone().expect("GLB without BIN chunk");
     let doc = &g.document;
     let node = doc.nodes().next().unwrap();
