@@ -346,7 +346,7 @@ fn auto_keeps_small_jobs_and_software_adapters_on_the_cpu() {
     let big = gpu::select(
         DeviceChoice::Auto,
         Method::Paper,
-        gpu::AUTO_MIN_POINTS,
+        gpu::auto_min_points(),
         gpu::GpuAccess::Preferred,
     );
     match big {

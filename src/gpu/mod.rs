@@ -23,7 +23,26 @@ use crate::options::DeviceChoice;
 /// (buffers, upload, one submit and readback: a few milliseconds) is a large share of the CPU's
 /// whole time. Not measured on a hardware GPU yet (scripts/device_bench.sh does); software
 /// adapters (lavapipe) are never chosen by `auto`, see [`select`].
+/// `AOBAKE_GPU_AUTO_MIN_POINTS` overrides it (see [`auto_min_points`]).
 pub const AUTO_MIN_POINTS: usize = 50_000;
+
+/// The smallest job `--device auto` sends to a hardware GPU: `AOBAKE_GPU_AUTO_MIN_POINTS` when
+/// set to a count (an operator who has run scripts/device_bench.sh on their GPU sets the size
+/// where its paper table shows the GPU ahead), else [`AUTO_MIN_POINTS`]. Read once.
+pub fn auto_min_points() -> usize {
+    static MIN: OnceLock<usize> = OnceLock::new();
+    *MIN.get_or_init(|| match std::env::var("AOBAKE_GPU_AUTO_MIN_POINTS") {
+        Err(_) => AUTO_MIN_POINTS,
+        Ok(v) => v.trim().parse().unwrap_or_else(|_| {
+            tracing::warn!(
+                value = v,
+                default = AUTO_MIN_POINTS,
+                "AOBAKE_GPU_AUTO_MIN_POINTS is not a count; using the default"
+            );
+            AUTO_MIN_POINTS
+        }),
+    })
+}
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum GpuError {
@@ -572,7 +591,7 @@ impl GpuAccess {
 /// - `gpu`: the GPU wherever the method has a kernel (all three have one) and an adapter
 ///   opens (a software one included: that is how CI tests the path); else the CPU, with a note.
 /// - `auto`: the GPU only when the method has a kernel, the job has at least
-///   [`AUTO_MIN_POINTS`] points and the adapter is a hardware GPU. On a software adapter
+///   [`auto_min_points`] points and the adapter is a hardware GPU. On a software adapter
 ///   (lavapipe: Vulkan on the same CPU cores) the kernel was slower than the CPU path at every
 ///   size measured (README, "GPU path"), so `auto` keeps the CPU there.
 pub fn select(choice: DeviceChoice, method: Method, points: usize, access: GpuAccess) -> Selection {
@@ -594,7 +613,7 @@ pub fn select(choice: DeviceChoice, method: Method, points: usize, access: GpuAc
             }
         },
         DeviceChoice::Auto
-            if !has_kernel(method) || points < AUTO_MIN_POINTS || access == GpuAccess::None =>
+            if !has_kernel(method) || points < auto_min_points() || access == GpuAccess::None =>
         {
             Selection::Cpu { note: None }
         }
