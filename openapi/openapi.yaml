@@ -195,19 +195,26 @@ paths:
       - name: output
         in: query
         description: |-
-          The result's format: `glb` (default, `model/gltf-binary`) or `gltf` (`model/gltf+json`,
-          buffer embedded).
+          The result's format: `glb` (default, `model/gltf-binary`), `gltf` (`model/gltf+json`,
+          buffer embedded), `ply` (`application/x-ply`), `usda` (`model/vnd.usda`) or `usdz`
+          (`model/vnd.usdz+zip`). Kept with the job: the result
+          route answers in it.
         required: false
         schema:
           type: string
       requestBody:
         description: The model; `Content-Type` names its format.
         content:
+          application/e57: {}
+          application/vnd.las: {}
+          application/vnd.laszip: {}
           application/x-ply: {}
           model/gltf+json: {}
           model/gltf-binary: {}
           model/obj: {}
+          model/vnd.usd: {}
           model/vnd.usda: {}
+          model/vnd.usdc: {}
           model/vnd.usdz+zip: {}
           text/plain: {}
       responses:
@@ -216,6 +223,9 @@ paths:
           content:
             model/gltf-binary: {}
             model/gltf+json: {}
+            application/x-ply: {}
+            model/vnd.usda: {}
+            model/vnd.usdz+zip: {}
         '400':
           description: Bad option
           content:
@@ -394,19 +404,26 @@ paths:
       - name: output
         in: query
         description: |-
-          The result's format: `glb` (default, `model/gltf-binary`) or `gltf` (`model/gltf+json`,
-          buffer embedded).
+          The result's format: `glb` (default, `model/gltf-binary`), `gltf` (`model/gltf+json`,
+          buffer embedded), `ply` (`application/x-ply`), `usda` (`model/vnd.usda`) or `usdz`
+          (`model/vnd.usdz+zip`). Kept with the job: the result
+          route answers in it.
         required: false
         schema:
           type: string
       requestBody:
         description: The model; `Content-Type` names its format.
         content:
+          application/e57: {}
+          application/vnd.las: {}
+          application/vnd.laszip: {}
           application/x-ply: {}
           model/gltf+json: {}
           model/gltf-binary: {}
           model/obj: {}
+          model/vnd.usd: {}
           model/vnd.usda: {}
+          model/vnd.usdc: {}
           model/vnd.usdz+zip: {}
           text/plain: {}
       responses:
@@ -563,6 +580,9 @@ paths:
           content:
             model/gltf-binary: {}
             model/gltf+json: {}
+            application/x-ply: {}
+            model/vnd.usda: {}
+            model/vnd.usdz+zip: {}
         '401':
           description: Missing or unknown bearer token
           content:

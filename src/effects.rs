@@ -46,7 +46,7 @@ pub(crate) fn ground(
     observer: &dyn Observer,
     d: &mut serde_json::Map<String, serde_json::Value>,
 ) -> Result<(), BakeError> {
-    let g = floor(floor_points, opts.up);
+    let g = floor(floor_points, opts.up.unwrap_or_default());
     d.insert("floor_height".into(), g.height.into());
     let radius = index.radius;
     if let Some(scene) = index.rays {

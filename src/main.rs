@@ -113,9 +113,9 @@ enum BandArg {
 
 #[derive(Args)]
 struct BakeArgs {
-    /// Input model: .glb .gltf .ply .obj .xyz .txt
+    /// Input model: .glb .gltf .ply .obj .xyz .txt .usd .usda .usdc .usdz .las .laz .e57
     input: PathBuf,
-    /// Output asset: .glb or .gltf
+    /// Output asset: .glb, .gltf (+ .bin), .ply, .usda or .usdz
     #[arg(short, long)]
     output: PathBuf,
     /// AO estimator [horizon: the accuracy bench's choice for AO that means something, fast].
@@ -152,9 +152,10 @@ struct BakeArgs {
     /// Azimuth sectors for horizon [default: 8].
     #[arg(long)]
     sectors: Option<usize>,
-    /// Up axis for the ground effect: y (glTF's) or z.
-    #[arg(long, default_value = "y")]
-    up: String,
+    /// Up axis for the ground effect: y (glTF's) or z [default: the input's, e.g. USD's
+    /// upAxis, else y].
+    #[arg(long)]
+    up: Option<String>,
     /// Write the stage report (JSON) here.
     #[arg(long)]
     report: Option<PathBuf>,
@@ -333,13 +334,15 @@ fn bake_options(args: &BakeArgs) -> anyhow::Result<BakeOptions> {
         ("normals-k", args.normals_k.to_string()),
         ("effects", args.effects.join(",")),
         ("device", args.device.to_possible_value_name()),
-        ("up", args.up.clone()),
         ("plane-band", args.plane_band.to_possible_value_name()),
         ("angle-max", args.angle_max.clone()),
         ("k-smallest", args.k_smallest.to_string()),
     ];
     if let Some(r) = &args.radius {
         pairs.push(("radius", r.clone()));
+    }
+    if let Some(up) = &args.up {
+        pairs.push(("up", up.clone()));
     }
     if let Some(s) = args.radius_scale {
         pairs.push(("radius-scale", s.to_string()));

@@ -142,9 +142,11 @@ impl BakeOptions {
             "effects" => self.effects = Effects::parse(v)?,
             "up" => {
                 self.up = match v.to_ascii_lowercase().as_str() {
-                    "y" | "+y" => UpAxis::Y,
-                    "z" | "+z" => UpAxis::Z,
-                    _ => return Err(bad(name, value, "y or z")),
+                    "y" | "+y" => Some(UpAxis::Y),
+                    "z" | "+z" => Some(UpAxis::Z),
+                    // The input's axis (USD's upAxis), else Y: the default.
+                    "auto" | "input" => None,
+                    _ => return Err(bad(name, value, "y, z or auto")),
                 }
             }
             "device" => {
@@ -208,7 +210,7 @@ mod tests {
         .unwrap();
         assert_eq!(o.radius, Some(RadiusSpec::Scale(2.5)));
         assert!(o.effects.ground && !o.effects.bent_normals);
-        assert_eq!(o.up, UpAxis::Z);
+        assert_eq!(o.up, Some(UpAxis::Z));
         assert_eq!(o.paper.angle_max, AngleMax::Fixed(30.0));
         for (k, v) in [
             ("method", "magic"),

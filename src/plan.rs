@@ -81,7 +81,8 @@ pub struct BakeOptions {
     /// Azimuth sectors for `horizon`.
     pub sectors: usize,
     pub effects: Effects,
-    pub up: UpAxis,
+    /// The ground effect's up axis; `None` follows the input (USD's `upAxis`), else +Y.
+    pub up: Option<UpAxis>,
     pub device: DeviceChoice,
 }
 
@@ -99,7 +100,7 @@ impl Default for BakeOptions {
             rays: DEFAULT_RAYS,
             sectors: DEFAULT_SECTORS,
             effects: Effects::default(),
-            up: UpAxis::Y,
+            up: None,
             device: DeviceChoice::Auto,
         }
     }
@@ -377,8 +378,26 @@ fn bake_into(
     report: &mut Report,
 ) -> Result<Baked, BakeError> {
     opts.validate()?;
+    // The ground's up axis: the option's, else the input's (USD's upAxis), else +Y.
+    let resolved;
+    let opts = if opts.up.is_none() {
+        resolved = BakeOptions {
+            up: Some(scene.up.unwrap_or_default()),
+            ..opts.clone()
+        };
+        &resolved
+    } else {
+        opts
+    };
+    let mut scene = scene;
     let plan = Plan::new(&scene, opts);
     let origin = scene.origin;
+    // Scanner positions (E57) orient estimated normals; a mesh's samples have their own.
+    let viewpoints = if scene.is_mesh() {
+        None
+    } else {
+        scene.viewpoints.take()
+    };
 
     // Sample (mesh input) or take the points as they are; raycast keeps the mesh to hit.
     let keep_mesh = opts.method == Method::Raycast || opts.effects.bent_normals;
@@ -470,6 +489,25 @@ fn bake_into(
                         d.insert("k".into(), opts.normals_k.into());
                         knn = Some(grid);
                     }
+                }
+                if let Some(vp) = viewpoints.as_ref().filter(|v| v.len() == normals.len()) {
+                    // Normals the input gave stay as they are.
+                    let kept = |i: usize| {
+                        plan.normal_source == NormalSource::FillMissing
+                            && given_normals
+                                .as_ref()
+                                .is_some_and(|g| g.get(i).is_some_and(|n| *n != Vec3::ZERO))
+                    };
+                    let mut flipped = 0usize;
+                    for (i, nrm) in normals.iter_mut().enumerate() {
+                        let to_scanner = vp[i] - positions[i];
+                        if !kept(i) && to_scanner.is_finite() && nrm.dot(to_scanner) < 0.0 {
+                            *nrm = -*nrm;
+                            flipped += 1;
+                        }
+                    }
+                    d.insert("oriented".into(), "toward the scanner".into());
+                    d.insert("flipped_toward_scanner".into(), flipped.into());
                 }
                 Ok(())
             })?,
@@ -921,6 +959,32 @@ pub fn bake_bytes_limited(
     max_points: usize,
     observer: &dyn Observer,
 ) -> Result<(Vec<u8>, Report), BakeError> {
+    bake_and_encode(
+        bytes,
+        in_format,
+        base_dir,
+        opts,
+        max_points,
+        observer,
+        |asset| {
+            let out = io::write_bytes(asset, out_format)?;
+            let len = out.len();
+            Ok((out, len))
+        },
+    )
+}
+
+/// Decodes, bakes and hands the asset to `encode`, which returns what it made and its size in
+/// bytes (for the report's `encode` stage).
+fn bake_and_encode<T>(
+    bytes: &[u8],
+    in_format: io::InputFormat,
+    base_dir: Option<&Path>,
+    opts: &BakeOptions,
+    max_points: usize,
+    observer: &dyn Observer,
+    encode: impl FnOnce(&PointAsset<'_>) -> Result<(T, usize), IoError>,
+) -> Result<(T, Report), BakeError> {
     opts.validate()?;
     let mut report = Report::new(opts);
     let scene = run_stage(&mut report, StageName::Decode, observer, |d| {
@@ -952,20 +1016,22 @@ pub fn bake_bytes_limited(
     // The encode stage's own time cannot be inside the file it writes; the report embedded in
     // the asset lists the stages up to the last effect, the returned report includes encode.
     let extras = serde_json::to_value(&report).map_err(|e| BakeError::BadOption(e.to_string()))?;
-    let out = io::write_bytes(&baked.asset(&extras), out_format)?;
+    let (out, len) = encode(&baked.asset(&extras))?;
     let seconds = start.elapsed().as_secs_f64();
     tracing::info!(seconds, "stage done");
     drop(entered);
     report.stages.push(StageReport {
         name: StageName::Encode.as_str().into(),
         seconds,
-        details: serde_json::Map::from_iter([("bytes".to_string(), out.len().into())]),
+        details: serde_json::Map::from_iter([("bytes".to_string(), len.into())]),
     });
     Ok((out, report))
 }
 
 /// Reads `input`, bakes it and writes `output` atomically (a temporary file renamed into
 /// place, so a failed bake leaves no partial file). The encode stage's time includes the write.
+/// A `.gltf` output is JSON with its buffer in a separate `.bin` beside it (same stem), both
+/// written in full before either is renamed into place.
 pub fn bake_file(
     input: &Path,
     output: &Path,
@@ -981,16 +1047,45 @@ pub fn bake_file(
         source,
     })?;
     let read_seconds = start.elapsed().as_secs_f64();
-    let (out, mut report) = bake_bytes(
-        &bytes,
-        in_format,
-        input.parent(),
-        out_format,
-        opts,
-        observer,
-    )?;
-    let start = Instant::now();
-    io::write_atomic(output, &out)?;
+    let start;
+    let mut report;
+    if out_format == io::OutputFormat::Gltf {
+        let stem = output
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .filter(|s| !s.is_empty())
+            .unwrap_or("asset");
+        let bin_name = format!("{stem}.bin");
+        let bin_path = output.with_file_name(&bin_name);
+        let ((json, bin), r) = bake_and_encode(
+            &bytes,
+            in_format,
+            input.parent(),
+            opts,
+            usize::MAX,
+            observer,
+            |asset| {
+                let (json, bin) = io::gltf_out::write_gltf_external(asset, &bin_name)?;
+                let len = json.len() + bin.len();
+                Ok(((json, bin), len))
+            },
+        )?;
+        report = r;
+        start = Instant::now();
+        io::write_atomic_all(&[(output, &json), (&bin_path, &bin)])?;
+    } else {
+        let (out, r) = bake_bytes(
+            &bytes,
+            in_format,
+            input.parent(),
+            out_format,
+            opts,
+            observer,
+        )?;
+        report = r;
+        start = Instant::now();
+        io::write_atomic(output, &out)?;
+    }
     let write_seconds = start.elapsed().as_secs_f64();
     if let Some(decode) = report.stages.first_mut() {
         decode.seconds += read_seconds;

@@ -6,6 +6,8 @@
 
 use glam::{DVec3, Vec3, Vec4};
 
+use crate::options::UpAxis;
+
 /// Errors found while assembling a scene from decoded data.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum SceneError {
@@ -40,6 +42,12 @@ pub struct Scene {
     pub colors: Option<Vec<Vec4>>,
     /// Triangles as vertex indices; empty for a point cloud.
     pub triangles: Vec<[u32; 3]>,
+    /// The up axis the input declares (USD's `upAxis`), when it declares one: the ground
+    /// effect follows it unless the bake's options name one.
+    pub up: Option<UpAxis>,
+    /// Per point, the position (relative to `origin`) of the scanner that saw it, when the
+    /// input knows it (E57 poses): estimated normals are turned toward it.
+    pub viewpoints: Option<Vec<Vec3>>,
 }
 
 impl Scene {
@@ -120,6 +128,8 @@ impl Scene {
             normals,
             colors,
             triangles: tris,
+            up: None,
+            viewpoints: None,
         })
     }
 

@@ -467,10 +467,14 @@ fn bad_requests_get_the_spec_statuses_as_problem_json() {
     // Errors found before the body is used still let a large body be sent whole.
     bake("?method=magic", Some(PLY), &vec![b' '; 60 << 10]).problem(400);
     bake("", Some(XYZ), &cloud(3001)).problem(413);
-    // 415: no Content-Type, an unknown one, USD (not in this build).
+    // 415: no Content-Type, an unknown one.
     bake("", None, &body).problem(415);
     bake("", Some("image/png"), &body).problem(415);
-    bake("", Some("model/vnd.usda"), &body).problem(415);
+    // 422: a known format whose bytes are not that format.
+    bake("", Some("model/vnd.usda"), &body).problem(422);
+    bake("", Some("model/vnd.usdz+zip"), &body).problem(422);
+    bake("", Some("application/vnd.las"), &body).problem(422);
+    bake("", Some("application/e57"), &body).problem(422);
     // 422: unreadable bytes, NaN coordinates, out-of-range indices.
     bake("", Some(PLY), b"ply\nformat nonsense\n").problem(422);
     bake("", Some("model/gltf-binary"), b"glTF\x02\0\0\0garbage").problem(422);
@@ -496,6 +500,66 @@ fn bad_requests_get_the_spec_statuses_as_problem_json() {
     // A bad request never takes a worker down.
     let r = bake("", Some(XYZ), &body);
     assert_eq!(r.status, 200);
+}
+
+/// USD in, USD and PLY out (issue 6): the media types, `output` on both routes, the result's
+/// Content-Type, and the values read back.
+#[test]
+fn usd_in_and_usd_ply_out_over_http() {
+    let s = start(config());
+    let mut usda = String::from(
+        "#usda 1.0\n(\n    upAxis = \"Z\"\n)\ndef Points \"P\"\n{\n    point3f[] points = [",
+    );
+    for i in 0..300 {
+        let (x, y) = (f64::from(i % 20) * 0.05, f64::from(i / 20) * 0.05);
+        usda.push_str(&format!("({x}, {y}, {}), ", 0.1 * (x * 4.0).sin()));
+    }
+    usda.push_str("]\n    double3 xformOp:translate = (1000000, 0, 0)\n    uniform token[] xformOpOrder = [\"xformOp:translate\"]\n}\n");
+    let body = usda.into_bytes();
+    // Synchronous, USD text out.
+    let r = post(
+        &s.url("/v1/bake?output=usda"),
+        Some("model/vnd.usda"),
+        &body,
+    );
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.header("content-type"), Some("model/vnd.usda"));
+    let scene = aobake::io::usd_in::read(&r.body, aobake::io::usd_in::Kind::Text).unwrap();
+    assert_eq!(scene.len(), 300);
+    assert!(
+        (scene.origin.x - 1.0e6 - 0.475).abs() < 1e-6,
+        "{}",
+        scene.origin
+    );
+    assert_eq!(scene.up, Some(aobake::options::UpAxis::Z));
+    // A job whose result is a USDZ package, and one whose result is PLY.
+    for (output, media) in [("usdz", "model/vnd.usdz+zip"), ("ply", "application/x-ply")] {
+        let id = submit(&s, &format!("?output={output}"), "model/vnd.usda", &body);
+        let v = poll(&s, &id, finished);
+        assert_eq!(v["status"], "succeeded", "{v}");
+        let r = get(&s.url(&format!("/v1/jobs/{id}/result")));
+        assert_eq!(r.status, 200);
+        assert_eq!(r.header("content-type"), Some(media));
+        let format = if output == "ply" {
+            aobake::io::InputFormat::Ply
+        } else {
+            aobake::io::InputFormat::Usdz
+        };
+        let back = aobake::io::read_bytes(&r.body, format, None).unwrap();
+        assert_eq!(back.len(), 300, "{output}");
+    }
+    // A USDZ input, and an unknown output.
+    let usdz = post(
+        &s.url("/v1/bake?output=usdz"),
+        Some("model/vnd.usda"),
+        &body,
+    )
+    .body;
+    let r = post(&s.url("/v1/bake"), Some("model/vnd.usdz+zip"), &usdz);
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_asset(&r.body, "from-usdz.glb", 300);
+    post(&s.url("/v1/bake?output=fbx"), Some("model/vnd.usda"), &body).problem(400);
+    s.shutdown().unwrap();
 }
 
 #[test]

@@ -76,6 +76,34 @@ pub fn write_gltf_embedded(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
     Ok(out)
 }
 
+/// Encodes the asset as glTF JSON (`.gltf`) whose buffer is the separate file `bin_uri` (a
+/// name relative to the `.gltf`, e.g. `model.bin`): returns the JSON and the buffer's bytes.
+/// The URI is percent-encoded where glTF's URI rules need it.
+pub fn write_gltf_external(
+    asset: &PointAsset<'_>,
+    bin_uri: &str,
+) -> Result<(Vec<u8>, Vec<u8>), IoError> {
+    let (bin, views) = encode_buffer(asset)?;
+    let doc = document(asset, &views, bin.len(), Some(uri_escape(bin_uri)))?;
+    let mut out = serde_json::to_vec_pretty(&doc).map_err(|e| bad(e.to_string()))?;
+    out.push(b'\n');
+    Ok((out, bin))
+}
+
+/// Percent-encodes what a relative URI reference cannot hold as is (RFC 3986 unreserved
+/// characters stay).
+fn uri_escape(name: &str) -> String {
+    let mut out = String::with_capacity(name.len());
+    for b in name.bytes() {
+        if b.is_ascii_alphanumeric() || matches!(b, b'-' | b'.' | b'_' | b'~') {
+            out.push(b as char);
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
+}
+
 /// One attribute's place in the buffer.
 struct ViewInfo {
     offset: usize,

@@ -4,11 +4,15 @@
 //! in a header: a declared count is checked against the bytes present before anything is
 //! allocated for it.
 
+pub mod e57;
 pub mod gltf_in;
 pub mod gltf_out;
+pub mod las;
 pub mod obj;
 pub mod ply;
 pub mod ply_out;
+pub mod usd_in;
+pub mod usd_out;
 pub mod xyz;
 
 use std::path::Path;
@@ -20,9 +24,12 @@ use crate::scene::{Scene, SceneError};
 /// Everything that can go wrong while reading or writing a model.
 #[derive(Debug, thiserror::Error)]
 pub enum IoError {
-    #[error("unsupported input format {0:?} (expected .glb, .gltf, .ply, .obj, .xyz or .txt)")]
+    #[error(
+        "unsupported input format {0:?} (expected .glb, .gltf, .ply, .obj, .xyz, .txt, .usd, \
+         .usda, .usdc, .usdz, .las, .laz or .e57)"
+    )]
     UnknownInputFormat(String),
-    #[error("unsupported output format {0:?} (expected .glb or .gltf)")]
+    #[error("unsupported output format {0:?} (expected .glb, .gltf, .ply, .usda or .usdz)")]
     UnknownOutputFormat(String),
     #[error("cannot read {path}: {source}")]
     File {
@@ -36,6 +43,14 @@ pub enum IoError {
     },
     #[error(transparent)]
     Scene(#[from] SceneError),
+    #[error(transparent)]
+    UsdIn(#[from] usd_in::UsdReadError),
+    #[error(transparent)]
+    UsdOut(#[from] usd_out::UsdWriteError),
+    #[error(transparent)]
+    Las(#[from] las::LasError),
+    #[error(transparent)]
+    E57(#[from] e57::E57Error),
 }
 
 impl IoError {
@@ -55,6 +70,14 @@ pub enum InputFormat {
     Ply,
     Obj,
     Xyz,
+    /// `.usd`: text or binary, told apart by the crate file's magic.
+    Usd,
+    Usda,
+    Usdc,
+    Usdz,
+    /// LAS, or LAZ (its compressed form): the reader tells them apart by the header.
+    Las,
+    E57,
 }
 
 impl InputFormat {
@@ -67,6 +90,12 @@ impl InputFormat {
             "ply" => Ok(InputFormat::Ply),
             "obj" => Ok(InputFormat::Obj),
             "xyz" | "txt" => Ok(InputFormat::Xyz),
+            "usd" => Ok(InputFormat::Usd),
+            "usda" => Ok(InputFormat::Usda),
+            "usdc" => Ok(InputFormat::Usdc),
+            "usdz" => Ok(InputFormat::Usdz),
+            "las" | "laz" => Ok(InputFormat::Las),
+            "e57" => Ok(InputFormat::E57),
             _ => Err(IoError::UnknownInputFormat(ext)),
         }
     }
@@ -77,8 +106,15 @@ impl InputFormat {
 pub enum OutputFormat {
     /// Binary glTF, one file.
     Glb,
-    /// glTF JSON with the buffer embedded as a data URI, one file.
+    /// glTF JSON with the buffer embedded as a data URI, one file (the HTTP API's `gltf`; the
+    /// CLI writes a `.gltf` with a separate `.bin`, see [`gltf_out::write_gltf_external`]).
     Gltf,
+    /// Binary little-endian PLY with normals, linear colours and `ao`.
+    Ply,
+    /// USD text: one UsdGeomPoints prim.
+    Usda,
+    /// A USDZ package holding the `.usda` layer.
+    Usdz,
 }
 
 impl OutputFormat {
@@ -87,7 +123,33 @@ impl OutputFormat {
         match ext.as_str() {
             "glb" => Ok(OutputFormat::Glb),
             "gltf" => Ok(OutputFormat::Gltf),
+            "ply" => Ok(OutputFormat::Ply),
+            "usda" => Ok(OutputFormat::Usda),
+            "usdz" => Ok(OutputFormat::Usdz),
             _ => Err(IoError::UnknownOutputFormat(ext)),
+        }
+    }
+
+    /// The format's name as the HTTP API's `output` parameter takes it.
+    pub fn from_name(name: &str) -> Option<OutputFormat> {
+        Some(match name.to_ascii_lowercase().as_str() {
+            "glb" => OutputFormat::Glb,
+            "gltf" => OutputFormat::Gltf,
+            "ply" => OutputFormat::Ply,
+            "usda" => OutputFormat::Usda,
+            "usdz" => OutputFormat::Usdz,
+            _ => return None,
+        })
+    }
+
+    /// The media type of an encoded asset.
+    pub fn media_type(self) -> &'static str {
+        match self {
+            OutputFormat::Glb => "model/gltf-binary",
+            OutputFormat::Gltf => "model/gltf+json",
+            OutputFormat::Ply => "application/x-ply",
+            OutputFormat::Usda => "model/vnd.usda",
+            OutputFormat::Usdz => "model/vnd.usdz+zip",
         }
     }
 }
@@ -110,6 +172,12 @@ pub fn read_bytes(
         InputFormat::Ply => ply::read(bytes),
         InputFormat::Obj => obj::read(bytes),
         InputFormat::Xyz => xyz::read(bytes),
+        InputFormat::Usd => Ok(usd_in::read(bytes, usd_in::Kind::Detect)?),
+        InputFormat::Usda => Ok(usd_in::read(bytes, usd_in::Kind::Text)?),
+        InputFormat::Usdc => Ok(usd_in::read(bytes, usd_in::Kind::Crate)?),
+        InputFormat::Usdz => Ok(usd_in::read(bytes, usd_in::Kind::Package)?),
+        InputFormat::Las => Ok(las::read(bytes)?),
+        InputFormat::E57 => Ok(e57::read(bytes)?),
     }
 }
 
@@ -146,36 +214,64 @@ pub fn write_bytes(asset: &PointAsset<'_>, format: OutputFormat) -> Result<Vec<u
     match format {
         OutputFormat::Glb => gltf_out::write_glb(asset),
         OutputFormat::Gltf => gltf_out::write_gltf_embedded(asset),
+        OutputFormat::Ply => ply_out::write_baked(asset),
+        OutputFormat::Usda => Ok(usd_out::write(asset, usd_out::Kind::Text)?),
+        OutputFormat::Usdz => Ok(usd_out::write(asset, usd_out::Kind::Package)?),
     }
 }
 
 /// Writes `bytes` to `path` through a temporary file in the same folder, renamed into place:
 /// readers of `path` see the old file or the whole new one, never a part.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
+    write_atomic_all(&[(path, bytes)])
+}
+
+/// [`write_atomic`] for files that belong together (a `.gltf` and its `.bin`): every file is
+/// written in full to a temporary file first, and only then are they renamed into place, the
+/// first one last (the `.gltf` that refers to the others). A failure before the renames leaves
+/// no file behind.
+pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), IoError> {
     use std::io::Write;
-    let file_err = |source| IoError::File {
-        path: path.display().to_string(),
-        source,
+    let mut temps: Vec<std::path::PathBuf> = Vec::with_capacity(files.len());
+    let cleanup = |temps: &[std::path::PathBuf]| {
+        for t in temps {
+            let _ = std::fs::remove_file(t);
+        }
     };
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    let name = path
-        .file_name()
-        .and_then(|n| n.to_str())
-        .unwrap_or("output");
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+    for (path, bytes) in files {
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        let name = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("output");
+        let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+        let result = (|| {
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(bytes)?;
+            f.sync_all()
+        })();
+        temps.push(tmp);
+        if let Err(source) = result {
+            cleanup(&temps);
+            return Err(IoError::File {
+                path: path.display().to_string(),
+                source,
+            });
+        }
     }
-    result.map_err(file_err)
+    for i in (0..files.len()).rev() {
+        if let Err(source) = std::fs::rename(&temps[i], files[i].0) {
+            cleanup(&temps[..=i]);
+            return Err(IoError::File {
+                path: files[i].0.display().to_string(),
+                source,
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Helper shared by the readers: a world position from three f64 values.

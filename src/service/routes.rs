@@ -24,6 +24,16 @@ use crate::plan::BakeOptions;
 
 pub const GLB: &str = "model/gltf-binary";
 pub const GLTF: &str = "model/gltf+json";
+pub const USDA: &str = "model/vnd.usda";
+pub const USDC: &str = "model/vnd.usdc";
+pub const USDZ: &str = "model/vnd.usdz+zip";
+pub const LAS: &str = "application/vnd.las";
+pub const LAZ: &str = "application/vnd.laszip";
+pub const E57: &str = "application/e57";
+/// Every input media type, for error messages.
+const INPUT_TYPES: &str = "model/gltf-binary, model/gltf+json, application/x-ply, model/obj, \
+     text/plain, model/vnd.usda, model/vnd.usdc, model/vnd.usdz+zip, model/vnd.usd, \
+     application/vnd.las, application/vnd.laszip or application/e57";
 
 /// The bake options, as query parameters with the CLI's names (`aobake bake --help` has the
 /// same list). Documentation only: requests are parsed by `BakeOptions::from_pairs`, the
@@ -65,8 +75,10 @@ pub struct BakeParams {
     angle_max: Option<String>,
     /// paper: average the k smallest angles.
     k_smallest: Option<u32>,
-    /// The result's format: `glb` (default, `model/gltf-binary`) or `gltf` (`model/gltf+json`,
-    /// buffer embedded).
+    /// The result's format: `glb` (default, `model/gltf-binary`), `gltf` (`model/gltf+json`,
+    /// buffer embedded), `ply` (`application/x-ply`), `usda` (`model/vnd.usda`) or `usdz`
+    /// (`model/vnd.usdz+zip`). Kept with the job: the result
+    /// route answers in it.
     output: Option<String>,
 }
 
@@ -112,11 +124,9 @@ fn input_format(headers: &HeaderMap) -> Result<InputFormat, ApiError> {
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .ok_or_else(|| {
-            ApiError::UnsupportedFormat(
-                "no Content-Type: name the model's format (model/gltf-binary, model/gltf+json, \
-                 application/x-ply, model/obj, text/plain)"
-                    .into(),
-            )
+            ApiError::UnsupportedFormat(format!(
+                "no Content-Type: name the model's format ({INPUT_TYPES})"
+            ))
         })?;
     let media = raw
         .split(';')
@@ -130,12 +140,14 @@ fn input_format(headers: &HeaderMap) -> Result<InputFormat, ApiError> {
         "application/x-ply" | "application/ply" => Ok(InputFormat::Ply),
         "model/obj" => Ok(InputFormat::Obj),
         "text/plain" => Ok(InputFormat::Xyz),
-        "model/vnd.usda" | "model/vnd.usdz+zip" => Err(ApiError::UnsupportedFormat(format!(
-            "{media}: USD input is not supported by this build"
-        ))),
+        USDA => Ok(InputFormat::Usda),
+        USDC => Ok(InputFormat::Usdc),
+        USDZ => Ok(InputFormat::Usdz),
+        "model/vnd.usd" => Ok(InputFormat::Usd),
+        LAS | LAZ => Ok(InputFormat::Las),
+        E57 | "application/vnd.e57" => Ok(InputFormat::E57),
         _ => Err(ApiError::UnsupportedFormat(format!(
-            "unsupported Content-Type {media:?} (expected model/gltf-binary, model/gltf+json, \
-             application/x-ply, model/obj or text/plain)"
+            "unsupported Content-Type {media:?} (expected {INPUT_TYPES})"
         ))),
     }
 }
@@ -212,15 +224,11 @@ fn parse_submission(
     for (k, v) in &pairs {
         match k.as_str() {
             OUTPUT_PARAM => {
-                output_format = match v.as_str() {
-                    "glb" => OutputFormat::Glb,
-                    "gltf" => OutputFormat::Gltf,
-                    _ => {
-                        return Err(ApiError::BadOption(format!(
-                            "output: {v:?} is not glb or gltf"
-                        )))
-                    }
-                }
+                output_format = OutputFormat::from_name(v).ok_or_else(|| {
+                    ApiError::BadOption(format!(
+                        "output: {v:?} is not glb, gltf, ply, usda or usdz"
+                    ))
+                })?
             }
             // Without `test_hooks` the name falls through to the options parser, which
             // refuses it as an unknown option like any other.
@@ -298,11 +306,7 @@ fn find(state: &AppState, id: &str) -> Result<Arc<Job>, ApiError> {
 }
 
 fn asset_response(bytes: Bytes, format: OutputFormat) -> Response {
-    let media = match format {
-        OutputFormat::Glb => GLB,
-        OutputFormat::Gltf => GLTF,
-    };
-    ([(header::CONTENT_TYPE, media)], bytes).into_response()
+    ([(header::CONTENT_TYPE, format.media_type())], bytes).into_response()
 }
 
 /// Submit a bake job.
@@ -315,7 +319,9 @@ fn asset_response(bytes: Bytes, format: OutputFormat) -> Response {
         description = "The model; `Content-Type` names its format.",
         content(
             ("model/gltf-binary"), ("model/gltf+json"), ("application/x-ply"), ("model/obj"),
-            ("text/plain"), ("model/vnd.usda"), ("model/vnd.usdz+zip")
+            ("text/plain"), ("model/vnd.usda"), ("model/vnd.usdc"), ("model/vnd.usdz+zip"),
+            ("model/vnd.usd"), ("application/vnd.las"), ("application/vnd.laszip"),
+            ("application/e57")
         )
     ),
     responses(
@@ -423,7 +429,7 @@ pub async fn delete_job(
     tag = "jobs",
     params(("id" = String, Path, description = "The job id (UUID)")),
     responses(
-        (status = 200, description = "The baked asset", content(("model/gltf-binary"), ("model/gltf+json"))),
+        (status = 200, description = "The baked asset", content(("model/gltf-binary"), ("model/gltf+json"), ("application/x-ply"), ("model/vnd.usda"), ("model/vnd.usdz+zip"))),
         (status = 401, description = "Missing or unknown bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such job (or its result expired)", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "Not done: queued, running, failed or cancelled", body = Problem, content_type = "application/problem+json"),
@@ -465,11 +471,13 @@ impl Drop for CancelOnDrop {
         description = "The model; `Content-Type` names its format.",
         content(
             ("model/gltf-binary"), ("model/gltf+json"), ("application/x-ply"), ("model/obj"),
-            ("text/plain"), ("model/vnd.usda"), ("model/vnd.usdz+zip")
+            ("text/plain"), ("model/vnd.usda"), ("model/vnd.usdc"), ("model/vnd.usdz+zip"),
+            ("model/vnd.usd"), ("application/vnd.las"), ("application/vnd.laszip"),
+            ("application/e57")
         )
     ),
     responses(
-        (status = 200, description = "The baked asset", content(("model/gltf-binary"), ("model/gltf+json"))),
+        (status = 200, description = "The baked asset", content(("model/gltf-binary"), ("model/gltf+json"), ("application/x-ply"), ("model/vnd.usda"), ("model/vnd.usdz+zip"))),
         (status = 400, description = "Bad option", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or unknown bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body or point count over the limit", body = Problem, content_type = "application/problem+json"),
