@@ -7,6 +7,9 @@
 //! packages a test that needs them skips with the reason on stderr, unless
 //! `AOBAKE_REQUIRE_PY=1` (set by .ci/run), where their absence is a failure.
 
+// Parallel arrays (ours and the reference's) are compared index by index.
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 
 use std::path::{Path, PathBuf};

@@ -350,14 +350,13 @@ fn local_xform(data: &dyn AbstractData, prim: &sdf::Path) -> Result<(DMat4, bool
                 let v = need3()?;
                 let mut r = DMat4::IDENTITY;
                 // rotateABC: A first, then B, then C (column vectors: C * B * A).
-                for (i, axis) in k[6..].chars().enumerate() {
+                for axis in k[6..].chars() {
                     let angle = v.to_array()[match axis {
                         'X' => 0,
                         'Y' => 1,
                         'Z' => 2,
                         _ => return Err(err(format!("unknown rotation order {k}"))),
                     }];
-                    let _ = i;
                     r = rot(axis, angle) * r;
                 }
                 r
@@ -373,7 +372,7 @@ fn local_xform(data: &dyn AbstractData, prim: &sdf::Path) -> Result<(DMat4, bool
                     }
                     _ => return Err(err(format!("{name} is not a quaternion"))),
                 };
-                if !(q.length() > 0.0) {
+                if q.length().partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
                     return Err(err(format!("{name} is a zero quaternion")));
                 }
                 DMat4::from_quat(q.normalize())
@@ -387,7 +386,7 @@ fn local_xform(data: &dyn AbstractData, prim: &sdf::Path) -> Result<(DMat4, bool
         };
         let t = if invert {
             let det = t.determinant();
-            if !(det.abs() > 0.0) || !det.is_finite() {
+            if det == 0.0 || !det.is_finite() {
                 return Err(err(format!("{op} cannot be inverted")));
             }
             t.inverse()
