@@ -162,7 +162,9 @@ paths:
           type: string
       - name: up
         in: query
-        description: 'Up axis for the ground effect: `y` or `z`.'
+        description: |-
+          Up axis for the ground effect: `y`, `z`, or `auto` (the default: the input's, e.g. USD's
+          `upAxis`, else `y`).
         required: false
         schema:
           type: string
@@ -371,7 +373,9 @@ paths:
           type: string
       - name: up
         in: query
-        description: 'Up axis for the ground effect: `y` or `z`.'
+        description: |-
+          Up axis for the ground effect: `y`, `z`, or `auto` (the default: the input's, e.g. USD's
+          `upAxis`, else `y`).
         required: false
         schema:
           type: string

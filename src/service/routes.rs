@@ -65,7 +65,8 @@ pub struct BakeParams {
     normals_k: Option<u32>,
     /// Effects, comma separated: `ao`, `bent_normals`, `ground`, `multibounce`.
     effects: Option<String>,
-    /// Up axis for the ground effect: `y` or `z`.
+    /// Up axis for the ground effect: `y`, `z`, or `auto` (the default: the input's, e.g. USD's
+    /// `upAxis`, else `y`).
     up: Option<String>,
     /// `auto`, `cpu` or `gpu`: the kind of worker that may run the job.
     device: Option<String>,
