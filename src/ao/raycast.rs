@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 use crate::ao::horizon::tangent_basis;
 use crate::ao::AoError;
-use crate::index::{Bvh, Grid};
+use crate::index::{Bvh, Bvh4, Grid};
 use crate::progress::Observer;
 
 /// Origin offset along the normal for mesh samples, as a fraction of the scene diagonal.
@@ -43,8 +43,13 @@ pub const MAX_RAYS: usize = 65_536;
 /// What rays can hit.
 #[derive(Debug, Clone)]
 pub(crate) enum Prims {
-    /// Per triangle, in the BVH's leaf order: a vertex and two edges (Moller-Trumbore).
-    Triangles { tri: Vec<[Vec3; 3]> },
+    /// Per triangle, in the BVH's leaf order: a vertex and two edges (Moller-Trumbore); the
+    /// GPU reads these. `packets` holds the same triangles four to a packet for the CPU, one
+    /// leaf per run of packets (the 4-wide tree's leaves point at packets, not triangles).
+    Triangles {
+        tri: Vec<[Vec3; 3]>,
+        packets: Vec<Tri4>,
+    },
     /// Per splat, in the BVH's leaf order: centre, unit normal, radius, and the point it
     /// belongs to (its index in the caller's order). `radius` keeps the caller's order too,
     /// for the ray origins.
@@ -64,7 +69,10 @@ pub struct Ground {
 /// The occluders of a bake and their BVH.
 #[derive(Debug, Clone)]
 pub struct RayScene {
+    /// The binary tree: the GPU kernel traverses its nodes.
     pub(crate) bvh: Bvh,
+    /// The same tree collapsed 4-wide, over the same leaves: the CPU traverses it.
+    pub(crate) bvh4: Bvh4,
     pub(crate) prims: Prims,
     pub(crate) diagonal: f32,
     pub ground: Option<Ground>,
@@ -99,7 +107,7 @@ impl RayScene {
             })
             .collect();
         let bvh = Bvh::build(&bounds);
-        let tri = bvh
+        let tri: Vec<[Vec3; 3]> = bvh
             .order
             .iter()
             .map(|&i| {
@@ -108,9 +116,18 @@ impl RayScene {
                 [a, corner(t, 1) - a, corner(t, 2) - a]
             })
             .collect();
+        let mut bvh4 = Bvh4::from_binary(&bvh);
+        let mut packets = Vec::with_capacity(tri.len() / 2);
+        bvh4.remap_leaves(|first, count| {
+            let start = packets.len() as u32;
+            let leaf = &tri[first as usize..(first + count) as usize];
+            packets.extend(leaf.chunks(TRI4_WIDTH).map(Tri4::new));
+            (start, packets.len() as u32 - start)
+        });
         Ok(RayScene {
+            bvh4,
             bvh,
-            prims: Prims::Triangles { tri },
+            prims: Prims::Triangles { tri, packets },
             diagonal: crate::geometry::diagonal(positions),
             ground: None,
         })
@@ -138,6 +155,7 @@ impl RayScene {
             })
             .collect();
         RayScene {
+            bvh4: Bvh4::from_binary(&bvh),
             bvh,
             prims: Prims::Splats {
                 disk,
@@ -180,39 +198,142 @@ impl RayScene {
             }
         }
         match &self.prims {
-            Prims::Triangles { tri } => self.bvh.any_hit(origin, dir, t_max, |k| {
-                let [v0, e1, e2] = tri[k];
-                hit_triangle(origin, dir, t_max, v0, e1, e2)
-            }),
-            Prims::Splats { disk, .. } => self.bvh.any_hit(origin, dir, t_max, |k| {
-                let (c, m, r, owner) = disk[k];
-                owner != skip && hit_disk(origin, dir, t_min, t_max, c, m, r)
+            Prims::Triangles { packets, .. } => {
+                let ray = Ray4::new(origin, dir, t_max);
+                self.bvh4.any_hit(origin, dir, t_max, |first, count| {
+                    packets[first..first + count].iter().any(|p| p.hit(&ray))
+                })
+            }
+            Prims::Splats { disk, .. } => self.bvh4.any_hit(origin, dir, t_max, |first, count| {
+                disk[first..first + count].iter().any(|&(c, m, r, owner)| {
+                    owner != skip && hit_disk(origin, dir, t_min, t_max, c, m, r)
+                })
             }),
         }
     }
 }
 
-#[inline]
-fn hit_triangle(o: Vec3, d: Vec3, t_max: f32, v0: Vec3, e1: Vec3, e2: Vec3) -> bool {
-    let p = d.cross(e2);
-    let det = e1.dot(p);
-    // Zero-area or edge-on triangles: no hit (their area is zero).
-    if det.abs() <= f32::MIN_POSITIVE {
-        return false;
+/// Triangles per packet.
+const TRI4_WIDTH: usize = 4;
+
+/// Four triangles as structure of arrays (`v0[axis][lane]`, likewise the edges), tested
+/// against one ray in a single pass the compiler vectorises. Unused lanes are zero-area
+/// triangles, which never hit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C, align(16))]
+pub(crate) struct Tri4 {
+    v0: [[f32; TRI4_WIDTH]; 3],
+    e1: [[f32; TRI4_WIDTH]; 3],
+    e2: [[f32; TRI4_WIDTH]; 3],
+}
+
+/// A ray's components, ready for [`Tri4::hit`].
+pub(crate) struct Ray4 {
+    o: [f32; 3],
+    d: [f32; 3],
+    t_max: f32,
+}
+
+impl Ray4 {
+    #[inline]
+    fn new(o: Vec3, d: Vec3, t_max: f32) -> Ray4 {
+        Ray4 {
+            o: o.to_array(),
+            d: d.to_array(),
+            t_max,
+        }
     }
+}
+
+impl Tri4 {
+    /// Up to four triangles `[v0, e1, e2]`.
+    fn new(tris: &[[Vec3; 3]]) -> Tri4 {
+        let mut p = Tri4 {
+            v0: [[0.0; TRI4_WIDTH]; 3],
+            e1: [[0.0; TRI4_WIDTH]; 3],
+            e2: [[0.0; TRI4_WIDTH]; 3],
+        };
+        for (l, [v0, e1, e2]) in tris.iter().take(TRI4_WIDTH).enumerate() {
+            for a in 0..3 {
+                p.v0[a][l] = v0[a];
+                p.e1[a][l] = e1[a];
+                p.e2[a][l] = e2[a];
+            }
+        }
+        p
+    }
+
+    /// Whether the ray hits any of the four within `(0, t_max)`: [`moller_trumbore`] per lane,
+    /// without branches, so the four lanes run as one.
+    #[inline]
+    fn hit(&self, ray: &Ray4) -> bool {
+        let mut any = false;
+        for l in 0..TRI4_WIDTH {
+            let v0 = [self.v0[0][l], self.v0[1][l], self.v0[2][l]];
+            let e1 = [self.e1[0][l], self.e1[1][l], self.e1[2][l]];
+            let e2 = [self.e2[0][l], self.e2[1][l], self.e2[2][l]];
+            any |= moller_trumbore(ray.o, ray.d, ray.t_max, v0, e1, e2);
+        }
+        any
+    }
+}
+
+#[inline(always)]
+fn cross(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [
+        a[1] * b[2] - b[1] * a[2],
+        a[2] * b[0] - b[2] * a[0],
+        a[0] * b[1] - b[0] * a[1],
+    ]
+}
+
+#[inline(always)]
+fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// Moller-Trumbore as straight-line arithmetic: the one definition of a triangle hit, for the
+/// scalar oracle and the packets alike (bit for bit the same result). The tests are combined
+/// with `&`, not `&&` or `contains`, so that no branch breaks the four lanes apart.
+#[allow(clippy::manual_range_contains)]
+#[inline(always)]
+fn moller_trumbore(
+    o: [f32; 3],
+    d: [f32; 3],
+    t_max: f32,
+    v0: [f32; 3],
+    e1: [f32; 3],
+    e2: [f32; 3],
+) -> bool {
+    let p = cross(d, e2);
+    let det = dot(e1, p);
     let inv = 1.0 / det;
-    let s = o - v0;
-    let u = s.dot(p) * inv;
-    if !(0.0..=1.0).contains(&u) {
-        return false;
-    }
-    let q = s.cross(e1);
-    let v = d.dot(q) * inv;
-    if v < 0.0 || u + v > 1.0 {
-        return false;
-    }
-    let t = e2.dot(q) * inv;
-    t > 0.0 && t < t_max
+    let s = [o[0] - v0[0], o[1] - v0[1], o[2] - v0[2]];
+    let u = dot(s, p) * inv;
+    let q = cross(s, e1);
+    let v = dot(d, q) * inv;
+    let t = dot(e2, q) * inv;
+    // Zero-area or edge-on triangles (det about 0) never hit: their area is zero. A NaN from
+    // them fails every comparison below anyway.
+    (det.abs() > f32::MIN_POSITIVE)
+        & (u >= 0.0)
+        & (u <= 1.0)
+        & (v >= 0.0)
+        & (u + v <= 1.0)
+        & (t > 0.0)
+        & (t < t_max)
+}
+
+#[cfg(test)]
+fn hit_triangle(o: Vec3, d: Vec3, t_max: f32, v0: Vec3, e1: Vec3, e2: Vec3) -> bool {
+    moller_trumbore(
+        o.to_array(),
+        d.to_array(),
+        t_max,
+        v0.to_array(),
+        e1.to_array(),
+        e2.to_array(),
+    )
 }
 
 #[inline]
@@ -444,7 +565,11 @@ pub fn floor_losses(
     let own = scene.own_splat_radii(points.len());
     let floor_only = RayScene {
         bvh: Bvh::build(&[]),
-        prims: Prims::Triangles { tri: Vec::new() },
+        bvh4: Bvh4::from_binary(&Bvh::build(&[])),
+        prims: Prims::Triangles {
+            tri: Vec::new(),
+            packets: Vec::new(),
+        },
         diagonal: scene.diagonal,
         ground: Some(ground),
     };
@@ -550,6 +675,103 @@ mod tests {
             hits += want as usize;
         }
         assert!(hits > 300 && hits < 2700, "{hits}");
+    }
+
+    /// The 4-wide tree and the triangle packets against every triangle, on the rays that
+    /// break traversals: aimed exactly at shared vertices and edges of a tessellated grid,
+    /// grazing along its plane, axis-aligned, and ending just short of or just past it.
+    #[test]
+    fn packets_equal_every_triangle_on_edges_vertices_and_grazing_rays() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
+        // A 24 x 24 grid of unit squares in z = 0, two triangles each, plus a tilted copy.
+        let n = 24u32;
+        let mut verts = Vec::new();
+        for tilt in [0.0f32, 0.7] {
+            for j in 0..=n {
+                for i in 0..=n {
+                    let (x, y) = (i as f32, j as f32);
+                    verts.push(Vec3::new(x, y, tilt * x + 5.0 * tilt));
+                }
+            }
+        }
+        let mut tris = Vec::new();
+        for base in [0, (n + 1) * (n + 1)] {
+            for j in 0..n {
+                for i in 0..n {
+                    let a = base + j * (n + 1) + i;
+                    tris.push([a, a + 1, a + n + 2]);
+                    tris.push([a, a + n + 2, a + n + 1]);
+                }
+            }
+        }
+        let scene = RayScene::triangles(&verts, &tris).unwrap();
+        let all: Vec<[Vec3; 3]> = tris
+            .iter()
+            .map(|t| {
+                let a = verts[t[0] as usize];
+                [a, verts[t[1] as usize] - a, verts[t[2] as usize] - a]
+            })
+            .collect();
+        let (mut checked, mut hits) = (0, 0);
+        for q in 0..6000 {
+            let i = rng.random_range(0..=n) as f32;
+            let j = rng.random_range(0..=n) as f32;
+            // Targets on vertices, on edge midpoints (horizontal, vertical, diagonal), or
+            // anywhere.
+            let target = match q % 5 {
+                0 => Vec3::new(i, j, 0.0),
+                1 => Vec3::new(i + 0.5, j, 0.0),
+                2 => Vec3::new(i, j + 0.5, 0.0),
+                3 => Vec3::new(i + 0.5, j + 0.5, 0.0),
+                _ => Vec3::new(
+                    rng.random::<f32>() * n as f32,
+                    rng.random::<f32>() * n as f32,
+                    0.0,
+                ),
+            };
+            let (o, d) = match q % 3 {
+                // From above or below, at any angle.
+                0 => {
+                    let o = target
+                        + Vec3::new(
+                            rng.random::<f32>() - 0.5,
+                            rng.random::<f32>() - 0.5,
+                            if rng.random::<bool>() { 1.0 } else { -1.0 },
+                        ) * 3.0;
+                    (o, (target - o).normalize())
+                }
+                // Straight down the z axis (zero x and y components).
+                1 => (target + Vec3::Z * 2.0, -Vec3::Z),
+                // Grazing: in or just above the plane.
+                _ => {
+                    let lift = [0.0, 1e-6, 1e-3][q % 3];
+                    let o = target + Vec3::new(-3.0, -2.0, lift);
+                    (o, (target + Vec3::new(0.0, 0.0, lift) - o).normalize())
+                }
+            };
+            let dist = (target - o).length();
+            let t_max = match q % 4 {
+                0 => f32::INFINITY,
+                1 => dist * (1.0 - 1e-6),
+                2 => dist * (1.0 + 1e-6),
+                _ => dist * 2.0,
+            };
+            let want = all
+                .iter()
+                .any(|&[v0, e1, e2]| hit_triangle(o, d, t_max, v0, e1, e2));
+            assert_eq!(
+                scene.occluded(o, d, t_max, u32::MAX, 0.0),
+                want,
+                "ray {q}: {o} {d} {t_max}"
+            );
+            checked += 1;
+            hits += want as usize;
+        }
+        assert!(
+            hits > checked / 5 && hits < checked * 4 / 5,
+            "{hits} of {checked}"
+        );
     }
 
     /// Floor and wall meshes: raycast against the mesh matches the closed form of SPEC 2.

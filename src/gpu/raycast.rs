@@ -101,7 +101,7 @@ pub fn raycast_ao_chunked(
     let (prims, splat_radius): (Vec<Prim>, Option<&[f32]>) = match &scene.prims {
         // The CPU keeps primitives in the BVH's leaf order; they go up as they are, and the
         // kernel indexes them by leaf position (`order` only names a splat's owner).
-        Prims::Triangles { tri } => (
+        Prims::Triangles { tri, .. } => (
             tri.iter()
                 .map(|[v0, e1, e2]| Prim {
                     a: v0.extend(0.0).to_array(),

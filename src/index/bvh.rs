@@ -151,7 +151,7 @@ fn slab(node: &BvhNode, o: Vec3A, inv: Vec3A, t_max: f32) -> bool {
 /// `1 / dir` without infinities: a zero component becomes a huge finite slope, so that a box
 /// face through the origin gives 0 * slope = 0 instead of NaN (SIMD min/max do not skip NaN).
 #[inline]
-fn safe_inverse(dir: Vec3) -> Vec3A {
+pub(crate) fn safe_inverse(dir: Vec3) -> Vec3A {
     let tiny = 1e-30f32;
     let d = Vec3A::from(dir);
     let fixed = Vec3A::select(

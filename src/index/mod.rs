@@ -2,9 +2,11 @@
 //! pyramid of it for scene-scale radii, and a BVH over triangles and splats for rays.
 
 pub mod bvh;
+pub mod bvh4;
 pub mod grid;
 
 pub use bvh::Bvh;
+pub use bvh4::Bvh4;
 pub use grid::{Grid, GridError};
 pub mod pyramid;
 

@@ -1,0 +1,370 @@
+//! A 4-wide BVH for the CPU's rays, collapsed from the binary [`Bvh`].
+//!
+//! Why a second layout: a binary traversal tests one box per step and spends most of its time
+//! on the loop around that test. Here a node holds its four children's boxes as structure of
+//! arrays, so one step is one 4-lane slab test the compiler vectorises, and the tree is about
+//! half as deep. The primitives and their leaf order are the binary BVH's, unchanged: every
+//! leaf of this tree is a leaf of the binary one, so callers keep one primitive array for both
+//! and the GPU, which traverses the binary nodes, traces exactly the same primitives.
+
+use std::mem::MaybeUninit;
+
+use glam::Vec3;
+
+use crate::index::bvh::{Bvh, BvhNode, MAX_DEPTH};
+
+/// Lanes per node.
+const WIDTH: usize = 4;
+/// `count` of a lane without a child.
+const EMPTY: u32 = u32::MAX;
+/// The exit distance is scaled up by `1 + 2 gamma(3)` (Ize 2013, "Robust BVH ray traversal"):
+/// the entry and exit distances each carry a few roundings, and without the margin a ray that
+/// crosses a flat box (a leaf of coplanar triangles) exactly through its edge can get an entry
+/// a hair past its exit and skip a triangle that Moller-Trumbore hits, e.g. at a shared edge.
+const CONSERVATIVE_EXIT: f32 =
+    1.0 + 2.0 * (3.0 * f32::EPSILON / 2.0) / (1.0 - 3.0 * f32::EPSILON / 2.0);
+/// Traversal stack: every visited node pushes at most `WIDTH - 1` more entries than it pops,
+/// and the tree is no deeper than the binary one.
+const STACK: usize = (WIDTH - 1) * MAX_DEPTH + 2;
+
+/// One node: per lane a child box, then either an inner node (`count == 0`, `child` its index)
+/// or a leaf (`count` primitives from `child`), or nothing (`count == EMPTY`, inverted box).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C, align(32))]
+pub struct Bvh4Node {
+    /// `bounds[axis]` is the lanes' lower bounds on that axis, `bounds[3 + axis]` the upper.
+    pub bounds: [[f32; WIDTH]; 6],
+    pub child: [u32; WIDTH],
+    pub count: [u32; WIDTH],
+}
+
+/// The collapsed hierarchy; primitive `k` is the binary BVH's `k` (same leaf order).
+#[derive(Debug, Clone)]
+pub struct Bvh4 {
+    pub nodes: Vec<Bvh4Node>,
+    /// Whether any primitive exists (an empty tree has one node of empty lanes).
+    has_prims: bool,
+}
+
+impl Bvh4 {
+    /// Collapses `bvh`: each node takes its binary node's two children and keeps opening the
+    /// inner child of largest surface area until it has four (the usual greedy collapse; the
+    /// SAH already chose the splits).
+    pub fn from_binary(bvh: &Bvh) -> Bvh4 {
+        let mut nodes = vec![empty_node()];
+        let has_prims = !bvh.order.is_empty();
+        if !has_prims {
+            return Bvh4 { nodes, has_prims };
+        }
+        let root = &bvh.nodes[0];
+        if root.count > 0 {
+            // A single leaf: one lane.
+            set_lane(&mut nodes[0], 0, root, root.first, root.count);
+            return Bvh4 { nodes, has_prims };
+        }
+        // (binary node whose children fill a 4-wide node, index of that 4-wide node)
+        let mut todo = vec![(0usize, 0usize)];
+        while let Some((binary, at)) = todo.pop() {
+            let mut lanes: Vec<usize> = {
+                let left = bvh.nodes[binary].first as usize;
+                vec![left, left + 1]
+            };
+            while lanes.len() < WIDTH {
+                let widest = lanes
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, &b)| bvh.nodes[b].count == 0)
+                    .max_by(|a, b| area(&bvh.nodes[*a.1]).total_cmp(&area(&bvh.nodes[*b.1])));
+                let Some((slot, &b)) = widest else { break };
+                let left = bvh.nodes[b].first as usize;
+                lanes[slot] = left;
+                lanes.push(left + 1);
+            }
+            for (lane, &b) in lanes.iter().enumerate() {
+                let node = &bvh.nodes[b];
+                if node.count > 0 {
+                    set_lane(&mut nodes[at], lane, node, node.first, node.count);
+                } else {
+                    let index = nodes.len();
+                    nodes.push(empty_node());
+                    set_lane(&mut nodes[at], lane, node, index as u32, 0);
+                    todo.push((b, index));
+                }
+            }
+        }
+        Bvh4 { nodes, has_prims }
+    }
+
+    /// True when `hit_leaf(first, count)` holds for a leaf whose box the ray meets within
+    /// `[0, t_max]`. A leaf's `(first, count)` is its primitive range in leaf order, or what
+    /// [`Bvh4::remap_leaves`] made of it. Over the binary tree's ranges it gives the same answer
+    /// as [`Bvh::any_hit`] with `hit(k)` tested for each `k` of the range.
+    ///
+    /// Leaves are tested as soon as their box is hit (any hit ends the query, so there is no
+    /// reason to defer them), and inner children are pushed farthest first so that the
+    /// nearest is visited next: occluders near the origin end most shadow rays early.
+    #[inline]
+    pub fn any_hit(
+        &self,
+        origin: Vec3,
+        dir: Vec3,
+        t_max: f32,
+        mut hit_leaf: impl FnMut(usize, usize) -> bool,
+    ) -> bool {
+        if !self.has_prims {
+            return false;
+        }
+        // Plain reciprocals, infinities included: a box face that contains the ray's origin
+        // on an axis the ray does not move along gives 0 * inf = NaN, which the min and max
+        // below skip, so the ray counts as inside that slab (the faces belong to the box). The
+        // binary tree's finite stand-in slope instead lets such a ray leave at t = 0 and miss
+        // a triangle on the face, e.g. an axis-aligned ray down a mesh's boundary edge.
+        let inv = [1.0 / dir.x, 1.0 / dir.y, 1.0 / dir.z];
+        let o = [origin.x, origin.y, origin.z];
+        // Per axis, which bound the ray meets first: the lower one when it moves up the axis.
+        let near: [usize; 3] = std::array::from_fn(|a| if inv[a] < 0.0 { 3 + a } else { a });
+        let far: [usize; 3] = std::array::from_fn(|a| if inv[a] < 0.0 { a } else { 3 + a });
+        // Only entries below `top` are ever read, and each was written first: no need to
+        // clear the whole stack for every ray.
+        let mut stack = [const { MaybeUninit::<u32>::uninit() }; STACK];
+        let mut top = 0usize;
+        let mut current = 0u32;
+        loop {
+            let node = &self.nodes[current as usize];
+            let mut enter = [0.0f32; WIDTH];
+            let mut exit = [t_max; WIDTH];
+            for a in 0..3 {
+                let (lo, hi) = (&node.bounds[near[a]], &node.bounds[far[a]]);
+                for l in 0..WIDTH {
+                    enter[l] = max_skipping_nan(enter[l], (lo[l] - o[a]) * inv[a]);
+                    exit[l] = min_skipping_nan(exit[l], (hi[l] - o[a]) * inv[a]);
+                }
+            }
+            // Lane masks, as bits: which boxes the ray meets, which lanes are inner nodes.
+            // Empty lanes have inverted boxes, which no ray meets.
+            let mut met = 0u32;
+            let mut inner = 0u32;
+            for l in 0..WIDTH {
+                met |= u32::from(enter[l] <= exit[l] * CONSERVATIVE_EXIT) << l;
+                inner |= u32::from(node.count[l] == 0) << l;
+            }
+            let mut leaves = met & !inner;
+            while leaves != 0 {
+                let l = leaves.trailing_zeros() as usize;
+                leaves &= leaves - 1;
+                if hit_leaf(node.child[l] as usize, node.count[l] as usize) {
+                    return true;
+                }
+            }
+            let mut inner = met & inner;
+            match inner.count_ones() {
+                0 => {
+                    if top == 0 {
+                        return false;
+                    }
+                    top -= 1;
+                    // SAFETY: entries below `top` were written by the pushes below.
+                    current = unsafe { stack[top].assume_init() };
+                }
+                1 => current = node.child[inner.trailing_zeros() as usize],
+                hits => {
+                    // Nearest visited now, the others onto the stack farthest first.
+                    let mut by_entry = [(0.0f32, 0u32); WIDTH];
+                    for slot in by_entry.iter_mut().take(hits as usize) {
+                        let l = inner.trailing_zeros() as usize;
+                        inner &= inner - 1;
+                        *slot = (enter[l], node.child[l]);
+                    }
+                    let by_entry = &mut by_entry[..hits as usize];
+                    by_entry.sort_unstable_by(|a, b| b.0.total_cmp(&a.0));
+                    let (nearest, rest) = by_entry.split_last().unwrap_or((&(0.0, 0), &[]));
+                    for &(_, child) in rest {
+                        // At most WIDTH - 1 entries per level of a tree no deeper than
+                        // MAX_DEPTH: the stack cannot overflow; the check keeps that an
+                        // invariant instead of an unchecked write.
+                        if top < STACK {
+                            stack[top].write(child);
+                            top += 1;
+                        }
+                    }
+                    current = nearest.1;
+                }
+            }
+        }
+    }
+}
+
+/// The larger of `acc` and `t`, keeping `acc` when `t` is NaN; one `maxps` (Rust's `f32::max`
+/// also skips NaN but with extra instructions for NaN in either operand).
+#[inline(always)]
+fn max_skipping_nan(acc: f32, t: f32) -> f32 {
+    if t > acc {
+        t
+    } else {
+        acc
+    }
+}
+
+#[inline(always)]
+fn min_skipping_nan(acc: f32, t: f32) -> f32 {
+    if t < acc {
+        t
+    } else {
+        acc
+    }
+}
+
+impl Bvh4 {
+    /// Replaces every leaf's `(first, count)` by `f(first, count)`, visiting leaves in node
+    /// order: a caller that repacks its primitives (e.g. into SIMD packets) in that order gets
+    /// them in the order traversal meets them.
+    pub fn remap_leaves(&mut self, mut f: impl FnMut(u32, u32) -> (u32, u32)) {
+        for node in &mut self.nodes {
+            for l in 0..WIDTH {
+                let count = node.count[l];
+                if count != 0 && count != EMPTY {
+                    let (first, count) = f(node.child[l], count);
+                    node.child[l] = first;
+                    node.count[l] = count;
+                }
+            }
+        }
+    }
+}
+
+fn area(n: &BvhNode) -> f32 {
+    let e = (Vec3::from_array(n.max) - Vec3::from_array(n.min)).max(Vec3::ZERO);
+    e.x * e.y + e.y * e.z + e.z * e.x
+}
+
+fn empty_node() -> Bvh4Node {
+    Bvh4Node {
+        bounds: [
+            [f32::INFINITY; WIDTH],
+            [f32::INFINITY; WIDTH],
+            [f32::INFINITY; WIDTH],
+            [f32::NEG_INFINITY; WIDTH],
+            [f32::NEG_INFINITY; WIDTH],
+            [f32::NEG_INFINITY; WIDTH],
+        ],
+        child: [0; WIDTH],
+        count: [EMPTY; WIDTH],
+    }
+}
+
+fn set_lane(node: &mut Bvh4Node, lane: usize, from: &BvhNode, child: u32, count: u32) {
+    for a in 0..3 {
+        node.bounds[a][lane] = from.min[a];
+        node.bounds[3 + a][lane] = from.max[a];
+    }
+    node.child[lane] = child;
+    node.count[lane] = count;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::index::bvh::safe_inverse;
+    use rand::{Rng, SeedableRng};
+
+    fn random_boxes(rng: &mut impl Rng, n: usize, size: f32) -> Vec<(Vec3, Vec3)> {
+        (0..n)
+            .map(|_| {
+                let c = Vec3::new(rng.random(), rng.random(), rng.random()) * 10.0;
+                let h = Vec3::new(rng.random(), rng.random(), rng.random()) * size;
+                (c - h, c + h)
+            })
+            .collect()
+    }
+
+    /// The 4-wide tree answers exactly as the binary tree and as a scan of every box, for
+    /// predicates that accept one primitive (early exit) or none (full walks).
+    #[test]
+    fn equals_the_binary_tree_and_a_scan() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+        for (n, size) in [(1, 0.5), (3, 0.5), (5, 0.3), (200, 0.4), (3000, 0.2)] {
+            let boxes = random_boxes(&mut rng, n, size);
+            let bvh = Bvh::build(&boxes);
+            let wide = Bvh4::from_binary(&bvh);
+            let enters = |i: usize, o: Vec3, d: Vec3, t_max: f32| {
+                let (lo, hi) = boxes[i];
+                let inv = safe_inverse(d);
+                let t0 = (glam::Vec3A::from(lo) - glam::Vec3A::from(o)) * inv;
+                let t1 = (glam::Vec3A::from(hi) - glam::Vec3A::from(o)) * inv;
+                t0.min(t1).max_element().max(0.0) <= t0.max(t1).min_element().min(t_max)
+            };
+            for q in 0..2000 {
+                let o = Vec3::new(rng.random(), rng.random(), rng.random()) * 10.0;
+                // Some rays along the axes, so zero direction components are covered.
+                let d = if q % 10 == 0 {
+                    [Vec3::X, -Vec3::Y, Vec3::Z][q % 3]
+                } else {
+                    Vec3::new(
+                        rng.random::<f32>() - 0.5,
+                        rng.random::<f32>() - 0.5,
+                        rng.random::<f32>() - 0.5,
+                    )
+                    .normalize()
+                };
+                let t_max = if q % 7 == 0 {
+                    f32::INFINITY
+                } else {
+                    rng.random::<f32>() * 3.0
+                };
+                let target = rng.random_range(0..boxes.len());
+                let accept = |i: usize| i <= target && enters(i, o, d, t_max);
+                let want = (0..=target).any(|i| enters(i, o, d, t_max));
+                let binary = bvh.any_hit(o, d, t_max, |k| accept(bvh.order[k] as usize));
+                let got = wide.any_hit(o, d, t_max, |first, count| {
+                    (first..first + count).any(|k| accept(bvh.order[k] as usize))
+                });
+                assert_eq!(binary, want);
+                assert_eq!(got, want, "n {n} ray {q}");
+            }
+        }
+    }
+
+    /// Every primitive is in exactly one leaf lane, so nothing is lost or tested twice.
+    #[test]
+    fn leaves_cover_every_primitive_once() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let boxes = random_boxes(&mut rng, 5000, 0.1);
+        let bvh = Bvh::build(&boxes);
+        let wide = Bvh4::from_binary(&bvh);
+        let mut seen = vec![0u32; boxes.len()];
+        for node in &wide.nodes {
+            for l in 0..WIDTH {
+                if node.count[l] != 0 && node.count[l] != EMPTY {
+                    let first = node.child[l] as usize;
+                    for s in &mut seen[first..first + node.count[l] as usize] {
+                        *s += 1;
+                    }
+                }
+            }
+        }
+        assert!(seen.iter().all(|&s| s == 1));
+        // A binary tree of L leaves has 2L - 1 nodes, a full 4-wide one about L / 3 (leaves
+        // at uneven depths leave some lanes empty): check that the collapse widened the tree.
+        assert!(
+            wide.nodes.len() * 3 < bvh.nodes.len(),
+            "{} of {}",
+            wide.nodes.len(),
+            bvh.nodes.len()
+        );
+    }
+
+    #[test]
+    fn degenerate_inputs() {
+        let empty = Bvh4::from_binary(&Bvh::build(&[]));
+        assert!(!empty.any_hit(Vec3::ZERO, Vec3::X, f32::INFINITY, |_, _| true));
+        let same = Bvh4::from_binary(&Bvh::build(&vec![(Vec3::ONE, Vec3::ONE); 1000]));
+        assert!(same.any_hit(Vec3::ZERO, Vec3::ONE.normalize(), 10.0, |_, _| true));
+        assert!(!same.any_hit(Vec3::ZERO, -Vec3::ONE.normalize(), 10.0, |_, _| true));
+        let one = Bvh4::from_binary(&Bvh::build(&[(
+            Vec3::new(1.0, -1.0, -1.0),
+            Vec3::new(2.0, 1.0, 1.0),
+        )]));
+        assert!(one.any_hit(Vec3::ZERO, Vec3::X, 5.0, |_, _| true));
+        assert!(!one.any_hit(Vec3::ZERO, Vec3::X, 0.5, |_, _| true));
+    }
+}
