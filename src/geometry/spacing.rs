@@ -14,22 +14,33 @@ const MAX_QUERIES: usize = 20_000;
 /// The first guess assumes a surface (spacing ~ diagonal / sqrt(n)); one correction from the
 /// measured occupancy fixes volumes and lines.
 pub fn knn_grid(points: &[Vec3], k: usize) -> Result<Grid, GridError> {
+    let Some(cell) = knn_cell_guess(points) else {
+        return Grid::build(points, 1.0);
+    };
+    let grid = Grid::build(points, cell)?;
+    match knn_cell_correction(cell, points.len(), grid.cell_count(), k) {
+        Some(corrected) => Grid::build(points, corrected),
+        None => Ok(grid),
+    }
+}
+
+/// The first cell size of [`knn_grid`]; `None` when the points span no extent (any cell
+/// does, 1 is used).
+pub fn knn_cell_guess(points: &[Vec3]) -> Option<f32> {
     let diag = super::diagonal(points);
     let n = points.len().max(1) as f32;
-    if diag <= 0.0 || !diag.is_finite() {
-        return Grid::build(points, 1.0);
-    }
+    (diag > 0.0 && diag.is_finite()).then(|| 2.0 * diag / n.sqrt())
+}
+
+/// The corrected cell size of [`knn_grid`] after a grid of `cell` over `points` points had
+/// `occupied` cells, or `None` when the occupancy is close enough to a handful per cell.
+/// Shared with the GPU's k-nearest grid (src/gpu/normals.rs), so both pick the same cells.
+pub fn knn_cell_correction(cell: f32, points: usize, occupied: usize, k: usize) -> Option<f32> {
     let target = (k.max(4) as f32) * 0.75;
-    let mut cell = 2.0 * diag / n.sqrt();
-    let grid = Grid::build(points, cell)?;
-    let occupancy = n / grid.cell_count() as f32;
+    let occupancy = points.max(1) as f32 / occupied.max(1) as f32;
     // Surface assumption: occupancy grows with cell^2.
     let factor = (target / occupancy).sqrt().clamp(1.0 / 64.0, 64.0);
-    if (0.5..=2.0).contains(&factor) {
-        return Ok(grid);
-    }
-    cell *= factor;
-    Grid::build(points, cell)
+    (!(0.5..=2.0).contains(&factor)).then_some(cell * factor)
 }
 
 /// Median distance from a point to its nearest neighbour at a positive distance; `None` when

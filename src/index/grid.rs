@@ -23,9 +23,9 @@ const AXIS_BITS: u32 = 21;
 const MAX_CELLS_PER_AXIS: f64 = ((1u64 << AXIS_BITS) - 3) as f64;
 /// Rings of cells a k-nearest query walks before it scans all points instead: an isolated point
 /// far from the rest would otherwise walk millions of empty shells.
-const MAX_KNN_RINGS: i64 = 6;
+pub const MAX_KNN_RINGS: i64 = 6;
 
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, Clone, thiserror::Error, PartialEq)]
 pub enum GridError {
     #[error("grid over an empty point set")]
     Empty,
@@ -55,37 +55,12 @@ pub struct Grid {
 impl Grid {
     /// Builds a grid of cell size at least `cell` over `points`.
     pub fn build(points: &[Vec3], cell: f32) -> Result<Grid, GridError> {
-        if points.is_empty() {
-            return Err(GridError::Empty);
-        }
-        if !(cell.is_finite() && cell > 0.0) {
-            return Err(GridError::BadCell(cell));
-        }
-        if let Some(i) = points.iter().position(|p| !p.is_finite()) {
-            return Err(GridError::NonFinite(i));
-        }
-        let (min, max) = points
-            .par_iter()
-            .fold(
-                || (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
-                |(lo, hi), p| (lo.min(*p), hi.max(*p)),
-            )
-            .reduce(
-                || (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
-                |a, b| (a.0.min(b.0), a.1.max(b.1)),
-            );
-        let extent = (max - min).max_element() as f64;
-        // Grow the cell when the extent would need more cells than the key holds; a cell is
-        // also kept above f32 resolution of the coordinates so that keys are stable.
-        let resolution =
-            (min.abs().max(max.abs()).max_element() as f64 * 1e-6).max(f64::MIN_POSITIVE);
-        let cell = (cell as f64)
-            .max(extent / MAX_CELLS_PER_AXIS)
-            .max(resolution) as f32;
-        let inv_cell = 1.0 / cell;
-        let dims_f = ((max - min) * inv_cell).floor() + Vec3::ONE;
-        let dims = [dims_f.x as i64, dims_f.y as i64, dims_f.z as i64];
-
+        let GridFrame {
+            min,
+            cell,
+            inv_cell,
+            dims,
+        } = GridFrame::new(points, cell)?;
         let mut keyed: Vec<(u64, u32)> = points
             .par_iter()
             .enumerate()
@@ -124,6 +99,21 @@ impl Grid {
     /// The cell size actually used (at least the one asked for).
     pub fn cell_size(&self) -> f32 {
         self.cell
+    }
+
+    /// The frame (origin, cell size, cells per axis) the cells are counted in.
+    pub fn frame(&self) -> GridFrame {
+        GridFrame {
+            min: self.min,
+            cell: self.cell,
+            inv_cell: self.inv_cell,
+            dims: self.dims,
+        }
+    }
+
+    /// The integer coordinates of occupied cell `c` in [`Grid::frame`].
+    pub fn cell_coords(&self, c: usize) -> [i64; 3] {
+        decode_key(self.keys[c], self.dims)
     }
 
     pub fn len(&self) -> usize {
@@ -431,6 +421,64 @@ impl Grid {
                 }
             }
         }
+    }
+}
+
+/// Where a grid's cells lie: the origin (the points' minimum corner), the cell size actually
+/// used and the cells per axis. Computed once here for the CPU grid and the GPU's
+/// (src/gpu/grid.rs), so both put every point in the same cell.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GridFrame {
+    pub min: Vec3,
+    pub cell: f32,
+    pub inv_cell: f32,
+    pub dims: [i64; 3],
+}
+
+impl GridFrame {
+    /// The frame of a grid of cell size at least `cell` over `points`.
+    pub fn new(points: &[Vec3], cell: f32) -> Result<GridFrame, GridError> {
+        if points.is_empty() {
+            return Err(GridError::Empty);
+        }
+        if !(cell.is_finite() && cell > 0.0) {
+            return Err(GridError::BadCell(cell));
+        }
+        if let Some(i) = points.iter().position(|p| !p.is_finite()) {
+            return Err(GridError::NonFinite(i));
+        }
+        let (min, max) = points
+            .par_iter()
+            .fold(
+                || (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
+                |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+            )
+            .reduce(
+                || (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
+                |a, b| (a.0.min(b.0), a.1.max(b.1)),
+            );
+        let extent = (max - min).max_element() as f64;
+        // Grow the cell when the extent would need more cells than the key holds; a cell is
+        // also kept above f32 resolution of the coordinates so that keys are stable.
+        let resolution =
+            (min.abs().max(max.abs()).max_element() as f64 * 1e-6).max(f64::MIN_POSITIVE);
+        let cell = (cell as f64)
+            .max(extent / MAX_CELLS_PER_AXIS)
+            .max(resolution) as f32;
+        let inv_cell = 1.0 / cell;
+        let dims_f = ((max - min) * inv_cell).floor() + Vec3::ONE;
+        let dims = [dims_f.x as i64, dims_f.y as i64, dims_f.z as i64];
+        Ok(GridFrame {
+            min,
+            cell,
+            inv_cell,
+            dims,
+        })
+    }
+
+    /// The cell holding `p` (clamped into the grid).
+    pub fn cell_of(&self, p: Vec3) -> [i64; 3] {
+        cell_coords(p, self.min, self.inv_cell, self.dims)
     }
 }
 

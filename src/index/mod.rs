@@ -5,7 +5,7 @@ pub mod bvh;
 pub mod grid;
 
 pub use bvh::Bvh;
-pub use grid::{Grid, GridError};
+pub use grid::{Grid, GridError, GridFrame};
 pub mod pyramid;
 
 pub use pyramid::Pyramid;
