@@ -131,3 +131,47 @@ pub struct HorizonPoint {
     pub t2: [f32; 4],
 }
 const _: () = assert!(std::mem::size_of::<HorizonPoint>() == 64);
+
+/// `GridParams` of shaders/grid.wgsl (a uniform): the CPU grid's frame, the hash table's size
+/// and, for the prefix sum, the length of the level scanned.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct GridParams {
+    pub min: [f32; 3],
+    pub inv_cell: f32,
+    pub dims: [u32; 3],
+    pub points: u32,
+    /// Slots of the hash table minus one (slots are a power of two).
+    pub mask: u32,
+    /// Workgroups along x of the 2-D dispatch.
+    pub groups_x: u32,
+    /// Elements of the scan level of this dispatch.
+    pub scan_len: u32,
+    pub _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<GridParams>() == 48);
+
+/// `NormalsParams` of shaders/normals.wgsl (a uniform).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct NormalsParams {
+    pub min: [f32; 3],
+    pub inv_cell: f32,
+    pub dims: [u32; 3],
+    /// Points of the whole cloud.
+    pub points: u32,
+    pub cell: f32,
+    /// Slots of the hash table minus one.
+    pub mask: u32,
+    /// Neighbours per point (normals_k - 1).
+    pub slots: u32,
+    /// Workgroups along x of the 2-D dispatch.
+    pub groups_x: u32,
+    /// First point (cell order) of this dispatch, and how many.
+    pub base: u32,
+    pub count: u32,
+    /// Rings of cells walked before every point is scanned (the CPU's `MAX_KNN_RINGS`).
+    pub max_rings: u32,
+    pub _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<NormalsParams>() == 64);

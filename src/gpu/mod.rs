@@ -8,7 +8,9 @@
 //! so in the report.
 
 pub mod gpu_data;
+pub mod grid;
 pub mod horizon;
+pub mod normals;
 pub mod paper;
 pub mod raycast;
 
@@ -48,6 +50,9 @@ pub enum GpuError {
     /// plan passes them on instead of falling back.
     #[error(transparent)]
     Ao(#[from] AoError),
+    /// A grid the input cannot have (empty, non-finite): the same on the CPU.
+    #[error(transparent)]
+    Grid(#[from] crate::index::GridError),
 }
 
 /// The process's GPU: adapter, device and queue, and the pipelines compiled for it.
@@ -61,6 +66,8 @@ pub struct GpuContext {
     paper: OnceLock<Result<paper::PaperPipeline, GpuError>>,
     raycast: OnceLock<Result<raycast::RayPipeline, GpuError>>,
     horizon: OnceLock<Result<horizon::HorizonPipeline, GpuError>>,
+    grid: OnceLock<Result<grid::GridPipeline, GpuError>>,
+    normals: OnceLock<Result<normals::NormalsPipeline, GpuError>>,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -129,6 +136,8 @@ impl GpuContext {
             paper: OnceLock::new(),
             raycast: OnceLock::new(),
             horizon: OnceLock::new(),
+            grid: OnceLock::new(),
+            normals: OnceLock::new(),
         })
     }
 
@@ -217,6 +226,28 @@ impl GpuContext {
             .map_err(Clone::clone)
     }
 
+    pub(crate) fn grid_pipeline(&self) -> Result<&grid::GridPipeline, GpuError> {
+        self.grid
+            .get_or_init(|| grid::GridPipeline::new(self))
+            .as_ref()
+            .map_err(Clone::clone)
+    }
+
+    pub(crate) fn normals_pipeline(&self) -> Result<&normals::NormalsPipeline, GpuError> {
+        self.normals
+            .get_or_init(|| normals::NormalsPipeline::new(self))
+            .as_ref()
+            .map_err(Clone::clone)
+    }
+
+    pub(crate) fn device(&self) -> &wgpu::Device {
+        &self.device
+    }
+
+    pub(crate) fn queue(&self) -> &wgpu::Queue {
+        &self.queue
+    }
+
     /// A compute pipeline of `entry` in the WGSL `source`, with bind group 0 of `uniform`
     /// (binding 0), `inputs` read-only storage buffers (1..) and one read-write output after
     /// them.
@@ -226,6 +257,21 @@ impl GpuContext {
         source: &str,
         entries: &[&str],
         inputs: u32,
+    ) -> Result<(wgpu::BindGroupLayout, Vec<wgpu::ComputePipeline>), GpuError> {
+        let mut storage = vec![true; inputs as usize];
+        storage.push(false);
+        self.compute_pipeline_with(label, source, entries, &storage)
+    }
+
+    /// Compute pipelines of `entries` in the WGSL `source`, with bind group 0 of a uniform
+    /// (binding 0) and one storage buffer per element of `read_only` (bindings 1..), read-only
+    /// where it says so.
+    pub(crate) fn compute_pipeline_with(
+        &self,
+        label: &str,
+        source: &str,
+        entries: &[&str],
+        read_only: &[bool],
     ) -> Result<(wgpu::BindGroupLayout, Vec<wgpu::ComputePipeline>), GpuError> {
         let device = &self.device;
         self.scoped(|| {
@@ -244,16 +290,12 @@ impl GpuContext {
                 count: None,
             };
             let mut layout_entries = vec![entry(0, wgpu::BufferBindingType::Uniform)];
-            for b in 1..=inputs {
+            for (b, &read_only) in read_only.iter().enumerate() {
                 layout_entries.push(entry(
-                    b,
-                    wgpu::BufferBindingType::Storage { read_only: true },
+                    b as u32 + 1,
+                    wgpu::BufferBindingType::Storage { read_only },
                 ));
             }
-            layout_entries.push(entry(
-                inputs + 1,
-                wgpu::BufferBindingType::Storage { read_only: false },
-            ));
             let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
                 label: Some(label),
                 entries: &layout_entries,
@@ -389,6 +431,91 @@ impl GpuContext {
         staging.unmap();
         stats.readback_seconds += t2.elapsed().as_secs_f64();
         Ok(bytes)
+    }
+
+    /// The 2-D workgroup grid `(x, y)` covering `invocations` in workgroups of `workgroup`,
+    /// each dimension under the device's limit.
+    pub(crate) fn workgroups_2d(
+        &self,
+        invocations: u64,
+        workgroup: u32,
+    ) -> Result<(u32, u32), GpuError> {
+        let groups = invocations.div_ceil(workgroup as u64).max(1);
+        let limit = self.max_workgroups_per_dimension().max(1) as u64;
+        let x = groups.min(limit);
+        let y = groups.div_ceil(x);
+        if y > limit {
+            return Err(GpuError::TooLarge(format!(
+                "{invocations} invocations exceed a {limit} x {limit} grid of workgroups"
+            )));
+        }
+        Ok((x as u32, y as u32))
+    }
+
+    /// Copies each `(buffer, bytes)` into a mappable buffer and reads them all back with one
+    /// submit and one wait.
+    pub(crate) fn read_buffers(
+        &self,
+        buffers: &[(&wgpu::Buffer, u64)],
+        stats: &mut GpuStats,
+    ) -> Result<Vec<Vec<u8>>, GpuError> {
+        let device = &self.device;
+        let t0 = std::time::Instant::now();
+        let staging = self.scoped(|| {
+            let mut encoder =
+                device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+            let staging: Vec<wgpu::Buffer> = buffers
+                .iter()
+                .map(|&(buffer, bytes)| {
+                    let size = bytes.max(4).next_multiple_of(4);
+                    let s = device.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some("readback"),
+                        size,
+                        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                        mapped_at_creation: false,
+                    });
+                    encoder.copy_buffer_to_buffer(buffer, 0, &s, 0, size);
+                    s
+                })
+                .collect();
+            self.queue.submit([encoder.finish()]);
+            Ok(staging)
+        })?;
+        let (tx, rx) = std::sync::mpsc::channel();
+        for (k, s) in staging.iter().enumerate() {
+            let tx = tx.clone();
+            s.map_async(wgpu::MapMode::Read, .., move |r| {
+                // The receiver waits below; if it is gone the job has already failed.
+                let _ = tx.send((k, r));
+            });
+        }
+        drop(tx);
+        self.wait()?;
+        for _ in 0..staging.len() {
+            rx.recv()
+                .map_err(|e| GpuError::Readback(e.to_string()))?
+                .1
+                .map_err(|e| {
+                    if self.is_lost() {
+                        GpuError::Lost(e.to_string())
+                    } else {
+                        GpuError::Readback(e.to_string())
+                    }
+                })?;
+        }
+        stats.kernel_seconds += t0.elapsed().as_secs_f64();
+        let t1 = std::time::Instant::now();
+        let mut out = Vec::with_capacity(staging.len());
+        for (s, &(_, bytes)) in staging.iter().zip(buffers) {
+            let view = s
+                .get_mapped_range(..bytes.max(4).next_multiple_of(4))
+                .map_err(|e| GpuError::Readback(e.to_string()))?;
+            out.push(view[..bytes as usize].to_vec());
+            drop(view);
+            s.unmap();
+        }
+        stats.readback_seconds += t1.elapsed().as_secs_f64();
+        Ok(out)
     }
 
     /// Runs `f` inside out-of-memory, validation and internal error scopes, so that what the

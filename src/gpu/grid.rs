@@ -1,0 +1,430 @@
+//! A uniform grid built on the GPU: drives `shaders/grid.wgsl`.
+//!
+//! The frame (origin, cell size, cells per axis) is the CPU grid's ([`GridFrame`]), computed
+//! here from the same bounding box, so every point lands in the same cell as on the CPU. The
+//! cells themselves are counted, ordered and filled on the device: cell coordinates per point,
+//! an open-addressing hash table of occupied cells (at least 2n slots, keyed by the full 3-D
+//! coordinate) with a count per cell, an exclusive prefix sum of the counts over all slots in
+//! as many levels of 256 as the table needs, and a scatter of the points into cell order.
+//!
+//! What comes out stays on the device for the normals kernel ([`DeviceGrid`]);
+//! [`DeviceGrid::read_back`] copies it to the host for tests and benches. Points within a cell
+//! are in the order the device's atomic counter handed out ranks: not the input order, and not
+//! the same from run to run (the CPU grid keeps input order within a cell). The set of points
+//! of each cell is the CPU's.
+//!
+//! Limits: every buffer is one binding, so a cloud must fit 16 bytes per point (and a table of
+//! up to 4n slots of 4 bytes) into `max_storage_buffer_binding_size`: 8M points on lavapipe's
+//! 128 MiB. Larger clouds get [`GpuError::TooLarge`] and the plan runs them on the CPU.
+
+use std::ops::Range;
+use std::time::Instant;
+
+use glam::Vec3;
+use rayon::prelude::*;
+use wgpu::util::DeviceExt;
+
+use super::gpu_data::GridParams;
+use super::{GpuContext, GpuError, GpuStats};
+use crate::index::GridFrame;
+
+/// Invocations per workgroup; `WORKGROUP` in shaders/grid.wgsl (also the scan's block).
+const WORKGROUP: u32 = 256;
+/// Smallest hash table: small clouds still get a table a scan level can cover.
+const MIN_SLOTS: u64 = 256;
+
+/// The compiled kernels of shaders/grid.wgsl and their bind group layout, made once per
+/// [`GpuContext`].
+pub struct GridPipeline {
+    layout: wgpu::BindGroupLayout,
+    cell_coords: wgpu::ComputePipeline,
+    insert: wgpu::ComputePipeline,
+    scan_blocks: wgpu::ComputePipeline,
+    add_block_sums: wgpu::ComputePipeline,
+    scatter: wgpu::ComputePipeline,
+}
+
+impl GridPipeline {
+    pub(crate) fn new(ctx: &GpuContext) -> Result<GridPipeline, GpuError> {
+        // Bindings 1..=8 of grid.wgsl: positions (read), then cells, owners, counts,
+        // placement, scan_data, scan_sums, sorted.
+        let (layout, pipelines) = ctx.compute_pipeline_with(
+            "grid.wgsl",
+            include_str!("../../shaders/grid.wgsl"),
+            &[
+                "cell_coords",
+                "insert",
+                "scan_blocks",
+                "add_block_sums",
+                "scatter",
+            ],
+            &[true, false, false, false, false, false, false, false],
+        )?;
+        let mut it = pipelines.into_iter();
+        match (it.next(), it.next(), it.next(), it.next(), it.next()) {
+            (
+                Some(cell_coords),
+                Some(insert),
+                Some(scan_blocks),
+                Some(add_block_sums),
+                Some(scatter),
+            ) => Ok(GridPipeline {
+                layout,
+                cell_coords,
+                insert,
+                scan_blocks,
+                add_block_sums,
+                scatter,
+            }),
+            _ => Err(GpuError::Internal("grid pipelines missing".into())),
+        }
+    }
+}
+
+/// A grid on the device (buffers of one job), as shaders/normals.wgsl reads it.
+pub struct DeviceGrid {
+    pub frame: GridFrame,
+    pub points: u32,
+    /// Slots of the hash table (a power of two).
+    pub slots: u32,
+    /// Occupied cells.
+    pub occupied: u32,
+    /// Per point (input order): its cell's coordinates, `vec4<u32>`.
+    pub(crate) cells: wgpu::Buffer,
+    /// Per slot: 0, or the input index + 1 of the point that claimed it.
+    pub(crate) owners: wgpu::Buffer,
+    /// Per slot: its cell's points; one more word: the occupied cells.
+    pub(crate) counts: wgpu::Buffer,
+    /// Per slot: its cell's first point in cell order.
+    pub(crate) starts: wgpu::Buffer,
+    /// Per point in cell order: the position's bits and the input index, `vec4<u32>`.
+    pub(crate) sorted: wgpu::Buffer,
+}
+
+/// A [`DeviceGrid`] copied to the host.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GridCells {
+    pub frame: GridFrame,
+    /// The occupied cells (in the hash table's slot order): coordinates and their points'
+    /// range in `sorted` / `order`.
+    pub cells: Vec<([u32; 3], Range<u32>)>,
+    /// Positions in cell order.
+    pub sorted: Vec<Vec3>,
+    /// Input index of each point in cell order.
+    pub order: Vec<u32>,
+}
+
+/// The input positions on the device, as `vec4<f32>` (the w is unused).
+pub(crate) fn upload_positions(
+    ctx: &GpuContext,
+    points: &[Vec3],
+    stats: &mut GpuStats,
+) -> Result<wgpu::Buffer, GpuError> {
+    let t0 = Instant::now();
+    check_fits(ctx, points.len())?;
+    let padded: Vec<[f32; 4]> = points
+        .par_iter()
+        .map(|p| p.extend(0.0).to_array())
+        .collect();
+    let buffer = ctx.scoped(|| {
+        Ok(ctx
+            .device()
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("positions"),
+                contents: bytemuck::cast_slice(&padded),
+                usage: wgpu::BufferUsages::STORAGE,
+            }))
+    })?;
+    stats.upload_seconds += t0.elapsed().as_secs_f64();
+    Ok(buffer)
+}
+
+/// Slots of the hash table for `n` points: a power of two, at least twice `n`, so that linear
+/// probing stays short (load factor at most 1/2).
+fn table_slots(n: usize) -> u64 {
+    ((2 * n as u64).max(MIN_SLOTS)).next_power_of_two()
+}
+
+/// Refuses a cloud whose buffers would not fit one binding each.
+fn check_fits(ctx: &GpuContext, n: usize) -> Result<(), GpuError> {
+    let largest = (n as u64 * 16).max(table_slots(n) * 4 + 4);
+    if largest > ctx.max_binding_bytes() || n >= u32::MAX as usize / 2 {
+        return Err(GpuError::TooLarge(format!(
+            "{n} points need {largest}-byte grid buffers, over the {}-byte binding limit",
+            ctx.max_binding_bytes()
+        )));
+    }
+    Ok(())
+}
+
+/// Builds the grid of `frame` over the `n` points in `positions` (see [`upload_positions`]).
+pub(crate) fn build_on_device(
+    ctx: &GpuContext,
+    positions: &wgpu::Buffer,
+    n: usize,
+    frame: GridFrame,
+    stats: &mut GpuStats,
+) -> Result<DeviceGrid, GpuError> {
+    check_fits(ctx, n)?;
+    let pipeline = ctx.grid_pipeline()?;
+    let device = ctx.device();
+    let t0 = Instant::now();
+    let slots = table_slots(n);
+    let storage = |label: &str, bytes: u64| {
+        device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.max(4),
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    };
+    let base = GridParams {
+        min: frame.min.to_array(),
+        inv_cell: frame.inv_cell,
+        dims: frame.dims.map(|d| d as u32),
+        points: n as u32,
+        mask: (slots - 1) as u32,
+        groups_x: 0,
+        scan_len: 0,
+        _pad: 0,
+    };
+    let grid = ctx.scoped(|| {
+        // New buffers are zeroed by wgpu: empty slots, zero counts.
+        let cells = storage("cells", n as u64 * 16);
+        let owners = storage("owners", slots * 4);
+        let counts = storage("counts", slots * 4 + 4);
+        let placement = storage("placement", n as u64 * 8);
+        let sorted = storage("sorted", n as u64 * 16);
+        // The scan's levels: the slots, then one sum per 256, down to one block; the last
+        // level's block total (n) goes to `total`.
+        let mut levels = vec![(storage("starts", slots * 4), slots)];
+        while let Some(&(_, len)) = levels.last() {
+            if len <= WORKGROUP as u64 {
+                break;
+            }
+            let next = len.div_ceil(WORKGROUP as u64);
+            levels.push((storage("scan level", next * 4), next));
+        }
+        let total = storage("scan total", 4);
+
+        let mut encoder = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+            label: Some("grid build"),
+        });
+        let step = |encoder: &mut wgpu::CommandEncoder,
+                    entry: &wgpu::ComputePipeline,
+                    invocations: u64,
+                    scan_len: u64,
+                    scan: (&wgpu::Buffer, &wgpu::Buffer)|
+         -> Result<(), GpuError> {
+            let (gx, gy) = ctx.workgroups_2d(invocations, WORKGROUP)?;
+            let params = GridParams {
+                groups_x: gx,
+                scan_len: scan_len as u32,
+                ..base
+            };
+            let uniform = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some("grid params"),
+                contents: bytemuck::bytes_of(&params),
+                usage: wgpu::BufferUsages::UNIFORM,
+            });
+            let buffers = [
+                &uniform, positions, &cells, &owners, &counts, &placement, scan.0, scan.1, &sorted,
+            ];
+            let entries: Vec<wgpu::BindGroupEntry> = buffers
+                .iter()
+                .enumerate()
+                .map(|(b, buf)| wgpu::BindGroupEntry {
+                    binding: b as u32,
+                    resource: buf.as_entire_binding(),
+                })
+                .collect();
+            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: None,
+                layout: &pipeline.layout,
+                entries: &entries,
+            });
+            // One pass per step: passes are ordered, and each sees the previous one's writes.
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: None,
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(entry);
+            pass.set_bind_group(0, &bind_group, &[]);
+            pass.dispatch_workgroups(gx, gy, 1);
+            Ok(())
+        };
+        let level0 = (&levels[0].0, &total);
+        step(&mut encoder, &pipeline.cell_coords, n as u64, 0, level0)?;
+        step(&mut encoder, &pipeline.insert, n as u64, 0, level0)?;
+        // The counts become level 0 of the scan (and stay as each cell's length).
+        encoder.copy_buffer_to_buffer(&counts, 0, &levels[0].0, 0, slots * 4);
+        // Up the levels: each block's exclusive sums in place, its total one level up.
+        for l in 0..levels.len() {
+            let sums = levels.get(l + 1).map_or(&total, |next| &next.0);
+            let len = levels[l].1;
+            step(
+                &mut encoder,
+                &pipeline.scan_blocks,
+                len,
+                len,
+                (&levels[l].0, sums),
+            )?;
+        }
+        // Down again: every element gets the sum of the blocks before its own.
+        for l in (0..levels.len().saturating_sub(1)).rev() {
+            let len = levels[l].1;
+            step(
+                &mut encoder,
+                &pipeline.add_block_sums,
+                len,
+                len,
+                (&levels[l].0, &levels[l + 1].0),
+            )?;
+        }
+        step(&mut encoder, &pipeline.scatter, n as u64, 0, level0)?;
+        ctx.queue().submit([encoder.finish()]);
+        let mut levels = levels.into_iter();
+        let starts = levels
+            .next()
+            .map(|(b, _)| b)
+            .ok_or_else(|| GpuError::Internal("no scan level".into()))?;
+        Ok(DeviceGrid {
+            frame,
+            points: n as u32,
+            slots: slots as u32,
+            occupied: 0,
+            cells,
+            owners,
+            counts,
+            starts,
+            sorted,
+        })
+    })?;
+    stats.upload_seconds += t0.elapsed().as_secs_f64();
+    // The occupied-cell count (the last word of `counts`) decides the k-nearest grid's cell
+    // size; reading it also waits for the build.
+    let counter = read_counter(ctx, &grid.counts, slots * 4, stats)?;
+    Ok(DeviceGrid {
+        occupied: counter,
+        ..grid
+    })
+}
+
+/// The word at byte `offset` of `buffer`.
+fn read_counter(
+    ctx: &GpuContext,
+    buffer: &wgpu::Buffer,
+    offset: u64,
+    stats: &mut GpuStats,
+) -> Result<u32, GpuError> {
+    let device = ctx.device();
+    let word = ctx.scoped(|| {
+        let word = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("counter"),
+            size: 4,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut encoder =
+            device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        encoder.copy_buffer_to_buffer(buffer, offset, &word, 0, 4);
+        ctx.queue().submit([encoder.finish()]);
+        Ok(word)
+    })?;
+    let bytes = ctx.read_buffers(&[(&word, 4)], stats)?;
+    bytes
+        .first()
+        .and_then(|b| b.get(..4))
+        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .ok_or_else(|| GpuError::Readback("counter".into()))
+}
+
+impl DeviceGrid {
+    /// The grid copied to the host.
+    pub fn read_back(&self, ctx: &GpuContext, stats: &mut GpuStats) -> Result<GridCells, GpuError> {
+        let n = self.points as u64;
+        let slots = self.slots as u64;
+        let bytes = ctx.read_buffers(
+            &[
+                (&self.cells, n * 16),
+                (&self.owners, slots * 4),
+                (&self.counts, slots * 4),
+                (&self.starts, slots * 4),
+                (&self.sorted, n * 16),
+            ],
+            stats,
+        )?;
+        let [cells, owners, counts, starts, sorted] = bytes.as_slice() else {
+            return Err(GpuError::Readback("grid buffers".into()));
+        };
+        let cells: Vec<[u32; 4]> = bytemuck::pod_collect_to_vec(cells);
+        let owners: Vec<u32> = bytemuck::pod_collect_to_vec(owners);
+        let counts: Vec<u32> = bytemuck::pod_collect_to_vec(counts);
+        let starts: Vec<u32> = bytemuck::pod_collect_to_vec(starts);
+        let sorted: Vec<[u32; 4]> = bytemuck::pod_collect_to_vec(sorted);
+        let mut occupied = Vec::new();
+        for s in 0..slots as usize {
+            if owners[s] == 0 {
+                continue;
+            }
+            let owner = cells
+                .get(owners[s] as usize - 1)
+                .ok_or_else(|| GpuError::Readback(format!("slot {s}: owner out of range")))?;
+            occupied.push((
+                [owner[0], owner[1], owner[2]],
+                starts[s]..starts[s] + counts[s],
+            ));
+        }
+        Ok(GridCells {
+            frame: self.frame,
+            cells: occupied,
+            sorted: sorted
+                .iter()
+                .map(|v| {
+                    Vec3::new(
+                        f32::from_bits(v[0]),
+                        f32::from_bits(v[1]),
+                        f32::from_bits(v[2]),
+                    )
+                })
+                .collect(),
+            order: sorted.iter().map(|v| v[3]).collect(),
+        })
+    }
+}
+
+/// Builds the grid of cell size at least `cell` over `points` on the GPU (the CPU grid's
+/// frame, [`GridFrame::new`]) and copies it back: what tests compare with the CPU grid.
+pub fn grid_cells(
+    ctx: &GpuContext,
+    points: &[Vec3],
+    cell: f32,
+) -> Result<(GridCells, GpuStats), GpuError> {
+    let frame = GridFrame::new(points, cell)?;
+    let mut stats = GpuStats::default();
+    let positions = upload_positions(ctx, points, &mut stats)?;
+    let grid = build_on_device(ctx, &positions, points.len(), frame, &mut stats)?;
+    let cells = grid.read_back(ctx, &mut stats)?;
+    stats.chunks = 1;
+    Ok((cells, stats))
+}
+
+/// Builds the grid of cell size at least `cell` over `points` on the GPU and waits for it,
+/// reading back only the occupied-cell count (what the normals path does before its kernel):
+/// for benches.
+pub fn build_and_wait(
+    ctx: &GpuContext,
+    points: &[Vec3],
+    cell: f32,
+) -> Result<(usize, GpuStats), GpuError> {
+    let frame = GridFrame::new(points, cell)?;
+    let mut stats = GpuStats::default();
+    let positions = upload_positions(ctx, points, &mut stats)?;
+    let grid = build_on_device(ctx, &positions, points.len(), frame, &mut stats)?;
+    stats.chunks = 1;
+    Ok((grid.occupied as usize, stats))
+}
