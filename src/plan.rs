@@ -411,6 +411,9 @@ fn bake_into(
     };
     let mut index: Option<Index> = None;
     let mut spacing: Option<f32> = None;
+    // Decided once, before the first stage that may run on the GPU (PCA normals, then the
+    // estimator), so that opening the device (once per process) is timed as neither.
+    let selection = gpu::select(opts.device, opts.method, n);
 
     for stage in &plan.stages {
         match stage {
@@ -434,17 +437,43 @@ fn bake_into(
                         d.insert("fallbacks".into(), fallbacks.into());
                     }
                     source => {
+                        let fill = source == NormalSource::FillMissing;
+                        if let gpu::Selection::Gpu(ctx) = &selection {
+                            match gpu_pca_normals(
+                                ctx,
+                                &positions,
+                                &mut normals,
+                                fill,
+                                opts,
+                                observer,
+                                d,
+                            ) {
+                                Ok(()) => return Ok(()),
+                                // Bad parameters, a bad input or a cancel: the same on the CPU.
+                                Err(gpu::GpuError::Ao(e)) => return Err(e.into()),
+                                Err(gpu::GpuError::Grid(e)) => return Err(e.into()),
+                                Err(e) => {
+                                    tracing::warn!(error = %e, adapter = ctx.adapter_name(), "GPU normals failed: estimating them on the CPU");
+                                    d.insert(
+                                        "fallback".into(),
+                                        format!("{e}: ran on the CPU").into(),
+                                    );
+                                }
+                            }
+                        } else if let gpu::Selection::Cpu { note: Some(note) } = &selection {
+                            d.insert("fallback".into(), note.clone().into());
+                        }
+                        d.insert("device".into(), "cpu".into());
                         let t0 = Instant::now();
                         let grid = spacing::knn_grid(&positions, opts.normals_k)?;
                         let mut pca = normals::pca::pca_normals(&grid, opts.normals_k);
                         d.insert("pca_seconds".into(), t0.elapsed().as_secs_f64().into());
-                        let fixed: Option<Vec<bool>> =
-                            (source == NormalSource::FillMissing).then(|| {
-                                grid.order()
-                                    .iter()
-                                    .map(|&i| normals[i as usize] != Vec3::ZERO)
-                                    .collect()
-                            });
+                        let fixed: Option<Vec<bool>> = fill.then(|| {
+                            grid.order()
+                                .iter()
+                                .map(|&i| normals[i as usize] != Vec3::ZERO)
+                                .collect()
+                        });
                         if let Some(fixed) = &fixed {
                             for (j, &i) in grid.order().iter().enumerate() {
                                 if fixed[j] {
@@ -530,9 +559,6 @@ fn bake_into(
         }
     }
 
-    // Decided before the stage so that opening the device (once per process) is not timed as
-    // the first job's AO.
-    let selection = gpu::select(opts.device, opts.method, n);
     let mut device_used = None;
     let mut ao_values = run_stage(report, StageName::Ao, observer, |d| {
         if let gpu::Selection::Gpu(ctx) = &selection {
@@ -657,6 +683,57 @@ fn bake_into(
         bent_normals,
         report: report.clone(),
     })
+}
+
+/// PCA normals on the GPU (shaders/grid.wgsl and shaders/normals.wgsl), oriented on the CPU
+/// as the CPU path orients its own; `normals` is written only when everything succeeded, so
+/// a failure leaves it for the CPU path. `fill`: keep the non-zero given normals and orient the
+/// estimated ones to agree with them.
+fn gpu_pca_normals(
+    ctx: &gpu::GpuContext,
+    positions: &[Vec3],
+    normals: &mut [Vec3],
+    fill: bool,
+    opts: &BakeOptions,
+    observer: &dyn Observer,
+    d: &mut Details,
+) -> Result<(), gpu::GpuError> {
+    let t0 = Instant::now();
+    let (mut pca, stats) = gpu::normals::pca_normals(ctx, positions, opts.normals_k, observer)?;
+    let pca_seconds = t0.elapsed().as_secs_f64();
+    let fixed: Option<Vec<bool>> = fill.then(|| normals.iter().map(|n| *n != Vec3::ZERO).collect());
+    if let Some(fixed) = &fixed {
+        for (i, &keep) in fixed.iter().enumerate() {
+            if keep {
+                pca.normals[i] = normals[i];
+            }
+        }
+        d.insert(
+            "estimated".into(),
+            fixed.iter().filter(|f| !**f).count().into(),
+        );
+    }
+    let t0 = Instant::now();
+    orient_normals(
+        positions,
+        &mut pca.normals,
+        &pca.neighbours,
+        pca.k,
+        fixed.as_deref(),
+    );
+    d.insert("pca_seconds".into(), pca_seconds.into());
+    d.insert("orient_seconds".into(), t0.elapsed().as_secs_f64().into());
+    normals.copy_from_slice(&pca.normals);
+    d.insert("estimator".into(), "pca".into());
+    d.insert("k".into(), opts.normals_k.into());
+    d.insert("device".into(), "gpu".into());
+    d.insert("adapter".into(), ctx.adapter_name().into());
+    d.insert("cells".into(), pca.cells.into());
+    d.insert("chunks".into(), stats.chunks.into());
+    d.insert("upload_seconds".into(), stats.upload_seconds.into());
+    d.insert("kernel_seconds".into(), stats.kernel_seconds.into());
+    d.insert("readback_seconds".into(), stats.readback_seconds.into());
+    Ok(())
 }
 
 fn scatter(order: &[u32], sorted: &[Vec3], out: &mut [Vec3]) {

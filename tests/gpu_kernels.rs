@@ -1,5 +1,5 @@
 //! The GPU grid build (shaders/grid.wgsl) and PCA normals (shaders/normals.wgsl) against the
-//! CPU's grid and normals.
+//! CPU's grid and normals, and the plan running them when the job's device is the GPU.
 //!
 //! Tests that need an adapter skip, saying so, only when there is none at all (CI installs
 //! lavapipe, so they run there). naga validation of these shaders is tests/gpu.rs's
@@ -11,13 +11,17 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use aobake::ao::Method;
 use aobake::geometry::{sampling, spacing};
 use aobake::gpu::{self, GpuContext, GpuError};
 use aobake::index::Grid;
 use aobake::normals::orient::orient_normals;
 use aobake::normals::pca;
+use aobake::options::DeviceChoice;
+use aobake::plan::{bake, BakeOptions, Baked};
 use aobake::progress::Silent;
-use glam::Vec3;
+use common::scenes;
+use glam::{DVec3, Vec3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -439,4 +443,69 @@ fn a_lost_device_fails_the_gpu_normals_cleanly() {
         matches!(r, Err(GpuError::Lost(_) | GpuError::Validation(_))),
         "{r:?}"
     );
+}
+
+fn bake_points(points: &[Vec3], device: DeviceChoice, method: Method) -> Baked {
+    let world: Vec<DVec3> = points.iter().map(|p| p.as_dvec3()).collect();
+    let opts = BakeOptions {
+        method,
+        device,
+        ..Default::default()
+    };
+    bake(scenes::cloud(world, None), &opts, &Silent).unwrap()
+}
+
+fn stage<'a>(b: &'a Baked, name: &str) -> &'a serde_json::Map<String, serde_json::Value> {
+    &b.report
+        .stages
+        .iter()
+        .find(|s| s.name == name)
+        .unwrap_or_else(|| panic!("no {name} stage"))
+        .details
+}
+
+#[test]
+fn the_plan_estimates_normals_on_the_gpu_with_the_ao() {
+    let Some(ctx) = gpu() else { return };
+    let points = bunny_points(20_000, 5);
+    for method in [Method::Paper, Method::Horizon] {
+        let on_gpu = bake_points(&points, DeviceChoice::Gpu, method);
+        let on_cpu = bake_points(&points, DeviceChoice::Cpu, method);
+        let normals = stage(&on_gpu, "normals");
+        assert_eq!(normals["device"], "gpu", "{normals:?}");
+        assert_eq!(normals["adapter"], ctx.adapter_name());
+        assert!(!normals.contains_key("fallback"));
+        assert_eq!(stage(&on_cpu, "normals")["device"], "cpu");
+        assert_eq!(on_gpu.report.device, ctx.describe());
+        let flipped = on_gpu
+            .normals
+            .iter()
+            .zip(&on_cpu.normals)
+            .filter(|(a, b)| a.dot(**b) <= 0.0)
+            .count();
+        let diffs: Vec<f32> = on_gpu
+            .ao
+            .iter()
+            .zip(&on_cpu.ao)
+            .map(|(a, b)| (a - b).abs())
+            .collect();
+        let mean = diffs.iter().sum::<f32>() / diffs.len() as f32;
+        let over = diffs.iter().filter(|d| **d > 1e-3).count();
+        eprintln!(
+            "{}: {flipped} normals flipped, mean |d ao| {mean:e}, {over} points over 1e-3",
+            method.name()
+        );
+        assert!(
+            flipped as f64 <= 0.001 * points.len() as f64,
+            "{flipped} flipped"
+        );
+        // The estimators' own GPU tolerances assume the same normals; these differ by f32
+        // rounding (and a rare flip), so AO is compared as a whole.
+        assert!(mean <= 1e-3, "{}: mean {mean}", method.name());
+        assert!(
+            over as f64 <= 0.01 * points.len() as f64,
+            "{}: {over}",
+            method.name()
+        );
+    }
 }
