@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # The GPU path on a machine with a real GPU (issue 5): checks parity with the CPU on that GPU
-# (tests/gpu.rs) and times the paper table (10k..300k points) and horizon and raycast bakes on
+# (tests/gpu.rs: the estimators; tests/gpu_kernels.rs: the grid build and PCA normals) and times the paper table (10k..300k points) and horizon and raycast bakes on
 # --device gpu and --device cpu. Everything it prints is also written under ${OUT:-bench-out}/.
 #
 # The device machine reaches no registry, so the binaries are built here first:
-#   bash scripts/device_bench.sh build   # here: release aobake and tests/gpu.rs, stripped, into
+#   bash scripts/device_bench.sh build   # here: release aobake and the GPU tests, stripped, into
 #                                        # target/device-bench/ (carry that path to the device)
 #   bash scripts/device_bench.sh run     # there: needs only the GPU's Vulkan driver
 # `run` without target/device-bench/ builds with cargo (for a machine that has the crates).
@@ -17,14 +17,17 @@ export CARGO_TERM_COLOR=never
 if [ "$mode" = build ] || [ ! -x "$bin/aobake" ]; then
   echo "== build (release)"
   cargo build --release --bin aobake 2>&1 | tail -1
-  test_bin=$(cargo test --release --test gpu --no-run --message-format=json 2>/dev/null \
-    | grep '"kind":\["test"\]' | grep '"name":"gpu"' \
-    | sed -n 's/.*"executable":"\([^"]*\)".*/\1/p' | tail -1)
-  [ -n "$test_bin" ] || { echo "no test binary for tests/gpu.rs"; exit 1; }
   mkdir -p "$bin"
+  for t in gpu gpu_kernels; do
+    test_bin=$(cargo test --release --test "$t" --no-run --message-format=json 2>/dev/null \
+      | grep '"kind":\["test"\]' | grep "\"name\":\"$t\"" \
+      | sed -n 's/.*"executable":"\([^"]*\)".*/\1/p' | tail -1)
+    [ -n "$test_bin" ] || { echo "no test binary for tests/$t.rs"; exit 1; }
+    cp "$test_bin" "$bin/$t-tests"
+    strip "$bin/$t-tests" 2>/dev/null || true
+  done
   cp target/release/aobake "$bin/aobake"
-  cp "$test_bin" "$bin/gpu-tests"
-  strip "$bin/aobake" "$bin/gpu-tests" 2>/dev/null || true
+  strip "$bin/aobake" 2>/dev/null || true
   du -sh "$bin"
   [ "$mode" = build ] && exit 0
 fi
@@ -43,14 +46,20 @@ export WGPU_BACKEND=vulkan
   ls /usr/share/vulkan/icd.d/ /etc/vulkan/icd.d/ 2>/dev/null || true
 } 2>&1 | tee "$out/machine.txt"
 
-echo "== parity on this GPU (tests/gpu.rs)"
+echo "== parity on this GPU (tests/gpu.rs, tests/gpu_kernels.rs)"
 # From the checkout's root: the tests find assets/ and shaders/ relative to it.
-AOBAKE_BIN="$bin/aobake" "$bin/gpu-tests" --nocapture --test-threads=1 2>&1 | tee "$out/parity.txt" \
-  | grep -E 'test result|outside the tolerance|differ|skipping|panicked|FAILED' || true
-grep -q 'test result: ok' "$out/parity.txt" || { echo "parity tests failed: see $out/parity.txt"; exit 1; }
+: > "$out/parity.txt"
+for t in gpu gpu_kernels; do
+  AOBAKE_BIN="$bin/aobake" "$bin/$t-tests" --nocapture --test-threads=1 2>&1 | tee -a "$out/parity.txt" \
+    | grep -E 'test result|outside the tolerance|differ|within|flipped|point the same way|skipping|panicked|FAILED' || true
+done
+[ "$(grep -c 'test result: ok' "$out/parity.txt")" -eq 2 ] || { echo "parity tests failed: see $out/parity.txt"; exit 1; }
 if grep -q 'skipping' "$out/parity.txt"; then
   echo "no adapter was found: the GPU numbers below would be the CPU's"; exit 1
 fi
+
+echo "== grid build and PCA normals (aobake bench normals)"
+"$bin/aobake" bench normals --sizes 10000,50000,100000,300000,1000000 --runs 5 2>&1 | tee "$out/normals.md"
 
 for device in gpu cpu; do
   echo "== paper table, --device $device"

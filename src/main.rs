@@ -174,6 +174,24 @@ struct BakeArgs {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// The GPU grid build and PCA normals (shaders/grid.wgsl, shaders/normals.wgsl) against
+    /// the CPU's: a mesh sampled to several sizes, median time of each, the GPU's including
+    /// upload and readback. The CPU columns run without a GPU.
+    Normals {
+        #[arg(long, default_value = "assets/bunny.ply")]
+        model: PathBuf,
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "10000,50000,100000,300000"
+        )]
+        sizes: Vec<usize>,
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
+        /// Neighbours per point (`--normals-k`).
+        #[arg(long, default_value_t = aobake::normals::DEFAULT_PCA_K)]
+        k: usize,
+    },
     /// Raycast throughput: occlusion rays per second against a mesh (BVH built before the
     /// clock starts), the figure compared with Embree by scripts/bench_embree.py.
     Rays {
@@ -268,6 +286,12 @@ fn main() -> ExitCode {
             radius,
             runs,
         }) => bench_rays(&model, points, rays, &radius, runs),
+        Command::Bench(BenchCommand::Normals {
+            model,
+            sizes,
+            runs,
+            k,
+        }) => bench_normals(&model, &sizes, runs, k),
         Command::Bench(BenchCommand::Accuracy {
             out,
             models,
@@ -481,6 +505,73 @@ fn bench_paper_table(
         );
     }
     let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}
+
+fn bench_normals(model: &Path, sizes: &[usize], runs: usize, k: usize) -> anyhow::Result<()> {
+    use aobake::geometry::{sampling::sample_mesh, spacing};
+    let scene = aobake::io::read_path(model)?;
+    if !scene.is_mesh() {
+        bail!("{}: the normals bench samples a mesh", model.display());
+    }
+    if !(3..=64).contains(&k) {
+        bail!("k must be in 3..=64, got {k}");
+    }
+    let ctx = match aobake::gpu::GpuContext::shared() {
+        Ok(ctx) => Some(ctx),
+        Err(e) => {
+            eprintln!("aobake: {e}: GPU columns left empty");
+            None
+        }
+    };
+    let device = ctx.as_ref().map_or("none".to_string(), |c| c.describe());
+    println!(
+        "aobake bench normals: {} sampled, k = {k}, {} threads, median of {runs} runs; GPU: {device}",
+        model.display(),
+        rayon::current_num_threads()
+    );
+    println!();
+    println!(
+        "| points | grid cpu (ms) | grid gpu (ms) | pca normals cpu (ms) | pca normals gpu (ms) |"
+    );
+    println!("|---:|---:|---:|---:|---:|");
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).map_or(f64::NAN, |s| s * 1e3)
+    };
+    for &n in sizes {
+        let points = sample_mesh(&scene, n, 1)?.positions;
+        let cell = spacing::knn_cell_guess(&points).unwrap_or(1.0);
+        let (mut grid_cpu, mut grid_gpu, mut pca_cpu, mut pca_gpu) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..runs.max(1) {
+            let t = Instant::now();
+            let grid = aobake::index::Grid::build(&points, cell)?;
+            grid_cpu.push(t.elapsed().as_secs_f64());
+            drop(grid);
+            let t = Instant::now();
+            let grid = spacing::knn_grid(&points, k)?;
+            let normals = aobake::normals::pca::pca_normals(&grid, k);
+            pca_cpu.push(t.elapsed().as_secs_f64());
+            drop(normals);
+            if let Some(ctx) = &ctx {
+                let t = Instant::now();
+                let (_, stats) = aobake::gpu::grid::build_and_wait(ctx, &points, cell)?;
+                grid_gpu.push(t.elapsed().as_secs_f64());
+                tracing::debug!(?stats, "GPU grid build");
+                let t = Instant::now();
+                aobake::gpu::normals::pca_normals(ctx, &points, k, &Silent)?;
+                pca_gpu.push(t.elapsed().as_secs_f64());
+            }
+        }
+        println!(
+            "| {n} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            median(grid_cpu),
+            median(grid_gpu),
+            median(pca_cpu),
+            median(pca_gpu)
+        );
+    }
     Ok(())
 }
 

@@ -192,6 +192,10 @@ fn the_gpu_prefix_sum_covers_millions_of_slots() {
     // 1.1M points: 4M slots, three levels of 256 above them.
     let points = random_points(1_100_000, 11, 1.0, Vec3::ZERO);
     assert_grid_matches("1.1M points", &ctx, &points, 0.004);
+    // A real surface at the k-nearest grid's cell: a handful of points per cell.
+    let bunny = bunny_points(300_000, 2);
+    let cell = spacing::knn_cell_guess(&bunny).unwrap();
+    assert_grid_matches("bunny 300k", &ctx, &bunny, cell);
 }
 
 /// Angle in degrees between two unoriented normals, in f64 and by atan2 (acos of an f32 dot

@@ -304,8 +304,13 @@ pub(crate) fn build_on_device(
     })?;
     stats.upload_seconds += t0.elapsed().as_secs_f64();
     // The occupied-cell count (the last word of `counts`) decides the k-nearest grid's cell
-    // size; reading it also waits for the build.
-    let counter = read_counter(ctx, &grid.counts, slots * 4, stats)?;
+    // size; reading it also waits for the build, so all of it counts as kernel time (a
+    // software driver may run the work in the copy's submit or in the error scopes' pops).
+    let t1 = Instant::now();
+    let mut waited = GpuStats::default();
+    let counter = read_counter(ctx, &grid.counts, slots * 4, &mut waited)?;
+    stats.kernel_seconds += t1.elapsed().as_secs_f64() - waited.readback_seconds;
+    stats.readback_seconds += waited.readback_seconds;
     Ok(DeviceGrid {
         occupied: counter,
         ..grid
