@@ -5,8 +5,8 @@
 //   insert        per point: find or claim its cell's slot in an open-addressing hash table of
 //                 2^b >= 2n slots keyed by the 3-D cell coordinate, count the cell (histogram
 //                 with atomics) and keep the point's rank among the cell's points;
-//   scan_blocks / add_block_sums   exclusive prefix sum of the slot counts, 256 per workgroup,
-//                 one level per 256x fewer elements, for any number of slots;
+//   scan_blocks / add_block_sums   exclusive prefix sum of the slot counts, 4096 per
+//                 workgroup, one level per 4096x fewer elements, for any number of slots;
 //   scatter       per point: write it at its cell's start plus its rank.
 //
 // Why a hash table and not a dense array over the bounding box: a surface sampled at spacing s
@@ -35,6 +35,9 @@ struct GridParams {
 }
 
 const WORKGROUP: u32 = 256u;
+// Elements of one scan level each invocation sums serially, and per workgroup.
+const SCAN_PER_INVOCATION: u32 = 16u;
+const SCAN_BLOCK: u32 = 4096u;
 
 @group(0) @binding(0) var<uniform> params: GridParams;
 @group(0) @binding(1) var<storage, read> positions: array<vec4<f32>>;
@@ -49,7 +52,7 @@ const WORKGROUP: u32 = 256u;
 // This scan level's elements (level 0: the slot counts, then their exclusive prefix sums, that
 // is each cell's first point).
 @group(0) @binding(6) var<storage, read_write> scan_data: array<u32>;
-// The next level: one sum per block of 256 of this level.
+// The next level: one sum per block of SCAN_BLOCK of this level.
 @group(0) @binding(7) var<storage, read_write> scan_sums: array<u32>;
 // Per point in cell order: the position's bits and the input index.
 @group(0) @binding(8) var<storage, read_write> sorted: array<vec4<u32>>;
@@ -121,18 +124,25 @@ fn insert(
     placement[i] = vec2<u32>(slot, rank);
 }
 
-// Exclusive prefix sum of each block of 256 elements in place (Hillis-Steele in workgroup
-// memory), and the block's total into scan_sums.
+// Exclusive prefix sum of each block of SCAN_BLOCK elements in place, and the block's total
+// into scan_sums. Each invocation scans SCAN_PER_INVOCATION consecutive elements on its own,
+// then the workgroup scans the 256 invocation totals (Hillis-Steele in workgroup memory): 16
+// barriers per 4096 elements rather than per 256, which matters where a barrier is expensive
+// (lavapipe switches every invocation's coroutine at each one).
 @compute @workgroup_size(256)
 fn scan_blocks(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(local_invocation_index) local: u32,
 ) {
     let block = wg.y * params.groups_x + wg.x;
-    let i = block * WORKGROUP + local;
+    let first = block * SCAN_BLOCK + local * SCAN_PER_INVOCATION;
+    var before: array<u32, 16>;
     var own = 0u;
-    if (i < params.scan_len) {
-        own = scan_data[i];
+    for (var e = 0u; e < SCAN_PER_INVOCATION; e += 1u) {
+        before[e] = own;
+        if (first + e < params.scan_len) {
+            own += scan_data[first + e];
+        }
     }
     partial[local] = own;
     workgroupBarrier();
@@ -145,27 +155,29 @@ fn scan_blocks(
         partial[local] = partial[local] + left;
         workgroupBarrier();
     }
-    if (i < params.scan_len) {
-        scan_data[i] = partial[local] - own;
+    let base = partial[local] - own;
+    for (var e = 0u; e < SCAN_PER_INVOCATION; e += 1u) {
+        if (first + e < params.scan_len) {
+            scan_data[first + e] = base + before[e];
+        }
     }
     // Only real blocks: a 2-D dispatch may round up past the last one, and an out-of-range
     // write is clamped onto the last element by the bounds checks, not dropped.
-    if (local == WORKGROUP - 1u && block * WORKGROUP < params.scan_len) {
+    if (local == WORKGROUP - 1u && block * SCAN_BLOCK < params.scan_len) {
         scan_sums[block] = partial[local];
     }
 }
 
 // Adds to every element of a level the exclusive prefix sum of its block (the next level,
-// already scanned).
+// already scanned); one invocation per element.
 @compute @workgroup_size(256)
 fn add_block_sums(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(local_invocation_index) local: u32,
 ) {
-    let block = wg.y * params.groups_x + wg.x;
-    let i = block * WORKGROUP + local;
+    let i = linear_index(wg, local);
     if (i < params.scan_len) {
-        scan_data[i] = scan_data[i] + scan_sums[block];
+        scan_data[i] = scan_data[i] + scan_sums[i / SCAN_BLOCK];
     }
 }
 

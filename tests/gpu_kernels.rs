@@ -189,7 +189,7 @@ fn the_gpu_grid_has_the_cpu_grids_cells() {
 #[test]
 fn the_gpu_prefix_sum_covers_millions_of_slots() {
     let Some(ctx) = gpu() else { return };
-    // 1.1M points: 4M slots, three levels of 256 above them.
+    // 1.1M points: 4M slots, a level of 1024 block sums above them.
     let points = random_points(1_100_000, 11, 1.0, Vec3::ZERO);
     assert_grid_matches("1.1M points", &ctx, &points, 0.004);
     // A real surface at the k-nearest grid's cell: a handful of points per cell.

@@ -5,7 +5,7 @@
 //! cells themselves are counted, ordered and filled on the device: cell coordinates per point,
 //! an open-addressing hash table of occupied cells (at least 2n slots, keyed by the full 3-D
 //! coordinate) with a count per cell, an exclusive prefix sum of the counts over all slots in
-//! as many levels of 256 as the table needs, and a scatter of the points into cell order.
+//! as many levels of 4096 as the table needs, and a scatter of the points into cell order.
 //!
 //! What comes out stays on the device for the normals kernel ([`DeviceGrid`]);
 //! [`DeviceGrid::read_back`] copies it to the host for tests and benches. Points within a cell
@@ -28,8 +28,12 @@ use super::gpu_data::GridParams;
 use super::{GpuContext, GpuError, GpuStats};
 use crate::index::GridFrame;
 
-/// Invocations per workgroup; `WORKGROUP` in shaders/grid.wgsl (also the scan's block).
+/// Invocations per workgroup; `WORKGROUP` in shaders/grid.wgsl.
 const WORKGROUP: u32 = 256;
+/// Elements one scan invocation sums serially, and per workgroup (`SCAN_PER_INVOCATION`,
+/// `SCAN_BLOCK` in shaders/grid.wgsl).
+const SCAN_PER_INVOCATION: u64 = 16;
+const SCAN_BLOCK: u64 = WORKGROUP as u64 * SCAN_PER_INVOCATION;
 /// Smallest hash table: small clouds still get a table a scan level can cover.
 const MIN_SLOTS: u64 = 256;
 
@@ -197,14 +201,14 @@ pub(crate) fn build_on_device(
         let counts = storage("counts", slots * 4 + 4);
         let placement = storage("placement", n as u64 * 8);
         let sorted = storage("sorted", n as u64 * 16);
-        // The scan's levels: the slots, then one sum per 256, down to one block; the last
-        // level's block total (n) goes to `total`.
+        // The scan's levels: the slots, then one sum per SCAN_BLOCK, down to one block; the
+        // last level's block total (n) goes to `total`.
         let mut levels = vec![(storage("starts", slots * 4), slots)];
         while let Some(&(_, len)) = levels.last() {
-            if len <= WORKGROUP as u64 {
+            if len <= SCAN_BLOCK {
                 break;
             }
-            let next = len.div_ceil(WORKGROUP as u64);
+            let next = len.div_ceil(SCAN_BLOCK);
             levels.push((storage("scan level", next * 4), next));
         }
         let total = storage("scan total", 4);
@@ -267,7 +271,7 @@ pub(crate) fn build_on_device(
             step(
                 &mut encoder,
                 &pipeline.scan_blocks,
-                len,
+                len.div_ceil(SCAN_PER_INVOCATION),
                 len,
                 (&levels[l].0, sums),
             )?;
