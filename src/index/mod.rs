@@ -7,7 +7,7 @@ pub mod grid;
 
 pub use bvh::Bvh;
 pub use bvh4::Bvh4;
-pub use grid::{Grid, GridError};
+pub use grid::{Grid, GridError, GridFrame};
 pub mod pyramid;
 
 pub use pyramid::Pyramid;
