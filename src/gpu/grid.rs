@@ -236,19 +236,7 @@ pub(crate) fn build_on_device(
             let buffers = [
                 &uniform, positions, &cells, &owners, &counts, &placement, scan.0, scan.1, &sorted,
             ];
-            let entries: Vec<wgpu::BindGroupEntry> = buffers
-                .iter()
-                .enumerate()
-                .map(|(b, buf)| wgpu::BindGroupEntry {
-                    binding: b as u32,
-                    resource: buf.as_entire_binding(),
-                })
-                .collect();
-            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: None,
-                layout: &pipeline.layout,
-                entries: &entries,
-            });
+            let bind_group = ctx.bind_group(&pipeline.layout, &buffers);
             // One pass per step: passes are ordered, and each sees the previous one's writes.
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: None,

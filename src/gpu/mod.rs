@@ -475,19 +475,7 @@ impl GpuContext {
                 usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             });
-            let entries: Vec<wgpu::BindGroupEntry> = buffers
-                .iter()
-                .enumerate()
-                .map(|(b, buf)| wgpu::BindGroupEntry {
-                    binding: b as u32,
-                    resource: buf.as_entire_binding(),
-                })
-                .collect();
-            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: None,
-                layout,
-                entries: &entries,
-            });
+            let bind_group = self.bind_group(layout, &buffers.iter().collect::<Vec<_>>());
             let mut encoder =
                 device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
             {
@@ -516,13 +504,7 @@ impl GpuContext {
         self.wait()?;
         rx.recv()
             .map_err(|e| GpuError::Readback(e.to_string()))?
-            .map_err(|e| {
-                if self.is_lost() {
-                    GpuError::Lost(e.to_string())
-                } else {
-                    GpuError::Readback(e.to_string())
-                }
-            })?;
+            .map_err(|e| self.readback_failure(e))?;
         stats.kernel_seconds += t1.elapsed().as_secs_f64();
         let t2 = std::time::Instant::now();
         let bytes = {
@@ -598,13 +580,7 @@ impl GpuContext {
             rx.recv()
                 .map_err(|e| GpuError::Readback(e.to_string()))?
                 .1
-                .map_err(|e| {
-                    if self.is_lost() {
-                        GpuError::Lost(e.to_string())
-                    } else {
-                        GpuError::Readback(e.to_string())
-                    }
-                })?;
+                .map_err(|e| self.readback_failure(e))?;
         }
         stats.kernel_seconds += t0.elapsed().as_secs_f64();
         let t1 = std::time::Instant::now();
@@ -644,6 +620,37 @@ impl GpuContext {
             Some(e @ wgpu::Error::Validation { .. }) => Err(GpuError::Validation(e.to_string())),
             Some(e @ wgpu::Error::Internal { .. }) => Err(GpuError::Internal(e.to_string())),
             None => out,
+        }
+    }
+
+    /// A bind group of `buffers` at bindings 0, 1, ... of `layout`.
+    pub(crate) fn bind_group(
+        &self,
+        layout: &wgpu::BindGroupLayout,
+        buffers: &[&wgpu::Buffer],
+    ) -> wgpu::BindGroup {
+        let entries: Vec<wgpu::BindGroupEntry> = buffers
+            .iter()
+            .enumerate()
+            .map(|(b, buf)| wgpu::BindGroupEntry {
+                binding: b as u32,
+                resource: buf.as_entire_binding(),
+            })
+            .collect();
+        self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: None,
+            layout,
+            entries: &entries,
+        })
+    }
+
+    /// A failed map of a readback buffer: a lost device says so, anything else is a readback
+    /// error.
+    fn readback_failure(&self, e: impl std::fmt::Display) -> GpuError {
+        if self.is_lost() {
+            GpuError::Lost(e.to_string())
+        } else {
+            GpuError::Readback(e.to_string())
         }
     }
 

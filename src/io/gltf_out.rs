@@ -169,7 +169,7 @@ fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, Vec<ViewInfo>), IoE
     });
     section(&mut bin, &|b| {
         for nrm in asset.normals {
-            put(b, &unit_normal(*nrm).to_array());
+            put(b, &super::unit_normal(*nrm).to_array());
         }
     });
     section(&mut bin, &|b| {
@@ -185,7 +185,7 @@ fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, Vec<ViewInfo>), IoE
     if let Some(bent) = asset.bent_normals {
         section(&mut bin, &|b| {
             for d in bent {
-                put(b, &unit_normal(*d).to_array());
+                put(b, &super::unit_normal(*d).to_array());
             }
         });
     }
@@ -196,17 +196,6 @@ fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, Vec<ViewInfo>), IoE
 fn put(buf: &mut Vec<u8>, values: &[f32]) {
     for v in values {
         buf.extend_from_slice(&v.to_le_bytes());
-    }
-}
-
-/// A unit normal: renormalised in f64, with +Z standing in for a zero or non-finite one.
-fn unit_normal(n: Vec3) -> Vec3 {
-    let d = n.as_dvec3();
-    let len = d.length();
-    if len.is_finite() && len > 1e-12 {
-        (d / len).as_vec3()
-    } else {
-        Vec3::Z
     }
 }
 

@@ -275,6 +275,18 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), IoError> {
 }
 
 /// Helper shared by the readers: a world position from three f64 values.
+/// A unit normal for the writers: renormalised in f64, with +Z standing in for a zero or
+/// non-finite one, so no output carries a NaN or a non-unit normal.
+pub(crate) fn unit_normal(n: glam::Vec3) -> glam::Vec3 {
+    let d = n.as_dvec3();
+    let len = d.length();
+    if len.is_finite() && len > 1e-12 {
+        (d / len).as_vec3()
+    } else {
+        glam::Vec3::Z
+    }
+}
+
 pub(crate) fn dvec3(x: f64, y: f64, z: f64) -> DVec3 {
     DVec3::new(x, y, z)
 }

@@ -85,7 +85,7 @@ pub fn write_baked(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
         for v in w.to_array() {
             out.extend_from_slice(&v.to_le_bytes());
         }
-        for v in unit(asset.normals[i]).to_array() {
+        for v in super::unit_normal(asset.normals[i]).to_array() {
             out.extend_from_slice(&v.to_le_bytes());
         }
         let c = asset.colors[i];
@@ -109,16 +109,6 @@ pub fn write_baked(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
 }
 
 const FORMAT: &str = "PLY output";
-
-fn unit(n: Vec3) -> Vec3 {
-    let d = n.as_dvec3();
-    let len = d.length();
-    if len.is_finite() && len > 1e-12 {
-        (d / len).as_vec3()
-    } else {
-        Vec3::Z
-    }
-}
 
 /// The inverse of [`crate::scene::srgb_to_linear`].
 pub fn linear_to_srgb(c: f32) -> f32 {

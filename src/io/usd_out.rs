@@ -114,16 +114,6 @@ fn vec3f(v: Vec3) -> gf::Vec3f {
     }
 }
 
-fn unit(n: Vec3) -> Vec3 {
-    let d = n.as_dvec3();
-    let len = d.length();
-    if len.is_finite() && len > 1e-12 {
-        (d / len).as_vec3()
-    } else {
-        Vec3::Z
-    }
-}
-
 fn layer(asset: &PointAsset<'_>) -> Result<sdf::Data, UsdWriteError> {
     let n = asset.positions.len();
     if n == 0 {
@@ -190,7 +180,13 @@ fn layer(asset: &PointAsset<'_>) -> Result<sdf::Data, UsdWriteError> {
         (
             "normals",
             "normal3f[]",
-            Value::Vec3fVec(asset.normals.iter().map(|v| vec3f(unit(*v))).collect()),
+            Value::Vec3fVec(
+                asset
+                    .normals
+                    .iter()
+                    .map(|v| vec3f(super::unit_normal(*v)))
+                    .collect(),
+            ),
             Some("vertex"),
             false,
         ),
@@ -245,7 +241,7 @@ fn layer(asset: &PointAsset<'_>) -> Result<sdf::Data, UsdWriteError> {
         props.push((
             "primvars:aobake:bentNormal",
             "normal3f[]",
-            Value::Vec3fVec(bent.iter().map(|v| vec3f(unit(*v))).collect()),
+            Value::Vec3fVec(bent.iter().map(|v| vec3f(super::unit_normal(*v))).collect()),
             Some("vertex"),
             false,
         ));
