@@ -5,17 +5,11 @@ mod common;
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use common::{glb, scenes, validator};
 
-fn aobake(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_aobake"))
-        .args(args)
-        .env("RUST_BACKTRACE", "0")
-        .output()
-        .expect("cannot run aobake")
-}
+use common::cli::aobake;
 
 fn bake(input: &Path, output: &Path, extra: &[&str]) -> Output {
     let mut args = vec![

@@ -18,13 +18,7 @@ use std::process::{Command, Output};
 use common::validator;
 use serde_json::Value;
 
-fn aobake(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_aobake"))
-        .args(args)
-        .env("RUST_BACKTRACE", "0")
-        .output()
-        .expect("cannot run aobake")
-}
+use common::cli::aobake;
 
 fn bake(input: &Path, output: &Path, extra: &[&str]) -> Output {
     let mut args = vec![

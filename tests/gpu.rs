@@ -8,7 +8,6 @@
 mod common;
 
 use std::path::PathBuf;
-use std::sync::Arc;
 
 use aobake::ao::paper::{self, PaperAo, PaperParams};
 use aobake::ao::Method;
@@ -18,32 +17,9 @@ use aobake::index::Grid;
 use aobake::options::DeviceChoice;
 use aobake::plan::{bake, BakeOptions, Baked};
 use aobake::progress::Silent;
+use common::gpu::{gpu, repo_path};
 use common::scenes;
 use glam::{DVec3, Vec3};
-
-/// The shared context, or `None` (with the reason printed) when no adapter exists.
-fn gpu() -> Option<Arc<GpuContext>> {
-    match GpuContext::shared() {
-        Ok(ctx) => Some(ctx),
-        Err(GpuError::NoAdapter(e)) => {
-            eprintln!("skipping: no GPU adapter on this machine ({e})");
-            None
-        }
-        Err(e) => panic!("an adapter exists but the device failed: {e}"),
-    }
-}
-
-/// A file of the checkout: relative to the working directory when it is there (cargo runs
-/// tests from the package root; scripts/device_bench.sh runs the prebuilt binary from the
-/// root of a checkout elsewhere), else where this test was built.
-fn repo_path(rel: &str) -> PathBuf {
-    let here = PathBuf::from(rel);
-    if here.exists() {
-        here
-    } else {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
-    }
-}
 
 fn bunny_path() -> PathBuf {
     repo_path("assets/bunny.ply")

@@ -8,8 +8,6 @@
 mod common;
 
 use std::collections::HashMap;
-use std::path::PathBuf;
-use std::sync::Arc;
 
 use aobake::ao::Method;
 use aobake::geometry::{sampling, spacing};
@@ -20,30 +18,11 @@ use aobake::normals::pca;
 use aobake::options::DeviceChoice;
 use aobake::plan::{bake, BakeOptions, Baked};
 use aobake::progress::Silent;
+use common::gpu::{gpu, repo_path};
 use common::scenes;
 use glam::{DVec3, Vec3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-
-fn gpu() -> Option<Arc<GpuContext>> {
-    match GpuContext::shared() {
-        Ok(ctx) => Some(ctx),
-        Err(GpuError::NoAdapter(e)) => {
-            eprintln!("skipping: no GPU adapter on this machine ({e})");
-            None
-        }
-        Err(e) => panic!("an adapter exists but the device failed: {e}"),
-    }
-}
-
-fn repo_path(rel: &str) -> PathBuf {
-    let here = PathBuf::from(rel);
-    if here.exists() {
-        here
-    } else {
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
-    }
-}
 
 fn struct_size(file: &str, name: &str) -> usize {
     let path = repo_path(file);

@@ -1,4 +1,6 @@
+pub mod cli;
 pub mod glb;
+pub mod gpu;
 pub mod scenes;
 pub mod stats;
 pub mod validator;
