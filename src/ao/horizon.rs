@@ -45,29 +45,121 @@ pub fn tangent_basis(n: Vec3) -> (Vec3, Vec3) {
     )
 }
 
-/// atan2 to about 1e-4 radians, a fraction of what one of 256 sectors spans.
-#[inline]
+/// atan2 to about 1e-4 radians, a fraction of what one of 256 sectors spans. Written with
+/// selects instead of branches so that a loop over candidates vectorises; shaders/horizon.wgsl
+/// has the same polynomial, term for term, so both land in the same sector.
+#[inline(always)]
 fn fast_atan2(y: f32, x: f32) -> f32 {
     use std::f32::consts::{FRAC_PI_2, PI};
     let ax = x.abs();
     let ay = y.abs();
     let mx = ax.max(ay);
-    if mx == 0.0 {
-        return 0.0;
-    }
-    let a = ax.min(ay) / mx;
+    let a = if mx == 0.0 { 0.0 } else { ax.min(ay) / mx };
     let s = a * a;
-    let mut r = ((-0.046_496_474 * s + 0.159_314_22) * s - 0.327_622_77) * s * a + a;
-    if ay > ax {
-        r = FRAC_PI_2 - r;
-    }
-    if x < 0.0 {
-        r = PI - r;
-    }
-    if y < 0.0 {
-        -r
+    let r = ((-0.046_496_474 * s + 0.159_314_22) * s - 0.327_622_77) * s * a + a;
+    let r = if ay > ax { FRAC_PI_2 - r } else { r };
+    let r = if x < 0.0 { PI - r } else { r };
+    let r = if y < 0.0 { -r } else { r };
+    if mx == 0.0 {
+        0.0
     } else {
         r
+    }
+}
+
+/// The sector (of `last + 1`, `scale` of them per radian) of azimuth `atan2(y, x)`.
+#[inline(always)]
+fn sector_of(y: f32, x: f32, scale: f32, last: i32) -> u32 {
+    (((fast_atan2(y, x) + std::f32::consts::PI) * scale) as i32).clamp(0, last) as u32
+}
+
+/// Per-task buffers of [`sector_maxima`].
+#[derive(Default)]
+struct Scratch {
+    keep: Vec<u32>,
+    vx: Vec<f32>,
+    vy: Vec<f32>,
+    vz: Vec<f32>,
+    sector: Vec<u32>,
+    s2: Vec<f32>,
+}
+
+/// The largest `sin^2` of the elevation per sector over the candidates (0 where none), into
+/// `best`. Straight loops, most of them vectorised: the tests of every candidate; the offsets
+/// of those that pass, packed (most do not: a point sees a few dozen occluders among a few
+/// hundred candidates); the elevation and sector of those (the polynomial atan2 with
+/// selects); then the maxima.
+#[inline]
+fn sector_maxima(
+    cands: &Candidates,
+    p: Vec3,
+    n: Vec3,
+    (t1, t2): (Vec3, Vec3),
+    scale: f32,
+    scratch: &mut Scratch,
+    best: &mut [f32],
+) {
+    let (xs, ys, zs, lo2s, hi2s) = cands.arrays();
+    let len = xs.len();
+    let eps2 = PLANE_EPS * PLANE_EPS;
+    scratch.keep.clear();
+    scratch
+        .keep
+        .extend(xs.iter().zip(ys).zip(zs).zip(lo2s.iter().zip(hi2s)).map(
+            |(((&x, &y), &z), (&lo2, &hi2))| {
+                let (vx, vy, vz) = (x - p.x, y - p.y, z - p.z);
+                let d2 = vx * vx + vy * vy + vz * vz;
+                let e = vx * n.x + vy * n.y + vz * n.z;
+                // In this candidate's shell, above the plane beyond the tolerance relative
+                // to the distance (which also drops the point itself).
+                ((d2 >= lo2) & (d2 < hi2) & (e > 0.0) & (e * e > eps2 * d2)) as u32
+            },
+        ));
+    for v in [&mut scratch.vx, &mut scratch.vy, &mut scratch.vz] {
+        if v.len() < len + 1 {
+            v.resize(len + 1, 0.0);
+        }
+    }
+    let (cx, cy, cz) = (
+        &mut scratch.vx[..len + 1],
+        &mut scratch.vy[..len + 1],
+        &mut scratch.vz[..len + 1],
+    );
+    let mut m = 0usize;
+    for ((((&keep, &x), &y), &z), _) in scratch.keep.iter().zip(xs).zip(ys).zip(zs).zip(0..len) {
+        // m <= the candidates seen so far < len + 1: always in bounds.
+        cx[m] = x - p.x;
+        cy[m] = y - p.y;
+        cz[m] = z - p.z;
+        m += keep as usize;
+    }
+    let last = best.len() as i32 - 1;
+    scratch.sector.clear();
+    scratch.s2.clear();
+    scratch.sector.extend(
+        cx[..m]
+            .iter()
+            .zip(&cy[..m])
+            .zip(&cz[..m])
+            .map(|((&x, &y), &z)| {
+                let v = Vec3::new(x, y, z);
+                sector_of(v.dot(t2), v.dot(t1), scale, last)
+            }),
+    );
+    scratch.s2.extend(
+        cx[..m]
+            .iter()
+            .zip(&cy[..m])
+            .zip(&cz[..m])
+            .map(|((&x, &y), &z)| {
+                let e = x * n.x + y * n.y + z * n.z;
+                e * e / (x * x + y * y + z * z)
+            }),
+    );
+    best.iter_mut().for_each(|b| *b = 0.0);
+    for (&k, &s2) in scratch.sector.iter().zip(&scratch.s2) {
+        let b = &mut best[k as usize];
+        *b = b.max(s2);
     }
 }
 
@@ -116,7 +208,6 @@ pub fn horizon_ao(
     let tasks = cells.div_ceil(CELLS_PER_TASK);
     let done = std::sync::atomic::AtomicUsize::new(0);
     let scale = sectors as f32 / std::f32::consts::TAU;
-    let eps2 = PLANE_EPS * PLANE_EPS;
     let results: Vec<Vec<(u32, f32, Vec3)>> = (0..tasks)
         .into_par_iter()
         .map(|task| {
@@ -125,7 +216,7 @@ pub fn horizon_ao(
             }
             let mut best = vec![0.0f32; sectors];
             let mut cands = Candidates::default();
-            let mut elevation: Vec<f32> = Vec::new();
+            let mut scratch = Scratch::default();
             let mut out = Vec::new();
             for c in task * CELLS_PER_TASK..((task + 1) * CELLS_PER_TASK).min(cells) {
                 pyramid.candidates_of_cell(c, radius, &mut cands);
@@ -134,45 +225,7 @@ pub fn horizon_ao(
                     let i = order[j];
                     let n = normals[i as usize];
                     let (t1, t2) = tangent_basis(n);
-                    best.iter_mut().for_each(|b| *b = 0.0);
-                    // Two passes: the tests and sin^2 of every candidate as straight-line
-                    // arithmetic the compiler vectorises (a rejected candidate gets -1), then
-                    // the sector (the atan2) only for those above the plane.
-                    elevation.clear();
-                    elevation.extend(
-                        cands
-                            .x
-                            .iter()
-                            .zip(&cands.y)
-                            .zip(&cands.z)
-                            .zip(cands.lo2.iter().zip(&cands.hi2))
-                            .map(|(((&x, &y), &z), (&lo2, &hi2))| {
-                                let (vx, vy, vz) = (x - p.x, y - p.y, z - p.z);
-                                let d2 = vx * vx + vy * vy + vz * vz;
-                                let e = vx * n.x + vy * n.y + vz * n.z;
-                                // In this candidate's shell, above the plane beyond the
-                                // tolerance relative to the distance (which also drops the
-                                // point itself).
-                                let valid =
-                                    (d2 >= lo2) & (d2 < hi2) & (e > 0.0) & (e * e > eps2 * d2);
-                                if valid {
-                                    e * e / d2
-                                } else {
-                                    -1.0
-                                }
-                            }),
-                    );
-                    for (k, &s2) in elevation.iter().enumerate() {
-                        if s2 <= 0.0 {
-                            continue;
-                        }
-                        let v = Vec3::new(cands.x[k] - p.x, cands.y[k] - p.y, cands.z[k] - p.z);
-                        let az = fast_atan2(v.dot(t2), v.dot(t1)) + std::f32::consts::PI;
-                        let s = ((az * scale) as usize).min(sectors - 1);
-                        if s2 > best[s] {
-                            best[s] = s2;
-                        }
-                    }
+                    sector_maxima(&cands, p, n, (t1, t2), scale, &mut scratch, &mut best);
                     let ao = 1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / sectors as f32;
                     let bent = if want_bent {
                         bent_from_sectors(&best, n, t1, t2)
@@ -278,6 +331,80 @@ mod tests {
                 1.0 - best.iter().sum::<f32>() / s as f32
             })
             .collect()
+    }
+
+    /// The per-cell gathering (3x3x3 blocks filtered by distance to the cell's centroid) must
+    /// hand every point each candidate that its own per-point query of the pyramid finds:
+    /// equal to a per-point evaluation through [`Pyramid::for_each_candidate`], on a curved
+    /// surface with all levels in use and with the radius cutting a level's shell.
+    #[test]
+    fn cell_gathering_equals_the_per_point_query() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        // A wavy sheet with a bump: every azimuth sees occluders at every distance.
+        let pts: Vec<Vec3> = (0..6000)
+            .map(|_| {
+                let (x, z) = (
+                    rng.random::<f32>() * 2.0 - 1.0,
+                    rng.random::<f32>() * 2.0 - 1.0,
+                );
+                Vec3::new(
+                    x,
+                    0.3 * (3.0 * x).sin() * (2.0 * z).cos() + 0.5 * (-8.0 * (x * x + z * z)).exp(),
+                    z,
+                )
+            })
+            .collect();
+        let normals: Vec<Vec3> = pts
+            .iter()
+            .map(|p| {
+                Vec3::new(
+                    -0.9 * (3.0 * p.x).cos() * (2.0 * p.z).cos(),
+                    1.0,
+                    0.6 * (3.0 * p.x).sin() * (2.0 * p.z).sin(),
+                )
+                .normalize()
+            })
+            .collect();
+        let spacing = 0.01;
+        for radius in [0.37f32, 1.3, f32::INFINITY] {
+            let pyr = Pyramid::build(&pts, spacing, radius).unwrap();
+            assert!(pyr.levels.len() >= 3, "levels {}", pyr.levels.len());
+            let sectors = 8;
+            let got = horizon_ao(
+                &pyr,
+                &normals,
+                radius,
+                sectors,
+                false,
+                &crate::progress::Silent,
+            )
+            .unwrap()
+            .ao;
+            let scale = sectors as f32 / std::f32::consts::TAU;
+            for (i, (&p, &n)) in pts.iter().zip(&normals).enumerate() {
+                let (t1, t2) = tangent_basis(n);
+                let mut best = [0.0f32; 8];
+                pyr.for_each_candidate(p, radius, |v, d2| {
+                    let e = v.dot(n);
+                    if e > 0.0 && e * e > PLANE_EPS * PLANE_EPS * d2 {
+                        let k = sector_of(v.dot(t2), v.dot(t1), scale, 7) as usize;
+                        best[k] = best[k].max(e * e / d2);
+                    }
+                });
+                let want =
+                    (1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / 8.0).clamp(0.0, 1.0);
+                assert!(
+                    (got[i] - want).abs() < 1e-6,
+                    "r {radius}, point {i}: {} != {want}",
+                    got[i]
+                );
+            }
+            assert!(
+                got.iter().any(|a| *a < 0.8),
+                "r {radius}: the surface shades"
+            );
+        }
     }
 
     /// With the radius inside the near field, the pyramid is exact: equal to brute force.

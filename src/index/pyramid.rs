@@ -114,65 +114,123 @@ impl Pyramid {
 /// squared distance lies in `[lo2, hi2)`.
 #[derive(Debug, Default, Clone)]
 pub struct Candidates {
-    pub x: Vec<f32>,
-    pub y: Vec<f32>,
-    pub z: Vec<f32>,
-    pub lo2: Vec<f32>,
-    pub hi2: Vec<f32>,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+    lo2: Vec<f32>,
+    hi2: Vec<f32>,
+    len: usize,
 }
 
 impl Candidates {
     fn clear(&mut self) {
-        self.x.clear();
-        self.y.clear();
-        self.z.clear();
-        self.lo2.clear();
-        self.hi2.clear();
+        self.len = 0;
     }
 
-    fn push(&mut self, p: Vec3, lo2: f32, hi2: f32) {
-        self.x.push(p.x);
-        self.y.push(p.y);
-        self.z.push(p.z);
-        self.lo2.push(lo2);
-        self.hi2.push(hi2);
+    /// Appends the points of `qs` whose squared distance to `centre` lies in
+    /// `[keep_lo2, keep_hi2)`, each with the shell `[lo2, hi2)`. Branch-free: every point is
+    /// written, and the length only advances over the kept ones.
+    fn extend_filtered(
+        &mut self,
+        qs: &[Vec3],
+        centre: Vec3,
+        (keep_lo2, keep_hi2): (f32, f32),
+        (lo2, hi2): (f32, f32),
+    ) {
+        let need = self.len + qs.len();
+        if self.x.len() < need {
+            for v in [
+                &mut self.x,
+                &mut self.y,
+                &mut self.z,
+                &mut self.lo2,
+                &mut self.hi2,
+            ] {
+                v.resize(need, 0.0);
+            }
+        }
+        let mut n = self.len;
+        for q in qs {
+            let d2 = (*q - centre).length_squared();
+            self.x[n] = q.x;
+            self.y[n] = q.y;
+            self.z[n] = q.z;
+            self.lo2[n] = lo2;
+            self.hi2[n] = hi2;
+            n += ((d2 >= keep_lo2) & (d2 < keep_hi2)) as usize;
+        }
+        self.len = n;
     }
 
     pub fn len(&self) -> usize {
-        self.x.len()
+        self.len
     }
 
     pub fn is_empty(&self) -> bool {
-        self.x.is_empty()
+        self.len == 0
+    }
+
+    /// The arrays: x, y, z, lo2, hi2.
+    #[allow(clippy::type_complexity)]
+    pub fn arrays(&self) -> (&[f32], &[f32], &[f32], &[f32], &[f32]) {
+        let n = self.len;
+        (
+            &self.x[..n],
+            &self.y[..n],
+            &self.z[..n],
+            &self.lo2[..n],
+            &self.hi2[..n],
+        )
     }
 }
 
 impl Pyramid {
     /// Fills `out` with the candidates of every point of near cell `c` (within `radius`):
     /// the grid lookups are done once per cell instead of once per point.
+    ///
+    /// Only candidates that some point of the cell can take are kept: with `centre` the
+    /// cell's centroid and `rho` the distance from it to its farthest point, a point's
+    /// distance to a candidate lies within `rho` of the centre's (triangle inequality), so a
+    /// candidate whose centre distance is outside `[inner - rho, outer + rho)` is outside every
+    /// point's shell. The 3x3x3 blocks of the coarse levels are much larger than their
+    /// shells, so this drops most of what the blocks hold, and the per-point loop (which
+    /// keeps its own exact shell test) gets the same answer from far fewer candidates.
     pub fn candidates_of_cell(&self, c: usize, radius: f32, out: &mut Candidates) {
         out.clear();
         let near = self.near_radius.min(radius);
         let pts = self.near.sorted_positions();
+        let cell = &pts[self.near.cell_points(c)];
+        let centre = cell.iter().fold(Vec3::ZERO, |a, p| a + *p) / cell.len().max(1) as f32;
+        let rho = cell
+            .iter()
+            .map(|p| (*p - centre).length())
+            .fold(0.0f32, f32::max);
+        // Rounding slack of the filter, relative to the distances compared.
+        let slack = |d: f32| d * (1.0 + 1e-5) + 1e-30;
+        let keep_hi = slack(near + rho);
         for run in self.near.neighbour_runs(c).iter() {
-            for &q in &pts[run.clone()] {
-                out.push(q, -1.0, near * near);
-            }
+            out.extend_filtered(
+                &pts[run.clone()],
+                centre,
+                (-1.0, keep_hi * keep_hi),
+                (-1.0, near * near),
+            );
         }
-        let cell = self.near.cell_points(c);
-        let centre =
-            pts[cell.clone()].iter().fold(Vec3::ZERO, |a, p| a + *p) / cell.len().max(1) as f32;
         for level in &self.levels {
             if level.inner >= radius {
                 break;
             }
             let outer = level.outer.min(radius);
-            let (lo2, hi2) = (level.inner * level.inner, outer * outer);
+            let keep_lo = ((level.inner - rho) * (1.0 - 1e-5)).max(0.0);
+            let keep_hi = slack(outer + rho);
             let reps = level.reps.sorted_positions();
             for run in level.reps.neighbour_runs_of_point(centre).iter() {
-                for &q in &reps[run.clone()] {
-                    out.push(q, lo2, hi2);
-                }
+                out.extend_filtered(
+                    &reps[run.clone()],
+                    centre,
+                    (keep_lo * keep_lo, keep_hi * keep_hi),
+                    (level.inner * level.inner, outer * outer),
+                );
             }
         }
     }
