@@ -52,8 +52,9 @@ const MIN_POSITIVE: f32 = 1.17549435e-38;
 // Three vec4 per primitive: triangles (v0, e1, e2); splats ((centre, radius), (normal, 0), 0).
 @group(0) @binding(3) var<storage, read> prims: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read> points: array<RayPoint>;
-// Per ray j: ((j + 0.5) / K, radical inverse of j).
-@group(0) @binding(5) var<storage, read> base: array<vec2<f32>>;
+// Per ray j: ((j + 0.5) / K, cos and sin of 2 pi times the radical inverse of j, 0): the CPU's
+// RaySet (src/ao/raycast.rs), rotated per point the same way.
+@group(0) @binding(5) var<storage, read> base: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read_write> open: array<u32>;
 
 fn slab(node: BvhNode, o: vec3<f32>, inv: vec3<f32>, t_max: f32) -> bool {
@@ -158,14 +159,17 @@ fn raycast(
     let rot = vec2<f32>(pt.normal.w, pt.t1.w);
     let skip = bitcast<u32>(pt.t2.w);
     var count = 0u;
+    // The point's azimuth turn, added to each ray's by the angle-addition formulas.
+    let tc = cos(TAU * rot.y);
+    let ts = sin(TAU * rot.y);
     for (var j = 0u; j < params.rays; j += 1u) {
         let b = base[j];
         let u1 = fract(b.x + rot.x);
-        let u2 = fract(b.y + rot.y);
         let r = sqrt(u1);
-        let phi = TAU * u2;
         let z = sqrt(max(1.0 - u1, 0.0));
-        let v = t1 * (r * cos(phi)) + t2 * (r * sin(phi)) + n * z;
+        let c = b.y * tc - b.z * ts;
+        let s = b.z * tc + b.y * ts;
+        let v = t1 * (r * c) + t2 * (r * s) + n * z;
         let len2 = dot(v, v);
         let d = select(n, v * inverseSqrt(len2), len2 > 0.0);
         if (!occluded(o, d, params.t_max, skip, t_min)) {

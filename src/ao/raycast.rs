@@ -398,15 +398,76 @@ fn mix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// The j-th of K cosine-weighted directions around `n` for point `i`.
+/// The K cosine-weighted directions shared by every point, before a point's rotation: per ray
+/// j, the stratified first coordinate `(j + 0.5) / K` and the azimuth of the radical inverse of
+/// j as a unit vector. A point rotates the azimuths by one angle (its `rot.1` turn) with one
+/// angle addition per ray, instead of a sine and a cosine per ray (they were a tenth of
+/// raycast's time).
+#[derive(Debug, Clone)]
+pub struct RaySet {
+    /// (first coordinate, cos, sin) per ray.
+    base: Vec<[f32; 3]>,
+}
+
+impl RaySet {
+    pub fn new(rays: usize) -> RaySet {
+        RaySet {
+            base: (0..rays).map(|j| ray_base(j, rays)).collect(),
+        }
+    }
+
+    /// The rays' bases, for the GPU kernel (which rotates them the same way).
+    pub(crate) fn bases(&self) -> &[[f32; 3]] {
+        &self.base
+    }
+
+    /// Ray j of the point whose frame is `(n, t1, t2)`, rotated by `rot` (see [`rotation`])
+    /// whose turn is `turn` (see [`turn`]).
+    #[inline]
+    pub fn direction(
+        &self,
+        (n, t1, t2): (Vec3, Vec3, Vec3),
+        j: usize,
+        rot: (f32, f32),
+        turn: (f32, f32),
+    ) -> Vec3 {
+        rotated(self.base[j], (n, t1, t2), rot.0, turn)
+    }
+}
+
+#[inline]
+fn ray_base(j: usize, rays: usize) -> [f32; 3] {
+    let (s, c) = (std::f32::consts::TAU * radical_inverse(j as u32)).sin_cos();
+    [(j as f32 + 0.5) / rays as f32, c, s]
+}
+
+/// The unit vector of a point's azimuth turn `rot.1` (of a full turn).
+#[inline]
+pub fn turn(rot: (f32, f32)) -> (f32, f32) {
+    let (s, c) = (std::f32::consts::TAU * rot.1).sin_cos();
+    (c, s)
+}
+
+#[inline]
+fn rotated(
+    [base, c, s]: [f32; 3],
+    (n, t1, t2): (Vec3, Vec3, Vec3),
+    shift: f32,
+    (tc, ts): (f32, f32),
+) -> Vec3 {
+    let u1 = (base + shift).fract();
+    let r = u1.sqrt();
+    let z = (1.0 - u1).max(0.0).sqrt();
+    // cos and sin of (ray azimuth + point turn).
+    let (cos, sin) = (c * tc - s * ts, s * tc + c * ts);
+    (t1 * (r * cos) + t2 * (r * sin) + n * z).normalize_or(n)
+}
+
+/// The j-th of K cosine-weighted directions around `n`, rotated by `rot`: the same direction
+/// as [`RaySet::direction`], without a table (for a few rays).
 #[inline]
 pub fn ray_direction(n: Vec3, t1: Vec3, t2: Vec3, j: usize, k: usize, rot: (f32, f32)) -> Vec3 {
-    let u1 = ((j as f32 + 0.5) / k as f32 + rot.0).fract();
-    let u2 = (radical_inverse(j as u32) + rot.1).fract();
-    let r = u1.sqrt();
-    let phi = std::f32::consts::TAU * u2;
-    let z = (1.0 - u1).max(0.0).sqrt();
-    (t1 * (r * phi.cos()) + t2 * (r * phi.sin()) + n * z).normalize_or(n)
+    rotated(ray_base(j, k), (n, t1, t2), rot.0, turn(rot))
 }
 
 /// The per-point rotation of the ray set.
@@ -513,6 +574,7 @@ pub fn raycast_ao(
 ) -> Result<RayAo, AoError> {
     check_params(rays, radius, points.len(), normals.len())?;
     let own = scene.own_splat_radii(points.len());
+    let set = RaySet::new(rays);
     let tasks = points.len().div_ceil(POINTS_PER_TASK);
     let done = std::sync::atomic::AtomicUsize::new(0);
     let results: Vec<Vec<(f32, Vec3)>> = (0..tasks)
@@ -527,8 +589,9 @@ pub fn raycast_ao(
                 let f = scene.frame(own, i, points[i], normals[i], seed);
                 let mut open = 0usize;
                 let mut bent = Vec3::ZERO;
+                let tn = turn(f.rot);
                 for j in 0..rays {
-                    let d = ray_direction(f.n, f.t1, f.t2, j, rays, f.rot);
+                    let d = set.direction((f.n, f.t1, f.t2), j, f.rot, tn);
                     if !scene.occluded(f.origin, d, radius, f.skip, f.t_min) {
                         open += 1;
                         bent += d;
@@ -573,6 +636,7 @@ pub fn floor_losses(
         diagonal: scene.diagonal,
         ground: Some(ground),
     };
+    let set = RaySet::new(rays);
     let tasks = points.len().div_ceil(POINTS_PER_TASK);
     let out: Vec<Vec<f32>> = (0..tasks)
         .into_par_iter()
@@ -584,9 +648,10 @@ pub fn floor_losses(
             Ok(range
                 .map(|i| {
                     let f = scene.frame(own, i, points[i], normals[i], seed);
+                    let tn = turn(f.rot);
                     let lost = (0..rays)
                         .filter(|&j| {
-                            let d = ray_direction(f.n, f.t1, f.t2, j, rays, f.rot);
+                            let d = set.direction((f.n, f.t1, f.t2), j, f.rot, tn);
                             floor_only.occluded(f.origin, d, radius, u32::MAX, 0.0)
                                 && !scene.occluded(f.origin, d, radius, f.skip, f.t_min)
                         })

@@ -136,13 +136,11 @@ pub fn raycast_ao_chunked(
             )));
         }
     }
-    let base: Vec<[f32; 2]> = (0..rays)
-        .map(|j| {
-            [
-                (j as f32 + 0.5) / rays as f32,
-                cpu::radical_inverse(j as u32),
-            ]
-        })
+    // The CPU's ray set: (first coordinate, cos, sin of the base azimuth, 0) per ray.
+    let base: Vec<[f32; 4]> = cpu::RaySet::new(rays)
+        .bases()
+        .iter()
+        .map(|&[u, c, s]| [u, c, s, 0.0])
         .collect();
     let per_chunk = (max_binding_bytes.min(ctx.max_binding_bytes())
         / std::mem::size_of::<RayPoint>() as u64)
