@@ -2,11 +2,11 @@
 //
 // Driven by src/gpu/horizon.rs. The level-of-detail pyramid (src/index/pyramid.rs) is the
 // CPU's: the near grid's points and every level's representatives go up as one window, and
-// per point and tier (near field, then each level whose shell starts inside the radius) the
-// nine runs that the CPU's query of that point visits, found on the CPU with the grid's own
-// binary searches. So the kernel takes exactly the CPU's candidates, with the CPU's tests:
-// d^2 < outer^2 and d^2 >= inner^2 per tier, then e > 0 and e^2 > eps^2 d^2, the sector from
-// the same polynomial atan2, and the largest e^2 / d^2 per sector.
+// per near cell and tier (near field, then each level whose shell starts inside the radius)
+// the nine runs of the block that the CPU's gathering for that cell visits; each point names
+// its cell (the bits of position.w). So the kernel takes the CPU's candidates, with the CPU's
+// tests: d^2 < outer^2 and d^2 >= inner^2 per tier, then e > 0 and e^2 > eps^2 d^2, the sector
+// from the same polynomial atan2, and the largest e^2 / d^2 per sector.
 
 struct HorizonParams {
     points: u32,
@@ -42,7 +42,7 @@ const FRAC_PI_2: f32 = 1.5707963267948966;
 // Per tier: (inner^2, outer^2, 0, 0).
 @group(0) @binding(2) var<storage, read> tiers: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> points: array<HorizonPoint>;
-// Runs of point i in tier t at i * tiers + t, indices into the window.
+// Runs of the dispatch's near cell c in tier t at c * tiers + t, indices into the window.
 @group(0) @binding(4) var<storage, read> runs: array<CellRuns>;
 @group(0) @binding(5) var<storage, read_write> ao: array<f32>;
 
@@ -87,7 +87,7 @@ fn horizon(
     var best: array<f32, 256>;
     for (var t = 0u; t < params.tiers; t += 1u) {
         let tier = tiers[t];
-        let cell = runs[i * params.tiers + t];
+        let cell = runs[bitcast<u32>(pt.position.w) * params.tiers + t];
         for (var r = 0u; r < 9u; r += 1u) {
             let run = cell.runs[r];
             for (var j = run.x; j < run.y; j += 1u) {

@@ -125,6 +125,8 @@ const _: () = assert!(std::mem::size_of::<HorizonParams>() == 32);
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 pub struct HorizonPoint {
+    /// Position, and in `w` the bits of the point's near cell within the dispatch (the index
+    /// of its runs).
     pub position: [f32; 4],
     pub normal: [f32; 4],
     pub t1: [f32; 4],

@@ -1,10 +1,12 @@
 //! The horizon estimator on the GPU: drives `shaders/horizon.wgsl`.
 //!
 //! The pyramid is the CPU's: the near grid's points and each level's representatives go up as
-//! one window, and per point and tier (the near field, then each level whose shell starts
-//! inside the radius, as [`Pyramid::for_each_candidate`] visits them) the nine runs the CPU's
-//! query of that point walks, found here with the grids' own searches. The kernel therefore
-//! takes exactly the CPU's candidates; the tangent basis is the CPU's too.
+//! one window, and per near cell and tier (the near field, then each level whose shell starts
+//! inside the radius) the nine runs of the block that the CPU's gathering for that cell
+//! visits ([`Pyramid::candidates_of_cell`]), found here with the grids' own searches once per
+//! cell rather than once per point. Points go in the grid's order and name their cell; the
+//! kernel applies each point's own shell tests, so it takes exactly the CPU's candidates; the
+//! tangent basis is the CPU's too.
 
 use glam::Vec3;
 use rayon::prelude::*;
@@ -84,6 +86,14 @@ pub fn horizon_ao_chunked(
     max_binding_bytes: u64,
 ) -> Result<(HorizonAo, GpuStats), GpuError> {
     crate::ao::horizon::check_params(sectors, radius, points.len(), normals.len())?;
+    if pyramid.near.len() != points.len() {
+        return Err(AoError::BadParameter(format!(
+            "a pyramid of {} points for {} points",
+            pyramid.near.len(),
+            points.len()
+        ))
+        .into());
+    }
     let mut stats = GpuStats::default();
     if points.is_empty() {
         let ao = HorizonAo {
@@ -139,44 +149,68 @@ pub fn horizon_ao_chunked(
     let per_point = (tiers.len() * std::mem::size_of::<CellRuns>())
         .max(std::mem::size_of::<HorizonPoint>()) as u64;
     let per_chunk = (max_binding_bytes.min(limit) / per_point).max(1) as usize;
+
+    // The runs of each near cell and tier, as the CPU's gathering takes them: the near grid's
+    // 3x3x3 block around the cell, and each level's block around the cell's centroid (every
+    // point's shell lies in it). One set per cell, shared by its points: the runs are the
+    // setup's cost (a binary search per row), and a cell holds several points.
+    let grid = &pyramid.near;
+    let pts = grid.sorted_positions();
+    let order = grid.order();
+    let cells = grid.cell_count();
+    let runs: Vec<CellRuns> = (0..cells)
+        .into_par_iter()
+        .flat_map_iter(|c| {
+            let centre = pyramid.cell_centroid(c);
+            tiers.iter().enumerate().map(move |(t, tier)| {
+                let found = if t == 0 {
+                    tier.grid.neighbour_runs(c)
+                } else {
+                    tier.grid.neighbour_runs_of_point(centre)
+                };
+                let mut out = CellRuns { runs: [[0; 2]; 9] };
+                for (slot, run) in out.runs.iter_mut().zip(found.iter()) {
+                    *slot = [tier.offset + run.start as u32, tier.offset + run.end as u32];
+                }
+                out
+            })
+        })
+        .collect();
+    // The near cell of each point, in the grid's (sorted) order.
+    let mut cell_of = vec![0u32; pts.len()];
+    for c in 0..cells {
+        cell_of[grid.cell_points(c)].fill(c as u32);
+    }
     stats.upload_seconds += t0.elapsed().as_secs_f64();
 
-    let mut ao = Vec::with_capacity(points.len());
-    let chunks = points.len().div_ceil(per_chunk);
+    // Points go in the grid's order (neighbours in one workgroup read the same runs), in
+    // chunks of at most `per_chunk` points, each with the runs of the cells it touches.
+    let mut sorted_ao = Vec::with_capacity(pts.len());
+    let chunks = pts.len().div_ceil(per_chunk);
     for chunk in 0..chunks {
         if observer.cancelled() {
             return Err(AoError::Cancelled.into());
         }
         let t = std::time::Instant::now();
-        let range = chunk * per_chunk..((chunk + 1) * per_chunk).min(points.len());
+        let range = chunk * per_chunk..((chunk + 1) * per_chunk).min(pts.len());
+        let first_cell = cell_of[range.start] as usize;
+        let last_cell = cell_of[range.end - 1] as usize;
         let setup: Vec<HorizonPoint> = range
             .clone()
             .into_par_iter()
-            .map(|i| {
-                let n = normals[i];
+            .map(|j| {
+                let n = normals[order[j] as usize];
                 let (t1, t2) = tangent_basis(n);
+                let local = cell_of[j] - first_cell as u32;
                 HorizonPoint {
-                    position: points[i].extend(0.0).to_array(),
+                    position: pts[j].extend(f32::from_bits(local)).to_array(),
                     normal: n.extend(0.0).to_array(),
                     t1: t1.extend(0.0).to_array(),
                     t2: t2.extend(0.0).to_array(),
                 }
             })
             .collect();
-        let runs: Vec<CellRuns> = range
-            .clone()
-            .into_par_iter()
-            .flat_map_iter(|i| {
-                tiers.iter().map(move |tier| {
-                    let mut cell = CellRuns { runs: [[0; 2]; 9] };
-                    let found = tier.grid.neighbour_runs_of_point(points[i]);
-                    for (slot, run) in cell.runs.iter_mut().zip(found.iter()) {
-                        *slot = [tier.offset + run.start as u32, tier.offset + run.end as u32];
-                    }
-                    cell
-                })
-            })
-            .collect();
+        let chunk_runs = &runs[first_cell * tiers.len()..(last_cell + 1) * tiers.len()];
         let mut uniform = HorizonParams {
             points: range.len() as u32,
             tiers: tiers.len() as u32,
@@ -196,17 +230,21 @@ pub fn horizon_ao_chunked(
                 bytemuck::cast_slice(&window),
                 bytemuck::cast_slice(&shells),
                 bytemuck::cast_slice(&setup),
-                bytemuck::cast_slice(&runs),
+                bytemuck::cast_slice(chunk_runs),
             ],
             range.len() as u64 * 4,
             range.len() as u32,
             WORKGROUP,
             &mut stats,
         )?;
-        ao.extend(bytemuck::pod_collect_to_vec::<u8, f32>(&out));
+        sorted_ao.extend(bytemuck::pod_collect_to_vec::<u8, f32>(&out));
         observer.progress((chunk + 1) as f32 / chunks as f32);
     }
     stats.chunks = chunks;
+    let mut ao = vec![1.0f32; pts.len()];
+    for (j, a) in sorted_ao.into_iter().enumerate() {
+        ao[order[j] as usize] = a;
+    }
     Ok((
         HorizonAo {
             ao,

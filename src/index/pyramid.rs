@@ -185,6 +185,13 @@ impl Candidates {
 }
 
 impl Pyramid {
+    /// The centroid of near cell `c`'s points: where the gathering for the cell looks up the
+    /// levels' blocks (the GPU driver too, so that both take the same blocks).
+    pub fn cell_centroid(&self, c: usize) -> Vec3 {
+        let cell = &self.near.sorted_positions()[self.near.cell_points(c)];
+        cell.iter().fold(Vec3::ZERO, |a, p| a + *p) / cell.len().max(1) as f32
+    }
+
     /// Fills `out` with the candidates of every point of near cell `c` (within `radius`):
     /// the grid lookups are done once per cell instead of once per point.
     ///
@@ -200,7 +207,7 @@ impl Pyramid {
         let near = self.near_radius.min(radius);
         let pts = self.near.sorted_positions();
         let cell = &pts[self.near.cell_points(c)];
-        let centre = cell.iter().fold(Vec3::ZERO, |a, p| a + *p) / cell.len().max(1) as f32;
+        let centre = self.cell_centroid(c);
         let rho = cell
             .iter()
             .map(|p| (*p - centre).length())
