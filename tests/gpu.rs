@@ -284,6 +284,21 @@ fn bake_with(points: Vec<DVec3>, device: DeviceChoice, method: Method) -> Baked 
     bake(scenes::cloud(points, None), &opts, &Silent).unwrap()
 }
 
+/// Every hard case baked through the plan with `method` on the CPU and on the GPU (which must
+/// name itself in the report): (name, cpu, gpu).
+fn hard_cases_on_both(ctx: &GpuContext, method: Method) -> Vec<(&'static str, Baked, Baked)> {
+    hard_cases()
+        .into_iter()
+        .map(|(name, positions, _)| {
+            let world: Vec<DVec3> = positions.iter().map(|p| p.as_dvec3()).collect();
+            let on_gpu = bake_with(world.clone(), DeviceChoice::Gpu, method);
+            let on_cpu = bake_with(world, DeviceChoice::Cpu, method);
+            assert_eq!(on_gpu.report.device, ctx.describe(), "{name}");
+            (name, on_cpu, on_gpu)
+        })
+        .collect()
+}
+
 fn ao_stage(b: &Baked) -> &serde_json::Map<String, serde_json::Value> {
     &b.report
         .stages
@@ -441,11 +456,7 @@ fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
 #[test]
 fn raycast_on_the_gpu_matches_the_cpu_on_the_hard_cases_through_the_plan() {
     let Some(ctx) = gpu() else { return };
-    for (name, positions, _) in hard_cases() {
-        let world: Vec<DVec3> = positions.iter().map(|p| p.as_dvec3()).collect();
-        let on_gpu = bake_with(world.clone(), DeviceChoice::Gpu, Method::Raycast);
-        let on_cpu = bake_with(world, DeviceChoice::Cpu, Method::Raycast);
-        assert_eq!(on_gpu.report.device, ctx.describe(), "{name}");
+    for (name, on_cpu, on_gpu) in hard_cases_on_both(&ctx, Method::Raycast) {
         assert_ray_parity(name, aobake::plan::DEFAULT_RAYS, &on_cpu.ao, &on_gpu.ao);
     }
 }
@@ -518,11 +529,7 @@ fn horizon_kernel_matches_the_cpu_on_the_bunny() {
 #[test]
 fn horizon_on_the_gpu_matches_the_cpu_on_the_hard_cases_through_the_plan() {
     let Some(ctx) = gpu() else { return };
-    for (name, positions, _) in hard_cases() {
-        let world: Vec<DVec3> = positions.iter().map(|p| p.as_dvec3()).collect();
-        let on_gpu = bake_with(world.clone(), DeviceChoice::Gpu, Method::Horizon);
-        let on_cpu = bake_with(world, DeviceChoice::Cpu, Method::Horizon);
-        assert_eq!(on_gpu.report.device, ctx.describe(), "{name}");
+    for (name, on_cpu, on_gpu) in hard_cases_on_both(&ctx, Method::Horizon) {
         assert_horizon_parity(name, &on_cpu.ao, &on_gpu.ao);
     }
 }
