@@ -126,7 +126,7 @@ fn sector_maxima(
         &mut scratch.vz[..len + 1],
     );
     let mut m = 0usize;
-    for ((((&keep, &x), &y), &z), _) in scratch.keep.iter().zip(xs).zip(ys).zip(zs).zip(0..len) {
+    for (((&keep, &x), &y), &z) in scratch.keep.iter().zip(xs).zip(ys).zip(zs) {
         // m <= the candidates seen so far < len + 1: always in bounds.
         cx[m] = x - p.x;
         cy[m] = y - p.y;

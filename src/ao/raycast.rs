@@ -421,17 +421,10 @@ impl RaySet {
         &self.base
     }
 
-    /// Ray j of the point whose frame is `(n, t1, t2)`, rotated by `rot` (see [`rotation`])
-    /// whose turn is `turn` (see [`turn`]).
+    /// Ray j of the point whose frame is `(n, t1, t2)`, turned by `turn`.
     #[inline]
-    pub fn direction(
-        &self,
-        (n, t1, t2): (Vec3, Vec3, Vec3),
-        j: usize,
-        rot: (f32, f32),
-        turn: (f32, f32),
-    ) -> Vec3 {
-        rotated(self.base[j], (n, t1, t2), rot.0, turn)
+    pub fn direction(&self, (n, t1, t2): (Vec3, Vec3, Vec3), j: usize, turn: Turn) -> Vec3 {
+        rotated(self.base[j], (n, t1, t2), turn)
     }
 }
 
@@ -441,25 +434,35 @@ fn ray_base(j: usize, rays: usize) -> [f32; 3] {
     [(j as f32 + 0.5) / rays as f32, c, s]
 }
 
-/// The unit vector of a point's azimuth turn `rot.1` (of a full turn).
-#[inline]
-pub fn turn(rot: (f32, f32)) -> (f32, f32) {
-    let (s, c) = (std::f32::consts::TAU * rot.1).sin_cos();
-    (c, s)
+/// A point's rotation of the ray set (see [`rotation`]), ready to apply: the shift of the
+/// first coordinate, and the azimuth turn as a unit vector (one sine and cosine per point).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Turn {
+    shift: f32,
+    cos: f32,
+    sin: f32,
+}
+
+impl Turn {
+    #[inline]
+    pub fn of(rot: (f32, f32)) -> Turn {
+        let (sin, cos) = (std::f32::consts::TAU * rot.1).sin_cos();
+        Turn {
+            shift: rot.0,
+            cos,
+            sin,
+        }
+    }
 }
 
 #[inline]
-fn rotated(
-    [base, c, s]: [f32; 3],
-    (n, t1, t2): (Vec3, Vec3, Vec3),
-    shift: f32,
-    (tc, ts): (f32, f32),
-) -> Vec3 {
-    let u1 = (base + shift).fract();
+fn rotated([base, c, s]: [f32; 3], (n, t1, t2): (Vec3, Vec3, Vec3), turn: Turn) -> Vec3 {
+    let u1 = (base + turn.shift).fract();
     let r = u1.sqrt();
     let z = (1.0 - u1).max(0.0).sqrt();
     // cos and sin of (ray azimuth + point turn).
-    let (cos, sin) = (c * tc - s * ts, s * tc + c * ts);
+    let cos = c * turn.cos - s * turn.sin;
+    let sin = s * turn.cos + c * turn.sin;
     (t1 * (r * cos) + t2 * (r * sin) + n * z).normalize_or(n)
 }
 
@@ -467,7 +470,7 @@ fn rotated(
 /// as [`RaySet::direction`], without a table (for a few rays).
 #[inline]
 pub fn ray_direction(n: Vec3, t1: Vec3, t2: Vec3, j: usize, k: usize, rot: (f32, f32)) -> Vec3 {
-    rotated(ray_base(j, k), (n, t1, t2), rot.0, turn(rot))
+    rotated(ray_base(j, k), (n, t1, t2), Turn::of(rot))
 }
 
 /// The per-point rotation of the ray set.
@@ -589,9 +592,9 @@ pub fn raycast_ao(
                 let f = scene.frame(own, i, points[i], normals[i], seed);
                 let mut open = 0usize;
                 let mut bent = Vec3::ZERO;
-                let tn = turn(f.rot);
+                let turn = Turn::of(f.rot);
                 for j in 0..rays {
-                    let d = set.direction((f.n, f.t1, f.t2), j, f.rot, tn);
+                    let d = set.direction((f.n, f.t1, f.t2), j, turn);
                     if !scene.occluded(f.origin, d, radius, f.skip, f.t_min) {
                         open += 1;
                         bent += d;
@@ -648,10 +651,10 @@ pub fn floor_losses(
             Ok(range
                 .map(|i| {
                     let f = scene.frame(own, i, points[i], normals[i], seed);
-                    let tn = turn(f.rot);
+                    let turn = Turn::of(f.rot);
                     let lost = (0..rays)
                         .filter(|&j| {
-                            let d = set.direction((f.n, f.t1, f.t2), j, f.rot, tn);
+                            let d = set.direction((f.n, f.t1, f.t2), j, turn);
                             floor_only.occluded(f.origin, d, radius, u32::MAX, 0.0)
                                 && !scene.occluded(f.origin, d, radius, f.skip, f.t_min)
                         })
