@@ -9,13 +9,16 @@
 //! Occluders come from a [`Pyramid`]: the points themselves near P, cell centroids farther out,
 //! so a scene-scale radius costs a few hundred candidates per point instead of thousands.
 
+use std::ops::Range;
+
 use glam::Vec3;
 use rayon::prelude::*;
 
 use crate::ao::AoError;
-use crate::index::pyramid::Candidates;
+use crate::index::pyramid::{for_each_bit, Candidates, LANES};
 use crate::index::Pyramid;
 use crate::progress::Observer;
+use wide::{f32x8, i32x8};
 
 /// A neighbour counts as above the tangent plane only beyond this elevation (as the paper's
 /// estimator, so coplanar f32 neighbours do not shade a flat region).
@@ -45,10 +48,10 @@ pub fn tangent_basis(n: Vec3) -> (Vec3, Vec3) {
     )
 }
 
-/// atan2 to about 1e-4 radians, a fraction of what one of 256 sectors spans. Written with
-/// selects instead of branches so that a loop over candidates vectorises; shaders/horizon.wgsl
-/// has the same polynomial, term for term, so both land in the same sector.
-#[inline(always)]
+/// atan2 to about 1e-4 radians, a fraction of what one of 256 sectors spans: the scalar form
+/// of [`fast_atan2_lanes`], which the tests hold the lanes to. shaders/horizon.wgsl has the
+/// same polynomial, term for term, so the CPU and the GPU land in the same sector.
+#[cfg(test)]
 fn fast_atan2(y: f32, x: f32) -> f32 {
     use std::f32::consts::{FRAC_PI_2, PI};
     let ax = x.abs();
@@ -68,28 +71,59 @@ fn fast_atan2(y: f32, x: f32) -> f32 {
 }
 
 /// The sector (of `last + 1`, `scale` of them per radian) of azimuth `atan2(y, x)`.
-#[inline(always)]
+#[cfg(test)]
 fn sector_of(y: f32, x: f32, scale: f32, last: i32) -> u32 {
     (((fast_atan2(y, x) + std::f32::consts::PI) * scale) as i32).clamp(0, last) as u32
+}
+
+/// [`fast_atan2`] on [`LANES`] lanes: the same operations in the same order, so every lane
+/// rounds exactly as the scalar function (a test checks it bit for bit).
+#[inline(always)]
+fn fast_atan2_lanes(y: f32x8, x: f32x8) -> f32x8 {
+    use std::f32::consts::{FRAC_PI_2, PI};
+    let zero = f32x8::ZERO;
+    let (ax, ay) = (x.abs(), y.abs());
+    let mx = ax.max(ay);
+    let flat = mx.simd_eq(zero);
+    let a = flat.select(zero, ax.min(ay) / mx);
+    let s = a * a;
+    let r = ((f32x8::splat(-0.046_496_474) * s + f32x8::splat(0.159_314_22)) * s
+        - f32x8::splat(0.327_622_77))
+        * s
+        * a
+        + a;
+    let r = ay.simd_gt(ax).select(f32x8::splat(FRAC_PI_2) - r, r);
+    let r = x.simd_lt(zero).select(f32x8::splat(PI) - r, r);
+    let r = y.simd_lt(zero).select(-r, r);
+    flat.select(zero, r)
+}
+
+/// [`sector_of`] on [`LANES`] lanes (azimuths are finite, so truncation is `as i32`'s).
+#[inline(always)]
+fn sector_of_lanes(y: f32x8, x: f32x8, scale: f32, last: i32) -> [i32; LANES] {
+    let t = (fast_atan2_lanes(y, x) + f32x8::splat(std::f32::consts::PI)) * f32x8::splat(scale);
+    t.fast_trunc_int()
+        .max(i32x8::ZERO)
+        .min(i32x8::splat(last))
+        .to_array()
 }
 
 /// Per-task buffers of [`sector_maxima`].
 #[derive(Default)]
 struct Scratch {
-    keep: Vec<u32>,
     vx: Vec<f32>,
     vy: Vec<f32>,
     vz: Vec<f32>,
-    sector: Vec<u32>,
+    sector: Vec<i32>,
     s2: Vec<f32>,
 }
 
 /// The largest `sin^2` of the elevation per sector over the candidates (0 where none), into
-/// `best`. Straight loops, most of them vectorised: the tests of every candidate; the offsets
-/// of those that pass, packed (most do not: a point sees a few dozen occluders among a few
-/// hundred candidates); the elevation and sector of those (the polynomial atan2 with
-/// selects); then the maxima.
-#[inline]
+/// `best`. Straight loops, most of them vectorised: the tests of every candidate, shell by
+/// shell and [`LANES`] at a time into a bit mask; the offsets of those that pass, packed
+/// (most do not: a point sees a few dozen occluders among a few hundred candidates); the
+/// elevation and sector of those (the polynomial atan2 with selects); then the maxima.
+#[inline(always)]
 fn sector_maxima(
     cands: &Candidates,
     p: Vec3,
@@ -99,65 +133,89 @@ fn sector_maxima(
     scratch: &mut Scratch,
     best: &mut [f32],
 ) {
-    let (xs, ys, zs, lo2s, hi2s) = cands.arrays();
-    let len = xs.len();
+    let (xs, ys, zs) = cands.arrays();
     let eps2 = PLANE_EPS * PLANE_EPS;
-    scratch.keep.clear();
-    scratch
-        .keep
-        .extend(xs.iter().zip(ys).zip(zs).zip(lo2s.iter().zip(hi2s)).map(
-            |(((&x, &y), &z), (&lo2, &hi2))| {
-                let (vx, vy, vz) = (x - p.x, y - p.y, z - p.z);
-                let d2 = vx * vx + vy * vy + vz * vz;
-                let e = vx * n.x + vy * n.y + vz * n.z;
-                // In this candidate's shell, above the plane beyond the tolerance relative
-                // to the distance (which also drops the point itself).
-                ((d2 >= lo2) & (d2 < hi2) & (e > 0.0) & (e * e > eps2 * d2)) as u32
-            },
-        ));
-    for v in [&mut scratch.vx, &mut scratch.vy, &mut scratch.vz] {
-        if v.len() < len + 1 {
-            v.resize(len + 1, 0.0);
+    let (vx, vy, vz) = (&mut scratch.vx, &mut scratch.vy, &mut scratch.vz);
+    vx.clear();
+    vy.clear();
+    vz.clear();
+    let (px, py, pz) = (f32x8::splat(p.x), f32x8::splat(p.y), f32x8::splat(p.z));
+    let (nx, ny, nz) = (f32x8::splat(n.x), f32x8::splat(n.y), f32x8::splat(n.z));
+    for shell in cands.shells() {
+        let range = shell.start..shell.end;
+        let (cx, rx) = xs[range.clone()].as_chunks::<LANES>();
+        let (cy, ry) = ys[range.clone()].as_chunks::<LANES>();
+        let (cz, rz) = zs[range].as_chunks::<LANES>();
+        // In the shell, above the plane beyond the tolerance relative to the distance
+        // (which also drops the point itself).
+        let (lo2, hi2) = (f32x8::splat(shell.lo2), f32x8::splat(shell.hi2));
+        for ((x, y), z) in cx.iter().zip(cy).zip(cz) {
+            let (x, y, z) = (
+                f32x8::new(*x) - px,
+                f32x8::new(*y) - py,
+                f32x8::new(*z) - pz,
+            );
+            let d2 = x * x + y * y + z * z;
+            let e = x * nx + y * ny + z * nz;
+            let taken = d2.simd_ge(lo2)
+                & d2.simd_lt(hi2)
+                & e.simd_gt(f32x8::ZERO)
+                & (e * e).simd_gt(f32x8::splat(eps2) * d2);
+            let mask = taken.to_bitmask();
+            if mask != 0 {
+                let (x, y, z) = (x.to_array(), y.to_array(), z.to_array());
+                for_each_bit(mask, |i| {
+                    vx.push(x[i]);
+                    vy.push(y[i]);
+                    vz.push(z[i]);
+                });
+            }
+        }
+        for ((&x, &y), &z) in rx.iter().zip(ry).zip(rz) {
+            let (x, y, z) = (x - p.x, y - p.y, z - p.z);
+            let d2 = x * x + y * y + z * z;
+            let e = x * n.x + y * n.y + z * n.z;
+            if (d2 >= shell.lo2) & (d2 < shell.hi2) & (e > 0.0) & (e * e > eps2 * d2) {
+                vx.push(x);
+                vy.push(y);
+                vz.push(z);
+            }
         }
     }
-    let (cx, cy, cz) = (
-        &mut scratch.vx[..len + 1],
-        &mut scratch.vy[..len + 1],
-        &mut scratch.vz[..len + 1],
-    );
-    let mut m = 0usize;
-    for (((&keep, &x), &y), &z) in scratch.keep.iter().zip(xs).zip(ys).zip(zs) {
-        // m <= the candidates seen so far < len + 1: always in bounds.
-        cx[m] = x - p.x;
-        cy[m] = y - p.y;
-        cz[m] = z - p.z;
-        m += keep as usize;
+    // The elevation and sector of the taken offsets, LANES at a time (the padding lanes are
+    // computed and never read).
+    let m = vx.len();
+    let padded = m.div_ceil(LANES) * LANES;
+    for v in [&mut *vx, &mut *vy, &mut *vz] {
+        v.resize(padded, 0.0);
     }
+    scratch.sector.resize(padded, 0);
+    scratch.s2.resize(padded, 0.0);
     let last = best.len() as i32 - 1;
-    scratch.sector.clear();
-    scratch.s2.clear();
-    scratch.sector.extend(
-        cx[..m]
-            .iter()
-            .zip(&cy[..m])
-            .zip(&cz[..m])
-            .map(|((&x, &y), &z)| {
-                let v = Vec3::new(x, y, z);
-                sector_of(v.dot(t2), v.dot(t1), scale, last)
-            }),
-    );
-    scratch.s2.extend(
-        cx[..m]
-            .iter()
-            .zip(&cy[..m])
-            .zip(&cz[..m])
-            .map(|((&x, &y), &z)| {
-                let e = x * n.x + y * n.y + z * n.z;
-                e * e / (x * x + y * y + z * z)
-            }),
-    );
+    let (t1x, t1y, t1z) = (f32x8::splat(t1.x), f32x8::splat(t1.y), f32x8::splat(t1.z));
+    let (t2x, t2y, t2z) = (f32x8::splat(t2.x), f32x8::splat(t2.y), f32x8::splat(t2.z));
+    let lanes = vx
+        .as_chunks::<LANES>()
+        .0
+        .iter()
+        .zip(vy.as_chunks::<LANES>().0)
+        .zip(vz.as_chunks::<LANES>().0);
+    let outs = scratch
+        .sector
+        .as_chunks_mut::<LANES>()
+        .0
+        .iter_mut()
+        .zip(scratch.s2.as_chunks_mut::<LANES>().0);
+    for (((x, y), z), (sector, s2)) in lanes.zip(outs) {
+        let (x, y, z) = (f32x8::new(*x), f32x8::new(*y), f32x8::new(*z));
+        let along1 = x * t1x + y * t1y + z * t1z;
+        let along2 = x * t2x + y * t2y + z * t2z;
+        *sector = sector_of_lanes(along2, along1, scale, last);
+        let e = x * nx + y * ny + z * nz;
+        *s2 = (e * e / (x * x + y * y + z * z)).to_array();
+    }
     best.iter_mut().for_each(|b| *b = 0.0);
-    for (&k, &s2) in scratch.sector.iter().zip(&scratch.s2) {
+    for (&k, &s2) in scratch.sector[..m].iter().zip(&scratch.s2[..m]) {
         let b = &mut best[k as usize];
         *b = b.max(s2);
     }
@@ -191,7 +249,7 @@ pub(crate) fn check_params(
 /// Horizon AO of the pyramid's points (unit `normals` in input order) within `radius`.
 ///
 /// Points are visited cell by cell of the pyramid's near grid, and each cell gathers its
-/// candidates once ([`Pyramid::candidates_of_cell`]); the per-point loop then only measures.
+/// candidates once ([`Candidates::gather`]); the per-point loop then only measures.
 pub fn horizon_ao(
     pyramid: &Pyramid,
     normals: &[Vec3],
@@ -202,39 +260,24 @@ pub fn horizon_ao(
 ) -> Result<HorizonAo, AoError> {
     let grid = &pyramid.near;
     check_params(sectors, radius, grid.len(), normals.len())?;
-    let pts = grid.sorted_positions();
-    let order = grid.order();
     let cells = grid.cell_count();
     let tasks = cells.div_ceil(CELLS_PER_TASK);
     let done = std::sync::atomic::AtomicUsize::new(0);
-    let scale = sectors as f32 / std::f32::consts::TAU;
+    let job = CellJob {
+        pyramid,
+        normals,
+        radius,
+        sectors,
+        want_bent,
+    };
     let results: Vec<Vec<(u32, f32, Vec3)>> = (0..tasks)
         .into_par_iter()
         .map(|task| {
             if observer.cancelled() {
                 return Err(AoError::Cancelled);
             }
-            let mut best = vec![0.0f32; sectors];
-            let mut cands = Candidates::default();
-            let mut scratch = Scratch::default();
-            let mut out = Vec::new();
-            for c in task * CELLS_PER_TASK..((task + 1) * CELLS_PER_TASK).min(cells) {
-                pyramid.candidates_of_cell(c, radius, &mut cands);
-                for j in grid.cell_points(c) {
-                    let p = pts[j];
-                    let i = order[j];
-                    let n = normals[i as usize];
-                    let (t1, t2) = tangent_basis(n);
-                    sector_maxima(&cands, p, n, (t1, t2), scale, &mut scratch, &mut best);
-                    let ao = 1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / sectors as f32;
-                    let bent = if want_bent {
-                        bent_from_sectors(&best, n, t1, t2)
-                    } else {
-                        Vec3::ZERO
-                    };
-                    out.push((i, ao.clamp(0.0, 1.0), bent));
-                }
-            }
+            let cells = task * CELLS_PER_TASK..((task + 1) * CELLS_PER_TASK).min(cells);
+            let out = job.cells_ao(cells);
             let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             observer.progress(finished as f32 / tasks.max(1) as f32);
             Ok(out)
@@ -252,6 +295,47 @@ pub fn horizon_ao(
         ao,
         bent_normals: bent,
     })
+}
+
+/// What every near cell's loop reads.
+struct CellJob<'a> {
+    pyramid: &'a Pyramid,
+    normals: &'a [Vec3],
+    radius: f32,
+    sectors: usize,
+    want_bent: bool,
+}
+
+impl CellJob<'_> {
+    /// `(input index, AO, bent normal)` of every point of near cells `cells`.
+    fn cells_ao(&self, cells: Range<usize>) -> Vec<(u32, f32, Vec3)> {
+        let grid = &self.pyramid.near;
+        let (pts, order) = (grid.sorted_positions(), grid.order());
+        let sectors = self.sectors;
+        let scale = sectors as f32 / std::f32::consts::TAU;
+        let mut best = vec![0.0f32; sectors];
+        let mut cands = Candidates::new(self.pyramid);
+        let mut scratch = Scratch::default();
+        let mut out = Vec::new();
+        for c in cells {
+            cands.gather(c, self.radius);
+            for j in grid.cell_points(c) {
+                let p = pts[j];
+                let i = order[j];
+                let n = self.normals[i as usize];
+                let (t1, t2) = tangent_basis(n);
+                sector_maxima(&cands, p, n, (t1, t2), scale, &mut scratch, &mut best);
+                let ao = 1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / sectors as f32;
+                let bent = if self.want_bent {
+                    bent_from_sectors(&best, n, t1, t2)
+                } else {
+                    Vec3::ZERO
+                };
+                out.push((i, ao.clamp(0.0, 1.0), bent));
+            }
+        }
+        out
+    }
 }
 
 /// The cosine-weighted mean direction of the open part of each sector, summed over sectors.
@@ -291,6 +375,47 @@ mod tests {
             assert!((fast_atan2(y, x) - y.atan2(x)).abs() < 2e-4, "{a}");
         }
         assert_eq!(fast_atan2(0.0, 0.0), 0.0);
+    }
+
+    /// The lanes compute exactly what the scalar form does (the GPU kernel has the scalar
+    /// polynomial term for term), on every quadrant, the axes, zero and tiny values.
+    #[test]
+    fn lanes_equal_the_scalar_form_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        // (y, x): the axes, the diagonals (where the octant select decides), zeros, then
+        // random magnitudes over ten decades.
+        let mut pairs: Vec<(f32, f32)> = Vec::new();
+        for v in [1.0f32, 0.3, 1e-20, 7e5] {
+            for (sy, sx) in [(1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)] {
+                pairs.extend([(sy * v, sx * v), (sy * v, 0.0), (0.0, sx * v)]);
+            }
+        }
+        pairs.extend([(0.0, 0.0), (-0.0, 0.0), (0.0, -0.0), (-0.0, -0.0)]);
+        let mut magnitude = || (rng.random::<f32>() - 0.5) * 10f32.powi(rng.random_range(-6..4));
+        while pairs.len() < 4096 {
+            let pair = (magnitude(), magnitude());
+            pairs.push(pair);
+        }
+        for sectors in [1usize, 8, 256] {
+            let scale = sectors as f32 / std::f32::consts::TAU;
+            let last = sectors as i32 - 1;
+            for chunk in pairs.chunks_exact(LANES) {
+                let ys = f32x8::new(std::array::from_fn(|k| chunk[k].0));
+                let xs = f32x8::new(std::array::from_fn(|k| chunk[k].1));
+                let got = fast_atan2_lanes(ys, xs).to_array();
+                let got_sectors = sector_of_lanes(ys, xs, scale, last);
+                for (k, &(y, x)) in chunk.iter().enumerate() {
+                    let want = fast_atan2(y, x);
+                    assert_eq!(got[k].to_bits(), want.to_bits(), "atan2({y}, {x})");
+                    assert_eq!(
+                        got_sectors[k] as u32,
+                        sector_of(y, x, scale, last),
+                        "({y}, {x})"
+                    );
+                }
+            }
+        }
     }
 
     #[test]

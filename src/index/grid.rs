@@ -186,7 +186,17 @@ impl Grid {
 
     /// The runs covering the 3x3x3 cells around the cell that holds `p`.
     pub fn neighbour_runs_of_point(&self, p: Vec3) -> NeighbourRuns {
-        self.runs_around(cell_coords(p, self.min, self.inv_cell, self.dims))
+        self.runs_around(self.cell_of(p))
+    }
+
+    /// The integer coordinates of the cell that holds `p` (clamped into the grid).
+    pub fn cell_of(&self, p: Vec3) -> [i64; 3] {
+        cell_coords(p, self.min, self.inv_cell, self.dims)
+    }
+
+    /// The runs covering the 3x3x3 cells around the cell of coordinates `coords`.
+    pub fn neighbour_runs_around(&self, coords: [i64; 3]) -> NeighbourRuns {
+        self.runs_around(coords)
     }
 
     fn runs_around(&self, [x, y, z]: [i64; 3]) -> NeighbourRuns {

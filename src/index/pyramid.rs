@@ -17,7 +17,9 @@
 
 use glam::Vec3;
 use rayon::prelude::*;
+use wide::f32x8;
 
+use crate::index::grid::{NeighbourRuns, RunCursor};
 use crate::index::{Grid, GridError};
 
 /// Shell radius in cells of its level (see the module documentation).
@@ -109,90 +111,138 @@ impl Pyramid {
     }
 }
 
-/// Occluder candidates shared by the points of one near cell, as arrays (structure of
-/// arrays, so the per-point loop streams them): a candidate counts for a point only when its
-/// squared distance lies in `[lo2, hi2)`.
-#[derive(Debug, Default, Clone)]
-pub struct Candidates {
+/// Candidates are tested this many at a time: a chunk's tests form one bit mask, and only
+/// the set bits are copied out (a fifth of what a block holds, or less), so the test loop has
+/// no branch and no store per candidate.
+pub const LANES: usize = 8;
+
+/// Calls `f(i)` for each set bit `i` of `mask`, lowest first.
+#[inline(always)]
+pub fn for_each_bit(mut mask: u32, mut f: impl FnMut(usize)) {
+    while mask != 0 {
+        f(mask.trailing_zeros() as usize);
+        mask &= mask - 1;
+    }
+}
+
+/// A run of [`Candidates`] that count for a point only at squared distances in `[lo2, hi2)`:
+/// the near field, or one level's shell.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Shell {
+    pub start: usize,
+    pub end: usize,
+    pub lo2: f32,
+    pub hi2: f32,
+}
+
+/// Occluder candidates shared by the points of one near cell of `pyramid`, as arrays
+/// (structure of arrays, so the per-point loop streams them), in runs of one shell each.
+/// One per task: [`Candidates::gather`] refills it cell after cell.
+#[derive(Debug, Clone)]
+pub struct Candidates<'p> {
+    pyramid: &'p Pyramid,
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
-    lo2: Vec<f32>,
-    hi2: Vec<f32>,
-    len: usize,
+    shells: Vec<Shell>,
+    /// Per level, the block last looked up (the cell of the centre, and its runs): cells
+    /// come in grid order, and consecutive near cells mostly fall in one coarse cell, so
+    /// this saves most of the nine row searches per level.
+    blocks: Vec<Option<([i64; 3], NeighbourRuns)>>,
+    /// The near grid's row searches gallop on from the last cell's (cells in ascending
+    /// order; reset when a cell comes before the last one).
+    sweep: RunCursor,
+    last_cell: usize,
 }
 
-impl Candidates {
+impl<'p> Candidates<'p> {
+    pub fn new(pyramid: &'p Pyramid) -> Candidates<'p> {
+        Candidates {
+            pyramid,
+            x: Vec::new(),
+            y: Vec::new(),
+            z: Vec::new(),
+            shells: Vec::new(),
+            blocks: vec![None; pyramid.levels.len()],
+            sweep: RunCursor::default(),
+            last_cell: 0,
+        }
+    }
+
     fn clear(&mut self) {
-        self.len = 0;
+        self.x.clear();
+        self.y.clear();
+        self.z.clear();
+        self.shells.clear();
     }
 
     /// Appends the points of `qs` whose squared distance to `centre` lies in
-    /// `[keep_lo2, keep_hi2)`, each with the shell `[lo2, hi2)`. Branch-free: every point is
-    /// written, and the length only advances over the kept ones.
-    fn extend_filtered(
-        &mut self,
-        qs: &[Vec3],
-        centre: Vec3,
-        (keep_lo2, keep_hi2): (f32, f32),
-        (lo2, hi2): (f32, f32),
-    ) {
-        let need = self.len + qs.len();
-        if self.x.len() < need {
-            for v in [
-                &mut self.x,
-                &mut self.y,
-                &mut self.z,
-                &mut self.lo2,
-                &mut self.hi2,
-            ] {
-                v.resize(need, 0.0);
+    /// `[keep_lo2, keep_hi2)`.
+    #[inline(always)]
+    fn extend_filtered(&mut self, qs: &[Vec3], centre: Vec3, (keep_lo2, keep_hi2): (f32, f32)) {
+        let (cx, cy, cz) = (
+            f32x8::splat(centre.x),
+            f32x8::splat(centre.y),
+            f32x8::splat(centre.z),
+        );
+        let (lo2, hi2) = (f32x8::splat(keep_lo2), f32x8::splat(keep_hi2));
+        let (chunks, rest) = qs.as_chunks::<LANES>();
+        for chunk in chunks {
+            let x = f32x8::new(std::array::from_fn(|i| chunk[i].x)) - cx;
+            let y = f32x8::new(std::array::from_fn(|i| chunk[i].y)) - cy;
+            let z = f32x8::new(std::array::from_fn(|i| chunk[i].z)) - cz;
+            // As Vec3::length_squared, term for term.
+            let d2 = x * x + y * y + z * z;
+            let mask = (d2.simd_ge(lo2) & d2.simd_lt(hi2)).to_bitmask();
+            for_each_bit(mask, |i| self.push(chunk[i]));
+        }
+        for q in rest {
+            let d2 = (*q - centre).length_squared();
+            if (d2 >= keep_lo2) & (d2 < keep_hi2) {
+                self.push(*q);
             }
         }
-        let mut n = self.len;
-        for q in qs {
-            let d2 = (*q - centre).length_squared();
-            self.x[n] = q.x;
-            self.y[n] = q.y;
-            self.z[n] = q.z;
-            self.lo2[n] = lo2;
-            self.hi2[n] = hi2;
-            n += ((d2 >= keep_lo2) & (d2 < keep_hi2)) as usize;
+    }
+
+    #[inline(always)]
+    fn push(&mut self, q: Vec3) {
+        self.x.push(q.x);
+        self.y.push(q.y);
+        self.z.push(q.z);
+    }
+
+    /// Closes the run of candidates appended since the last shell as one shell.
+    fn close_shell(&mut self, lo2: f32, hi2: f32) {
+        let start = self.shells.last().map_or(0, |s| s.end);
+        let end = self.x.len();
+        if end > start {
+            self.shells.push(Shell {
+                start,
+                end,
+                lo2,
+                hi2,
+            });
         }
-        self.len = n;
     }
 
     pub fn len(&self) -> usize {
-        self.len
+        self.x.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.len == 0
+        self.x.is_empty()
     }
 
-    /// The arrays: x, y, z, lo2, hi2.
-    #[allow(clippy::type_complexity)]
-    pub fn arrays(&self) -> (&[f32], &[f32], &[f32], &[f32], &[f32]) {
-        let n = self.len;
-        (
-            &self.x[..n],
-            &self.y[..n],
-            &self.z[..n],
-            &self.lo2[..n],
-            &self.hi2[..n],
-        )
-    }
-}
-
-impl Pyramid {
-    /// The centroid of near cell `c`'s points: where the gathering for the cell looks up the
-    /// levels' blocks (the GPU driver too, so that both take the same blocks).
-    pub fn cell_centroid(&self, c: usize) -> Vec3 {
-        let cell = &self.near.sorted_positions()[self.near.cell_points(c)];
-        cell.iter().fold(Vec3::ZERO, |a, p| a + *p) / cell.len().max(1) as f32
+    /// The runs of one shell each, in order.
+    pub fn shells(&self) -> &[Shell] {
+        &self.shells
     }
 
-    /// Fills `out` with the candidates of every point of near cell `c` (within `radius`):
+    pub fn arrays(&self) -> (&[f32], &[f32], &[f32]) {
+        (&self.x, &self.y, &self.z)
+    }
+
+    /// Fills this with the candidates of every point of near cell `c` (within `radius`):
     /// the grid lookups are done once per cell instead of once per point.
     ///
     /// Only candidates that some point of the cell can take are kept: with `centre` the
@@ -202,12 +252,14 @@ impl Pyramid {
     /// point's shell. The 3x3x3 blocks of the coarse levels are much larger than their
     /// shells, so this drops most of what the blocks hold, and the per-point loop (which
     /// keeps its own exact shell test) gets the same answer from far fewer candidates.
-    pub fn candidates_of_cell(&self, c: usize, radius: f32, out: &mut Candidates) {
-        out.clear();
-        let near = self.near_radius.min(radius);
-        let pts = self.near.sorted_positions();
-        let cell = &pts[self.near.cell_points(c)];
-        let centre = self.cell_centroid(c);
+    #[inline(always)]
+    pub fn gather(&mut self, c: usize, radius: f32) {
+        self.clear();
+        let pyr = self.pyramid;
+        let near = pyr.near_radius.min(radius);
+        let pts = pyr.near.sorted_positions();
+        let cell = &pts[pyr.near.cell_points(c)];
+        let centre = pyr.cell_centroid(c);
         let rho = cell
             .iter()
             .map(|p| (*p - centre).length())
@@ -215,31 +267,49 @@ impl Pyramid {
         // Rounding slack of the filter, relative to the distances compared.
         let slack = |d: f32| d * (1.0 + 1e-5) + 1e-30;
         let keep_hi = slack(near + rho);
-        for run in self.near.neighbour_runs(c).iter() {
-            out.extend_filtered(
-                &pts[run.clone()],
-                centre,
-                (-1.0, keep_hi * keep_hi),
-                (-1.0, near * near),
-            );
+        if c < self.last_cell {
+            self.sweep = RunCursor::default();
         }
-        for level in &self.levels {
+        self.last_cell = c;
+        for run in pyr.near.neighbour_runs_sweep(c, &mut self.sweep).iter() {
+            self.extend_filtered(&pts[run.clone()], centre, (-1.0, keep_hi * keep_hi));
+        }
+        self.close_shell(-1.0, near * near);
+        for (l, level) in pyr.levels.iter().enumerate() {
             if level.inner >= radius {
                 break;
             }
+            let at = level.reps.cell_of(centre);
+            let block = &mut self.blocks[l];
+            let runs = match block {
+                Some((cached, runs)) if *cached == at => runs.clone(),
+                _ => block
+                    .insert((at, level.reps.neighbour_runs_around(at)))
+                    .1
+                    .clone(),
+            };
             let outer = level.outer.min(radius);
             let keep_lo = ((level.inner - rho) * (1.0 - 1e-5)).max(0.0);
             let keep_hi = slack(outer + rho);
             let reps = level.reps.sorted_positions();
-            for run in level.reps.neighbour_runs_of_point(centre).iter() {
-                out.extend_filtered(
+            for run in runs.iter() {
+                self.extend_filtered(
                     &reps[run.clone()],
                     centre,
                     (keep_lo * keep_lo, keep_hi * keep_hi),
-                    (level.inner * level.inner, outer * outer),
                 );
             }
+            self.close_shell(level.inner * level.inner, outer * outer);
         }
+    }
+}
+
+impl Pyramid {
+    /// The centroid of near cell `c`'s points: where the gathering for the cell looks up the
+    /// levels' blocks (the GPU driver too, so that both take the same blocks).
+    pub fn cell_centroid(&self, c: usize) -> Vec3 {
+        let cell = &self.near.sorted_positions()[self.near.cell_points(c)];
+        cell.iter().fold(Vec3::ZERO, |a, p| a + *p) / cell.len().max(1) as f32
     }
 }
 
