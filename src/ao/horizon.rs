@@ -15,7 +15,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 
 use crate::ao::AoError;
-use crate::index::pyramid::{for_each_bit, Candidates, LANES};
+use crate::index::pyramid::{first_lanes, Candidates, Columns, LANES};
 use crate::index::Pyramid;
 use crate::progress::Observer;
 use wide::{f32x8, i32x8};
@@ -111,11 +111,10 @@ fn sector_of_lanes(y: f32x8, x: f32x8, scale: f32, last: i32) -> [i32; LANES] {
 /// Per-task buffers of [`sector_maxima`].
 #[derive(Default)]
 struct Scratch {
-    vx: Vec<f32>,
-    vy: Vec<f32>,
-    vz: Vec<f32>,
-    sector: Vec<i32>,
-    s2: Vec<f32>,
+    /// The offsets of the candidates a point takes.
+    taken: Columns,
+    sector: Vec<[i32; LANES]>,
+    s2: Vec<[f32; LANES]>,
 }
 
 /// The largest `sin^2` of the elevation per sector over the candidates (0 where none), into
@@ -133,81 +132,43 @@ fn sector_maxima(
     scratch: &mut Scratch,
     best: &mut [f32],
 ) {
-    let (xs, ys, zs) = cands.arrays();
+    let cols = cands.columns();
     let eps2 = PLANE_EPS * PLANE_EPS;
-    let (vx, vy, vz) = (&mut scratch.vx, &mut scratch.vy, &mut scratch.vz);
-    vx.clear();
-    vy.clear();
-    vz.clear();
+    let taken = &mut scratch.taken;
+    taken.clear();
     let (px, py, pz) = (f32x8::splat(p.x), f32x8::splat(p.y), f32x8::splat(p.z));
     let (nx, ny, nz) = (f32x8::splat(n.x), f32x8::splat(n.y), f32x8::splat(n.z));
     for shell in cands.shells() {
-        let range = shell.start..shell.end;
-        let (cx, rx) = xs[range.clone()].as_chunks::<LANES>();
-        let (cy, ry) = ys[range.clone()].as_chunks::<LANES>();
-        let (cz, rz) = zs[range].as_chunks::<LANES>();
         // In the shell, above the plane beyond the tolerance relative to the distance
         // (which also drops the point itself).
         let (lo2, hi2) = (f32x8::splat(shell.lo2), f32x8::splat(shell.hi2));
-        for ((x, y), z) in cx.iter().zip(cy).zip(cz) {
-            let (x, y, z) = (
-                f32x8::new(*x) - px,
-                f32x8::new(*y) - py,
-                f32x8::new(*z) - pz,
-            );
+        for i in (shell.start..shell.end).step_by(LANES) {
+            let (x, y, z) = cols.lanes(i);
+            let (x, y, z) = (x - px, y - py, z - pz);
             let d2 = x * x + y * y + z * z;
             let e = x * nx + y * ny + z * nz;
-            let taken = d2.simd_ge(lo2)
+            let above = d2.simd_ge(lo2)
                 & d2.simd_lt(hi2)
                 & e.simd_gt(f32x8::ZERO)
                 & (e * e).simd_gt(f32x8::splat(eps2) * d2);
-            let mask = taken.to_bitmask();
-            if mask != 0 {
-                let (x, y, z) = (x.to_array(), y.to_array(), z.to_array());
-                for_each_bit(mask, |i| {
-                    vx.push(x[i]);
-                    vy.push(y[i]);
-                    vz.push(z[i]);
-                });
-            }
-        }
-        for ((&x, &y), &z) in rx.iter().zip(ry).zip(rz) {
-            let (x, y, z) = (x - p.x, y - p.y, z - p.z);
-            let d2 = x * x + y * y + z * z;
-            let e = x * n.x + y * n.y + z * n.z;
-            if (d2 >= shell.lo2) & (d2 < shell.hi2) & (e > 0.0) & (e * e > eps2 * d2) {
-                vx.push(x);
-                vy.push(y);
-                vz.push(z);
-            }
+            taken.push_masked((x, y, z), above.to_bitmask() & first_lanes(shell.end - i));
         }
     }
-    // The elevation and sector of the taken offsets, LANES at a time (the padding lanes are
-    // computed and never read).
-    let m = vx.len();
-    let padded = m.div_ceil(LANES) * LANES;
-    for v in [&mut *vx, &mut *vy, &mut *vz] {
-        v.resize(padded, 0.0);
-    }
-    scratch.sector.resize(padded, 0);
-    scratch.s2.resize(padded, 0.0);
+    // The elevation and sector of the taken offsets, LANES at a time (the lanes past the
+    // last one are computed and never read).
+    let m = taken.len();
+    let chunks = m.div_ceil(LANES);
+    scratch.sector.resize(chunks, [0; LANES]);
+    scratch.s2.resize(chunks, [0.0; LANES]);
     let last = best.len() as i32 - 1;
     let (t1x, t1y, t1z) = (f32x8::splat(t1.x), f32x8::splat(t1.y), f32x8::splat(t1.z));
     let (t2x, t2y, t2z) = (f32x8::splat(t2.x), f32x8::splat(t2.y), f32x8::splat(t2.z));
-    let lanes = vx
-        .as_chunks::<LANES>()
-        .0
-        .iter()
-        .zip(vy.as_chunks::<LANES>().0)
-        .zip(vz.as_chunks::<LANES>().0);
-    let outs = scratch
-        .sector
-        .as_chunks_mut::<LANES>()
-        .0
+    for (c, (sector, s2)) in scratch.sector[..chunks]
         .iter_mut()
-        .zip(scratch.s2.as_chunks_mut::<LANES>().0);
-    for (((x, y), z), (sector, s2)) in lanes.zip(outs) {
-        let (x, y, z) = (f32x8::new(*x), f32x8::new(*y), f32x8::new(*z));
+        .zip(&mut scratch.s2[..chunks])
+        .enumerate()
+    {
+        let (x, y, z) = taken.lanes(c * LANES);
         let along1 = x * t1x + y * t1y + z * t1z;
         let along2 = x * t2x + y * t2y + z * t2z;
         *sector = sector_of_lanes(along2, along1, scale, last);
@@ -215,7 +176,9 @@ fn sector_maxima(
         *s2 = (e * e / (x * x + y * y + z * z)).to_array();
     }
     best.iter_mut().for_each(|b| *b = 0.0);
-    for (&k, &s2) in scratch.sector[..m].iter().zip(&scratch.s2[..m]) {
+    let sectors = scratch.sector.as_flattened();
+    let s2s = scratch.s2.as_flattened();
+    for (&k, &s2) in sectors[..m].iter().zip(&s2s[..m]) {
         let b = &mut best[k as usize];
         *b = b.max(s2);
     }
@@ -314,7 +277,7 @@ impl CellJob<'_> {
         let sectors = self.sectors;
         let scale = sectors as f32 / std::f32::consts::TAU;
         let mut best = vec![0.0f32; sectors];
-        let mut cands = Candidates::new(self.pyramid);
+        let mut cands = Candidates::new(self.pyramid, self.normals);
         let mut scratch = Scratch::default();
         let mut out = Vec::new();
         for c in cells {

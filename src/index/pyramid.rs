@@ -15,6 +15,8 @@
 //! Each level costs about the same per query (on a surface, `pi RATIO^2` representatives), and
 //! the number of levels grows with `log2(r / near_radius)`.
 
+use std::ops::Range;
+
 use glam::Vec3;
 use rayon::prelude::*;
 use wide::f32x8;
@@ -34,6 +36,8 @@ const MAX_LEVELS: usize = 24;
 pub struct Level {
     /// The representatives, in a grid whose cell is `outer` so a 3x3x3 query covers the shell.
     pub reps: Grid,
+    /// Their coordinates in the grid's order.
+    pub columns: Columns,
     pub inner: f32,
     pub outer: f32,
 }
@@ -43,6 +47,8 @@ pub struct Level {
 pub struct Pyramid {
     /// The input points, in a grid whose cell is `near_radius`.
     pub near: Grid,
+    /// Their coordinates in the grid's order.
+    pub near_columns: Columns,
     pub near_radius: f32,
     pub levels: Vec<Level>,
 }
@@ -69,10 +75,12 @@ impl Pyramid {
             let outer = RATIO * cell;
             let inner = (covered - 0.87 * cell).max(0.0);
             let positions: Vec<Vec3> = reps.iter().map(|r| r.0).collect();
+            // The cell also covers a near cell's extent, so that one 3x3x3 block around a
+            // near cell's centre holds the shell of every point in that near cell.
+            let grid = Grid::build(&positions, outer + NEAR_CELL_REACH * near_radius)?;
             levels.push(Level {
-                // The cell also covers a near cell's extent, so that one 3x3x3 block around
-                // a near cell's centre holds the shell of every point in that near cell.
-                reps: Grid::build(&positions, outer + NEAR_CELL_REACH * near_radius)?,
+                columns: Columns::of(grid.sorted_positions()),
+                reps: grid,
                 inner,
                 outer,
             });
@@ -80,6 +88,7 @@ impl Pyramid {
             cell *= 2.0;
         }
         Ok(Pyramid {
+            near_columns: Columns::of(near.sorted_positions()),
             near,
             near_radius,
             levels,
@@ -111,14 +120,159 @@ impl Pyramid {
     }
 }
 
-/// Candidates are tested this many at a time: a chunk's tests form one bit mask, and only
-/// the set bits are copied out (a fifth of what a block holds, or less), so the test loop has
-/// no branch and no store per candidate.
+/// Coordinates of points, one array per axis (what the 8-lane tests load), with
+/// [`LANES`] slots of slack beyond the length: a run's last chunk is loaded whole (and
+/// masked), and a chunk's kept lanes are appended by writing all of its lanes (branch-free)
+/// and advancing the length over the kept ones only.
+#[derive(Debug, Clone)]
+pub struct Columns {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+    len: usize,
+}
+
+impl Default for Columns {
+    fn default() -> Columns {
+        Columns {
+            x: vec![0.0; LANES],
+            y: vec![0.0; LANES],
+            z: vec![0.0; LANES],
+            len: 0,
+        }
+    }
+}
+
+impl Columns {
+    fn of(points: &[Vec3]) -> Columns {
+        let padded = |axis: fn(&Vec3) -> f32| {
+            let mut v: Vec<f32> = points.iter().map(axis).collect();
+            v.resize(points.len() + LANES, 0.0);
+            v
+        };
+        Columns {
+            x: padded(|p| p.x),
+            y: padded(|p| p.y),
+            z: padded(|p| p.z),
+            len: points.len(),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn clear(&mut self) {
+        self.len = 0;
+    }
+
+    /// Lanes `i..i + LANES` of each axis (`i <= len`; lanes past the length hold anything).
+    #[inline(always)]
+    pub fn lanes(&self, i: usize) -> (f32x8, f32x8, f32x8) {
+        let chunk = |v: &[f32]| -> f32x8 {
+            let mut a = [0.0f32; LANES];
+            a.copy_from_slice(&v[i..i + LANES]);
+            f32x8::new(a)
+        };
+        (chunk(&self.x), chunk(&self.y), chunk(&self.z))
+    }
+
+    /// The coordinate of entry `i` on each axis.
+    #[inline(always)]
+    pub fn get(&self, i: usize) -> (f32, f32, f32) {
+        (self.x[i], self.y[i], self.z[i])
+    }
+
+    /// Appends the lanes of `(x, y, z)` whose bit is set in `mask`, in lane order.
+    #[inline(always)]
+    pub fn push_masked(&mut self, (x, y, z): (f32x8, f32x8, f32x8), mask: u32) {
+        if mask == 0 {
+            return;
+        }
+        let need = self.len + 2 * LANES;
+        if self.x.len() < need {
+            let grown = need.max(2 * self.x.len());
+            for v in [&mut self.x, &mut self.y, &mut self.z] {
+                v.resize(grown, 0.0);
+            }
+        }
+        self.len += self.write_masked(self.len, (x, y, z), mask);
+    }
+
+    /// Writes the lanes of `(x, y, z)` set in `mask` from entry `at` on (all `LANES` slots
+    /// there are written; `at + LANES` must be within the slack) and returns how many.
+    #[inline(always)]
+    fn write_masked(&mut self, at: usize, (x, y, z): (f32x8, f32x8, f32x8), mask: u32) -> usize {
+        let (x, y, z) = (x.to_array(), y.to_array(), z.to_array());
+        let (dx, dy, dz) = (
+            &mut self.x[at..at + LANES],
+            &mut self.y[at..at + LANES],
+            &mut self.z[at..at + LANES],
+        );
+        let mut n = 0usize;
+        for k in 0..LANES {
+            // n <= k < LANES: the mask only spares the bounds check.
+            dx[n & (LANES - 1)] = x[k];
+            dy[n & (LANES - 1)] = y[k];
+            dz[n & (LANES - 1)] = z[k];
+            n += ((mask >> k) & 1) as usize;
+        }
+        n
+    }
+
+    /// Keeps, in place and in order, the entries of `range` (which starts at or after
+    /// `at`) for whose chunks `keep` sets the bit, writing them from entry `at` on; returns
+    /// where the kept ones end.
+    #[inline(always)]
+    fn compact(
+        &mut self,
+        range: Range<usize>,
+        mut at: usize,
+        keep: impl Fn((f32x8, f32x8, f32x8)) -> u32,
+    ) -> usize {
+        for i in range.clone().step_by(LANES) {
+            let lanes = self.lanes(i);
+            let mask = keep(lanes) & first_lanes(range.end - i);
+            if i + LANES <= range.end {
+                // at <= i: the chunk is read before anything at or after `at` is written,
+                // and all of what is written lies before the next chunk.
+                at += self.write_masked(at, lanes, mask);
+            } else {
+                // The last, partial chunk: writing all lanes could reach past the range,
+                // into entries not read yet.
+                let (x, y, z) = (lanes.0.to_array(), lanes.1.to_array(), lanes.2.to_array());
+                for_each_bit(mask, |k| {
+                    (self.x[at], self.y[at], self.z[at]) = (x[k], y[k], z[k]);
+                    at += 1;
+                });
+            }
+        }
+        at
+    }
+}
+
+/// The mask of the first `n` lanes (all of them when `n >= LANES`).
+#[inline(always)]
+pub fn first_lanes(n: usize) -> u32 {
+    if n >= LANES {
+        (1 << LANES) - 1
+    } else {
+        (1 << n) - 1
+    }
+}
+
+/// Candidates are tested this many at a time (`wide::f32x8`): a chunk's tests form one bit
+/// mask, and the chunk's lanes are appended whole with the length advancing over the set
+/// bits only ([`Columns::push_masked`]), so the test loops have no branch per candidate.
 pub const LANES: usize = 8;
 
 /// Calls `f(i)` for each set bit `i` of `mask`, lowest first.
 #[inline(always)]
-pub fn for_each_bit(mut mask: u32, mut f: impl FnMut(usize)) {
+fn for_each_bit(mut mask: u32, mut f: impl FnMut(usize)) {
     while mask != 0 {
         f(mask.trailing_zeros() as usize);
         mask &= mask - 1;
@@ -135,15 +289,61 @@ pub struct Shell {
     pub hi2: f32,
 }
 
+/// Where the tangent planes of one near cell's points face: every point's unit normal lies
+/// within the angle whose cosine and sine are `cos` and `sin` of `axis`, and every point
+/// lies at most `lift` below the plane through the cell's centre with that point's normal
+/// (`lift = max -n_p . (p - centre)`). A candidate at offset `v` from the centre is then at
+/// most `|v| cos(max(0, angle(axis, v) - angle))` + `lift` above any point's tangent plane:
+/// when that is not positive, no point of the cell takes it.
+#[derive(Debug, Clone, Copy)]
+struct NormalCone {
+    axis: Vec3,
+    cos: f32,
+    sin: f32,
+    lift: f32,
+}
+
+impl NormalCone {
+    /// The cone of the points `cell` (around `centre`) with `normals`; `None` when they
+    /// spread over a right angle or more (a crease or a tip: nothing is below every plane).
+    fn of(
+        cell: &[Vec3],
+        normals: impl Iterator<Item = Vec3> + Clone,
+        centre: Vec3,
+    ) -> Option<Self> {
+        let axis = normals
+            .clone()
+            .fold(Vec3::ZERO, |a, n| a + n)
+            .try_normalize()?;
+        let min_cos = normals.clone().map(|n| n.dot(axis)).fold(1.0f32, f32::min);
+        // Widened a little against the rounding of the normals and of the bound.
+        let angle = min_cos.clamp(-1.0, 1.0).acos() + 1e-4;
+        if angle >= std::f32::consts::FRAC_PI_2 {
+            return None;
+        }
+        let lift = cell
+            .iter()
+            .zip(normals)
+            .map(|(p, n)| -n.dot(*p - centre))
+            .fold(f32::NEG_INFINITY, f32::max);
+        Some(NormalCone {
+            axis,
+            cos: angle.cos(),
+            sin: angle.sin(),
+            lift,
+        })
+    }
+}
+
 /// Occluder candidates shared by the points of one near cell of `pyramid`, as arrays
 /// (structure of arrays, so the per-point loop streams them), in runs of one shell each.
 /// One per task: [`Candidates::gather`] refills it cell after cell.
 #[derive(Debug, Clone)]
 pub struct Candidates<'p> {
     pyramid: &'p Pyramid,
-    x: Vec<f32>,
-    y: Vec<f32>,
-    z: Vec<f32>,
+    /// The points' unit normals, in input order.
+    normals: &'p [Vec3],
+    columns: Columns,
     shells: Vec<Shell>,
     /// Per level, the block last looked up (the cell of the centre, and its runs): cells
     /// come in grid order, and consecutive near cells mostly fall in one coarse cell, so
@@ -156,12 +356,13 @@ pub struct Candidates<'p> {
 }
 
 impl<'p> Candidates<'p> {
-    pub fn new(pyramid: &'p Pyramid) -> Candidates<'p> {
+    /// Candidates of `pyramid`'s points, whose unit `normals` (in input order) decide which
+    /// candidates lie below every tangent plane of a cell.
+    pub fn new(pyramid: &'p Pyramid, normals: &'p [Vec3]) -> Candidates<'p> {
         Candidates {
             pyramid,
-            x: Vec::new(),
-            y: Vec::new(),
-            z: Vec::new(),
+            normals,
+            columns: Columns::default(),
             shells: Vec::new(),
             blocks: vec![None; pyramid.levels.len()],
             sweep: RunCursor::default(),
@@ -170,51 +371,75 @@ impl<'p> Candidates<'p> {
     }
 
     fn clear(&mut self) {
-        self.x.clear();
-        self.y.clear();
-        self.z.clear();
+        self.columns.clear();
         self.shells.clear();
     }
 
-    /// Appends the points of `qs` whose squared distance to `centre` lies in
+    /// Appends the points `run` of `from` whose squared distance to `centre` lies in
     /// `[keep_lo2, keep_hi2)`.
     #[inline(always)]
-    fn extend_filtered(&mut self, qs: &[Vec3], centre: Vec3, (keep_lo2, keep_hi2): (f32, f32)) {
+    fn extend_filtered(
+        &mut self,
+        from: &Columns,
+        run: Range<usize>,
+        centre: Vec3,
+        (keep_lo2, keep_hi2): (f32, f32),
+    ) {
         let (cx, cy, cz) = (
             f32x8::splat(centre.x),
             f32x8::splat(centre.y),
             f32x8::splat(centre.z),
         );
         let (lo2, hi2) = (f32x8::splat(keep_lo2), f32x8::splat(keep_hi2));
-        let (chunks, rest) = qs.as_chunks::<LANES>();
-        for chunk in chunks {
-            let x = f32x8::new(std::array::from_fn(|i| chunk[i].x)) - cx;
-            let y = f32x8::new(std::array::from_fn(|i| chunk[i].y)) - cy;
-            let z = f32x8::new(std::array::from_fn(|i| chunk[i].z)) - cz;
+        for i in run.clone().step_by(LANES) {
+            let (x, y, z) = from.lanes(i);
+            let (dx, dy, dz) = (x - cx, y - cy, z - cz);
             // As Vec3::length_squared, term for term.
-            let d2 = x * x + y * y + z * z;
-            let mask = (d2.simd_ge(lo2) & d2.simd_lt(hi2)).to_bitmask();
-            for_each_bit(mask, |i| self.push(chunk[i]));
-        }
-        for q in rest {
-            let d2 = (*q - centre).length_squared();
-            if (d2 >= keep_lo2) & (d2 < keep_hi2) {
-                self.push(*q);
-            }
+            let d2 = dx * dx + dy * dy + dz * dz;
+            let mask = (d2.simd_ge(lo2) & d2.simd_lt(hi2)).to_bitmask() & first_lanes(run.end - i);
+            self.columns.push_masked((x, y, z), mask);
         }
     }
 
-    #[inline(always)]
-    fn push(&mut self, q: Vec3) {
-        self.x.push(q.x);
-        self.y.push(q.y);
-        self.z.push(q.z);
+    /// Drops, shell by shell and in place, the candidates that lie below the tangent plane
+    /// of every point of the cell (see [`NormalCone`]; `rho` is the cell's radius, for the
+    /// slack): on a smooth surface, about half of what the distance filter keeps.
+    fn drop_below(&mut self, cone: NormalCone, centre: Vec3, rho: f32) {
+        let splat3 = |v: Vec3| (f32x8::splat(v.x), f32x8::splat(v.y), f32x8::splat(v.z));
+        let (cx, cy, cz) = splat3(centre);
+        let (ax, ay, az) = splat3(cone.axis);
+        let (cos, sin, lift) = (
+            f32x8::splat(cone.cos),
+            f32x8::splat(cone.sin),
+            f32x8::splat(cone.lift),
+        );
+        // The bound and the points' own test round differently: keep what lies within a
+        // relative 1e-5 of the plane.
+        let rel = f32x8::splat(1e-5);
+        let abs_slack = f32x8::splat(1e-5 * rho + 1e-30);
+        let mut end = 0;
+        for shell in &mut self.shells {
+            let range = shell.start..shell.end;
+            shell.start = end;
+            end = self.columns.compact(range, end, |(x, y, z)| {
+                let (x, y, z) = (x - cx, y - cy, z - cz);
+                let d2 = x * x + y * y + z * z;
+                let a = x * ax + y * ay + z * az;
+                let b = (d2 - a * a).max(f32x8::ZERO).sqrt();
+                let above = a.simd_gt(f32x8::ZERO)
+                    | (a * cos + b * sin + lift).simd_gt(-(a.abs() + b) * rel - abs_slack);
+                above.to_bitmask()
+            });
+            shell.end = end;
+        }
+        self.shells.retain(|s| s.end > s.start);
+        self.columns.len = end;
     }
 
     /// Closes the run of candidates appended since the last shell as one shell.
     fn close_shell(&mut self, lo2: f32, hi2: f32) {
         let start = self.shells.last().map_or(0, |s| s.end);
-        let end = self.x.len();
+        let end = self.columns.len();
         if end > start {
             self.shells.push(Shell {
                 start,
@@ -225,12 +450,13 @@ impl<'p> Candidates<'p> {
         }
     }
 
+    /// How many candidates (in all shells).
     pub fn len(&self) -> usize {
-        self.x.len()
+        self.shells.last().map_or(0, |s| s.end)
     }
 
     pub fn is_empty(&self) -> bool {
-        self.x.is_empty()
+        self.len() == 0
     }
 
     /// The runs of one shell each, in order.
@@ -238,8 +464,9 @@ impl<'p> Candidates<'p> {
         &self.shells
     }
 
-    pub fn arrays(&self) -> (&[f32], &[f32], &[f32]) {
-        (&self.x, &self.y, &self.z)
+    /// The coordinates, shell after shell.
+    pub fn columns(&self) -> &Columns {
+        &self.columns
     }
 
     /// Fills this with the candidates of every point of near cell `c` (within `radius`):
@@ -267,12 +494,20 @@ impl<'p> Candidates<'p> {
         // Rounding slack of the filter, relative to the distances compared.
         let slack = |d: f32| d * (1.0 + 1e-5) + 1e-30;
         let keep_hi = slack(near + rho);
+        let order = &pyr.near.order()[pyr.near.cell_points(c)];
+        let normals = self.normals;
+        let cone = NormalCone::of(cell, order.iter().map(|&i| normals[i as usize]), centre);
         if c < self.last_cell {
             self.sweep = RunCursor::default();
         }
         self.last_cell = c;
         for run in pyr.near.neighbour_runs_sweep(c, &mut self.sweep).iter() {
-            self.extend_filtered(&pts[run.clone()], centre, (-1.0, keep_hi * keep_hi));
+            self.extend_filtered(
+                &pyr.near_columns,
+                run.clone(),
+                centre,
+                (-1.0, keep_hi * keep_hi),
+            );
         }
         self.close_shell(-1.0, near * near);
         for (l, level) in pyr.levels.iter().enumerate() {
@@ -291,15 +526,18 @@ impl<'p> Candidates<'p> {
             let outer = level.outer.min(radius);
             let keep_lo = ((level.inner - rho) * (1.0 - 1e-5)).max(0.0);
             let keep_hi = slack(outer + rho);
-            let reps = level.reps.sorted_positions();
             for run in runs.iter() {
                 self.extend_filtered(
-                    &reps[run.clone()],
+                    &level.columns,
+                    run.clone(),
                     centre,
                     (keep_lo * keep_lo, keep_hi * keep_hi),
                 );
             }
             self.close_shell(level.inner * level.inner, outer * outer);
+        }
+        if let Some(cone) = cone {
+            self.drop_below(cone, centre, rho);
         }
     }
 }
