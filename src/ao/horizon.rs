@@ -454,9 +454,11 @@ mod tests {
                 .normalize()
             })
             .collect();
-        let spacing = 0.01;
+        // The base cell, below the points' own spacing (about 0.026), so that three levels
+        // answer the smallest radius.
+        let base = 0.005;
         for radius in [0.37f32, 1.3, f32::INFINITY] {
-            let pyr = Pyramid::build(&pts, spacing, radius).unwrap();
+            let pyr = Pyramid::build(&pts, base, radius).unwrap();
             assert!(pyr.levels.len() >= 3, "levels {}", pyr.levels.len());
             let sectors = 8;
             let got = horizon_ao(
