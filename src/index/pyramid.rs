@@ -223,36 +223,6 @@ impl Columns {
         }
         n
     }
-
-    /// Keeps, in place and in order, the entries of `range` (which starts at or after
-    /// `at`) for whose chunks `keep` sets the bit, writing them from entry `at` on; returns
-    /// where the kept ones end.
-    #[inline(always)]
-    fn compact(
-        &mut self,
-        range: Range<usize>,
-        mut at: usize,
-        keep: impl Fn((f32x8, f32x8, f32x8)) -> u32,
-    ) -> usize {
-        for i in range.clone().step_by(LANES) {
-            let lanes = self.lanes(i);
-            let mask = keep(lanes) & first_lanes(range.end - i);
-            if i + LANES <= range.end {
-                // at <= i: the chunk is read before anything at or after `at` is written,
-                // and all of what is written lies before the next chunk.
-                at += self.write_masked(at, lanes, mask);
-            } else {
-                // The last, partial chunk: writing all lanes could reach past the range,
-                // into entries not read yet.
-                let (x, y, z) = (lanes.0.to_array(), lanes.1.to_array(), lanes.2.to_array());
-                for_each_bit(mask, |k| {
-                    (self.x[at], self.y[at], self.z[at]) = (x[k], y[k], z[k]);
-                    at += 1;
-                });
-            }
-        }
-        at
-    }
 }
 
 /// The mask of the first `n` lanes (all of them when `n >= LANES`).
@@ -269,15 +239,6 @@ pub fn first_lanes(n: usize) -> u32 {
 /// mask, and the chunk's lanes are appended whole with the length advancing over the set
 /// bits only ([`Columns::push_masked`]), so the test loops have no branch per candidate.
 pub const LANES: usize = 8;
-
-/// Calls `f(i)` for each set bit `i` of `mask`, lowest first.
-#[inline(always)]
-fn for_each_bit(mut mask: u32, mut f: impl FnMut(usize)) {
-    while mask != 0 {
-        f(mask.trailing_zeros() as usize);
-        mask &= mask - 1;
-    }
-}
 
 /// A run of [`Candidates`] that count for a point only at squared distances in `[lo2, hi2)`:
 /// the near field, or one level's shell.
@@ -376,7 +337,8 @@ impl<'p> Candidates<'p> {
     }
 
     /// Appends the points `run` of `from` whose squared distance to `centre` lies in
-    /// `[keep_lo2, keep_hi2)`.
+    /// `[keep_lo2, keep_hi2)` and that lie above the tangent plane of some point of the cell
+    /// (see [`NormalCone`]; `rho` is the cell's radius).
     #[inline(always)]
     fn extend_filtered(
         &mut self,
@@ -384,56 +346,35 @@ impl<'p> Candidates<'p> {
         run: Range<usize>,
         centre: Vec3,
         (keep_lo2, keep_hi2): (f32, f32),
+        cone: &NormalCone,
+        rho: f32,
     ) {
-        let (cx, cy, cz) = (
-            f32x8::splat(centre.x),
-            f32x8::splat(centre.y),
-            f32x8::splat(centre.z),
-        );
+        let splat3 = |v: Vec3| (f32x8::splat(v.x), f32x8::splat(v.y), f32x8::splat(v.z));
+        let (cx, cy, cz) = splat3(centre);
+        let (ax, ay, az) = splat3(cone.axis);
         let (lo2, hi2) = (f32x8::splat(keep_lo2), f32x8::splat(keep_hi2));
+        let (cos, lift) = (f32x8::splat(cone.cos), f32x8::splat(cone.lift));
+        let sin2 = f32x8::splat(cone.sin * cone.sin);
+        // The bound and the points' own test round differently: keep what lies within a
+        // relative 1e-5 of the plane, relative to the farthest a kept candidate can be.
+        let slack = f32x8::splat(1e-5 * (keep_hi2.max(0.0).sqrt() + rho) + 1e-30);
         for i in run.clone().step_by(LANES) {
             let (x, y, z) = from.lanes(i);
             let (dx, dy, dz) = (x - cx, y - cy, z - cz);
             // As Vec3::length_squared, term for term.
             let d2 = dx * dx + dy * dy + dz * dz;
-            let mask = (d2.simd_ge(lo2) & d2.simd_lt(hi2)).to_bitmask() & first_lanes(run.end - i);
+            let a = dx * ax + dy * ay + dz * az;
+            // Above some point's plane when a cos + b sin + lift > -slack, with
+            // b = |v| sin(angle(axis, v)) = sqrt(d2 - a^2): that is b sin > r, compared
+            // squared where r >= 0 (no square root).
+            let r = -(a * cos + lift + slack);
+            let above = a.simd_gt(f32x8::ZERO)
+                | r.simd_lt(f32x8::ZERO)
+                | ((d2 - a * a).max(f32x8::ZERO) * sin2).simd_gt(r * r);
+            let mask =
+                (d2.simd_ge(lo2) & d2.simd_lt(hi2) & above).to_bitmask() & first_lanes(run.end - i);
             self.columns.push_masked((x, y, z), mask);
         }
-    }
-
-    /// Drops, shell by shell and in place, the candidates that lie below the tangent plane
-    /// of every point of the cell (see [`NormalCone`]; `rho` is the cell's radius, for the
-    /// slack): on a smooth surface, about half of what the distance filter keeps.
-    fn drop_below(&mut self, cone: NormalCone, centre: Vec3, rho: f32) {
-        let splat3 = |v: Vec3| (f32x8::splat(v.x), f32x8::splat(v.y), f32x8::splat(v.z));
-        let (cx, cy, cz) = splat3(centre);
-        let (ax, ay, az) = splat3(cone.axis);
-        let (cos, sin, lift) = (
-            f32x8::splat(cone.cos),
-            f32x8::splat(cone.sin),
-            f32x8::splat(cone.lift),
-        );
-        // The bound and the points' own test round differently: keep what lies within a
-        // relative 1e-5 of the plane.
-        let rel = f32x8::splat(1e-5);
-        let abs_slack = f32x8::splat(1e-5 * rho + 1e-30);
-        let mut end = 0;
-        for shell in &mut self.shells {
-            let range = shell.start..shell.end;
-            shell.start = end;
-            end = self.columns.compact(range, end, |(x, y, z)| {
-                let (x, y, z) = (x - cx, y - cy, z - cz);
-                let d2 = x * x + y * y + z * z;
-                let a = x * ax + y * ay + z * az;
-                let b = (d2 - a * a).max(f32x8::ZERO).sqrt();
-                let above = a.simd_gt(f32x8::ZERO)
-                    | (a * cos + b * sin + lift).simd_gt(-(a.abs() + b) * rel - abs_slack);
-                above.to_bitmask()
-            });
-            shell.end = end;
-        }
-        self.shells.retain(|s| s.end > s.start);
-        self.columns.len = end;
     }
 
     /// Closes the run of candidates appended since the last shell as one shell.
@@ -478,7 +419,10 @@ impl<'p> Candidates<'p> {
     /// candidate whose centre distance is outside `[inner - rho, outer + rho)` is outside every
     /// point's shell. The 3x3x3 blocks of the coarse levels are much larger than their
     /// shells, so this drops most of what the blocks hold, and the per-point loop (which
-    /// keeps its own exact shell test) gets the same answer from far fewer candidates.
+    /// keeps its own exact shell test) gets the same answer from far fewer candidates. In the
+    /// same pass, the candidates below every point's tangent plane are dropped too (a bound
+    /// from the cone of the cell's normals, [`NormalCone`]): about half of the rest on a
+    /// smooth surface.
     #[inline(always)]
     pub fn gather(&mut self, c: usize, radius: f32) {
         self.clear();
@@ -496,7 +440,15 @@ impl<'p> Candidates<'p> {
         let keep_hi = slack(near + rho);
         let order = &pyr.near.order()[pyr.near.cell_points(c)];
         let normals = self.normals;
-        let cone = NormalCone::of(cell, order.iter().map(|&i| normals[i as usize]), centre);
+        // Without a cone (normals over a right angle apart) every candidate passes the plane
+        // test: an axis of zero and a lift of one make the bound 1.
+        let cone = NormalCone::of(cell, order.iter().map(|&i| normals[i as usize]), centre)
+            .unwrap_or(NormalCone {
+                axis: Vec3::ZERO,
+                cos: 0.0,
+                sin: 0.0,
+                lift: 1.0,
+            });
         if c < self.last_cell {
             self.sweep = RunCursor::default();
         }
@@ -507,6 +459,8 @@ impl<'p> Candidates<'p> {
                 run.clone(),
                 centre,
                 (-1.0, keep_hi * keep_hi),
+                &cone,
+                rho,
             );
         }
         self.close_shell(-1.0, near * near);
@@ -532,12 +486,11 @@ impl<'p> Candidates<'p> {
                     run.clone(),
                     centre,
                     (keep_lo * keep_lo, keep_hi * keep_hi),
+                    &cone,
+                    rho,
                 );
             }
             self.close_shell(level.inner * level.inner, outer * outer);
-        }
-        if let Some(cone) = cone {
-            self.drop_below(cone, centre, rho);
         }
     }
 }
