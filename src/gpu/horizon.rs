@@ -2,9 +2,10 @@
 //!
 //! The pyramid is the CPU's: the near grid's points and each level's representatives go up as
 //! one window, and per near cell and tier (the near field, then each level whose shell starts
-//! inside the radius) the nine runs of the block that the CPU's gathering for that cell
-//! visits ([`Candidates::gather`](crate::index::pyramid::Candidates::gather)), found here with the grids' own searches once per
-//! cell rather than once per point. Points go in the grid's order and name their cell; the
+//! inside the radius) the nine runs of the 3x3x3 block around the cell's centroid, which holds
+//! every candidate the CPU's gathering keeps for that cell
+//! ([`Candidates::gather`](crate::index::pyramid::Candidates::gather) scans a box inside it),
+//! found here with the grids' own searches once per cell rather than once per point. Points go in the grid's order and name their cell; the
 //! kernel applies each point's own shell tests, so it takes exactly the CPU's candidates; the
 //! tangent basis is the CPU's too.
 

@@ -200,26 +200,33 @@ impl Grid {
     }
 
     fn runs_around(&self, [x, y, z]: [i64; 3]) -> NeighbourRuns {
+        // Three cells per axis: always a box runs_in_box takes.
+        self.runs_in_box([x - 1, y - 1, z - 1], [x + 1, y + 1, z + 1])
+            .unwrap_or_default()
+    }
+
+    /// The runs covering the cells from `lo` to `hi` (inclusive, clamped into the grid):
+    /// one run per row, so at most three cells along y and along z (`None` beyond that).
+    /// A ball smaller than a cell around a point needs two cells per axis more often than
+    /// three, so its box holds fewer points than the 3x3x3 block around the point's cell.
+    pub fn runs_in_box(&self, lo: [i64; 3], hi: [i64; 3]) -> Option<NeighbourRuns> {
+        let lo: [i64; 3] = std::array::from_fn(|a| lo[a].max(0));
+        let hi: [i64; 3] = std::array::from_fn(|a| hi[a].min(self.dims[a] - 1));
+        if hi[1] - lo[1] > 2 || hi[2] - lo[2] > 2 {
+            return None;
+        }
         let mut runs = NeighbourRuns::default();
-        for dz in -1..=1 {
-            let cz = z + dz;
-            if cz < 0 || cz >= self.dims[2] {
-                continue;
-            }
-            for dy in -1..=1 {
-                let cy = y + dy;
-                if cy < 0 || cy >= self.dims[1] {
-                    continue;
-                }
-                let lo = [(x - 1).max(0), cy, cz];
-                let hi = [(x + 1).min(self.dims[0] - 1), cy, cz];
-                let r = self.row_range(key_of(lo, self.dims), key_of(hi, self.dims));
+        for cz in lo[2]..=hi[2] {
+            for cy in lo[1]..=hi[1] {
+                let from = key_of([lo[0], cy, cz], self.dims);
+                let to = key_of([hi[0], cy, cz], self.dims);
+                let r = self.row_range(from, to);
                 if !r.is_empty() {
                     runs.push(r);
                 }
             }
         }
-        runs
+        Some(runs)
     }
 
     /// Points (in cell order) of the occupied cells with keys in `lo..=hi`.

@@ -296,6 +296,9 @@ impl NormalCone {
     }
 }
 
+/// The first and last cells (inclusive) of a box of a level's grid.
+type CellBox = ([i64; 3], [i64; 3]);
+
 /// Occluder candidates shared by the points of one near cell of `pyramid`, as arrays
 /// (structure of arrays, so the per-point loop streams them), in runs of one shell each.
 /// One per task: [`Candidates::gather`] refills it cell after cell.
@@ -306,10 +309,10 @@ pub struct Candidates<'p> {
     normals: &'p [Vec3],
     columns: Columns,
     shells: Vec<Shell>,
-    /// Per level, the block last looked up (the cell of the centre, and its runs): cells
-    /// come in grid order, and consecutive near cells mostly fall in one coarse cell, so
-    /// this saves most of the nine row searches per level.
-    blocks: Vec<Option<([i64; 3], NeighbourRuns)>>,
+    /// Per level, the block last looked up (its first and last cells, and its runs): cells
+    /// come in grid order, and consecutive near cells mostly need the same coarse cells, so
+    /// this saves most of the row searches per level.
+    blocks: Vec<Option<(CellBox, NeighbourRuns)>>,
     /// The near grid's row searches gallop on from the last cell's (cells in ascending
     /// order; reset when a cell comes before the last one).
     sweep: RunCursor,
@@ -468,18 +471,25 @@ impl<'p> Candidates<'p> {
             if level.inner >= radius {
                 break;
             }
-            let at = level.reps.cell_of(centre);
-            let block = &mut self.blocks[l];
-            let runs = match block {
-                Some((cached, runs)) if *cached == at => runs.clone(),
-                _ => block
-                    .insert((at, level.reps.neighbour_runs_around(at)))
-                    .1
-                    .clone(),
-            };
             let outer = level.outer.min(radius);
             let keep_lo = ((level.inner - rho) * (1.0 - 1e-5)).max(0.0);
             let keep_hi = slack(outer + rho);
+            // The cells of the box around the ball of the kept distances: two per axis as
+            // often as three, since the ball is smaller than a cell; the 3x3x3 block around
+            // the centre's cell (which holds that ball too) where the box is larger.
+            let grid = &level.reps;
+            let reach = Vec3::splat(keep_hi);
+            let (lo, hi) = (grid.cell_of(centre - reach), grid.cell_of(centre + reach));
+            let block = &mut self.blocks[l];
+            let runs = match block {
+                Some((cached, runs)) if *cached == (lo, hi) => runs.clone(),
+                _ => {
+                    let runs = grid
+                        .runs_in_box(lo, hi)
+                        .unwrap_or_else(|| grid.neighbour_runs_of_point(centre));
+                    block.insert(((lo, hi), runs)).1.clone()
+                }
+            };
             for run in runs.iter() {
                 self.extend_filtered(
                     &level.columns,
