@@ -181,12 +181,6 @@ impl Columns {
         (chunk(&self.x), chunk(&self.y), chunk(&self.z))
     }
 
-    /// The coordinate of entry `i` on each axis.
-    #[inline(always)]
-    pub fn get(&self, i: usize) -> (f32, f32, f32) {
-        (self.x[i], self.y[i], self.z[i])
-    }
-
     /// Appends the lanes of `(x, y, z)` whose bit is set in `mask`, in lane order.
     #[inline(always)]
     pub fn push_masked(&mut self, (x, y, z): (f32x8, f32x8, f32x8), mask: u32) {
@@ -200,14 +194,10 @@ impl Columns {
                 v.resize(grown, 0.0);
             }
         }
-        self.len += self.write_masked(self.len, (x, y, z), mask);
-    }
-
-    /// Writes the lanes of `(x, y, z)` set in `mask` from entry `at` on (all `LANES` slots
-    /// there are written; `at + LANES` must be within the slack) and returns how many.
-    #[inline(always)]
-    fn write_masked(&mut self, at: usize, (x, y, z): (f32x8, f32x8, f32x8), mask: u32) -> usize {
+        // All LANES slots from the length on are written, in lane order, and the length
+        // advances over the set lanes only.
         let (x, y, z) = (x.to_array(), y.to_array(), z.to_array());
+        let at = self.len;
         let (dx, dy, dz) = (
             &mut self.x[at..at + LANES],
             &mut self.y[at..at + LANES],
@@ -221,7 +211,7 @@ impl Columns {
             dz[n & (LANES - 1)] = z[k];
             n += ((mask >> k) & 1) as usize;
         }
-        n
+        self.len += n;
     }
 }
 
