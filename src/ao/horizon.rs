@@ -454,16 +454,26 @@ mod tests {
                 .normalize()
             })
             .collect();
+        // Also with normals of lengths 0.5 to 2.9: the per-cell plane filter must not drop
+        // what a point's own test (whose sign ignores the length) takes.
+        let scaled: Vec<Vec3> = normals
+            .iter()
+            .enumerate()
+            .map(|(i, n)| *n * (0.5 + (i % 7) as f32 * 0.4))
+            .collect();
         // The base cell, below the points' own spacing (about 0.026), so that three levels
         // answer the smallest radius.
         let base = 0.005;
-        for radius in [0.37f32, 1.3, f32::INFINITY] {
+        for (normals, radius) in [&normals, &scaled]
+            .into_iter()
+            .flat_map(|n| [0.37f32, 1.3, f32::INFINITY].map(|r| (n, r)))
+        {
             let pyr = Pyramid::build(&pts, base, radius).unwrap();
             assert!(pyr.levels.len() >= 3, "levels {}", pyr.levels.len());
             let sectors = 8;
             let got = horizon_ao(
                 &pyr,
-                &normals,
+                normals,
                 radius,
                 sectors,
                 false,
@@ -472,7 +482,7 @@ mod tests {
             .unwrap()
             .ao;
             let scale = sectors as f32 / std::f32::consts::TAU;
-            for (i, (&p, &n)) in pts.iter().zip(&normals).enumerate() {
+            for (i, (&p, &n)) in pts.iter().zip(normals).enumerate() {
                 let (t1, t2) = tangent_basis(n);
                 let mut best = [0.0f32; 8];
                 pyr.for_each_candidate(p, radius, |v, d2| {

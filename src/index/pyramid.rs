@@ -434,14 +434,18 @@ impl<'p> Candidates<'p> {
         let order = &pyr.near.order()[pyr.near.cell_points(c)];
         let normals = self.normals;
         // Without a cone (normals over a right angle apart) every candidate passes the plane
-        // test: an axis of zero and a lift of one make the bound 1.
-        let cone = NormalCone::of(cell, order.iter().map(|&i| normals[i as usize]), centre)
-            .unwrap_or(NormalCone {
-                axis: Vec3::ZERO,
-                cos: 0.0,
-                sin: 0.0,
-                lift: 1.0,
-            });
+        // test: an axis of zero and a lift of one make the bound 1. The cone is of the unit
+        // normals: a point's plane test (e > 0) does not depend on its normal's length, so
+        // a caller's unnormalised normals cannot make the bound drop what the point takes.
+        let unit = order
+            .iter()
+            .map(|&i| normals[i as usize].normalize_or_zero());
+        let cone = NormalCone::of(cell, unit, centre).unwrap_or(NormalCone {
+            axis: Vec3::ZERO,
+            cos: 0.0,
+            sin: 0.0,
+            lift: 1.0,
+        });
         if c < self.last_cell {
             self.sweep = RunCursor::default();
         }
