@@ -255,18 +255,14 @@ struct NormalCone {
 }
 
 impl NormalCone {
-    /// The cone of the points `cell` (around `centre`) with `normals`; `None` when they
+    /// The cone of the points `cell` (around `centre`) with unit `normals`; `None` when they
     /// spread over a right angle or more (a crease or a tip: nothing is below every plane).
-    fn of(
-        cell: &[Vec3],
-        normals: impl Iterator<Item = Vec3> + Clone,
-        centre: Vec3,
-    ) -> Option<Self> {
+    fn of(cell: &[Vec3], normals: &[Vec3], centre: Vec3) -> Option<Self> {
         let axis = normals
-            .clone()
-            .fold(Vec3::ZERO, |a, n| a + n)
+            .iter()
+            .fold(Vec3::ZERO, |a, n| a + *n)
             .try_normalize()?;
-        let min_cos = normals.clone().map(|n| n.dot(axis)).fold(1.0f32, f32::min);
+        let min_cos = normals.iter().map(|n| n.dot(axis)).fold(1.0f32, f32::min);
         // Widened a little against the rounding of the normals and of the bound.
         let angle = min_cos.clamp(-1.0, 1.0).acos() + 1e-4;
         if angle >= std::f32::consts::FRAC_PI_2 {
@@ -307,6 +303,8 @@ pub struct Candidates<'p> {
     /// order; reset when a cell comes before the last one).
     sweep: RunCursor,
     last_cell: usize,
+    /// The unit normals of the cell being gathered.
+    cell_normals: Vec<Vec3>,
 }
 
 impl<'p> Candidates<'p> {
@@ -321,6 +319,7 @@ impl<'p> Candidates<'p> {
             blocks: vec![None; pyramid.levels.len()],
             sweep: RunCursor::default(),
             last_cell: 0,
+            cell_normals: Vec::new(),
         }
     }
 
@@ -437,10 +436,13 @@ impl<'p> Candidates<'p> {
         // test: an axis of zero and a lift of one make the bound 1. The cone is of the unit
         // normals: a point's plane test (e > 0) does not depend on its normal's length, so
         // a caller's unnormalised normals cannot make the bound drop what the point takes.
-        let unit = order
-            .iter()
-            .map(|&i| normals[i as usize].normalize_or_zero());
-        let cone = NormalCone::of(cell, unit, centre).unwrap_or(NormalCone {
+        self.cell_normals.clear();
+        self.cell_normals.extend(
+            order
+                .iter()
+                .map(|&i| normals[i as usize].normalize_or_zero()),
+        );
+        let cone = NormalCone::of(cell, &self.cell_normals, centre).unwrap_or(NormalCone {
             axis: Vec3::ZERO,
             cos: 0.0,
             sin: 0.0,
