@@ -3,10 +3,11 @@
 // Driven by src/gpu/horizon.rs. The level-of-detail pyramid (src/index/pyramid.rs) is the
 // CPU's: the near grid's points and every level's representatives go up as one window, and
 // per near cell and tier (near field, then each level whose shell starts inside the radius)
-// the nine runs of the block that the CPU's gathering for that cell visits; each point names
-// its cell (the bits of position.w). So the kernel takes the CPU's candidates, with the CPU's
-// tests: d^2 < outer^2 and d^2 >= inner^2 per tier, then e > 0 and e^2 > eps^2 d^2, the sector
-// from the same polynomial atan2, and the largest e^2 / d^2 per sector.
+// the nine runs of the 3x3x3 block around the cell, which holds everything the CPU's gathering
+// for that cell keeps; each point names its cell (the bits of position.w). So the kernel takes
+// the CPU's candidates, with the CPU's tests: d^2 < outer^2 and d^2 >= inner^2 per tier, then
+// e > 0 and e^2 > eps^2 d^2, the sector from the same polynomial atan2, and the largest
+// e^2 / d^2 per sector.
 
 struct HorizonParams {
     points: u32,

@@ -119,9 +119,9 @@ struct Scratch {
 
 /// The largest `sin^2` of the elevation per sector over the candidates (0 where none), into
 /// `best`. Explicit SIMD, [`LANES`] at a time: the tests of every candidate, shell by shell,
-/// into a bit mask; the offsets of those that pass, packed
-/// (most do not: a point sees a few dozen occluders among a few hundred candidates); the
-/// elevation and sector of those (the polynomial atan2 with selects); then the maxima.
+/// into a bit mask; the offsets of those that pass, packed (most do not: a point sees a few
+/// dozen occluders among a few hundred candidates); the elevation and sector of those (the
+/// polynomial atan2 with selects); then the maxima.
 #[inline(always)]
 fn sector_maxima(
     cands: &Candidates,

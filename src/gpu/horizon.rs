@@ -2,12 +2,13 @@
 //!
 //! The pyramid is the CPU's: the near grid's points and each level's representatives go up as
 //! one window, and per near cell and tier (the near field, then each level whose shell starts
-//! inside the radius) the nine runs of the 3x3x3 block around the cell's centroid, which holds
-//! every candidate the CPU's gathering keeps for that cell
-//! ([`Candidates::gather`](crate::index::pyramid::Candidates::gather) scans a box inside it),
-//! found here with the grids' own searches once per cell rather than once per point. Points go in the grid's order and name their cell; the
-//! kernel applies each point's own shell tests, so it takes exactly the CPU's candidates; the
-//! tangent basis is the CPU's too.
+//! inside the radius) the nine runs of the 3x3x3 block around the cell (near field) or its
+//! centroid (levels), found here with the grids' own searches once per cell rather than once
+//! per point. That block holds every candidate the CPU's gathering keeps for the cell
+//! ([`Candidates::gather`](crate::index::pyramid::Candidates::gather) scans a box inside it).
+//! Points go in the grid's order and name their cell; the kernel applies each point's own
+//! shell and plane tests, so it takes exactly the CPU's candidates; the tangent basis is the
+//! CPU's too.
 
 use glam::Vec3;
 use rayon::prelude::*;
@@ -151,9 +152,9 @@ pub fn horizon_ao_chunked(
         .max(std::mem::size_of::<HorizonPoint>()) as u64;
     let per_chunk = (max_binding_bytes.min(limit) / per_point).max(1) as usize;
 
-    // The runs of each near cell and tier, as the CPU's gathering takes them: the near grid's
-    // 3x3x3 block around the cell, and each level's block around the cell's centroid (every
-    // point's shell lies in it). One set per cell, shared by its points: the runs are the
+    // The runs of each near cell and tier: the near grid's 3x3x3 block around the cell, and
+    // each level's block around the cell's centroid (every point's shell lies in it, and so
+    // does the box the CPU's gathering scans). One set per cell, shared by its points: the runs are the
     // setup's cost (a binary search per row), and a cell holds several points.
     let grid = &pyramid.near;
     let pts = grid.sorted_positions();

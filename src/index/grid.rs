@@ -194,11 +194,6 @@ impl Grid {
         cell_coords(p, self.min, self.inv_cell, self.dims)
     }
 
-    /// The runs covering the 3x3x3 cells around the cell of coordinates `coords`.
-    pub fn neighbour_runs_around(&self, coords: [i64; 3]) -> NeighbourRuns {
-        self.runs_around(coords)
-    }
-
     fn runs_around(&self, [x, y, z]: [i64; 3]) -> NeighbourRuns {
         // Three cells per axis: always a box runs_in_box takes.
         self.runs_in_box([x - 1, y - 1, z - 1], [x + 1, y + 1, z + 1])
