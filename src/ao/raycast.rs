@@ -213,6 +213,56 @@ impl RayScene {
     }
 }
 
+impl RayScene {
+    /// [`RayScene::occluded`] for `N` rays from one origin, traced together
+    /// ([`Bvh4::any_hit_n`]: the walks of independent rays overlap in the core).
+    #[inline]
+    pub fn occluded_n<const N: usize>(
+        &self,
+        origin: Vec3,
+        dirs: [Vec3; N],
+        t_max: f32,
+        skip: u32,
+        t_min: f32,
+    ) -> [bool; N] {
+        // The floor first: a ray it stops is not traced.
+        let floored = dirs.map(|dir| {
+            self.ground.is_some_and(|g| {
+                let down = -dir.dot(g.up);
+                down > 0.0 && {
+                    let t = (origin.dot(g.up) - g.height) / down;
+                    t > 0.0 && t < t_max
+                }
+            })
+        });
+        let rays = dirs.map(|d| (origin, d));
+        let hits = match &self.prims {
+            Prims::Triangles { packets, .. } => {
+                let ray4 = dirs.map(|d| Ray4::new(origin, d, t_max));
+                self.bvh4
+                    .any_hit_n(rays, t_max, floored.map(|f| !f), |k, first, count| {
+                        packets[first..first + count]
+                            .iter()
+                            .any(|p| p.hit(&ray4[k]))
+                    })
+            }
+            Prims::Splats { disk, .. } => {
+                self.bvh4
+                    .any_hit_n(rays, t_max, floored.map(|f| !f), |k, first, count| {
+                        disk[first..first + count].iter().any(|&(c, m, r, owner)| {
+                            owner != skip && hit_disk(origin, dirs[k], t_min, t_max, c, m, r)
+                        })
+                    })
+            }
+        };
+        std::array::from_fn(|k| floored[k] | hits[k])
+    }
+}
+
+/// Rays of one point traced together by [`RayScene::occluded_n`] (measured with
+/// `aobake bench rays`: 2 beats 1, 4 and 8).
+const RAYS_TOGETHER: usize = 2;
+
 /// Triangles per packet.
 const TRI4_WIDTH: usize = 4;
 
@@ -265,7 +315,7 @@ impl Tri4 {
 
     /// Whether the ray hits any of the four within `(0, t_max)`: [`moller_trumbore`] per lane,
     /// without branches, so the four lanes run as one.
-    #[inline]
+    #[inline(always)]
     fn hit(&self, ray: &Ray4) -> bool {
         let mut any = false;
         for l in 0..TRI4_WIDTH {
@@ -578,6 +628,7 @@ pub fn raycast_ao(
     check_params(rays, radius, points.len(), normals.len())?;
     let own = scene.own_splat_radii(points.len());
     let set = RaySet::new(rays);
+    let order = spatial_order(points);
     let tasks = points.len().div_ceil(POINTS_PER_TASK);
     let done = std::sync::atomic::AtomicUsize::new(0);
     let results: Vec<Vec<(f32, Vec3)>> = (0..tasks)
@@ -588,13 +639,27 @@ pub fn raycast_ao(
             }
             let range = task * POINTS_PER_TASK..((task + 1) * POINTS_PER_TASK).min(points.len());
             let mut out = Vec::with_capacity(range.len());
-            for i in range {
+            for &i in &order[range] {
+                let i = i as usize;
                 let f = scene.frame(own, i, points[i], normals[i], seed);
                 let mut open = 0usize;
                 let mut bent = Vec3::ZERO;
                 let turn = Turn::of(f.rot);
-                for j in 0..rays {
-                    let d = set.direction((f.n, f.t1, f.t2), j, turn);
+                let frame = (f.n, f.t1, f.t2);
+                let together = rays / RAYS_TOGETHER * RAYS_TOGETHER;
+                for j in (0..together).step_by(RAYS_TOGETHER) {
+                    let dirs: [Vec3; RAYS_TOGETHER] =
+                        std::array::from_fn(|k| set.direction(frame, j + k, turn));
+                    let hits = scene.occluded_n(f.origin, dirs, radius, f.skip, f.t_min);
+                    for (d, hit) in dirs.into_iter().zip(hits) {
+                        if !hit {
+                            open += 1;
+                            bent += d;
+                        }
+                    }
+                }
+                for j in together..rays {
+                    let d = set.direction(frame, j, turn);
                     if !scene.occluded(f.origin, d, radius, f.skip, f.t_min) {
                         open += 1;
                         bent += d;
@@ -607,11 +672,26 @@ pub fn raycast_ao(
             Ok(out)
         })
         .collect::<Result<_, _>>()?;
-    let flat: Vec<(f32, Vec3)> = results.into_iter().flatten().collect();
+    let mut flat = vec![(0.0, Vec3::ZERO); points.len()];
+    for (&i, r) in order.iter().zip(results.into_iter().flatten()) {
+        flat[i as usize] = r;
+    }
     Ok(RayAo {
         ao: flat.iter().map(|r| r.0).collect(),
         bent_normals: want_bent.then(|| flat.iter().map(|r| r.1).collect()),
     })
+}
+
+/// The points' indices in the order of the cells of a grid (a 64th of the diagonal) that
+/// holds them: a point's rays then walk much of the tree its predecessor's walked, which is
+/// still in cache (measured with `aobake bench rays`: 3% faster on the bunny, whose samples
+/// come in random order). Input order when no such grid can be built.
+fn spatial_order(points: &[Vec3]) -> Vec<u32> {
+    let cell = crate::geometry::diagonal(points) / 64.0;
+    match Grid::build(points, cell) {
+        Ok(grid) if grid.len() == points.len() => grid.order().to_vec(),
+        _ => (0..points.len() as u32).collect(),
+    }
 }
 
 /// For the `ground` effect: per point, the fraction of the AO pass's rays that the geometry
@@ -743,6 +823,88 @@ mod tests {
             hits += want as usize;
         }
         assert!(hits > 300 && hits < 2700, "{hits}");
+    }
+
+    /// Rays traced together (two walks interleaved, [`RayScene::occluded_n`]) against every
+    /// triangle, and against the same rays traced alone, with the ground effect's floor
+    /// (which stops some rays before they are traced) and with splats.
+    #[test]
+    fn rays_traced_together_equal_every_triangle_and_rays_alone() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        let verts: Vec<Vec3> = (0..900)
+            .map(|_| Vec3::new(rng.random(), rng.random(), rng.random()))
+            .collect();
+        let verts: Vec<Vec3> = verts
+            .chunks(3)
+            .flat_map(|c| [c[0], c[0] + (c[1] - c[0]) * 0.2, c[0] + (c[2] - c[0]) * 0.2])
+            .collect();
+        let tris: Vec<[u32; 3]> = (0..300).map(|t| [3 * t, 3 * t + 1, 3 * t + 2]).collect();
+        let all: Vec<[Vec3; 3]> = tris
+            .iter()
+            .map(|t| {
+                let a = verts[t[0] as usize];
+                [a, verts[t[1] as usize] - a, verts[t[2] as usize] - a]
+            })
+            .collect();
+        let mut mesh = RayScene::triangles(&verts, &tris).unwrap();
+        let normals: Vec<Vec3> = (0..verts.len())
+            .map(|_| {
+                Vec3::new(
+                    rng.random::<f32>() - 0.5,
+                    rng.random(),
+                    rng.random::<f32>() - 0.5,
+                )
+                .normalize()
+            })
+            .collect();
+        let splats = RayScene::splats(&verts, &normals, &vec![0.02; verts.len()]);
+        let ray = |rng: &mut rand_chacha::ChaCha8Rng| {
+            Vec3::new(
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>() - 0.5,
+            )
+            .normalize()
+        };
+        let (mut hit, mut open) = (0, 0);
+        for ground in [None, Some(0.3)] {
+            mesh.ground = ground.map(|height| Ground {
+                up: Vec3::Y,
+                height,
+            });
+            for q in 0..2000 {
+                let o = Vec3::new(rng.random(), rng.random(), rng.random());
+                let dirs = [ray(&mut rng), ray(&mut rng)];
+                let t_max = if q % 3 == 0 {
+                    f32::INFINITY
+                } else {
+                    rng.random()
+                };
+                let together = mesh.occluded_n(o, dirs, t_max, u32::MAX, 0.0);
+                for (k, d) in dirs.into_iter().enumerate() {
+                    let floor = ground.is_some_and(|h| d.y < 0.0 && (o.y - h) / -d.y < t_max);
+                    let want = (floor && o.y > ground.unwrap_or(0.0))
+                        || all
+                            .iter()
+                            .any(|&[v0, e1, e2]| hit_triangle(o, d, t_max, v0, e1, e2));
+                    assert_eq!(together[k], want, "ray {q}.{k}");
+                    assert_eq!(mesh.occluded(o, d, t_max, u32::MAX, 0.0), want);
+                    if want {
+                        hit += 1;
+                    } else {
+                        open += 1;
+                    }
+                }
+                let skip = rng.random_range(0..verts.len() as u32);
+                let together = splats.occluded_n(o, dirs, t_max, skip, 0.001);
+                for (k, d) in dirs.into_iter().enumerate() {
+                    assert_eq!(together[k], splats.occluded(o, d, t_max, skip, 0.001));
+                }
+            }
+        }
+        // Both answers are common, so a walk that always misses or always hits would fail.
+        assert!(hit > 1000 && open > 1000, "{hit} hit, {open} open");
     }
 
     /// The 4-wide tree and the triangle packets against every triangle, on the rays that

@@ -99,10 +99,6 @@ impl Bvh4 {
     /// `[0, t_max]`. A leaf's `(first, count)` is its primitive range in leaf order, or what
     /// [`Bvh4::remap_leaves`] made of it. Over the binary tree's ranges it gives the same answer
     /// as [`Bvh::any_hit`] with `hit(k)` tested for each `k` of the range.
-    ///
-    /// Leaves are tested as soon as their box is hit (any hit ends the query, so there is no
-    /// reason to defer them), and inner children are pushed farthest first so that the
-    /// nearest is visited next: occluders near the origin end most shadow rays early.
     #[inline]
     pub fn any_hit(
         &self,
@@ -114,83 +110,165 @@ impl Bvh4 {
         if !self.has_prims {
             return false;
         }
+        let mut walk = Walk::new(origin, dir, t_max);
+        let mut stack = [const { MaybeUninit::<u32>::uninit() }; STACK];
+        loop {
+            if let Some(hit) = walk.step(&self.nodes, &mut stack, &mut hit_leaf) {
+                return hit;
+            }
+        }
+    }
+
+    /// [`Bvh4::any_hit`] for `N` rays at once (`hit_leaf(ray, first, count)`), their walks
+    /// interleaved node by node; the rays whose `traced` is false are not walked (and not
+    /// hit).
+    ///
+    /// Why: one ray's walk is a chain of dependent steps (load a node, test its boxes, pick
+    /// the next node, load it), so a single walk leaves the core waiting most of the time.
+    /// The steps of different rays do not depend on each other, so the core overlaps them.
+    /// Each ray's answer is the one [`Bvh4::any_hit`] gives it.
+    #[inline]
+    pub fn any_hit_n<const N: usize>(
+        &self,
+        rays: [(Vec3, Vec3); N],
+        t_max: f32,
+        traced: [bool; N],
+        mut hit_leaf: impl FnMut(usize, usize, usize) -> bool,
+    ) -> [bool; N] {
+        let mut hits = [false; N];
+        if !self.has_prims {
+            return hits;
+        }
+        let mut walks: [Walk; N] = std::array::from_fn(|k| Walk::new(rays[k].0, rays[k].1, t_max));
+        // Apart from the walks: moving a walk then moves a few words, not its stack.
+        let mut stacks = [const { [const { MaybeUninit::<u32>::uninit() }; STACK] }; N];
+        // Bit k: ray k's walk is still going.
+        let mut going = (0..N).fold(0u32, |m, k| m | (u32::from(traced[k]) << k));
+        while going != 0 {
+            for (k, (walk, stack)) in walks.iter_mut().zip(&mut stacks).enumerate() {
+                if going & (1 << k) != 0 {
+                    if let Some(hit) = walk.step(&self.nodes, stack, &mut |first, count| {
+                        hit_leaf(k, first, count)
+                    }) {
+                        hits[k] = hit;
+                        going &= !(1 << k);
+                    }
+                }
+            }
+        }
+        hits
+    }
+}
+
+/// One ray's walk down a [`Bvh4`]: its slopes, the depth of its stack (kept by the caller),
+/// the node it visits next.
+struct Walk {
+    inv: [f32; 3],
+    o: [f32; 3],
+    /// Per axis, which bound the ray meets first: the lower one when it moves up the axis.
+    near: [usize; 3],
+    far: [usize; 3],
+    t_max: f32,
+    top: usize,
+    current: u32,
+}
+
+impl Walk {
+    #[inline(always)]
+    fn new(origin: Vec3, dir: Vec3, t_max: f32) -> Walk {
         // Plain reciprocals, infinities included: a box face that contains the ray's origin
         // on an axis the ray does not move along gives 0 * inf = NaN, which the min and max
         // below skip, so the ray counts as inside that slab (the faces belong to the box). The
         // binary tree's finite stand-in slope instead lets such a ray leave at t = 0 and miss
         // a triangle on the face, e.g. an axis-aligned ray down a mesh's boundary edge.
         let inv = [1.0 / dir.x, 1.0 / dir.y, 1.0 / dir.z];
-        let o = [origin.x, origin.y, origin.z];
-        // Per axis, which bound the ray meets first: the lower one when it moves up the axis.
-        let near: [usize; 3] = std::array::from_fn(|a| if inv[a] < 0.0 { 3 + a } else { a });
-        let far: [usize; 3] = std::array::from_fn(|a| if inv[a] < 0.0 { a } else { 3 + a });
-        // Only entries below `top` are ever read, and each was written first: no need to
-        // clear the whole stack for every ray.
-        let mut stack = [const { MaybeUninit::<u32>::uninit() }; STACK];
-        let mut top = 0usize;
-        let mut current = 0u32;
-        loop {
-            let node = &self.nodes[current as usize];
-            let mut enter = [0.0f32; WIDTH];
-            let mut exit = [t_max; WIDTH];
-            for a in 0..3 {
-                let (lo, hi) = (&node.bounds[near[a]], &node.bounds[far[a]]);
-                for l in 0..WIDTH {
-                    enter[l] = max_skipping_nan(enter[l], (lo[l] - o[a]) * inv[a]);
-                    exit[l] = min_skipping_nan(exit[l], (hi[l] - o[a]) * inv[a]);
-                }
-            }
-            // Lane masks, as bits: which boxes the ray meets, which lanes are inner nodes.
-            // Empty lanes have inverted boxes, which no ray meets.
-            let mut met = 0u32;
-            let mut inner = 0u32;
+        Walk {
+            inv,
+            o: [origin.x, origin.y, origin.z],
+            near: std::array::from_fn(|a| if inv[a] < 0.0 { 3 + a } else { a }),
+            far: std::array::from_fn(|a| if inv[a] < 0.0 { a } else { 3 + a }),
+            t_max,
+            top: 0,
+            current: 0,
+        }
+    }
+
+    /// Visits the current node: `Some(true)` when a leaf it meets is hit, `Some(false)` when
+    /// nothing is left to visit, `None` to go on with the next node.
+    ///
+    /// Leaves are tested as soon as their box is met (any hit ends the query, so there is no
+    /// reason to defer them); of the inner children met, the nearest is visited next and the
+    /// others are stacked: occluders near the origin end most shadow rays early. (Sorting the
+    /// stacked ones farthest first as well measured 5% slower: most shadow rays are
+    /// unoccluded and visit every box they meet, in whatever order.)
+    #[inline(always)]
+    fn step(
+        &mut self,
+        nodes: &[Bvh4Node],
+        stack: &mut [MaybeUninit<u32>; STACK],
+        hit_leaf: &mut impl FnMut(usize, usize) -> bool,
+    ) -> Option<bool> {
+        let node = &nodes[self.current as usize];
+        let mut enter = [0.0f32; WIDTH];
+        let mut exit = [self.t_max; WIDTH];
+        for a in 0..3 {
+            let (lo, hi) = (&node.bounds[self.near[a]], &node.bounds[self.far[a]]);
             for l in 0..WIDTH {
-                met |= u32::from(enter[l] <= exit[l] * CONSERVATIVE_EXIT) << l;
-                inner |= u32::from(node.count[l] == 0) << l;
-            }
-            let mut leaves = met & !inner;
-            while leaves != 0 {
-                let l = leaves.trailing_zeros() as usize;
-                leaves &= leaves - 1;
-                if hit_leaf(node.child[l] as usize, node.count[l] as usize) {
-                    return true;
-                }
-            }
-            let mut inner = met & inner;
-            match inner.count_ones() {
-                0 => {
-                    if top == 0 {
-                        return false;
-                    }
-                    top -= 1;
-                    // SAFETY: entries below `top` were written by the pushes below.
-                    current = unsafe { stack[top].assume_init() };
-                }
-                1 => current = node.child[inner.trailing_zeros() as usize],
-                hits => {
-                    // Nearest visited now, the others onto the stack farthest first.
-                    let mut by_entry = [(0.0f32, 0u32); WIDTH];
-                    for slot in by_entry.iter_mut().take(hits as usize) {
-                        let l = inner.trailing_zeros() as usize;
-                        inner &= inner - 1;
-                        *slot = (enter[l], node.child[l]);
-                    }
-                    let by_entry = &mut by_entry[..hits as usize];
-                    by_entry.sort_unstable_by(|a, b| b.0.total_cmp(&a.0));
-                    let (nearest, rest) = by_entry.split_last().unwrap_or((&(0.0, 0), &[]));
-                    for &(_, child) in rest {
-                        // At most WIDTH - 1 entries per level of a tree no deeper than
-                        // MAX_DEPTH: the stack cannot overflow; the check keeps that an
-                        // invariant instead of an unchecked write.
-                        if top < STACK {
-                            stack[top].write(child);
-                            top += 1;
-                        }
-                    }
-                    current = nearest.1;
-                }
+                enter[l] = max_skipping_nan(enter[l], (lo[l] - self.o[a]) * self.inv[a]);
+                exit[l] = min_skipping_nan(exit[l], (hi[l] - self.o[a]) * self.inv[a]);
             }
         }
+        // Lane masks, as bits: which boxes the ray meets, which lanes are inner nodes.
+        // Empty lanes have inverted boxes, which no ray meets.
+        let mut met = 0u32;
+        let mut inner = 0u32;
+        for l in 0..WIDTH {
+            met |= u32::from(enter[l] <= exit[l] * CONSERVATIVE_EXIT) << l;
+            inner |= u32::from(node.count[l] == 0) << l;
+        }
+        let mut leaves = met & !inner;
+        while leaves != 0 {
+            let l = leaves.trailing_zeros() as usize;
+            leaves &= leaves - 1;
+            if hit_leaf(node.child[l] as usize, node.count[l] as usize) {
+                return Some(true);
+            }
+        }
+        let inner = met & inner;
+        if inner == 0 {
+            if self.top == 0 {
+                return Some(false);
+            }
+            self.top -= 1;
+            // SAFETY: entries below `top` were written by the pushes below.
+            // Only entries below `top` are ever read, and each was written first (so the
+            // stack need not be cleared for every ray).
+            self.current = unsafe { stack[self.top].assume_init() };
+            return None;
+        }
+        let mut nearest = inner.trailing_zeros() as usize;
+        let mut others = inner & (inner - 1);
+        while others != 0 {
+            let l = others.trailing_zeros() as usize;
+            others &= others - 1;
+            if enter[l] < enter[nearest] {
+                nearest = l;
+            }
+        }
+        let mut stacked = inner & !(1 << nearest);
+        while stacked != 0 {
+            let l = stacked.trailing_zeros() as usize;
+            stacked &= stacked - 1;
+            // At most WIDTH - 1 entries per level of a tree no deeper than MAX_DEPTH: the
+            // stack cannot overflow; the check keeps that an invariant instead of an
+            // unchecked write.
+            if self.top < STACK {
+                stack[self.top].write(node.child[l]);
+                self.top += 1;
+            }
+        }
+        self.current = node.child[nearest];
+        None
     }
 }
 
@@ -322,6 +400,58 @@ mod tests {
                 assert_eq!(got, want, "n {n} ray {q}");
             }
         }
+    }
+
+    /// Walks interleaved two and three at a time answer each ray as its walk alone does,
+    /// whichever rays are left out and whichever walk ends first.
+    #[test]
+    fn interleaved_walks_answer_as_walks_alone() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
+        let boxes = random_boxes(&mut rng, 2000, 0.2);
+        let bvh = Bvh::build(&boxes);
+        let wide = Bvh4::from_binary(&bvh);
+        let ray = |rng: &mut rand_chacha::ChaCha8Rng| {
+            let o = Vec3::new(rng.random(), rng.random(), rng.random()) * 10.0;
+            let d = Vec3::new(
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>() - 0.5,
+                rng.random::<f32>() - 0.5,
+            )
+            .normalize();
+            (o, d)
+        };
+        // A leaf counts as hit when it holds a primitive whose caller index plus the ray's
+        // number is a multiple of 7: some walks end at their first leaf, others walk the
+        // whole tree, and the rays of one call differ.
+        let accept = |first: usize, count: usize, salt: usize| {
+            (first..first + count).any(|k| (bvh.order[k] as usize + salt).is_multiple_of(7))
+        };
+        let mut hits = 0;
+        for q in 0..3000 {
+            let t_max = if q % 5 == 0 {
+                f32::INFINITY
+            } else {
+                rng.random::<f32>() * 6.0
+            };
+            let rays = [ray(&mut rng), ray(&mut rng), ray(&mut rng)];
+            let traced = [q % 4 != 1, q % 4 != 2, q % 4 != 3];
+            let alone: Vec<bool> = (0..3)
+                .map(|k| {
+                    traced[k] && wide.any_hit(rays[k].0, rays[k].1, t_max, |f, c| accept(f, c, k))
+                })
+                .collect();
+            let three = wide.any_hit_n(rays, t_max, traced, |k, f, c| accept(f, c, k));
+            let two = wide.any_hit_n(
+                [rays[0], rays[1]],
+                t_max,
+                [traced[0], traced[1]],
+                |k, f, c| accept(f, c, k),
+            );
+            assert_eq!(three.to_vec(), alone, "ray {q}");
+            assert_eq!(two.to_vec(), alone[..2], "ray {q}");
+            hits += alone.iter().filter(|h| **h).count();
+        }
+        assert!(hits > 1000 && hits < 8000, "{hits}");
     }
 
     /// Every primitive is in exactly one leaf lane, so nothing is lost or tested twice.
