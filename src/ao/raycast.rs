@@ -17,6 +17,7 @@ use rayon::prelude::*;
 
 use crate::ao::horizon::tangent_basis;
 use crate::ao::AoError;
+use crate::index::bvh4::OriginCut;
 use crate::index::{Bvh, Bvh4, Grid};
 use crate::progress::Observer;
 
@@ -214,17 +215,23 @@ impl RayScene {
 }
 
 impl RayScene {
-    /// [`RayScene::occluded`] for `N` rays from one origin, traced together
-    /// ([`Bvh4::any_hit_n`]: the walks of independent rays overlap in the core).
+    /// The walk shared by every ray from `origin` up to `t_max` ([`Bvh4::origin_cut`]), for
+    /// [`RayScene::occluded_n`].
+    pub fn origin_cut(&self, origin: Vec3, t_max: f32, cut: &mut OriginCut) {
+        self.bvh4.origin_cut(origin, t_max, cut);
+    }
+
+    /// [`RayScene::occluded`] for `N` rays from `cut`'s origin up to its `t_max`, traced
+    /// together ([`Bvh4::any_hit_from`]: the walks of independent rays overlap in the core).
     #[inline]
     pub fn occluded_n<const N: usize>(
         &self,
-        origin: Vec3,
+        cut: &OriginCut,
         dirs: [Vec3; N],
-        t_max: f32,
         skip: u32,
         t_min: f32,
     ) -> [bool; N] {
+        let (origin, t_max) = (cut.origin(), cut.t_max());
         // The floor first: a ray it stops is not traced.
         let floored = dirs.map(|dir| {
             self.ground.is_some_and(|g| {
@@ -235,12 +242,12 @@ impl RayScene {
                 }
             })
         });
-        let rays = dirs.map(|d| (origin, d));
+        let traced = floored.map(|f| !f);
         let hits = match &self.prims {
             Prims::Triangles { packets, .. } => {
                 let ray4 = dirs.map(|d| Ray4::new(origin, d, t_max));
                 self.bvh4
-                    .any_hit_n(rays, t_max, floored.map(|f| !f), |k, first, count| {
+                    .any_hit_from(cut, dirs, traced, |k, first, count| {
                         packets[first..first + count]
                             .iter()
                             .any(|p| p.hit(&ray4[k]))
@@ -248,7 +255,7 @@ impl RayScene {
             }
             Prims::Splats { disk, .. } => {
                 self.bvh4
-                    .any_hit_n(rays, t_max, floored.map(|f| !f), |k, first, count| {
+                    .any_hit_from(cut, dirs, traced, |k, first, count| {
                         disk[first..first + count].iter().any(|&(c, m, r, owner)| {
                             owner != skip && hit_disk(origin, dirs[k], t_min, t_max, c, m, r)
                         })
@@ -639,6 +646,7 @@ pub fn raycast_ao(
             }
             let range = task * POINTS_PER_TASK..((task + 1) * POINTS_PER_TASK).min(points.len());
             let mut out = Vec::with_capacity(range.len());
+            let mut cut = OriginCut::default();
             for &i in &order[range] {
                 let i = i as usize;
                 let f = scene.frame(own, i, points[i], normals[i], seed);
@@ -646,24 +654,24 @@ pub fn raycast_ao(
                 let mut bent = Vec3::ZERO;
                 let turn = Turn::of(f.rot);
                 let frame = (f.n, f.t1, f.t2);
+                scene.origin_cut(f.origin, radius, &mut cut);
+                let mut count = |d: Vec3, hit: bool| {
+                    if !hit {
+                        open += 1;
+                        bent += d;
+                    }
+                };
                 let together = rays / RAYS_TOGETHER * RAYS_TOGETHER;
                 for j in (0..together).step_by(RAYS_TOGETHER) {
                     let dirs: [Vec3; RAYS_TOGETHER] =
                         std::array::from_fn(|k| set.direction(frame, j + k, turn));
-                    let hits = scene.occluded_n(f.origin, dirs, radius, f.skip, f.t_min);
-                    for (d, hit) in dirs.into_iter().zip(hits) {
-                        if !hit {
-                            open += 1;
-                            bent += d;
-                        }
-                    }
+                    let hits = scene.occluded_n(&cut, dirs, f.skip, f.t_min);
+                    dirs.into_iter().zip(hits).for_each(|(d, h)| count(d, h));
                 }
                 for j in together..rays {
                     let d = set.direction(frame, j, turn);
-                    if !scene.occluded(f.origin, d, radius, f.skip, f.t_min) {
-                        open += 1;
-                        bent += d;
-                    }
+                    let [hit] = scene.occluded_n(&cut, [d], f.skip, f.t_min);
+                    count(d, hit);
                 }
                 out.push((open as f32 / rays as f32, bent.normalize_or(f.n)));
             }
@@ -825,9 +833,11 @@ mod tests {
         assert!(hits > 300 && hits < 2700, "{hits}");
     }
 
-    /// Rays traced together (two walks interleaved, [`RayScene::occluded_n`]) against every
-    /// triangle, and against the same rays traced alone, with the ground effect's floor
-    /// (which stops some rays before they are traced) and with splats.
+    /// Rays traced together (two walks interleaved, from the cut of their origin:
+    /// [`RayScene::occluded_n`]) against every triangle, and against the same rays traced
+    /// alone from the root, with the ground effect's floor (which stops some rays before they
+    /// are traced) and with splats. Origins lie inside the scene's boxes, so the cuts open
+    /// nodes.
     #[test]
     fn rays_traced_together_equal_every_triangle_and_rays_alone() {
         use rand::{Rng, SeedableRng};
@@ -881,7 +891,9 @@ mod tests {
                 } else {
                     rng.random()
                 };
-                let together = mesh.occluded_n(o, dirs, t_max, u32::MAX, 0.0);
+                let mut cut = OriginCut::default();
+                mesh.origin_cut(o, t_max, &mut cut);
+                let together = mesh.occluded_n(&cut, dirs, u32::MAX, 0.0);
                 for (k, d) in dirs.into_iter().enumerate() {
                     let floor = ground.is_some_and(|h| d.y < 0.0 && (o.y - h) / -d.y < t_max);
                     let want = (floor && o.y > ground.unwrap_or(0.0))
@@ -897,7 +909,8 @@ mod tests {
                     }
                 }
                 let skip = rng.random_range(0..verts.len() as u32);
-                let together = splats.occluded_n(o, dirs, t_max, skip, 0.001);
+                splats.origin_cut(o, t_max, &mut cut);
+                let together = splats.occluded_n(&cut, dirs, skip, 0.001);
                 for (k, d) in dirs.into_iter().enumerate() {
                     assert_eq!(together[k], splats.occluded(o, d, t_max, skip, 0.001));
                 }

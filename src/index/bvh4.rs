@@ -26,6 +26,11 @@ const CONSERVATIVE_EXIT: f32 =
 /// Traversal stack: every visited node pushes at most `WIDTH - 1` more entries than it pops,
 /// and the tree is no deeper than the binary one.
 const STACK: usize = (WIDTH - 1) * MAX_DEPTH + 2;
+/// Most boxes beside an [`OriginCut`]'s path (past it, nodes holding the origin are kept as
+/// boxes beside the path instead of opened).
+const CUT_LANES: usize = 64;
+/// A walk from a cut starts with at most `CUT_LANES + WIDTH` entries on its stack.
+const WALK_STACK: usize = STACK + CUT_LANES + WIDTH;
 
 /// One node: per lane a child box, then either an inner node (`count == 0`, `child` its index)
 /// or a leaf (`count` primitives from `child`), or nothing (`count == EMPTY`, inverted box).
@@ -111,7 +116,7 @@ impl Bvh4 {
             return false;
         }
         let mut walk = Walk::new(origin, dir, t_max);
-        let mut stack = [const { MaybeUninit::<u32>::uninit() }; STACK];
+        let mut stack = [const { MaybeUninit::<u32>::uninit() }; WALK_STACK];
         loop {
             if let Some(hit) = walk.step(&self.nodes, &mut stack, &mut hit_leaf) {
                 return hit;
@@ -119,31 +124,84 @@ impl Bvh4 {
         }
     }
 
-    /// [`Bvh4::any_hit`] for `N` rays at once (`hit_leaf(ray, first, count)`), their walks
-    /// interleaved node by node; the rays whose `traced` is false are not walked (and not
-    /// hit).
+    /// The part of every walk from `origin` (rays up to `t_max`) that does not depend on the
+    /// ray's direction, into `cut`: a box that holds the origin is met by every ray from it
+    /// (it enters at t = 0), so the nodes whose boxes hold the origin are opened once here,
+    /// and a ray only tests what lies beside them ([`Bvh4::any_hit_from`]).
     ///
-    /// Why: one ray's walk is a chain of dependent steps (load a node, test its boxes, pick
-    /// the next node, load it), so a single walk leaves the core waiting most of the time.
-    /// The steps of different rays do not depend on each other, so the core overlaps them.
-    /// Each ray's answer is the one [`Bvh4::any_hit`] gives it.
+    /// Why: rays of AO start on the surface, inside the boxes of their own neighbourhood from
+    /// the root down to a leaf. That descent is most of a short ray's walk (measured: a ray
+    /// of length zero cost 55% of one of a quarter of the diagonal), and it is the same for
+    /// all of a point's rays.
+    pub fn origin_cut(&self, origin: Vec3, t_max: f32, cut: &mut OriginCut) {
+        cut.origin = origin;
+        cut.t_max = t_max;
+        cut.leaves.clear();
+        cut.side.clear();
+        cut.side_lanes = 0;
+        if !self.has_prims {
+            return;
+        }
+        let o = origin.to_array();
+        // A box farther than this from the origin is met by no ray: the slab test's entry
+        // is at least the distance to the box (a margin far above its rounding).
+        let reach2 = (t_max * (1.0 + 1e-3)).powi(2);
+        let mut open = vec![0u32];
+        while let Some(n) = open.pop() {
+            let node = &self.nodes[n as usize];
+            for l in 0..WIDTH {
+                if node.count[l] == EMPTY {
+                    continue;
+                }
+                let (mut holds, mut d2) = (true, 0.0f32);
+                for (a, &oa) in o.iter().enumerate() {
+                    let (lo, hi) = (node.bounds[a][l], node.bounds[3 + a][l]);
+                    holds &= lo <= oa && oa <= hi;
+                    d2 += (lo - oa).max(0.0).powi(2) + (oa - hi).max(0.0).powi(2);
+                }
+                if holds && node.count[l] > 0 {
+                    cut.leaves.push((node.child[l], node.count[l]));
+                } else if holds && cut.side_lanes + open.len() * WIDTH < CUT_LANES {
+                    open.push(node.child[l]);
+                } else if d2 <= reach2 || d2.is_nan() {
+                    cut.push_side(node, l);
+                }
+            }
+        }
+    }
+
+    /// [`Bvh4::any_hit`] from `cut`'s origin up to its `t_max` for each direction of `dirs`
+    /// (`hit_leaf(ray, first, count)`), by the walks beside the cut
+    /// ([`Bvh4::origin_cut`]), `N` of them interleaved node by node; the rays whose
+    /// `traced` is false are not walked (and not hit).
+    ///
+    /// Why interleaved: one ray's walk is a chain of dependent steps (load a node, test its
+    /// boxes, pick the next node, load it), so a single walk leaves the core waiting most of
+    /// the time. The steps of different rays do not depend on each other, so the core
+    /// overlaps them. Each ray's answer is the one [`Bvh4::any_hit`] gives it.
     #[inline]
-    pub fn any_hit_n<const N: usize>(
+    pub fn any_hit_from<const N: usize>(
         &self,
-        rays: [(Vec3, Vec3); N],
-        t_max: f32,
+        cut: &OriginCut,
+        dirs: [Vec3; N],
         traced: [bool; N],
         mut hit_leaf: impl FnMut(usize, usize, usize) -> bool,
     ) -> [bool; N] {
         let mut hits = [false; N];
-        if !self.has_prims {
-            return hits;
-        }
-        let mut walks: [Walk; N] = std::array::from_fn(|k| Walk::new(rays[k].0, rays[k].1, t_max));
+        let mut walks: [Walk; N] =
+            std::array::from_fn(|k| Walk::new(cut.origin, dirs[k], cut.t_max));
         // Apart from the walks: moving a walk then moves a few words, not its stack.
-        let mut stacks = [const { [const { MaybeUninit::<u32>::uninit() }; STACK] }; N];
+        let mut stacks = [const { [const { MaybeUninit::<u32>::uninit() }; WALK_STACK] }; N];
         // Bit k: ray k's walk is still going.
-        let mut going = (0..N).fold(0u32, |m, k| m | (u32::from(traced[k]) << k));
+        let mut going = 0u32;
+        for (k, (walk, stack)) in walks.iter_mut().zip(&mut stacks).enumerate() {
+            if traced[k] {
+                match walk.start(cut, stack, &mut |first, count| hit_leaf(k, first, count)) {
+                    Some(hit) => hits[k] = hit,
+                    None => going |= 1 << k,
+                }
+            }
+        }
         while going != 0 {
             for (k, (walk, stack)) in walks.iter_mut().zip(&mut stacks).enumerate() {
                 if going & (1 << k) != 0 {
@@ -157,6 +215,56 @@ impl Bvh4 {
             }
         }
         hits
+    }
+}
+
+/// What every ray from one origin meets ([`Bvh4::origin_cut`]): the leaves whose boxes hold
+/// the origin, and the boxes beside the nodes that hold it, four to a node like the tree's.
+#[derive(Debug, Clone)]
+pub struct OriginCut {
+    origin: Vec3,
+    t_max: f32,
+    leaves: Vec<(u32, u32)>,
+    side: Vec<Bvh4Node>,
+    side_lanes: usize,
+}
+
+impl Default for OriginCut {
+    fn default() -> OriginCut {
+        OriginCut {
+            origin: Vec3::ZERO,
+            t_max: 0.0,
+            leaves: Vec::new(),
+            side: Vec::new(),
+            side_lanes: 0,
+        }
+    }
+}
+
+impl OriginCut {
+    /// Where the rays start.
+    pub fn origin(&self) -> Vec3 {
+        self.origin
+    }
+
+    /// How far they go.
+    pub fn t_max(&self) -> f32 {
+        self.t_max
+    }
+
+    fn push_side(&mut self, from: &Bvh4Node, lane: usize) {
+        if self.side_lanes.is_multiple_of(WIDTH) {
+            self.side.push(empty_node());
+        }
+        let (Some(to), at) = (self.side.last_mut(), self.side_lanes % WIDTH) else {
+            return;
+        };
+        for b in 0..6 {
+            to.bounds[b][at] = from.bounds[b][lane];
+        }
+        to.child[at] = from.child[lane];
+        to.count[at] = from.count[lane];
+        self.side_lanes += 1;
     }
 }
 
@@ -205,10 +313,101 @@ impl Walk {
     fn step(
         &mut self,
         nodes: &[Bvh4Node],
-        stack: &mut [MaybeUninit<u32>; STACK],
+        stack: &mut [MaybeUninit<u32>; WALK_STACK],
         hit_leaf: &mut impl FnMut(usize, usize) -> bool,
     ) -> Option<bool> {
         let node = &nodes[self.current as usize];
+        let (met, inner, enter) = self.lanes_met(node);
+        let mut leaves = met & !inner;
+        while leaves != 0 {
+            let l = leaves.trailing_zeros() as usize;
+            leaves &= leaves - 1;
+            if hit_leaf(node.child[l] as usize, node.count[l] as usize) {
+                return Some(true);
+            }
+        }
+        let inner = met & inner;
+        if inner == 0 {
+            return self.pop(stack);
+        }
+        let mut nearest = inner.trailing_zeros() as usize;
+        let mut others = inner & (inner - 1);
+        while others != 0 {
+            let l = others.trailing_zeros() as usize;
+            others &= others - 1;
+            if enter[l] < enter[nearest] {
+                nearest = l;
+            }
+        }
+        self.push(stack, node, inner & !(1 << nearest));
+        self.current = node.child[nearest];
+        None
+    }
+
+    /// Begins the walk from `cut` (made for this ray's origin and length): tests the
+    /// leaves that hold the origin and the boxes beside them, and stacks the inner nodes
+    /// met; then as [`Walk::step`].
+    #[inline(always)]
+    fn start(
+        &mut self,
+        cut: &OriginCut,
+        stack: &mut [MaybeUninit<u32>; WALK_STACK],
+        hit_leaf: &mut impl FnMut(usize, usize) -> bool,
+    ) -> Option<bool> {
+        for &(first, count) in &cut.leaves {
+            if hit_leaf(first as usize, count as usize) {
+                return Some(true);
+            }
+        }
+        for node in &cut.side {
+            let (met, inner, _) = self.lanes_met(node);
+            let mut leaves = met & !inner;
+            while leaves != 0 {
+                let l = leaves.trailing_zeros() as usize;
+                leaves &= leaves - 1;
+                if hit_leaf(node.child[l] as usize, node.count[l] as usize) {
+                    return Some(true);
+                }
+            }
+            self.push(stack, node, met & inner);
+        }
+        self.pop(stack)
+    }
+
+    /// Stacks the children of `node` in the lanes of `lanes`.
+    #[inline(always)]
+    fn push(&mut self, stack: &mut [MaybeUninit<u32>; WALK_STACK], node: &Bvh4Node, lanes: u32) {
+        let mut lanes = lanes;
+        while lanes != 0 {
+            let l = lanes.trailing_zeros() as usize;
+            lanes &= lanes - 1;
+            // At most CUT_LANES + WIDTH entries from a cut, then at most WIDTH - 1 per level
+            // of a tree no deeper than MAX_DEPTH: the stack cannot overflow; the check keeps
+            // that an invariant instead of an unchecked write.
+            if self.top < WALK_STACK {
+                stack[self.top].write(node.child[l]);
+                self.top += 1;
+            }
+        }
+    }
+
+    /// Goes on with the last stacked node: `Some(false)` when there is none.
+    #[inline(always)]
+    fn pop(&mut self, stack: &[MaybeUninit<u32>; WALK_STACK]) -> Option<bool> {
+        if self.top == 0 {
+            return Some(false);
+        }
+        self.top -= 1;
+        // SAFETY: entries below `top` were written by `push`. Only those are ever read, so
+        // the stack need not be cleared for every ray.
+        self.current = unsafe { stack[self.top].assume_init() };
+        None
+    }
+
+    /// The lanes of `node` whose boxes the ray meets, its inner lanes (as bit masks), and
+    /// each lane's entry distance.
+    #[inline(always)]
+    fn lanes_met(&self, node: &Bvh4Node) -> (u32, u32, [f32; WIDTH]) {
         let mut enter = [0.0f32; WIDTH];
         let mut exit = [self.t_max; WIDTH];
         for a in 0..3 {
@@ -226,49 +425,7 @@ impl Walk {
             met |= u32::from(enter[l] <= exit[l] * CONSERVATIVE_EXIT) << l;
             inner |= u32::from(node.count[l] == 0) << l;
         }
-        let mut leaves = met & !inner;
-        while leaves != 0 {
-            let l = leaves.trailing_zeros() as usize;
-            leaves &= leaves - 1;
-            if hit_leaf(node.child[l] as usize, node.count[l] as usize) {
-                return Some(true);
-            }
-        }
-        let inner = met & inner;
-        if inner == 0 {
-            if self.top == 0 {
-                return Some(false);
-            }
-            self.top -= 1;
-            // SAFETY: entries below `top` were written by the pushes below.
-            // Only entries below `top` are ever read, and each was written first (so the
-            // stack need not be cleared for every ray).
-            self.current = unsafe { stack[self.top].assume_init() };
-            return None;
-        }
-        let mut nearest = inner.trailing_zeros() as usize;
-        let mut others = inner & (inner - 1);
-        while others != 0 {
-            let l = others.trailing_zeros() as usize;
-            others &= others - 1;
-            if enter[l] < enter[nearest] {
-                nearest = l;
-            }
-        }
-        let mut stacked = inner & !(1 << nearest);
-        while stacked != 0 {
-            let l = stacked.trailing_zeros() as usize;
-            stacked &= stacked - 1;
-            // At most WIDTH - 1 entries per level of a tree no deeper than MAX_DEPTH: the
-            // stack cannot overflow; the check keeps that an invariant instead of an
-            // unchecked write.
-            if self.top < STACK {
-                stack[self.top].write(node.child[l]);
-                self.top += 1;
-            }
-        }
-        self.current = node.child[nearest];
-        None
+        (met, inner, enter)
     }
 }
 
@@ -402,23 +559,22 @@ mod tests {
         }
     }
 
-    /// Walks interleaved two and three at a time answer each ray as its walk alone does,
-    /// whichever rays are left out and whichever walk ends first.
+    /// Walks from an origin's cut, interleaved one, two and three at a time, answer each ray
+    /// as its walk alone from the root does, whichever rays are left out, whichever walk
+    /// ends first, whatever the ray's length (the cut drops the boxes out of reach).
     #[test]
-    fn interleaved_walks_answer_as_walks_alone() {
+    fn walks_from_a_cut_answer_as_walks_from_the_root() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(23);
         let boxes = random_boxes(&mut rng, 2000, 0.2);
         let bvh = Bvh::build(&boxes);
         let wide = Bvh4::from_binary(&bvh);
-        let ray = |rng: &mut rand_chacha::ChaCha8Rng| {
-            let o = Vec3::new(rng.random(), rng.random(), rng.random()) * 10.0;
-            let d = Vec3::new(
+        let dir = |rng: &mut rand_chacha::ChaCha8Rng| {
+            Vec3::new(
                 rng.random::<f32>() - 0.5,
                 rng.random::<f32>() - 0.5,
                 rng.random::<f32>() - 0.5,
             )
-            .normalize();
-            (o, d)
+            .normalize()
         };
         // A leaf counts as hit when it holds a primitive whose caller index plus the ray's
         // number is a multiple of 7: some walks end at their first leaf, others walk the
@@ -426,32 +582,62 @@ mod tests {
         let accept = |first: usize, count: usize, salt: usize| {
             (first..first + count).any(|k| (bvh.order[k] as usize + salt).is_multiple_of(7))
         };
-        let mut hits = 0;
+        let (mut hits, mut opened) = (0, 0);
+        let mut cut = OriginCut::default();
         for q in 0..3000 {
             let t_max = if q % 5 == 0 {
                 f32::INFINITY
             } else {
                 rng.random::<f32>() * 6.0
             };
-            let rays = [ray(&mut rng), ray(&mut rng), ray(&mut rng)];
+            let o = Vec3::new(rng.random(), rng.random(), rng.random()) * 10.0;
+            let dirs = [dir(&mut rng), dir(&mut rng), dir(&mut rng)];
             let traced = [q % 4 != 1, q % 4 != 2, q % 4 != 3];
             let alone: Vec<bool> = (0..3)
-                .map(|k| {
-                    traced[k] && wide.any_hit(rays[k].0, rays[k].1, t_max, |f, c| accept(f, c, k))
-                })
+                .map(|k| traced[k] && wide.any_hit(o, dirs[k], t_max, |f, c| accept(f, c, k)))
                 .collect();
-            let three = wide.any_hit_n(rays, t_max, traced, |k, f, c| accept(f, c, k));
-            let two = wide.any_hit_n(
-                [rays[0], rays[1]],
-                t_max,
+            wide.origin_cut(o, t_max, &mut cut);
+            opened += cut.leaves.len();
+            let three = wide.any_hit_from(&cut, dirs, traced, |k, f, c| accept(f, c, k));
+            let two = wide.any_hit_from(
+                &cut,
+                [dirs[0], dirs[1]],
                 [traced[0], traced[1]],
                 |k, f, c| accept(f, c, k),
             );
+            let one = wide.any_hit_from(&cut, [dirs[0]], [traced[0]], |k, f, c| accept(f, c, k));
             assert_eq!(three.to_vec(), alone, "ray {q}");
             assert_eq!(two.to_vec(), alone[..2], "ray {q}");
+            assert_eq!(one.to_vec(), alone[..1], "ray {q}");
             hits += alone.iter().filter(|h| **h).count();
         }
         assert!(hits > 1000 && hits < 8000, "{hits}");
+        // Many origins lie in leaf boxes, so the cut's own leaves are exercised.
+        assert!(opened > 300, "{opened}");
+    }
+
+    /// An origin inside 20 000 coincident boxes (every node of the tree holds it): the cut
+    /// stays within its bound, and the answers equal the walk from the root whichever leaf
+    /// holds the only primitive that counts.
+    #[test]
+    fn a_cut_through_coincident_boxes_is_bounded_and_exact() {
+        let boxes = vec![(Vec3::ZERO, Vec3::ONE); 20_000];
+        let bvh = Bvh::build(&boxes);
+        let wide = Bvh4::from_binary(&bvh);
+        let mut cut = OriginCut::default();
+        let o = Vec3::splat(0.5);
+        wide.origin_cut(o, 3.0, &mut cut);
+        assert!(cut.side_lanes <= CUT_LANES + WIDTH, "{}", cut.side_lanes);
+        assert!(!cut.leaves.is_empty());
+        for target in [0usize, 1, 5000, 19_999, 20_000] {
+            let accept = |first: usize, count: usize| {
+                (first..first + count).any(|k| bvh.order[k] as usize == target)
+            };
+            let from_root = wide.any_hit(o, Vec3::X, 3.0, accept);
+            let [from_cut] = wide.any_hit_from(&cut, [Vec3::X], [true], |_, f, c| accept(f, c));
+            assert_eq!(from_cut, from_root, "target {target}");
+            assert_eq!(from_cut, target < 20_000);
+        }
     }
 
     /// Every primitive is in exactly one leaf lane, so nothing is lost or tested twice.
