@@ -736,17 +736,30 @@ pub fn floor_losses(
                 return Err(AoError::Cancelled);
             }
             let range = task * POINTS_PER_TASK..((task + 1) * POINTS_PER_TASK).min(points.len());
+            let (mut cut, mut floored) = (OriginCut::default(), Vec::with_capacity(rays));
             Ok(range
                 .map(|i| {
                     let f = scene.frame(own, i, points[i], normals[i], seed);
                     let turn = Turn::of(f.rot);
-                    let lost = (0..rays)
-                        .filter(|&j| {
-                            let d = set.direction((f.n, f.t1, f.t2), j, turn);
-                            floor_only.occluded(f.origin, d, radius, u32::MAX, 0.0)
-                                && !scene.occluded(f.origin, d, radius, f.skip, f.t_min)
-                        })
-                        .count();
+                    // The rays the floor stops, traced against the geometry as the AO pass
+                    // traces them: two at a time from the point's cut.
+                    floored.clear();
+                    floored.extend(
+                        (0..rays)
+                            .map(|j| set.direction((f.n, f.t1, f.t2), j, turn))
+                            .filter(|&d| floor_only.occluded(f.origin, d, radius, u32::MAX, 0.0)),
+                    );
+                    scene.origin_cut(f.origin, radius, &mut cut);
+                    let mut lost = 0usize;
+                    let mut pairs = floored.chunks_exact(2);
+                    for pair in pairs.by_ref() {
+                        let hits = scene.occluded_n(&cut, [pair[0], pair[1]], f.skip, f.t_min);
+                        lost += hits.iter().filter(|h| !**h).count();
+                    }
+                    for &d in pairs.remainder() {
+                        let [hit] = scene.occluded_n(&cut, [d], f.skip, f.t_min);
+                        lost += usize::from(!hit);
+                    }
                     lost as f32 / rays as f32
                 })
                 .collect())
@@ -1015,6 +1028,75 @@ mod tests {
             hits > checked / 5 && hits < checked * 4 / 5,
             "{hits} of {checked}"
         );
+    }
+
+    /// The ground effect's losses (rays the floor stops and the geometry let through), traced
+    /// from each point's cut two at a time, equal the count over the same rays traced one by
+    /// one from the root; points above and below a wall of triangles that hides part of the
+    /// floor, with an odd and an even number of rays.
+    #[test]
+    fn floor_losses_equal_the_rays_traced_one_by_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(31);
+        let (w, wt) = quad(
+            Vec3::new(0.0, 0.2, -1.0),
+            Vec3::new(0.0, 0.0, 2.0),
+            Vec3::new(0.0, 1.0, 0.0),
+        );
+        let scene = RayScene::triangles(&w, &wt).unwrap();
+        let ground = Ground {
+            up: Vec3::Y,
+            height: 0.0,
+        };
+        let pts: Vec<Vec3> = (0..200)
+            .map(|_| {
+                Vec3::new(
+                    rng.random::<f32>() - 0.7,
+                    rng.random(),
+                    rng.random::<f32>() - 0.5,
+                )
+            })
+            .collect();
+        let normals: Vec<Vec3> = pts
+            .iter()
+            .map(|_| {
+                Vec3::new(rng.random::<f32>() - 0.5, -0.3, rng.random::<f32>() - 0.5).normalize()
+            })
+            .collect();
+        let floor_only = RayScene {
+            ground: Some(ground),
+            ..RayScene::triangles(&[], &[]).unwrap()
+        };
+        for rays in [7usize, 64] {
+            let got = floor_losses(
+                &scene,
+                &pts,
+                &normals,
+                1.5,
+                rays,
+                3,
+                ground,
+                &crate::progress::Silent,
+            )
+            .unwrap();
+            let set = RaySet::new(rays);
+            let mut some = 0;
+            for (i, (&p, &n)) in pts.iter().zip(&normals).enumerate() {
+                let f = scene.frame(None, i, p, n, 3);
+                let turn = Turn::of(f.rot);
+                let lost = (0..rays)
+                    .filter(|&j| {
+                        let d = set.direction((f.n, f.t1, f.t2), j, turn);
+                        floor_only.occluded(f.origin, d, 1.5, u32::MAX, 0.0)
+                            && !scene.occluded(f.origin, d, 1.5, u32::MAX, 0.0)
+                    })
+                    .count();
+                assert_eq!(got[i], lost as f32 / rays as f32, "point {i}, {rays} rays");
+                some += usize::from(lost > 0 && lost < rays);
+            }
+            // The wall hides part of the floor from many points: the count is not trivial.
+            assert!(some > 20, "{some}");
+        }
     }
 
     /// Floor and wall meshes: raycast against the mesh matches the closed form of SPEC 2.
