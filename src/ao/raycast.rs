@@ -67,6 +67,19 @@ pub struct Ground {
     pub height: f32,
 }
 
+impl Ground {
+    /// Whether the floor stops `origin + t dir` for some `0 < t < t_max` (it is seen from
+    /// above only: a ray going up, or starting below it, passes).
+    #[inline]
+    pub fn stops(&self, origin: Vec3, dir: Vec3, t_max: f32) -> bool {
+        let down = -dir.dot(self.up);
+        down > 0.0 && {
+            let t = (origin.dot(self.up) - self.height) / down;
+            t > 0.0 && t < t_max
+        }
+    }
+}
+
 /// The occluders of a bake and their BVH.
 #[derive(Debug, Clone)]
 pub struct RayScene {
@@ -186,17 +199,13 @@ impl RayScene {
     }
 
     /// Whether anything (but primitive `skip`) blocks `origin + t dir` for `0 < t < t_max`;
-    /// splats only count beyond `t_min`.
+    /// splats only count beyond `t_min`. One ray, walked from the root: for a single query,
+    /// and the reference the tests hold [`RayScene::occluded_n`] to (the estimator's rays go
+    /// through that, from each point's cut).
     #[inline]
     pub fn occluded(&self, origin: Vec3, dir: Vec3, t_max: f32, skip: u32, t_min: f32) -> bool {
-        if let Some(g) = self.ground {
-            let down = -dir.dot(g.up);
-            if down > 0.0 {
-                let t = (origin.dot(g.up) - g.height) / down;
-                if t > 0.0 && t < t_max {
-                    return true;
-                }
-            }
+        if self.ground.is_some_and(|g| g.stops(origin, dir, t_max)) {
+            return true;
         }
         match &self.prims {
             Prims::Triangles { packets, .. } => {
@@ -233,15 +242,7 @@ impl RayScene {
     ) -> [bool; N] {
         let (origin, t_max) = (cut.origin(), cut.t_max());
         // The floor first: a ray it stops is not traced.
-        let floored = dirs.map(|dir| {
-            self.ground.is_some_and(|g| {
-                let down = -dir.dot(g.up);
-                down > 0.0 && {
-                    let t = (origin.dot(g.up) - g.height) / down;
-                    t > 0.0 && t < t_max
-                }
-            })
-        });
+        let floored = dirs.map(|dir| self.ground.is_some_and(|g| g.stops(origin, dir, t_max)));
         let traced = floored.map(|f| !f);
         let hits = match &self.prims {
             Prims::Triangles { packets, .. } => {
@@ -267,7 +268,7 @@ impl RayScene {
 }
 
 /// Rays of one point traced together by [`RayScene::occluded_n`] (measured with
-/// `aobake bench rays`: 2 beats 1, 4 and 8).
+/// `aobake bench rays`: 2 beats 1, 3, 4 and 8).
 const RAYS_TOGETHER: usize = 2;
 
 /// Triangles per packet.
@@ -692,14 +693,14 @@ pub fn raycast_ao(
 
 /// The points' indices in the order of the cells of a grid (a 64th of the diagonal) that
 /// holds them: a point's rays then walk much of the tree its predecessor's walked, which is
-/// still in cache (measured with `aobake bench rays`: 3% faster on the bunny, whose samples
-/// come in random order). Input order when no such grid can be built.
+/// still in cache (measured with `aobake bench rays`: 3 to 5% faster on the bunny, whose
+/// samples come in random order). Input order when no such grid can be built (no extent).
 fn spatial_order(points: &[Vec3]) -> Vec<u32> {
     let cell = crate::geometry::diagonal(points) / 64.0;
-    match Grid::build(points, cell) {
-        Ok(grid) if grid.len() == points.len() => grid.order().to_vec(),
-        _ => (0..points.len() as u32).collect(),
-    }
+    Grid::build(points, cell).map_or_else(
+        |_| (0..points.len() as u32).collect(),
+        |grid| grid.order().to_vec(),
+    )
 }
 
 /// For the `ground` effect: per point, the fraction of the AO pass's rays that the geometry
@@ -717,16 +718,6 @@ pub fn floor_losses(
     observer: &dyn Observer,
 ) -> Result<Vec<f32>, AoError> {
     let own = scene.own_splat_radii(points.len());
-    let floor_only = RayScene {
-        bvh: Bvh::build(&[]),
-        bvh4: Bvh4::from_binary(&Bvh::build(&[])),
-        prims: Prims::Triangles {
-            tri: Vec::new(),
-            packets: Vec::new(),
-        },
-        diagonal: scene.diagonal,
-        ground: Some(ground),
-    };
     let set = RaySet::new(rays);
     let tasks = points.len().div_ceil(POINTS_PER_TASK);
     let out: Vec<Vec<f32>> = (0..tasks)
@@ -747,16 +738,17 @@ pub fn floor_losses(
                     floored.extend(
                         (0..rays)
                             .map(|j| set.direction((f.n, f.t1, f.t2), j, turn))
-                            .filter(|&d| floor_only.occluded(f.origin, d, radius, u32::MAX, 0.0)),
+                            .filter(|&d| ground.stops(f.origin, d, radius)),
                     );
                     scene.origin_cut(f.origin, radius, &mut cut);
                     let mut lost = 0usize;
-                    let mut pairs = floored.chunks_exact(2);
-                    for pair in pairs.by_ref() {
-                        let hits = scene.occluded_n(&cut, [pair[0], pair[1]], f.skip, f.t_min);
+                    let mut together = floored.chunks_exact(RAYS_TOGETHER);
+                    for chunk in together.by_ref() {
+                        let dirs: [Vec3; RAYS_TOGETHER] = std::array::from_fn(|k| chunk[k]);
+                        let hits = scene.occluded_n(&cut, dirs, f.skip, f.t_min);
                         lost += hits.iter().filter(|h| !**h).count();
                     }
-                    for &d in pairs.remainder() {
+                    for &d in together.remainder() {
                         let [hit] = scene.occluded_n(&cut, [d], f.skip, f.t_min);
                         lost += usize::from(!hit);
                     }
@@ -797,32 +789,41 @@ mod tests {
         assert!((c2 / k as f64 - 0.5).abs() < 2e-3);
     }
 
-    /// A brute-force oracle (every triangle, no BVH) equals the BVH path.
-    #[test]
-    fn bvh_equals_every_triangle() {
-        use rand::{Rng, SeedableRng};
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let verts: Vec<Vec3> = (0..600)
+    /// `n` random triangles in the unit cube, each shrunk around its first corner so the
+    /// scene is not a solid wall: vertices, triangles, and every triangle as `[v0, e1, e2]`
+    /// in the caller's order (for the oracle that tests them all, straight from the
+    /// vertices).
+    #[allow(clippy::type_complexity)]
+    fn small_random_triangles(
+        rng: &mut rand_chacha::ChaCha8Rng,
+        n: u32,
+    ) -> (Vec<Vec3>, Vec<[u32; 3]>, Vec<[Vec3; 3]>) {
+        use rand::Rng;
+        let verts: Vec<Vec3> = (0..3 * n)
             .map(|_| Vec3::new(rng.random(), rng.random(), rng.random()))
             .collect();
-        let tris: Vec<[u32; 3]> = (0..200)
-            .map(|t| [3 * t, 3 * t + 1, 3 * t + 2])
-            .map(|t: [u32; 3]| t)
-            .collect();
-        // Shrink each triangle around its first corner so the scene is not a solid wall.
         let verts: Vec<Vec3> = verts
             .chunks(3)
             .flat_map(|c| [c[0], c[0] + (c[1] - c[0]) * 0.2, c[0] + (c[2] - c[0]) * 0.2])
             .collect();
-        let scene = RayScene::triangles(&verts, &tris).unwrap();
-        // The oracle keeps the caller's order: every triangle, straight from the vertices.
-        let all: Vec<[Vec3; 3]> = tris
+        let tris: Vec<[u32; 3]> = (0..n).map(|t| [3 * t, 3 * t + 1, 3 * t + 2]).collect();
+        let all = tris
             .iter()
             .map(|t| {
                 let a = verts[t[0] as usize];
                 [a, verts[t[1] as usize] - a, verts[t[2] as usize] - a]
             })
             .collect();
+        (verts, tris, all)
+    }
+
+    /// A brute-force oracle (every triangle, no BVH) equals the BVH path.
+    #[test]
+    fn bvh_equals_every_triangle() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let (verts, tris, all) = small_random_triangles(&mut rng, 200);
+        let scene = RayScene::triangles(&verts, &tris).unwrap();
         let mut hits = 0;
         for _ in 0..3000 {
             let o = Vec3::new(rng.random(), rng.random(), rng.random());
@@ -855,21 +856,7 @@ mod tests {
     fn rays_traced_together_equal_every_triangle_and_rays_alone() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
-        let verts: Vec<Vec3> = (0..900)
-            .map(|_| Vec3::new(rng.random(), rng.random(), rng.random()))
-            .collect();
-        let verts: Vec<Vec3> = verts
-            .chunks(3)
-            .flat_map(|c| [c[0], c[0] + (c[1] - c[0]) * 0.2, c[0] + (c[2] - c[0]) * 0.2])
-            .collect();
-        let tris: Vec<[u32; 3]> = (0..300).map(|t| [3 * t, 3 * t + 1, 3 * t + 2]).collect();
-        let all: Vec<[Vec3; 3]> = tris
-            .iter()
-            .map(|t| {
-                let a = verts[t[0] as usize];
-                [a, verts[t[1] as usize] - a, verts[t[2] as usize] - a]
-            })
-            .collect();
+        let (verts, tris, all) = small_random_triangles(&mut rng, 300);
         let mut mesh = RayScene::triangles(&verts, &tris).unwrap();
         let normals: Vec<Vec3> = (0..verts.len())
             .map(|_| {
@@ -1063,10 +1050,6 @@ mod tests {
                 Vec3::new(rng.random::<f32>() - 0.5, -0.3, rng.random::<f32>() - 0.5).normalize()
             })
             .collect();
-        let floor_only = RayScene {
-            ground: Some(ground),
-            ..RayScene::triangles(&[], &[]).unwrap()
-        };
         for rays in [7usize, 64] {
             let got = floor_losses(
                 &scene,
@@ -1087,7 +1070,7 @@ mod tests {
                 let lost = (0..rays)
                     .filter(|&j| {
                         let d = set.direction((f.n, f.t1, f.t2), j, turn);
-                        floor_only.occluded(f.origin, d, 1.5, u32::MAX, 0.0)
+                        ground.stops(f.origin, d, 1.5)
                             && !scene.occluded(f.origin, d, 1.5, u32::MAX, 0.0)
                     })
                     .count();

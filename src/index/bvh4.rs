@@ -26,11 +26,16 @@ const CONSERVATIVE_EXIT: f32 =
 /// Traversal stack: every visited node pushes at most `WIDTH - 1` more entries than it pops,
 /// and the tree is no deeper than the binary one.
 const STACK: usize = (WIDTH - 1) * MAX_DEPTH + 2;
-/// Most boxes beside an [`OriginCut`]'s path (past it, nodes holding the origin are kept as
-/// boxes beside the path instead of opened).
+/// About the most boxes beside an [`OriginCut`]'s path: a node holding the origin is opened
+/// only while the boxes beside the path, plus four per node still to open, stay under this;
+/// past it, such nodes stay boxes beside the path (still right: every ray meets them).
 const CUT_LANES: usize = 64;
-/// A walk from a cut starts with at most `CUT_LANES + WIDTH` entries on its stack.
-const WALK_STACK: usize = STACK + CUT_LANES + WIDTH;
+/// The most boxes beside a cut: an opening at `CUT_LANES - 1` adds a node of `WIDTH` lanes
+/// while up to `WIDTH - 1` lanes of the node being read are still to come.
+const CUT_MAX_SIDE: usize = CUT_LANES + 2 * WIDTH - 2;
+/// A walk's stack: a walk from a cut starts with at most `CUT_MAX_SIDE` entries (its
+/// stacked nodes are at depth 1 or more), then stacks at most `WIDTH - 1` per level.
+const WALK_STACK: usize = STACK + CUT_MAX_SIDE;
 
 /// One node: per lane a child box, then either an inner node (`count == 0`, `child` its index)
 /// or a leaf (`count` primitives from `child`), or nothing (`count == EMPTY`, inverted box).
@@ -103,7 +108,8 @@ impl Bvh4 {
     /// True when `hit_leaf(first, count)` holds for a leaf whose box the ray meets within
     /// `[0, t_max]`. A leaf's `(first, count)` is its primitive range in leaf order, or what
     /// [`Bvh4::remap_leaves`] made of it. Over the binary tree's ranges it gives the same answer
-    /// as [`Bvh::any_hit`] with `hit(k)` tested for each `k` of the range.
+    /// as [`Bvh::any_hit`] with `hit(k)` tested for each `k` of the range. One ray from the
+    /// root; many rays from one origin take [`Bvh4::any_hit_from`].
     #[inline]
     pub fn any_hit(
         &self,
@@ -112,7 +118,7 @@ impl Bvh4 {
         t_max: f32,
         mut hit_leaf: impl FnMut(usize, usize) -> bool,
     ) -> bool {
-        if !self.has_prims {
+        if !(self.has_prims && walkable(origin, dir)) {
             return false;
         }
         let mut walk = Walk::new(origin, dir, t_max);
@@ -133,38 +139,57 @@ impl Bvh4 {
     /// the root down to a leaf. That descent is most of a short ray's walk (measured: a ray
     /// of length zero cost 55% of one of a quarter of the diagonal), and it is the same for
     /// all of a point's rays.
+    ///
+    /// The rays walked from the cut must have directions of length at most 1 (unit, as AO's
+    /// are): boxes farther than `t_max` are dropped, which is right only when `t_max` bounds
+    /// the distance a ray travels.
     pub fn origin_cut(&self, origin: Vec3, t_max: f32, cut: &mut OriginCut) {
+        self.origin_cut_within(origin, t_max, cut, CUT_LANES);
+    }
+
+    /// [`Bvh4::origin_cut`] with `side_lanes` for [`CUT_LANES`] (the tests take a smaller
+    /// bound to reach it on a small tree).
+    fn origin_cut_within(&self, origin: Vec3, t_max: f32, cut: &mut OriginCut, side_lanes: usize) {
         cut.origin = origin;
         cut.t_max = t_max;
         cut.leaves.clear();
         cut.side.clear();
         cut.side_lanes = 0;
-        if !self.has_prims {
+        // No ray meets anything when t_max is negative or NaN (their exits fail every test),
+        // nor in an empty tree, and no ray from a non-finite origin is walked: the empty cut
+        // answers that.
+        if !(self.has_prims && t_max >= 0.0 && origin.is_finite()) {
             return;
         }
-        let o = origin.to_array();
+        let o = origin.to_array().map(f64::from);
         // A box farther than this from the origin is met by no ray: the slab test's entry
-        // is at least the distance to the box (a margin far above its rounding).
-        let reach2 = (t_max * (1.0 + 1e-3)).powi(2);
-        let mut open = vec![0u32];
+        // is at least the distance to the box (a margin far above its rounding). In f64, so
+        // that squares of tiny lengths do not lose their precision to subnormals.
+        let reach2 = (f64::from(t_max) * (1.0 + 1e-3)).powi(2);
+        let open = &mut cut.open;
+        open.clear();
+        open.push(0);
         while let Some(n) = open.pop() {
             let node = &self.nodes[n as usize];
             for l in 0..WIDTH {
                 if node.count[l] == EMPTY {
                     continue;
                 }
-                let (mut holds, mut d2) = (true, 0.0f32);
+                let (mut holds, mut d2) = (true, 0.0f64);
                 for (a, &oa) in o.iter().enumerate() {
-                    let (lo, hi) = (node.bounds[a][l], node.bounds[3 + a][l]);
+                    let (lo, hi) = (
+                        f64::from(node.bounds[a][l]),
+                        f64::from(node.bounds[3 + a][l]),
+                    );
                     holds &= lo <= oa && oa <= hi;
                     d2 += (lo - oa).max(0.0).powi(2) + (oa - hi).max(0.0).powi(2);
                 }
                 if holds && node.count[l] > 0 {
                     cut.leaves.push((node.child[l], node.count[l]));
-                } else if holds && cut.side_lanes + open.len() * WIDTH < CUT_LANES {
+                } else if holds && cut.side_lanes + open.len() * WIDTH < side_lanes {
                     open.push(node.child[l]);
                 } else if d2 <= reach2 || d2.is_nan() {
-                    cut.push_side(node, l);
+                    push_side(&mut cut.side, &mut cut.side_lanes, node, l);
                 }
             }
         }
@@ -187,6 +212,11 @@ impl Bvh4 {
         traced: [bool; N],
         mut hit_leaf: impl FnMut(usize, usize, usize) -> bool,
     ) -> [bool; N] {
+        const { assert!(N <= 32, "the walks still going are the bits of a u32") };
+        debug_assert!(
+            dirs.iter().all(|d| d.is_nan() || d.length_squared() <= 1.0 + 1e-4),
+            "walks from a cut need directions of length at most 1"
+        );
         let mut hits = [false; N];
         let mut walks: [Walk; N] =
             std::array::from_fn(|k| Walk::new(cut.origin, dirs[k], cut.t_max));
@@ -195,7 +225,7 @@ impl Bvh4 {
         // Bit k: ray k's walk is still going.
         let mut going = 0u32;
         for (k, (walk, stack)) in walks.iter_mut().zip(&mut stacks).enumerate() {
-            if traced[k] {
+            if traced[k] && walkable(cut.origin, dirs[k]) {
                 match walk.start(cut, stack, &mut |first, count| hit_leaf(k, first, count)) {
                     Some(hit) => hits[k] = hit,
                     None => going |= 1 << k,
@@ -227,6 +257,8 @@ pub struct OriginCut {
     leaves: Vec<(u32, u32)>,
     side: Vec<Bvh4Node>,
     side_lanes: usize,
+    /// The nodes still to open, kept so that a cut per point allocates nothing.
+    open: Vec<u32>,
 }
 
 impl Default for OriginCut {
@@ -237,6 +269,7 @@ impl Default for OriginCut {
             leaves: Vec::new(),
             side: Vec::new(),
             side_lanes: 0,
+            open: Vec::new(),
         }
     }
 }
@@ -251,21 +284,22 @@ impl OriginCut {
     pub fn t_max(&self) -> f32 {
         self.t_max
     }
+}
 
-    fn push_side(&mut self, from: &Bvh4Node, lane: usize) {
-        if self.side_lanes.is_multiple_of(WIDTH) {
-            self.side.push(empty_node());
-        }
-        let (Some(to), at) = (self.side.last_mut(), self.side_lanes % WIDTH) else {
-            return;
-        };
-        for b in 0..6 {
-            to.bounds[b][at] = from.bounds[b][lane];
-        }
-        to.child[at] = from.child[lane];
-        to.count[at] = from.count[lane];
-        self.side_lanes += 1;
+/// Appends lane `lane` of `from` to the boxes beside a cut, four to a node.
+fn push_side(side: &mut Vec<Bvh4Node>, lanes: &mut usize, from: &Bvh4Node, lane: usize) {
+    let at = *lanes % WIDTH;
+    if at == 0 {
+        side.push(empty_node());
     }
+    let last = side.len() - 1;
+    let to = &mut side[last];
+    for b in 0..6 {
+        to.bounds[b][at] = from.bounds[b][lane];
+    }
+    to.child[at] = from.child[lane];
+    to.count[at] = from.count[lane];
+    *lanes += 1;
 }
 
 /// One ray's walk down a [`Bvh4`]: its slopes, the depth of its stack (kept by the caller),
@@ -318,13 +352,8 @@ impl Walk {
     ) -> Option<bool> {
         let node = &nodes[self.current as usize];
         let (met, inner, enter) = self.lanes_met(node);
-        let mut leaves = met & !inner;
-        while leaves != 0 {
-            let l = leaves.trailing_zeros() as usize;
-            leaves &= leaves - 1;
-            if hit_leaf(node.child[l] as usize, node.count[l] as usize) {
-                return Some(true);
-            }
+        if any_leaf_hit(node, met & !inner, hit_leaf) {
+            return Some(true);
         }
         let inner = met & inner;
         if inner == 0 {
@@ -361,13 +390,8 @@ impl Walk {
         }
         for node in &cut.side {
             let (met, inner, _) = self.lanes_met(node);
-            let mut leaves = met & !inner;
-            while leaves != 0 {
-                let l = leaves.trailing_zeros() as usize;
-                leaves &= leaves - 1;
-                if hit_leaf(node.child[l] as usize, node.count[l] as usize) {
-                    return Some(true);
-                }
+            if any_leaf_hit(node, met & !inner, hit_leaf) {
+                return Some(true);
             }
             self.push(stack, node, met & inner);
         }
@@ -381,9 +405,11 @@ impl Walk {
         while lanes != 0 {
             let l = lanes.trailing_zeros() as usize;
             lanes &= lanes - 1;
-            // At most CUT_LANES + WIDTH entries from a cut, then at most WIDTH - 1 per level
-            // of a tree no deeper than MAX_DEPTH: the stack cannot overflow; the check keeps
-            // that an invariant instead of an unchecked write.
+            // At most CUT_MAX_SIDE entries from a cut, then at most WIDTH - 1 per level of a
+            // tree no deeper than MAX_DEPTH: the stack cannot overflow (a dropped entry would
+            // be a wrong answer, hence the debug assertion); the check keeps an overflow from
+            // being an unchecked write.
+            debug_assert!(self.top < WALK_STACK, "walk stack overflow");
             if self.top < WALK_STACK {
                 stack[self.top].write(node.child[l]);
                 self.top += 1;
@@ -418,7 +444,10 @@ impl Walk {
             }
         }
         // Lane masks, as bits: which boxes the ray meets, which lanes are inner nodes.
-        // Empty lanes have inverted boxes, which no ray meets.
+        // Empty lanes have inverted boxes, which no ray with a finite origin and a direction
+        // without NaN meets (the callers walk no other ray: a NaN slab is skipped, so such a
+        // ray would meet an empty lane and hand `hit_leaf` a count of u32::MAX). Masking
+        // them here instead cost 10% of the rays per second.
         let mut met = 0u32;
         let mut inner = 0u32;
         for l in 0..WIDTH {
@@ -427,6 +456,32 @@ impl Walk {
         }
         (met, inner, enter)
     }
+}
+
+/// Whether a ray is walked at all: one from a non-finite origin or with a NaN in its
+/// direction is undefined and hits nothing (infinite components are fine: a ray along an
+/// axis has them in its slopes).
+#[inline(always)]
+fn walkable(origin: Vec3, dir: Vec3) -> bool {
+    origin.is_finite() && !dir.is_nan()
+}
+
+/// Whether `hit_leaf` holds for a leaf of `node` in the lanes of `lanes`, tested in lane
+/// order up to the first hit.
+#[inline(always)]
+fn any_leaf_hit(
+    node: &Bvh4Node,
+    mut lanes: u32,
+    hit_leaf: &mut impl FnMut(usize, usize) -> bool,
+) -> bool {
+    while lanes != 0 {
+        let l = lanes.trailing_zeros() as usize;
+        lanes &= lanes - 1;
+        if hit_leaf(node.child[l] as usize, node.count[l] as usize) {
+            return true;
+        }
+    }
+    false
 }
 
 /// The larger of `acc` and `t`, keeping `acc` when `t` is NaN; one `maxps` (Rust's `f32::max`
@@ -596,7 +651,10 @@ mod tests {
             let alone: Vec<bool> = (0..3)
                 .map(|k| traced[k] && wide.any_hit(o, dirs[k], t_max, |f, c| accept(f, c, k)))
                 .collect();
-            wide.origin_cut(o, t_max, &mut cut);
+            // Every other cut with a small bound, so that nodes holding the origin are also
+            // left beside the cut.
+            let bound = if q % 2 == 0 { CUT_LANES } else { 4 };
+            wide.origin_cut_within(o, t_max, &mut cut, bound);
             opened += cut.leaves.len();
             let three = wide.any_hit_from(&cut, dirs, traced, |k, f, c| accept(f, c, k));
             let two = wide.any_hit_from(
@@ -617,8 +675,9 @@ mod tests {
     }
 
     /// An origin inside 20 000 coincident boxes (every node of the tree holds it): the cut
-    /// stays within its bound, and the answers equal the walk from the root whichever leaf
-    /// holds the only primitive that counts.
+    /// stays within its bound, whether the bound stops the opening (a small one) or not (the
+    /// real one, which this tree does not reach), and the answers equal the walk from the
+    /// root whichever leaf holds the only primitive that counts.
     #[test]
     fn a_cut_through_coincident_boxes_is_bounded_and_exact() {
         let boxes = vec![(Vec3::ZERO, Vec3::ONE); 20_000];
@@ -626,17 +685,81 @@ mod tests {
         let wide = Bvh4::from_binary(&bvh);
         let mut cut = OriginCut::default();
         let o = Vec3::splat(0.5);
-        wide.origin_cut(o, 3.0, &mut cut);
-        assert!(cut.side_lanes <= CUT_LANES + WIDTH, "{}", cut.side_lanes);
-        assert!(!cut.leaves.is_empty());
-        for target in [0usize, 1, 5000, 19_999, 20_000] {
-            let accept = |first: usize, count: usize| {
-                (first..first + count).any(|k| bvh.order[k] as usize == target)
-            };
-            let from_root = wide.any_hit(o, Vec3::X, 3.0, accept);
-            let [from_cut] = wide.any_hit_from(&cut, [Vec3::X], [true], |_, f, c| accept(f, c));
-            assert_eq!(from_cut, from_root, "target {target}");
-            assert_eq!(from_cut, target < 20_000);
+        for bound in [CUT_LANES, 8, 1] {
+            wide.origin_cut_within(o, 3.0, &mut cut, bound);
+            assert!(
+                cut.side_lanes <= bound + 2 * WIDTH - 2,
+                "{}",
+                cut.side_lanes
+            );
+            assert!(cut.side_lanes <= CUT_MAX_SIDE);
+            // Below the real bound, nodes that hold the origin stay beside the cut.
+            assert_eq!(cut.side_lanes > 0, bound < CUT_LANES, "bound {bound}");
+            for target in [0usize, 1, 5000, 19_999, 20_000] {
+                let accept = |first: usize, count: usize| {
+                    (first..first + count).any(|k| bvh.order[k] as usize == target)
+                };
+                let from_root = wide.any_hit(o, Vec3::X, 3.0, accept);
+                let [from_cut] = wide.any_hit_from(&cut, [Vec3::X], [true], |_, f, c| accept(f, c));
+                assert_eq!(from_cut, from_root, "bound {bound}, target {target}");
+                assert_eq!(from_cut, target < 20_000);
+            }
+        }
+    }
+
+    /// Rays with a NaN in their direction, or from a non-finite origin, hit nothing (they
+    /// would otherwise meet the empty lanes' inverted boxes and hand `hit_leaf` the count
+    /// u32::MAX), from the root and from a cut.
+    #[test]
+    fn rays_with_nan_hit_nothing_and_never_reach_an_empty_lane() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // 7 boxes: the collapsed tree has empty lanes.
+        let boxes = random_boxes(&mut rng, 7, 0.5);
+        let wide = Bvh4::from_binary(&Bvh::build(&boxes));
+        assert!(wide.nodes.iter().any(|n| n.count.contains(&EMPTY)));
+        let leaf = |_: usize, count: usize| {
+            assert!(count < 1000, "an empty lane taken for a leaf");
+            true
+        };
+        let mut cut = OriginCut::default();
+        for (o, d) in [
+            (Vec3::splat(5.0), Vec3::new(f32::NAN, 0.0, 0.0)),
+            (Vec3::splat(5.0), Vec3::NAN),
+            (Vec3::new(f32::NAN, 5.0, 5.0), Vec3::X),
+            (Vec3::new(f32::INFINITY, 5.0, 5.0), -Vec3::X),
+        ] {
+            assert!(!wide.any_hit(o, d, 100.0, leaf), "{o} {d}");
+            wide.origin_cut(o, 100.0, &mut cut);
+            let [hit] = wide.any_hit_from(&cut, [d], [true], |_, f, c| leaf(f, c));
+            assert!(!hit, "{o} {d}");
+        }
+    }
+
+    /// Lengths at the edges: a ray of length 1e-22 (whose squared reach is subnormal in f32)
+    /// from inside a box meets it, from outside does not, as from the root; a negative or NaN
+    /// length meets nothing.
+    #[test]
+    fn a_cut_for_tiny_negative_and_nan_lengths_answers_as_the_root() {
+        let boxes = [
+            (Vec3::ZERO, Vec3::splat(1e-20)),
+            (Vec3::splat(2e-20), Vec3::splat(3e-20)),
+        ];
+        let bvh = Bvh::build(&boxes);
+        let wide = Bvh4::from_binary(&bvh);
+        let mut cut = OriginCut::default();
+        for o in [
+            Vec3::splat(5e-21),
+            Vec3::new(1.05e-20, 5e-21, 5e-21),
+            Vec3::splat(-1.0),
+        ] {
+            for t_max in [1e-22f32, 1e-21, -1.0, f32::NAN, f32::INFINITY] {
+                wide.origin_cut(o, t_max, &mut cut);
+                for d in [Vec3::X, -Vec3::X, Vec3::ONE.normalize()] {
+                    let from_root = wide.any_hit(o, d, t_max, |_, _| true);
+                    let [from_cut] = wide.any_hit_from(&cut, [d], [true], |_, _, _| true);
+                    assert_eq!(from_cut, from_root, "origin {o}, t_max {t_max}, dir {d}");
+                }
+            }
         }
     }
 
