@@ -214,7 +214,8 @@ impl Bvh4 {
     ) -> [bool; N] {
         const { assert!(N <= 32, "the walks still going are the bits of a u32") };
         debug_assert!(
-            dirs.iter().all(|d| d.is_nan() || d.length_squared() <= 1.0 + 1e-4),
+            dirs.iter()
+                .all(|d| d.is_nan() || d.length_squared() <= 1.0 + 1e-4),
             "walks from a cut need directions of length at most 1"
         );
         let mut hits = [false; N];
