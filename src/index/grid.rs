@@ -560,12 +560,13 @@ fn gallop(keys: &[u64], from: usize, target: u64) -> usize {
 }
 
 fn cell_coords(p: Vec3, min: Vec3, inv_cell: f32, dims: [i64; 3]) -> [i64; 3] {
-    let c = ((p - min) * inv_cell).floor();
-    [
-        (c.x as i64).clamp(0, dims[0] - 1),
-        (c.y as i64).clamp(0, dims[1] - 1),
-        (c.z as i64).clamp(0, dims[2] - 1),
-    ]
+    let c = (p - min) * inv_cell;
+    // Truncation, not floor(): floor is a libm call on x86-64's SSE2 baseline (no rounding
+    // instruction), and this runs per point of every grid build and per level of every
+    // horizon cell (4% of the index stage). The same cell for every f32: the two differ only
+    // below zero, which the clamp takes to cell 0 either way (NaN gives 0 too).
+    let cell = |x: f32, n: i64| (x as i64).clamp(0, n - 1);
+    [cell(c.x, dims[0]), cell(c.y, dims[1]), cell(c.z, dims[2])]
 }
 
 /// The cell's linear index, z slowest and x fastest: rows of constant (y, z) are contiguous,
@@ -688,6 +689,43 @@ mod tests {
                     want.truncate(k);
                     assert_eq!(got, want, "point {i}, k {k}, cell {cell}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn cell_coords_equal_floor_then_clamp() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let dims = [7, 1 << 20, i64::MAX / 2];
+        let mut xs: Vec<f32> = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            6.999_999,
+            7.0,
+            -1e-30,
+            1e-30,
+            16_777_217.0,
+            -16_777_217.0,
+            3e9,
+            -3e9,
+            1e30,
+            -1e30,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+        ];
+        xs.extend(
+            (0..10_000).map(|_| (rng.random::<f32>() - 0.5) * 10f32.powi(rng.random_range(-3..12))),
+        );
+        for &x in &xs {
+            let got = cell_coords(Vec3::splat(x), Vec3::ZERO, 1.0, dims);
+            for a in 0..3 {
+                let want = (x.floor() as i64).clamp(0, dims[a] - 1);
+                assert_eq!(got[a], want, "x {x}, axis {a}");
             }
         }
     }
