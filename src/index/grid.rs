@@ -563,8 +563,9 @@ fn cell_coords(p: Vec3, min: Vec3, inv_cell: f32, dims: [i64; 3]) -> [i64; 3] {
     let c = (p - min) * inv_cell;
     // Truncation, not floor(): floor is a libm call on x86-64's SSE2 baseline (no rounding
     // instruction), and this runs per point of every grid build and per level of every
-    // horizon cell (measured: the index stage 8% faster). The same cell for every f32: the two differ only
-    // below zero, which the clamp takes to cell 0 either way (NaN gives 0 too).
+    // horizon cell (measured: the index stage 8% faster). The same cell for every f32: the
+    // two differ only below zero, which the clamp takes to cell 0 either way (NaN gives 0
+    // too).
     let cell = |x: f32, n: i64| (x as i64).clamp(0, n - 1);
     [cell(c.x, dims[0]), cell(c.y, dims[1]), cell(c.z, dims[2])]
 }
