@@ -2,7 +2,9 @@
 //!
 //! Points are stored in cell order (sorted by a 64-bit cell key, x fastest), so the three cells
 //! `ix-1..=ix+1` of one row are contiguous in memory: a radius query over the 3x3x3 cells around
-//! a point is nine contiguous runs, found by nine binary searches that a whole cell shares.
+//! a point is nine contiguous runs. A table of where each row's occupied cells start finds
+//! a run with a search over that row's few cells only (a binary search over every occupied
+//! cell where the grid has too many rows for a table).
 //!
 //! Why sorted keys and not a dense counting sort: on a surface sampled at spacing s, a cell of a
 //! few s leaves most cells of the bounding box empty (about 100 cells per point at r = 2 s on the
@@ -50,6 +52,10 @@ pub struct Grid {
     keys: Vec<u64>,
     /// `starts[c]..starts[c + 1]` are the points (in cell order) of cell `c`.
     starts: Vec<u32>,
+    /// `rows[y + dims_y z]..rows[y + dims_y z + 1]` are the occupied cells (indices into
+    /// `keys`) of row (y, z): a row's cells without a search over all keys. Empty when the
+    /// grid has too many rows for a table (see [`row_table`]); rows are then searched.
+    rows: Vec<u32>,
 }
 
 impl Grid {
@@ -61,29 +67,46 @@ impl Grid {
             inv_cell,
             dims,
         } = GridFrame::new(points, cell)?;
-        let mut keyed: Vec<(u64, u32)> = points
-            .par_iter()
-            .enumerate()
-            .map(|(i, p)| {
-                let c = cell_coords(*p, min, inv_cell, dims);
-                (key_of(c, dims), i as u32)
-            })
-            .collect();
-        // Stable within a cell by input index, so the layout (and every result) is the same
-        // whatever the number of threads.
-        radix_sort(&mut keyed);
-
-        let order: Vec<u32> = keyed.par_iter().map(|&(_, i)| i).collect();
+        // Sorted by cell key, ties by input index, so the layout (and every result) is the same
+        // whatever the number of threads. Where the key and the index fit one u64 together
+        // (any grid of fewer than 2^(64 - index bits) cells), they are sorted packed: half the
+        // memory traffic of (key, index) pairs.
+        let key_bits = bits_of((dims[0] * dims[1] * dims[2]) as u64 - 1);
+        let index_bits = bits_of(points.len() as u64 - 1);
+        let key = |p: &Vec3| key_of(cell_coords(*p, min, inv_cell, dims), dims);
+        let (order, sorted_keys): (Vec<u32>, Vec<u64>) = if key_bits + index_bits <= 64 {
+            let mut packed: Vec<u64> = points
+                .par_iter()
+                .enumerate()
+                .map(|(i, p)| key(p) << index_bits | i as u64)
+                .collect();
+            // The input is in index order and the sort is stable: the key's bits are enough.
+            radix_sort_by(&mut packed, index_bits..index_bits + key_bits, |v| *v);
+            let index_mask = (1u64 << index_bits) - 1;
+            packed
+                .par_iter()
+                .map(|v| ((v & index_mask) as u32, v >> index_bits))
+                .unzip()
+        } else {
+            let mut keyed: Vec<(u64, u32)> = points
+                .par_iter()
+                .enumerate()
+                .map(|(i, p)| (key(p), i as u32))
+                .collect();
+            radix_sort_by(&mut keyed, 0..key_bits, |p| p.0);
+            keyed.par_iter().map(|&(k, i)| (i, k)).unzip()
+        };
         let sorted: Vec<Vec3> = order.par_iter().map(|&i| points[i as usize]).collect();
         let mut keys = Vec::new();
         let mut starts = Vec::new();
-        for (j, &(k, _)) in keyed.iter().enumerate() {
+        for (j, &k) in sorted_keys.iter().enumerate() {
             if keys.last() != Some(&k) {
                 keys.push(k);
                 starts.push(j as u32);
             }
         }
-        starts.push(keyed.len() as u32);
+        starts.push(points.len() as u32);
+        let rows = row_table(&keys, dims, points.len());
         Ok(Grid {
             cell,
             inv_cell,
@@ -93,6 +116,7 @@ impl Grid {
             sorted,
             keys,
             starts,
+            rows,
         })
     }
 
@@ -224,13 +248,26 @@ impl Grid {
         Some(runs)
     }
 
-    /// Points (in cell order) of the occupied cells with keys in `lo..=hi`.
+    /// Points (in cell order) of the occupied cells with keys in `lo..=hi`, two keys of one
+    /// row.
     fn row_range(&self, lo: u64, hi: u64) -> Range<usize> {
-        let first = self.keys.partition_point(|&k| k < lo);
-        let mut last = first;
-        while last < self.keys.len() && self.keys[last] <= hi {
-            last += 1;
-        }
+        let (first, last) = if self.rows.is_empty() {
+            let first = self.keys.partition_point(|&k| k < lo);
+            let mut last = first;
+            while last < self.keys.len() && self.keys[last] <= hi {
+                last += 1;
+            }
+            (first, last)
+        } else {
+            let row = (lo / self.dims[0] as u64) as usize;
+            debug_assert_eq!(row, (hi / self.dims[0] as u64) as usize);
+            let (a, b) = (self.rows[row] as usize, self.rows[row + 1] as usize);
+            let cells = &self.keys[a..b];
+            (
+                a + cells.partition_point(|&k| k < lo),
+                a + cells.partition_point(|&k| k <= hi),
+            )
+        };
         self.starts[first] as usize..self.starts[last] as usize
     }
 
@@ -588,34 +625,72 @@ fn decode_key(k: u64, dims: [i64; 3]) -> [i64; 3] {
 /// Bits per radix pass: 2^11 counters stay in L1.
 const RADIX_BITS: u32 = 11;
 
-/// Sorts (key, index) pairs by key with an LSD radix sort (a counting sort per 11-bit digit, as
-/// many digits as the largest key needs). Stable, so equal keys keep their input order: the
-/// result equals sorting the pairs, on any number of threads.
-fn radix_sort(pairs: &mut Vec<(u64, u32)>) {
-    let max = pairs.iter().map(|p| p.0).max().unwrap_or(0);
-    let bits = 64 - max.leading_zeros();
-    let mut scratch = vec![(0u64, 0u32); pairs.len()];
-    let mut shift = 0;
-    while shift < bits {
-        let mask = (1u64 << RADIX_BITS) - 1;
-        let mut counts = vec![0usize; 1 << RADIX_BITS];
-        for p in pairs.iter() {
-            counts[((p.0 >> shift) & mask) as usize] += 1;
+/// Bits needed to write `v` (0 for 0).
+fn bits_of(v: u64) -> u32 {
+    64 - v.leading_zeros()
+}
+
+/// Sorts `items` by the bits `bits` of `key(item)` with an LSD radix sort: one counting sort per
+/// digit of at most [`RADIX_BITS`] (as few digits as the range needs, of equal width), the
+/// counts of every digit taken in one pass. Stable, so items of equal key keep their order.
+fn radix_sort_by<T: Copy + Default>(items: &mut Vec<T>, bits: Range<u32>, key: impl Fn(&T) -> u64) {
+    let span = bits.end.saturating_sub(bits.start);
+    if span == 0 || items.len() < 2 {
+        return;
+    }
+    let passes = span.div_ceil(RADIX_BITS);
+    let width = span.div_ceil(passes);
+    let mask = (1u64 << width) - 1;
+    let shifts: Vec<u32> = (0..passes).map(|p| bits.start + p * width).collect();
+    let mut counts = vec![vec![0usize; 1 << width]; passes as usize];
+    for item in items.iter() {
+        let k = key(item);
+        for (count, &shift) in counts.iter_mut().zip(&shifts) {
+            count[((k >> shift) & mask) as usize] += 1;
+        }
+    }
+    let mut scratch = vec![T::default(); items.len()];
+    for (count, &shift) in counts.iter_mut().zip(&shifts) {
+        // A digit that every item shares moves nothing.
+        if count.contains(&items.len()) {
+            continue;
         }
         let mut total = 0;
-        for c in counts.iter_mut() {
+        for c in count.iter_mut() {
             let n = *c;
             *c = total;
             total += n;
         }
-        for p in pairs.iter() {
-            let d = ((p.0 >> shift) & mask) as usize;
-            scratch[counts[d]] = *p;
-            counts[d] += 1;
+        for item in items.iter() {
+            let d = ((key(item) >> shift) & mask) as usize;
+            scratch[count[d]] = *item;
+            count[d] += 1;
         }
-        std::mem::swap(pairs, &mut scratch);
-        shift += RADIX_BITS;
+        std::mem::swap(items, &mut scratch);
     }
+}
+
+/// Rows of a grid beyond which no row table is built: per point, at most this many table
+/// entries (4 bytes each, against the 16 bytes per point of positions and order).
+const ROWS_PER_POINT: usize = 4;
+
+/// The row table of [`Grid::rows`] over occupied-cell `keys` (ascending), or an empty one when
+/// the grid's rows outnumber its points `ROWS_PER_POINT` times (a sparse cloud over a huge
+/// extent): most of such a table would be empty rows.
+fn row_table(keys: &[u64], dims: [i64; 3], points: usize) -> Vec<u32> {
+    let rows = (dims[1] * dims[2]) as usize;
+    if rows > (ROWS_PER_POINT * points).max(1 << 12) {
+        return Vec::new();
+    }
+    let mut table = Vec::with_capacity(rows + 1);
+    let mut c = 0;
+    for row in 0..=rows as u64 {
+        while c < keys.len() && keys[c] / (dims[0] as u64) < row {
+            c += 1;
+        }
+        table.push(c as u32);
+    }
+    table
 }
 
 #[cfg(test)]
@@ -734,20 +809,71 @@ mod tests {
     #[test]
     fn radix_sort_equals_a_comparison_sort() {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
-        for bits in [0u32, 5, 11, 12, 33, 63] {
-            let mut pairs: Vec<(u64, u32)> = (0..5000)
-                .map(|i| {
-                    (
-                        rng.random::<u64>() >> (64 - bits.max(1)) >> (bits == 0) as u32,
-                        i,
-                    )
-                })
-                .collect();
-            let mut want = pairs.clone();
-            want.sort();
-            radix_sort(&mut pairs);
-            assert_eq!(pairs, want, "{bits} bits");
+        for bits in [0u32, 5, 11, 12, 22, 23, 33, 63, 64] {
+            // Few distinct keys too, so that ties must keep their order.
+            for distinct in [u64::MAX, 7] {
+                let random_key = |rng: &mut ChaCha8Rng| {
+                    let k = if bits == 0 {
+                        0
+                    } else {
+                        rng.random::<u64>() >> (64 - bits)
+                    };
+                    if distinct == u64::MAX {
+                        k
+                    } else {
+                        k % distinct
+                    }
+                };
+                // (key, index) pairs, as the wide grids sort them.
+                let mut pairs: Vec<(u64, u32)> =
+                    (0..5000).map(|i| (random_key(&mut rng), i)).collect();
+                let mut want = pairs.clone();
+                want.sort();
+                radix_sort_by(&mut pairs, 0..bits, |p| p.0);
+                assert_eq!(pairs, want, "{bits} bits, {distinct} distinct");
+                // Keys packed above 13 index bits, sorted on the key's bits only.
+                if bits <= 51 {
+                    let mut packed: Vec<u64> = (0..5000u64)
+                        .map(|i| random_key(&mut rng) << 13 | i)
+                        .collect();
+                    let mut want = packed.clone();
+                    want.sort();
+                    radix_sort_by(&mut packed, 13..13 + bits, |v| *v);
+                    assert_eq!(packed, want, "packed, {bits} bits, {distinct} distinct");
+                }
+            }
         }
+    }
+
+    /// The row table gives the same runs as a search over all keys, and is left out (searches
+    /// instead) where the grid has many more rows than points.
+    #[test]
+    fn row_table_runs_equal_searched_runs() {
+        let pts = random_points(3000, 6, 1.0, 0.0);
+        for cell in [0.02, 0.1, 0.5] {
+            let grid = Grid::build(&pts, cell).unwrap();
+            assert!(!grid.rows.is_empty(), "cell {cell}");
+            let searched = Grid {
+                rows: Vec::new(),
+                ..grid.clone()
+            };
+            for c in 0..grid.cell_count() {
+                let a: Vec<_> = grid.neighbour_runs(c).iter().cloned().collect();
+                let b: Vec<_> = searched.neighbour_runs(c).iter().cloned().collect();
+                assert_eq!(a, b, "cell {cell}, {c}");
+            }
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            for p in pts.iter().step_by(37) {
+                grid.knn(*p, 5, 0.0, &mut a);
+                searched.knn(*p, 5, 0.0, &mut b);
+                assert_eq!(a, b);
+            }
+        }
+        // Two points 1e6 apart with tiny cells: 2^21 cells per axis, no table.
+        let far = [Vec3::ZERO, Vec3::splat(1e6)];
+        let grid = Grid::build(&far, 1e-3).unwrap();
+        assert!(grid.rows.is_empty());
+        assert_eq!(grid.cell_count(), 2);
     }
 
     #[test]
