@@ -376,7 +376,7 @@ impl Grid {
         }
         slices.into_par_iter().for_each(|(cell_range, slots)| {
             let base = self.starts[cell_range.start] as usize;
-            let mut best: Vec<(f32, u32)> = Vec::with_capacity(k + 1);
+            let mut best: Vec<(f32, u32)> = Vec::new();
             let mut cursor = RunCursor::default();
             for c in cell_range {
                 let runs = self.neighbour_runs_sweep(c, &mut cursor);
@@ -390,17 +390,23 @@ impl Grid {
                 let hi = lo + Vec3::splat(3.0 * self.cell);
                 for j in self.cell_points(c) {
                     let p = self.sorted[j];
+                    // Every candidate of the block, then the k best by a selection and a sort
+                    // of those k: cheaper than keeping a sorted list through the scan (which
+                    // inserted about half of the block's candidates, shifting the list each
+                    // time). Keys are unique (the index), so the result is that of a full sort.
                     best.clear();
                     for run in runs.iter() {
-                        for q in run.clone() {
-                            if q != j {
-                                let d2 = (self.sorted[q] - p).length_squared();
-                                if best.len() < k || (d2, q as u32) < best[k - 1] {
-                                    insert_sorted(&mut best, k, (d2, q as u32));
-                                }
-                            }
-                        }
+                        best.extend(
+                            run.clone()
+                                .filter(|&q| q != j)
+                                .map(|q| ((self.sorted[q] - p).length_squared(), q as u32)),
+                        );
                     }
+                    if best.len() > k {
+                        best.select_nth_unstable_by(k - 1, by_distance);
+                        best.truncate(k);
+                    }
+                    best.sort_unstable_by(by_distance);
                     let bound = self.block_face_distance(p, coords, lo, hi);
                     if best.len() < k || best[k - 1].0 > bound * bound {
                         // The block may miss nearer points: go on with the rings around it.
@@ -529,6 +535,12 @@ impl GridFrame {
     pub fn cell_of(&self, p: Vec3) -> [i64; 3] {
         cell_coords(p, self.min, self.inv_cell, self.dims)
     }
+}
+
+/// The order of [`insert_sorted`]'s lists: by distance, ties by index (squared distances are
+/// never NaN: the grid's points are finite).
+fn by_distance(a: &(f32, u32), b: &(f32, u32)) -> std::cmp::Ordering {
+    a.0.total_cmp(&b.0).then(a.1.cmp(&b.1))
 }
 
 /// Insert into a list kept sorted by (distance, index), truncated to `k` entries. Linear from
