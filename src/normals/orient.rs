@@ -15,6 +15,7 @@
 //! each push and pop is O(1) (a heap made this stage 20 times slower than the AO scan).
 
 use glam::Vec3;
+use rayon::prelude::*;
 
 /// Nearest neighbours per point that make edges of the graph (before symmetrisation).
 const GRAPH_K: usize = 6;
@@ -35,31 +36,26 @@ pub fn orient_normals(
         return;
     }
     let adjacency = symmetric_adjacency(n, neighbours, k, GRAPH_K.min(k));
+    let buckets = edge_buckets(&adjacency, normals);
+    let graph = (&adjacency, buckets.as_slice());
     let mut visited = vec![false; n];
     let mut heap = BucketQueue::new();
 
     if let Some(fixed) = fixed {
         for i in (0..n).filter(|&i| fixed[i]) {
             visited[i] = true;
-            push_edges(&adjacency, normals, &visited, i, &mut heap);
+            push_edges(graph, &visited, i, &mut heap);
         }
-        grow(&adjacency, normals, &mut visited, &mut heap);
+        grow(graph, normals, &mut visited, &mut heap);
     }
 
     let centroid = positions.iter().copied().sum::<Vec3>() / n as f32;
-    // Farthest first; ties by index. Non-negative floats order like their bit patterns.
-    let mut by_distance: Vec<(std::cmp::Reverse<u32>, u32)> = (0..n)
-        .map(|i| {
-            let d2 = (positions[i] - centroid).length_squared();
-            (std::cmp::Reverse(d2.to_bits()), i as u32)
-        })
-        .collect();
-    by_distance.sort_unstable();
-    for (_, seed) in by_distance {
-        let seed = seed as usize;
-        if visited[seed] {
-            continue;
-        }
+    // Seeds farthest first; ties by index. Non-negative floats order like their bit patterns.
+    let seed_key = |i: usize| {
+        let d2 = (positions[i] - centroid).length_squared();
+        (std::cmp::Reverse(d2.to_bits()), i as u32)
+    };
+    let mut seed_from = |seed: usize, visited: &mut Vec<bool>, heap: &mut BucketQueue| {
         let outward = positions[seed] - centroid;
         let along = normals[seed].dot(outward);
         if along < -1e-4 * outward.length()
@@ -68,8 +64,21 @@ pub fn orient_normals(
             normals[seed] = -normals[seed];
         }
         visited[seed] = true;
-        push_edges(&adjacency, normals, &visited, seed, &mut heap);
-        grow(&adjacency, normals, &mut visited, &mut heap);
+        push_edges(graph, visited, seed, heap);
+        grow(graph, normals, visited, heap);
+    };
+    // The farthest point usually reaches every other: only the points it leaves unvisited (a
+    // cloud in pieces) are sorted for the next seeds, which is the order a sort of all points
+    // would give them (measured: the sort of all 300 000 was a tenth of this stage).
+    if let Some(first) = (0..n).filter(|&i| !visited[i]).min_by_key(|&i| seed_key(i)) {
+        seed_from(first, &mut visited, &mut heap);
+    }
+    let mut rest: Vec<_> = (0..n).filter(|&i| !visited[i]).map(seed_key).collect();
+    rest.sort_unstable();
+    for (_, seed) in rest {
+        if !visited[seed as usize] {
+            seed_from(seed as usize, &mut visited, &mut heap);
+        }
     }
 }
 
@@ -86,8 +95,11 @@ pub fn canonical(n: Vec3) -> bool {
     }
 }
 
+/// The adjacency and the queue bucket of each of its entries ([`edge_buckets`]).
+type Graph<'a> = (&'a Csr, &'a [u16]);
+
 /// Lazy Prim: pop the lightest edge to an unvisited point, orient it from its parent.
-fn grow(adjacency: &Csr, normals: &mut [Vec3], visited: &mut [bool], heap: &mut BucketQueue) {
+fn grow(graph: Graph, normals: &mut [Vec3], visited: &mut [bool], heap: &mut BucketQueue) {
     while let Some((node, parent)) = heap.pop() {
         let node = node as usize;
         if visited[node] {
@@ -97,23 +109,36 @@ fn grow(adjacency: &Csr, normals: &mut [Vec3], visited: &mut [bool], heap: &mut 
         if normals[node].dot(normals[parent as usize]) < 0.0 {
             normals[node] = -normals[node];
         }
-        push_edges(adjacency, normals, visited, node, heap);
+        push_edges(graph, visited, node, heap);
     }
 }
 
-fn push_edges(
-    adjacency: &Csr,
-    normals: &[Vec3],
-    visited: &[bool],
-    from: usize,
-    heap: &mut BucketQueue,
-) {
-    for &to in adjacency.row(from) {
+fn push_edges((adjacency, buckets): Graph, visited: &[bool], from: usize, heap: &mut BucketQueue) {
+    let row = adjacency.span(from);
+    for (&to, &bucket) in adjacency.targets[row.clone()].iter().zip(&buckets[row]) {
         if !visited[to as usize] {
-            let w = 1.0 - normals[from].dot(normals[to as usize]).abs().min(1.0);
-            heap.push(w, to, from as u32);
+            heap.push(bucket, to, from as u32);
         }
     }
+}
+
+/// The queue bucket of every adjacency entry, computed in parallel before the serial growth
+/// (the weight ignores the normals' signs, which the growth flips, so it is known up front;
+/// measured: the dot product and square root per push were a fifth of the growth).
+fn edge_buckets(adjacency: &Csr, normals: &[Vec3]) -> Vec<u16> {
+    (0..adjacency.offsets.len() - 1)
+        .into_par_iter()
+        .flat_map_iter(|from| {
+            adjacency.row(from).iter().map(move |&to| {
+                bucket_of(1.0 - normals[from].dot(normals[to as usize]).abs().min(1.0))
+            })
+        })
+        .collect()
+}
+
+/// The bucket of an edge weight `1 - |cos|`: linear in the angle (`sqrt(1 - |cos|)`).
+fn bucket_of(weight: f32) -> u16 {
+    ((weight.max(0.0).sqrt() * (BUCKETS - 1) as f32) as usize).min(BUCKETS - 1) as u16
 }
 
 /// A monotone priority queue of (node, parent) by quantised weight; LIFO within a bucket.
@@ -130,8 +155,8 @@ impl BucketQueue {
         }
     }
 
-    fn push(&mut self, weight: f32, node: u32, parent: u32) {
-        let b = ((weight.max(0.0).sqrt() * (BUCKETS - 1) as f32) as usize).min(BUCKETS - 1);
+    fn push(&mut self, bucket: u16, node: u32, parent: u32) {
+        let b = bucket as usize;
         self.buckets[b].push((node, parent));
         self.cursor = self.cursor.min(b);
     }
@@ -154,8 +179,12 @@ struct Csr {
 }
 
 impl Csr {
+    fn span(&self, i: usize) -> std::ops::Range<usize> {
+        self.offsets[i] as usize..self.offsets[i + 1] as usize
+    }
+
     fn row(&self, i: usize) -> &[u32] {
-        &self.targets[self.offsets[i] as usize..self.offsets[i + 1] as usize]
+        &self.targets[self.span(i)]
     }
 }
 
