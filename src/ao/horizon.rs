@@ -25,8 +25,6 @@ use wide::{f32x8, i32x8};
 pub const PLANE_EPS: f32 = 1e-3;
 /// Most sectors.
 pub const MAX_SECTORS: usize = 256;
-/// Near cells per parallel task (and per progress report).
-const CELLS_PER_TASK: usize = 128;
 
 /// The estimator's output, in the order of the points given.
 #[derive(Debug, Clone, PartialEq)]
@@ -211,8 +209,10 @@ pub(crate) fn check_params(
 
 /// Horizon AO of the pyramid's points (unit `normals` in input order) within `radius`.
 ///
-/// Points are visited cell by cell of the pyramid's near grid, and each cell gathers its
-/// candidates once ([`Candidates::gather`]); the per-point loop then only measures.
+/// Points are visited by groups of neighbouring cells of the pyramid's near grid: a group
+/// scans the levels' grids once ([`Candidates::gather_group`]), each of its cells filters
+/// the group's lists and gathers its near field ([`Candidates::gather`]), and the per-point
+/// loop then only measures.
 pub fn horizon_ao(
     pyramid: &Pyramid,
     normals: &[Vec3],
@@ -223,8 +223,8 @@ pub fn horizon_ao(
 ) -> Result<HorizonAo, AoError> {
     let grid = &pyramid.near;
     check_params(sectors, radius, grid.len(), normals.len())?;
-    let cells = grid.cell_count();
-    let tasks = cells.div_ceil(CELLS_PER_TASK);
+    let groups = CellGroups::of(grid);
+    let tasks = groups.len().div_ceil(GROUPS_PER_TASK);
     let done = std::sync::atomic::AtomicUsize::new(0);
     let job = CellJob {
         pyramid,
@@ -239,8 +239,8 @@ pub fn horizon_ao(
             if observer.cancelled() {
                 return Err(AoError::Cancelled);
             }
-            let cells = task * CELLS_PER_TASK..((task + 1) * CELLS_PER_TASK).min(cells);
-            let out = job.cells_ao(cells);
+            let range = task * GROUPS_PER_TASK..((task + 1) * GROUPS_PER_TASK).min(groups.len());
+            let out = job.groups_ao(&groups, range);
             let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             observer.progress(finished as f32 / tasks.max(1) as f32);
             Ok(out)
@@ -269,9 +269,48 @@ struct CellJob<'a> {
     want_bent: bool,
 }
 
+/// The near cells in groups of neighbours (the cells of one block of `2^GROUP_SHIFT` near
+/// cells per axis), each group's cells in ascending order: a group gathers the levels'
+/// representatives once for all its cells ([`Candidates::gather_group`]).
+struct CellGroups {
+    cells: Vec<usize>,
+    /// Group g is `cells[starts[g]..starts[g + 1]]`.
+    starts: Vec<usize>,
+}
+
+/// Near cells per group and axis: `2^GROUP_SHIFT`.
+const GROUP_SHIFT: u32 = 2;
+/// Groups per parallel task (and per progress report).
+const GROUPS_PER_TASK: usize = 32;
+
+impl CellGroups {
+    fn of(grid: &crate::index::Grid) -> CellGroups {
+        let block = |c: usize| {
+            let [x, y, z] = grid.cell_coords(c);
+            [z >> GROUP_SHIFT, y >> GROUP_SHIFT, x >> GROUP_SHIFT]
+        };
+        let mut cells: Vec<usize> = (0..grid.cell_count()).collect();
+        // Stable: each group's cells stay in ascending order.
+        cells.sort_by_key(|&c| block(c));
+        let mut starts: Vec<usize> = (0..cells.len())
+            .filter(|&i| i == 0 || block(cells[i]) != block(cells[i - 1]))
+            .collect();
+        starts.push(cells.len());
+        CellGroups { cells, starts }
+    }
+
+    fn len(&self) -> usize {
+        self.starts.len() - 1
+    }
+
+    fn group(&self, g: usize) -> &[usize] {
+        &self.cells[self.starts[g]..self.starts[g + 1]]
+    }
+}
+
 impl CellJob<'_> {
-    /// `(input index, AO, bent normal)` of every point of near cells `cells`.
-    fn cells_ao(&self, cells: Range<usize>) -> Vec<(u32, f32, Vec3)> {
+    /// `(input index, AO, bent normal)` of every point of the cell groups `groups`.
+    fn groups_ao(&self, groups: &CellGroups, range: Range<usize>) -> Vec<(u32, f32, Vec3)> {
         let grid = &self.pyramid.near;
         let (pts, order) = (grid.sorted_positions(), grid.order());
         let sectors = self.sectors;
@@ -280,21 +319,25 @@ impl CellJob<'_> {
         let mut cands = Candidates::new(self.pyramid, self.normals);
         let mut scratch = Scratch::default();
         let mut out = Vec::new();
-        for c in cells {
-            cands.gather(c, self.radius);
-            for j in grid.cell_points(c) {
-                let p = pts[j];
-                let i = order[j];
-                let n = self.normals[i as usize];
-                let (t1, t2) = tangent_basis(n);
-                sector_maxima(&cands, p, n, (t1, t2), scale, &mut scratch, &mut best);
-                let ao = 1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / sectors as f32;
-                let bent = if self.want_bent {
-                    bent_from_sectors(&best, n, t1, t2)
-                } else {
-                    Vec3::ZERO
-                };
-                out.push((i, ao.clamp(0.0, 1.0), bent));
+        for g in range {
+            let cells = groups.group(g);
+            cands.gather_group(cells, self.radius);
+            for &c in cells {
+                cands.gather(c, self.radius);
+                for j in grid.cell_points(c) {
+                    let p = pts[j];
+                    let i = order[j];
+                    let n = self.normals[i as usize];
+                    let (t1, t2) = tangent_basis(n);
+                    sector_maxima(&cands, p, n, (t1, t2), scale, &mut scratch, &mut best);
+                    let ao = 1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / sectors as f32;
+                    let bent = if self.want_bent {
+                        bent_from_sectors(&best, n, t1, t2)
+                    } else {
+                        Vec3::ZERO
+                    };
+                    out.push((i, ao.clamp(0.0, 1.0), bent));
+                }
             }
         }
         out

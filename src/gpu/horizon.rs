@@ -5,7 +5,8 @@
 //! inside the radius) the nine runs of the 3x3x3 block around the cell (near field) or its
 //! centroid (levels), found here with the grids' own searches once per cell rather than once
 //! per point. That block holds every candidate the CPU's gathering keeps for the cell
-//! ([`Candidates::gather`](crate::index::pyramid::Candidates::gather) scans a box inside it).
+//! ([`Candidates::gather`](crate::index::pyramid::Candidates::gather) keeps only
+//! representatives within the cell's radius plus the shell's, which a level's cell exceeds).
 //! Points go in the grid's order and name their cell; the kernel applies each point's own
 //! shell and plane tests, so it takes exactly the CPU's candidates; the tangent basis is the
 //! CPU's too.
@@ -154,8 +155,9 @@ pub fn horizon_ao_chunked(
 
     // The runs of each near cell and tier: the near grid's 3x3x3 block around the cell, and
     // each level's block around the cell's centroid (every point's shell lies in it, and so
-    // does the box the CPU's gathering scans). One set per cell, shared by its points: the runs are the
-    // setup's cost (a binary search per row), and a cell holds several points.
+    // does every representative the CPU's gathering keeps for the cell). One set per cell,
+    // shared by its points: the runs are the setup's cost (a search per row), and a cell
+    // holds several points.
     let grid = &pyramid.near;
     let pts = grid.sorted_positions();
     let order = grid.order();

@@ -248,6 +248,24 @@ impl Grid {
         Some(runs)
     }
 
+    /// Calls `f` with the runs covering the cells from `lo` to `hi` (inclusive, clamped into
+    /// the grid), one per row with points, in cell order: [`Grid::runs_in_box`] for boxes of
+    /// any size.
+    pub fn for_each_run_in_box(&self, lo: [i64; 3], hi: [i64; 3], mut f: impl FnMut(Range<usize>)) {
+        let lo: [i64; 3] = std::array::from_fn(|a| lo[a].max(0));
+        let hi: [i64; 3] = std::array::from_fn(|a| hi[a].min(self.dims[a] - 1));
+        for cz in lo[2]..=hi[2] {
+            for cy in lo[1]..=hi[1] {
+                let from = key_of([lo[0], cy, cz], self.dims);
+                let to = key_of([hi[0], cy, cz], self.dims);
+                let r = self.row_range(from, to);
+                if !r.is_empty() {
+                    f(r);
+                }
+            }
+        }
+    }
+
     /// Points (in cell order) of the occupied cells with keys in `lo..=hi`, two keys of one
     /// row.
     fn row_range(&self, lo: u64, hi: u64) -> Range<usize> {

@@ -21,7 +21,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 use wide::f32x8;
 
-use crate::index::grid::{NeighbourRuns, RunCursor};
+use crate::index::grid::RunCursor;
 use crate::index::{Grid, GridError};
 
 /// Shell radius in cells of its level (see the module documentation).
@@ -282,9 +282,6 @@ impl NormalCone {
     }
 }
 
-/// The first and last cells (inclusive) of a box of a level's grid.
-type CellBox = ([i64; 3], [i64; 3]);
-
 /// Occluder candidates shared by the points of one near cell of `pyramid`, as arrays
 /// (structure of arrays, so the per-point loop streams them), in runs of one shell each.
 /// One per task: [`Candidates::gather`] refills it cell after cell.
@@ -295,10 +292,11 @@ pub struct Candidates<'p> {
     normals: &'p [Vec3],
     columns: Columns,
     shells: Vec<Shell>,
-    /// Per level, the block last looked up (its first and last cells, and its runs): cells
-    /// come in grid order, and consecutive near cells mostly need the same coarse cells, so
-    /// this saves most of the row searches per level.
-    blocks: Vec<Option<(CellBox, NeighbourRuns)>>,
+    /// Per level, the representatives that some point of the current group of near cells can
+    /// take by distance ([`Candidates::gather_group`]), in the level's grid order.
+    group_levels: Vec<Columns>,
+    /// The near cells of that group.
+    group: Vec<usize>,
     /// The near grid's row searches gallop on from the last cell's (cells in ascending
     /// order; reset when a cell comes before the last one).
     sweep: RunCursor,
@@ -316,7 +314,8 @@ impl<'p> Candidates<'p> {
             normals,
             columns: Columns::default(),
             shells: Vec::new(),
-            blocks: vec![None; pyramid.levels.len()],
+            group_levels: vec![Columns::default(); pyramid.levels.len()],
+            group: Vec::new(),
             sweep: RunCursor::default(),
             last_cell: 0,
             cell_normals: Vec::new(),
@@ -333,7 +332,7 @@ impl<'p> Candidates<'p> {
     /// (see [`NormalCone`]; `rho` is the cell's radius).
     #[inline(always)]
     fn extend_filtered(
-        &mut self,
+        out: &mut Columns,
         from: &Columns,
         run: Range<usize>,
         centre: Vec3,
@@ -365,7 +364,7 @@ impl<'p> Candidates<'p> {
                 | ((d2 - a * a).max(f32x8::ZERO) * sin2).simd_gt(r * r);
             let mask =
                 (d2.simd_ge(lo2) & d2.simd_lt(hi2) & above).to_bitmask() & first_lanes(run.end - i);
-            self.columns.push_masked((x, y, z), mask);
+            out.push_masked((x, y, z), mask);
         }
     }
 
@@ -403,20 +402,26 @@ impl<'p> Candidates<'p> {
     }
 
     /// Fills this with the candidates of every point of near cell `c` (within `radius`):
-    /// the grid lookups are done once per cell instead of once per point.
+    /// the grid lookups are done once per cell instead of once per point. `c` must be one of
+    /// the cells last given to [`Candidates::gather_group`], whose lists hold the levels'
+    /// representatives this filters (the near field is looked up here).
     ///
     /// Only candidates that some point of the cell can take are kept: with `centre` the
     /// cell's centroid and `rho` the distance from it to its farthest point, a point's
     /// distance to a candidate lies within `rho` of the centre's (triangle inequality), so a
     /// candidate whose centre distance is outside `[inner - rho, outer + rho)` is outside every
-    /// point's shell. The 3x3x3 blocks of the coarse levels are much larger than their
-    /// shells, so this drops most of what the blocks hold, and the per-point loop (which
+    /// point's shell. The boxes of the coarse levels are much larger than their shells, so
+    /// this drops most of what the group's lists hold, and the per-point loop (which
     /// keeps its own exact shell test) gets the same answer from far fewer candidates. In the
     /// same pass, the candidates below every point's tangent plane are dropped too (a bound
     /// from the cone of the cell's normals, [`NormalCone`]): about half of the rest on a
     /// smooth surface.
     #[inline(always)]
     pub fn gather(&mut self, c: usize, radius: f32) {
+        debug_assert!(
+            self.group.contains(&c),
+            "cell {c} is not in the gathered group"
+        );
         self.clear();
         let pyr = self.pyramid;
         let near = pyr.near_radius.min(radius);
@@ -453,7 +458,8 @@ impl<'p> Candidates<'p> {
         }
         self.last_cell = c;
         for run in pyr.near.neighbour_runs_sweep(c, &mut self.sweep).iter() {
-            self.extend_filtered(
+            Self::extend_filtered(
+                &mut self.columns,
                 &pyr.near_columns,
                 run.clone(),
                 centre,
@@ -468,35 +474,94 @@ impl<'p> Candidates<'p> {
                 break;
             }
             let outer = level.outer.min(radius);
-            let keep_lo = ((level.inner - rho) * (1.0 - 1e-5)).max(0.0);
-            let keep_hi = slack(outer + rho);
-            // The cells of the box around the ball of the kept distances: two per axis as
-            // often as three, since the ball is smaller than a cell; the 3x3x3 block around
-            // the centre's cell (which holds that ball too) where the box is larger.
-            let grid = &level.reps;
-            let reach = Vec3::splat(keep_hi);
-            let (lo, hi) = (grid.cell_of(centre - reach), grid.cell_of(centre + reach));
-            let block = &mut self.blocks[l];
-            let runs = match block {
-                Some((cached, runs)) if *cached == (lo, hi) => runs.clone(),
-                _ => {
-                    let runs = grid
-                        .runs_in_box(lo, hi)
-                        .unwrap_or_else(|| grid.neighbour_runs_of_point(centre));
-                    block.insert(((lo, hi), runs)).1.clone()
-                }
-            };
-            for run in runs.iter() {
-                self.extend_filtered(
-                    &level.columns,
-                    run.clone(),
-                    centre,
-                    (keep_lo * keep_lo, keep_hi * keep_hi),
-                    &cone,
-                    rho,
-                );
-            }
+            let (keep_lo, keep_hi) = level_keep(level, outer, rho);
+            // From the group's list: every representative some point of the group can take by
+            // distance, so scanning it here keeps what scanning the level's grid would.
+            let from = &self.group_levels[l];
+            Self::extend_filtered(
+                &mut self.columns,
+                from,
+                0..from.len(),
+                centre,
+                (keep_lo * keep_lo, keep_hi * keep_hi),
+                &cone,
+                rho,
+            );
             self.close_shell(level.inner * level.inner, outer * outer);
+        }
+    }
+}
+
+/// The distances from a near cell's centroid at which a representative of `level` (shell cut
+/// at `outer`) can lie in the shell of a point of the cell, `rho` being the farthest the
+/// cell's points lie from its centroid: the shell widened by `rho` (triangle inequality), with
+/// a margin for rounding.
+fn level_keep(level: &Level, outer: f32, rho: f32) -> (f32, f32) {
+    (
+        ((level.inner - rho) * (1.0 - 1e-5)).max(0.0),
+        (outer + rho) * (1.0 + 1e-5) + 1e-30,
+    )
+}
+
+impl Candidates<'_> {
+    /// Per level, the representatives that some point of near cells `cells` can take by
+    /// distance, for [`Candidates::gather`] of each of them to filter: the level's grid is
+    /// scanned once per group instead of once per cell (neighbouring cells mostly need the
+    /// same representatives).
+    ///
+    /// Exact: with `g` the group's centre and `d_c` the distance from it to cell `c`'s
+    /// centroid, a representative that cell `c` keeps lies within `[lo_c, hi_c)` of that
+    /// centroid ([`level_keep`]), so within `[lo_c - d_c, hi_c + d_c)` of `g`; the group keeps
+    /// the union of those ranges (widened for rounding), in the level's grid order, which is
+    /// the order a cell's own scan of the grid would give.
+    pub fn gather_group(&mut self, cells: &[usize], radius: f32) {
+        let pyr = self.pyramid;
+        let pts = pyr.near.sorted_positions();
+        // Per cell: centroid and the farthest its points lie from it.
+        let spans: Vec<(Vec3, f32)> = cells
+            .iter()
+            .map(|&c| {
+                let centre = pyr.cell_centroid(c);
+                let rho = pts[pyr.near.cell_points(c)]
+                    .iter()
+                    .map(|p| (*p - centre).length())
+                    .fold(0.0f32, f32::max);
+                (centre, rho)
+            })
+            .collect();
+        let g = spans.iter().fold(Vec3::ZERO, |a, s| a + s.0) / spans.len().max(1) as f32;
+        self.group.clear();
+        self.group.extend_from_slice(cells);
+        for (l, level) in pyr.levels.iter().enumerate() {
+            let list = &mut self.group_levels[l];
+            list.clear();
+            if level.inner >= radius {
+                continue;
+            }
+            let outer = level.outer.min(radius);
+            let (mut lo, mut hi) = (f32::INFINITY, 0.0f32);
+            for &(centre, rho) in &spans {
+                let d = (centre - g).length();
+                let (keep_lo, keep_hi) = level_keep(level, outer, rho);
+                lo = lo.min(keep_lo - d);
+                hi = hi.max(keep_hi + d);
+            }
+            let (lo, hi) = ((lo * (1.0 - 1e-4)).max(0.0), hi * (1.0 + 1e-4) + 1e-30);
+            let (lo2, hi2) = (f32x8::splat(lo * lo), f32x8::splat(hi * hi));
+            let (gx, gy, gz) = (f32x8::splat(g.x), f32x8::splat(g.y), f32x8::splat(g.z));
+            let grid = &level.reps;
+            let reach = Vec3::splat(hi);
+            let (box_lo, box_hi) = (grid.cell_of(g - reach), grid.cell_of(g + reach));
+            grid.for_each_run_in_box(box_lo, box_hi, |run| {
+                for i in run.clone().step_by(LANES) {
+                    let (x, y, z) = level.columns.lanes(i);
+                    let (dx, dy, dz) = (x - gx, y - gy, z - gz);
+                    let d2 = dx * dx + dy * dy + dz * dz;
+                    let mask =
+                        (d2.simd_ge(lo2) & d2.simd_lt(hi2)).to_bitmask() & first_lanes(run.end - i);
+                    list.push_masked((x, y, z), mask);
+                }
+            });
         }
     }
 }
