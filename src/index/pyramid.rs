@@ -21,7 +21,6 @@ use glam::Vec3;
 use rayon::prelude::*;
 use wide::f32x8;
 
-use crate::index::grid::RunCursor;
 use crate::index::{Grid, GridError};
 
 /// Shell radius in cells of its level (see the module documentation).
@@ -297,10 +296,6 @@ pub struct Candidates<'p> {
     group_levels: Vec<Columns>,
     /// The near cells of that group.
     group: Vec<usize>,
-    /// The near grid's row searches gallop on from the last cell's (cells in ascending
-    /// order; reset when a cell comes before the last one).
-    sweep: RunCursor,
-    last_cell: usize,
     /// The unit normals of the cell being gathered.
     cell_normals: Vec<Vec3>,
 }
@@ -316,8 +311,6 @@ impl<'p> Candidates<'p> {
             shells: Vec::new(),
             group_levels: vec![Columns::default(); pyramid.levels.len()],
             group: Vec::new(),
-            sweep: RunCursor::default(),
-            last_cell: 0,
             cell_normals: Vec::new(),
         }
     }
@@ -453,11 +446,7 @@ impl<'p> Candidates<'p> {
             sin: 0.0,
             lift: 1.0,
         });
-        if c < self.last_cell {
-            self.sweep = RunCursor::default();
-        }
-        self.last_cell = c;
-        for run in pyr.near.neighbour_runs_sweep(c, &mut self.sweep).iter() {
+        for run in pyr.near.neighbour_runs(c).iter() {
             Self::extend_filtered(
                 &mut self.columns,
                 &pyr.near_columns,
