@@ -11,8 +11,9 @@
 //! - `aobake cut+pairs`: the estimator's path (each point's cut of the tree, then its rays two
 //!   at a time, `RayScene::origin_cut` and `RayScene::occluded_n`);
 //! - `aobake per ray`: each ray alone from the root (`RayScene::occluded`);
-//! - `obvhs <preset>`: `CwBvh::ray_traverse_miss` with obvhs's own triangle test, triangles
-//!   reordered to the BVH's primitive order, for three of its build presets.
+//! - `obvhs <preset>`: `CwBvh::ray_traverse_miss` with obvhs's own triangle tests (its plain
+//!   `Triangle` and its precomputed `RtTriangle`), triangles reordered to the BVH's primitive
+//!   order, for three of its build presets (built with its `parallel` feature).
 //!
 //! Each prints its build time, the best of `--runs` trace times, rays per second, and how many
 //! rays it finds occluded (the tracers must agree but for rays that graze an edge: the count of
@@ -33,6 +34,7 @@ use clap::Parser;
 use glam::{Vec3, Vec3A};
 use obvhs::cwbvh::builder::build_cwbvh_from_tris;
 use obvhs::ray::Ray;
+use obvhs::rt_triangle::RtTriangle;
 use obvhs::triangle::Triangle;
 use obvhs::BvhBuildParams;
 use rayon::prelude::*;
@@ -173,27 +175,45 @@ fn main() -> anyhow::Result<()> {
         })
         .collect();
     for (name, params) in [
-        ("obvhs fast_build", BvhBuildParams::fast_build()),
-        ("obvhs medium_build", BvhBuildParams::medium_build()),
-        ("obvhs slow_build", BvhBuildParams::slow_build()),
+        ("fast_build", BvhBuildParams::fast_build()),
+        ("medium_build", BvhBuildParams::medium_build()),
+        ("slow_build", BvhBuildParams::slow_build()),
     ] {
         let start = Instant::now();
         let bvh = build_cwbvh_from_tris(&tris, params, &mut Duration::default());
-        // In the BVH's primitive order, as obvhs's own examples do (no index lookup per test).
+        // In the BVH's primitive order, as obvhs's own examples do (no index lookup per
+        // test), both as plain triangles and as its precomputed `RtTriangle`s (the form its
+        // demoscene example traces).
         let ordered: Vec<Triangle> = bvh
             .primitive_indices
             .iter()
             .map(|&i| tris[i as usize])
             .collect();
         let build = start.elapsed();
-        let traced = rays.trace(args.runs, |o, dirs, out| {
-            let origin = Vec3A::from(o);
-            for (d, hit) in dirs.iter().zip(out) {
-                let ray = Ray::new(origin, Vec3A::from(*d), 0.0, t_max);
-                *hit = !bvh.ray_traverse_miss(ray, |ray, id| ordered[id].intersect(ray));
-            }
-        });
-        report(name, build, traced, Some(&reference));
+        let precomputed: Vec<RtTriangle> = ordered.iter().map(RtTriangle::from).collect();
+        let trace = |intersect: &(dyn Fn(&Ray, usize) -> f32 + Sync)| {
+            rays.trace(args.runs, |o, dirs, out| {
+                let origin = Vec3A::from(o);
+                for (d, hit) in dirs.iter().zip(out) {
+                    let ray = Ray::new(origin, Vec3A::from(*d), 0.0, t_max);
+                    *hit = !bvh.ray_traverse_miss(ray, intersect);
+                }
+            })
+        };
+        let plain = trace(&|ray, id| ordered[id].intersect(ray));
+        report(
+            &format!("obvhs {name}, Triangle"),
+            build,
+            plain,
+            Some(&reference),
+        );
+        let rt = trace(&|ray, id| precomputed[id].intersect(ray));
+        report(
+            &format!("obvhs {name}, RtTriangle"),
+            build,
+            rt,
+            Some(&reference),
+        );
     }
     Ok(())
 }

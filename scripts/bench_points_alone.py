@@ -5,8 +5,8 @@ qPCV works on a bare point cloud, so this bakes one: the mesh is sampled to N po
 raycast bake with many rays (the reference, which uses the mesh and its normals); those points
 are written as a PLY cloud with no normals; `horizon` bakes that cloud (PCA normals, estimated
 and oriented by aobake) and, for comparison, the mesh's own samples with the mesh's normals.
-All bakes use one radius (a quarter of the mesh's diagonal, given explicitly, so the cloud's
-own extent cannot change it). Prints each bake's stage times and the Spearman rank correlation
+All bakes use one radius (by default a horizon bake's own, a quarter of the samples'
+diagonal, given explicitly, so the cloud's own extent cannot change it). Prints each bake's stage times and the Spearman rank correlation
 and mean absolute error of its `_AO` against the reference, over every point.
 
     python3 -m venv /tmp/venv && /tmp/venv/bin/pip install numpy scipy
@@ -106,7 +106,8 @@ def main():
                      *extra) for _ in range(args.rounds)]
         hz_pos, ao = read_glb(p("hz.glb"))
         # The same points in the same order (to the f32 rounding of the recentring).
-        assert np.allclose(hz_pos, positions, rtol=0, atol=1e-6), "the bakes must see the same points"
+        tol = 1e-5 * float(np.abs(positions).max())
+        assert np.allclose(hz_pos, positions, rtol=0, atol=tol), "the bakes must see the same points"
         rho = spearmanr(ao, truth).statistic
         mae = float(np.abs(ao - truth).mean())
         ms = lambda stage: "/".join(f"{run[stage] * 1000:.0f}" for run in runs if stage in run)

@@ -291,7 +291,7 @@ impl CellGroups {
         };
         let mut cells: Vec<usize> = (0..grid.cell_count()).collect();
         // Stable: each group's cells stay in ascending order.
-        cells.sort_by_key(|&c| block(c));
+        cells.sort_by_cached_key(|&c| block(c));
         let mut starts: Vec<usize> = (0..cells.len())
             .filter(|&i| i == 0 || block(cells[i]) != block(cells[i - 1]))
             .collect();
@@ -464,7 +464,8 @@ mod tests {
             .collect()
     }
 
-    /// The per-cell gathering (3x3x3 blocks filtered by distance to the cell's centroid) must
+    /// The gathering (the levels scanned per group of cells, each cell filtering the group's
+    /// lists by distance to its centroid and by the cone of its normals) must
     /// hand every point each candidate that its own per-point query of the pyramid finds:
     /// equal to a per-point evaluation through [`Pyramid::for_each_candidate`], on a curved
     /// surface with all levels in use and with the radius cutting a level's shell.

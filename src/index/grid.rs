@@ -235,16 +235,7 @@ impl Grid {
             return None;
         }
         let mut runs = NeighbourRuns::default();
-        for cz in lo[2]..=hi[2] {
-            for cy in lo[1]..=hi[1] {
-                let from = key_of([lo[0], cy, cz], self.dims);
-                let to = key_of([hi[0], cy, cz], self.dims);
-                let r = self.row_range(from, to);
-                if !r.is_empty() {
-                    runs.push(r);
-                }
-            }
-        }
+        self.for_each_run_in_box(lo, hi, |r| runs.push(r));
         Some(runs)
     }
 
@@ -254,6 +245,11 @@ impl Grid {
     pub fn for_each_run_in_box(&self, lo: [i64; 3], hi: [i64; 3], mut f: impl FnMut(Range<usize>)) {
         let lo: [i64; 3] = std::array::from_fn(|a| lo[a].max(0));
         let hi: [i64; 3] = std::array::from_fn(|a| hi[a].min(self.dims[a] - 1));
+        // A box wholly outside the grid along x holds nothing (and its keys would name
+        // another row).
+        if lo[0] > hi[0] {
+            return;
+        }
         for cz in lo[2]..=hi[2] {
             for cy in lo[1]..=hi[1] {
                 let from = key_of([lo[0], cy, cz], self.dims);
@@ -899,11 +895,45 @@ mod tests {
                 assert_eq!(a, b);
             }
         }
-        // Two points 1e6 apart with tiny cells: 2^21 cells per axis, no table.
+        // Two points 1e6 apart with tiny cells: the cell grows to the coordinates' f32
+        // resolution (1), so a million cells per axis and 1e12 rows: no table.
         let far = [Vec3::ZERO, Vec3::splat(1e6)];
         let grid = Grid::build(&far, 1e-3).unwrap();
         assert!(grid.rows.is_empty());
         assert_eq!(grid.cell_count(), 2);
+    }
+
+    /// A grid whose cell keys and point indices do not fit one u64 together sorts (key,
+    /// index) pairs instead: the same layout, by cell and then by input index.
+    #[test]
+    fn wide_keys_sort_as_pairs() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        // Two clusters a unit apart with micrometre cells: a million cells per axis (60 key
+        // bits) and 64 points (6 index bits).
+        let pts: Vec<Vec3> = (0..64)
+            .map(|i| {
+                let jitter = Vec3::new(rng.random(), rng.random(), rng.random()) * 3e-6;
+                Vec3::splat((i % 2) as f32) + jitter
+            })
+            .collect();
+        let grid = Grid::build(&pts, 1e-6).unwrap();
+        let cells = (grid.dims[0] * grid.dims[1] * grid.dims[2]) as u64;
+        assert!(bits_of(cells - 1) + bits_of(pts.len() as u64 - 1) > 64);
+        let key = |i: u32| key_of(grid.cell_of(pts[i as usize]), grid.dims);
+        let mut want: Vec<u32> = (0..pts.len() as u32).collect();
+        want.sort_by_key(|&i| (key(i), i));
+        assert_eq!(grid.order(), want);
+        // And its queries equal brute force.
+        let r = grid.cell_size();
+        for (j, p) in grid.sorted_positions().iter().enumerate() {
+            let mut got = Vec::new();
+            grid.for_each_within(*p, r, |q, _| got.push(q));
+            got.sort();
+            let want: Vec<usize> = (0..pts.len())
+                .filter(|&q| (grid.sorted_positions()[q] - *p).length_squared() < r * r)
+                .collect();
+            assert_eq!(got, want, "point {j}");
+        }
     }
 
     #[test]
@@ -939,12 +969,10 @@ mod tests {
                     .map(|q| ((sorted[q] - sorted[j]).length_squared(), q as u32))
                     .collect();
                 want.sort_by(|a, b| a.partial_cmp(b).unwrap());
-                let want: Vec<f32> = want[..k].iter().map(|w| w.0).collect();
-                let got: Vec<f32> = all[j * k..(j + 1) * k]
-                    .iter()
-                    .map(|&q| (sorted[q as usize] - sorted[j]).length_squared())
-                    .collect();
-                assert_eq!(got, want, "point {j}, cell {cell}");
+                // The same points in the same order: by distance, ties (the duplicates) by
+                // index.
+                let want: Vec<u32> = want[..k].iter().map(|w| w.1).collect();
+                assert_eq!(&all[j * k..(j + 1) * k], want, "point {j}, cell {cell}");
             }
         }
         let three = [Vec3::ZERO, Vec3::X, Vec3::Y];

@@ -500,7 +500,7 @@ impl Candidates<'_> {
     ///
     /// Exact: with `g` the group's centre and `d_c` the distance from it to cell `c`'s
     /// centroid, a representative that cell `c` keeps lies within `[lo_c, hi_c)` of that
-    /// centroid ([`level_keep`]), so within `[lo_c - d_c, hi_c + d_c)` of `g`; the group keeps
+    /// centroid (`level_keep`), so within `[lo_c - d_c, hi_c + d_c)` of `g`; the group keeps
     /// the union of those ranges (widened for rounding), in the level's grid order, which is
     /// the order a cell's own scan of the grid would give.
     pub fn gather_group(&mut self, cells: &[usize], radius: f32) {
@@ -535,7 +535,10 @@ impl Candidates<'_> {
                 lo = lo.min(keep_lo - d);
                 hi = hi.max(keep_hi + d);
             }
-            let (lo, hi) = ((lo * (1.0 - 1e-4)).max(0.0), hi * (1.0 + 1e-4) + 1e-30);
+            // Margins relative to the largest distance compared, so that rounding never drops
+            // what a cell keeps, however small the lower bound.
+            let margin = 1e-4 * hi + 1e-30;
+            let (lo, hi) = ((lo - margin).max(0.0), hi + margin);
             let (lo2, hi2) = (f32x8::splat(lo * lo), f32x8::splat(hi * hi));
             let (gx, gy, gz) = (f32x8::splat(g.x), f32x8::splat(g.y), f32x8::splat(g.z));
             let grid = &level.reps;
@@ -556,8 +559,8 @@ impl Candidates<'_> {
 }
 
 impl Pyramid {
-    /// The centroid of near cell `c`'s points: where the gathering for the cell looks up the
-    /// levels' blocks (the GPU driver too, so that both take the same blocks).
+    /// The centroid of near cell `c`'s points: the centre of the gathering's distance filters
+    /// for the cell, and of the levels' blocks the GPU driver looks up for it.
     pub fn cell_centroid(&self, c: usize) -> Vec3 {
         let cell = &self.near.sorted_positions()[self.near.cell_points(c)];
         cell.iter().fold(Vec3::ZERO, |a, p| a + *p) / cell.len().max(1) as f32
