@@ -67,16 +67,23 @@ impl Pyramid {
         // The first level's shell starts where the near field ends.
         let mut cell = near_radius * 2.0 / RATIO;
         let mut covered = near_radius;
-        // Representatives of the level below: (position, weight).
-        let mut reps: Vec<(Vec3, f32)> = points.iter().map(|p| (*p, 1.0)).collect();
+        // Representatives of the level below (positions, weights): the points themselves,
+        // of weight 1, below the first level.
+        let ones = vec![1.0f32; points.len()];
+        let mut reps: (Vec<Vec3>, Vec<f32>) = (Vec::new(), Vec::new());
         while covered < reach && levels.len() < MAX_LEVELS {
-            reps = coarsen(&reps, cell)?;
+            let below = if levels.is_empty() {
+                (points, ones.as_slice())
+            } else {
+                (reps.0.as_slice(), reps.1.as_slice())
+            };
+            let next = coarsen(below, cell)?;
+            reps = next;
             let outer = RATIO * cell;
             let inner = (covered - 0.87 * cell).max(0.0);
-            let positions: Vec<Vec3> = reps.iter().map(|r| r.0).collect();
             // The cell also covers a near cell's extent, so that one 3x3x3 block around a
             // near cell's centre holds the shell of every point in that near cell.
-            let grid = Grid::build(&positions, outer + NEAR_CELL_REACH * near_radius)?;
+            let grid = Grid::build(&reps.0, outer + NEAR_CELL_REACH * near_radius)?;
             levels.push(Level {
                 columns: Columns::of(grid.sorted_positions()),
                 reps: grid,
@@ -571,24 +578,31 @@ impl Pyramid {
 /// centroid, carrying the cell's weight. A real surface point, not the centroid itself: the
 /// centroid of a curved patch lies off the surface, on the concave side, where it would stand
 /// in front of a viewer inside the curve and add occlusion that is not there.
-fn coarsen(reps: &[(Vec3, f32)], cell: f32) -> Result<Vec<(Vec3, f32)>, GridError> {
-    let positions: Vec<Vec3> = reps.iter().map(|r| r.0).collect();
-    let grid = Grid::build(&positions, cell)?;
-    let order = grid.order();
-    Ok((0..grid.cell_count())
+///
+/// Reads the positions in the grid's cell order (contiguous per cell) and the weights through
+/// the grid's order: the same sums in the same order as reading both by input index, at a
+/// fraction of the random reads.
+fn coarsen(
+    (positions, weights): (&[Vec3], &[f32]),
+    cell: f32,
+) -> Result<(Vec<Vec3>, Vec<f32>), GridError> {
+    let grid = Grid::build(positions, cell)?;
+    let (sorted, order) = (grid.sorted_positions(), grid.order());
+    let reps: Vec<(Vec3, f32)> = (0..grid.cell_count())
         .into_par_iter()
         .map(|c| {
+            let members = grid.cell_points(c);
             let mut sum = glam::DVec3::ZERO;
             let mut w = 0.0f64;
-            for j in grid.cell_points(c) {
-                let (p, wj) = reps[order[j] as usize];
-                sum += p.as_dvec3() * wj as f64;
+            for j in members.clone() {
+                let wj = weights[order[j] as usize];
+                sum += sorted[j].as_dvec3() * wj as f64;
                 w += wj as f64;
             }
             let centroid = (sum / w).as_vec3();
-            let nearest = grid
-                .cell_points(c)
-                .map(|j| reps[order[j] as usize].0)
+            let nearest = sorted[members]
+                .iter()
+                .copied()
                 .min_by(|a, b| {
                     (*a - centroid)
                         .length_squared()
@@ -597,7 +611,8 @@ fn coarsen(reps: &[(Vec3, f32)], cell: f32) -> Result<Vec<(Vec3, f32)>, GridErro
                 .unwrap_or(centroid);
             (nearest, w as f32)
         })
-        .collect())
+        .collect();
+    Ok(reps.into_iter().unzip())
 }
 
 #[cfg(test)]
