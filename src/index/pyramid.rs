@@ -77,8 +77,7 @@ impl Pyramid {
             } else {
                 (reps.0.as_slice(), reps.1.as_slice())
             };
-            let next = coarsen(below, cell)?;
-            reps = next;
+            reps = coarsen(below, cell)?;
             let outer = RATIO * cell;
             let inner = (covered - 0.87 * cell).max(0.0);
             // The cell also covers a near cell's extent, so that one 3x3x3 block around a
