@@ -426,7 +426,8 @@ fn bake_into(
     let n = positions.len();
     report.points = n;
 
-    let mut knn: Option<Grid> = None;
+    // The normals stage's k-nearest grid and lists, which the spacing reuses.
+    let mut knn: Option<(Grid, Vec<u32>, usize)> = None;
     let mut normals: Vec<Vec3> = match (plan.normal_source, &given_normals) {
         (NormalSource::Given | NormalSource::FillMissing, Some(g)) => {
             g.iter().map(|v| v.normalize_or_zero()).collect()
@@ -521,7 +522,7 @@ fn bake_into(
                         scatter(grid.order(), &pca.normals, &mut normals);
                         d.insert("estimator".into(), "pca".into());
                         d.insert("k".into(), opts.normals_k.into());
-                        knn = Some(grid);
+                        knn = Some((grid, pca.neighbours, pca.k));
                     }
                 }
                 if let Some(vp) = viewpoints.as_ref().filter(|v| v.len() == normals.len()) {
@@ -794,7 +795,7 @@ fn resolve_radius(
     positions: &[Vec3],
     opts: &BakeOptions,
     method: Method,
-    knn: Option<&Grid>,
+    knn: Option<&(Grid, Vec<u32>, usize)>,
 ) -> Result<(f32, Option<f32>), BakeError> {
     // Horizon needs the spacing for its finest level whatever the radius; otherwise only a
     // radius given in spacings (or the paper's default) does.
@@ -803,15 +804,14 @@ fn resolve_radius(
         (_, Method::Horizon) | (Some(RadiusSpec::Scale(_)), _) | (None, Method::Paper)
     );
     let spacing = if needs_spacing {
-        let own;
-        let grid = match knn {
-            Some(g) => g,
-            None => {
-                own = spacing::knn_grid(positions, 8)?;
-                &own
-            }
-        };
-        spacing::median_spacing(positions, grid)
+        match knn {
+            Some((grid, neighbours, k)) => spacing::median_spacing_from_lists(
+                positions,
+                grid,
+                spacing::KnnLists { neighbours, k: *k },
+            ),
+            None => spacing::median_spacing(positions, &spacing::knn_grid(positions, 8)?),
+        }
     } else {
         None
     };

@@ -47,15 +47,57 @@ pub fn knn_cell_correction(cell: f32, points: usize, occupied: usize, k: usize) 
 /// all points coincide. Duplicates are skipped so a cloud with repeated points still has a
 /// spacing.
 pub fn median_spacing(points: &[Vec3], grid: &Grid) -> Option<f32> {
-    let stride = points.len().div_ceil(MAX_QUERIES).max(1);
-    let mut d: Vec<f32> = (0..points.len())
+    median_of_queries(points.len(), |i| nearest_positive(grid, points[i]))
+}
+
+/// k-nearest lists that an earlier stage computed over a grid ([`Grid::knn_all`]: `k` slots
+/// per point in cell order, cell-order indices, nearest first, `u32::MAX` unused).
+#[derive(Debug, Clone, Copy)]
+pub struct KnnLists<'a> {
+    pub neighbours: &'a [u32],
+    pub k: usize,
+}
+
+/// [`median_spacing`] over `grid` reading `lists` (computed over that grid) instead of querying
+/// the grid again: the same value. A point's list is sorted by distance, so its first
+/// neighbour at a positive distance is at the distance of the query's answer (a point at the
+/// same distance with a smaller index may come first, at the same distance); a list of
+/// duplicates only falls back to the query.
+pub fn median_spacing_from_lists(points: &[Vec3], grid: &Grid, lists: KnnLists) -> Option<f32> {
+    let (sorted, k) = (grid.sorted_positions(), lists.k);
+    let mut slot = vec![0u32; points.len()];
+    for (j, &i) in grid.order().iter().enumerate() {
+        slot[i as usize] = j as u32;
+    }
+    median_of_queries(points.len(), |i| {
+        let j = slot[i] as usize;
+        lists.neighbours[j * k..(j + 1) * k]
+            .iter()
+            .take_while(|&&q| q != u32::MAX)
+            .map(|&q| (sorted[q as usize] - points[i]).length_squared())
+            .find(|&d2| d2 > 0.0)
+            .map(f32::sqrt)
+            .or_else(|| nearest_positive(grid, points[i]))
+    })
+}
+
+/// The distance from `p` to the nearest point of `grid` at a positive distance.
+fn nearest_positive(grid: &Grid, p: Vec3) -> Option<f32> {
+    let mut out = Vec::with_capacity(1);
+    grid.knn(p, 1, 0.0, &mut out);
+    out.first().map(|(d2, _)| d2.sqrt())
+}
+
+/// The median of `distance(i)` over a deterministic stride of the `n` points.
+fn median_of_queries(
+    n: usize,
+    distance: impl Fn(usize) -> Option<f32> + Sync + Send,
+) -> Option<f32> {
+    let stride = n.div_ceil(MAX_QUERIES).max(1);
+    let mut d: Vec<f32> = (0..n)
         .into_par_iter()
         .step_by(stride)
-        .filter_map(|i| {
-            let mut out = Vec::with_capacity(1);
-            grid.knn(points[i], 1, 0.0, &mut out);
-            out.first().map(|(d2, _)| d2.sqrt())
-        })
+        .filter_map(distance)
         .collect();
     if d.is_empty() {
         return None;
@@ -79,6 +121,56 @@ mod tests {
             let s = median_spacing(&pts, &g).unwrap();
             assert!((s / h - 1.0).abs() < 1e-3, "{s} vs {h}");
         }
+    }
+
+    /// Reading the k-nearest lists gives the spacing the queries give: with duplicates, with
+    /// points whose whole list is duplicates (the query's fallback), at several k.
+    #[test]
+    fn spacing_from_lists_equals_the_queries() {
+        let mut pts: Vec<Vec3> = (0..3000)
+            .map(|i| {
+                let t = i as f32 * 0.618_034;
+                Vec3::new(t.fract(), (t * 7.3).fract(), (t * 1.7).sin()) * 3.0
+            })
+            .collect();
+        // Every point twice: each list starts with a duplicate at distance zero.
+        pts.extend_from_within(..);
+        // A point repeated more often than any list holds.
+        pts.extend(std::iter::repeat_n(Vec3::new(9.0, 9.0, 9.0), 40));
+        pts.push(Vec3::new(9.5, 9.0, 9.0));
+        for k in [1, 4, 11] {
+            let grid = knn_grid(&pts, k + 1).unwrap();
+            let neighbours = grid.knn_all(k);
+            let lists = KnnLists {
+                neighbours: &neighbours,
+                k,
+            };
+            assert_eq!(
+                median_spacing_from_lists(&pts, &grid, lists),
+                median_spacing(&pts, &grid),
+                "k {k}"
+            );
+            // Every sampled point, not only the median: the nearest positive distance.
+            let (sorted, order) = (grid.sorted_positions(), grid.order());
+            for (j, &i) in order.iter().enumerate() {
+                let from_list = neighbours[j * k..(j + 1) * k]
+                    .iter()
+                    .take_while(|&&q| q != u32::MAX)
+                    .map(|&q| (sorted[q as usize] - pts[i as usize]).length_squared())
+                    .find(|&d2| d2 > 0.0);
+                if let Some(d2) = from_list {
+                    assert_eq!(Some(d2.sqrt()), nearest_positive(&grid, pts[i as usize]));
+                }
+            }
+        }
+        let same = vec![Vec3::ONE; 100];
+        let grid = knn_grid(&same, 5).unwrap();
+        let neighbours = grid.knn_all(4);
+        let lists = KnnLists {
+            neighbours: &neighbours,
+            k: 4,
+        };
+        assert_eq!(median_spacing_from_lists(&same, &grid, lists), None);
     }
 
     #[test]
