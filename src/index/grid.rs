@@ -390,7 +390,7 @@ impl Grid {
         }
         slices.into_par_iter().for_each(|(cell_range, slots)| {
             let base = self.starts[cell_range.start] as usize;
-            let mut best: Vec<(f32, u32)> = Vec::new();
+            let (mut keys, mut best): (Vec<u64>, Vec<(f32, u32)>) = (Vec::new(), Vec::new());
             let mut cursor = RunCursor::default();
             for c in cell_range {
                 let runs = self.neighbour_runs_sweep(c, &mut cursor);
@@ -407,20 +407,27 @@ impl Grid {
                     // Every candidate of the block, then the k best by a selection and a sort
                     // of those k: cheaper than keeping a sorted list through the scan (which
                     // inserted about half of the block's candidates, shifting the list each
-                    // time). Keys are unique (the index), so the result is that of a full sort.
-                    best.clear();
+                    // time). Each candidate is one u64, its squared distance's bits above its
+                    // index: non-negative floats order as their bits, so the integer order is
+                    // (distance, index), and keys are unique, so the result is that of a full
+                    // sort.
+                    keys.clear();
                     for run in runs.iter() {
-                        best.extend(
-                            run.clone()
-                                .filter(|&q| q != j)
-                                .map(|q| ((self.sorted[q] - p).length_squared(), q as u32)),
-                        );
+                        keys.extend(run.clone().filter(|&q| q != j).map(|q| {
+                            let d2 = (self.sorted[q] - p).length_squared();
+                            (d2.to_bits() as u64) << 32 | q as u64
+                        }));
                     }
-                    if best.len() > k {
-                        best.select_nth_unstable_by(k - 1, by_distance);
-                        best.truncate(k);
+                    if keys.len() > k {
+                        keys.select_nth_unstable(k - 1);
+                        keys.truncate(k);
                     }
-                    best.sort_unstable_by(by_distance);
+                    keys.sort_unstable();
+                    best.clear();
+                    best.extend(
+                        keys.iter()
+                            .map(|&key| (f32::from_bits((key >> 32) as u32), key as u32)),
+                    );
                     let bound = self.block_face_distance(p, coords, lo, hi);
                     if best.len() < k || best[k - 1].0 > bound * bound {
                         // The block may miss nearer points: go on with the rings around it.
@@ -549,12 +556,6 @@ impl GridFrame {
     pub fn cell_of(&self, p: Vec3) -> [i64; 3] {
         cell_coords(p, self.min, self.inv_cell, self.dims)
     }
-}
-
-/// The order of [`insert_sorted`]'s lists: by distance, ties by index (squared distances are
-/// never NaN: the grid's points are finite).
-fn by_distance(a: &(f32, u32), b: &(f32, u32)) -> std::cmp::Ordering {
-    a.0.total_cmp(&b.0).then(a.1.cmp(&b.1))
 }
 
 /// Insert into a list kept sorted by (distance, index), truncated to `k` entries. Linear from
