@@ -550,6 +550,9 @@ fn bake_into(
                 index = Some(run_stage(report, StageName::Index, observer, |d| {
                     let t0 = Instant::now();
                     let (radius, s) = resolve_radius(&positions, opts, opts.method, knn.as_ref())?;
+                    // Nothing after the spacing reads the k-nearest grid and lists (k slots per
+                    // point): free them before the estimator runs.
+                    knn = None;
                     spacing = s;
                     d.insert("spacing_seconds".into(), t0.elapsed().as_secs_f64().into());
                     d.insert("radius".into(), radius.into());
