@@ -18,7 +18,8 @@ use crate::ao::AoError;
 use crate::index::pyramid::{first_lanes, Candidates, Columns, LANES};
 use crate::index::Pyramid;
 use crate::progress::Observer;
-use wide::{f32x8, i32x8};
+use fearless_simd::prelude::*;
+use fearless_simd::{dispatch, f32x8, i32x8, Level, Simd};
 
 /// A neighbour counts as above the tangent plane only beyond this elevation (as the paper's
 /// estimator, so coplanar f32 neighbours do not shade a flat region).
@@ -77,32 +78,36 @@ fn sector_of(y: f32, x: f32, scale: f32, last: i32) -> u32 {
 /// [`fast_atan2`] on [`LANES`] lanes: the same operations in the same order, so every lane
 /// rounds exactly as the scalar function (a test checks it bit for bit).
 #[inline(always)]
-fn fast_atan2_lanes(y: f32x8, x: f32x8) -> f32x8 {
+fn fast_atan2_lanes<S: Simd>(simd: S, y: f32x8<S>, x: f32x8<S>) -> f32x8<S> {
     use std::f32::consts::{FRAC_PI_2, PI};
-    let zero = f32x8::ZERO;
+    let splat = |v: f32| f32x8::splat(simd, v);
+    let zero = splat(0.0);
     let (ax, ay) = (x.abs(), y.abs());
     let mx = ax.max(ay);
     let flat = mx.simd_eq(zero);
     let a = flat.select(zero, ax.min(ay) / mx);
     let s = a * a;
-    let r = ((f32x8::splat(-0.046_496_474) * s + f32x8::splat(0.159_314_22)) * s
-        - f32x8::splat(0.327_622_77))
-        * s
-        * a
-        + a;
-    let r = ay.simd_gt(ax).select(f32x8::splat(FRAC_PI_2) - r, r);
-    let r = x.simd_lt(zero).select(f32x8::splat(PI) - r, r);
+    let r =
+        ((splat(-0.046_496_474) * s + splat(0.159_314_22)) * s - splat(0.327_622_77)) * s * a + a;
+    let r = ay.simd_gt(ax).select(splat(FRAC_PI_2) - r, r);
+    let r = x.simd_lt(zero).select(splat(PI) - r, r);
     let r = y.simd_lt(zero).select(-r, r);
     flat.select(zero, r)
 }
 
 /// [`sector_of`] on [`LANES`] lanes (azimuths are finite, so truncation is `as i32`'s).
 #[inline(always)]
-fn sector_of_lanes(y: f32x8, x: f32x8, scale: f32, last: i32) -> [i32; LANES] {
-    let t = (fast_atan2_lanes(y, x) + f32x8::splat(std::f32::consts::PI)) * f32x8::splat(scale);
-    t.fast_trunc_int()
-        .max(i32x8::ZERO)
-        .min(i32x8::splat(last))
+fn sector_of_lanes<S: Simd>(
+    simd: S,
+    y: f32x8<S>,
+    x: f32x8<S>,
+    scale: f32,
+    last: i32,
+) -> [i32; LANES] {
+    let t = (fast_atan2_lanes(simd, y, x) + std::f32::consts::PI) * scale;
+    t.to_int::<i32x8<S>>()
+        .max(i32x8::splat(simd, 0))
+        .min(i32x8::splat(simd, last))
         .to_array()
 }
 
@@ -121,10 +126,10 @@ struct Scratch {
 /// dozen occluders among a few hundred candidates); the elevation and sector of those (the
 /// polynomial atan2 with selects); then the maxima.
 #[inline(always)]
-fn sector_maxima(
+fn sector_maxima<S: Simd>(
+    simd: S,
     cands: &Candidates,
-    p: Vec3,
-    n: Vec3,
+    (p, n): (Vec3, Vec3),
     (t1, t2): (Vec3, Vec3),
     scale: f32,
     scratch: &mut Scratch,
@@ -134,22 +139,24 @@ fn sector_maxima(
     let eps2 = PLANE_EPS * PLANE_EPS;
     let taken = &mut scratch.taken;
     taken.clear();
-    let (px, py, pz) = (f32x8::splat(p.x), f32x8::splat(p.y), f32x8::splat(p.z));
-    let (nx, ny, nz) = (f32x8::splat(n.x), f32x8::splat(n.y), f32x8::splat(n.z));
+    let splat = |v: f32| f32x8::splat(simd, v);
+    let splat3 = |v: Vec3| (splat(v.x), splat(v.y), splat(v.z));
+    let (px, py, pz) = splat3(p);
+    let (nx, ny, nz) = splat3(n);
+    let (zero, eps2) = (splat(0.0), splat(eps2));
     for shell in cands.shells() {
         // In the shell, above the plane beyond the tolerance relative to the distance
         // (which also drops the point itself).
-        let (lo2, hi2) = (f32x8::splat(shell.lo2), f32x8::splat(shell.hi2));
+        let (lo2, hi2) = (splat(shell.lo2), splat(shell.hi2));
         for i in (shell.start..shell.end).step_by(LANES) {
-            let (x, y, z) = cols.lanes(i);
+            let (x, y, z) = cols.lanes(simd, i);
             let (x, y, z) = (x - px, y - py, z - pz);
             let d2 = x * x + y * y + z * z;
             let e = x * nx + y * ny + z * nz;
-            let above = d2.simd_ge(lo2)
-                & d2.simd_lt(hi2)
-                & e.simd_gt(f32x8::ZERO)
-                & (e * e).simd_gt(f32x8::splat(eps2) * d2);
-            taken.push_masked((x, y, z), above.to_bitmask() & first_lanes(shell.end - i));
+            let above =
+                d2.simd_ge(lo2) & d2.simd_lt(hi2) & e.simd_gt(zero) & (e * e).simd_gt(eps2 * d2);
+            let mask = above.to_bitmask() as u32 & first_lanes(shell.end - i);
+            taken.push_masked(simd, (x, y, z), mask);
         }
     }
     // The elevation and sector of the taken offsets, LANES at a time (the lanes past the
@@ -159,17 +166,17 @@ fn sector_maxima(
     scratch.sector.resize(chunks, [0; LANES]);
     scratch.s2.resize(chunks, [0.0; LANES]);
     let last = best.len() as i32 - 1;
-    let (t1x, t1y, t1z) = (f32x8::splat(t1.x), f32x8::splat(t1.y), f32x8::splat(t1.z));
-    let (t2x, t2y, t2z) = (f32x8::splat(t2.x), f32x8::splat(t2.y), f32x8::splat(t2.z));
+    let (t1x, t1y, t1z) = splat3(t1);
+    let (t2x, t2y, t2z) = splat3(t2);
     for (c, (sector, s2)) in scratch.sector[..chunks]
         .iter_mut()
         .zip(&mut scratch.s2[..chunks])
         .enumerate()
     {
-        let (x, y, z) = taken.lanes(c * LANES);
+        let (x, y, z) = taken.lanes(simd, c * LANES);
         let along1 = x * t1x + y * t1y + z * t1z;
         let along2 = x * t2x + y * t2y + z * t2z;
-        *sector = sector_of_lanes(along2, along1, scale, last);
+        *sector = sector_of_lanes(simd, along2, along1, scale, last);
         let e = x * nx + y * ny + z * nz;
         *s2 = (e * e / (x * x + y * y + z * z)).to_array();
     }
@@ -221,11 +228,6 @@ pub fn horizon_ao(
     want_bent: bool,
     observer: &dyn Observer,
 ) -> Result<HorizonAo, AoError> {
-    let grid = &pyramid.near;
-    check_params(sectors, radius, grid.len(), normals.len())?;
-    let groups = CellGroups::of(grid);
-    let tasks = groups.len().div_ceil(GROUPS_PER_TASK);
-    let done = std::sync::atomic::AtomicUsize::new(0);
     let job = CellJob {
         pyramid,
         normals,
@@ -233,31 +235,54 @@ pub fn horizon_ao(
         sectors,
         want_bent,
     };
-    let results: Vec<Vec<(u32, f32, Vec3)>> = (0..tasks)
-        .into_par_iter()
-        .map(|task| {
-            if observer.cancelled() {
-                return Err(AoError::Cancelled);
+    job.run(Level::new(), observer)
+}
+
+impl CellJob<'_> {
+    /// [`horizon_ao`] with the kernel compiled for SIMD `level` (the tests run every level
+    /// the CPU has and hold them to one answer, bit for bit).
+    fn run(&self, level: Level, observer: &dyn Observer) -> Result<HorizonAo, AoError> {
+        let (pyramid, normals, radius, sectors, want_bent) = (
+            self.pyramid,
+            self.normals,
+            self.radius,
+            self.sectors,
+            self.want_bent,
+        );
+        let job = self;
+        let grid = &pyramid.near;
+        check_params(sectors, radius, grid.len(), normals.len())?;
+        let groups = CellGroups::of(grid);
+        let tasks = groups.len().div_ceil(GROUPS_PER_TASK);
+        let done = std::sync::atomic::AtomicUsize::new(0);
+        let results: Vec<Vec<(u32, f32, Vec3)>> = (0..tasks)
+            .into_par_iter()
+            .map(|task| {
+                if observer.cancelled() {
+                    return Err(AoError::Cancelled);
+                }
+                let range =
+                    task * GROUPS_PER_TASK..((task + 1) * GROUPS_PER_TASK).min(groups.len());
+                // Compiled for every SIMD level fearless_simd knows; the CPU's best runs.
+                let out = dispatch!(level, simd => job.groups_ao(simd, &groups, range));
+                let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                observer.progress(finished as f32 / tasks.max(1) as f32);
+                Ok(out)
+            })
+            .collect::<Result<_, _>>()?;
+        let mut ao = vec![1.0f32; grid.len()];
+        let mut bent = want_bent.then(|| vec![Vec3::ZERO; grid.len()]);
+        for (i, a, b) in results.into_iter().flatten() {
+            ao[i as usize] = a;
+            if let Some(bent) = &mut bent {
+                bent[i as usize] = b;
             }
-            let range = task * GROUPS_PER_TASK..((task + 1) * GROUPS_PER_TASK).min(groups.len());
-            let out = job.groups_ao(&groups, range);
-            let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-            observer.progress(finished as f32 / tasks.max(1) as f32);
-            Ok(out)
-        })
-        .collect::<Result<_, _>>()?;
-    let mut ao = vec![1.0f32; grid.len()];
-    let mut bent = want_bent.then(|| vec![Vec3::ZERO; grid.len()]);
-    for (i, a, b) in results.into_iter().flatten() {
-        ao[i as usize] = a;
-        if let Some(bent) = &mut bent {
-            bent[i as usize] = b;
         }
+        Ok(HorizonAo {
+            ao,
+            bent_normals: bent,
+        })
     }
-    Ok(HorizonAo {
-        ao,
-        bent_normals: bent,
-    })
 }
 
 /// What every near cell's loop reads.
@@ -310,7 +335,13 @@ impl CellGroups {
 
 impl CellJob<'_> {
     /// `(input index, AO, bent normal)` of every point of the cell groups `groups`.
-    fn groups_ao(&self, groups: &CellGroups, range: Range<usize>) -> Vec<(u32, f32, Vec3)> {
+    #[inline(always)]
+    fn groups_ao<S: Simd>(
+        &self,
+        simd: S,
+        groups: &CellGroups,
+        range: Range<usize>,
+    ) -> Vec<(u32, f32, Vec3)> {
         let grid = &self.pyramid.near;
         let (pts, order) = (grid.sorted_positions(), grid.order());
         let sectors = self.sectors;
@@ -321,15 +352,23 @@ impl CellJob<'_> {
         let mut out = Vec::new();
         for g in range {
             let cells = groups.group(g);
-            cands.gather_group(cells, self.radius);
+            cands.gather_group(simd, cells, self.radius);
             for &c in cells {
-                cands.gather(c, self.radius);
+                cands.gather(simd, c, self.radius);
                 for j in grid.cell_points(c) {
                     let p = pts[j];
                     let i = order[j];
                     let n = self.normals[i as usize];
                     let (t1, t2) = tangent_basis(n);
-                    sector_maxima(&cands, p, n, (t1, t2), scale, &mut scratch, &mut best);
+                    sector_maxima(
+                        simd,
+                        &cands,
+                        (p, n),
+                        (t1, t2),
+                        scale,
+                        &mut scratch,
+                        &mut best,
+                    );
                     let ao = 1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / sectors as f32;
                     let bent = if self.want_bent {
                         bent_from_sectors(&best, n, t1, t2)
@@ -403,24 +442,114 @@ mod tests {
             let pair = (magnitude(), magnitude());
             pairs.push(pair);
         }
-        for sectors in [1usize, 8, 256] {
-            let scale = sectors as f32 / std::f32::consts::TAU;
-            let last = sectors as i32 - 1;
-            for chunk in pairs.chunks_exact(LANES) {
-                let ys = f32x8::new(std::array::from_fn(|k| chunk[k].0));
-                let xs = f32x8::new(std::array::from_fn(|k| chunk[k].1));
-                let got = fast_atan2_lanes(ys, xs).to_array();
-                let got_sectors = sector_of_lanes(ys, xs, scale, last);
-                for (k, &(y, x)) in chunk.iter().enumerate() {
-                    let want = fast_atan2(y, x);
-                    assert_eq!(got[k].to_bits(), want.to_bits(), "atan2({y}, {x})");
-                    assert_eq!(
-                        got_sectors[k] as u32,
-                        sector_of(y, x, scale, last),
-                        "({y}, {x})"
-                    );
+        #[inline(always)]
+        fn check<S: Simd>(simd: S, pairs: &[(f32, f32)]) {
+            for sectors in [1usize, 8, 256] {
+                let scale = sectors as f32 / std::f32::consts::TAU;
+                let last = sectors as i32 - 1;
+                for chunk in pairs.chunks_exact(LANES) {
+                    let ys = f32x8::from_fn(simd, |k| chunk[k].0);
+                    let xs = f32x8::from_fn(simd, |k| chunk[k].1);
+                    let got = fast_atan2_lanes(simd, ys, xs).to_array();
+                    let got_sectors = sector_of_lanes(simd, ys, xs, scale, last);
+                    for (k, &(y, x)) in chunk.iter().enumerate() {
+                        let want = fast_atan2(y, x);
+                        assert_eq!(got[k].to_bits(), want.to_bits(), "atan2({y}, {x})");
+                        assert_eq!(
+                            got_sectors[k] as u32,
+                            sector_of(y, x, scale, last),
+                            "({y}, {x})"
+                        );
+                    }
                 }
             }
+        }
+        for level in simd_levels() {
+            dispatch!(level, simd => check(simd, &pairs));
+        }
+    }
+
+    /// Every SIMD level this CPU has (on x86-64 at least SSE2 and SSE4.2 below the best), so
+    /// that the tests hold each compiled form of the kernels to the same answer.
+    pub(crate) fn simd_levels() -> Vec<Level> {
+        let best = Level::new();
+        #[allow(unused_mut)]
+        let mut levels = vec![best];
+        #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+        {
+            let lower = [
+                best.as_sse2().map(|t| t.level()),
+                best.as_sse4_2().map(|t| t.level()),
+                best.as_avx2().map(|t| t.level()),
+            ];
+            for level in lower.into_iter().flatten() {
+                if !levels
+                    .iter()
+                    .any(|l| format!("{l:?}") == format!("{level:?}"))
+                {
+                    levels.push(level);
+                }
+            }
+        }
+        levels
+    }
+
+    /// Each SIMD level's kernel (different instructions: AVX2 packs the taken lanes by a
+    /// permutation, SSE2 by a scalar loop) gives the same AO, bit for bit, as the best level.
+    #[test]
+    fn every_simd_level_gives_the_same_ao() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let pts: Vec<Vec3> = (0..4000)
+            .map(|_| {
+                let (x, z) = (
+                    rng.random::<f32>() * 2.0 - 1.0,
+                    rng.random::<f32>() * 2.0 - 1.0,
+                );
+                Vec3::new(x, 0.4 * (4.0 * x).sin() * (3.0 * z).cos(), z)
+            })
+            .collect();
+        let normals: Vec<Vec3> = pts
+            .iter()
+            .map(|p| {
+                Vec3::new(
+                    -1.6 * (4.0 * p.x).cos() * (3.0 * p.z).cos(),
+                    1.0,
+                    1.2 * (4.0 * p.x).sin() * (3.0 * p.z).sin(),
+                )
+                .normalize()
+            })
+            .collect();
+        let radius = 0.9;
+        let pyr = Pyramid::build(&pts, 0.01, radius).unwrap();
+        assert!(pyr.levels.len() >= 2, "levels {}", pyr.levels.len());
+        let job = CellJob {
+            pyramid: &pyr,
+            normals: &normals,
+            radius,
+            sectors: 8,
+            want_bent: true,
+        };
+        let levels = simd_levels();
+        #[cfg(target_arch = "x86_64")]
+        assert!(
+            levels.len() >= 2,
+            "x86-64 has SSE2 below its best level: {levels:?}"
+        );
+        let want = job.run(levels[0], &crate::progress::Silent).unwrap();
+        assert!(want.ao.iter().any(|a| *a < 0.7), "the surface shades");
+        for &level in &levels[1..] {
+            let got = job.run(level, &crate::progress::Silent).unwrap();
+            let differ: Vec<usize> = (0..want.ao.len())
+                .filter(|&i| got.ao[i].to_bits() != want.ao[i].to_bits())
+                .collect();
+            assert!(
+                differ.is_empty(),
+                "{level:?}: {} points differ, the first {:?}",
+                differ.len(),
+                differ.first().map(|&i| (i, got.ao[i], want.ao[i]))
+            );
+            assert_eq!(got.bent_normals, want.bent_normals, "{level:?}");
         }
     }
 

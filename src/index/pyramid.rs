@@ -17,9 +17,10 @@
 
 use std::ops::Range;
 
+use fearless_simd::prelude::*;
+use fearless_simd::{f32x8, mask32x8, Simd};
 use glam::Vec3;
 use rayon::prelude::*;
-use wide::f32x8;
 
 use crate::index::{Grid, GridError};
 
@@ -177,18 +178,19 @@ impl Columns {
 
     /// Lanes `i..i + LANES` of each axis (`i <= len`; lanes past the length hold anything).
     #[inline(always)]
-    pub fn lanes(&self, i: usize) -> (f32x8, f32x8, f32x8) {
-        let chunk = |v: &[f32]| -> f32x8 {
-            let mut a = [0.0f32; LANES];
-            a.copy_from_slice(&v[i..i + LANES]);
-            f32x8::new(a)
-        };
+    pub fn lanes<S: Simd>(&self, simd: S, i: usize) -> (f32x8<S>, f32x8<S>, f32x8<S>) {
+        let chunk = |v: &[f32]| f32x8::from_slice(simd, &v[i..i + LANES]);
         (chunk(&self.x), chunk(&self.y), chunk(&self.z))
     }
 
     /// Appends the lanes of `(x, y, z)` whose bit is set in `mask`, in lane order.
     #[inline(always)]
-    pub fn push_masked(&mut self, (x, y, z): (f32x8, f32x8, f32x8), mask: u32) {
+    pub fn push_masked<S: Simd>(
+        &mut self,
+        simd: S,
+        (x, y, z): (f32x8<S>, f32x8<S>, f32x8<S>),
+        mask: u32,
+    ) {
         if mask == 0 {
             return;
         }
@@ -199,10 +201,20 @@ impl Columns {
                 v.resize(grown, 0.0);
             }
         }
+        let at = self.len;
+        if has_fast_compress(simd) {
+            // One permutation per axis (a table indexed by the mask) packs the set lanes
+            // low; all LANES slots are stored and the length advances over the set ones.
+            let keep = mask32x8::from_bitmask(simd, u64::from(mask));
+            x.compress(keep).store_slice(&mut self.x[at..at + LANES]);
+            y.compress(keep).store_slice(&mut self.y[at..at + LANES]);
+            z.compress(keep).store_slice(&mut self.z[at..at + LANES]);
+            self.len += mask.count_ones() as usize;
+            return;
+        }
         // All LANES slots from the length on are written, in lane order, and the length
         // advances over the set lanes only.
         let (x, y, z) = (x.to_array(), y.to_array(), z.to_array());
-        let at = self.len;
         let (dx, dy, dz) = (
             &mut self.x[at..at + LANES],
             &mut self.y[at..at + LANES],
@@ -220,6 +232,22 @@ impl Columns {
     }
 }
 
+/// Whether `simd` packs the set lanes of a vector by one permutation (AVX2 and above);
+/// below that, fearless_simd's compress goes through bytes and the scalar loop is faster.
+/// Known when the kernel is compiled for a level, so the branch folds away.
+#[inline(always)]
+fn has_fast_compress<S: Simd>(simd: S) -> bool {
+    #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
+    {
+        simd.level().as_avx2().is_some()
+    }
+    #[cfg(not(any(target_arch = "x86", target_arch = "x86_64")))]
+    {
+        let _ = simd;
+        false
+    }
+}
+
 /// The mask of the first `n` lanes (all of them when `n >= LANES`).
 #[inline(always)]
 pub fn first_lanes(n: usize) -> u32 {
@@ -230,7 +258,7 @@ pub fn first_lanes(n: usize) -> u32 {
     }
 }
 
-/// Candidates are tested this many at a time (`wide::f32x8`): a chunk's tests form one bit
+/// Candidates are tested this many at a time (`fearless_simd::f32x8`, at the best level the CPU has): a chunk's tests form one bit
 /// mask, and the chunk's lanes are appended whole with the length advancing over the set
 /// bits only ([`Columns::push_masked`]), so the test loops have no branch per candidate.
 pub const LANES: usize = 8;
@@ -330,7 +358,9 @@ impl<'p> Candidates<'p> {
     /// `[keep_lo2, keep_hi2)` and that lie above the tangent plane of some point of the cell
     /// (see [`NormalCone`]; `rho` is the cell's radius).
     #[inline(always)]
-    fn extend_filtered(
+    #[allow(clippy::too_many_arguments)]
+    fn extend_filtered<S: Simd>(
+        simd: S,
         out: &mut Columns,
         from: &Columns,
         run: Range<usize>,
@@ -339,17 +369,19 @@ impl<'p> Candidates<'p> {
         cone: &NormalCone,
         rho: f32,
     ) {
-        let splat3 = |v: Vec3| (f32x8::splat(v.x), f32x8::splat(v.y), f32x8::splat(v.z));
+        let splat = |v: f32| f32x8::splat(simd, v);
+        let splat3 = |v: Vec3| (splat(v.x), splat(v.y), splat(v.z));
         let (cx, cy, cz) = splat3(centre);
         let (ax, ay, az) = splat3(cone.axis);
-        let (lo2, hi2) = (f32x8::splat(keep_lo2), f32x8::splat(keep_hi2));
-        let (cos, lift) = (f32x8::splat(cone.cos), f32x8::splat(cone.lift));
-        let sin2 = f32x8::splat(cone.sin * cone.sin);
+        let (lo2, hi2) = (splat(keep_lo2), splat(keep_hi2));
+        let (cos, lift) = (splat(cone.cos), splat(cone.lift));
+        let sin2 = splat(cone.sin * cone.sin);
+        let zero = splat(0.0);
         // The bound and the points' own test round differently: keep what lies within a
         // relative 1e-5 of the plane, relative to the farthest a kept candidate can be.
-        let slack = f32x8::splat(1e-5 * (keep_hi2.max(0.0).sqrt() + rho) + 1e-30);
+        let slack = splat(1e-5 * (keep_hi2.max(0.0).sqrt() + rho) + 1e-30);
         for i in run.clone().step_by(LANES) {
-            let (x, y, z) = from.lanes(i);
+            let (x, y, z) = from.lanes(simd, i);
             let (dx, dy, dz) = (x - cx, y - cy, z - cz);
             // As Vec3::length_squared, term for term.
             let d2 = dx * dx + dy * dy + dz * dz;
@@ -358,12 +390,11 @@ impl<'p> Candidates<'p> {
             // b = |v| sin(angle(axis, v)) = sqrt(d2 - a^2): that is b sin > r, compared
             // squared where r >= 0 (no square root).
             let r = -(a * cos + lift + slack);
-            let above = a.simd_gt(f32x8::ZERO)
-                | r.simd_lt(f32x8::ZERO)
-                | ((d2 - a * a).max(f32x8::ZERO) * sin2).simd_gt(r * r);
-            let mask =
-                (d2.simd_ge(lo2) & d2.simd_lt(hi2) & above).to_bitmask() & first_lanes(run.end - i);
-            out.push_masked((x, y, z), mask);
+            let above =
+                a.simd_gt(zero) | r.simd_lt(zero) | ((d2 - a * a).max(zero) * sin2).simd_gt(r * r);
+            let mask = (d2.simd_ge(lo2) & d2.simd_lt(hi2) & above).to_bitmask() as u32
+                & first_lanes(run.end - i);
+            out.push_masked(simd, (x, y, z), mask);
         }
     }
 
@@ -416,7 +447,7 @@ impl<'p> Candidates<'p> {
     /// from the cone of the cell's normals, [`NormalCone`]): about half of the rest on a
     /// smooth surface.
     #[inline(always)]
-    pub fn gather(&mut self, c: usize, radius: f32) {
+    pub fn gather<S: Simd>(&mut self, simd: S, c: usize, radius: f32) {
         debug_assert!(
             self.group.contains(&c),
             "cell {c} is not in the gathered group"
@@ -454,6 +485,7 @@ impl<'p> Candidates<'p> {
         });
         for run in pyr.near.neighbour_runs(c).iter() {
             Self::extend_filtered(
+                simd,
                 &mut self.columns,
                 &pyr.near_columns,
                 run.clone(),
@@ -474,6 +506,7 @@ impl<'p> Candidates<'p> {
             // distance, so scanning it here keeps what scanning the level's grid would.
             let from = &self.group_levels[l];
             Self::extend_filtered(
+                simd,
                 &mut self.columns,
                 from,
                 0..from.len(),
@@ -509,7 +542,8 @@ impl Candidates<'_> {
     /// centroid (`level_keep`), so within `[lo_c - d_c, hi_c + d_c)` of `g`; the group keeps
     /// the union of those ranges (widened for rounding), in the level's grid order, which is
     /// the order a cell's own scan of the grid would give.
-    pub fn gather_group(&mut self, cells: &[usize], radius: f32) {
+    #[inline(always)]
+    pub fn gather_group<S: Simd>(&mut self, simd: S, cells: &[usize], radius: f32) {
         let pyr = self.pyramid;
         let pts = pyr.near.sorted_positions();
         // Per cell: centroid and the farthest its points lie from it.
@@ -545,19 +579,20 @@ impl Candidates<'_> {
             // what a cell keeps, however small the lower bound.
             let margin = 1e-4 * hi + 1e-30;
             let (lo, hi) = ((lo - margin).max(0.0), hi + margin);
-            let (lo2, hi2) = (f32x8::splat(lo * lo), f32x8::splat(hi * hi));
-            let (gx, gy, gz) = (f32x8::splat(g.x), f32x8::splat(g.y), f32x8::splat(g.z));
+            let splat = |v: f32| f32x8::splat(simd, v);
+            let (lo2, hi2) = (splat(lo * lo), splat(hi * hi));
+            let (gx, gy, gz) = (splat(g.x), splat(g.y), splat(g.z));
             let grid = &level.reps;
             let reach = Vec3::splat(hi);
             let (box_lo, box_hi) = (grid.cell_of(g - reach), grid.cell_of(g + reach));
             grid.for_each_run_in_box(box_lo, box_hi, |run| {
                 for i in run.clone().step_by(LANES) {
-                    let (x, y, z) = level.columns.lanes(i);
+                    let (x, y, z) = level.columns.lanes(simd, i);
                     let (dx, dy, dz) = (x - gx, y - gy, z - gz);
                     let d2 = dx * dx + dy * dy + dz * dz;
-                    let mask =
-                        (d2.simd_ge(lo2) & d2.simd_lt(hi2)).to_bitmask() & first_lanes(run.end - i);
-                    list.push_masked((x, y, z), mask);
+                    let mask = (d2.simd_ge(lo2) & d2.simd_lt(hi2)).to_bitmask() as u32
+                        & first_lanes(run.end - i);
+                    list.push_masked(simd, (x, y, z), mask);
                 }
             });
         }
