@@ -241,7 +241,9 @@ impl Grid {
 
     /// Calls `f` with the runs covering the cells from `lo` to `hi` (inclusive, clamped into
     /// the grid), one per row with points, in cell order: [`Grid::runs_in_box`] for boxes of
-    /// any size.
+    /// any size. Always inlined: a SIMD caller's `f` must compile inside the caller, where its
+    /// target features are enabled, or each of its vector operations becomes a call.
+    #[inline(always)]
     pub fn for_each_run_in_box(&self, lo: [i64; 3], hi: [i64; 3], mut f: impl FnMut(Range<usize>)) {
         let lo: [i64; 3] = std::array::from_fn(|a| lo[a].max(0));
         let hi: [i64; 3] = std::array::from_fn(|a| hi[a].min(self.dims[a] - 1));
