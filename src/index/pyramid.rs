@@ -232,9 +232,10 @@ impl Columns {
     }
 }
 
-/// Whether `simd` packs the set lanes of a vector by one permutation (AVX2 and above);
-/// below that, fearless_simd's compress goes through bytes and the scalar loop is faster.
-/// Known when the kernel is compiled for a level, so the branch folds away.
+/// Whether `simd` packs the set lanes of a vector by one permutation (AVX2 and above).
+/// Below that, fearless_simd's compress goes through bytes and the scalar loop is faster
+/// (horizon at 300 000 points, measured: SSE4.2 217-222 against 171-176 ms, SSE2 430-458
+/// against 178-193 ms). Known when the kernel is compiled for a level: the branch folds away.
 #[inline(always)]
 fn has_fast_compress<S: Simd>(simd: S) -> bool {
     #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
@@ -258,9 +259,10 @@ pub fn first_lanes(n: usize) -> u32 {
     }
 }
 
-/// Candidates are tested this many at a time (`fearless_simd::f32x8`, at the best level the CPU has): a chunk's tests form one bit
-/// mask, and the chunk's lanes are appended whole with the length advancing over the set
-/// bits only ([`Columns::push_masked`]), so the test loops have no branch per candidate.
+/// Candidates are tested this many at a time (`fearless_simd::f32x8`, at the best SIMD level
+/// the CPU has): a chunk's tests form one bit mask, and the chunk's lanes are appended whole
+/// with the length advancing over the set bits only ([`Columns::push_masked`]), so the test
+/// loops have no branch per candidate.
 pub const LANES: usize = 8;
 
 /// A run of [`Candidates`] that count for a point only at squared distances in `[lo2, hi2)`:
@@ -356,18 +358,16 @@ impl<'p> Candidates<'p> {
 
     /// Appends the points `run` of `from` whose squared distance to `centre` lies in
     /// `[keep_lo2, keep_hi2)` and that lie above the tangent plane of some point of the cell
-    /// (see [`NormalCone`]; `rho` is the cell's radius).
+    /// (see [`NormalCone`]; `centre` and `rho` are the cell's centroid and radius).
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
     fn extend_filtered<S: Simd>(
         simd: S,
         out: &mut Columns,
         from: &Columns,
         run: Range<usize>,
-        centre: Vec3,
+        (centre, rho): (Vec3, f32),
         (keep_lo2, keep_hi2): (f32, f32),
         cone: &NormalCone,
-        rho: f32,
     ) {
         let splat = |v: f32| f32x8::splat(simd, v);
         let splat3 = |v: Vec3| (splat(v.x), splat(v.y), splat(v.z));
@@ -489,10 +489,9 @@ impl<'p> Candidates<'p> {
                 &mut self.columns,
                 &pyr.near_columns,
                 run.clone(),
-                centre,
+                (centre, rho),
                 (-1.0, keep_hi * keep_hi),
                 &cone,
-                rho,
             );
         }
         self.close_shell(-1.0, near * near);
@@ -510,10 +509,9 @@ impl<'p> Candidates<'p> {
                 &mut self.columns,
                 from,
                 0..from.len(),
-                centre,
+                (centre, rho),
                 (keep_lo * keep_lo, keep_hi * keep_hi),
                 &cone,
-                rho,
             );
             self.close_shell(level.inner * level.inner, outer * outer);
         }
