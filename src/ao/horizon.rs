@@ -15,7 +15,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 
 use crate::ao::AoError;
-use crate::index::pyramid::{first_lanes, Candidates, Columns, LANES};
+use crate::index::pyramid::{first_lanes, splat, splat3, Candidates, Columns, LANES};
 use crate::index::Pyramid;
 use crate::progress::Observer;
 use fearless_simd::prelude::*;
@@ -80,17 +80,19 @@ fn sector_of(y: f32, x: f32, scale: f32, last: i32) -> u32 {
 #[inline(always)]
 fn fast_atan2_lanes<S: Simd>(simd: S, y: f32x8<S>, x: f32x8<S>) -> f32x8<S> {
     use std::f32::consts::{FRAC_PI_2, PI};
-    let splat = |v: f32| f32x8::splat(simd, v);
-    let zero = splat(0.0);
+    let zero = splat(simd, 0.0);
     let (ax, ay) = (x.abs(), y.abs());
     let mx = ax.max(ay);
     let flat = mx.simd_eq(zero);
     let a = flat.select(zero, ax.min(ay) / mx);
     let s = a * a;
-    let r =
-        ((splat(-0.046_496_474) * s + splat(0.159_314_22)) * s - splat(0.327_622_77)) * s * a + a;
-    let r = ay.simd_gt(ax).select(splat(FRAC_PI_2) - r, r);
-    let r = x.simd_lt(zero).select(splat(PI) - r, r);
+    let r = ((splat(simd, -0.046_496_474) * s + splat(simd, 0.159_314_22)) * s
+        - splat(simd, 0.327_622_77))
+        * s
+        * a
+        + a;
+    let r = ay.simd_gt(ax).select(splat(simd, FRAC_PI_2) - r, r);
+    let r = x.simd_lt(zero).select(splat(simd, PI) - r, r);
     let r = y.simd_lt(zero).select(-r, r);
     flat.select(zero, r)
 }
@@ -139,15 +141,13 @@ fn sector_maxima<S: Simd>(
     let eps2 = PLANE_EPS * PLANE_EPS;
     let taken = &mut scratch.taken;
     taken.clear();
-    let splat = |v: f32| f32x8::splat(simd, v);
-    let splat3 = |v: Vec3| (splat(v.x), splat(v.y), splat(v.z));
-    let (px, py, pz) = splat3(p);
-    let (nx, ny, nz) = splat3(n);
-    let (zero, eps2) = (splat(0.0), splat(eps2));
+    let (px, py, pz) = splat3(simd, p);
+    let (nx, ny, nz) = splat3(simd, n);
+    let (zero, eps2) = (splat(simd, 0.0), splat(simd, eps2));
     for shell in cands.shells() {
         // In the shell, above the plane beyond the tolerance relative to the distance
         // (which also drops the point itself).
-        let (lo2, hi2) = (splat(shell.lo2), splat(shell.hi2));
+        let (lo2, hi2) = (splat(simd, shell.lo2), splat(simd, shell.hi2));
         for i in (shell.start..shell.end).step_by(LANES) {
             let (x, y, z) = cols.lanes(simd, i);
             let (x, y, z) = (x - px, y - py, z - pz);
@@ -166,8 +166,8 @@ fn sector_maxima<S: Simd>(
     scratch.sector.resize(chunks, [0; LANES]);
     scratch.s2.resize(chunks, [0.0; LANES]);
     let last = best.len() as i32 - 1;
-    let (t1x, t1y, t1z) = splat3(t1);
-    let (t2x, t2y, t2z) = splat3(t2);
+    let (t1x, t1y, t1z) = splat3(simd, t1);
+    let (t2x, t2y, t2z) = splat3(simd, t2);
     for (c, (sector, s2)) in scratch.sector[..chunks]
         .iter_mut()
         .zip(&mut scratch.s2[..chunks])
@@ -238,53 +238,6 @@ pub fn horizon_ao(
     job.run(Level::new(), observer)
 }
 
-impl CellJob<'_> {
-    /// [`horizon_ao`] with the kernel compiled for SIMD `level` (the tests run every level
-    /// the CPU has and hold them to one answer, bit for bit).
-    fn run(&self, level: Level, observer: &dyn Observer) -> Result<HorizonAo, AoError> {
-        let (pyramid, normals, radius, sectors, want_bent) = (
-            self.pyramid,
-            self.normals,
-            self.radius,
-            self.sectors,
-            self.want_bent,
-        );
-        let job = self;
-        let grid = &pyramid.near;
-        check_params(sectors, radius, grid.len(), normals.len())?;
-        let groups = CellGroups::of(grid);
-        let tasks = groups.len().div_ceil(GROUPS_PER_TASK);
-        let done = std::sync::atomic::AtomicUsize::new(0);
-        let results: Vec<Vec<(u32, f32, Vec3)>> = (0..tasks)
-            .into_par_iter()
-            .map(|task| {
-                if observer.cancelled() {
-                    return Err(AoError::Cancelled);
-                }
-                let range =
-                    task * GROUPS_PER_TASK..((task + 1) * GROUPS_PER_TASK).min(groups.len());
-                // Compiled for every SIMD level fearless_simd knows; the CPU's best runs.
-                let out = dispatch!(level, simd => job.groups_ao(simd, &groups, range));
-                let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                observer.progress(finished as f32 / tasks.max(1) as f32);
-                Ok(out)
-            })
-            .collect::<Result<_, _>>()?;
-        let mut ao = vec![1.0f32; grid.len()];
-        let mut bent = want_bent.then(|| vec![Vec3::ZERO; grid.len()]);
-        for (i, a, b) in results.into_iter().flatten() {
-            ao[i as usize] = a;
-            if let Some(bent) = &mut bent {
-                bent[i as usize] = b;
-            }
-        }
-        Ok(HorizonAo {
-            ao,
-            bent_normals: bent,
-        })
-    }
-}
-
 /// What every near cell's loop reads.
 struct CellJob<'a> {
     pyramid: &'a Pyramid,
@@ -334,6 +287,44 @@ impl CellGroups {
 }
 
 impl CellJob<'_> {
+    /// [`horizon_ao`] with the kernel compiled for SIMD `level` (the tests run every level
+    /// the CPU has and hold them to one answer, bit for bit).
+    fn run(&self, level: Level, observer: &dyn Observer) -> Result<HorizonAo, AoError> {
+        let grid = &self.pyramid.near;
+        check_params(self.sectors, self.radius, grid.len(), self.normals.len())?;
+        let groups = CellGroups::of(grid);
+        let tasks = groups.len().div_ceil(GROUPS_PER_TASK);
+        let done = std::sync::atomic::AtomicUsize::new(0);
+        let results: Vec<Vec<(u32, f32, Vec3)>> = (0..tasks)
+            .into_par_iter()
+            .map(|task| {
+                if observer.cancelled() {
+                    return Err(AoError::Cancelled);
+                }
+                let range =
+                    task * GROUPS_PER_TASK..((task + 1) * GROUPS_PER_TASK).min(groups.len());
+                // The kernel is compiled for every SIMD level fearless_simd knows; `level`'s
+                // runs (the CPU's best, from horizon_ao).
+                let out = dispatch!(level, simd => self.groups_ao(simd, &groups, range));
+                let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                observer.progress(finished as f32 / tasks.max(1) as f32);
+                Ok(out)
+            })
+            .collect::<Result<_, _>>()?;
+        let mut ao = vec![1.0f32; grid.len()];
+        let mut bent = self.want_bent.then(|| vec![Vec3::ZERO; grid.len()]);
+        for (i, a, b) in results.into_iter().flatten() {
+            ao[i as usize] = a;
+            if let Some(bent) = &mut bent {
+                bent[i as usize] = b;
+            }
+        }
+        Ok(HorizonAo {
+            ao,
+            bent_normals: bent,
+        })
+    }
+
     /// `(input index, AO, bent normal)` of every point of the cell groups `groups`.
     #[inline(always)]
     fn groups_ao<S: Simd>(
@@ -469,33 +460,39 @@ mod tests {
         }
     }
 
-    /// Every SIMD level this CPU has (on x86-64 at least SSE2 and SSE4.2 below the best), so
-    /// that the tests hold each compiled form of the kernels to the same answer.
-    pub(crate) fn simd_levels() -> Vec<Level> {
+    /// The SIMD levels whose kernels differ on this machine: the best one, and below it
+    /// (x86) SSE2, SSE4.2 and AVX2 where the CPU has them, kept only when the kernel that
+    /// actually runs for them is distinct (a build whose baseline already has AVX2 runs the
+    /// AVX2 kernel for every lower level).
+    fn simd_levels() -> Vec<Level> {
         let best = Level::new();
         #[allow(unused_mut)]
-        let mut levels = vec![best];
+        let mut candidates = vec![best];
         #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
-        {
-            let lower = [
+        candidates.extend(
+            [
                 best.as_sse2().map(|t| t.level()),
                 best.as_sse4_2().map(|t| t.level()),
                 best.as_avx2().map(|t| t.level()),
-            ];
-            for level in lower.into_iter().flatten() {
-                if !levels
-                    .iter()
-                    .any(|l| format!("{l:?}") == format!("{level:?}"))
-                {
-                    levels.push(level);
-                }
+            ]
+            .into_iter()
+            .flatten(),
+        );
+        let mut levels: Vec<Level> = Vec::new();
+        for level in candidates {
+            let runs = dispatch!(level, simd => simd.level());
+            if !levels
+                .iter()
+                .any(|l| std::mem::discriminant(l) == std::mem::discriminant(&runs))
+            {
+                levels.push(runs);
             }
         }
         levels
     }
 
     /// Each SIMD level's kernel (different instructions: AVX2 packs the taken lanes by a
-    /// permutation, SSE2 by a scalar loop) gives the same AO, bit for bit, as the best level.
+    /// permutation, SSE2 by a scalar loop) gives the same AO, bit for bit, as the best level's.
     #[test]
     fn every_simd_level_gives_the_same_ao() {
         use rand::{Rng, SeedableRng};
@@ -531,11 +528,15 @@ mod tests {
             want_bent: true,
         };
         let levels = simd_levels();
-        #[cfg(target_arch = "x86_64")]
-        assert!(
-            levels.len() >= 2,
-            "x86-64 has SSE2 below its best level: {levels:?}"
-        );
+        // On an x86-64 CPU with AVX2 and a build without it in the baseline, the AVX2 kernel
+        // (packing by permutation) and the SSE ones (the scalar loop) both run here.
+        #[cfg(all(target_arch = "x86_64", not(target_feature = "avx2")))]
+        if Level::new().as_avx2().is_some() {
+            assert!(
+                levels.len() >= 2,
+                "AVX2 and SSE2 kernels both run: {levels:?}"
+            );
+        }
         let want = job.run(levels[0], &crate::progress::Silent).unwrap();
         assert!(want.ao.iter().any(|a| *a < 0.7), "the surface shades");
         for &level in &levels[1..] {

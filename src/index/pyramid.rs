@@ -179,8 +179,11 @@ impl Columns {
     /// Lanes `i..i + LANES` of each axis (`i <= len`; lanes past the length hold anything).
     #[inline(always)]
     pub fn lanes<S: Simd>(&self, simd: S, i: usize) -> (f32x8<S>, f32x8<S>, f32x8<S>) {
-        let chunk = |v: &[f32]| f32x8::from_slice(simd, &v[i..i + LANES]);
-        (chunk(&self.x), chunk(&self.y), chunk(&self.z))
+        (
+            f32x8::from_slice(simd, &self.x[i..i + LANES]),
+            f32x8::from_slice(simd, &self.y[i..i + LANES]),
+            f32x8::from_slice(simd, &self.z[i..i + LANES]),
+        )
     }
 
     /// Appends the lanes of `(x, y, z)` whose bit is set in `mask`, in lane order.
@@ -203,8 +206,8 @@ impl Columns {
         }
         let at = self.len;
         if has_fast_compress(simd) {
-            // One permutation per axis (a table indexed by the mask) packs the set lanes
-            // low; all LANES slots are stored and the length advances over the set ones.
+            // One packing per axis puts the set lanes low (zeros above); all LANES slots
+            // are stored and the length advances over the set ones.
             let keep = mask32x8::from_bitmask(simd, u64::from(mask));
             x.compress(keep).store_slice(&mut self.x[at..at + LANES]);
             y.compress(keep).store_slice(&mut self.y[at..at + LANES]);
@@ -212,8 +215,9 @@ impl Columns {
             self.len += mask.count_ones() as usize;
             return;
         }
-        // All LANES slots from the length on are written, in lane order, and the length
-        // advances over the set lanes only.
+        // Each lane is written to the next free slot, in lane order, and the length advances
+        // over the set lanes only: an unset lane is overwritten by the next lane (or lies past
+        // the length).
         let (x, y, z) = (x.to_array(), y.to_array(), z.to_array());
         let (dx, dy, dz) = (
             &mut self.x[at..at + LANES],
@@ -232,15 +236,33 @@ impl Columns {
     }
 }
 
-/// Whether `simd` packs the set lanes of a vector by one permutation (AVX2 and above).
-/// Below that, fearless_simd's compress goes through bytes and the scalar loop is faster
-/// (horizon at 300 000 points, measured: SSE4.2 217-222 against 171-176 ms, SSE2 430-458
-/// against 178-193 ms). Known when the kernel is compiled for a level: the branch folds away.
+/// `v` in every lane (a function, not a closure, so that it always inlines into the kernel
+/// that holds the target features).
+#[inline(always)]
+pub fn splat<S: Simd>(simd: S, v: f32) -> f32x8<S> {
+    f32x8::splat(simd, v)
+}
+
+/// Each coordinate of `v` in every lane of its vector.
+#[inline(always)]
+pub fn splat3<S: Simd>(simd: S, v: Vec3) -> (f32x8<S>, f32x8<S>, f32x8<S>) {
+    (splat(simd, v.x), splat(simd, v.y), splat(simd, v.z))
+}
+
+/// Whether `simd` packs the set lanes of a vector in one instruction or two (a permutation
+/// from a table on AVX2, `vcompressps` on AVX-512). Below that, fearless_simd's compress goes
+/// through bytes and the scalar loop is faster: horizon at 300 000 points took 217-222 ms
+/// with compress against 171-176 ms with the loop at SSE4.2, and 430-458 against 178-193 ms at
+/// SSE2 (measured on AVX2 hardware with the level forced). `level()` of a level's token is
+/// a constant, so the branch folds away in each compiled kernel.
 #[inline(always)]
 fn has_fast_compress<S: Simd>(simd: S) -> bool {
     #[cfg(any(target_arch = "x86", target_arch = "x86_64"))]
     {
-        simd.level().as_avx2().is_some()
+        matches!(
+            simd.level(),
+            fearless_simd::Level::Avx2(_) | fearless_simd::Level::Avx512(_)
+        )
     }
     #[cfg(not(any(target_arch = "x86", target_arch = "x86_64")))]
     {
@@ -369,17 +391,15 @@ impl<'p> Candidates<'p> {
         (keep_lo2, keep_hi2): (f32, f32),
         cone: &NormalCone,
     ) {
-        let splat = |v: f32| f32x8::splat(simd, v);
-        let splat3 = |v: Vec3| (splat(v.x), splat(v.y), splat(v.z));
-        let (cx, cy, cz) = splat3(centre);
-        let (ax, ay, az) = splat3(cone.axis);
-        let (lo2, hi2) = (splat(keep_lo2), splat(keep_hi2));
-        let (cos, lift) = (splat(cone.cos), splat(cone.lift));
-        let sin2 = splat(cone.sin * cone.sin);
-        let zero = splat(0.0);
+        let (cx, cy, cz) = splat3(simd, centre);
+        let (ax, ay, az) = splat3(simd, cone.axis);
+        let (lo2, hi2) = (splat(simd, keep_lo2), splat(simd, keep_hi2));
+        let (cos, lift) = (splat(simd, cone.cos), splat(simd, cone.lift));
+        let sin2 = splat(simd, cone.sin * cone.sin);
+        let zero = splat(simd, 0.0);
         // The bound and the points' own test round differently: keep what lies within a
         // relative 1e-5 of the plane, relative to the farthest a kept candidate can be.
-        let slack = splat(1e-5 * (keep_hi2.max(0.0).sqrt() + rho) + 1e-30);
+        let slack = splat(simd, 1e-5 * (keep_hi2.max(0.0).sqrt() + rho) + 1e-30);
         for i in run.clone().step_by(LANES) {
             let (x, y, z) = from.lanes(simd, i);
             let (dx, dy, dz) = (x - cx, y - cy, z - cz);
@@ -577,22 +597,28 @@ impl Candidates<'_> {
             // what a cell keeps, however small the lower bound.
             let margin = 1e-4 * hi + 1e-30;
             let (lo, hi) = ((lo - margin).max(0.0), hi + margin);
-            let splat = |v: f32| f32x8::splat(simd, v);
-            let (lo2, hi2) = (splat(lo * lo), splat(hi * hi));
-            let (gx, gy, gz) = (splat(g.x), splat(g.y), splat(g.z));
+            let (lo2, hi2) = (splat(simd, lo * lo), splat(simd, hi * hi));
+            let (gx, gy, gz) = (splat(simd, g.x), splat(simd, g.y), splat(simd, g.z));
             let grid = &level.reps;
             let reach = Vec3::splat(hi);
             let (box_lo, box_hi) = (grid.cell_of(g - reach), grid.cell_of(g + reach));
-            grid.for_each_run_in_box(box_lo, box_hi, |run| {
-                for i in run.clone().step_by(LANES) {
-                    let (x, y, z) = level.columns.lanes(simd, i);
-                    let (dx, dy, dz) = (x - gx, y - gy, z - gz);
-                    let d2 = dx * dx + dy * dy + dz * dz;
-                    let mask = (d2.simd_ge(lo2) & d2.simd_lt(hi2)).to_bitmask() as u32
-                        & first_lanes(run.end - i);
-                    list.push_masked(simd, (x, y, z), mask);
-                }
-            });
+            // Always inlined, as every closure that holds vector operations: compiled
+            // apart, it would lose the kernel's target features.
+            grid.for_each_run_in_box(
+                box_lo,
+                box_hi,
+                #[inline(always)]
+                |run| {
+                    for i in run.clone().step_by(LANES) {
+                        let (x, y, z) = level.columns.lanes(simd, i);
+                        let (dx, dy, dz) = (x - gx, y - gy, z - gz);
+                        let d2 = dx * dx + dy * dy + dz * dz;
+                        let mask = (d2.simd_ge(lo2) & d2.simd_lt(hi2)).to_bitmask() as u32
+                            & first_lanes(run.end - i);
+                        list.push_masked(simd, (x, y, z), mask);
+                    }
+                },
+            );
         }
     }
 }
