@@ -344,8 +344,8 @@ impl CellJob<'_> {
         for g in range {
             let cells = groups.group(g);
             cands.gather_group(simd, cells, self.radius);
-            for &c in cells {
-                cands.gather(simd, c, self.radius);
+            for (slot, &c) in cells.iter().enumerate() {
+                cands.gather(simd, slot, self.radius);
                 for j in grid.cell_points(c) {
                     let p = pts[j];
                     let i = order[j];

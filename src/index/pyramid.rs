@@ -339,6 +339,15 @@ impl NormalCone {
     }
 }
 
+/// A near cell of the gathered group: its index, centroid and radius (the farthest its points
+/// lie from the centroid).
+#[derive(Debug, Clone, Copy)]
+struct GroupCell {
+    cell: usize,
+    centre: Vec3,
+    rho: f32,
+}
+
 /// Occluder candidates shared by the points of one near cell of `pyramid`, as arrays
 /// (structure of arrays, so the per-point loop streams them), in runs of one shell each.
 /// One per task: [`Candidates::gather`] refills it cell after cell.
@@ -352,8 +361,9 @@ pub struct Candidates<'p> {
     /// Per level, the representatives that some point of the current group of near cells can
     /// take by distance ([`Candidates::gather_group`]), in the level's grid order.
     group_levels: Vec<Columns>,
-    /// The near cells of that group.
-    group: Vec<usize>,
+    /// The near cells of that group, each with its centroid and the farthest its points lie
+    /// from it (what [`Candidates::gather`] filters around).
+    group: Vec<GroupCell>,
     /// The unit normals of the cell being gathered.
     cell_normals: Vec<Vec3>,
 }
@@ -451,10 +461,11 @@ impl<'p> Candidates<'p> {
         &self.columns
     }
 
-    /// Fills this with the candidates of every point of near cell `c` (within `radius`):
-    /// the grid lookups are done once per cell instead of once per point. `c` must be one of
-    /// the cells last given to [`Candidates::gather_group`], whose lists hold the levels'
-    /// representatives this filters (the near field is looked up here).
+    /// Fills this with the candidates of every point of the near cell at `slot` of the cells
+    /// last given to [`Candidates::gather_group`] (within `radius`): the grid lookups are done
+    /// once per cell instead of once per point. The group's lists hold the levels'
+    /// representatives this filters (the near field is looked up here), and the group has the
+    /// cell's centroid and radius.
     ///
     /// Only candidates that some point of the cell can take are kept: with `centre` the
     /// cell's centroid and `rho` the distance from it to its farthest point, a point's
@@ -467,21 +478,17 @@ impl<'p> Candidates<'p> {
     /// from the cone of the cell's normals, [`NormalCone`]): about half of the rest on a
     /// smooth surface.
     #[inline(always)]
-    pub fn gather<S: Simd>(&mut self, simd: S, c: usize, radius: f32) {
-        debug_assert!(
-            self.group.contains(&c),
-            "cell {c} is not in the gathered group"
-        );
+    pub fn gather<S: Simd>(&mut self, simd: S, slot: usize, radius: f32) {
         self.clear();
+        let GroupCell {
+            cell: c,
+            centre,
+            rho,
+        } = self.group[slot];
         let pyr = self.pyramid;
         let near = pyr.near_radius.min(radius);
         let pts = pyr.near.sorted_positions();
         let cell = &pts[pyr.near.cell_points(c)];
-        let centre = pyr.cell_centroid(c);
-        let rho = cell
-            .iter()
-            .map(|p| (*p - centre).length())
-            .fold(0.0f32, f32::max);
         // Rounding slack of the filter, relative to the distances compared.
         let slack = |d: f32| d * (1.0 + 1e-5) + 1e-30;
         let keep_hi = slack(near + rho);
@@ -565,20 +572,21 @@ impl Candidates<'_> {
         let pyr = self.pyramid;
         let pts = pyr.near.sorted_positions();
         // Per cell: centroid and the farthest its points lie from it.
-        let spans: Vec<(Vec3, f32)> = cells
-            .iter()
-            .map(|&c| {
-                let centre = pyr.cell_centroid(c);
-                let rho = pts[pyr.near.cell_points(c)]
-                    .iter()
-                    .map(|p| (*p - centre).length())
-                    .fold(0.0f32, f32::max);
-                (centre, rho)
-            })
-            .collect();
-        let g = spans.iter().fold(Vec3::ZERO, |a, s| a + s.0) / spans.len().max(1) as f32;
         self.group.clear();
-        self.group.extend_from_slice(cells);
+        self.group.extend(cells.iter().map(|&c| {
+            let centre = pyr.cell_centroid(c);
+            let rho = pts[pyr.near.cell_points(c)]
+                .iter()
+                .map(|p| (*p - centre).length())
+                .fold(0.0f32, f32::max);
+            GroupCell {
+                cell: c,
+                centre,
+                rho,
+            }
+        }));
+        let spans = &self.group;
+        let g = spans.iter().fold(Vec3::ZERO, |a, s| a + s.centre) / spans.len().max(1) as f32;
         for (l, level) in pyr.levels.iter().enumerate() {
             let list = &mut self.group_levels[l];
             list.clear();
@@ -587,9 +595,9 @@ impl Candidates<'_> {
             }
             let outer = level.outer.min(radius);
             let (mut lo, mut hi) = (f32::INFINITY, 0.0f32);
-            for &(centre, rho) in &spans {
-                let d = (centre - g).length();
-                let (keep_lo, keep_hi) = level_keep(level, outer, rho);
+            for span in spans {
+                let d = (span.centre - g).length();
+                let (keep_lo, keep_hi) = level_keep(level, outer, span.rho);
                 lo = lo.min(keep_lo - d);
                 hi = hi.max(keep_hi + d);
             }
