@@ -495,28 +495,7 @@ mod tests {
     /// permutation, SSE2 by a scalar loop) gives the same AO, bit for bit, as the best level's.
     #[test]
     fn every_simd_level_gives_the_same_ao() {
-        use rand::{Rng, SeedableRng};
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
-        let pts: Vec<Vec3> = (0..4000)
-            .map(|_| {
-                let (x, z) = (
-                    rng.random::<f32>() * 2.0 - 1.0,
-                    rng.random::<f32>() * 2.0 - 1.0,
-                );
-                Vec3::new(x, 0.4 * (4.0 * x).sin() * (3.0 * z).cos(), z)
-            })
-            .collect();
-        let normals: Vec<Vec3> = pts
-            .iter()
-            .map(|p| {
-                Vec3::new(
-                    -1.6 * (4.0 * p.x).cos() * (3.0 * p.z).cos(),
-                    1.0,
-                    1.2 * (4.0 * p.x).sin() * (3.0 * p.z).sin(),
-                )
-                .normalize()
-            })
-            .collect();
+        let (pts, normals) = wavy_sheet(4000, 21);
         let radius = 0.9;
         let pyr = Pyramid::build(&pts, 0.01, radius).unwrap();
         assert!(pyr.levels.len() >= 2, "levels {}", pyr.levels.len());
@@ -594,17 +573,13 @@ mod tests {
             .collect()
     }
 
-    /// The gathering (the levels scanned per group of cells, each cell filtering the group's
-    /// lists by distance to its centroid and by the cone of its normals) must
-    /// hand every point each candidate that its own per-point query of the pyramid finds:
-    /// equal to a per-point evaluation through [`Pyramid::for_each_candidate`], on a curved
-    /// surface with all levels in use and with the radius cutting a level's shell.
-    #[test]
-    fn cell_gathering_equals_the_per_point_query() {
+    /// `count` points of a wavy sheet with a bump over [-1, 1]^2 (y up), so that every
+    /// azimuth sees occluders at every distance, and its unit normals (of the waves; the bump
+    /// is left out, which the tests do not mind: any unit normals will do).
+    fn wavy_sheet(count: usize, seed: u64) -> (Vec<Vec3>, Vec<Vec3>) {
         use rand::{Rng, SeedableRng};
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-        // A wavy sheet with a bump: every azimuth sees occluders at every distance.
-        let pts: Vec<Vec3> = (0..6000)
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let pts: Vec<Vec3> = (0..count)
             .map(|_| {
                 let (x, z) = (
                     rng.random::<f32>() * 2.0 - 1.0,
@@ -617,7 +592,7 @@ mod tests {
                 )
             })
             .collect();
-        let normals: Vec<Vec3> = pts
+        let normals = pts
             .iter()
             .map(|p| {
                 Vec3::new(
@@ -628,6 +603,17 @@ mod tests {
                 .normalize()
             })
             .collect();
+        (pts, normals)
+    }
+
+    /// The gathering (the levels scanned per group of cells, each cell filtering the group's
+    /// lists by distance to its centroid and by the cone of its normals) must
+    /// hand every point each candidate that its own per-point query of the pyramid finds:
+    /// equal to a per-point evaluation through [`Pyramid::for_each_candidate`], on a curved
+    /// surface with all levels in use and with the radius cutting a level's shell.
+    #[test]
+    fn cell_gathering_equals_the_per_point_query() {
+        let (pts, normals) = wavy_sheet(6000, 9);
         // Also with normals of lengths 0.5 to 2.9: the per-cell plane filter must not drop
         // what a point's own test (whose sign ignores the length) takes.
         let scaled: Vec<Vec3> = normals
