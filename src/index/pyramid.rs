@@ -606,7 +606,7 @@ impl Candidates<'_> {
             let margin = 1e-4 * hi + 1e-30;
             let (lo, hi) = ((lo - margin).max(0.0), hi + margin);
             let (lo2, hi2) = (splat(simd, lo * lo), splat(simd, hi * hi));
-            let (gx, gy, gz) = (splat(simd, g.x), splat(simd, g.y), splat(simd, g.z));
+            let (gx, gy, gz) = splat3(simd, g);
             let grid = &level.reps;
             let reach = Vec3::splat(hi);
             let (box_lo, box_hi) = (grid.cell_of(g - reach), grid.cell_of(g + reach));
