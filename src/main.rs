@@ -551,9 +551,9 @@ fn bench_normals(model: &Path, sizes: &[usize], runs: usize, k: usize) -> anyhow
     );
     println!();
     println!(
-        "| points | grid cpu (ms) | grid gpu (ms) | pca normals cpu (ms) | pca normals gpu (ms) |"
+        "| points | grid cpu (ms) | grid gpu (ms) | pca normals cpu (ms) | pca normals gpu (ms) | orientation cpu (ms) |"
     );
-    println!("|---:|---:|---:|---:|---:|");
+    println!("|---:|---:|---:|---:|---:|---:|");
     let median = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v.get(v.len() / 2).map_or(f64::NAN, |s| s * 1e3)
@@ -561,8 +561,8 @@ fn bench_normals(model: &Path, sizes: &[usize], runs: usize, k: usize) -> anyhow
     for &n in sizes {
         let points = sample_mesh(&scene, n, 1)?.positions;
         let cell = spacing::knn_cell_guess(&points).unwrap_or(1.0);
-        let (mut grid_cpu, mut grid_gpu, mut pca_cpu, mut pca_gpu) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut grid_cpu, mut grid_gpu, mut pca_cpu, mut pca_gpu, mut orient_cpu) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..runs.max(1) {
             let t = Instant::now();
             let grid = aobake::index::Grid::build(&points, cell)?;
@@ -570,9 +570,20 @@ fn bench_normals(model: &Path, sizes: &[usize], runs: usize, k: usize) -> anyhow
             drop(grid);
             let t = Instant::now();
             let grid = spacing::knn_grid(&points, k)?;
-            let normals = aobake::normals::pca::pca_normals(&grid, k);
+            let mut pca = aobake::normals::pca::pca_normals(&grid, k);
             pca_cpu.push(t.elapsed().as_secs_f64());
-            drop(normals);
+            // The orientation (a serial minimum spanning tree) after the CPU's PCA, as a bake
+            // runs it after either device's.
+            let t = Instant::now();
+            aobake::normals::orient::orient_normals(
+                grid.sorted_positions(),
+                &mut pca.normals,
+                &pca.neighbours,
+                pca.k,
+                None,
+            );
+            orient_cpu.push(t.elapsed().as_secs_f64());
+            drop(pca);
             if let Some(ctx) = &ctx {
                 let t = Instant::now();
                 let (_, stats) = aobake::gpu::grid::build_and_wait(ctx, &points, cell)?;
@@ -584,11 +595,12 @@ fn bench_normals(model: &Path, sizes: &[usize], runs: usize, k: usize) -> anyhow
             }
         }
         println!(
-            "| {n} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            "| {n} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
             median(grid_cpu),
             median(grid_gpu),
             median(pca_cpu),
-            median(pca_gpu)
+            median(pca_gpu),
+            median(orient_cpu)
         );
     }
     Ok(())

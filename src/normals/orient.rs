@@ -15,7 +15,6 @@
 //! each push and pop is O(1) (a heap made this stage 20 times slower than the AO scan).
 
 use glam::Vec3;
-use rayon::prelude::*;
 
 /// Nearest neighbours per point that make edges of the graph (before symmetrisation).
 const GRAPH_K: usize = 6;
@@ -36,15 +35,14 @@ pub fn orient_normals(
         return;
     }
     let adjacency = symmetric_adjacency(n, neighbours, k, GRAPH_K.min(k));
-    let buckets = edge_buckets(&adjacency, normals);
-    let graph = (&adjacency, buckets.as_slice());
+    let graph = &adjacency;
     let mut visited = vec![false; n];
     let mut heap = BucketQueue::new();
 
     if let Some(fixed) = fixed {
         for i in (0..n).filter(|&i| fixed[i]) {
             visited[i] = true;
-            push_edges(graph, &visited, i, &mut heap);
+            push_edges(graph, normals, &visited, i, &mut heap);
         }
         grow(graph, normals, &mut visited, &mut heap);
     }
@@ -64,7 +62,7 @@ pub fn orient_normals(
             normals[seed] = -normals[seed];
         }
         visited[seed] = true;
-        push_edges(graph, visited, seed, heap);
+        push_edges(graph, normals, visited, seed, heap);
         grow(graph, normals, visited, heap);
     };
     // The farthest point usually reaches every other: only the points it leaves unvisited (a
@@ -95,8 +93,8 @@ pub fn canonical(n: Vec3) -> bool {
     }
 }
 
-/// The adjacency and the queue bucket of each of its entries ([`edge_buckets`]).
-type Graph<'a> = (&'a Csr, &'a [u16]);
+/// The symmetric k-nearest graph.
+type Graph<'a> = &'a Csr;
 
 /// Lazy Prim: pop the lightest edge to an unvisited point, orient it from its parent.
 fn grow(graph: Graph, normals: &mut [Vec3], visited: &mut [bool], heap: &mut BucketQueue) {
@@ -109,31 +107,29 @@ fn grow(graph: Graph, normals: &mut [Vec3], visited: &mut [bool], heap: &mut Buc
         if normals[node].dot(normals[parent as usize]) < 0.0 {
             normals[node] = -normals[node];
         }
-        push_edges(graph, visited, node, heap);
+        push_edges(graph, normals, visited, node, heap);
     }
 }
 
-fn push_edges((adjacency, buckets): Graph, visited: &[bool], from: usize, heap: &mut BucketQueue) {
-    let row = adjacency.span(from);
-    for (&to, &bucket) in adjacency.targets[row.clone()].iter().zip(&buckets[row]) {
+/// Queues the edges from `from` to its unvisited neighbours. The weight is computed here, at
+/// the push, not for every adjacency entry up front: it ignores the normals' signs (which the
+/// growth flips), and a parallel pass over all 3.6 million entries of a 300 000-point cloud
+/// (with its 7 MB array) took as long as the pushes' own dot products and roots, which reach
+/// only the entries whose far end is still unvisited (measured 2026-12-17; README).
+fn push_edges(
+    adjacency: Graph,
+    normals: &[Vec3],
+    visited: &[bool],
+    from: usize,
+    heap: &mut BucketQueue,
+) {
+    let nf = normals[from];
+    for &to in adjacency.row(from) {
         if !visited[to as usize] {
+            let bucket = bucket_of(1.0 - nf.dot(normals[to as usize]).abs().min(1.0));
             heap.push(bucket, to, from as u32);
         }
     }
-}
-
-/// The queue bucket of every adjacency entry, computed in parallel before the serial growth
-/// (the weight ignores the normals' signs, which the growth flips, so it is known up front;
-/// measured: the dot product and square root per push were a fifth of the growth).
-fn edge_buckets(adjacency: &Csr, normals: &[Vec3]) -> Vec<u16> {
-    (0..adjacency.offsets.len() - 1)
-        .into_par_iter()
-        .flat_map_iter(|from| {
-            adjacency.row(from).iter().map(move |&to| {
-                bucket_of(1.0 - normals[from].dot(normals[to as usize]).abs().min(1.0))
-            })
-        })
-        .collect()
 }
 
 /// The bucket of an edge weight `1 - |cos|`: linear in the angle (`sqrt(1 - |cos|)`).
