@@ -27,7 +27,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use aobake::ao::horizon::tangent_basis;
-use aobake::ao::raycast::{rotation, RayScene, RaySet, Turn};
+use aobake::ao::raycast::{rotation, Ignore, RayScene, RaySet, Turn};
 use aobake::index::bvh4::OriginCut;
 use aobake::index::Grid;
 use clap::Parser;
@@ -142,7 +142,7 @@ fn main() -> anyhow::Result<()> {
     let t_max = rays.t_max;
     let per_ray = rays.trace(args.runs, |o, dirs, out| {
         for (d, hit) in dirs.iter().zip(out) {
-            *hit = ours.occluded(o, *d, t_max, u32::MAX, 0.0);
+            *hit = ours.occluded(o, *d, t_max, &Ignore::NOTHING);
         }
     });
     let reference = report("aobake per ray", ours_build, per_ray, None);
@@ -152,12 +152,12 @@ fn main() -> anyhow::Result<()> {
         let mut pairs = dirs.chunks_exact(2);
         let mut at = 0;
         for pair in pairs.by_ref() {
-            let [a, b] = ours.occluded_n(&cut, [pair[0], pair[1]], u32::MAX, 0.0);
+            let [a, b] = ours.occluded_n(&cut, [pair[0], pair[1]], &Ignore::NOTHING);
             (out[at], out[at + 1]) = (a, b);
             at += 2;
         }
         for d in pairs.remainder() {
-            [out[at]] = ours.occluded_n(&cut, [*d], u32::MAX, 0.0);
+            [out[at]] = ours.occluded_n(&cut, [*d], &Ignore::NOTHING);
         }
     });
     report("aobake cut+pairs", ours_build, cut_pairs, Some(&reference));

@@ -17,8 +17,11 @@ struct RayParams {
     splats: u32,
     // Primitives in the BVH (0: nothing is ever hit).
     prims: u32,
+    // A near splat (t <= t_min) counts only when it is another sheet: its centre above the
+    // origin along the normal, and its normal's |cos| to the point's below this
+    // (src/ao/raycast.rs, SPLAT_SHEET_COS).
+    sheet_cos: f32,
     _pad0: u32,
-    _pad1: u32,
 }
 
 struct BvhNode {
@@ -91,7 +94,7 @@ fn hit_triangle(o: vec3<f32>, d: vec3<f32>, t_max: f32, at: u32) -> bool {
     return t > 0.0 && t < t_max;
 }
 
-fn hit_disk(o: vec3<f32>, d: vec3<f32>, t_min: f32, t_max: f32, at: u32) -> bool {
+fn hit_disk(o: vec3<f32>, d: vec3<f32>, n: vec3<f32>, t_min: f32, t_max: f32, at: u32) -> bool {
     let cr = prims[3u * at];
     let m = prims[3u * at + 1u].xyz;
     let denom = dot(d, m);
@@ -99,15 +102,22 @@ fn hit_disk(o: vec3<f32>, d: vec3<f32>, t_min: f32, t_max: f32, at: u32) -> bool
         return false;
     }
     let t = dot(cr.xyz - o, m) / denom;
-    if (!(t > t_min && t < t_max)) {
+    if (!(t > 0.0 && t < t_max)) {
         return false;
+    }
+    if (t <= t_min) {
+        let other_sheet = dot(cr.xyz - o, n) > 0.0 && abs(dot(m, n)) < params.sheet_cos;
+        if (!other_sheet) {
+            return false;
+        }
     }
     let off = o + d * t - cr.xyz;
     return dot(off, off) <= cr.w * cr.w;
 }
 
-// Whether anything but primitive `skip` blocks o + t d for 0 < t < t_max (splats beyond t_min).
-fn occluded(o: vec3<f32>, d: vec3<f32>, t_max: f32, skip: u32, t_min: f32) -> bool {
+// Whether anything but primitive `skip` blocks o + t d for 0 < t < t_max (near splats of the
+// point's own sheet, normal n, left out: hit_disk).
+fn occluded(o: vec3<f32>, d: vec3<f32>, n: vec3<f32>, t_max: f32, skip: u32, t_min: f32) -> bool {
     if (params.prims == 0u) {
         return false;
     }
@@ -128,7 +138,7 @@ fn occluded(o: vec3<f32>, d: vec3<f32>, t_max: f32, skip: u32, t_min: f32) -> bo
                     if (hit_triangle(o, d, t_max, k)) {
                         return true;
                     }
-                } else if (order[k] != skip && hit_disk(o, d, t_min, t_max, k)) {
+                } else if (order[k] != skip && hit_disk(o, d, n, t_min, t_max, k)) {
                     return true;
                 }
             }
@@ -172,7 +182,7 @@ fn raycast(
         let v = t1 * (r * c) + t2 * (r * s) + n * z;
         let len2 = dot(v, v);
         let d = select(n, v * inverseSqrt(len2), len2 > 0.0);
-        if (!occluded(o, d, params.t_max, skip, t_min)) {
+        if (!occluded(o, d, n, params.t_max, skip, t_min)) {
             count += 1u;
         }
     }

@@ -82,6 +82,78 @@ fn raycast_against_splats_meets_the_closed_forms() {
     assert!(e.mae <= 0.03, "{}: MAE {}", scene.name, e.mae);
 }
 
+/// Regression: splats met nearer than a splat radius were all ignored (so that a point's own
+/// sheet does not block its rays), which left the points of the floor right beside the wall
+/// open: AO 1 where the closed form gives 0.5 (109 of 8 880 points off by more than 0.2). The
+/// wall's splats are another sheet (their normals 90 degrees from the floor's) and count; a
+/// convex edge's other face, below the point's plane, still does not.
+#[test]
+fn splats_beside_a_wall_are_not_left_open() {
+    let scene = closed_form::floor_and_wall(1.0, 20_000, 1).unwrap();
+    let (ao, _) = run_setting(
+        Setting::RaycastSplats { rays: 256 },
+        &scene.points,
+        &scene.normals,
+        None,
+        scene.radius,
+        1,
+    )
+    .unwrap();
+    let idx = scene.evaluated();
+    let off: Vec<(f32, f32)> = idx
+        .iter()
+        .map(|&i| (scene.truth[i].unwrap(), ao[i]))
+        .filter(|&(truth, got)| (got - truth).abs() > 0.2)
+        .collect();
+    let crease = idx
+        .iter()
+        .filter(|&&i| scene.truth[i].unwrap() < 0.52)
+        .count();
+    assert!(crease > 20, "only {crease} points at the crease");
+    assert!(
+        off.is_empty(),
+        "{} points off by more than 0.2: {off:?}",
+        off.len()
+    );
+
+    // A unit cube seen from outside: AO 1 everywhere (SPEC section 2). Its edges keep a little
+    // darkening that this rule does not add (the other face's disks stick out past the edge
+    // and are met beyond one radius: mean 0.988, darkest 0.78 with and without the rule); a
+    // near splat counted without the test of its side of the plane gives 0.974 and 0.32.
+    let corner = |i: u64| glam::DVec3::new((i & 1) as f64, ((i >> 1) & 1) as f64, (i >> 2) as f64);
+    let quads = [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ];
+    let triangles: Vec<[u64; 3]> = quads
+        .iter()
+        .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
+        .collect();
+    let cube =
+        aobake::scene::Scene::from_world((0..8).map(corner).collect(), None, None, triangles)
+            .unwrap();
+    let s = aobake::geometry::sampling::sample_mesh(&cube, 20_000, 2).unwrap();
+    let (ao, _) = run_setting(
+        Setting::RaycastSplats { rays: 256 },
+        &s.positions,
+        &s.normals,
+        None,
+        1.0,
+        2,
+    )
+    .unwrap();
+    let darkest = ao.iter().copied().fold(1.0f32, f32::min);
+    let mean = ao.iter().map(|&a| a as f64).sum::<f64>() / ao.len() as f64;
+    assert!(
+        mean > 0.985 && darkest > 0.7,
+        "cube: mean {mean}, darkest {darkest}"
+    );
+}
+
 #[test]
 fn horizon_meets_the_floor_and_wall() {
     for r in [0.25f32, 0.5, 1.0] {

@@ -408,44 +408,35 @@ fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
     let knn = spacing::knn_grid(&s.positions, raycast::SPLAT_K + 1).unwrap();
     let radii = raycast::splat_radii(&s.positions, &knn);
     let splats = RayScene::splats(&s.positions, &s.normals, &radii);
-    for (label, scene) in [("triangles", &triangles), ("splats", &splats)] {
-        let cpu = raycast::raycast_ao(
-            scene,
-            &s.positions,
-            &s.normals,
-            radius,
-            rays,
-            9,
-            false,
-            &Silent,
-        )
-        .unwrap();
-        let (gpu, stats) = gpu::raycast::raycast_ao(
-            &ctx,
-            scene,
-            &s.positions,
-            &s.normals,
-            radius,
-            rays,
-            9,
-            &Silent,
-        )
-        .unwrap();
+    // A floor meeting a wall as splats: the wall's splats beside a floor point are met nearer
+    // than a splat radius and count (another sheet), which both kernels must decide alike.
+    let corner = aobake::geometry::closed_form::floor_and_wall(1.0, 4000, 3).unwrap();
+    let knn = spacing::knn_grid(&corner.points, raycast::SPLAT_K + 1).unwrap();
+    let corner_radii = raycast::splat_radii(&corner.points, &knn);
+    let corner_splats = RayScene::splats(&corner.points, &corner.normals, &corner_radii);
+    for (label, scene, points, normals, radius) in [
+        ("triangles", &triangles, &s.positions, &s.normals, radius),
+        ("splats", &splats, &s.positions, &s.normals, radius),
+        (
+            "floor and wall splats",
+            &corner_splats,
+            &corner.points,
+            &corner.normals,
+            corner.radius,
+        ),
+    ] {
+        let cpu =
+            raycast::raycast_ao(scene, points, normals, radius, rays, 9, false, &Silent).unwrap();
+        let (gpu, stats) =
+            gpu::raycast::raycast_ao(&ctx, scene, points, normals, radius, rays, 9, &Silent)
+                .unwrap();
         assert_eq!(stats.chunks, 1);
         let shaded = cpu.ao.iter().filter(|a| **a < 1.0).count();
         assert!(shaded > 200, "{label}: the bunny shades ({shaded})");
         assert_ray_parity(label, rays, &cpu.ao, &gpu.ao);
         // Chunks of 64 KiB (1024 points) change nothing.
         let (split, many) = gpu::raycast::raycast_ao_chunked(
-            &ctx,
-            scene,
-            &s.positions,
-            &s.normals,
-            radius,
-            rays,
-            9,
-            &Silent,
-            65_536,
+            &ctx, scene, points, normals, radius, rays, 9, &Silent, 65_536,
         )
         .unwrap();
         assert_eq!(many.chunks, 4);

@@ -25,12 +25,24 @@ use crate::progress::Observer;
 pub const TRIANGLE_OFFSET: f32 = 1e-5;
 /// Origin offset along the normal for splats, as a fraction of the point's splat radius.
 pub const SPLAT_OFFSET: f32 = 0.05;
-/// Splat hits closer than this many own splat radii are ignored. Splats are larger than the
-/// spacing so that they close the surface, which means that on a convex surface the
-/// neighbours' disks overlap the space just above the point (at a height of about
-/// `radius^2 / 2R` for curvature radius R) and would block every ray; nothing closer than the
-/// splat size is resolved by the samples anyway.
+/// Splat hits closer than this many own splat radii are ignored when the splat belongs to the
+/// point's own sheet ([`SPLAT_SHEET_COS`]). Splats are larger than the spacing so that they
+/// close the surface, which means that on a convex surface the neighbours' disks overlap the
+/// space just above the point (at a height of about `radius^2 / 2R` for curvature radius R)
+/// and would block every ray; nothing closer than the splat size is resolved by the samples
+/// anyway.
 pub const SPLAT_T_MIN: f32 = 1.0;
+/// A near splat (hit closer than [`SPLAT_T_MIN`] own radii) still counts when it belongs to
+/// another sheet: its centre lies above the ray origin along the point's normal and its
+/// normal is more than 60 degrees from the point's (`|cos|` below this). Ignoring every near
+/// hit left a point on the floor beside a wall (a concave crease) fully open: AO 1 where the
+/// closed form gives 0.5 (109 of the floor-and-wall scene's 8 880 evaluated points off by more
+/// than 0.2). The own sheet's splats have normals close to the point's, and a convex edge's
+/// other face lies below the plane. Measured on the accuracy bench's cases at 256 rays: a
+/// 30-degree bound, or counting any near splat whose centre is more than half a radius above
+/// the plane, also darkened points of the bunny's bumpy base (largest error 0.36 -> 0.94);
+/// 60 degrees leaves the bunny, the airplane and the spheres as they were.
+pub const SPLAT_SHEET_COS: f32 = 0.5;
 /// Splat radius = this times the distance to the `SPLAT_K`-th nearest neighbour: large enough
 /// that a sampled surface has almost no holes for rays to leak through (under 1% uncovered for
 /// a Poisson sampling), small enough not to stick out far past edges.
@@ -198,12 +210,12 @@ impl RayScene {
         matches!(self.prims, Prims::Triangles { .. })
     }
 
-    /// Whether anything (but primitive `skip`) blocks `origin + t dir` for `0 < t < t_max`;
-    /// splats only count beyond `t_min`. One ray, walked from the root: for a single query,
+    /// Whether anything (but what `ignore` leaves out) blocks `origin + t dir` for
+    /// `0 < t < t_max`. One ray, walked from the root: for a single query,
     /// and the reference the tests hold [`RayScene::occluded_n`] to (the estimator's rays go
     /// through that, from each point's cut).
     #[inline]
-    pub fn occluded(&self, origin: Vec3, dir: Vec3, t_max: f32, skip: u32, t_min: f32) -> bool {
+    pub fn occluded(&self, origin: Vec3, dir: Vec3, t_max: f32, ignore: &Ignore) -> bool {
         if self.ground.is_some_and(|g| g.stops(origin, dir, t_max)) {
             return true;
         }
@@ -216,7 +228,7 @@ impl RayScene {
             }
             Prims::Splats { disk, .. } => self.bvh4.any_hit(origin, dir, t_max, |first, count| {
                 disk[first..first + count].iter().any(|&(c, m, r, owner)| {
-                    owner != skip && hit_disk(origin, dir, t_min, t_max, c, m, r)
+                    owner != ignore.skip && hit_disk(origin, dir, ignore, t_max, c, m, r)
                 })
             }),
         }
@@ -237,8 +249,7 @@ impl RayScene {
         &self,
         cut: &OriginCut,
         dirs: [Vec3; N],
-        skip: u32,
-        t_min: f32,
+        ignore: &Ignore,
     ) -> [bool; N] {
         let (origin, t_max) = (cut.origin(), cut.t_max());
         // The floor first: a ray it stops is not traced.
@@ -258,7 +269,8 @@ impl RayScene {
                 self.bvh4
                     .any_hit_from(cut, dirs, traced, |k, first, count| {
                         disk[first..first + count].iter().any(|&(c, m, r, owner)| {
-                            owner != skip && hit_disk(origin, dirs[k], t_min, t_max, c, m, r)
+                            owner != ignore.skip
+                                && hit_disk(origin, dirs[k], ignore, t_max, c, m, r)
                         })
                     })
             }
@@ -395,14 +407,21 @@ fn hit_triangle(o: Vec3, d: Vec3, t_max: f32, v0: Vec3, e1: Vec3, e2: Vec3) -> b
 }
 
 #[inline]
-fn hit_disk(o: Vec3, d: Vec3, t_min: f32, t_max: f32, c: Vec3, m: Vec3, r: f32) -> bool {
+fn hit_disk(o: Vec3, d: Vec3, near: &Ignore, t_max: f32, c: Vec3, m: Vec3, r: f32) -> bool {
     let denom = d.dot(m);
     if denom.abs() <= 1e-9 {
         return false;
     }
     let t = (c - o).dot(m) / denom;
-    if !(t > t_min && t < t_max) {
+    if !(t > 0.0 && t < t_max) {
         return false;
+    }
+    if t <= near.t_min {
+        let other_sheet =
+            (c - o).dot(near.normal) > 0.0 && m.dot(near.normal).abs() < SPLAT_SHEET_COS;
+        if !other_sheet {
+            return false;
+        }
     }
     (o + d * t - c).length_squared() <= r * r
 }
@@ -553,8 +572,39 @@ pub(crate) struct RayFrame {
     pub rot: (f32, f32),
     /// The point's own splat (`u32::MAX`: none).
     pub skip: u32,
-    /// Splat hits nearer than this are ignored.
+    /// Splat hits nearer than this are ignored when the splat belongs to the point's own
+    /// sheet ([`Ignore`], [`SPLAT_SHEET_COS`]).
     pub t_min: f32,
+}
+
+impl RayFrame {
+    /// What this point's rays do not count as hits.
+    pub fn ignore(&self) -> Ignore {
+        Ignore {
+            skip: self.skip,
+            t_min: self.t_min,
+            normal: self.n,
+        }
+    }
+}
+
+/// What a ray does not count as a hit: primitive `skip` (a point's own splat), and splats met
+/// nearer than `t_min` that belong to the point's own sheet, judged by their centre's side of
+/// the origin along `normal` and their normal ([`SPLAT_SHEET_COS`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ignore {
+    pub skip: u32,
+    pub t_min: f32,
+    pub normal: Vec3,
+}
+
+impl Ignore {
+    /// Every hit counts.
+    pub const NOTHING: Ignore = Ignore {
+        skip: u32::MAX,
+        t_min: 0.0,
+        normal: Vec3::Z,
+    };
 }
 
 impl RayScene {
@@ -666,12 +716,12 @@ pub fn raycast_ao(
                 for j in (0..together).step_by(RAYS_TOGETHER) {
                     let dirs: [Vec3; RAYS_TOGETHER] =
                         std::array::from_fn(|k| set.direction(frame, j + k, turn));
-                    let hits = scene.occluded_n(&cut, dirs, f.skip, f.t_min);
+                    let hits = scene.occluded_n(&cut, dirs, &f.ignore());
                     dirs.into_iter().zip(hits).for_each(|(d, h)| count(d, h));
                 }
                 for j in together..rays {
                     let d = set.direction(frame, j, turn);
-                    let [hit] = scene.occluded_n(&cut, [d], f.skip, f.t_min);
+                    let [hit] = scene.occluded_n(&cut, [d], &f.ignore());
                     count(d, hit);
                 }
                 out.push((open as f32 / rays as f32, bent.normalize_or(f.n)));
@@ -745,11 +795,11 @@ pub fn floor_losses(
                     let mut together = floored.chunks_exact(RAYS_TOGETHER);
                     for chunk in together.by_ref() {
                         let dirs: [Vec3; RAYS_TOGETHER] = std::array::from_fn(|k| chunk[k]);
-                        let hits = scene.occluded_n(&cut, dirs, f.skip, f.t_min);
+                        let hits = scene.occluded_n(&cut, dirs, &f.ignore());
                         lost += hits.iter().filter(|h| !**h).count();
                     }
                     for &d in together.remainder() {
-                        let [hit] = scene.occluded_n(&cut, [d], f.skip, f.t_min);
+                        let [hit] = scene.occluded_n(&cut, [d], &f.ignore());
                         lost += usize::from(!hit);
                     }
                     lost as f32 / rays as f32
@@ -841,7 +891,7 @@ mod tests {
             let want = all
                 .iter()
                 .any(|&[v0, e1, e2]| hit_triangle(o, d, t_max, v0, e1, e2));
-            assert_eq!(scene.occluded(o, d, t_max, u32::MAX, 0.0), want);
+            assert_eq!(scene.occluded(o, d, t_max, &Ignore::NOTHING), want);
             hits += want as usize;
         }
         assert!(hits > 300 && hits < 2700, "{hits}");
@@ -893,7 +943,7 @@ mod tests {
                 };
                 let mut cut = OriginCut::default();
                 mesh.origin_cut(o, t_max, &mut cut);
-                let together = mesh.occluded_n(&cut, dirs, u32::MAX, 0.0);
+                let together = mesh.occluded_n(&cut, dirs, &Ignore::NOTHING);
                 for (k, d) in dirs.into_iter().enumerate() {
                     let floor = ground.is_some_and(|h| d.y < 0.0 && (o.y - h) / -d.y < t_max);
                     let want = (floor && o.y > ground.unwrap_or(0.0))
@@ -901,18 +951,22 @@ mod tests {
                             .iter()
                             .any(|&[v0, e1, e2]| hit_triangle(o, d, t_max, v0, e1, e2));
                     assert_eq!(together[k], want, "ray {q}.{k}");
-                    assert_eq!(mesh.occluded(o, d, t_max, u32::MAX, 0.0), want);
+                    assert_eq!(mesh.occluded(o, d, t_max, &Ignore::NOTHING), want);
                     if want {
                         hit += 1;
                     } else {
                         open += 1;
                     }
                 }
-                let skip = rng.random_range(0..verts.len() as u32);
+                let ignore = Ignore {
+                    skip: rng.random_range(0..verts.len() as u32),
+                    t_min: 0.001,
+                    normal: ray(&mut rng),
+                };
                 splats.origin_cut(o, t_max, &mut cut);
-                let together = splats.occluded_n(&cut, dirs, skip, 0.001);
+                let together = splats.occluded_n(&cut, dirs, &ignore);
                 for (k, d) in dirs.into_iter().enumerate() {
-                    assert_eq!(together[k], splats.occluded(o, d, t_max, skip, 0.001));
+                    assert_eq!(together[k], splats.occluded(o, d, t_max, &ignore));
                 }
             }
         }
@@ -1004,7 +1058,7 @@ mod tests {
                 .iter()
                 .any(|&[v0, e1, e2]| hit_triangle(o, d, t_max, v0, e1, e2));
             assert_eq!(
-                scene.occluded(o, d, t_max, u32::MAX, 0.0),
+                scene.occluded(o, d, t_max, &Ignore::NOTHING),
                 want,
                 "ray {q}: {o} {d} {t_max}"
             );
@@ -1071,7 +1125,7 @@ mod tests {
                     .filter(|&j| {
                         let d = set.direction((f.n, f.t1, f.t2), j, turn);
                         ground.stops(f.origin, d, 1.5)
-                            && !scene.occluded(f.origin, d, 1.5, u32::MAX, 0.0)
+                            && !scene.occluded(f.origin, d, 1.5, &Ignore::NOTHING)
                     })
                     .count();
                 assert_eq!(got[i], lost as f32 / rays as f32, "point {i}, {rays} rays");

@@ -175,7 +175,8 @@ pub fn raycast_ao_chunked(
             groups_x: 0,
             splats: u32::from(matches!(scene.prims, Prims::Splats { .. })),
             prims: order.len() as u32,
-            _pad: [0; 2],
+            sheet_cos: crate::ao::raycast::SPLAT_SHEET_COS,
+            _pad: 0,
         };
         stats.upload_seconds += t.elapsed().as_secs_f64();
         // Storage bindings may not be empty: an empty scene still uploads one node and one
