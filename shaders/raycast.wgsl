@@ -21,7 +21,9 @@ struct RayParams {
     // origin along the normal, and its normal's |cos| to the point's below this
     // (src/ao/raycast.rs, SPLAT_SHEET_COS).
     sheet_cos: f32,
-    _pad0: u32,
+    // Near is within max(t_min, the hit splat's radius times this) when t_min > 0
+    // (SPLAT_T_MIN).
+    near_scale: f32,
 }
 
 struct BvhNode {
@@ -105,7 +107,9 @@ fn hit_disk(o: vec3<f32>, d: vec3<f32>, n: vec3<f32>, t_min: f32, t_max: f32, at
     if (!(t > 0.0 && t < t_max)) {
         return false;
     }
-    if (t <= t_min) {
+    // Near: within the point's own splat radius or the hit splat's, whichever is larger.
+    let near_t = select(0.0, max(t_min, cr.w * params.near_scale), t_min > 0.0);
+    if (t <= near_t) {
         let other_sheet = dot(cr.xyz - o, n) > 0.0 && abs(dot(m, n)) < params.sheet_cos;
         if (!other_sheet) {
             return false;

@@ -84,9 +84,9 @@ fn raycast_against_splats_meets_the_closed_forms() {
 
 /// Regression: splats met nearer than a splat radius were all ignored (so that a point's own
 /// sheet does not block its rays), which left the points of the floor right beside the wall
-/// open: AO 1 where the closed form gives 0.5 (109 of 8 880 points off by more than 0.2). The
-/// wall's splats are another sheet (their normals 90 degrees from the floor's) and count; a
-/// convex edge's other face, below the point's plane, still does not.
+/// open: AO 1 where the closed form gives 0.5 (112 of 8 880 points off by more than 0.2 here).
+/// The wall's splats are another sheet (their normals 90 degrees from the floor's) and count;
+/// a convex edge's other face, below the point's plane, still does not.
 #[test]
 fn splats_beside_a_wall_are_not_left_open() {
     let scene = closed_form::floor_and_wall(1.0, 20_000, 1).unwrap();
@@ -117,8 +117,7 @@ fn splats_beside_a_wall_are_not_left_open() {
     );
 
     // A unit cube seen from outside: AO 1 everywhere (SPEC section 2). Its edges keep a little
-    // darkening that this rule does not add (the other face's disks stick out past the edge
-    // and are met beyond one radius: mean 0.988, darkest 0.78 with and without the rule); a
+    // darkening (the other face's disks stick out past the edge: mean 0.990, darkest 0.86); a
     // near splat counted without the test of its side of the plane gives 0.974 and 0.32.
     let corner = |i: u64| glam::DVec3::new((i & 1) as f64, ((i >> 1) & 1) as f64, (i >> 2) as f64);
     let quads = [
@@ -148,9 +147,59 @@ fn splats_beside_a_wall_are_not_left_open() {
     .unwrap();
     let darkest = ao.iter().copied().fold(1.0f32, f32::min);
     let mean = ao.iter().map(|&a| a as f64).sum::<f64>() / ao.len() as f64;
+    println!("cube: mean {mean}, darkest {darkest}");
     assert!(
         mean > 0.985 && darkest > 0.7,
         "cube: mean {mean}, darkest {darkest}"
+    );
+}
+
+/// Regression: a splat hit was near (and ignored when of the point's own sheet) only within
+/// the point's own splat radius, so where the sampling is locally dense a sparser neighbour's
+/// larger disk, which sticks out farther above a convex surface, darkened the dense patch (62
+/// of the airplane's 20 000 points, AO 0.06 where the mesh gives 0.93). Here: the outside of a
+/// sphere (AO 1 everywhere), sampled sparsely with one dense cap.
+#[test]
+fn a_sparser_neighbours_splat_does_not_darken_a_dense_patch() {
+    let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        (rng >> 11) as f32 / (1u64 << 53) as f32
+    };
+    let mut points = Vec::new();
+    let on_sphere = |z: f32, phi: f32| {
+        let s = (1.0 - z * z).max(0.0).sqrt();
+        Vec3::new(s * phi.cos(), s * phi.sin(), z)
+    };
+    for _ in 0..3000 {
+        let (z, phi) = (2.0 * next() - 1.0, std::f32::consts::TAU * next());
+        points.push(on_sphere(z, phi));
+    }
+    // The cap around +Z within 0.1 rad, 30 times denser.
+    let dense = 800;
+    for _ in 0..dense {
+        let z = 1.0 - (1.0 - 0.1f32.cos()) * next();
+        points.push(on_sphere(z, std::f32::consts::TAU * next()));
+    }
+    let normals = points.clone();
+    let (ao, _) = run_setting(
+        Setting::RaycastSplats { rays: 256 },
+        &points,
+        &normals,
+        None,
+        1.0,
+        3,
+    )
+    .unwrap();
+    let cap = &ao[ao.len() - dense..];
+    let darkest = cap.iter().copied().fold(1.0f32, f32::min);
+    let mean = cap.iter().map(|&a| a as f64).sum::<f64>() / cap.len() as f64;
+    println!("dense cap: mean {mean}, darkest {darkest}");
+    assert!(
+        mean > 0.99 && darkest > 0.9,
+        "dense cap: mean {mean}, darkest {darkest}"
     );
 }
 

@@ -25,23 +25,27 @@ use crate::progress::Observer;
 pub const TRIANGLE_OFFSET: f32 = 1e-5;
 /// Origin offset along the normal for splats, as a fraction of the point's splat radius.
 pub const SPLAT_OFFSET: f32 = 0.05;
-/// Splat hits closer than this many own splat radii are ignored when the splat belongs to the
-/// point's own sheet ([`SPLAT_SHEET_COS`]). Splats are larger than the spacing so that they
-/// close the surface, which means that on a convex surface the neighbours' disks overlap the
-/// space just above the point (at a height of about `radius^2 / 2R` for curvature radius R)
-/// and would block every ray; nothing closer than the splat size is resolved by the samples
-/// anyway.
+/// Splat hits closer than this many splat radii (the point's own or the hit splat's, whichever
+/// is larger) are ignored when the splat belongs to the point's own sheet
+/// ([`SPLAT_SHEET_COS`]). Splats are larger than the spacing so that they close the surface,
+/// which means that on a convex surface the neighbours' disks overlap the space just above the
+/// point (at a height of about `radius^2 / 2R` for curvature radius R) and would block every
+/// ray; nothing closer than the splat size is resolved by the samples anyway. A larger
+/// neighbour (sparser samples beside a dense patch: radii vary by 4x on the airplane) sticks
+/// out farther, so its own radius counts too: with the point's radius alone, 62 of the
+/// airplane's 20 000 points came out dark on curved parts (AO 0.06 where the mesh gives 0.93;
+/// largest error 0.87 -> 0.11 at 1024 rays, mean MAE of splats 0.0056 -> 0.0030).
 pub const SPLAT_T_MIN: f32 = 1.0;
-/// A near splat (hit closer than [`SPLAT_T_MIN`] own radii) still counts when it belongs to
-/// another sheet: its centre lies above the ray origin along the point's normal and its
-/// normal is more than 60 degrees from the point's (`|cos|` below this). Ignoring every near
-/// hit left a point on the floor beside a wall (a concave crease) fully open: AO 1 where the
-/// closed form gives 0.5 (109 of the floor-and-wall scene's 8 880 evaluated points off by more
-/// than 0.2). The own sheet's splats have normals close to the point's, and a convex edge's
-/// other face lies below the plane. Measured on the accuracy bench's cases at 256 rays: a
-/// 30-degree bound, or counting any near splat whose centre is more than half a radius above
-/// the plane, also darkened points of the bunny's bumpy base (largest error 0.36 -> 0.94);
-/// 60 degrees leaves the bunny, the airplane and the spheres as they were.
+/// A near splat ([`SPLAT_T_MIN`]) still counts when it belongs to another sheet: its centre
+/// lies above the ray origin along the point's normal and its normal is more than 60 degrees
+/// from the point's (`|cos|` below this). Ignoring every near hit left a point on the floor
+/// beside a wall (a concave crease) fully open: AO 1 where the closed form gives 0.5 (109 of
+/// the floor-and-wall scene's 8 880 evaluated points off by more than 0.2). The own sheet's
+/// splats have normals close to the point's, and a convex edge's other face lies below the
+/// plane. Measured on the accuracy bench's cases at 256 rays: a 30-degree bound, or counting
+/// any near splat whose centre is more than half a radius above the plane, also darkened
+/// points of the bunny's bumpy base (largest error 0.36 -> 0.94); 60 degrees left the bunny,
+/// the airplane and the spheres as they were.
 pub const SPLAT_SHEET_COS: f32 = 0.5;
 /// Splat radius = this times the distance to the `SPLAT_K`-th nearest neighbour: large enough
 /// that a sampled surface has almost no holes for rays to leak through (under 1% uncovered for
@@ -416,7 +420,14 @@ fn hit_disk(o: Vec3, d: Vec3, near: &Ignore, t_max: f32, c: Vec3, m: Vec3, r: f3
     if !(t > 0.0 && t < t_max) {
         return false;
     }
-    if t <= near.t_min {
+    // Near means within the point's own splat radius or within the hit splat's, whichever is
+    // larger (a scene of own splats only: `t_min` > 0).
+    let near_t = if near.t_min > 0.0 {
+        near.t_min.max(r * SPLAT_T_MIN)
+    } else {
+        0.0
+    };
+    if t <= near_t {
         let other_sheet =
             (c - o).dot(near.normal) > 0.0 && m.dot(near.normal).abs() < SPLAT_SHEET_COS;
         if !other_sheet {
@@ -589,8 +600,9 @@ impl RayFrame {
 }
 
 /// What a ray does not count as a hit: primitive `skip` (a point's own splat), and splats met
-/// nearer than `t_min` that belong to the point's own sheet, judged by their centre's side of
-/// the origin along `normal` and their normal ([`SPLAT_SHEET_COS`]).
+/// nearer than `t_min` (the point's splat radius) or than their own radius, when `t_min` > 0,
+/// that belong to the point's own sheet, judged by their centre's side of the origin along
+/// `normal` and their normal ([`SPLAT_T_MIN`], [`SPLAT_SHEET_COS`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Ignore {
     pub skip: u32,

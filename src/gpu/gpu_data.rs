@@ -72,9 +72,9 @@ pub struct RayParams {
     pub splats: u32,
     /// Primitives in the BVH (0: nothing is hit).
     pub prims: u32,
-    /// The near-splat rule (src/ao/raycast.rs `SPLAT_SHEET_COS`).
+    /// The near-splat rule (src/ao/raycast.rs `SPLAT_SHEET_COS`, `SPLAT_T_MIN`).
     pub sheet_cos: f32,
-    pub _pad: u32,
+    pub near_scale: f32,
 }
 const _: () = assert!(std::mem::size_of::<RayParams>() == 32);
 

@@ -176,7 +176,7 @@ pub fn raycast_ao_chunked(
             splats: u32::from(matches!(scene.prims, Prims::Splats { .. })),
             prims: order.len() as u32,
             sheet_cos: crate::ao::raycast::SPLAT_SHEET_COS,
-            _pad: 0,
+            near_scale: crate::ao::raycast::SPLAT_T_MIN,
         };
         stats.upload_seconds += t.elapsed().as_secs_f64();
         // Storage bindings may not be empty: an empty scene still uploads one node and one
