@@ -411,7 +411,7 @@ fn hit_triangle(o: Vec3, d: Vec3, t_max: f32, v0: Vec3, e1: Vec3, e2: Vec3) -> b
 }
 
 #[inline]
-fn hit_disk(o: Vec3, d: Vec3, near: &Ignore, t_max: f32, c: Vec3, m: Vec3, r: f32) -> bool {
+fn hit_disk(o: Vec3, d: Vec3, ignore: &Ignore, t_max: f32, c: Vec3, m: Vec3, r: f32) -> bool {
     let denom = d.dot(m);
     if denom.abs() <= 1e-9 {
         return false;
@@ -422,14 +422,14 @@ fn hit_disk(o: Vec3, d: Vec3, near: &Ignore, t_max: f32, c: Vec3, m: Vec3, r: f3
     }
     // Near means within the point's own splat radius or within the hit splat's, whichever is
     // larger (a scene of own splats only: `t_min` > 0).
-    let near_t = if near.t_min > 0.0 {
-        near.t_min.max(r * SPLAT_T_MIN)
+    let near_t = if ignore.t_min > 0.0 {
+        ignore.t_min.max(r * SPLAT_T_MIN)
     } else {
         0.0
     };
     if t <= near_t {
         let other_sheet =
-            (c - o).dot(near.normal) > 0.0 && m.dot(near.normal).abs() < SPLAT_SHEET_COS;
+            (c - o).dot(ignore.normal) > 0.0 && m.dot(ignore.normal).abs() < SPLAT_SHEET_COS;
         if !other_sheet {
             return false;
         }
