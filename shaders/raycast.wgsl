@@ -17,9 +17,9 @@ struct RayParams {
     splats: u32,
     // Primitives in the BVH (0: nothing is ever hit).
     prims: u32,
-    // A near splat (t <= t_min) counts only when it is another sheet: its centre above the
-    // origin along the normal, and its normal's |cos| to the point's below this
-    // (src/ao/raycast.rs, SPLAT_SHEET_COS).
+    // A near splat (t <= max(t_min, its radius * near_scale), when t_min > 0) counts only
+    // when it is another sheet: its centre above the origin along the normal, and its
+    // normal's |cos| to the point's below this (src/ao/raycast.rs, SPLAT_SHEET_COS).
     sheet_cos: f32,
     // Near is within max(t_min, the hit splat's radius times this) when t_min > 0
     // (SPLAT_T_MIN).
@@ -104,19 +104,14 @@ fn hit_disk(o: vec3<f32>, d: vec3<f32>, n: vec3<f32>, t_min: f32, t_max: f32, at
         return false;
     }
     let t = dot(cr.xyz - o, m) / denom;
-    if (!(t > 0.0 && t < t_max)) {
+    let off = o + d * t - cr.xyz;
+    if (!(t > 0.0 && t < t_max && dot(off, off) <= cr.w * cr.w)) {
         return false;
     }
-    // Near: within the point's own splat radius or the hit splat's, whichever is larger.
+    // A hit. Near: within the point's own splat radius or the hit splat's, whichever is
+    // larger; a near hit counts only on another sheet.
     let near_t = select(0.0, max(t_min, cr.w * params.near_scale), t_min > 0.0);
-    if (t <= near_t) {
-        let other_sheet = dot(cr.xyz - o, n) > 0.0 && abs(dot(m, n)) < params.sheet_cos;
-        if (!other_sheet) {
-            return false;
-        }
-    }
-    let off = o + d * t - cr.xyz;
-    return dot(off, off) <= cr.w * cr.w;
+    return t > near_t || (dot(cr.xyz - o, n) > 0.0 && abs(dot(m, n)) < params.sheet_cos);
 }
 
 // Whether anything but primitive `skip` blocks o + t d for 0 < t < t_max (near splats of the

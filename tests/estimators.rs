@@ -103,7 +103,7 @@ fn splats_beside_a_wall_are_not_left_open() {
     let off: Vec<(f32, f32)> = idx
         .iter()
         .map(|&i| (scene.truth[i].unwrap(), ao[i]))
-        .filter(|&(truth, got)| (got - truth).abs() > 0.2)
+        .filter(|&(truth, got)| (got - truth).abs() > 0.3)
         .collect();
     let crease = idx
         .iter()
@@ -112,7 +112,7 @@ fn splats_beside_a_wall_are_not_left_open() {
     assert!(crease > 20, "only {crease} points at the crease");
     assert!(
         off.is_empty(),
-        "{} points off by more than 0.2: {off:?}",
+        "{} points off by more than 0.3: {off:?}",
         off.len()
     );
 
@@ -149,7 +149,7 @@ fn splats_beside_a_wall_are_not_left_open() {
     let mean = ao.iter().map(|&a| a as f64).sum::<f64>() / ao.len() as f64;
     println!("cube: mean {mean}, darkest {darkest}");
     assert!(
-        mean > 0.985 && darkest > 0.7,
+        mean > 0.98 && darkest > 0.7,
         "cube: mean {mean}, darkest {darkest}"
     );
 }

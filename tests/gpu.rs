@@ -57,18 +57,21 @@ fn every_shader_passes_naga_validation() {
     }
 }
 
+/// The size naga gives struct `name` of `module` (from `file`).
+fn struct_size(module: &naga::Module, file: &str, name: &str) -> usize {
+    module
+        .types
+        .iter()
+        .find(|(_, t)| t.name.as_deref() == Some(name))
+        .map(|(_, t)| t.inner.size(module.to_ctx()) as usize)
+        .unwrap_or_else(|| panic!("no struct {name} in {file}"))
+}
+
 #[test]
 fn wgsl_structs_have_the_sizes_of_the_rust_ones() {
-    let module = parse(&repo_path("shaders/paper.wgsl"));
-    let size = |name: &str| {
-        module
-            .types
-            .iter()
-            .find(|(_, t)| t.name.as_deref() == Some(name))
-            .map(|(_, t)| t.inner.size(module.to_ctx()) as usize)
-            .unwrap_or_else(|| panic!("no struct {name} in paper.wgsl"))
-    };
     use aobake::gpu::gpu_data;
+    let paper = parse(&repo_path("shaders/paper.wgsl"));
+    let size = |name: &str| struct_size(&paper, "paper.wgsl", name);
     assert_eq!(
         size("PaperParams"),
         size_of::<gpu_data::PaperParams>(),
@@ -79,6 +82,18 @@ fn wgsl_structs_have_the_sizes_of_the_rust_ones() {
         size("CellRuns"),
         size_of::<gpu_data::CellRuns>(),
         "CellRuns"
+    );
+    let raycast = parse(&repo_path("shaders/raycast.wgsl"));
+    let size = |name: &str| struct_size(&raycast, "raycast.wgsl", name);
+    assert_eq!(
+        size("RayParams"),
+        size_of::<gpu_data::RayParams>(),
+        "RayParams"
+    );
+    assert_eq!(
+        size("RayPoint"),
+        size_of::<gpu_data::RayPoint>(),
+        "RayPoint"
     );
 }
 
@@ -432,7 +447,7 @@ fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
                 .unwrap();
         assert_eq!(stats.chunks, 1);
         let shaded = cpu.ao.iter().filter(|a| **a < 1.0).count();
-        assert!(shaded > 200, "{label}: the bunny shades ({shaded})");
+        assert!(shaded > 200, "{label}: the scene shades ({shaded})");
         assert_ray_parity(label, rays, &cpu.ao, &gpu.ao);
         // Chunks of 64 KiB (1024 points) change nothing.
         let (split, many) = gpu::raycast::raycast_ao_chunked(
@@ -499,7 +514,7 @@ fn horizon_kernel_matches_the_cpu_on_the_bunny() {
         .unwrap();
         assert_eq!(stats.chunks, 1);
         let shaded = cpu.ao.iter().filter(|a| **a < 0.99).count();
-        assert!(shaded > 200, "{label}: the bunny shades ({shaded})");
+        assert!(shaded > 200, "{label}: the scene shades ({shaded})");
         assert_horizon_parity(&label, &cpu.ao, &gpu.ao);
         let (split, many) = gpu::horizon::horizon_ao_chunked(
             &ctx,

@@ -8,7 +8,9 @@
 //!   rays, decorrelated between neighbours, and deterministic for a seed whatever the threads.
 //! - **Self-hits.** Origins move off the surface along the normal by a fraction of the scene's
 //!   diagonal (triangles) or of the point's own splat radius (splats), and a point's own splat
-//!   is skipped: both scale with the scene, so nothing depends on the unit of length.
+//!   is skipped: both scale with the scene, so nothing depends on the unit of length. Splats
+//!   of the point's own sheet met within a splat radius are ignored, another sheet's count
+//!   ([`SPLAT_T_MIN`], [`SPLAT_SHEET_COS`]).
 //! - **AO** is the fraction of rays that reach distance r unblocked: with cosine-weighted
 //!   directions that is the estimator of SPEC section 2's integral.
 
@@ -45,7 +47,8 @@ pub const SPLAT_T_MIN: f32 = 1.0;
 /// plane. Measured on the accuracy bench's cases at 256 rays: a 30-degree bound, or counting
 /// any near splat whose centre is more than half a radius above the plane, also darkened
 /// points of the bunny's bumpy base (largest error 0.36 -> 0.94); 60 degrees left the bunny,
-/// the airplane and the spheres as they were.
+/// the airplane and the spheres as they were. Left as a limitation: two parallel sheets facing
+/// each other closer than a splat radius (a narrow slot) count as the point's own sheet.
 pub const SPLAT_SHEET_COS: f32 = 0.5;
 /// Splat radius = this times the distance to the `SPLAT_K`-th nearest neighbour: large enough
 /// that a sampled surface has almost no holes for rays to leak through (under 1% uncovered for
@@ -417,24 +420,18 @@ fn hit_disk(o: Vec3, d: Vec3, ignore: &Ignore, t_max: f32, c: Vec3, m: Vec3, r: 
         return false;
     }
     let t = (c - o).dot(m) / denom;
-    if !(t > 0.0 && t < t_max) {
+    if !(t > 0.0 && t < t_max && (o + d * t - c).length_squared() <= r * r) {
         return false;
     }
-    // Near means within the point's own splat radius or within the hit splat's, whichever is
-    // larger (a scene of own splats only: `t_min` > 0).
+    // A hit. Near means within the point's own splat radius or within the hit splat's,
+    // whichever is larger (a scene of own splats only: `t_min` > 0); a near hit counts only on
+    // another sheet.
     let near_t = if ignore.t_min > 0.0 {
         ignore.t_min.max(r * SPLAT_T_MIN)
     } else {
         0.0
     };
-    if t <= near_t {
-        let other_sheet =
-            (c - o).dot(ignore.normal) > 0.0 && m.dot(ignore.normal).abs() < SPLAT_SHEET_COS;
-        if !other_sheet {
-            return false;
-        }
-    }
-    (o + d * t - c).length_squared() <= r * r
+    t > near_t || ((c - o).dot(ignore.normal) > 0.0 && m.dot(ignore.normal).abs() < SPLAT_SHEET_COS)
 }
 
 /// Splat radii for a point cloud: [`SPLAT_SCALE`] times the distance to the [`SPLAT_K`]-th
@@ -583,8 +580,9 @@ pub(crate) struct RayFrame {
     pub rot: (f32, f32),
     /// The point's own splat (`u32::MAX`: none).
     pub skip: u32,
-    /// Splat hits nearer than this are ignored when the splat belongs to the point's own
-    /// sheet ([`Ignore`], [`SPLAT_SHEET_COS`]).
+    /// The point's own splat radius times [`SPLAT_T_MIN`] (0 without own splats): splat hits
+    /// nearer than this or than the hit splat's radius are ignored when the splat belongs to
+    /// the point's own sheet ([`Ignore`], [`SPLAT_SHEET_COS`]).
     pub t_min: f32,
 }
 
@@ -602,7 +600,9 @@ impl RayFrame {
 /// What a ray does not count as a hit: primitive `skip` (a point's own splat), and splats met
 /// nearer than `t_min` (the point's splat radius) or than their own radius, when `t_min` > 0,
 /// that belong to the point's own sheet, judged by their centre's side of the origin along
-/// `normal` and their normal ([`SPLAT_T_MIN`], [`SPLAT_SHEET_COS`]).
+/// `normal` and their normal ([`SPLAT_T_MIN`], [`SPLAT_SHEET_COS`]). A scene of splats that
+/// are not the traced points' own (other points, or radii of another length) gets `t_min` 0
+/// from [`RayScene::frame`]: no near rule then, every disk hit counts.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Ignore {
     pub skip: u32,
@@ -825,6 +825,77 @@ pub fn floor_losses(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The near-splat rule, splat by splat, for a point on a floor (normal +Y, own splat radius
+    /// 0.1, origin lifted by [`SPLAT_OFFSET`]): each ray does hit its disk (checked with
+    /// nothing ignored), and the rule keeps only the other sheet's near hit. Fails when the
+    /// side-of-plane test or the normal test is dropped, or near is the point's radius alone.
+    #[test]
+    fn near_splats_count_only_on_another_sheet() {
+        let n = Vec3::Y;
+        let o = n * (0.1 * SPLAT_OFFSET);
+        let ignore = Ignore {
+            skip: u32::MAX,
+            t_min: 0.1 * SPLAT_T_MIN,
+            normal: n,
+        };
+        let cases = [
+            // The floor's own neighbour, coplanar: ignored.
+            (
+                "floor",
+                Vec3::new(1.0, -0.1, 0.0),
+                Vec3::new(0.05, 0.0, 0.0),
+                Vec3::Y,
+                0.1,
+                false,
+            ),
+            // A wall beside the point (normal -X), centre above the floor: counts.
+            (
+                "wall",
+                Vec3::new(1.0, 0.1, 0.0),
+                Vec3::new(0.03, 0.04, 0.0),
+                -Vec3::X,
+                0.1,
+                true,
+            ),
+            // The other face below a convex edge (normal +X), centre below the floor: ignored.
+            (
+                "edge",
+                Vec3::new(1.0, -0.05, 0.0),
+                Vec3::new(0.03, -0.04, 0.0),
+                Vec3::X,
+                0.1,
+                false,
+            ),
+            // A concave bowl's neighbour, above the plane but tilted 11 degrees: ignored.
+            (
+                "bowl",
+                Vec3::new(1.0, 0.05, 0.0),
+                Vec3::new(0.06, 0.01, 0.0),
+                Vec3::new(-0.2, 1.0, 0.0).normalize(),
+                0.1,
+                false,
+            ),
+            // A larger neighbour's disk met beyond the point's radius but within its own
+            // (radius 0.4, hit at t ~ 0.2): near, its own sheet, ignored.
+            (
+                "large",
+                Vec3::new(1.0, -0.025, 0.0),
+                Vec3::new(0.3, 0.0, 0.0),
+                Vec3::Y,
+                0.4,
+                false,
+            ),
+        ];
+        for (name, d, c, m, r, counts) in cases {
+            let d = d.normalize();
+            assert!(
+                hit_disk(o, d, &Ignore::NOTHING, 10.0, c, m, r),
+                "{name}: misses"
+            );
+            assert_eq!(hit_disk(o, d, &ignore, 10.0, c, m, r), counts, "{name}");
+        }
+    }
 
     fn quad(lo: Vec3, u: Vec3, v: Vec3) -> ([Vec3; 4], [[u32; 3]; 2]) {
         ([lo, lo + u, lo + u + v, lo + v], [[0, 1, 2], [0, 2, 3]])

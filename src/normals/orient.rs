@@ -34,8 +34,7 @@ pub fn orient_normals(
     if n == 0 {
         return;
     }
-    let adjacency = symmetric_adjacency(n, neighbours, k, GRAPH_K.min(k));
-    let graph = &adjacency;
+    let graph = &symmetric_adjacency(n, neighbours, k, GRAPH_K.min(k));
     let mut visited = vec![false; n];
     let mut heap = BucketQueue::new();
 
@@ -93,11 +92,8 @@ pub fn canonical(n: Vec3) -> bool {
     }
 }
 
-/// The symmetric k-nearest graph.
-type Graph<'a> = &'a Csr;
-
 /// Lazy Prim: pop the lightest edge to an unvisited point, orient it from its parent.
-fn grow(graph: Graph, normals: &mut [Vec3], visited: &mut [bool], heap: &mut BucketQueue) {
+fn grow(graph: &Csr, normals: &mut [Vec3], visited: &mut [bool], heap: &mut BucketQueue) {
     while let Some((node, parent)) = heap.pop() {
         let node = node as usize;
         if visited[node] {
@@ -117,7 +113,7 @@ fn grow(graph: Graph, normals: &mut [Vec3], visited: &mut [bool], heap: &mut Buc
 /// (with its 7 MB array) took as long as the pushes' own dot products and roots, which reach
 /// only the entries whose far end is still unvisited (measured 2026-12-17; README).
 fn push_edges(
-    adjacency: Graph,
+    adjacency: &Csr,
     normals: &[Vec3],
     visited: &[bool],
     from: usize,
