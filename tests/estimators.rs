@@ -82,6 +82,26 @@ fn raycast_against_splats_meets_the_closed_forms() {
     assert!(e.mae <= 0.03, "{}: MAE {}", scene.name, e.mae);
 }
 
+/// Raycast on the points' own splats at 256 rays, up to `radius`.
+fn splat_ao(points: &[Vec3], normals: &[Vec3], radius: f32, seed: u64) -> Vec<f32> {
+    run_setting(
+        Setting::RaycastSplats { rays: 256 },
+        points,
+        normals,
+        None,
+        radius,
+        seed,
+    )
+    .unwrap()
+    .0
+}
+
+/// Mean and smallest AO of `ao`.
+fn mean_and_darkest(ao: &[f32]) -> (f64, f32) {
+    let mean = ao.iter().map(|&a| a as f64).sum::<f64>() / ao.len() as f64;
+    (mean, ao.iter().copied().fold(1.0f32, f32::min))
+}
+
 /// Regression: splats met nearer than a splat radius were all ignored (so that a point's own
 /// sheet does not block its rays), which left the points of the floor right beside the wall
 /// open: AO 1 where the closed form gives 0.5 (112 of 8 880 points off by more than 0.2 here).
@@ -90,15 +110,7 @@ fn raycast_against_splats_meets_the_closed_forms() {
 #[test]
 fn splats_beside_a_wall_are_not_left_open() {
     let scene = closed_form::floor_and_wall(1.0, 20_000, 1).unwrap();
-    let (ao, _) = run_setting(
-        Setting::RaycastSplats { rays: 256 },
-        &scene.points,
-        &scene.normals,
-        None,
-        scene.radius,
-        1,
-    )
-    .unwrap();
+    let ao = splat_ao(&scene.points, &scene.normals, scene.radius, 1);
     let idx = scene.evaluated();
     let off: Vec<(f32, f32)> = idx
         .iter()
@@ -136,17 +148,8 @@ fn splats_beside_a_wall_are_not_left_open() {
         aobake::scene::Scene::from_world((0..8).map(corner).collect(), None, None, triangles)
             .unwrap();
     let s = aobake::geometry::sampling::sample_mesh(&cube, 20_000, 2).unwrap();
-    let (ao, _) = run_setting(
-        Setting::RaycastSplats { rays: 256 },
-        &s.positions,
-        &s.normals,
-        None,
-        1.0,
-        2,
-    )
-    .unwrap();
-    let darkest = ao.iter().copied().fold(1.0f32, f32::min);
-    let mean = ao.iter().map(|&a| a as f64).sum::<f64>() / ao.len() as f64;
+    let ao = splat_ao(&s.positions, &s.normals, 1.0, 2);
+    let (mean, darkest) = mean_and_darkest(&ao);
     println!("cube: mean {mean}, darkest {darkest}");
     assert!(
         mean > 0.98 && darkest > 0.7,
@@ -184,18 +187,8 @@ fn a_sparser_neighbours_splat_does_not_darken_a_dense_patch() {
         points.push(on_sphere(z, std::f32::consts::TAU * next()));
     }
     let normals = points.clone();
-    let (ao, _) = run_setting(
-        Setting::RaycastSplats { rays: 256 },
-        &points,
-        &normals,
-        None,
-        1.0,
-        3,
-    )
-    .unwrap();
-    let cap = &ao[ao.len() - dense..];
-    let darkest = cap.iter().copied().fold(1.0f32, f32::min);
-    let mean = cap.iter().map(|&a| a as f64).sum::<f64>() / cap.len() as f64;
+    let ao = splat_ao(&points, &normals, 1.0, 3);
+    let (mean, darkest) = mean_and_darkest(&ao[ao.len() - dense..]);
     println!("dense cap: mean {mean}, darkest {darkest}");
     assert!(
         mean > 0.99 && darkest > 0.9,
