@@ -17,9 +17,10 @@ struct RayParams {
     splats: u32,
     // Primitives in the BVH (0: nothing is ever hit).
     prims: u32,
-    // A near splat (t <= max(t_min, its radius * near_scale), when t_min > 0) counts only
-    // when it is another sheet: its centre above the origin along the normal, and its
-    // normal's |cos| to the point's below this (src/ao/raycast.rs, SPLAT_SHEET_COS).
+    // When t_min > 0 (own splats), a splat counts only with its centre above the origin
+    // along the normal, and a near one (t <= max(t_min, its radius * near_scale)) only when
+    // it is another sheet: its normal's |cos| to the point's below this (src/ao/raycast.rs,
+    // SPLAT_SHEET_COS).
     sheet_cos: f32,
     // Near is within max(t_min, the hit splat's radius times this) when t_min > 0
     // (SPLAT_T_MIN).
@@ -98,6 +99,12 @@ fn hit_triangle(o: vec3<f32>, d: vec3<f32>, t_max: f32, at: u32) -> bool {
 
 fn hit_disk(o: vec3<f32>, d: vec3<f32>, n: vec3<f32>, t_min: f32, t_max: f32, at: u32) -> bool {
     let cr = prims[3u * at];
+    // Own splats only (t_min > 0): a splat centred below the origin's plane reaches above it
+    // only by its overhang and never counts.
+    let own = t_min > 0.0;
+    if (own && dot(cr.xyz - o, n) <= 0.0) {
+        return false;
+    }
     let m = prims[3u * at + 1u].xyz;
     let denom = dot(d, m);
     if (abs(denom) <= 1e-9) {
@@ -110,8 +117,7 @@ fn hit_disk(o: vec3<f32>, d: vec3<f32>, n: vec3<f32>, t_min: f32, t_max: f32, at
     }
     // A hit. Near: within the point's own splat radius or the hit splat's, whichever is
     // larger; a near hit counts only on another sheet.
-    let near_t = select(0.0, max(t_min, cr.w * params.near_scale), t_min > 0.0);
-    return t > near_t || (dot(cr.xyz - o, n) > 0.0 && abs(dot(m, n)) < params.sheet_cos);
+    return !own || t > max(t_min, cr.w * params.near_scale) || abs(dot(m, n)) < params.sheet_cos;
 }
 
 // Whether anything but primitive `skip` blocks o + t d for 0 < t < t_max (near splats of the

@@ -127,10 +127,15 @@ fn splats_beside_a_wall_are_not_left_open() {
         "{} points off by more than 0.3: {off:?}",
         off.len()
     );
+}
 
-    // A unit cube seen from outside: AO 1 everywhere (SPEC section 2). Its edges keep a little
-    // darkening (the other face's disks stick out past the edge: mean 0.990, darkest 0.86); a
-    // near splat counted without the test of its side of the plane gives 0.974 and 0.32.
+/// Regression: a splat met beyond the near distance counted even when its centre lay below the
+/// point's tangent plane, so the disks of a convex edge's other face, sticking out past the
+/// edge, darkened the points along every edge of a cube seen from outside (AO 1 everywhere,
+/// SPEC section 2): mean 0.990, darkest 0.86. A near splat counted without the test of its
+/// side of the plane gives 0.974 and 0.32.
+#[test]
+fn overhanging_splats_do_not_darken_convex_edges() {
     let corner = |i: u64| glam::DVec3::new((i & 1) as f64, ((i >> 1) & 1) as f64, (i >> 2) as f64);
     let quads = [
         [0, 2, 3, 1],
@@ -152,7 +157,7 @@ fn splats_beside_a_wall_are_not_left_open() {
     let (mean, darkest) = mean_and_darkest(&ao);
     println!("cube: mean {mean}, darkest {darkest}");
     assert!(
-        mean > 0.98 && darkest > 0.7,
+        mean > 0.9999 && darkest > 0.99,
         "cube: mean {mean}, darkest {darkest}"
     );
 }

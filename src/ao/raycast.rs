@@ -37,10 +37,19 @@ pub const SPLAT_OFFSET: f32 = 0.05;
 /// out farther, so its own radius counts too: with the point's radius alone, 62 of the
 /// airplane's 20 000 points came out dark on curved parts (AO 0.06 where the mesh gives 0.93;
 /// largest error 0.87 -> 0.11 at 1024 rays, mean MAE of splats 0.0056 -> 0.0030).
+///
+/// At any distance, a splat whose centre lies below the ray origin's plane does not count:
+/// it reaches above the plane only by the part of its disk that sticks out past the surface
+/// it samples (what lies above the plane is sampled by splats centred above it). Counted
+/// beyond the near distance, such overhangs darkened every convex edge (a cube seen from
+/// outside: mean 0.990, darkest 0.86 where the truth is 1 everywhere; now 1 at every point)
+/// and the airplane's curved parts (at 1024 rays MAE 0.0050 -> 0.0024, Spearman 0.912 ->
+/// 0.985; bunny 0.0109 -> 0.0086, 0.985 -> 0.995; the closed forms' concave scenes as they
+/// were).
 pub const SPLAT_T_MIN: f32 = 1.0;
 /// A near splat ([`SPLAT_T_MIN`]) still counts when it belongs to another sheet: its centre
-/// lies above the ray origin along the point's normal and its normal is more than 60 degrees
-/// from the point's (`|cos|` below this). Ignoring every near hit left a point on the floor
+/// lies above the ray origin along the point's normal (as for every splat that counts) and its
+/// normal is more than 60 degrees from the point's (`|cos|` below this). Ignoring every near hit left a point on the floor
 /// beside a wall (a concave crease) fully open: AO 1 where the closed form gives 0.5 (109 of
 /// the floor-and-wall scene's 8 880 evaluated points off by more than 0.2). The own sheet's
 /// splats have normals close to the point's, and a convex edge's other face lies below the
@@ -415,6 +424,13 @@ fn hit_triangle(o: Vec3, d: Vec3, t_max: f32, v0: Vec3, e1: Vec3, e2: Vec3) -> b
 
 #[inline]
 fn hit_disk(o: Vec3, d: Vec3, ignore: &Ignore, t_max: f32, c: Vec3, m: Vec3, r: f32) -> bool {
+    // In a scene of own splats only (`t_min` > 0), a splat whose centre lies below the ray
+    // origin's plane reaches above it only by its overhang (SPLAT_T_MIN): it never counts,
+    // which is known before the intersection.
+    let own = ignore.t_min > 0.0;
+    if own && (c - o).dot(ignore.normal) <= 0.0 {
+        return false;
+    }
     let denom = d.dot(m);
     if denom.abs() <= 1e-9 {
         return false;
@@ -424,14 +440,8 @@ fn hit_disk(o: Vec3, d: Vec3, ignore: &Ignore, t_max: f32, c: Vec3, m: Vec3, r: 
         return false;
     }
     // A hit. Near means within the point's own splat radius or within the hit splat's,
-    // whichever is larger (a scene of own splats only: `t_min` > 0); a near hit counts only on
-    // another sheet.
-    let near_t = if ignore.t_min > 0.0 {
-        ignore.t_min.max(r * SPLAT_T_MIN)
-    } else {
-        0.0
-    };
-    t > near_t || ((c - o).dot(ignore.normal) > 0.0 && m.dot(ignore.normal).abs() < SPLAT_SHEET_COS)
+    // whichever is larger; a near hit counts only on another sheet.
+    !own || t > ignore.t_min.max(r * SPLAT_T_MIN) || m.dot(ignore.normal).abs() < SPLAT_SHEET_COS
 }
 
 /// Splat radii for a point cloud: [`SPLAT_SCALE`] times the distance to the [`SPLAT_K`]-th
@@ -831,7 +841,7 @@ mod tests {
     /// nothing ignored), and the rule keeps only the other sheet's near hit. Fails when the
     /// side-of-plane test or the normal test is dropped, or near is the point's radius alone.
     #[test]
-    fn near_splats_count_only_on_another_sheet() {
+    fn splats_count_above_the_plane_and_near_ones_only_on_another_sheet() {
         let n = Vec3::Y;
         let o = n * (0.1 * SPLAT_OFFSET);
         let ignore = Ignore {
@@ -885,6 +895,35 @@ mod tests {
                 Vec3::Y,
                 0.4,
                 false,
+            ),
+            // Far (t ~ 1, ten radii): a convex edge's other face (normal +X), centre below the
+            // plane, met where its disk sticks out above the plane: an overhang, ignored.
+            (
+                "overhang",
+                Vec3::new(1.0, 0.01, 0.0),
+                Vec3::new(1.0, -0.05, 0.0),
+                Vec3::X,
+                0.1,
+                false,
+            ),
+            // Far: a wall (normal -X), centre above the plane: counts.
+            (
+                "far wall",
+                Vec3::new(1.0, 0.01, 0.0),
+                Vec3::new(1.0, 0.05, 0.0),
+                -Vec3::X,
+                0.1,
+                true,
+            ),
+            // Far: the far side of a concave bowl, nearly the point's own orientation, centre
+            // above the plane: counts (the near rule is for near hits only).
+            (
+                "far bowl",
+                Vec3::new(1.0, 0.2, 0.0),
+                Vec3::new(1.0, 0.205, 0.0),
+                Vec3::new(-0.3, 1.0, 0.0).normalize(),
+                0.1,
+                true,
             ),
         ];
         for (name, d, c, m, r, counts) in cases {
