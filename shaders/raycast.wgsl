@@ -120,8 +120,9 @@ fn hit_disk(o: vec3<f32>, d: vec3<f32>, n: vec3<f32>, t_min: f32, t_max: f32, at
     return !own || t > max(t_min, cr.w * params.near_scale) || abs(dot(m, n)) < params.sheet_cos;
 }
 
-// Whether anything but primitive `skip` blocks o + t d for 0 < t < t_max (near splats of the
-// point's own sheet, normal n, left out: hit_disk).
+// Whether anything but primitive `skip` blocks o + t d for 0 < t < t_max (with own splats,
+// t_min > 0: splats centred below the plane of normal n, and near splats of the point's own
+// sheet, left out: hit_disk).
 fn occluded(o: vec3<f32>, d: vec3<f32>, n: vec3<f32>, t_max: f32, skip: u32, t_min: f32) -> bool {
     if (params.prims == 0u) {
         return false;

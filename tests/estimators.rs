@@ -45,6 +45,7 @@ fn scenes() -> Vec<ClosedFormScene> {
     }
     v.push(closed_form::sphere_outside(1.0, 2000, 5).unwrap());
     v.push(closed_form::plane(1.0, 2000, 6).unwrap());
+    v.push(closed_form::cube_outside(1.0, 2000, 7).unwrap());
     v
 }
 
@@ -136,24 +137,12 @@ fn splats_beside_a_wall_are_not_left_open() {
 /// side of the plane gives 0.974 and 0.32.
 #[test]
 fn overhanging_splats_do_not_darken_convex_edges() {
-    let corner = |i: u64| glam::DVec3::new((i & 1) as f64, ((i >> 1) & 1) as f64, (i >> 2) as f64);
-    let quads = [
-        [0, 2, 3, 1],
-        [4, 5, 7, 6],
-        [0, 1, 5, 4],
-        [2, 6, 7, 3],
-        [0, 4, 6, 2],
-        [1, 3, 7, 5],
-    ];
-    let triangles: Vec<[u64; 3]> = quads
-        .iter()
-        .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
-        .collect();
-    let cube =
-        aobake::scene::Scene::from_world((0..8).map(corner).collect(), None, None, triangles)
-            .unwrap();
-    let s = aobake::geometry::sampling::sample_mesh(&cube, 20_000, 2).unwrap();
-    let ao = splat_ao(&s.positions, &s.normals, 1.0, 2);
+    let cube = closed_form::cube_outside(1.0, 20_000, 2).unwrap();
+    // The faces' outward normals, as the sampler gives them.
+    for (p, n) in cube.points.iter().zip(&cube.normals) {
+        assert!((*p - Vec3::splat(0.5)).dot(*n) > 0.49, "{p} {n}");
+    }
+    let ao = splat_ao(&cube.points, &cube.normals, cube.radius, 2);
     let (mean, darkest) = mean_and_darkest(&ao);
     println!("cube: mean {mean}, darkest {darkest}");
     assert!(

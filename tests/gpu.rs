@@ -429,15 +429,38 @@ fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
     let knn = spacing::knn_grid(&corner.points, raycast::SPLAT_K + 1).unwrap();
     let corner_radii = raycast::splat_radii(&corner.points, &knn);
     let corner_splats = RayScene::splats(&corner.points, &corner.normals, &corner_radii);
-    for (label, scene, points, normals, radius) in [
-        ("triangles", &triangles, &s.positions, &s.normals, radius),
-        ("splats", &splats, &s.positions, &s.normals, radius),
+    // A cube seen from outside as splats (AO 1 everywhere): the disks of a face's neighbour
+    // stick out past each edge, centred below the point's plane, and count for neither kernel.
+    let cube = aobake::geometry::closed_form::cube_outside(1.0, 4000, 3).unwrap();
+    let knn = spacing::knn_grid(&cube.points, raycast::SPLAT_K + 1).unwrap();
+    let cube_radii = raycast::splat_radii(&cube.points, &knn);
+    let cube_splats = RayScene::splats(&cube.points, &cube.normals, &cube_radii);
+    let shades = true;
+    for (label, scene, points, normals, radius, shading) in [
+        (
+            "triangles",
+            &triangles,
+            &s.positions,
+            &s.normals,
+            radius,
+            shades,
+        ),
+        ("splats", &splats, &s.positions, &s.normals, radius, shades),
         (
             "floor and wall splats",
             &corner_splats,
             &corner.points,
             &corner.normals,
             corner.radius,
+            shades,
+        ),
+        (
+            "cube splats",
+            &cube_splats,
+            &cube.points,
+            &cube.normals,
+            cube.radius,
+            !shades,
         ),
     ] {
         let cpu =
@@ -447,7 +470,13 @@ fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
                 .unwrap();
         assert_eq!(stats.chunks, 1);
         let shaded = cpu.ao.iter().filter(|a| **a < 1.0).count();
-        assert!(shaded > 200, "{label}: the scene shades ({shaded})");
+        if shading {
+            assert!(shaded > 200, "{label}: the scene shades ({shaded})");
+        } else {
+            // Open everywhere: both kernels exactly, not within the parity's tolerance.
+            let gpu_shaded = gpu.ao.iter().filter(|a| **a < 1.0).count();
+            assert_eq!((shaded, gpu_shaded), (0, 0), "{label}: (cpu, gpu) shaded");
+        }
         assert_ray_parity(label, rays, &cpu.ao, &gpu.ao);
         // Chunks of 64 KiB (1024 points) change nothing.
         let (split, many) = gpu::raycast::raycast_ao_chunked(

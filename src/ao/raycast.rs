@@ -9,8 +9,9 @@
 //! - **Self-hits.** Origins move off the surface along the normal by a fraction of the scene's
 //!   diagonal (triangles) or of the point's own splat radius (splats), and a point's own splat
 //!   is skipped: both scale with the scene, so nothing depends on the unit of length. Splats
-//!   of the point's own sheet met within a splat radius are ignored, another sheet's count
-//!   ([`SPLAT_T_MIN`], [`SPLAT_SHEET_COS`]).
+//!   centred below the origin's plane never count; of the others, those of the point's own
+//!   sheet met within a splat radius are ignored, another sheet's count ([`SPLAT_T_MIN`],
+//!   [`SPLAT_SHEET_COS`]).
 //! - **AO** is the fraction of rays that reach distance r unblocked: with cosine-weighted
 //!   directions that is the estimator of SPEC section 2's integral.
 
@@ -38,20 +39,24 @@ pub const SPLAT_OFFSET: f32 = 0.05;
 /// airplane's 20 000 points came out dark on curved parts (AO 0.06 where the mesh gives 0.93;
 /// largest error 0.87 -> 0.11 at 1024 rays, mean MAE of splats 0.0056 -> 0.0030).
 ///
-/// At any distance, a splat whose centre lies below the ray origin's plane does not count:
-/// it reaches above the plane only by the part of its disk that sticks out past the surface
-/// it samples (what lies above the plane is sampled by splats centred above it). Counted
+/// At any distance, a splat whose centre lies below the ray origin's plane does not count.
+/// The assumption: what lies above the plane is covered by splats centred above it, so a
+/// disk centred below reaches above the plane either past the surface it samples (on a
+/// convex edge, an overhang) or where others cover the surface too. Where they do not, what
+/// is lost is a band less than the hit splat's radius above the plane (the foot of a wall
+/// at a concave crease, seen by grazing rays whose cosine weight is small): the floor and
+/// wall and the sphere's inside kept their errors to every digit of the bench. Counted
 /// beyond the near distance, such overhangs darkened every convex edge (a cube seen from
 /// outside: mean 0.990, darkest 0.86 where the truth is 1 everywhere; now 1 at every point)
 /// and the airplane's curved parts (at 1024 rays MAE 0.0050 -> 0.0024, Spearman 0.912 ->
-/// 0.985; bunny 0.0109 -> 0.0086, 0.985 -> 0.995; the closed forms' concave scenes as they
-/// were).
+/// 0.985; bunny 0.0109 -> 0.0086, 0.985 -> 0.995).
 pub const SPLAT_T_MIN: f32 = 1.0;
 /// A near splat ([`SPLAT_T_MIN`]) still counts when it belongs to another sheet: its centre
-/// lies above the ray origin along the point's normal (as for every splat that counts) and its
-/// normal is more than 60 degrees from the point's (`|cos|` below this). Ignoring every near hit left a point on the floor
-/// beside a wall (a concave crease) fully open: AO 1 where the closed form gives 0.5 (109 of
-/// the floor-and-wall scene's 8 880 evaluated points off by more than 0.2). The own sheet's
+/// lies above the ray origin along the point's normal (as for every splat that counts) and
+/// its normal is more than 60 degrees from the point's (`|cos|` below this). Ignoring every
+/// near hit left a point on the floor beside a wall (a concave crease) fully open: AO 1
+/// where the closed form gives 0.5 (109 of the floor-and-wall scene's 8 880 evaluated points
+/// off by more than 0.2). The own sheet's
 /// splats have normals close to the point's, and a convex edge's other face lies below the
 /// plane. Measured on the accuracy bench's cases at 256 rays: a 30-degree bound, or counting
 /// any near splat whose centre is more than half a radius above the plane, also darkened
@@ -590,9 +595,10 @@ pub(crate) struct RayFrame {
     pub rot: (f32, f32),
     /// The point's own splat (`u32::MAX`: none).
     pub skip: u32,
-    /// The point's own splat radius times [`SPLAT_T_MIN`] (0 without own splats): splat hits
-    /// nearer than this or than the hit splat's radius are ignored when the splat belongs to
-    /// the point's own sheet ([`Ignore`], [`SPLAT_SHEET_COS`]).
+    /// The point's own splat radius times [`SPLAT_T_MIN`] (0 without own splats): when
+    /// positive, splats centred below the origin's plane never count, and hits nearer than
+    /// this or than the hit splat's radius are ignored when the splat belongs to the point's
+    /// own sheet ([`Ignore`], [`SPLAT_SHEET_COS`]).
     pub t_min: f32,
 }
 
@@ -607,12 +613,13 @@ impl RayFrame {
     }
 }
 
-/// What a ray does not count as a hit: primitive `skip` (a point's own splat), and splats met
-/// nearer than `t_min` (the point's splat radius) or than their own radius, when `t_min` > 0,
-/// that belong to the point's own sheet, judged by their centre's side of the origin along
-/// `normal` and their normal ([`SPLAT_T_MIN`], [`SPLAT_SHEET_COS`]). A scene of splats that
-/// are not the traced points' own (other points, or radii of another length) gets `t_min` 0
-/// from [`RayScene::frame`]: no near rule then, every disk hit counts.
+/// What a ray does not count as a hit: primitive `skip` (a point's own splat) and, when
+/// `t_min` > 0 (the point's splat radius), splats centred below the origin's plane along
+/// `normal` at any distance, and splats met nearer than `t_min` or than their own radius that
+/// belong to the point's own sheet, judged by their normal ([`SPLAT_T_MIN`],
+/// [`SPLAT_SHEET_COS`]). A scene of splats that are not the traced points' own (other points,
+/// or radii of another length) gets `t_min` 0 from [`RayScene::frame`]: every disk hit counts
+/// then. `t_min` > 0 is what marks own splats, so [`SPLAT_T_MIN`] must stay positive.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Ignore {
     pub skip: u32,

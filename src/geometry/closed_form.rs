@@ -173,6 +173,34 @@ pub fn sphere_outside(r: f32, points: usize, seed: u64) -> Result<ClosedFormScen
     ))
 }
 
+/// Points on the outside of a unit cube (AO = 1 for any r): a convex body with sharp edges,
+/// where an estimator must not let one face shade the next.
+pub fn cube_outside(r: f32, points: usize, seed: u64) -> Result<ClosedFormScene, SamplingError> {
+    let corner = |i: u32| DVec3::new((i & 1) as f64, ((i >> 1) & 1) as f64, (i >> 2) as f64);
+    // Each face's corners counter-clockwise seen from outside.
+    let quads: [[u32; 4]; 6] = [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ];
+    let t = quads
+        .iter()
+        .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
+        .collect();
+    let (vertices, triangles, pts, normals) =
+        sampled((0..8).map(corner).collect(), t, points, seed)?;
+    let truth = vec![Some(1.0); pts.len()];
+    Ok(ClosedFormScene::new(
+        format!("outside a cube, r = {r}"),
+        r,
+        (vertices, triangles, pts, normals),
+        truth,
+    ))
+}
+
 /// A square plane (AO = 1 everywhere).
 pub fn plane(r: f32, points: usize, seed: u64) -> Result<ClosedFormScene, SamplingError> {
     let l = 3.0 * r as f64;
