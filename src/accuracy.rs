@@ -485,7 +485,7 @@ pub fn bench(
     let settings = Setting::table();
     let rows = measure(&cases, &settings, seed)?;
     let md = markdown(&rows, &settings, &cases, machine);
-    std::fs::create_dir_all(out).map_err(|source| crate::io::IoError::File {
+    std::fs::create_dir_all(out).map_err(|source| crate::io::IoError::Write {
         path: out.display().to_string(),
         source,
     })?;

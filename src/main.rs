@@ -314,7 +314,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("aobake: {}", format!("{e:#}").replace('\n', " "));
+            eprintln!("aobake: {}", one_line(&e));
             ExitCode::FAILURE
         }
     }
@@ -425,6 +425,22 @@ impl Observer for Bar {
         self.0
             .set_position((fraction.clamp(0.0, 1.0) * 1000.0) as u64);
     }
+}
+
+/// The error and its causes on one line, each cause once: most of our errors already print
+/// their source in their own message, and `{:#}` would repeat it.
+fn one_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if !line.contains(&text) {
+            if !line.is_empty() {
+                line.push_str(": ");
+            }
+            line.push_str(&text);
+        }
+    }
+    line.replace('\n', " ")
 }
 
 fn run_bake(args: BakeArgs) -> anyhow::Result<()> {

@@ -79,6 +79,11 @@ pub enum DeviceChoice {
     Gpu,
 }
 
+/// `radius` and `radius-scale` both given (the CLI refuses the pair too).
+fn both_radii() -> BakeError {
+    BakeError::BadOption("radius and radius-scale cannot be given together".into())
+}
+
 fn bad(name: &str, value: &str, expected: &str) -> BakeError {
     BakeError::BadOption(format!("{name}: {value:?} is not {expected}"))
 }
@@ -124,9 +129,15 @@ impl BakeOptions {
                 } else {
                     number(name, value, "a number or inf")?
                 };
+                if matches!(self.radius, Some(RadiusSpec::Scale(_))) {
+                    return Err(both_radii());
+                }
                 self.radius = Some(RadiusSpec::Absolute(r));
             }
             "radius-scale" => {
+                if matches!(self.radius, Some(RadiusSpec::Absolute(_))) {
+                    return Err(both_radii());
+                }
                 self.radius = Some(RadiusSpec::Scale(number(name, value, "a number")?))
             }
             "value" => self.value = number(name, value, "a number in [0, 1]")?,
@@ -224,5 +235,20 @@ mod tests {
             let e = BakeOptions::from_pairs([(k, v)]).unwrap_err();
             assert!(matches!(e, BakeError::BadOption(_)), "{k}={v}: {e}");
         }
+    }
+
+    /// Regression: the HTTP API took `radius` and `radius-scale` together (the last one
+    /// won) where the CLI refuses the pair.
+    #[test]
+    fn radius_and_radius_scale_together_are_refused() {
+        for pairs in [
+            [("radius", "1"), ("radius-scale", "2")],
+            [("radius_scale", "2"), ("radius", "inf")],
+        ] {
+            let e = BakeOptions::from_pairs(pairs).unwrap_err();
+            assert!(matches!(e, BakeError::BadOption(_)), "{pairs:?}: {e}");
+        }
+        // Either alone, or the same one twice, is fine.
+        assert!(BakeOptions::from_pairs([("radius", "1"), ("radius", "2")]).is_ok());
     }
 }

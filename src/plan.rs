@@ -1126,6 +1126,7 @@ pub fn bake_file(
     opts.validate()?;
     let out_format = io::OutputFormat::from_path(output)?;
     let in_format = io::InputFormat::from_path(input)?;
+    io::check_output_path(output)?;
     let start = Instant::now();
     let bytes = std::fs::read(input).map_err(|source| IoError::File {
         path: input.display().to_string(),

@@ -15,6 +15,11 @@ pub enum SceneError {
     Empty,
     #[error("point {index} has a non-finite coordinate ({value})")]
     NonFinitePosition { index: usize, value: String },
+    #[error(
+        "the model spans {extent:e} units, more than the {MAX_EXTENT:e} whose squared distances \
+         f32 can hold"
+    )]
+    TooLarge { extent: f64 },
     #[error("triangle {triangle} refers to vertex {vertex}, but the model has {count} vertices")]
     IndexOutOfRange {
         triangle: usize,
@@ -28,6 +33,12 @@ pub enum SceneError {
         expected: usize,
     },
 }
+
+/// The largest extent of a model along an axis. Every stage measures in f32 relative to the
+/// model's centre, with squared distances: past about 1.8e19 those overflow (found with a
+/// cloud spanning 6e38: the grid's cell count overflowed and the bake panicked). 1e18 leaves
+/// room for sums of squares; a scan in metres of the solar system's size is still 1e13.
+pub const MAX_EXTENT: f64 = 1e18;
 
 /// Points (and, for a mesh, the triangles over them) with optional per-vertex attributes.
 #[derive(Debug, Clone, PartialEq)]
@@ -102,6 +113,10 @@ impl Scene {
             (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
             |(lo, hi), p| (lo.min(*p), hi.max(*p)),
         );
+        let extent = (hi - lo).max_element();
+        if extent > MAX_EXTENT {
+            return Err(SceneError::TooLarge { extent });
+        }
         let origin = (lo + hi) * 0.5;
         let positions = world.iter().map(|p| (*p - origin).as_vec3()).collect();
         // Normals and colours from files may hold NaN; a NaN normal is as good as none (it is
@@ -173,6 +188,22 @@ mod tests {
         let d = scene.positions[1] - scene.positions[0];
         assert!((d.x - 0.001).abs() < 1e-7, "{d}");
         assert!((scene.origin - DVec3::new(1.0e6 + 0.0005, 2.0e6, 10.0)).length() < 1e-9);
+    }
+
+    /// Regression: a cloud spanning 6e38 is finite in f64 and f32, but its squared distances
+    /// are not: the grid's cell count overflowed and the bake panicked.
+    #[test]
+    fn a_model_wider_than_f32_squares_is_refused() {
+        let wide = vec![DVec3::new(-3e38, 0.0, 0.0), DVec3::new(3e38, 0.0, 0.0)];
+        assert!(matches!(
+            Scene::from_world(wide, None, None, vec![]),
+            Err(SceneError::TooLarge { .. })
+        ));
+        let far_but_small = vec![DVec3::new(1e30, 0.0, 0.0), DVec3::new(1e30, 1.0, 0.0)];
+        let big_but_fine = vec![DVec3::ZERO, DVec3::splat(MAX_EXTENT)];
+        for ok in [far_but_small, big_but_fine] {
+            assert!(Scene::from_world(ok, None, None, vec![]).is_ok());
+        }
     }
 
     #[test]

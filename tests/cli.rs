@@ -58,6 +58,7 @@ fn assert_refused(out: &Output, output: &Path, what: &str) {
         "{what}: not one line: {stderr:?}"
     );
     assert!(stderr.starts_with("aobake: "), "{what}: {stderr}");
+    assert_no_repeats(&stderr, what);
     assert!(!output.exists(), "{what}: left an output file");
     let leftovers: Vec<PathBuf> = std::fs::read_dir(output.parent().unwrap())
         .unwrap()
@@ -68,6 +69,19 @@ fn assert_refused(out: &Output, output: &Path, what: &str) {
         leftovers.is_empty(),
         "{what}: temporary files left: {leftovers:?}"
     );
+}
+
+/// Regression: an error's cause was printed twice, once in the error's own message and once
+/// more as the next link of the chain ("cannot read X: No such file or directory (os error
+/// 2): No such file or directory (os error 2)").
+fn assert_no_repeats(stderr: &str, what: &str) {
+    let parts: Vec<&str> = stderr.trim_end().split(": ").collect();
+    for (i, p) in parts.iter().enumerate() {
+        assert!(
+            p.len() < 12 || !parts[i + 1..].contains(p),
+            "{what}: {p:?} repeated in {stderr:?}"
+        );
+    }
 }
 
 fn xyz(points: &[[f64; 3]]) -> String {
@@ -253,6 +267,19 @@ fn bad_input_is_one_line_and_no_file() {
             ),
         ),
         ("unknown format", write("model.stl", b"solid x\nendsolid x\n")),
+        // Regression: a cloud spanning 6e38 (finite, but its squared distances are not in
+        // f32) panicked in the grid ("min > max" in a clamp); a mesh of the same span too.
+        (
+            "wider than f32 squares",
+            write("span.xyz", b"-3e38 -3e38 0\n3e38 -3e38 0\n0 3e38 0\n0 0 1\n"),
+        ),
+        (
+            "mesh wider than f32 squares",
+            write(
+                "span.obj",
+                b"v -3e38 -3e38 0\nv 3e38 -3e38 0\nv 0 3e38 0\nf 1 2 3\n",
+            ),
+        ),
         ("missing file", dir.path().join("does-not-exist.ply")),
     ];
     for (what, input) in &cases {
@@ -278,6 +305,35 @@ fn bad_input_is_one_line_and_no_file() {
         &["--angle-max", "sideways"],
     ] {
         assert_refused(&bake(&input, &out, opts), &out, &format!("{opts:?}"));
+    }
+    // Regression: 10^12 points asked of a mesh ran out of memory and was killed without a
+    // word; more than a bake can index is refused at once.
+    let mesh = write("tri.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n");
+    let res = bake(&mesh, &out, &["--points", "1000000000000"]);
+    assert_refused(&res, &out, "10^12 points");
+    assert!(String::from_utf8_lossy(&res.stderr).contains("--points"));
+    // Regression: an output in a missing folder failed only after the whole bake, with
+    // "cannot read" for a write. Now before any work, saying what is wrong.
+    for (what, target) in [
+        (
+            "missing folder",
+            dir.path().join("no-such-folder").join("x.glb"),
+        ),
+        ("a folder", {
+            let folder = dir.path().join("folder.glb");
+            std::fs::create_dir(&folder).unwrap();
+            folder
+        }),
+    ] {
+        let res = bake(&mesh, &target, &[]);
+        let stderr = String::from_utf8_lossy(&res.stderr);
+        assert!(!res.status.success(), "{what}");
+        assert_eq!(stderr.trim_end().lines().count(), 1, "{what}: {stderr}");
+        assert!(
+            stderr.starts_with("aobake: cannot write"),
+            "{what}: {stderr}"
+        );
+        assert_no_repeats(&stderr, what);
     }
     // A failed bake does not replace an existing output either.
     std::fs::write(&out, b"previous").unwrap();

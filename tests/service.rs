@@ -434,6 +434,8 @@ fn bad_requests_get_the_spec_statuses_as_problem_json() {
         "?method=magic",
         "?effects=ao,sparkles",
         "?radius=-1",
+        // Both radii (the CLI refuses the pair; the API took the last one).
+        "?radius=1&radius-scale=2",
         "?value=1.5",
         "?value=-0.1",
         "?colour=red",
@@ -484,6 +486,13 @@ fn bad_requests_get_the_spec_statuses_as_problem_json() {
     bake("", Some(PLY), b"ply\nformat nonsense\n").problem(422);
     bake("", Some("model/gltf-binary"), b"glTF\x02\0\0\0garbage").problem(422);
     bake("", Some(XYZ), b"0 0 0\n1 nan 0\n0 1 0\n").problem(422);
+    // A cloud wider than f32's squared distances: a worker panicked (500) before.
+    bake(
+        "",
+        Some(XYZ),
+        b"-3e38 -3e38 0\n3e38 -3e38 0\n0 3e38 0\n0 0 1\n",
+    )
+    .problem(422);
     bake(
         "",
         Some("model/obj"),

@@ -21,7 +21,13 @@ pub enum SamplingError {
     ZeroArea,
     #[error("--points must be at least 1")]
     NoPoints,
+    #[error("--points {0} is more than the {MAX_SAMPLES} points a bake can index")]
+    TooManyPoints(usize),
 }
+
+/// Most points a mesh is sampled to: point indices are u32 throughout, and u32::MAX marks
+/// "no point" (a CLI request for 10^12 points ran out of memory before this bound).
+pub const MAX_SAMPLES: usize = u32::MAX as usize - 1;
 
 /// Points sampled from a mesh, with interpolated attributes.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,6 +48,9 @@ pub fn sample_mesh(scene: &Scene, count: usize, seed: u64) -> Result<Samples, Sa
     }
     if count == 0 {
         return Err(SamplingError::NoPoints);
+    }
+    if count > MAX_SAMPLES {
+        return Err(SamplingError::TooManyPoints(count));
     }
     let p = &scene.positions;
     // Cumulative areas in f64: a mesh of millions of small triangles would lose the tail of

@@ -36,6 +36,11 @@ pub enum IoError {
         path: String,
         source: std::io::Error,
     },
+    #[error("cannot write {path}: {source}")]
+    Write {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("invalid {format}: {message}")]
     Malformed {
         format: &'static str,
@@ -220,6 +225,29 @@ pub fn write_bytes(asset: &PointAsset<'_>, format: OutputFormat) -> Result<Vec<u
     }
 }
 
+/// Fails early, before any work, when `path` cannot be an output file: its folder is
+/// missing or not a folder, or the path is a folder itself.
+pub fn check_output_path(path: &Path) -> Result<(), IoError> {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let problem = if !dir.is_dir() {
+        Some(format!("no folder {}", dir.display()))
+    } else if path.is_dir() {
+        Some("it is a folder".to_string())
+    } else {
+        None
+    };
+    match problem {
+        Some(p) => Err(IoError::Write {
+            path: path.display().to_string(),
+            source: std::io::Error::new(std::io::ErrorKind::NotFound, p),
+        }),
+        None => Ok(()),
+    }
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same folder, renamed into place:
 /// readers of `path` see the old file or the whole new one, never a part.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
@@ -256,7 +284,7 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), IoError> {
         temps.push(tmp);
         if let Err(source) = result {
             cleanup(&temps);
-            return Err(IoError::File {
+            return Err(IoError::Write {
                 path: path.display().to_string(),
                 source,
             });
@@ -265,7 +293,7 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), IoError> {
     for i in (0..files.len()).rev() {
         if let Err(source) = std::fs::rename(&temps[i], files[i].0) {
             cleanup(&temps[..=i]);
-            return Err(IoError::File {
+            return Err(IoError::Write {
                 path: files[i].0.display().to_string(),
                 source,
             });

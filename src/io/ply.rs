@@ -248,7 +248,7 @@ fn parse_header(bytes: &[u8]) -> Result<(Header, usize), IoError> {
 }
 
 /// ply-rs-bw's messages span lines (and quote the offending input); errors here are one line.
-fn one_line(error: &ParseError) -> String {
+fn one_line(error: &dyn std::fmt::Display) -> String {
     let text = error
         .to_string()
         .lines()
@@ -256,6 +256,12 @@ fn one_line(error: &ParseError) -> String {
         .filter(|l| !l.is_empty())
         .collect::<Vec<_>>()
         .join("; ");
+    // ply-rs-bw ends its messages with its parser's internal state ("; Error: ParseError {
+    // location: .., expected: .. }"), which says nothing the line and its text do not.
+    let text = match text.find("; Error: ") {
+        Some(end) => text[..end].to_string(),
+        None => text,
+    };
     match text.char_indices().nth(240) {
         Some((end, _)) => format!("{}...", &text[..end]),
         None => text,
@@ -578,7 +584,7 @@ impl Face {
         };
         let float = |index: f64| {
             let index = non_negative_integer(index, "vertex index")
-                .map_err(|e| format!("face {f}: {e}"))?;
+                .map_err(|e| format!("face {f}: {}", one_line(&e)))?;
             checked_vertex(f, index, vertex_count)
         };
         macro_rules! each {
@@ -816,7 +822,7 @@ impl Plan<'_> {
         for v in 0..element.count {
             let vertex: Vertex = body
                 .record(element.def)
-                .map_err(|e| format!("vertex {v}: {e}"))?;
+                .map_err(|e| format!("vertex {v}: {}", one_line(&e)))?;
             out.push_vertex(layout, &vertex.0);
         }
         Ok(())
@@ -847,7 +853,7 @@ impl Plan<'_> {
         for f in 0..element.count {
             let face: Face = body
                 .record(element.def)
-                .map_err(|e| format!("face {f}: {e}"))?;
+                .map_err(|e| format!("face {f}: {}", one_line(&e)))?;
             face.polygon(f, vertex_count, &mut polygon)?;
             fan(&polygon, triangles);
         }
@@ -864,7 +870,7 @@ impl Plan<'_> {
         }
         for r in 0..element.count {
             body.record::<Skip>(element.def)
-                .map_err(|e| format!("record {r}: {e}"))?;
+                .map_err(|e| format!("record {r}: {}", one_line(&e)))?;
         }
         Ok(())
     }
