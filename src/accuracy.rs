@@ -82,9 +82,7 @@ pub fn run_setting(
             horizon::horizon_ao(&pyramid, normals, radius, sectors, false, &Silent)?.ao
         }
         Setting::RaycastSplats { rays } => {
-            let knn = spacing::knn_grid(points, ao::raycast::SPLAT_K + 1)?;
-            let radii = ao::raycast::splat_radii(points, &knn);
-            let scene = RayScene::splats(points, normals, &radii);
+            let scene = RayScene::own_splats(points, normals)?;
             ao::raycast::raycast_ao(&scene, points, normals, radius, rays, seed, false, &Silent)?.ao
         }
         Setting::RaycastMesh { rays } => {

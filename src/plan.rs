@@ -923,11 +923,7 @@ fn ray_scene(
 ) -> Result<RayScene, BakeError> {
     Ok(match mesh {
         Some((verts, tris)) => RayScene::triangles(verts, tris)?,
-        None => {
-            let grid = spacing::knn_grid(positions, ao::raycast::SPLAT_K + 1)?;
-            let radii = ao::raycast::splat_radii(positions, &grid);
-            RayScene::splats(positions, normals, &radii)
-        }
+        None => RayScene::own_splats(positions, normals)?,
     })
 }
 

@@ -420,21 +420,15 @@ fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
     let radius = 0.25 * diag;
     let rays = 32;
     let triangles = RayScene::triangles(&verts, &mesh.triangles).unwrap();
-    let knn = spacing::knn_grid(&s.positions, raycast::SPLAT_K + 1).unwrap();
-    let radii = raycast::splat_radii(&s.positions, &knn);
-    let splats = RayScene::splats(&s.positions, &s.normals, &radii);
+    let splats = RayScene::own_splats(&s.positions, &s.normals).unwrap();
     // A floor meeting a wall as splats: the wall's splats beside a floor point are met nearer
     // than a splat radius and count (another sheet), which both kernels must decide alike.
     let corner = aobake::geometry::closed_form::floor_and_wall(1.0, 4000, 3).unwrap();
-    let knn = spacing::knn_grid(&corner.points, raycast::SPLAT_K + 1).unwrap();
-    let corner_radii = raycast::splat_radii(&corner.points, &knn);
-    let corner_splats = RayScene::splats(&corner.points, &corner.normals, &corner_radii);
+    let corner_splats = RayScene::own_splats(&corner.points, &corner.normals).unwrap();
     // A cube seen from outside as splats (AO 1 everywhere): the disks of a face's neighbour
     // stick out past each edge, centred below the point's plane, and count for neither kernel.
     let cube = aobake::geometry::closed_form::cube_outside(1.0, 4000, 3).unwrap();
-    let knn = spacing::knn_grid(&cube.points, raycast::SPLAT_K + 1).unwrap();
-    let cube_radii = raycast::splat_radii(&cube.points, &knn);
-    let cube_splats = RayScene::splats(&cube.points, &cube.normals, &cube_radii);
+    let cube_splats = RayScene::own_splats(&cube.points, &cube.normals).unwrap();
     let shades = true;
     for (label, scene, points, normals, radius, shading) in [
         (

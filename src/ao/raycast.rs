@@ -21,7 +21,7 @@ use rayon::prelude::*;
 use crate::ao::horizon::tangent_basis;
 use crate::ao::AoError;
 use crate::index::bvh4::OriginCut;
-use crate::index::{Bvh, Bvh4, Grid};
+use crate::index::{Bvh, Bvh4, Grid, GridError};
 use crate::progress::Observer;
 
 /// Origin offset along the normal for mesh samples, as a fraction of the scene diagonal.
@@ -178,6 +178,14 @@ impl RayScene {
             diagonal: crate::geometry::diagonal(positions),
             ground: None,
         })
+    }
+
+    /// The points' own splats: a disk per point, sized by [`splat_radii`] from the distance
+    /// to its [`SPLAT_K`]-th nearest neighbour (what a bake of a point cloud traces against).
+    pub fn own_splats(points: &[Vec3], normals: &[Vec3]) -> Result<RayScene, GridError> {
+        let knn = crate::geometry::spacing::knn_grid(points, SPLAT_K + 1)?;
+        let radii = splat_radii(points, &knn);
+        Ok(RayScene::splats(points, normals, &radii))
     }
 
     /// Oriented disks at `points` with unit `normals` and the given radii.
@@ -430,8 +438,8 @@ fn hit_triangle(o: Vec3, d: Vec3, t_max: f32, v0: Vec3, e1: Vec3, e2: Vec3) -> b
 #[inline]
 fn hit_disk(o: Vec3, d: Vec3, ignore: &Ignore, t_max: f32, c: Vec3, m: Vec3, r: f32) -> bool {
     // In a scene of own splats only (`t_min` > 0), a splat whose centre lies below the ray
-    // origin's plane reaches above it only by its overhang (SPLAT_T_MIN): it never counts,
-    // which is known before the intersection.
+    // origin's plane never counts (what lies above the plane is taken to be covered by splats
+    // centred above it, SPLAT_T_MIN), which is known before the intersection.
     let own = ignore.t_min > 0.0;
     if own && (c - o).dot(ignore.normal) <= 0.0 {
         return false;

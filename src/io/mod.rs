@@ -228,23 +228,29 @@ pub fn write_bytes(asset: &PointAsset<'_>, format: OutputFormat) -> Result<Vec<u
 /// Fails early, before any work, when `path` cannot be an output file: its folder is
 /// missing or not a folder, or the path is a folder itself.
 pub fn check_output_path(path: &Path) -> Result<(), IoError> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
+    use std::io::ErrorKind;
+    let dir = output_folder(path);
     let problem = if !dir.is_dir() {
-        Some(format!("no folder {}", dir.display()))
+        Some((ErrorKind::NotFound, format!("no folder {}", dir.display())))
     } else if path.is_dir() {
-        Some("it is a folder".to_string())
+        Some((ErrorKind::IsADirectory, "it is a folder".to_string()))
     } else {
         None
     };
     match problem {
-        Some(p) => Err(IoError::Write {
+        Some((kind, p)) => Err(IoError::Write {
             path: path.display().to_string(),
-            source: std::io::Error::new(std::io::ErrorKind::NotFound, p),
+            source: std::io::Error::new(kind, p),
         }),
         None => Ok(()),
+    }
+}
+
+/// The folder an output file goes to (and its temporary file, [`write_atomic`]).
+fn output_folder(path: &Path) -> &Path {
+    match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
     }
 }
 
@@ -267,10 +273,7 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), IoError> {
         }
     };
     for (path, bytes) in files {
-        let dir = match path.parent() {
-            Some(d) if !d.as_os_str().is_empty() => d,
-            _ => Path::new("."),
-        };
+        let dir = output_folder(path);
         let name = path
             .file_name()
             .and_then(|n| n.to_str())
