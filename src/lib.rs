@@ -13,5 +13,6 @@ pub mod normals;
 pub mod options;
 pub mod plan;
 pub mod progress;
+pub mod sandbox;
 pub mod scene;
 pub mod service;

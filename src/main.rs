@@ -10,8 +10,10 @@ use anyhow::{bail, Context};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use aobake::plan::{self, BakeOptions};
+use aobake::io::DecodeLimits;
+use aobake::plan::{self, BakeOptions, Decoding};
 use aobake::progress::{Observer, Silent};
+use aobake::sandbox::{Decoder, Isolation};
 
 #[derive(Parser)]
 #[command(
@@ -36,6 +38,9 @@ enum Command {
     Bench(BenchCommand),
     /// Serve the HTTP API (jobs, health, metrics, OpenAPI at /openapi.json).
     Serve(ServeArgs),
+    /// Internal: decodes one model under limits for an isolated decoder (src/sandbox).
+    #[command(name = aobake::sandbox::child::COMMAND, hide = true)]
+    DecodeChild(aobake::sandbox::child::ChildArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -87,11 +92,66 @@ struct ServeArgs {
     /// Bearer tokens, one per line (re-read on SIGHUP); required on every /v1 route.
     #[arg(long)]
     auth_tokens: Option<PathBuf>,
+    #[command(flatten)]
+    decode: DecodeArgs,
     #[arg(long, value_enum, default_value = "text")]
     log_format: LogFormat,
     /// Tests only: lets requests name the `test-hook` parameter (a worker panic, a held job).
     #[arg(long, hide = true)]
     test_hooks: bool,
+}
+
+/// Where each model is decoded (docs/service-limits.md).
+#[derive(Args)]
+struct DecodeArgs {
+    /// Memory (bytes) a model's decoder may use, its input included; more fails the job
+    /// with 422 [serve: 1 GiB; bake: three quarters of the machine's memory].
+    #[arg(long)]
+    decode_memory: Option<u64>,
+    /// Seconds of wall-clock and of CPU time a decoder may take [serve: 60; bake: no limit].
+    #[arg(long)]
+    decode_timeout: Option<u64>,
+    /// Decode in this process instead of an isolated child: a hostile model can then abort
+    /// the whole process. For debugging, or where no child process can be started.
+    #[arg(long)]
+    decode_in_process: bool,
+}
+
+impl DecodeArgs {
+    /// The decoder these flags ask for, with `memory` and `timeout` as defaults.
+    fn decoder(&self, memory: u64, timeout: Option<u64>) -> anyhow::Result<Decoder> {
+        if self.decode_in_process {
+            return Ok(Decoder::InProcess);
+        }
+        let program = std::env::current_exe().context("cannot find aobake's own binary")?;
+        let time = self
+            .decode_timeout
+            .or(timeout)
+            .map(std::time::Duration::from_secs);
+        Ok(Decoder::Isolated(Isolation {
+            memory_bytes: self.decode_memory.unwrap_or(memory),
+            cpu_time: time,
+            wall_time: time,
+            ..Isolation::new(program)
+        }))
+    }
+}
+
+/// Three quarters of the machine's memory: the CLI's decode budget, so that a model that
+/// cannot fit fails with a message instead of pushing the machine into swap or the OOM killer.
+fn cli_decode_memory() -> u64 {
+    // SAFETY: sysconf only reads system configuration values.
+    let (pages, size) = unsafe {
+        (
+            libc::sysconf(libc::_SC_PHYS_PAGES),
+            libc::sysconf(libc::_SC_PAGESIZE),
+        )
+    };
+    if pages > 0 && size > 0 {
+        (pages as u64).saturating_mul(size as u64) / 4 * 3
+    } else {
+        8 << 30
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -182,6 +242,8 @@ struct BakeArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    #[command(flatten)]
+    decode: DecodeArgs,
 }
 
 #[derive(Subcommand)]
@@ -285,6 +347,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Serve(args) => run_serve(args),
         Command::Bake(args) => run_bake(*args),
+        Command::DecodeChild(args) => return aobake::sandbox::child::run(args),
         Command::Bench(BenchCommand::PaperTable {
             model,
             sizes,
@@ -358,6 +421,7 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
         shutdown_grace: Duration::from_secs(args.shutdown_grace),
         auth_tokens: args.auth_tokens,
         test_hooks: args.test_hooks,
+        decoder: args.decode.decoder(1 << 30, Some(60))?,
     };
     aobake::service::run(config)?;
     Ok(())
@@ -461,7 +525,16 @@ fn run_bake(args: BakeArgs) -> anyhow::Result<()> {
         Some(b) => b,
         None => &Silent,
     };
-    let report = pool.install(|| plan::bake_file(&args.input, &args.output, &opts, observer));
+    let memory = args.decode.decode_memory.unwrap_or_else(cli_decode_memory);
+    let decoding = Decoding {
+        decoder: args.decode.decoder(memory, None)?,
+        limits: DecodeLimits {
+            max_points: usize::MAX,
+            max_bytes: usize::try_from(memory).unwrap_or(usize::MAX),
+        },
+    };
+    let report =
+        pool.install(|| plan::bake_file(&args.input, &args.output, &opts, &decoding, observer));
     if let Some(b) = &bar {
         b.0.finish_and_clear();
     }
@@ -511,7 +584,7 @@ fn bench_paper_table(
         let mut used = String::new();
         for _ in 0..runs.max(1) {
             let start = Instant::now();
-            let report = plan::bake_file(&input, &output, &opts, &Silent)?;
+            let report = plan::bake_file(&input, &output, &opts, &Decoding::in_process(), &Silent)?;
             let whole = start.elapsed().as_secs_f64();
             used = report.device.clone();
             let s = |name| report.seconds(name).unwrap_or(0.0);

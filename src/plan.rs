@@ -17,10 +17,11 @@ use crate::effects;
 use crate::geometry::{sampling, spacing};
 use crate::gpu;
 use crate::index::{Grid, GridError, Pyramid};
-use crate::io::{self, IoError, PointAsset};
+use crate::io::{self, DecodeLimits, IoError, PointAsset};
 use crate::normals::{self, orient::orient_normals, NormalsMode};
 use crate::options::{DeviceChoice, Effects, UpAxis};
 use crate::progress::Observer;
+use crate::sandbox::{DecodeError, DecodeJob, Decoder, Input};
 use crate::scene::Scene;
 
 /// Default multiple of the median spacing for the paper's neighbourhood radius.
@@ -44,6 +45,9 @@ pub enum BakeError {
     Grid(#[from] GridError),
     #[error("{0}")]
     Ao(#[from] AoError),
+    /// The isolated decoder refused the model, hit a limit or crashed.
+    #[error(transparent)]
+    Decode(DecodeError),
     #[error("invalid option: {0}")]
     BadOption(String),
     /// The input (or the sample count asked of a mesh) exceeds the caller's point limit.
@@ -1006,85 +1010,93 @@ fn bent_normals_of(
     }
 }
 
-/// Decodes `bytes`, bakes them and encodes the asset: the whole job of the CLI and of the
-/// service, with the report of every stage (`decode` to `encode`). `base_dir` resolves external
-/// buffers of a `.gltf` (the service passes `None`: a request holds one file).
+/// How the decode stage runs: in this process or in an isolated child ([`Decoder`]), within
+/// which limits. The service isolates every job; the CLI isolates unless told not to.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Decoding {
+    pub decoder: Decoder,
+    pub limits: DecodeLimits,
+}
+
+impl Decoding {
+    /// In this process, without limits: for embedding and benchmarks of the bake itself.
+    pub fn in_process() -> Decoding {
+        Decoding {
+            decoder: Decoder::InProcess,
+            limits: DecodeLimits::UNLIMITED,
+        }
+    }
+}
+
+/// Decodes `bytes`, bakes them and encodes the asset: the whole job of the service, with the
+/// report of every stage (`decode` to `encode`). `base_dir` resolves external buffers of a
+/// `.gltf` (the service passes `None`: a request holds one file). A job of more points than
+/// `decoding.limits` allows (the input's, or the samples asked of a mesh) is refused right after
+/// decoding, before any per-point stage allocates.
 pub fn bake_bytes(
     bytes: &[u8],
     in_format: io::InputFormat,
     base_dir: Option<&Path>,
     out_format: io::OutputFormat,
     opts: &BakeOptions,
+    decoding: &Decoding,
     observer: &dyn Observer,
 ) -> Result<(Vec<u8>, Report), BakeError> {
-    bake_bytes_limited(
-        bytes,
-        in_format,
+    let job = DecodeJob {
+        input: Input::Bytes(bytes),
+        format: in_format,
         base_dir,
-        out_format,
-        opts,
-        usize::MAX,
-        observer,
-    )
+        limits: decoding.limits,
+    };
+    bake_and_encode(&job, &decoding.decoder, opts, observer, |asset| {
+        let out = io::write_bytes(asset, out_format)?;
+        let len = out.len();
+        Ok((out, len))
+    })
 }
 
-/// [`bake_bytes`] that refuses, right after decoding, a job of more than `max_points` points
-/// (the input's points, or the samples asked of a mesh) with [`BakeError::TooManyPoints`]: the
-/// service bounds a worker's memory this way before any per-point stage allocates.
-pub fn bake_bytes_limited(
-    bytes: &[u8],
-    in_format: io::InputFormat,
-    base_dir: Option<&Path>,
-    out_format: io::OutputFormat,
+/// The decode stage: the scene, and the stage's details.
+fn decode_stage(
+    job: &DecodeJob<'_>,
+    decoder: &Decoder,
     opts: &BakeOptions,
-    max_points: usize,
     observer: &dyn Observer,
-) -> Result<(Vec<u8>, Report), BakeError> {
-    bake_and_encode(
-        bytes,
-        in_format,
-        base_dir,
-        opts,
-        max_points,
-        observer,
-        |asset| {
-            let out = io::write_bytes(asset, out_format)?;
-            let len = out.len();
-            Ok((out, len))
-        },
-    )
-}
-
-/// Decodes, bakes and hands the asset to `encode`, which returns what it made and its size in
-/// bytes (for the report's `encode` stage).
-fn bake_and_encode<T>(
-    bytes: &[u8],
-    in_format: io::InputFormat,
-    base_dir: Option<&Path>,
-    opts: &BakeOptions,
-    max_points: usize,
-    observer: &dyn Observer,
-    encode: impl FnOnce(&PointAsset<'_>) -> Result<(T, usize), IoError>,
-) -> Result<(T, Report), BakeError> {
-    opts.validate()?;
-    let mut report = Report::new(opts);
-    let scene = run_stage(&mut report, StageName::Decode, observer, |d| {
-        let s = io::read_bytes(bytes, in_format, base_dir)?;
+    report: &mut Report,
+) -> Result<Scene, BakeError> {
+    run_stage(report, StageName::Decode, observer, |d| {
+        let s = decoder.decode(job, observer).map_err(|e| match e {
+            DecodeError::Io(e) => BakeError::Io(e),
+            DecodeError::Cancelled => BakeError::Ao(AoError::Cancelled),
+            e => BakeError::Decode(e),
+        })?;
         let points = if s.is_mesh() {
             opts.points.unwrap_or(DEFAULT_MESH_POINTS)
         } else {
             s.len()
         };
-        if points > max_points {
-            return Err(BakeError::TooManyPoints {
-                points,
-                limit: max_points,
-            });
+        let limit = job.limits.max_points;
+        if points > limit {
+            return Err(BakeError::TooManyPoints { points, limit });
         }
+        d.insert("isolated".into(), decoder.is_isolated().into());
         d.insert("vertices".into(), s.len().into());
         d.insert("triangles".into(), s.triangles.len().into());
         Ok(s)
-    })?;
+    })
+}
+
+/// Decodes, bakes and hands the asset to `encode`, which returns what it made and its size in
+/// bytes (for the report's `encode` stage).
+fn bake_and_encode<T>(
+    job: &DecodeJob<'_>,
+    decoder: &Decoder,
+    opts: &BakeOptions,
+    observer: &dyn Observer,
+    encode: impl FnOnce(&PointAsset<'_>) -> Result<(T, usize), IoError>,
+) -> Result<(T, Report), BakeError> {
+    opts.validate()?;
+    let mut report = Report::new(opts);
+    let scene = decode_stage(job, decoder, opts, observer, &mut report)?;
     let baked = bake_into(scene, opts, observer, &mut report)?;
     let mut report = baked.report.clone();
     observer.stage(StageName::Encode.as_str());
@@ -1110,25 +1122,27 @@ fn bake_and_encode<T>(
 }
 
 /// Reads `input`, bakes it and writes `output` atomically (a temporary file renamed into
-/// place, so a failed bake leaves no partial file). The encode stage's time includes the write.
-/// A `.gltf` output is JSON with its buffer in a separate `.bin` beside it (same stem), both
-/// written in full before either is renamed into place.
+/// place, so a failed bake leaves no partial file). The decode stage's time includes the read,
+/// the encode stage's the write. A `.gltf` output is JSON with its buffer in a separate `.bin`
+/// beside it (same stem), both written in full before either is renamed into place.
 pub fn bake_file(
     input: &Path,
     output: &Path,
     opts: &BakeOptions,
+    decoding: &Decoding,
     observer: &dyn Observer,
 ) -> Result<Report, BakeError> {
     opts.validate()?;
     let out_format = io::OutputFormat::from_path(output)?;
     let in_format = io::InputFormat::from_path(input)?;
     io::check_output_path(output)?;
-    let start = Instant::now();
-    let bytes = std::fs::read(input).map_err(|source| IoError::File {
-        path: input.display().to_string(),
-        source,
-    })?;
-    let read_seconds = start.elapsed().as_secs_f64();
+    let job = DecodeJob {
+        input: Input::File(input),
+        format: in_format,
+        base_dir: input.parent(),
+        limits: decoding.limits,
+    };
+    let decoder = &decoding.decoder;
     let start;
     let mut report;
     if out_format == io::OutputFormat::Gltf {
@@ -1139,41 +1153,26 @@ pub fn bake_file(
             .unwrap_or("asset");
         let bin_name = format!("{stem}.bin");
         let bin_path = output.with_file_name(&bin_name);
-        let ((json, bin), r) = bake_and_encode(
-            &bytes,
-            in_format,
-            input.parent(),
-            opts,
-            usize::MAX,
-            observer,
-            |asset| {
-                let (json, bin) = io::gltf_out::write_gltf_external(asset, &bin_name)?;
-                let len = json.len() + bin.len();
-                Ok(((json, bin), len))
-            },
-        )?;
+        let ((json, bin), r) = bake_and_encode(&job, decoder, opts, observer, |asset| {
+            let (json, bin) = io::gltf_out::write_gltf_external(asset, &bin_name)?;
+            let len = json.len() + bin.len();
+            Ok(((json, bin), len))
+        })?;
         report = r;
         start = Instant::now();
         io::write_atomic_all(&[(output, &json), (&bin_path, &bin)])?;
     } else {
-        let (out, r) = bake_bytes(
-            &bytes,
-            in_format,
-            input.parent(),
-            out_format,
-            opts,
-            observer,
-        )?;
+        let (out, r) = bake_and_encode(&job, decoder, opts, observer, |asset| {
+            let out = io::write_bytes(asset, out_format)?;
+            let len = out.len();
+            Ok((out, len))
+        })?;
         report = r;
         start = Instant::now();
         io::write_atomic(output, &out)?;
     }
-    let write_seconds = start.elapsed().as_secs_f64();
-    if let Some(decode) = report.stages.first_mut() {
-        decode.seconds += read_seconds;
-    }
     if let Some(encode) = report.stages.last_mut() {
-        encode.seconds += write_seconds;
+        encode.seconds += start.elapsed().as_secs_f64();
     }
     Ok(report)
 }

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use aobake::sandbox::{Decoder, Isolation};
 use aobake::service::pool::GpuWorkers;
 use aobake::service::{Server, ServiceConfig};
 use common::{glb, validator};
@@ -22,6 +23,8 @@ fn config() -> ServiceConfig {
         test_hooks: true,
         // The same pool whatever GPUs the machine has; the GPU workers have their own tests.
         gpu_workers: GpuWorkers::None,
+        // Every model decoded the way `aobake serve` decodes it: in a child of the real binary.
+        decoder: Decoder::Isolated(Isolation::new(env!("CARGO_BIN_EXE_aobake"))),
         ..ServiceConfig::default()
     }
 }

@@ -56,6 +56,16 @@ pub enum IoError {
     Las(#[from] las::LasError),
     #[error(transparent)]
     E57(#[from] e57::E57Error),
+    /// The model holds (or its header declares) more points than the caller allows.
+    #[error("the model has {points} points, more than the limit of {limit}")]
+    TooManyPoints { points: u64, limit: u64 },
+    /// Decoding would need more memory than the caller's budget.
+    #[error("decoding {what} needs about {bytes} bytes, more than the budget of {limit}")]
+    OverBudget {
+        what: String,
+        bytes: u64,
+        limit: u64,
+    },
 }
 
 impl IoError {
@@ -86,6 +96,43 @@ pub enum InputFormat {
 }
 
 impl InputFormat {
+    /// Every format, for names and tests.
+    pub const ALL: [InputFormat; 11] = [
+        InputFormat::Glb,
+        InputFormat::Gltf,
+        InputFormat::Ply,
+        InputFormat::Obj,
+        InputFormat::Xyz,
+        InputFormat::Usd,
+        InputFormat::Usda,
+        InputFormat::Usdc,
+        InputFormat::Usdz,
+        InputFormat::Las,
+        InputFormat::E57,
+    ];
+
+    /// The format's name: its usual extension (`las` covers LAZ).
+    pub fn name(self) -> &'static str {
+        match self {
+            InputFormat::Glb => "glb",
+            InputFormat::Gltf => "gltf",
+            InputFormat::Ply => "ply",
+            InputFormat::Obj => "obj",
+            InputFormat::Xyz => "xyz",
+            InputFormat::Usd => "usd",
+            InputFormat::Usda => "usda",
+            InputFormat::Usdc => "usdc",
+            InputFormat::Usdz => "usdz",
+            InputFormat::Las => "las",
+            InputFormat::E57 => "e57",
+        }
+    }
+
+    /// The format of [`InputFormat::name`].
+    pub fn from_name(name: &str) -> Option<InputFormat> {
+        InputFormat::ALL.into_iter().find(|f| f.name() == name)
+    }
+
     /// The format named by a file extension (case-insensitive).
     pub fn from_path(path: &Path) -> Result<InputFormat, IoError> {
         let ext = extension(path);
@@ -164,6 +211,47 @@ fn extension(path: &Path) -> String {
         .and_then(|e| e.to_str())
         .unwrap_or("")
         .to_ascii_lowercase()
+}
+
+/// What a decode may take: points, and bytes of memory (estimated from the headers before the
+/// data is decoded).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DecodeLimits {
+    pub max_points: usize,
+    pub max_bytes: usize,
+}
+
+impl DecodeLimits {
+    pub const UNLIMITED: DecodeLimits = DecodeLimits {
+        max_points: usize::MAX,
+        max_bytes: usize::MAX,
+    };
+}
+
+impl Default for DecodeLimits {
+    fn default() -> Self {
+        DecodeLimits {
+            max_points: 5_000_000,
+            max_bytes: 2 << 30,
+        }
+    }
+}
+
+/// [`read_bytes`] within `limits`.
+pub fn read_bytes_limited(
+    bytes: &[u8],
+    format: InputFormat,
+    base_dir: Option<&Path>,
+    limits: &DecodeLimits,
+) -> Result<Scene, IoError> {
+    let scene = read_bytes(bytes, format, base_dir)?;
+    if scene.len() > limits.max_points {
+        return Err(IoError::TooManyPoints {
+            points: scene.len() as u64,
+            limit: limits.max_points as u64,
+        });
+    }
+    Ok(scene)
 }
 
 /// Decodes a model held in memory. `base_dir` resolves external buffers of a `.gltf`.

@@ -15,6 +15,7 @@ pub const QUEUE_DEPTH: &str = "aobake_queue_depth";
 pub const POINTS_TOTAL: &str = "aobake_points_total";
 pub const WORKERS: &str = "aobake_workers";
 pub const GPU_FALLBACKS: &str = "aobake_gpu_fallbacks_total";
+pub const DECODE_FAILURES: &str = "aobake_decode_failures_total";
 
 /// Explicit buckets (seconds): from a 10k-point bake (a few ms) to a multi-million-point one.
 const DURATION_BUCKETS: &[f64] = &[
@@ -88,6 +89,13 @@ impl Metrics {
              a validation error) or could not be opened"
                 .into(),
         );
+        recorder.describe_counter(
+            DECODE_FAILURES.into(),
+            None,
+            "Models the decoder refused or failed on, by input format and reason (invalid, \
+             too_large, memory, cpu_time, wall_time, stack, crashed, spawn)"
+                .into(),
+        );
         let m = Metrics { recorder, handle };
         // Every outcome from the start, so a dashboard sees zeros rather than no series.
         for o in [
@@ -144,6 +152,18 @@ impl Metrics {
             vec![Label::new("device", device.to_string())],
         )
         .increment(n);
+    }
+
+    /// A decode of a `format` model failed for `reason` ([`crate::sandbox::DecodeError::reason`]).
+    pub fn decode_failure(&self, format: &str, reason: &str) {
+        self.counter(
+            DECODE_FAILURES,
+            vec![
+                Label::new("format", format.to_string()),
+                Label::new("reason", reason.to_string()),
+            ],
+        )
+        .increment(1);
     }
 
     pub fn set_workers(&self, device: &str, n: usize) {

@@ -37,6 +37,9 @@ use self::auth::{Auth, AuthError};
 use self::jobs::JobStore;
 use self::metrics::{Metrics, MetricsError};
 use self::pool::{Pool, PoolConfig};
+use crate::io::DecodeLimits;
+use crate::plan::Decoding;
+use crate::sandbox::Decoder;
 
 /// Everything `aobake serve` can be told.
 #[derive(Debug, Clone)]
@@ -52,6 +55,9 @@ pub struct ServiceConfig {
     pub max_body: usize,
     /// Most points of one job (input points, or samples of a mesh); more is a 413.
     pub max_points: usize,
+    /// How models are decoded: `aobake serve` isolates each in a child process with limits
+    /// ([`Decoder::Isolated`]); the default, for embedding, decodes in this process.
+    pub decoder: Decoder,
     /// Most bytes of inputs of queued and running jobs together; more is a 429.
     pub max_queued_bytes: usize,
     /// Most bytes of finished jobs' results kept; past it the oldest go before their TTL.
@@ -76,6 +82,7 @@ impl Default for ServiceConfig {
             queue_capacity: 64,
             max_body: 64 << 20,
             max_points: 5_000_000,
+            decoder: Decoder::InProcess,
             max_queued_bytes: 512 << 20,
             max_result_bytes: 1 << 30,
             result_ttl: Duration::from_secs(600),
@@ -215,7 +222,16 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
             workers,
             queue_capacity: config.queue_capacity,
             max_queued_bytes: config.max_queued_bytes,
-            max_points: config.max_points,
+            decoding: Decoding {
+                decoder: config.decoder.clone(),
+                limits: DecodeLimits {
+                    max_points: config.max_points,
+                    max_bytes: match &config.decoder {
+                        Decoder::Isolated(iso) => iso.memory_bytes as usize,
+                        Decoder::InProcess => DecodeLimits::default().max_bytes,
+                    },
+                },
+            },
         },
         metrics.clone(),
     );

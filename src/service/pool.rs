@@ -25,6 +25,7 @@ use crate::ao::AoError;
 use crate::gpu::{self, AdapterSummary, GpuAccess};
 use crate::options::DeviceChoice;
 use crate::plan::{self, BakeError, BakeOptions};
+use crate::sandbox::DecodeError;
 
 /// What a worker computes on.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -136,7 +137,9 @@ pub struct PoolConfig {
     pub workers: Vec<WorkerSpec>,
     pub queue_capacity: usize,
     pub max_queued_bytes: usize,
-    pub max_points: usize,
+    /// How each job's model is decoded (isolated in a child, in production) and within which
+    /// limits (the point limit among them).
+    pub decoding: plan::Decoding,
 }
 
 /// A device in `/readyz`.
@@ -505,14 +508,14 @@ impl Inner {
             ..spec.options.clone()
         };
         let result = pool.install(|| {
-            plan::bake_bytes_limited(
+            plan::bake_bytes(
                 &input,
                 spec.input_format,
                 // A request is one file: external buffers of a .gltf are refused.
                 None,
                 spec.output_format,
                 &options,
-                self.config.max_points,
+                &self.config.decoding,
                 &observer,
             )
         });
@@ -543,7 +546,19 @@ impl Inner {
                 let stopping = lock(&self.state).stopping;
                 Outcome::Cancelled(stopping.then_some(ApiError::ShuttingDown))
             }
-            Err(e) => Outcome::Failed(ApiError::from(e)),
+            Err(e) => {
+                if let Some(reason) = decode_failure(&e) {
+                    self.metrics
+                        .decode_failure(spec.input_format.name(), reason);
+                }
+                if let BakeError::Decode(
+                    d @ (DecodeError::Crashed(_) | DecodeError::Spawn { .. }),
+                ) = &e
+                {
+                    tracing::error!(job = %job.id, error = %d, "the decoder failed; the job fails, the worker goes on");
+                }
+                Outcome::Failed(ApiError::from(e))
+            }
         };
         // The slot and bytes first: whoever the outcome wakes sees the pool without this job.
         self.job_done(job, Some(seconds));
@@ -558,6 +573,16 @@ impl Inner {
         if let Some(status) = job.finish(outcome) {
             tracing::info!(job = %job.id, status = status.as_str(), seconds, device = %device.name(), "job finished");
         }
+    }
+}
+
+/// The `reason` of a failed decode, when the bake failed there.
+fn decode_failure(e: &BakeError) -> Option<&'static str> {
+    match e {
+        BakeError::Decode(d) => Some(d.reason()),
+        BakeError::Io(io) => Some(DecodeError::reason_of(io)),
+        BakeError::TooManyPoints { .. } => Some("too_large"),
+        _ => None,
     }
 }
 

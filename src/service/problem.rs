@@ -10,6 +10,7 @@ use utoipa::ToSchema;
 use crate::ao::AoError;
 use crate::io::IoError;
 use crate::plan::BakeError;
+use crate::sandbox::{refusal_class, DecodeError, RefusalClass};
 
 /// The media type of every error body.
 pub const PROBLEM_JSON: &str = "application/problem+json";
@@ -130,9 +131,28 @@ impl From<BakeError> for ApiError {
             // cancelled job means, this is the fallback.
             BakeError::Ao(AoError::Cancelled) => ApiError::ShuttingDown,
             // Decoding, sampling and indexing fail only on what the model holds.
-            BakeError::Io(_) | BakeError::Sampling(_) | BakeError::Grid(_) => {
-                ApiError::Unprocessable(detail)
-            }
+            BakeError::Io(ref io) => match refusal_class(io) {
+                RefusalClass::TooLarge => ApiError::TooLarge(detail),
+                RefusalClass::Invalid => ApiError::Unprocessable(detail),
+            },
+            BakeError::Sampling(_) | BakeError::Grid(_) => ApiError::Unprocessable(detail),
+            BakeError::Decode(ref d) => match d {
+                DecodeError::Io(_)
+                | DecodeError::Refused {
+                    class: RefusalClass::Invalid,
+                    ..
+                } => ApiError::Unprocessable(detail),
+                DecodeError::Refused {
+                    class: RefusalClass::TooLarge,
+                    ..
+                } => ApiError::TooLarge(detail),
+                // A model that needs more than the limits is the client's to fix (a smaller
+                // model, or another service): 422 saying which limit.
+                DecodeError::Limit(_) => ApiError::Unprocessable(detail),
+                DecodeError::Cancelled => ApiError::ShuttingDown,
+                // A reader that crashed, or a decoder that cannot start, is ours.
+                DecodeError::Crashed(_) | DecodeError::Spawn { .. } => ApiError::Internal(detail),
+            },
         }
     }
 }

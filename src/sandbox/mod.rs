@@ -1,0 +1,356 @@
+//! Decoding untrusted bytes where a crash or a runaway cannot take the caller down.
+//!
+//! A reader that meets a hostile model can abort the process (an allocation of 64 GiB), overflow
+//! its stack (nesting 2 000 deep) or run without end; none of those can be caught inside the
+//! process, and in the service that process holds every other job. [`Decoder::Isolated`]
+//! therefore decodes in a child process of aobake's own binary (the hidden `decode-child`
+//! command, [`child`]), which limits itself before it reads a byte: address space, CPU time,
+//! open files, no core dumps, no files written; the reader runs on a thread with a known stack.
+//! The parent adds a wall-clock limit and the job's cancel flag, and reads back the scene in
+//! the checked layout of [`wire`]. Whatever the child does, the parent gets a [`DecodeError`]
+//! that says which limit was exceeded, or that the decoder crashed, and carries on.
+//!
+//! [`Decoder::InProcess`] runs the same readers in the calling process: for embedding, tests,
+//! and machines where spawning is not possible.
+
+pub mod child;
+pub mod wire;
+
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::Duration;
+
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+use crate::io::{self, DecodeLimits, InputFormat, IoError};
+use crate::progress::Observer;
+use crate::scene::Scene;
+
+pub use wire::RefusalClass;
+
+/// Stderr kept from a child, enough for the runtime's last words.
+const STDERR_KEPT: u64 = 16 << 10;
+/// How often a waiting parent looks at the cancel flag.
+const CANCEL_POLL: Duration = Duration::from_millis(25);
+/// Address space a child needs beside the decode budget and the decode thread's stack: the
+/// mapped binary and libraries, the main thread's stack, the allocator. A child decoding the
+/// 3 400-vertex bunny runs in 96 MiB with a 64 MiB decode stack and fails at 64 MiB (measured);
+/// this is twice that margin.
+pub const BASE_ADDRESS_SPACE: u64 = 64 << 20;
+
+/// Where and how decoding runs.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Decoder {
+    /// In the calling process: no protection against aborts, stack overflows or runaways.
+    InProcess,
+    /// In a child process with limits.
+    Isolated(Isolation),
+}
+
+/// The limits of an isolated decoder.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Isolation {
+    /// aobake's own binary (it has the hidden `decode-child` command).
+    pub program: PathBuf,
+    /// Address space of the child beyond [`BASE_ADDRESS_SPACE`]: what decoding may allocate.
+    pub memory_bytes: u64,
+    /// CPU time of the child; `None`: unlimited.
+    pub cpu_time: Option<Duration>,
+    /// Wall-clock time the parent waits before it kills the child; `None`: unlimited.
+    pub wall_time: Option<Duration>,
+    /// Stack of the thread that runs the reader.
+    pub stack_bytes: usize,
+    /// Open files of the child (its stdin, stdout and stderr, the input file, a glTF's
+    /// external buffers).
+    pub open_files: u64,
+}
+
+impl Isolation {
+    /// Limits for `program` with the service's defaults: 1 GiB, 60 s of CPU and of wall time,
+    /// a 64 MiB stack, 32 open files.
+    pub fn new(program: impl Into<PathBuf>) -> Isolation {
+        Isolation {
+            program: program.into(),
+            memory_bytes: 1 << 30,
+            cpu_time: Some(Duration::from_secs(60)),
+            wall_time: Some(Duration::from_secs(60)),
+            stack_bytes: 64 << 20,
+            open_files: 32,
+        }
+    }
+}
+
+/// What to decode.
+#[derive(Debug, Clone, Copy)]
+pub enum Input<'a> {
+    /// Bytes held in memory (an upload); an isolated child gets them on its stdin.
+    Bytes(&'a [u8]),
+    /// A file, read by whoever decodes (an isolated child opens it itself, so the parent never
+    /// holds the raw bytes).
+    File(&'a Path),
+}
+
+/// One decode.
+#[derive(Debug, Clone, Copy)]
+pub struct DecodeJob<'a> {
+    pub input: Input<'a>,
+    pub format: InputFormat,
+    /// Resolves a `.gltf`'s external buffers; `None` refuses them (an upload is one file).
+    pub base_dir: Option<&'a Path>,
+    pub limits: DecodeLimits,
+}
+
+/// A limit an isolated decoder ran into.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Limit {
+    Memory(u64),
+    CpuTime(Duration),
+    WallTime(Duration),
+    Stack(usize),
+}
+
+impl std::fmt::Display for Limit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Limit::Memory(b) => write!(f, "memory limit of {} MiB", b >> 20),
+            Limit::CpuTime(t) => write!(f, "CPU time limit of {} s", t.as_secs_f64()),
+            Limit::WallTime(t) => write!(f, "time limit of {} s", t.as_secs_f64()),
+            Limit::Stack(b) => write!(
+                f,
+                "stack limit of {} MiB (the model nests too deep)",
+                b >> 20
+            ),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DecodeError {
+    /// The reader refused the model (in this process).
+    #[error(transparent)]
+    Io(#[from] IoError),
+    /// The reader refused the model (in the child).
+    #[error("{message}")]
+    Refused {
+        class: RefusalClass,
+        message: String,
+    },
+    #[error("decoding the model exceeded the {0}")]
+    Limit(Limit),
+    /// The child died another way: a bug in a reader, not a fault of the client's.
+    #[error("the decoder crashed ({0})")]
+    Crashed(String),
+    #[error("cannot run the decoder {program}: {source}")]
+    Spawn {
+        program: String,
+        source: std::io::Error,
+    },
+    #[error("cancelled")]
+    Cancelled,
+}
+
+impl DecodeError {
+    /// The `reason` label of `aobake_decode_failures_total`.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            DecodeError::Io(e) => DecodeError::reason_of(e),
+            DecodeError::Refused { class, .. } => match class {
+                RefusalClass::Invalid => "invalid",
+                RefusalClass::TooLarge => "too_large",
+            },
+            DecodeError::Limit(Limit::Memory(_)) => "memory",
+            DecodeError::Limit(Limit::CpuTime(_)) => "cpu_time",
+            DecodeError::Limit(Limit::WallTime(_)) => "wall_time",
+            DecodeError::Limit(Limit::Stack(_)) => "stack",
+            DecodeError::Crashed(_) => "crashed",
+            DecodeError::Spawn { .. } => "spawn",
+            DecodeError::Cancelled => "cancelled",
+        }
+    }
+}
+
+impl DecodeError {
+    /// The `reason` of a reader's own error.
+    pub fn reason_of(e: &IoError) -> &'static str {
+        match refusal_class(e) {
+            RefusalClass::Invalid => "invalid",
+            RefusalClass::TooLarge => "too_large",
+        }
+    }
+}
+
+/// How the API classes a reader's error: over a limit its headers showed, or unreadable.
+pub fn refusal_class(e: &IoError) -> RefusalClass {
+    match e {
+        IoError::TooManyPoints { .. } | IoError::OverBudget { .. } => RefusalClass::TooLarge,
+        _ => RefusalClass::Invalid,
+    }
+}
+
+impl Decoder {
+    /// Decodes `job`, stopping early (with [`DecodeError::Cancelled`]) when the observer asks.
+    pub fn decode(
+        &self,
+        job: &DecodeJob<'_>,
+        observer: &dyn Observer,
+    ) -> Result<Scene, DecodeError> {
+        match self {
+            Decoder::InProcess => Ok(decode_here(job)?),
+            Decoder::Isolated(iso) => decode_isolated(iso, job, observer),
+        }
+    }
+
+    pub fn is_isolated(&self) -> bool {
+        matches!(self, Decoder::Isolated(_))
+    }
+}
+
+/// The readers, in this process.
+pub(crate) fn decode_here(job: &DecodeJob<'_>) -> Result<Scene, IoError> {
+    match job.input {
+        Input::Bytes(bytes) => io::read_bytes_limited(bytes, job.format, job.base_dir, &job.limits),
+        Input::File(path) => {
+            let bytes = std::fs::read(path).map_err(|source| IoError::File {
+                path: path.display().to_string(),
+                source,
+            })?;
+            io::read_bytes_limited(&bytes, job.format, job.base_dir, &job.limits)
+        }
+    }
+}
+
+fn decode_isolated(
+    iso: &Isolation,
+    job: &DecodeJob<'_>,
+    observer: &dyn Observer,
+) -> Result<Scene, DecodeError> {
+    // The bake runs on a plain thread (a CLI thread or a service worker): a small runtime of
+    // its own drives the child's pipes, its clock and its reaping.
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_io()
+        .enable_time()
+        .build()
+        .map_err(|source| DecodeError::Spawn {
+            program: iso.program.display().to_string(),
+            source,
+        })?;
+    runtime.block_on(run_child(iso, job, observer))
+}
+
+async fn run_child(
+    iso: &Isolation,
+    job: &DecodeJob<'_>,
+    observer: &dyn Observer,
+) -> Result<Scene, DecodeError> {
+    let args = child::ChildArgs::for_job(iso, job);
+    let mut cmd = tokio::process::Command::new(&iso.program);
+    cmd.arg(child::COMMAND)
+        .args(args.to_args())
+        .env_clear()
+        .stdin(match job.input {
+            Input::Bytes(_) => Stdio::piped(),
+            Input::File(_) => Stdio::null(),
+        })
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true);
+    let spawn_error = |source| DecodeError::Spawn {
+        program: iso.program.display().to_string(),
+        source,
+    };
+    let mut proc = cmd.spawn().map_err(spawn_error)?;
+    let (Some(stdout), Some(stderr)) = (proc.stdout.take(), proc.stderr.take()) else {
+        return Err(DecodeError::Crashed("no pipes to the decoder".into()));
+    };
+    let stdin = proc.stdin.take();
+    // The answer holds at most the decoded scene, which the budget bounds.
+    let answer_limit = iso.memory_bytes.saturating_add(1 << 20);
+    let feed = async {
+        if let (Some(mut stdin), Input::Bytes(bytes)) = (stdin, job.input) {
+            // A child that stops reading (it died, or refused early) closes the pipe: not an
+            // error of ours, its exit status says what happened.
+            let _ = stdin.write_all(bytes).await;
+        }
+    };
+    let read_answer = async {
+        let mut out: Vec<u8> = Vec::new();
+        let r = stdout.take(answer_limit + 1).read_to_end(&mut out).await;
+        r.map(|_| out)
+    };
+    let read_stderr = async {
+        let mut err: Vec<u8> = Vec::new();
+        let _ = stderr.take(STDERR_KEPT).read_to_end(&mut err).await;
+        err
+    };
+    let exchange = async {
+        let ((), answer, err) = tokio::join!(feed, read_answer, read_stderr);
+        let status = proc.wait().await;
+        (answer, err, status)
+    };
+    let cancelled = async {
+        let mut tick = tokio::time::interval(CANCEL_POLL);
+        loop {
+            tick.tick().await;
+            if observer.cancelled() {
+                return;
+            }
+        }
+    };
+    let timeout = async {
+        match iso.wall_time {
+            Some(t) => tokio::time::sleep(t).await,
+            None => std::future::pending().await,
+        }
+    };
+    // Leaving this function drops the child, which kills it (kill_on_drop) and lets the
+    // runtime reap it.
+    let (answer, err, status) = tokio::select! {
+        done = exchange => done,
+        () = cancelled => return Err(DecodeError::Cancelled),
+        () = timeout => return Err(DecodeError::Limit(Limit::WallTime(iso.wall_time.unwrap_or_default()))),
+    };
+    let status = status.map_err(spawn_error)?;
+    let err = String::from_utf8_lossy(&err);
+    if !status.success() {
+        return Err(classify_death(iso, status, &err));
+    }
+    let answer = answer.map_err(spawn_error)?;
+    if answer.len() as u64 > answer_limit {
+        return Err(DecodeError::Limit(Limit::Memory(iso.memory_bytes)));
+    }
+    match wire::decode(&answer) {
+        Ok(wire::Answer::Scene(scene)) => Ok(scene),
+        Ok(wire::Answer::Refused { class, message }) => {
+            Err(DecodeError::Refused { class, message })
+        }
+        Err(e) => Err(DecodeError::Crashed(e.to_string())),
+    }
+}
+
+/// Why a child that did not answer died: a limit it hit, told by its signal or by the Rust
+/// runtime's last words on stderr, or a crash.
+fn classify_death(iso: &Isolation, status: std::process::ExitStatus, stderr: &str) -> DecodeError {
+    use std::os::unix::process::ExitStatusExt;
+    let signal = status.signal();
+    if stderr.contains("memory allocation of") || stderr.contains("out of memory") {
+        return DecodeError::Limit(Limit::Memory(iso.memory_bytes));
+    }
+    if stderr.contains("has overflowed its stack") {
+        return DecodeError::Limit(Limit::Stack(iso.stack_bytes));
+    }
+    if signal == Some(libc::SIGXCPU) {
+        return DecodeError::Limit(Limit::CpuTime(iso.cpu_time.unwrap_or_default()));
+    }
+    // The last line says what the runtime saw (a panic's location, a signal); it is logged,
+    // not sent to the client, since a panic message may quote the model.
+    let last = stderr
+        .lines()
+        .rev()
+        .find(|l| !l.trim().is_empty())
+        .unwrap_or("");
+    tracing::warn!(%status, stderr = last, "the decoder died");
+    DecodeError::Crashed(match signal {
+        Some(s) => format!("signal {s}"),
+        None => status.to_string(),
+    })
+}

@@ -1,0 +1,293 @@
+//! The decoder child's answer on its stdout: a decoded [`Scene`] or the reason it refused the
+//! model, in a small binary layout the parent checks in full before trusting any of it.
+//!
+//! Layout (little-endian): the 8-byte magic, a tag byte, then
+//! - tag 0, a scene: origin (3 x f64), point count n (u64), triangle count t (u64), a flags byte
+//!   (bit 0 normals, bit 1 colours, bit 2 viewpoints), the up axis byte (0 none, 1 y, 2 z), then
+//!   positions (n x 3 f32), normals (n x 3 f32), colours (n x 4 f32), viewpoints (n x 3 f32),
+//!   each present only when its flag is set, and triangles (t x 3 u32);
+//! - tag 1, a refusal: a class byte ([`RefusalClass`]), the message's length (u32) and its UTF-8.
+//!
+//! The parent treats the child as untrusted (it has just parsed hostile bytes): every length
+//! is checked against the bytes present, positions must be finite and triangle indices in range,
+//! the same invariants [`Scene::from_world`] establishes.
+
+use glam::{DVec3, Vec3, Vec4};
+
+use crate::options::UpAxis;
+use crate::scene::Scene;
+
+const MAGIC: &[u8; 8] = b"AOSCENE1";
+const TAG_SCENE: u8 = 0;
+const TAG_REFUSAL: u8 = 1;
+
+/// Why the child refused a model, as the HTTP API classes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RefusalClass {
+    /// The model cannot be read or is invalid (422).
+    Invalid = 0,
+    /// The model is over a decode limit that its headers showed (413).
+    TooLarge = 1,
+}
+
+/// What the child sends back.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Answer {
+    Scene(Scene),
+    Refused {
+        class: RefusalClass,
+        message: String,
+    },
+}
+
+/// An answer that breaks the layout: the child is broken or was subverted.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("the decoder's answer is malformed: {0}")]
+pub struct WireError(pub &'static str);
+
+/// Encodes a scene.
+pub fn encode_scene(scene: &Scene) -> Vec<u8> {
+    let n = scene.positions.len();
+    let mut out = Vec::with_capacity(64 + n * (12 + 12 + 16 + 12) + scene.triangles.len() * 12);
+    out.extend_from_slice(MAGIC);
+    out.push(TAG_SCENE);
+    for c in scene.origin.to_array() {
+        out.extend_from_slice(&c.to_le_bytes());
+    }
+    out.extend_from_slice(&(n as u64).to_le_bytes());
+    out.extend_from_slice(&(scene.triangles.len() as u64).to_le_bytes());
+    let flags = u8::from(scene.normals.is_some())
+        | u8::from(scene.colors.is_some()) << 1
+        | u8::from(scene.viewpoints.is_some()) << 2;
+    out.push(flags);
+    out.push(match scene.up {
+        None => 0,
+        Some(UpAxis::Y) => 1,
+        Some(UpAxis::Z) => 2,
+    });
+    push_floats(&mut out, bytemuck::cast_slice(&scene.positions));
+    if let Some(v) = &scene.normals {
+        push_floats(&mut out, bytemuck::cast_slice(v));
+    }
+    if let Some(v) = &scene.colors {
+        push_floats(&mut out, bytemuck::cast_slice(v));
+    }
+    if let Some(v) = &scene.viewpoints {
+        push_floats(&mut out, bytemuck::cast_slice(v));
+    }
+    for t in &scene.triangles {
+        for i in t {
+            out.extend_from_slice(&i.to_le_bytes());
+        }
+    }
+    out
+}
+
+fn push_floats(out: &mut Vec<u8>, values: &[f32]) {
+    for v in values {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+}
+
+/// Encodes a refusal.
+pub fn encode_refusal(class: RefusalClass, message: &str) -> Vec<u8> {
+    let mut out = Vec::with_capacity(16 + message.len());
+    out.extend_from_slice(MAGIC);
+    out.push(TAG_REFUSAL);
+    out.push(class as u8);
+    out.extend_from_slice(&(message.len() as u32).to_le_bytes());
+    out.extend_from_slice(message.as_bytes());
+    out
+}
+
+/// A cursor over the answer that fails instead of reading past the end.
+struct Reader<'a> {
+    bytes: &'a [u8],
+}
+
+impl<'a> Reader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], WireError> {
+        if n > self.bytes.len() {
+            return Err(WireError("it ends early"));
+        }
+        let (head, rest) = self.bytes.split_at(n);
+        self.bytes = rest;
+        Ok(head)
+    }
+
+    fn u8(&mut self) -> Result<u8, WireError> {
+        Ok(self.take(1)?[0])
+    }
+
+    fn u32(&mut self) -> Result<u32, WireError> {
+        let b = self.take(4)?;
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+
+    fn u64(&mut self) -> Result<u64, WireError> {
+        let mut a = [0u8; 8];
+        a.copy_from_slice(self.take(8)?);
+        Ok(u64::from_le_bytes(a))
+    }
+
+    fn f64(&mut self) -> Result<f64, WireError> {
+        Ok(f64::from_bits(self.u64()?))
+    }
+
+    /// `count` groups of `N` little-endian 32-bit words, checked against the bytes left
+    /// before anything is allocated.
+    fn words<const N: usize>(&mut self, count: usize) -> Result<Vec<[u32; N]>, WireError> {
+        let len = count
+            .checked_mul(4 * N)
+            .filter(|&len| len <= self.bytes.len())
+            .ok_or(WireError("an array is longer than the answer"))?;
+        let raw = self.take(len)?;
+        Ok(raw
+            .chunks_exact(4 * N)
+            .map(|c| {
+                std::array::from_fn(|k| {
+                    u32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]])
+                })
+            })
+            .collect())
+    }
+
+    fn vec3s(&mut self, count: usize) -> Result<Vec<Vec3>, WireError> {
+        Ok(self
+            .words::<3>(count)?
+            .into_iter()
+            .map(|w| Vec3::from_array(w.map(f32::from_bits)))
+            .collect())
+    }
+}
+
+/// Decodes and checks an answer.
+pub fn decode(bytes: &[u8]) -> Result<Answer, WireError> {
+    let mut r = Reader { bytes };
+    if r.take(MAGIC.len())? != MAGIC {
+        return Err(WireError("no magic"));
+    }
+    let answer = match r.u8()? {
+        TAG_SCENE => Answer::Scene(decode_scene(&mut r)?),
+        TAG_REFUSAL => {
+            let class = match r.u8()? {
+                0 => RefusalClass::Invalid,
+                1 => RefusalClass::TooLarge,
+                _ => return Err(WireError("unknown refusal class")),
+            };
+            let len = r.u32()? as usize;
+            let message = std::str::from_utf8(r.take(len)?)
+                .map_err(|_| WireError("the message is not UTF-8"))?
+                .to_string();
+            Answer::Refused { class, message }
+        }
+        _ => return Err(WireError("unknown tag")),
+    };
+    if !r.bytes.is_empty() {
+        return Err(WireError("bytes after the end"));
+    }
+    Ok(answer)
+}
+
+fn decode_scene(r: &mut Reader<'_>) -> Result<Scene, WireError> {
+    let origin = DVec3::new(r.f64()?, r.f64()?, r.f64()?);
+    let n = usize::try_from(r.u64()?).map_err(|_| WireError("point count"))?;
+    let t = usize::try_from(r.u64()?).map_err(|_| WireError("triangle count"))?;
+    let flags = r.u8()?;
+    let up = match r.u8()? {
+        0 => None,
+        1 => Some(UpAxis::Y),
+        2 => Some(UpAxis::Z),
+        _ => return Err(WireError("unknown up axis")),
+    };
+    if !origin.is_finite() || n == 0 || flags > 0b111 {
+        return Err(WireError("bad scene header"));
+    }
+    let positions = r.vec3s(n)?;
+    if positions.iter().any(|p| !p.is_finite()) {
+        return Err(WireError("a position is not finite"));
+    }
+    let normals = (flags & 1 != 0).then(|| r.vec3s(n)).transpose()?;
+    let colors = (flags & 2 != 0)
+        .then(|| {
+            r.words::<4>(n).map(|w| {
+                w.into_iter()
+                    .map(|c| Vec4::from_array(c.map(f32::from_bits)))
+                    .collect::<Vec<_>>()
+            })
+        })
+        .transpose()?;
+    let viewpoints = (flags & 4 != 0).then(|| r.vec3s(n)).transpose()?;
+    let triangles = r.words::<3>(t)?;
+    if triangles.iter().flatten().any(|&i| i as usize >= n) {
+        return Err(WireError("a triangle index is out of range"));
+    }
+    Ok(Scene {
+        origin,
+        positions,
+        normals,
+        colors,
+        triangles,
+        up,
+        viewpoints,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scene() -> Scene {
+        Scene {
+            origin: DVec3::new(1e6, -2.5, 3.0),
+            positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y],
+            normals: Some(vec![Vec3::Z; 3]),
+            colors: Some(vec![Vec4::new(0.1, 0.2, 0.3, 1.0); 3]),
+            triangles: vec![[0, 1, 2]],
+            up: Some(UpAxis::Z),
+            viewpoints: None,
+        }
+    }
+
+    #[test]
+    fn a_scene_and_a_refusal_round_trip() {
+        let s = scene();
+        assert_eq!(decode(&encode_scene(&s)), Ok(Answer::Scene(s)));
+        let r = encode_refusal(RefusalClass::TooLarge, "too many points");
+        assert_eq!(
+            decode(&r),
+            Ok(Answer::Refused {
+                class: RefusalClass::TooLarge,
+                message: "too many points".into()
+            })
+        );
+    }
+
+    #[test]
+    fn every_truncation_and_a_trailing_byte_are_refused() {
+        let bytes = encode_scene(&scene());
+        for len in 0..bytes.len() {
+            assert!(decode(&bytes[..len]).is_err(), "accepted {len} bytes");
+        }
+        let mut long = bytes.clone();
+        long.push(0);
+        assert!(decode(&long).is_err());
+    }
+
+    #[test]
+    fn a_lying_child_cannot_smuggle_bad_geometry() {
+        let mut s = scene();
+        s.triangles = vec![[0, 1, 3]];
+        assert_eq!(
+            decode(&encode_scene(&s)),
+            Err(WireError("a triangle index is out of range"))
+        );
+        let mut s = scene();
+        s.positions[1].x = f32::NAN;
+        assert!(decode(&encode_scene(&s)).is_err());
+        // A count that promises more than the bytes hold is refused before any allocation.
+        let mut bytes = encode_scene(&scene());
+        bytes[8 + 1 + 24..8 + 1 + 32].copy_from_slice(&u64::MAX.to_le_bytes());
+        assert!(decode(&bytes).is_err());
+    }
+}
