@@ -240,6 +240,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '408':
+          description: The body came too slowly
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '413':
           description: Body or point count over the limit
           content:
@@ -450,6 +456,12 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '401':
           description: Missing or unknown bearer token
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '408':
+          description: The body came too slowly
           content:
             application/problem+json:
               schema:

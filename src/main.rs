@@ -81,9 +81,29 @@ struct ServeArgs {
     /// Seconds a finished job and its result are kept.
     #[arg(long, default_value_t = 600)]
     result_ttl: u64,
-    /// Seconds running jobs may take to finish after SIGTERM before they are cancelled.
+    /// Seconds running jobs may take to finish after SIGTERM before they are cancelled (and
+    /// requests in progress before their connections are dropped).
     #[arg(long, default_value_t = 30)]
     shutdown_grace: u64,
+    /// Seconds a connection has to send a whole request head (on a kept-alive connection,
+    /// from the head's first byte); then it is closed.
+    #[arg(long, default_value_t = 10)]
+    header_timeout: u64,
+    /// Seconds a kept-alive connection may wait without a new request before it is closed.
+    #[arg(long, default_value_t = 60)]
+    idle_timeout: u64,
+    /// Seconds a request body may pause, and has before --min-body-rate applies; slower
+    /// gets 408.
+    #[arg(long, default_value_t = 30)]
+    body_timeout: u64,
+    /// Bytes a second a request body must average after --body-timeout (0: no minimum);
+    /// slower gets 408.
+    #[arg(long, default_value_t = 16 << 10)]
+    min_body_rate: u64,
+    /// Connections open at once (lowered to fit the open-file limit); at the cap, the one that
+    /// has waited longest for a request head is closed to make room.
+    #[arg(long, default_value_t = 512)]
+    max_connections: usize,
     /// Bearer tokens, one per line (re-read on SIGHUP); required on every /v1 route.
     #[arg(long)]
     auth_tokens: Option<PathBuf>,
@@ -356,6 +376,11 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
         max_result_bytes: args.max_result_bytes,
         result_ttl: Duration::from_secs(args.result_ttl),
         shutdown_grace: Duration::from_secs(args.shutdown_grace),
+        header_timeout: Duration::from_secs(args.header_timeout),
+        idle_timeout: Duration::from_secs(args.idle_timeout),
+        body_timeout: Duration::from_secs(args.body_timeout),
+        min_body_rate: args.min_body_rate,
+        max_connections: args.max_connections,
         auth_tokens: args.auth_tokens,
         test_hooks: args.test_hooks,
     };

@@ -1,5 +1,5 @@
 //! Prometheus metrics (SPEC section 7): jobs by outcome, queue depth, bake duration by method and
-//! device, points baked.
+//! device, points baked; and connections by how they were opened or cut (SPEC section 10).
 //!
 //! Each service owns its recorder instead of installing a process-global one, so several services
 //! in one process (the tests run many) neither clash at start nor mix their numbers.
@@ -15,6 +15,7 @@ pub const QUEUE_DEPTH: &str = "aobake_queue_depth";
 pub const POINTS_TOTAL: &str = "aobake_points_total";
 pub const WORKERS: &str = "aobake_workers";
 pub const GPU_FALLBACKS: &str = "aobake_gpu_fallbacks_total";
+pub const CONNECTIONS_TOTAL: &str = "aobake_connections_total";
 
 /// Explicit buckets (seconds): from a 10k-point bake (a few ms) to a multi-million-point one.
 const DURATION_BUCKETS: &[f64] = &[
@@ -47,6 +48,50 @@ impl JobOutcome {
             JobOutcome::Failed => "failed",
             JobOutcome::Cancelled => "cancelled",
             JobOutcome::Rejected => "rejected",
+        }
+    }
+}
+
+/// The `outcome` label of `aobake_connections_total`: a connection accepted, or why the server
+/// cut one (a connection a client closes itself is not counted again).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConnOutcome {
+    Accepted,
+    /// No complete request head within the header timeout.
+    HeaderTimeout,
+    /// A keep-alive connection without a new request for the idle timeout.
+    IdleTimeout,
+    /// A request body slower than the body timeout or the minimum rate (answered 408).
+    BodyTimeout,
+    /// Closed at the connection cap to make room for a new one: it had waited longest for a
+    /// request head.
+    Shed,
+    /// Still open when the shutdown grace ended.
+    Shutdown,
+    /// `accept` failed on the server's side (out of descriptors or memory).
+    AcceptError,
+}
+
+impl ConnOutcome {
+    pub const ALL: [ConnOutcome; 7] = [
+        ConnOutcome::Accepted,
+        ConnOutcome::HeaderTimeout,
+        ConnOutcome::IdleTimeout,
+        ConnOutcome::BodyTimeout,
+        ConnOutcome::Shed,
+        ConnOutcome::Shutdown,
+        ConnOutcome::AcceptError,
+    ];
+
+    pub fn label(self) -> &'static str {
+        match self {
+            ConnOutcome::Accepted => "accepted",
+            ConnOutcome::HeaderTimeout => "header_timeout",
+            ConnOutcome::IdleTimeout => "idle_timeout",
+            ConnOutcome::BodyTimeout => "body_timeout",
+            ConnOutcome::Shed => "shed",
+            ConnOutcome::Shutdown => "shutdown",
+            ConnOutcome::AcceptError => "accept_error",
         }
     }
 }
@@ -88,7 +133,18 @@ impl Metrics {
              a validation error) or could not be opened"
                 .into(),
         );
+        recorder.describe_counter(
+            CONNECTIONS_TOTAL.into(),
+            None,
+            "Connections accepted, and those the server cut, by outcome (header_timeout, \
+             idle_timeout, body_timeout, shed at the connection cap, shutdown at the end of the \
+             grace, accept_error)"
+                .into(),
+        );
         let m = Metrics { recorder, handle };
+        for o in ConnOutcome::ALL {
+            m.connection(o, 0);
+        }
         // Every outcome from the start, so a dashboard sees zeros rather than no series.
         for o in [
             JobOutcome::Succeeded,
@@ -125,6 +181,15 @@ impl Metrics {
         self.recorder
             .register_histogram(&key, &METADATA)
             .record(seconds);
+    }
+
+    /// `n` more connections with this outcome (0 registers the series).
+    pub fn connection(&self, outcome: ConnOutcome, n: u64) {
+        self.counter(
+            CONNECTIONS_TOTAL,
+            vec![Label::new("outcome", outcome.label())],
+        )
+        .increment(n);
     }
 
     pub fn points(&self, n: usize) {

@@ -6,9 +6,11 @@
 //! - [`pool`]: the bounded queue and the workers,
 //! - [`problem`]: every error as `application/problem+json`,
 //! - [`metrics`]: the Prometheus metrics,
-//! - [`auth`]: bearer tokens.
+//! - [`auth`]: bearer tokens,
+//! - [`conn`]: the accept loop, with the connections' timeouts, cap and bounded shutdown.
 
 pub mod auth;
+pub mod conn;
 pub mod jobs;
 pub mod metrics;
 pub mod pool;
@@ -58,8 +60,23 @@ pub struct ServiceConfig {
     pub max_result_bytes: usize,
     /// How long a finished job and its result are kept.
     pub result_ttl: Duration,
-    /// On SIGTERM, how long running jobs may take to finish before they are cancelled.
+    /// On SIGTERM, how long running jobs may take to finish before they are cancelled, and
+    /// requests in progress before their connections are dropped.
     pub shutdown_grace: Duration,
+    /// A new connection's whole request head, or on a kept-alive one the next head from its
+    /// first byte, must arrive within this; else the connection is closed.
+    pub header_timeout: Duration,
+    /// A kept-alive connection with no new request for this long is closed.
+    pub idle_timeout: Duration,
+    /// A request body may pause at most this long between bytes, and has this long before the
+    /// minimum rate applies; else 408.
+    pub body_timeout: Duration,
+    /// After the first `body_timeout`, a body must average at least this many bytes a second
+    /// (0: no minimum); else 408.
+    pub min_body_rate: u64,
+    /// Connections open at once; at the cap the one waiting longest for a request head is
+    /// closed for the new one. Clamped under the open-file limit.
+    pub max_connections: usize,
     /// Bearer tokens, one per line; `None`: no authentication.
     pub auth_tokens: Option<PathBuf>,
     /// Lets requests name test hooks (`test-hook=panic|hold|pause`). Off in production: the CLI
@@ -80,6 +97,11 @@ impl Default for ServiceConfig {
             max_result_bytes: 1 << 30,
             result_ttl: Duration::from_secs(600),
             shutdown_grace: Duration::from_secs(30),
+            header_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(60),
+            body_timeout: Duration::from_secs(30),
+            min_body_rate: 16 << 10,
+            max_connections: 512,
             auth_tokens: None,
             test_hooks: false,
         }
@@ -116,6 +138,7 @@ pub struct AppState {
     pub auth: Option<Arc<Auth>>,
     pub max_body: usize,
     pub max_points: usize,
+    pub body: routes::BodyLimits,
     pub test_hooks: bool,
     pub openapi_json: Arc<String>,
 }
@@ -201,6 +224,20 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
             "queue-capacity must be at least 1".into(),
         ));
     }
+    if config.max_connections == 0 {
+        return Err(ServiceError::Config(
+            "max-connections must be at least 1".into(),
+        ));
+    }
+    for (name, d) in [
+        ("header-timeout", config.header_timeout),
+        ("idle-timeout", config.idle_timeout),
+        ("body-timeout", config.body_timeout),
+    ] {
+        if d.is_zero() {
+            return Err(ServiceError::Config(format!("{name} must be above 0")));
+        }
+    }
     let metrics = Arc::new(Metrics::new()?);
     let auth = match &config.auth_tokens {
         Some(path) => Some(Arc::new(Auth::load(path)?)),
@@ -229,6 +266,10 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
         auth: auth.clone(),
         max_body: config.max_body,
         max_points: config.max_points,
+        body: routes::BodyLimits {
+            timeout: config.body_timeout,
+            min_rate: config.min_body_rate,
+        },
         test_hooks: config.test_hooks,
         openapi_json: Arc::new(openapi_json),
     };
@@ -272,7 +313,8 @@ impl Reloader {
 
 /// Serves on `listener` until `shutdown` resolves, then shuts down gracefully: stops accepting
 /// connections and jobs (queued jobs are cancelled), lets running jobs finish within the grace
-/// period, cancels those still running, and returns once the workers have stopped.
+/// period, cancels those still running, drops the connections still open after the grace
+/// (see [`conn`]), and returns once the workers have stopped.
 pub async fn serve(
     listener: TcpListener,
     config: ServiceConfig,
@@ -297,9 +339,11 @@ pub async fn serve(
     on_ready(addr, Reloader(state.auth.clone()));
     let housekeeping = tokio::spawn(housekeeping(state.clone(), config.result_ttl));
 
-    // The shutdown sequence runs beside the server's own drain of connections: a synchronous
-    // bake holds its connection until its job ends, so the grace timer cannot wait for it.
+    // The shutdown sequence runs beside the connections' drain: a synchronous bake holds its
+    // connection until its job ends, so the grace timer cannot wait for the connections.
     let (drain_tx, drain_rx) = tokio::sync::watch::channel(false);
+    // Some(whether running jobs were cancelled) once the jobs are over.
+    let (jobs_tx, jobs_rx) = tokio::sync::watch::channel(None::<bool>);
     let pool = state.pool.clone();
     let grace = config.shutdown_grace;
     let sequence = tokio::spawn(async move {
@@ -307,17 +351,31 @@ pub async fn serve(
         tracing::info!(grace_s = grace.as_secs_f64(), "shutting down: no new jobs");
         pool.stop_accepting();
         let _ = drain_tx.send(true);
+        let mut cancelled = false;
         if !pool::wait_idle(&pool, grace).await {
             tracing::warn!("grace period over: cancelling the running jobs");
             pool.cancel_running();
+            cancelled = true;
+            // Cancelled bakes stop at their next check; their handlers then answer 503.
+            pool::wait_idle(&pool, Duration::from_secs(5)).await;
         }
+        let _ = jobs_tx.send(Some(cancelled));
     });
-    let mut drain = drain_rx;
-    let served = axum::serve(listener, app)
-        .with_graceful_shutdown(async move {
-            let _ = drain.wait_for(|d| *d).await;
-        })
-        .await;
+    let limits = conn::ConnLimits {
+        header_timeout: config.header_timeout,
+        idle_timeout: config.idle_timeout,
+        max_connections: conn::clamp_to_fd_limit(config.max_connections),
+        shutdown_grace: config.shutdown_grace,
+    };
+    conn::serve(
+        listener,
+        app,
+        limits,
+        state.metrics.clone(),
+        drain_rx,
+        jobs_rx,
+    )
+    .await;
     let _ = sequence.await;
     housekeeping.abort();
     // Cancelled bakes stop at their next check; give them a bounded moment to do so.
@@ -325,7 +383,7 @@ pub async fn serve(
         tracing::warn!("workers still busy after shutdown; exiting anyway");
     }
     tracing::info!("stopped");
-    served.map_err(ServiceError::Serve)
+    Ok(())
 }
 
 /// `aobake serve`: binds, serves, and shuts down gracefully on SIGTERM or Ctrl-C; SIGHUP

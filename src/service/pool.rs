@@ -317,8 +317,9 @@ impl Pool {
         Err(e)
     }
 
-    /// Admits an upload of `bytes` (its declared length; [`Reservation::grow`] adds to it as
-    /// it arrives) for a job asking for `choice`, or says why not. The bytes count against
+    /// Admits an upload for a job asking for `choice` with `bytes` counted at once (the
+    /// routes pass 0 and [`Reservation::grow`] adds the body's bytes as they arrive, so that a
+    /// declared length alone holds nothing), or says why not. The bytes count against
     /// `max_queued_bytes` from now until the job ends, so bodies being received are bounded
     /// with the queued and running inputs.
     pub fn reserve(&self, bytes: usize, choice: DeviceChoice) -> Result<Reservation, ApiError> {

@@ -38,6 +38,10 @@ pub enum ApiError {
     NotDone(&'static str),
     #[error("{0}")]
     TooLarge(String),
+    /// The request body came too slowly (a pause longer than the body timeout, or an average
+    /// rate under the minimum): the connection is closed after the answer.
+    #[error("{0}")]
+    RequestTimeout(String),
     #[error("{0}")]
     UnsupportedFormat(String),
     /// A model that cannot be read or is invalid (NaN coordinates, out-of-range indices, ...).
@@ -79,6 +83,7 @@ impl ApiError {
             ApiError::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
             ApiError::NotDone(_) => StatusCode::CONFLICT,
             ApiError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::RequestTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             ApiError::UnsupportedFormat(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Unprocessable(_) => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
@@ -97,6 +102,7 @@ impl ApiError {
             ApiError::MethodNotAllowed => "method-not-allowed",
             ApiError::NotDone(_) => "not-done",
             ApiError::TooLarge(_) => "too-large",
+            ApiError::RequestTimeout(_) => "request-timeout",
             ApiError::UnsupportedFormat(_) => "unsupported-format",
             ApiError::Unprocessable(_) => "invalid-model",
             ApiError::QueueFull { .. } => "queue-full",
@@ -148,6 +154,10 @@ impl IntoResponse for ApiError {
         match &self {
             ApiError::QueueFull { retry_after_secs } => {
                 headers.insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_secs));
+            }
+            // The rest of the body is not read: the connection cannot carry another request.
+            ApiError::RequestTimeout(_) => {
+                headers.insert(header::CONNECTION, HeaderValue::from_static("close"));
             }
             ApiError::Unauthorized => {
                 headers.insert(

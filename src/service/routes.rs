@@ -5,6 +5,7 @@
 use std::future::poll_fn;
 use std::pin::Pin;
 use std::sync::Arc;
+use std::time::Duration;
 
 use axum::body::{Body, Bytes, HttpBody};
 use axum::extract::{Path, Query, State};
@@ -16,6 +17,7 @@ use utoipa::{IntoParams, ToSchema};
 use uuid::Uuid;
 
 use super::jobs::{Job, JobSpec, JobView, Status, TestHook};
+use super::metrics::ConnOutcome;
 use super::pool::{DeviceView, Reservation};
 use super::problem::{ApiError, Problem};
 use super::AppState;
@@ -164,49 +166,126 @@ fn too_large(max: usize) -> ApiError {
     ApiError::TooLarge(format!("the model exceeds the limit of {max} bytes"))
 }
 
-/// Reads and discards the rest of a body (at most `max` bytes), so that a client still sending
-/// gets the answer rather than a broken pipe when the server closes.
-async fn drain(mut body: Body, max: usize) {
-    let mut seen = 0usize;
-    while let Some(Ok(frame)) = poll_fn(|cx| Pin::new(&mut body).poll_frame(cx)).await {
-        if let Ok(data) = frame.into_data() {
-            seen += data.len();
-            if seen > max {
+/// How slowly a request body may come (SPEC section 10: body timeouts).
+#[derive(Debug, Clone, Copy)]
+pub struct BodyLimits {
+    /// The longest pause between two frames, and the time a body has before `min_rate`
+    /// applies.
+    pub timeout: Duration,
+    /// Bytes a second a body must average once `timeout` has passed; 0: none.
+    pub min_rate: u64,
+}
+
+/// A request body read frame by frame under [`BodyLimits`]: a frame must come within
+/// `timeout` of the previous one, and by `timeout + n / min_rate` after the start at least
+/// `n` bytes must have come. The pause bound alone (what a per-frame timeout such as
+/// tower-http's `TimeoutBody` gives) lets a client trickle a byte just inside it forever; the
+/// rate bound ends that, and `timeout` keeps slow starts and small bodies from being cut.
+struct SlowBody<'a> {
+    body: Body,
+    limits: BodyLimits,
+    state: &'a AppState,
+    start: tokio::time::Instant,
+    last: tokio::time::Instant,
+    received: u64,
+}
+
+impl<'a> SlowBody<'a> {
+    fn new(body: Body, state: &'a AppState) -> SlowBody<'a> {
+        let now = tokio::time::Instant::now();
+        SlowBody {
+            body,
+            limits: state.body,
+            state,
+            start: now,
+            last: now,
+            received: 0,
+        }
+    }
+
+    /// When the wait for the next frame ends.
+    fn deadline(&self) -> tokio::time::Instant {
+        let pause = self.last + self.limits.timeout;
+        if self.limits.min_rate == 0 {
+            return pause;
+        }
+        let earned = Duration::from_secs_f64(self.received as f64 / self.limits.min_rate as f64);
+        pause.min(self.start + self.limits.timeout + earned)
+    }
+
+    /// The next data chunk; `None` at the end of the body.
+    async fn next(&mut self) -> Result<Option<Bytes>, ApiError> {
+        loop {
+            let deadline = self.deadline();
+            let frame = tokio::time::timeout_at(
+                deadline,
+                poll_fn(|cx| Pin::new(&mut self.body).poll_frame(cx)),
+            )
+            .await
+            .map_err(|_| self.timed_out())?;
+            let Some(frame) = frame else {
+                return Ok(None);
+            };
+            let frame =
+                frame.map_err(|e| ApiError::BadRequest(format!("cannot read the body: {e}")))?;
+            self.last = tokio::time::Instant::now();
+            if let Ok(data) = frame.into_data() {
+                self.received += data.len() as u64;
+                return Ok(Some(data));
+            }
+        }
+    }
+
+    fn timed_out(&self) -> ApiError {
+        self.state.metrics.connection(ConnOutcome::BodyTimeout, 1);
+        let secs = self.start.elapsed().as_secs_f64();
+        ApiError::RequestTimeout(format!(
+            "the request body came too slowly: {} bytes in {secs:.1} s (the limits: a pause of at \
+             most {} s, and from then on at least {} bytes/s on average)",
+            self.received,
+            self.limits.timeout.as_secs_f64(),
+            self.limits.min_rate
+        ))
+    }
+
+    /// Reads and discards the rest of the body (at most `max` bytes, and no slower than the
+    /// limits allow), so that a client still sending gets the answer rather than a broken
+    /// pipe when the server closes.
+    async fn drain(mut self, max: usize) {
+        while let Ok(Some(_)) = self.next().await {
+            if self.received > max as u64 {
                 return;
             }
         }
     }
 }
 
-/// Reads the body up to `max` bytes, counting what exceeds the reservation against the byte
-/// budget as it arrives; past `max` is a 413, past the budget a 429.
+/// Reads the body up to `max` bytes, counting its bytes against the byte budget as they
+/// arrive (never as declared: a client that declares 64 MiB and sends a byte a second holds
+/// no budget it has not sent); past `max` is a 413, past the budget a 429, too slow a 408.
 async fn read_body(
-    mut body: Body,
+    body: Body,
+    state: &AppState,
     declared: Option<u64>,
     max: usize,
     reservation: &mut Reservation,
 ) -> Result<Bytes, ApiError> {
-    // The declared length is only a hint (bounded by `max`); the loop enforces the limits.
-    let mut buf = Vec::with_capacity(declared.map_or(0, |n| n as usize).min(max));
-    let mut reserved = declared.map_or(0, |n| n as usize);
-    while let Some(frame) = poll_fn(|cx| Pin::new(&mut body).poll_frame(cx)).await {
-        let frame =
-            frame.map_err(|e| ApiError::BadRequest(format!("cannot read the body: {e}")))?;
-        if let Ok(data) = frame.into_data() {
-            if buf.len() + data.len() > max {
-                drain(body, max).await;
-                return Err(too_large(max));
-            }
-            let need = (buf.len() + data.len()).saturating_sub(reserved);
-            if need > 0 {
-                if let Err(e) = reservation.grow(need) {
-                    drain(body, max).await;
-                    return Err(e);
-                }
-                reserved += need;
-            }
-            buf.extend_from_slice(&data);
+    // The declared length is only a hint for the first allocation, bounded so that a
+    // declared length alone does not take memory either.
+    const FIRST_ALLOCATION: usize = 1 << 20;
+    let mut body = SlowBody::new(body, state);
+    let hint = declared.map_or(0, |n| usize::try_from(n).unwrap_or(usize::MAX));
+    let mut buf = Vec::with_capacity(hint.min(max).min(FIRST_ALLOCATION));
+    while let Some(data) = body.next().await? {
+        if buf.len() + data.len() > max {
+            body.drain(max).await;
+            return Err(too_large(max));
         }
+        if let Err(e) = reservation.grow(data.len()) {
+            body.drain(max).await;
+            return Err(e);
+        }
+        buf.extend_from_slice(&data);
     }
     Ok(Bytes::from(buf))
 }
@@ -270,19 +349,20 @@ async fn new_job(
     if declared.is_some_and(|n| n > state.max_body as u64) {
         return Err(too_large(state.max_body));
     }
+    // Nothing is reserved up front (the queue's capacity and the workers are still checked):
+    // the body's bytes are charged as they arrive.
     let admitted = parse_submission(state, headers, query).and_then(|parsed| {
-        let bytes = declared.map_or(0, |n| n as usize);
-        let reservation = state.pool.reserve(bytes, parsed.2.device)?;
+        let reservation = state.pool.reserve(0, parsed.2.device)?;
         Ok((parsed, reservation))
     });
     let ((input_format, output_format, options, hook), mut reservation) = match admitted {
         Ok(a) => a,
         Err(e) => {
-            drain(body, state.max_body).await;
+            SlowBody::new(body, state).drain(state.max_body).await;
             return Err(e);
         }
     };
-    let input = read_body(body, declared, state.max_body, &mut reservation).await?;
+    let input = read_body(body, state, declared, state.max_body, &mut reservation).await?;
     let job = Job::new(
         JobSpec {
             input_format,
@@ -331,6 +411,7 @@ fn asset_response(bytes: Bytes, format: OutputFormat) -> Response {
             headers(("Location" = String, description = "/v1/jobs/{id}"))),
         (status = 400, description = "Bad option", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or unknown bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 408, description = "The body came too slowly", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body or point count over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Unknown format", body = Problem, content_type = "application/problem+json"),
         (status = 429, description = "Queue full", body = Problem, content_type = "application/problem+json",
@@ -482,6 +563,7 @@ impl Drop for CancelOnDrop {
         (status = 200, description = "The baked asset", content(("model/gltf-binary"), ("model/gltf+json"), ("application/x-ply"), ("model/vnd.usda"), ("model/vnd.usdz+zip"))),
         (status = 400, description = "Bad option", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or unknown bearer token", body = Problem, content_type = "application/problem+json"),
+        (status = 408, description = "The body came too slowly", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body or point count over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Unknown format", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "The model cannot be read or is invalid", body = Problem, content_type = "application/problem+json"),
