@@ -1064,3 +1064,213 @@ fn a_gpu_lost_mid_job_falls_back_to_the_cpu_and_the_next_job_gets_a_fresh_device
     let needle = format!("aobake_gpu_fallbacks_total{{device=\"{gpu0}\"}} 1");
     assert!(m.contains(&needle), "no {needle:?} in:\n{m}");
 }
+
+// Connections (SPEC section 10: header, body and idle timeouts, a cap, a bounded shutdown).
+// The attackers are raw sockets; the normal clients are ureq. Timeouts are configured short and
+// the bounds on what they must cause are generous.
+
+/// A metric's value from `/metrics` (`series` with its labels, as the exposition writes it).
+fn metric(server: &Server, series: &str) -> f64 {
+    let text = String::from_utf8(get(&server.url("/metrics")).body).unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix(series)?.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no {series} in {text}"))
+}
+
+/// Whether the server closes `tcp` (end of stream, or a reset) within `within`; what it sends
+/// before that is read and ignored.
+fn closed_by_server(tcp: &mut std::net::TcpStream, within: Duration) -> bool {
+    use std::io::Read;
+    let until = Instant::now() + within;
+    let mut buf = [0u8; 4096];
+    while Instant::now() < until {
+        tcp.set_read_timeout(Some(Duration::from_millis(250)))
+            .unwrap();
+        match tcp.read(&mut buf) {
+            Ok(0) => return true,
+            Ok(_) => {}
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(_) => return true,
+        }
+    }
+    false
+}
+
+/// Reads one response with a `Content-Length` from a raw connection: (status, head, body).
+fn read_response(tcp: &mut std::net::TcpStream) -> (u16, String, Vec<u8>) {
+    use std::io::Read;
+    tcp.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+    let mut data = Vec::new();
+    let mut byte = [0u8; 1];
+    while !data.ends_with(b"\r\n\r\n") {
+        let n = tcp.read(&mut byte).expect("the response head");
+        assert!(n == 1, "the connection closed in the head: {data:?}");
+        data.push(byte[0]);
+    }
+    let head = String::from_utf8_lossy(&data).to_ascii_lowercase();
+    let len: usize = head
+        .lines()
+        .find_map(|l| l.strip_prefix("content-length:"))
+        .map_or(0, |v| v.trim().parse().unwrap());
+    let mut body = vec![0u8; len];
+    tcp.read_exact(&mut body).unwrap();
+    let status = head.split(' ').nth(1).unwrap().parse().unwrap();
+    (status, head, body)
+}
+
+/// Slowloris: connections that never finish their request head, three times the connection
+/// cap. A normal client still gets `/livez` and a bake at once, and every slow connection is
+/// closed: shed to make room, or after the header timeout.
+#[test]
+fn slow_header_connections_keep_no_client_out_and_are_closed() {
+    use std::io::Write;
+    let s = start(ServiceConfig {
+        max_connections: 8,
+        header_timeout: Duration::from_secs(2),
+        ..config()
+    });
+    let mut slow: Vec<std::net::TcpStream> = (0..24)
+        .map(|_| {
+            let mut tcp = std::net::TcpStream::connect(s.addr).unwrap();
+            tcp.write_all(b"GET /livez HTTP/1.1\r\nHost: x\r\nX-Slow: ")
+                .unwrap();
+            tcp
+        })
+        .collect();
+    assert_eq!(get(&s.url("/livez")).status, 200);
+    let r = post(&s.url("/v1/bake"), Some(XYZ), &cloud(300));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    for (i, tcp) in slow.iter_mut().enumerate() {
+        assert!(
+            closed_by_server(tcp, Duration::from_secs(60)),
+            "slow-header connection {i} is still open"
+        );
+    }
+    assert!(metric(&s, "aobake_connections_total{outcome=\"shed\"}") >= 16.0);
+    assert!(metric(&s, "aobake_connections_total{outcome=\"header_timeout\"}") >= 1.0);
+}
+
+/// Uploads that declare 64 MiB each (eight of them: the whole default `--max-queued-bytes`)
+/// and send a byte at a time hold no byte budget they have not sent, so a small job is
+/// accepted beside them; and they are cut with a 408 problem once under the minimum rate.
+#[test]
+fn slow_uploads_declaring_64_mib_hold_no_budget_and_get_408() {
+    use std::io::{Read, Write};
+    let s = start(ServiceConfig {
+        body_timeout: Duration::from_secs(2),
+        min_body_rate: 1000,
+        ..config()
+    });
+    let declared = 64usize << 20;
+    assert_eq!(declared, ServiceConfig::default().max_body);
+    let slow: Vec<(std::net::TcpStream, std::thread::JoinHandle<()>)> = (0..8)
+        .map(|_| {
+            let mut tcp = std::net::TcpStream::connect(s.addr).unwrap();
+            let head = format!(
+                "POST /v1/jobs HTTP/1.1\r\nHost: x\r\nContent-Type: text/plain\r\n\
+                 Content-Length: {declared}\r\n\r\n0 0 0\n"
+            );
+            tcp.write_all(head.as_bytes()).unwrap();
+            let mut writer = tcp.try_clone().unwrap();
+            // About 10 bytes a second, until the server hangs up.
+            let trickle = std::thread::spawn(move || {
+                for _ in 0..600 {
+                    if writer.write_all(b" ").is_err() {
+                        return;
+                    }
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+            });
+            (tcp, trickle)
+        })
+        .collect();
+    // A moment for the server to take the eight heads in (on the old code their declared
+    // lengths were reserved then, and the job below got 429).
+    std::thread::sleep(Duration::from_millis(500));
+    let id = submit(&s, "", XYZ, &cloud(300));
+    assert_eq!(poll(&s, &id, finished)["status"], "succeeded");
+    for (i, (mut tcp, trickle)) in slow.into_iter().enumerate() {
+        tcp.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
+        let mut out = Vec::new();
+        // The server may reset the connection after its answer (the body is left unread):
+        // what came before the reset is kept.
+        let _ = tcp.read_to_end(&mut out);
+        let text = String::from_utf8_lossy(&out).to_string();
+        assert!(
+            text.starts_with("HTTP/1.1 408"),
+            "slow upload {i}: {text:?}"
+        );
+        let body = text.split("\r\n\r\n").nth(1).unwrap_or("");
+        let p: Value = serde_json::from_str(body).unwrap_or_else(|e| panic!("{e}: {text}"));
+        assert_eq!(p["type"], "urn:aobake:problem:request-timeout", "{p}");
+        trickle.join().unwrap();
+    }
+    assert!(metric(&s, "aobake_connections_total{outcome=\"body_timeout\"}") >= 8.0);
+}
+
+/// `Server::shutdown` (SIGTERM's path) returns once the grace has passed, although clients
+/// still hold a request head and a request body half sent; their connections are dropped.
+#[test]
+fn shutdown_returns_after_the_grace_although_clients_hold_partial_requests() {
+    use std::io::Write;
+    let s = start(ServiceConfig {
+        shutdown_grace: Duration::from_secs(1),
+        header_timeout: Duration::from_secs(600),
+        body_timeout: Duration::from_secs(600),
+        ..config()
+    });
+    let mut head = std::net::TcpStream::connect(s.addr).unwrap();
+    head.write_all(b"GET /livez HTTP/1.1\r\nHost: x\r\n")
+        .unwrap();
+    let mut body = std::net::TcpStream::connect(s.addr).unwrap();
+    body.write_all(
+        b"POST /v1/jobs HTTP/1.1\r\nHost: x\r\nContent-Type: text/plain\r\n\
+          Content-Length: 100000\r\n\r\n0 0 0\n",
+    )
+    .unwrap();
+    // Both requests are in: the server has answered a request sent after them.
+    assert_eq!(get(&s.url("/livez")).status, 200);
+    let (done_tx, done_rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = done_tx.send(s.shutdown());
+    });
+    let stopped = done_rx
+        .recv_timeout(Duration::from_secs(60))
+        .expect("shutdown did not return while clients held partial requests");
+    stopped.unwrap();
+    assert!(closed_by_server(&mut head, Duration::from_secs(10)));
+    assert!(closed_by_server(&mut body, Duration::from_secs(10)));
+}
+
+/// A kept-alive connection serves several requests, then is closed once it has been idle for
+/// the idle timeout (here far shorter than the header timeout, so it is the idle one).
+#[test]
+fn an_idle_kept_alive_connection_is_closed_after_the_idle_timeout() {
+    use std::io::Write;
+    let s = start(ServiceConfig {
+        idle_timeout: Duration::from_secs(1),
+        header_timeout: Duration::from_secs(600),
+        ..config()
+    });
+    let mut tcp = std::net::TcpStream::connect(s.addr).unwrap();
+    for _ in 0..2 {
+        tcp.write_all(b"GET /livez HTTP/1.1\r\nHost: x\r\n\r\n")
+            .unwrap();
+        let (status, head, body) = read_response(&mut tcp);
+        assert_eq!(status, 200, "{head}");
+        assert!(!head.contains("connection: close"), "{head}");
+        assert_eq!(
+            serde_json::from_slice::<Value>(&body).unwrap()["status"],
+            "ok"
+        );
+    }
+    assert!(
+        closed_by_server(&mut tcp, Duration::from_secs(60)),
+        "the idle connection is still open"
+    );
+    assert!(metric(&s, "aobake_connections_total{outcome=\"idle_timeout\"}") >= 1.0);
+}
