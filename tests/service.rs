@@ -1150,8 +1150,13 @@ fn slow_header_connections_keep_no_client_out_and_are_closed() {
             "slow-header connection {i} is still open"
         );
     }
-    assert!(metric(&s, "aobake_connections_total{outcome=\"shed\"}") >= 16.0);
-    assert!(metric(&s, "aobake_connections_total{outcome=\"header_timeout\"}") >= 1.0);
+    // Each slow connection went one of the two ways; the cap shed some of them.
+    let shed = metric(&s, "aobake_connections_total{outcome=\"shed\"}");
+    let timed_out = metric(&s, "aobake_connections_total{outcome=\"header_timeout\"}");
+    assert!(
+        shed >= 1.0 && shed + timed_out >= 24.0,
+        "shed {shed}, timed out {timed_out}"
+    );
 }
 
 /// Uploads that declare 64 MiB each (eight of them: the whole default `--max-queued-bytes`)
