@@ -521,3 +521,79 @@ pub async fn serve(
     );
     let _ = force_tx.send(true);
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits() -> ConnLimits {
+        ConnLimits {
+            header_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(60),
+            max_connections: 4,
+            shutdown_grace: Duration::from_secs(1),
+        }
+    }
+
+    #[tokio::test]
+    async fn a_connection_times_out_on_its_head_then_on_idling_then_on_the_next_head() {
+        let l = limits();
+        let clock = Clock::new();
+        let Phase::Waiting {
+            since: accepted, ..
+        } = *lock(&clock.phase)
+        else {
+            panic!("a new connection waits for a head");
+        };
+        // Fresh: the head timer runs from accept, whatever arrives.
+        clock.on_read();
+        assert_eq!(
+            clock.deadline(&l),
+            Some((accepted + l.header_timeout, ConnOutcome::HeaderTimeout))
+        );
+        clock.request_started();
+        assert_eq!(clock.deadline(&l), None);
+        assert_eq!(clock.waiting_since(), None);
+        clock.request_ended();
+        let Some((idle_until, ConnOutcome::IdleTimeout)) = clock.deadline(&l) else {
+            panic!("a kept-alive connection idles");
+        };
+        let ended = idle_until - l.idle_timeout;
+        assert!(ended >= accepted);
+        clock.on_read();
+        let Some((head_until, ConnOutcome::HeaderTimeout)) = clock.deadline(&l) else {
+            panic!("a byte of the next head starts the head timer");
+        };
+        assert!(head_until - l.header_timeout >= ended);
+    }
+
+    #[test]
+    fn shedding_picks_the_longest_waiting_and_never_a_busy_connection() {
+        let registry = Registry::default();
+        let busy = Arc::new(Clock::new());
+        busy.request_started();
+        let old = Arc::new(Clock::new());
+        std::thread::sleep(Duration::from_millis(5));
+        let new = Arc::new(Clock::new());
+        registry.add(busy.clone());
+        registry.add(new.clone());
+        registry.add(old.clone());
+        assert!(registry.shed_one());
+        assert!(matches!(*lock(&old.phase), Phase::Closing));
+        assert!(registry.shed_one());
+        assert!(matches!(*lock(&new.phase), Phase::Closing));
+        assert!(!registry.shed_one(), "only a busy connection is left");
+        assert!(matches!(*lock(&busy.phase), Phase::Busy));
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn the_cap_is_clamped_under_the_open_file_limit() {
+        let limit = fd_limit();
+        let clamped = clamp_to_fd_limit(usize::MAX);
+        if let Some(limit) = limit {
+            assert!((clamped as u64) < limit.max(FD_RESERVE + 1));
+        }
+        assert_eq!(clamp_to_fd_limit(1), 1);
+    }
+}

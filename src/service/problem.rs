@@ -206,5 +206,15 @@ mod tests {
             (p.status, p.kind.as_str()),
             (429, "urn:aobake:problem:queue-full")
         );
+        let slow = ApiError::RequestTimeout("slow".into());
+        assert_eq!(
+            (slow.problem().status, slow.problem().kind.as_str()),
+            (408, "urn:aobake:problem:request-timeout")
+        );
+        // The rest of the body is unread: the answer closes the connection.
+        assert_eq!(
+            slow.into_response().headers().get(header::CONNECTION),
+            Some(&HeaderValue::from_static("close"))
+        );
     }
 }
