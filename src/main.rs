@@ -139,7 +139,12 @@ struct DecodeArgs {
 
 impl DecodeArgs {
     /// The decoder these flags ask for, with `memory` and `timeout` as defaults.
-    fn decoder(&self, memory: u64, timeout: Option<u64>) -> anyhow::Result<Decoder> {
+    fn decoder(
+        &self,
+        memory: u64,
+        timeout: Option<u64>,
+        keep_spare: bool,
+    ) -> anyhow::Result<Decoder> {
         if self.decode_in_process {
             return Ok(Decoder::InProcess);
         }
@@ -152,6 +157,7 @@ impl DecodeArgs {
             memory_bytes: self.decode_memory.unwrap_or(memory),
             cpu_time: time,
             wall_time: time,
+            keep_spare,
             ..Isolation::new(program)
         }))
     }
@@ -446,7 +452,7 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
         max_connections: args.max_connections,
         auth_tokens: args.auth_tokens,
         test_hooks: args.test_hooks,
-        decoder: args.decode.decoder(1 << 30, Some(60))?,
+        decoder: args.decode.decoder(1 << 30, Some(60), true)?,
     };
     aobake::service::run(config)?;
     Ok(())
@@ -552,7 +558,7 @@ fn run_bake(args: BakeArgs) -> anyhow::Result<()> {
     };
     let memory = args.decode.decode_memory.unwrap_or_else(cli_decode_memory);
     let decoding = Decoding {
-        decoder: args.decode.decoder(memory, None)?,
+        decoder: args.decode.decoder(memory, None, false)?,
         limits: DecodeLimits {
             max_points: usize::MAX,
             max_bytes: usize::try_from(memory).unwrap_or(usize::MAX),

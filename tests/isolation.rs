@@ -168,13 +168,16 @@ fn a_decoder_past_its_time_is_killed_and_the_job_fails_with_422() {
     );
 }
 
-/// A decoder program that crashes (SIGSEGV) on OBJ input and is the real one otherwise.
+/// A decoder program whose first child crashes (SIGSEGV) once it is given a job, and whose
+/// later children are the real decoder.
 fn crashing_decoder(dir: &Path) -> std::path::PathBuf {
     let path = dir.join("decoder.sh");
+    let ticket = dir.join("crashed");
     let mut f = std::fs::File::create(&path).unwrap();
     writeln!(
         f,
-        "#!/bin/sh\ncase \"$*\" in *'--format obj'*) kill -SEGV $$ ;; esac\nexec {AOBAKE} \"$@\""
+        "#!/bin/sh\nif mkdir '{}' 2>/dev/null; then head -c 1 >/dev/null; kill -SEGV $$; fi\nexec {AOBAKE} \"$@\"",
+        ticket.display()
     )
     .unwrap();
     drop(f);
@@ -188,7 +191,21 @@ fn a_decoder_that_crashes_fails_the_job_with_500_and_the_worker_goes_on() {
     let dir = tempfile::tempdir().unwrap();
     let s = server(Isolation::new(crashing_decoder(dir.path())));
     let obj = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n";
-    let detail = bake(&s, "model/obj", obj).problem(500);
+    // The crashing child is the first started; a spare started beside it may take the
+    // first job, so the crash comes with the first or the second.
+    let first = bake(&s, "model/obj", obj);
+    let crashed = if first.status == 500 {
+        first
+    } else {
+        assert_eq!(
+            first.status,
+            200,
+            "{}",
+            String::from_utf8_lossy(&first.body)
+        );
+        bake(&s, "model/obj", obj)
+    };
+    let detail = crashed.problem(500);
     assert!(
         detail.contains("the decoder crashed (signal 11)"),
         "{detail}"

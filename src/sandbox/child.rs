@@ -1,10 +1,10 @@
 //! The decoder child: `aobake decode-child ...`, started by [`super::Decoder::Isolated`], never
-//! by a user. It limits itself before it reads a byte of the model, decodes on a thread with a
-//! known stack, writes the [`super::wire`] answer on stdout and exits 0. Any other exit (an
-//! abort, a signal, a stack overflow) is the parent's to classify.
+//! by a user. It limits itself before it reads a byte, waits for one job on stdin (a spare child
+//! waits until a job comes; stdin closing without one ends it quietly), decodes it on a thread
+//! with a known stack, writes the [`super::wire`] answer on stdout and exits 0. Any other exit
+//! (an abort, a signal, a stack overflow) is the parent's to classify.
 
-use std::io::{Read, Write};
-use std::path::PathBuf;
+use std::io::Write;
 use std::process::ExitCode;
 
 use super::wire;
@@ -14,22 +14,9 @@ use crate::io::{DecodeLimits, InputFormat};
 /// The hidden subcommand that runs a child.
 pub const COMMAND: &str = "decode-child";
 
-/// The child's command line: the job and the limits it puts on itself.
+/// The child's command line: the limits it puts on itself. The job comes on stdin.
 #[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
 pub struct ChildArgs {
-    /// Input format (`InputFormat::name`).
-    #[arg(long)]
-    pub format: String,
-    /// Read the model from this file instead of stdin.
-    #[arg(long)]
-    pub input: Option<PathBuf>,
-    /// Folder of a `.gltf`'s external buffers.
-    #[arg(long)]
-    pub base_dir: Option<PathBuf>,
-    #[arg(long)]
-    pub max_points: usize,
-    #[arg(long)]
-    pub max_bytes: usize,
     /// RLIMIT_AS in bytes.
     #[arg(long)]
     pub address_space: u64,
@@ -44,16 +31,8 @@ pub struct ChildArgs {
 }
 
 impl ChildArgs {
-    pub(super) fn for_job(iso: &Isolation, job: &DecodeJob<'_>) -> ChildArgs {
+    pub(super) fn for_isolation(iso: &Isolation) -> ChildArgs {
         ChildArgs {
-            format: job.format.name().to_string(),
-            input: match job.input {
-                Input::File(p) => Some(p.to_path_buf()),
-                Input::Bytes(_) => None,
-            },
-            base_dir: job.base_dir.map(PathBuf::from),
-            max_points: job.limits.max_points,
-            max_bytes: job.limits.max_bytes,
             address_space: iso
                 .memory_bytes
                 .saturating_add(iso.stack_bytes as u64)
@@ -68,27 +47,15 @@ impl ChildArgs {
     }
 
     /// The arguments after [`COMMAND`], as clap parses them back.
-    pub(super) fn to_args(&self) -> Vec<std::ffi::OsString> {
-        let mut a: Vec<std::ffi::OsString> = Vec::new();
-        let mut push = |k: &str, v: std::ffi::OsString| {
-            a.push(format!("--{k}").into());
-            a.push(v);
-        };
-        push("format", self.format.clone().into());
-        if let Some(p) = &self.input {
-            push("input", p.clone().into());
-        }
-        if let Some(p) = &self.base_dir {
-            push("base-dir", p.clone().into());
-        }
-        push("max-points", self.max_points.to_string().into());
-        push("max-bytes", self.max_bytes.to_string().into());
-        push("address-space", self.address_space.to_string().into());
+    pub(super) fn to_args(&self) -> Vec<String> {
+        let mut a = vec![
+            format!("--address-space={}", self.address_space),
+            format!("--stack-bytes={}", self.stack_bytes),
+            format!("--open-files={}", self.open_files),
+        ];
         if let Some(s) = self.cpu_seconds {
-            push("cpu-seconds", s.to_string().into());
+            a.push(format!("--cpu-seconds={s}"));
         }
-        push("stack-bytes", self.stack_bytes.to_string().into());
-        push("open-files", self.open_files.to_string().into());
         a
     }
 }
@@ -101,7 +68,7 @@ enum ChildError {
     Limit(&'static str, std::io::Error),
     #[error("cannot start the decode thread: {0}")]
     Thread(std::io::Error),
-    #[error("cannot read the model from stdin: {0}")]
+    #[error("cannot read the job from stdin: {0}")]
     Stdin(std::io::Error),
     #[error("cannot write the answer: {0}")]
     Stdout(std::io::Error),
@@ -109,7 +76,8 @@ enum ChildError {
     Panicked,
 }
 
-/// Runs the child. Exit 0 when an answer (a scene or a refusal) was written.
+/// Runs the child. Exit 0 when an answer (a scene or a refusal) was written, or when no job
+/// came.
 pub fn run(args: ChildArgs) -> ExitCode {
     match serve(&args) {
         Ok(()) => ExitCode::SUCCESS,
@@ -121,41 +89,37 @@ pub fn run(args: ChildArgs) -> ExitCode {
 }
 
 fn serve(args: &ChildArgs) -> Result<(), ChildError> {
-    let format = InputFormat::from_name(&args.format)
-        .ok_or_else(|| ChildError::Format(args.format.clone()))?;
     limit_self(args)?;
-    let bytes = match &args.input {
+    let mut stdin = std::io::stdin().lock();
+    let Some(job) = wire::read_job(&mut stdin).map_err(ChildError::Stdin)? else {
+        return Ok(());
+    };
+    let format = InputFormat::from_name(&job.format)
+        .ok_or_else(|| ChildError::Format(job.format.clone()))?;
+    let bytes = match &job.input {
         // The file is the reader's to open: its error is a refusal like any other.
         Some(_) => Vec::new(),
-        None => {
-            let mut b = Vec::new();
-            std::io::stdin()
-                .lock()
-                .read_to_end(&mut b)
-                .map_err(ChildError::Stdin)?;
-            b
-        }
+        None => wire::read_model(&mut stdin).map_err(ChildError::Stdin)?,
     };
+    drop(stdin);
     let limits = DecodeLimits {
-        max_points: args.max_points,
-        max_bytes: args.max_bytes,
+        max_points: usize::try_from(job.max_points).unwrap_or(usize::MAX),
+        max_bytes: usize::try_from(job.max_bytes).unwrap_or(usize::MAX),
     };
-    let input_path = args.input.clone();
-    let base_dir = args.base_dir.clone();
     let answer = std::thread::Builder::new()
         .name("decode".into())
         .stack_size(args.stack_bytes)
         .spawn(move || {
-            let job = DecodeJob {
-                input: match &input_path {
+            let decode = DecodeJob {
+                input: match &job.input {
                     Some(p) => Input::File(p),
                     None => Input::Bytes(&bytes),
                 },
                 format,
-                base_dir: base_dir.as_deref(),
+                base_dir: job.base_dir.as_deref(),
                 limits,
             };
-            match super::decode_here(&job) {
+            match super::decode_here(&decode) {
                 Ok(scene) => wire::encode_scene(&scene),
                 Err(e) => wire::encode_refusal(refusal_class(&e), &e.to_string()),
             }

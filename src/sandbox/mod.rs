@@ -18,6 +18,7 @@ pub mod wire;
 
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
+use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -63,11 +64,13 @@ pub struct Isolation {
     /// Open files of the child (its stdin, stdout and stderr, the input file, a glTF's
     /// external buffers).
     pub open_files: u64,
+    /// Keep a child started ahead for the next job (a service); a one-off bake (the CLI) does not.
+    pub keep_spare: bool,
 }
 
 impl Isolation {
     /// Limits for `program` with the service's defaults: 1 GiB, 60 s of CPU and of wall time,
-    /// a 64 MiB stack, 32 open files.
+    /// a 64 MiB stack, 32 open files, a spare child kept ready.
     pub fn new(program: impl Into<PathBuf>) -> Isolation {
         Isolation {
             program: program.into(),
@@ -76,6 +79,7 @@ impl Isolation {
             wall_time: Some(Duration::from_secs(60)),
             stack_bytes: 64 << 20,
             open_files: 32,
+            keep_spare: true,
         }
     }
 }
@@ -219,58 +223,137 @@ pub(crate) fn decode_here(job: &DecodeJob<'_>) -> Result<Scene, IoError> {
     }
 }
 
+/// The runtime that drives every child's pipes, clock and reaping: one per process, so that a
+/// spare child spawned for one bake can serve the next (a tokio child belongs to the runtime
+/// that spawned it). Bakes run on plain threads (a CLI thread, a service worker) and block on it.
+fn runtime() -> std::io::Result<&'static tokio::runtime::Runtime> {
+    static RUNTIME: OnceLock<tokio::runtime::Runtime> = OnceLock::new();
+    if let Some(rt) = RUNTIME.get() {
+        return Ok(rt);
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("aobake-decoders")
+        .enable_all()
+        .build()?;
+    // Two threads may race to build it: the loser's runtime is dropped unused.
+    Ok(RUNTIME.get_or_init(|| rt))
+}
+
+/// Children started ahead, each waiting for one job: a job takes one and a replacement is
+/// started beside it, so the start of a process (about 2 ms) is off the job's path.
+static SPARES: Mutex<Vec<(Isolation, tokio::process::Child)>> = Mutex::new(Vec::new());
+
+fn spawn_child(iso: &Isolation) -> std::io::Result<tokio::process::Child> {
+    tokio::process::Command::new(&iso.program)
+        .arg(child::COMMAND)
+        .args(child::ChildArgs::for_isolation(iso).to_args())
+        .env_clear()
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+}
+
+/// A child for one job: a live spare if there is one, else a new one; and, when the isolation
+/// keeps spares, a replacement started in the background.
+fn take_child(iso: &Isolation) -> std::io::Result<tokio::process::Child> {
+    let spare = {
+        let mut spares = SPARES
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut found = None;
+        while let Some(i) = spares.iter().position(|(s, _)| s == iso) {
+            let (_, mut c) = spares.swap_remove(i);
+            // A spare that died while waiting (killed from outside) is reaped, not used.
+            if matches!(c.try_wait(), Ok(None)) {
+                found = Some(c);
+                break;
+            }
+        }
+        found
+    };
+    let child = match spare {
+        Some(c) => c,
+        None => spawn_child(iso)?,
+    };
+    if iso.keep_spare {
+        let iso = iso.clone();
+        tokio::spawn(async move {
+            match spawn_child(&iso) {
+                Ok(c) => SPARES
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+                    .push((iso, c)),
+                Err(e) => tracing::warn!(error = %e, "cannot start a spare decoder"),
+            }
+        });
+    }
+    Ok(child)
+}
+
 fn decode_isolated(
     iso: &Isolation,
     job: &DecodeJob<'_>,
     observer: &dyn Observer,
 ) -> Result<Scene, DecodeError> {
-    // The bake runs on a plain thread (a CLI thread or a service worker): a small runtime of
-    // its own drives the child's pipes, its clock and its reaping.
-    let runtime = tokio::runtime::Builder::new_current_thread()
-        .enable_io()
-        .enable_time()
-        .build()
-        .map_err(|source| DecodeError::Spawn {
-            program: iso.program.display().to_string(),
-            source,
-        })?;
-    runtime.block_on(run_child(iso, job, observer))
-}
-
-async fn run_child(
-    iso: &Isolation,
-    job: &DecodeJob<'_>,
-    observer: &dyn Observer,
-) -> Result<Scene, DecodeError> {
-    let args = child::ChildArgs::for_job(iso, job);
-    let mut cmd = tokio::process::Command::new(&iso.program);
-    cmd.arg(child::COMMAND)
-        .args(args.to_args())
-        .env_clear()
-        .stdin(match job.input {
-            Input::Bytes(_) => Stdio::piped(),
-            Input::File(_) => Stdio::null(),
-        })
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true);
     let spawn_error = |source| DecodeError::Spawn {
         program: iso.program.display().to_string(),
         source,
     };
-    let mut proc = cmd.spawn().map_err(spawn_error)?;
-    let (Some(stdout), Some(stderr)) = (proc.stdout.take(), proc.stderr.take()) else {
+    if tokio::runtime::Handle::try_current().is_ok() {
+        // Blocking on the decoders' runtime from inside another would panic.
+        return Err(spawn_error(std::io::Error::other(
+            "an isolated decode was started from async code; run it on a blocking thread",
+        )));
+    }
+    let rt = runtime().map_err(spawn_error)?;
+    let child = {
+        let _entered = rt.enter();
+        take_child(iso).map_err(spawn_error)?
+    };
+    rt.block_on(run_child(iso, child, job, observer))
+}
+
+async fn run_child(
+    iso: &Isolation,
+    mut proc: tokio::process::Child,
+    job: &DecodeJob<'_>,
+    observer: &dyn Observer,
+) -> Result<Scene, DecodeError> {
+    let spawn_error = |source| DecodeError::Spawn {
+        program: iso.program.display().to_string(),
+        source,
+    };
+    let (Some(mut stdin), Some(stdout), Some(stderr)) =
+        (proc.stdin.take(), proc.stdout.take(), proc.stderr.take())
+    else {
         return Err(DecodeError::Crashed("no pipes to the decoder".into()));
     };
-    let stdin = proc.stdin.take();
+    widen_pipe(&stdin);
+    widen_pipe(&stdout);
+    let header = wire::encode_job(&wire::JobHeader {
+        format: job.format.name().to_string(),
+        max_points: job.limits.max_points as u64,
+        max_bytes: job.limits.max_bytes as u64,
+        base_dir: job.base_dir.map(PathBuf::from),
+        input: match job.input {
+            Input::File(p) => Some(p.to_path_buf()),
+            Input::Bytes(_) => None,
+        },
+    });
     // The answer holds at most the decoded scene, which the budget bounds.
     let answer_limit = iso.memory_bytes.saturating_add(1 << 20);
-    let feed = async {
-        if let (Some(mut stdin), Input::Bytes(bytes)) = (stdin, job.input) {
-            // A child that stops reading (it died, or refused early) closes the pipe: not an
-            // error of ours, its exit status says what happened.
+    let feed = async move {
+        // A child that stops reading (it died, or refused early) closes the pipe: not an
+        // error of ours, its exit status says what happened.
+        let _ = stdin.write_all(&header).await;
+        if let Input::Bytes(bytes) = job.input {
+            let _ = stdin.write_all(&wire::encode_length(bytes.len())).await;
             let _ = stdin.write_all(bytes).await;
         }
+        drop(stdin);
     };
     let read_answer = async {
         let mut out: Vec<u8> = Vec::new();
@@ -324,6 +407,17 @@ async fn run_child(
             Err(DecodeError::Refused { class, message })
         }
         Err(e) => Err(DecodeError::Crashed(e.to_string())),
+    }
+}
+
+/// Asks for a 1 MiB pipe buffer (Linux's default ceiling for unprivileged processes) instead
+/// of 64 KiB: a model and its answer then cross in a few wakeups instead of dozens. Best
+/// effort: where it is refused, the default buffer works, only slower.
+fn widen_pipe(pipe: &impl std::os::fd::AsRawFd) {
+    #[cfg(target_os = "linux")]
+    // SAFETY: fcntl on a descriptor we own; F_SETPIPE_SZ only resizes the pipe's buffer.
+    unsafe {
+        libc::fcntl(pipe.as_raw_fd(), libc::F_SETPIPE_SZ, 1 << 20);
     }
 }
 

@@ -1,7 +1,13 @@
-//! The decoder child's answer on its stdout: a decoded [`Scene`] or the reason it refused the
-//! model, in a small binary layout the parent checks in full before trusting any of it.
+//! What crosses the pipes of a decoder child: the job on its stdin ([`JobHeader`] and the model's
+//! bytes), and on its stdout the answer, a decoded [`Scene`] or the reason it refused the model,
+//! in a small binary layout the parent checks in full before trusting any of it.
 //!
-//! Layout (little-endian): the 8-byte magic, a tag byte, then
+//! The job (little-endian): the 8-byte job magic, the format's name (a length byte and ASCII),
+//! max points and max bytes (u64 each), the glTF base folder and the input file (each a u32
+//! length, `u32::MAX` for none, and the path's bytes); then, when there is no input file, the
+//! model's length (u64) and its bytes.
+//!
+//! The answer (little-endian): the 8-byte magic, a tag byte, then
 //! - tag 0, a scene: origin (3 x f64), point count n (u64), triangle count t (u64), a flags byte
 //!   (bit 0 normals, bit 1 colours, bit 2 viewpoints), the up axis byte (0 none, 1 y, 2 z), then
 //!   positions (n x 3 f32), normals (n x 3 f32), colours (n x 4 f32), viewpoints (n x 3 f32),
@@ -18,6 +24,113 @@ use crate::options::UpAxis;
 use crate::scene::Scene;
 
 const MAGIC: &[u8; 8] = b"AOSCENE1";
+const JOB_MAGIC: &[u8; 8] = b"AOJOB001";
+const NO_PATH: u32 = u32::MAX;
+
+/// A job as the child reads it, before the model's bytes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct JobHeader {
+    pub format: String,
+    pub max_points: u64,
+    pub max_bytes: u64,
+    pub base_dir: Option<std::path::PathBuf>,
+    /// The model's file; `None`: its bytes follow on stdin.
+    pub input: Option<std::path::PathBuf>,
+}
+
+/// Encodes a job header; the model's bytes (when there is no input file) follow it, after
+/// their length ([`encode_length`]).
+pub fn encode_job(job: &JobHeader) -> Vec<u8> {
+    use std::os::unix::ffi::OsStrExt;
+    let mut out = Vec::with_capacity(64);
+    out.extend_from_slice(JOB_MAGIC);
+    let name = job.format.as_bytes();
+    out.push(name.len().min(255) as u8);
+    out.extend_from_slice(&name[..name.len().min(255)]);
+    out.extend_from_slice(&job.max_points.to_le_bytes());
+    out.extend_from_slice(&job.max_bytes.to_le_bytes());
+    for path in [&job.base_dir, &job.input] {
+        match path {
+            Some(p) => {
+                let b = p.as_os_str().as_bytes();
+                out.extend_from_slice(&(b.len() as u32).to_le_bytes());
+                out.extend_from_slice(b);
+            }
+            None => out.extend_from_slice(&NO_PATH.to_le_bytes()),
+        }
+    }
+    out
+}
+
+/// The length before a model's bytes.
+pub fn encode_length(len: usize) -> [u8; 8] {
+    (len as u64).to_le_bytes()
+}
+
+/// Reads a job header from `r`; `Ok(None)` when `r` ends before the first byte (a spare child
+/// whose parent went away without giving it a job).
+pub fn read_job(r: &mut impl std::io::Read) -> std::io::Result<Option<JobHeader>> {
+    use std::io::{Error, ErrorKind};
+    use std::os::unix::ffi::OsStringExt;
+    let mut magic = [0u8; 8];
+    let mut got = 0;
+    while got < magic.len() {
+        match r.read(&mut magic[got..])? {
+            0 if got == 0 => return Ok(None),
+            0 => return Err(ErrorKind::UnexpectedEof.into()),
+            n => got += n,
+        }
+    }
+    if &magic != JOB_MAGIC {
+        return Err(Error::new(ErrorKind::InvalidData, "not a job"));
+    }
+    let mut byte = [0u8; 1];
+    r.read_exact(&mut byte)?;
+    let mut name = vec![0u8; usize::from(byte[0])];
+    r.read_exact(&mut name)?;
+    let format = String::from_utf8(name).map_err(|e| Error::new(ErrorKind::InvalidData, e))?;
+    let mut word = [0u8; 8];
+    r.read_exact(&mut word)?;
+    let max_points = u64::from_le_bytes(word);
+    r.read_exact(&mut word)?;
+    let max_bytes = u64::from_le_bytes(word);
+    let mut path = || -> std::io::Result<Option<std::path::PathBuf>> {
+        let mut len = [0u8; 4];
+        r.read_exact(&mut len)?;
+        let len = u32::from_le_bytes(len);
+        if len == NO_PATH {
+            return Ok(None);
+        }
+        if len > 1 << 16 {
+            return Err(Error::new(ErrorKind::InvalidData, "path too long"));
+        }
+        let mut b = vec![0u8; len as usize];
+        r.read_exact(&mut b)?;
+        Ok(Some(std::ffi::OsString::from_vec(b).into()))
+    };
+    let base_dir = path()?;
+    let input = path()?;
+    Ok(Some(JobHeader {
+        format,
+        max_points,
+        max_bytes,
+        base_dir,
+        input,
+    }))
+}
+
+/// Reads a model's length and bytes from `r`.
+pub fn read_model(r: &mut impl std::io::Read) -> std::io::Result<Vec<u8>> {
+    let mut word = [0u8; 8];
+    r.read_exact(&mut word)?;
+    let len = u64::from_le_bytes(word);
+    // The parent is trusted with the length, and the address-space limit bounds it anyway:
+    // one allocation, filled by reads as large as the pipe delivers.
+    let len = usize::try_from(len).map_err(|_| std::io::ErrorKind::InvalidData)?;
+    let mut bytes = vec![0u8; len];
+    r.read_exact(&mut bytes)?;
+    Ok(bytes)
+}
 const TAG_SCENE: u8 = 0;
 const TAG_REFUSAL: u8 = 1;
 
@@ -261,6 +374,25 @@ mod tests {
                 message: "too many points".into()
             })
         );
+    }
+
+    #[test]
+    fn a_job_round_trips_and_an_empty_stdin_is_no_job() {
+        let job = JobHeader {
+            format: "ply".into(),
+            max_points: 7,
+            max_bytes: 1 << 40,
+            base_dir: Some("/tmp/some dir".into()),
+            input: None,
+        };
+        let mut bytes = encode_job(&job);
+        bytes.extend_from_slice(&encode_length(3));
+        bytes.extend_from_slice(b"abc");
+        let mut r = bytes.as_slice();
+        assert_eq!(read_job(&mut r).unwrap(), Some(job));
+        assert_eq!(read_model(&mut r).unwrap(), b"abc");
+        assert_eq!(read_job(&mut &b""[..]).unwrap(), None);
+        assert!(read_job(&mut &b"AOJOB0"[..]).is_err());
     }
 
     #[test]
