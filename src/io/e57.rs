@@ -10,11 +10,16 @@
 //! Hostile input: the header's lengths are checked against the bytes before the crate reads
 //! anything, every page's CRC-32C is verified as it is read (a flipped byte is an error naming
 //! the checksum), and a scan's declared record count is bounded by what its bytes can hold.
+//! Before any point is read, every scan's prototype is checked for records that take no bits
+//! (every field an Integer or ScaledInteger with minimum >= maximum): the `e57` crate fills
+//! such fields without reading, and with no field that reads bits it fills without end (4 GB
+//! in seconds). The scans' record counts are checked against the caller's [`DecodeLimits`].
 
 use std::io::Cursor;
 
 use glam::{DMat3, DQuat, DVec3, Vec3, Vec4};
 
+use super::{DecodeLimits, IoError};
 use crate::scene::{srgb_to_linear, Scene, SceneError};
 
 /// E57's fixed page: 1020 bytes of data and a 4-byte CRC.
@@ -41,6 +46,11 @@ pub enum E57Error {
         read: u64,
         records: u64,
     },
+    #[error(
+        "invalid E57: the records of scan {scan} take 0 bits (every field of its prototype is an \
+         integer whose minimum is not below its maximum), so its points cannot be read"
+    )]
+    ZeroBitRecord { scan: usize },
     #[error("E57 has no Cartesian or spherical points")]
     NoCoordinates,
     #[error(transparent)]
@@ -84,12 +94,57 @@ fn check_header(bytes: &[u8]) -> Result<(), E57Error> {
     Ok(())
 }
 
-/// Reads an E57 file held in memory.
-pub fn read(bytes: &[u8]) -> Result<Scene, E57Error> {
+/// The bits one value of a prototype field takes in the compressed vector, as the E57
+/// standard (and the `e57` crate) count them: an integer with minimum >= maximum takes none.
+fn field_bits(t: &e57::RecordDataType) -> u64 {
+    match *t {
+        e57::RecordDataType::Single { .. } => 32,
+        e57::RecordDataType::Double { .. } => 64,
+        e57::RecordDataType::ScaledInteger { min, max, .. }
+        | e57::RecordDataType::Integer { min, max } => {
+            let range = i128::from(max) - i128::from(min);
+            if range > 0 {
+                u64::from(range.ilog2()) + 1
+            } else {
+                0
+            }
+        }
+    }
+}
+
+/// Reads an E57 file held in memory, with no decode limits.
+pub fn read(bytes: &[u8]) -> Result<Scene, IoError> {
+    read_limited(bytes, &DecodeLimits::UNLIMITED)
+}
+
+/// Reads an E57 file held in memory: the header, every scan's prototype and the scans' total
+/// record count (against `limits`) are checked before any point is read.
+pub fn read_limited(bytes: &[u8], limits: &DecodeLimits) -> Result<Scene, IoError> {
     check_header(bytes)?;
-    let len = bytes.len() as u64;
-    let mut reader =
+    let reader =
         e57::E57Reader::new(Cursor::new(bytes)).map_err(|e| E57Error::Read(e.to_string()))?;
+    let clouds = reader.pointclouds();
+    let mut total = 0u64;
+    for (scan, pc) in clouds.iter().enumerate() {
+        if !pc.has_cartesian() && !pc.has_spherical() {
+            continue;
+        }
+        // A record of 0 bits cannot advance the reader: the crate would generate values for
+        // it without end. Records that read at least one bit are bounded by the packet.
+        if pc.records > 0 && pc.prototype.iter().all(|r| field_bits(&r.data_type) == 0) {
+            return Err(E57Error::ZeroBitRecord { scan }.into());
+        }
+        total = total.saturating_add(pc.records);
+    }
+    limits.check_points("the E57's scans", total)?;
+    limits.check_decode(
+        &format!("the {total} points the E57's scans declare"),
+        total,
+    )?;
+    Ok(decode(reader, bytes.len() as u64)?)
+}
+
+fn decode(mut reader: e57::E57Reader<Cursor<&[u8]>>, len: u64) -> Result<Scene, E57Error> {
     let clouds = reader.pointclouds();
     let mut world: Vec<DVec3> = Vec::new();
     let mut colors: Vec<Vec4> = Vec::new();

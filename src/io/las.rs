@@ -11,11 +11,17 @@
 //! Hostile input: the header's point count is checked against the bytes present (uncompressed
 //! records have a fixed length), and points are read in batches, so a header that lies about
 //! its count gives an error naming both counts, never an allocation for the claimed count.
+//! Before the `las` and `laz` crates see the bytes, [`prescan`] reads the fixed header fields
+//! itself and checks what those crates would allocate from unchecked: the LAZ chunk table's
+//! entry count (the `laz` crate reserves 16 bytes per claimed chunk, 64 GiB for 2^32-1) and the
+//! first EVLR's 64-bit length (the `las` crate resizes a buffer to it). Both are bounded by the
+//! file's size, and the declared point count by the caller's [`DecodeLimits`].
 
 use std::io::Cursor;
 
 use glam::{DVec3, Vec4};
 
+use super::{DecodeLimits, IoError};
 use crate::scene::{srgb_to_linear, Scene, SceneError};
 
 /// Points decoded per batch: bounds what one read allocates whatever the header claims.
@@ -48,6 +54,22 @@ pub enum LasError {
         limit: u64,
         bytes: u64,
     },
+    #[error(
+        "invalid LAZ: the chunk table declares {chunks} chunks, more than the {bytes} bytes of \
+         compressed point data can hold (every chunk takes at least one byte)"
+    )]
+    ImplausibleChunks { chunks: u64, bytes: u64 },
+    #[error("invalid LAS/LAZ: {what} at byte {at} lies outside the {len}-byte file")]
+    OutOfFile {
+        what: &'static str,
+        at: u64,
+        len: u64,
+    },
+    #[error(
+        "invalid LAS: the first EVLR declares {declared} bytes of data, but only {available} \
+         follow it in the file"
+    )]
+    ImplausibleEvlr { declared: u64, available: u64 },
     #[error(transparent)]
     Scene(#[from] SceneError),
 }
@@ -56,13 +78,186 @@ fn read_err(e: impl std::fmt::Display) -> LasError {
     LasError::Read(e.to_string())
 }
 
-/// Reads a LAS or LAZ file held in memory.
-pub fn read(bytes: &[u8]) -> Result<Scene, LasError> {
+fn u16_at(b: &[u8], at: usize) -> u16 {
+    u16::from_le_bytes([b[at], b[at + 1]])
+}
+
+fn u32_at(b: &[u8], at: usize) -> u32 {
+    u32::from_le_bytes([b[at], b[at + 1], b[at + 2], b[at + 3]])
+}
+
+/// The 8 bytes at `at` as a little-endian u64, or `None` past the end.
+fn u64_at(b: &[u8], at: u64) -> Option<u64> {
+    let at = usize::try_from(at).ok()?;
+    let s = b.get(at..at.checked_add(8)?)?;
+    let mut a = [0u8; 8];
+    a.copy_from_slice(s);
+    Some(u64::from_le_bytes(a))
+}
+
+/// What [`prescan`] read from the fixed header fields.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Prescan {
+    /// The point count the `las` crate will use (LAS 1.4's 64-bit count, else the legacy one).
+    pub declared: u64,
+    pub compressed: bool,
+}
+
+/// laszip's VLR: user id "laszip encoded", record id 22204.
+const LASZIP_USER_ID: &[u8] = b"laszip encoded";
+const LASZIP_RECORD_ID: u16 = 22204;
+/// laszip's compressor field: 1 is point-wise (one chunk, no chunk table).
+const LASZIP_POINTWISE: u16 = 1;
+
+/// Reads the header's fixed fields (and, for LAZ, the laszip VLR and the chunk table's entry
+/// count) without the `las`/`laz` crates, and refuses what they would allocate unchecked: a
+/// chunk table claiming more chunks than the compressed data has bytes, or a first EVLR longer
+/// than the rest of the file. Field offsets are those of the LAS 1.0-1.4 specifications.
+pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
     if bytes.len() < 227 || &bytes[..4] != b"LASF" {
         return Err(LasError::Read(
             "not a LAS file (no LASF signature and 227-byte header)".into(),
         ));
     }
+    let len = bytes.len() as u64;
+    let minor = bytes[25];
+    let header_size = u64::from(u16_at(bytes, 94));
+    let offset = u64::from(u32_at(bytes, 96));
+    let vlr_count = u32_at(bytes, 100);
+    let compressed = bytes[104] & 0x80 != 0;
+    let legacy = u64::from(u32_at(bytes, 107));
+    // LAS 1.4 (a 375-byte header): the first EVLR at 235, their count at 243, the 64-bit point
+    // count at 247.
+    let v14 = minor >= 4 && bytes.len() >= 375 && header_size >= 375;
+    let declared = if v14 {
+        u64_at(bytes, 247).unwrap_or(legacy)
+    } else {
+        legacy
+    };
+    if v14 {
+        let start = u64_at(bytes, 235).unwrap_or(0);
+        let count = u32_at(bytes, 243);
+        if start > 0 && count > 0 {
+            // An EVLR header is 60 bytes; its data length is the u64 at +20.
+            let declared = u64_at(bytes, start.saturating_add(20)).ok_or(LasError::OutOfFile {
+                what: "the first EVLR",
+                at: start,
+                len,
+            })?;
+            let available = len.saturating_sub(start.saturating_add(60));
+            if declared > available {
+                return Err(LasError::ImplausibleEvlr {
+                    declared,
+                    available,
+                });
+            }
+        }
+    }
+    if compressed {
+        check_chunk_table(bytes, header_size, vlr_count, offset)?;
+    }
+    Ok(Prescan {
+        declared,
+        compressed,
+    })
+}
+
+/// Finds the laszip VLR and checks the chunk table's entry count against the bytes between
+/// the point data's start and the table, the way the `laz` crate locates the table: the i64 at
+/// the start of the point data, or the file's last 8 bytes when that one was never updated.
+fn check_chunk_table(
+    bytes: &[u8],
+    header_size: u64,
+    vlr_count: u32,
+    offset: u64,
+) -> Result<(), LasError> {
+    let len = bytes.len() as u64;
+    let mut at = header_size;
+    let mut laszip = None;
+    for _ in 0..vlr_count {
+        // A VLR header is 54 bytes: reserved, user id [16], record id at +18, length at +20.
+        let Some(h) = usize::try_from(at)
+            .ok()
+            .and_then(|a| bytes.get(a..a.checked_add(54)?))
+        else {
+            return Err(LasError::OutOfFile {
+                what: "a VLR",
+                at,
+                len,
+            });
+        };
+        let data_len = u64::from(u16_at(h, 20));
+        if h[2..18].starts_with(LASZIP_USER_ID) && u16_at(h, 18) == LASZIP_RECORD_ID {
+            laszip = Some((at + 54, data_len));
+            break;
+        }
+        at += 54 + data_len;
+    }
+    let Some((vlr, vlr_len)) = laszip else {
+        return Err(LasError::Read(
+            "a compressed point format without a laszip VLR".into(),
+        ));
+    };
+    // The compressor is the first u16 of the VLR's data.
+    let Some(data) = usize::try_from(vlr)
+        .ok()
+        .and_then(|v| bytes.get(v..v.checked_add(2)?))
+    else {
+        return Err(LasError::OutOfFile {
+            what: "the laszip VLR",
+            at: vlr,
+            len,
+        });
+    };
+    if vlr_len < 2 || u16_at(data, 0) == LASZIP_POINTWISE {
+        return Ok(()); // one chunk: the crate reads no table
+    }
+    let mut table = u64_at(bytes, offset).ok_or(LasError::OutOfFile {
+        what: "the chunk table offset",
+        at: offset,
+        len,
+    })?;
+    if table as i64 <= offset as i64 {
+        table = u64_at(bytes, len.saturating_sub(8)).unwrap_or(0);
+        if table as i64 <= offset as i64 {
+            return Ok(()); // no table: the crate reports it missing
+        }
+    }
+    // The table: a u32 version, then the u32 chunk count.
+    let chunks = u64_at(bytes, table).ok_or(LasError::OutOfFile {
+        what: "the chunk table",
+        at: table,
+        len,
+    })? >> 32;
+    let data = table.saturating_sub(offset + 8);
+    if chunks > data {
+        return Err(LasError::ImplausibleChunks {
+            chunks,
+            bytes: data,
+        });
+    }
+    Ok(())
+}
+
+/// Reads a LAS or LAZ file held in memory, with no decode limits.
+pub fn read(bytes: &[u8]) -> Result<Scene, IoError> {
+    read_limited(bytes, &DecodeLimits::UNLIMITED)
+}
+
+/// Reads a LAS or LAZ file held in memory: the header is checked by [`prescan`] and its point
+/// count against `limits` before the `las` crate allocates anything.
+pub fn read_limited(bytes: &[u8], limits: &DecodeLimits) -> Result<Scene, IoError> {
+    let pre = prescan(bytes)?;
+    let what = if pre.compressed { "LAZ" } else { "LAS" };
+    limits.check_points(&format!("the {what} header"), pre.declared)?;
+    limits.check_decode(
+        &format!("the {} points the {what} header declares", pre.declared),
+        pre.declared,
+    )?;
+    Ok(decode(bytes)?)
+}
+
+fn decode(bytes: &[u8]) -> Result<Scene, LasError> {
     let mut reader = las::Reader::new(Cursor::new(bytes.to_vec())).map_err(read_err)?;
     let header = reader.header().clone();
     let declared = header.number_of_points();
@@ -207,5 +402,49 @@ mod tests {
         assert!(read(&b[..b.len() - 5]).is_err());
         assert!(read(b"LASF").is_err());
         assert!(read(&[0u8; 400]).is_err());
+    }
+
+    #[test]
+    fn an_evlr_longer_than_the_file_is_refused_before_the_crate_reads_it() {
+        let mut builder = las::Builder::from((1, 4));
+        builder.evlrs.push(las::Vlr {
+            user_id: "aobake".into(),
+            record_id: 1,
+            description: "test".into(),
+            data: vec![7; 100],
+        });
+        let header = builder.into_header().unwrap();
+        let mut w = las::Writer::new(Cursor::new(Vec::new()), header).unwrap();
+        w.write_point(las::Point::default()).unwrap();
+        let mut b = w.into_inner().unwrap().into_inner();
+        assert!(read(&b).is_ok());
+        let start = usize::try_from(u64_at(&b, 235).unwrap()).unwrap();
+        b[start + 20..start + 28].copy_from_slice(&(1u64 << 40).to_le_bytes());
+        let e = read(&b).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                IoError::Las(LasError::ImplausibleEvlr {
+                    declared: 1_099_511_627_776,
+                    available: 100
+                })
+            ),
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn the_header_point_count_is_checked_against_the_limits() {
+        let b = las_bytes(&[(1.0e6, 2.0e6, 0.0), (1.0e6, 2.0e6, 1.0)], false);
+        let limits = DecodeLimits {
+            max_points: 1,
+            ..DecodeLimits::default()
+        };
+        let e = read_limited(&b, &limits).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "the LAS header declares 2 points, more than the limit of 1"
+        );
+        assert!(read_limited(&b, &DecodeLimits::default()).is_ok());
     }
 }

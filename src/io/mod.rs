@@ -8,6 +8,7 @@ pub mod e57;
 pub mod gltf_in;
 pub mod gltf_out;
 pub mod las;
+mod limits;
 pub mod obj;
 pub mod ply;
 pub mod ply_out;
@@ -56,6 +57,90 @@ pub enum IoError {
     Las(#[from] las::LasError),
     #[error(transparent)]
     E57(#[from] e57::E57Error),
+    /// A declared (or decoded) point count above [`DecodeLimits::max_points`]; `what` names
+    /// where the count comes from ("the LAZ header").
+    #[error("{what} declares {points} points, more than the limit of {limit}")]
+    TooManyPoints {
+        what: String,
+        points: u64,
+        limit: u64,
+    },
+    /// Decoding would take more memory than [`DecodeLimits::max_bytes`]; `what` names what
+    /// would be decoded.
+    #[error("decoding {what} takes about {bytes} bytes, more than the decode budget of {limit}")]
+    OverBudget {
+        what: String,
+        bytes: u64,
+        limit: u64,
+    },
+}
+
+/// What decoding one input may cost, checked by the readers against the counts and sizes their
+/// headers declare before anything is allocated or inflated for them (SPEC section 10:
+/// untrusted bytes never take down a process that holds other jobs). Exceeding one is
+/// [`IoError::TooManyPoints`] or [`IoError::OverBudget`] (HTTP 413).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DecodeLimits {
+    /// The most points (or mesh vertices) one input may hold.
+    pub max_points: usize,
+    /// The decode memory budget, in bytes: what the decoded scene and the reader's working
+    /// buffers may take, estimated from the header before decoding.
+    pub max_bytes: usize,
+}
+
+/// Memory one decoded point costs while a reader builds a [`Scene`]: the f64 world position
+/// (24) the readers collect, then the scene's f32 position (12), normal (12), colour (16) and
+/// viewpoint (12), with room for a reader's per-point temporaries. An estimate, used to
+/// refuse before decoding, not an accounting.
+pub const BYTES_PER_DECODED_POINT: u64 = 96;
+
+impl DecodeLimits {
+    /// No limits: what `read_bytes` and `read_path` use (the CLI reads the user's own files).
+    pub const UNLIMITED: DecodeLimits = DecodeLimits {
+        max_points: usize::MAX,
+        max_bytes: usize::MAX,
+    };
+
+    /// Refuses `points` above `max_points`; `what` names the source ("the LAZ header").
+    pub fn check_points(&self, what: &str, points: u64) -> Result<(), IoError> {
+        let limit = self.max_points as u64;
+        if points > limit {
+            return Err(IoError::TooManyPoints {
+                what: what.to_string(),
+                points,
+                limit,
+            });
+        }
+        Ok(())
+    }
+
+    /// Refuses a decode estimated at `bytes` above `max_bytes`; `what` names what is decoded.
+    pub fn check_bytes(&self, what: &str, bytes: u64) -> Result<(), IoError> {
+        let limit = self.max_bytes as u64;
+        if bytes > limit {
+            return Err(IoError::OverBudget {
+                what: what.to_string(),
+                bytes,
+                limit,
+            });
+        }
+        Ok(())
+    }
+
+    /// [`Self::check_bytes`] for `points` decoded points ([`BYTES_PER_DECODED_POINT`] each).
+    pub fn check_decode(&self, what: &str, points: u64) -> Result<(), IoError> {
+        self.check_bytes(what, points.saturating_mul(BYTES_PER_DECODED_POINT))
+    }
+}
+
+impl Default for DecodeLimits {
+    /// 5 million points and a 2 GiB decode budget: what one job of the service may decode.
+    fn default() -> DecodeLimits {
+        DecodeLimits {
+            max_points: 5_000_000,
+            max_bytes: 2 << 30,
+        }
+    }
 }
 
 impl IoError {
@@ -166,24 +251,45 @@ fn extension(path: &Path) -> String {
         .to_ascii_lowercase()
 }
 
-/// Decodes a model held in memory. `base_dir` resolves external buffers of a `.gltf`.
+/// Decodes a model held in memory, with no decode limits. `base_dir` resolves external
+/// buffers of a `.gltf`.
 pub fn read_bytes(
     bytes: &[u8],
     format: InputFormat,
     base_dir: Option<&Path>,
 ) -> Result<Scene, IoError> {
-    match format {
-        InputFormat::Glb | InputFormat::Gltf => gltf_in::read(bytes, base_dir),
-        InputFormat::Ply => ply::read(bytes),
-        InputFormat::Obj => obj::read(bytes),
-        InputFormat::Xyz => xyz::read(bytes),
-        InputFormat::Usd => Ok(usd_in::read(bytes, usd_in::Kind::Detect)?),
-        InputFormat::Usda => Ok(usd_in::read(bytes, usd_in::Kind::Text)?),
-        InputFormat::Usdc => Ok(usd_in::read(bytes, usd_in::Kind::Crate)?),
-        InputFormat::Usdz => Ok(usd_in::read(bytes, usd_in::Kind::Package)?),
-        InputFormat::Las => Ok(las::read(bytes)?),
-        InputFormat::E57 => Ok(e57::read(bytes)?),
-    }
+    read_bytes_limited(bytes, format, base_dir, &DecodeLimits::UNLIMITED)
+}
+
+/// Decodes a model held in memory under `limits`: each reader checks the counts and sizes its
+/// header declares against them before decoding, and the decoded scene's point count is
+/// checked once more at the end (for formats whose count is only known after parsing).
+pub fn read_bytes_limited(
+    bytes: &[u8],
+    format: InputFormat,
+    base_dir: Option<&Path>,
+    limits: &DecodeLimits,
+) -> Result<Scene, IoError> {
+    let scene = match format {
+        InputFormat::Glb | InputFormat::Gltf => {
+            limits::check_gltf(bytes, format, limits)?;
+            gltf_in::read(bytes, base_dir)?
+        }
+        InputFormat::Ply => {
+            limits::check_ply(bytes, limits)?;
+            ply::read(bytes)?
+        }
+        InputFormat::Obj => obj::read(bytes)?,
+        InputFormat::Xyz => xyz::read(bytes)?,
+        InputFormat::Usd => usd_in::read_limited(bytes, usd_in::Kind::Detect, limits)?,
+        InputFormat::Usda => usd_in::read_limited(bytes, usd_in::Kind::Text, limits)?,
+        InputFormat::Usdc => usd_in::read_limited(bytes, usd_in::Kind::Crate, limits)?,
+        InputFormat::Usdz => usd_in::read_limited(bytes, usd_in::Kind::Package, limits)?,
+        InputFormat::Las => las::read_limited(bytes, limits)?,
+        InputFormat::E57 => e57::read_limited(bytes, limits)?,
+    };
+    limits.check_points("the decoded model", scene.positions.len() as u64)?;
+    Ok(scene)
 }
 
 /// Reads a model file, choosing the format by extension.

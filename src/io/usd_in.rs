@@ -16,11 +16,20 @@
 //! into one cloud; a stage with both is an error that says so.
 //!
 //! Hostile input: a `.usdz` is opened with our own checks first (a zip whose root layer's
-//! declared size exceeds [`MAX_LAYER_BYTES`] or the ratio bound, a compression method other
-//! than stored or deflate, or that is not a zip at all, is an error before anything is
-//! inflated, and inflation stops at the declared size). Parsing runs under `catch_unwind`, so
-//! a defect in the parser surfaces as an error, not as a crash. Face counts are checked
-//! against the index array before any triangle is allocated.
+//! declared size exceeds [`MAX_LAYER_BYTES`], the decode budget or the ratio bound, a
+//! compression method other than stored or deflate, or that is not a zip at all, is an error
+//! before anything is inflated, and inflation stops one byte past the declared size, so a
+//! lying size is caught). USD text is pre-scanned for its bracket nesting before the parser
+//! sees it: the `openusd` parser recurses once per nested prim, dictionary, array or tuple, and
+//! 2 000 levels overflow an 8 MiB stack (an abort, not a panic), so text nested deeper than
+//! [`MAX_NESTING`] is refused. Parsing and the layer walk run on a thread of our own with a
+//! [`PARSE_STACK`] stack (whatever thread calls us, a tokio worker's 2 MiB included) and under
+//! `catch_unwind`, so a defect in the parser surfaces as an error, not as a crash. Face counts
+//! are checked against the index array before any triangle is allocated.
+//!
+//! Not bounded here: the crate (`.usdc`) reader decodes a dictionary value by recursing into
+//! its entries, and an entry may point back at its own dictionary, so a crafted `.usdc` can
+//! still recurse without end; only a fix in `openusd` can bound it (docs/upstream).
 
 use std::io::{Cursor, Read};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -28,6 +37,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use glam::{DMat3, DMat4, DQuat, DVec3, Vec3, Vec4};
 use openusd::sdf::{self, AbstractData, SpecType, Specifier, Value};
 
+use super::{DecodeLimits, IoError};
 use crate::options::UpAxis;
 use crate::scene::{Scene, SceneError};
 
@@ -37,6 +47,19 @@ pub const MAX_LAYER_BYTES: u64 = 256 << 20;
 /// meant to be stored, not deflated; real USD text deflates by 5 to 20 times, while a zip
 /// bomb's run of one byte deflates by about 1000.
 pub const MAX_INFLATE_RATIO: u64 = 100;
+/// The deepest bracket nesting (prims, dictionaries, arrays, tuples, metadata) USD text may
+/// have. Real layers nest prims a few dozen deep; the parser takes one or more stack frames
+/// per level.
+pub const MAX_NESTING: usize = 200;
+/// The stack of the thread that parses and walks a layer: far more than [`MAX_NESTING`]
+/// levels take, and known, whatever thread the caller runs on. Only touched pages cost memory.
+pub const PARSE_STACK: usize = 64 << 20;
+/// Memory parsing USD text takes per byte of text, an estimate from measurement (a 256 MiB
+/// layer of points peaked at 2.7 GB): checked against the decode budget before parsing.
+pub const TEXT_BYTES_PER_BYTE: u64 = 10;
+/// The same for crate files, whose arrays are stored raw: the layer, its decoded arrays and
+/// the scene built from them.
+pub const CRATE_BYTES_PER_BYTE: u64 = 4;
 
 #[derive(Debug, thiserror::Error)]
 pub enum UsdReadError {
@@ -44,6 +67,10 @@ pub enum UsdReadError {
     Parse(String),
     #[error("invalid USDZ: {0}")]
     Package(String),
+    #[error(
+        "invalid USD: brackets nested deeper than {limit} (prims, dictionaries, arrays or tuples)"
+    )]
+    TooDeep { limit: usize },
     #[error("invalid USD: {prim}: {message}")]
     Prim { prim: String, message: String },
     #[error(
@@ -68,8 +95,15 @@ pub enum Kind {
 
 const CRATE_MAGIC: &[u8] = b"PXR-USDC";
 
-/// Reads a USD layer or package held in memory.
-pub fn read(bytes: &[u8], kind: Kind) -> Result<Scene, UsdReadError> {
+/// Reads a USD layer or package held in memory, with no decode limits.
+pub fn read(bytes: &[u8], kind: Kind) -> Result<Scene, IoError> {
+    read_limited(bytes, kind, &DecodeLimits::UNLIMITED)
+}
+
+/// Reads a USD layer or package held in memory under `limits`: a package's declared and
+/// inflated layer size and a layer's parse estimate are checked against the decode budget,
+/// text nesting against [`MAX_NESTING`], before the parser runs.
+pub fn read_limited(bytes: &[u8], kind: Kind, limits: &DecodeLimits) -> Result<Scene, IoError> {
     let kind = match kind {
         Kind::Detect if bytes.starts_with(CRATE_MAGIC) => Kind::Crate,
         Kind::Detect if bytes.starts_with(b"PK\x03\x04") => Kind::Package,
@@ -79,7 +113,7 @@ pub fn read(bytes: &[u8], kind: Kind) -> Result<Scene, UsdReadError> {
     let owned;
     let (layer, kind) = match kind {
         Kind::Package => {
-            let (name, data) = package_root_layer(bytes)?;
+            let (name, data) = package_root_layer(bytes, limits)?;
             owned = data;
             let k =
                 if name.to_ascii_lowercase().ends_with(".usdc") || owned.starts_with(CRATE_MAGIC) {
@@ -91,35 +125,155 @@ pub fn read(bytes: &[u8], kind: Kind) -> Result<Scene, UsdReadError> {
         }
         k => (bytes, k),
     };
-    guarded(|| {
-        let data: Box<dyn AbstractData> = match kind {
-            Kind::Crate => {
-                if !layer.starts_with(CRATE_MAGIC) {
-                    return Err(UsdReadError::Parse(
-                        "not a USD crate file (no PXR-USDC magic)".into(),
-                    ));
-                }
-                Box::new(
-                    openusd::usdc::CrateData::open(Cursor::new(layer), true)
-                        .map_err(|e| UsdReadError::Parse(format!("{e:#}")))?,
-                )
+    let len = layer.len() as u64;
+    let (name, factor) = match kind {
+        Kind::Crate => ("USD crate layer", CRATE_BYTES_PER_BYTE),
+        _ => ("USD text layer", TEXT_BYTES_PER_BYTE),
+    };
+    limits.check_bytes(
+        &format!("the {len}-byte {name}"),
+        len.saturating_mul(factor),
+    )?;
+    if kind != Kind::Crate {
+        let depth = nesting_depth(layer, MAX_NESTING);
+        if depth > MAX_NESTING {
+            return Err(UsdReadError::TooDeep { limit: MAX_NESTING }.into());
+        }
+    }
+    Ok(on_parse_thread(|| guarded(|| parse_and_walk(layer, kind)))?)
+}
+
+/// Runs `f` on a thread with a [`PARSE_STACK`] stack and waits for it.
+fn on_parse_thread<T: Send>(
+    f: impl FnOnce() -> Result<T, UsdReadError> + Send,
+) -> Result<T, UsdReadError> {
+    std::thread::scope(|scope| {
+        let handle = std::thread::Builder::new()
+            .name("usd-parse".into())
+            .stack_size(PARSE_STACK)
+            .spawn_scoped(scope, f)
+            .map_err(|e| UsdReadError::Parse(format!("cannot start the parser thread ({e})")))?;
+        handle
+            .join()
+            .unwrap_or_else(|_| Err(UsdReadError::Parse("the parser failed".into())))
+    })
+}
+
+fn parse_and_walk(layer: &[u8], kind: Kind) -> Result<Scene, UsdReadError> {
+    let data: Box<dyn AbstractData> = match kind {
+        Kind::Crate => {
+            if !layer.starts_with(CRATE_MAGIC) {
+                return Err(UsdReadError::Parse(
+                    "not a USD crate file (no PXR-USDC magic)".into(),
+                ));
             }
-            _ => {
-                let text = std::str::from_utf8(layer)
-                    .map_err(|e| UsdReadError::Parse(format!("the text is not UTF-8 ({e})")))?;
-                if !text.trim_start().starts_with("#usda") {
-                    return Err(UsdReadError::Parse(
-                        "not a USD text layer (it must start with #usda)".into(),
-                    ));
+            Box::new(
+                openusd::usdc::CrateData::open(Cursor::new(layer), true)
+                    .map_err(|e| UsdReadError::Parse(format!("{e:#}")))?,
+            )
+        }
+        _ => {
+            let text = std::str::from_utf8(layer)
+                .map_err(|e| UsdReadError::Parse(format!("the text is not UTF-8 ({e})")))?;
+            if !text.trim_start().starts_with("#usda") {
+                return Err(UsdReadError::Parse(
+                    "not a USD text layer (it must start with #usda)".into(),
+                ));
+            }
+            Box::new(openusd::usda::parse(text).map_err(|e| UsdReadError::Parse(format!("{e:#}")))?)
+        }
+    };
+    scene_from_layer(data.as_ref())
+}
+
+/// The deepest nesting of `()`, `[]` and `{}` in USD text, counted where the `openusd`
+/// tokenizer sees brackets: outside strings (`"`, `'` and their triple forms), paths (`<>`),
+/// asset paths (`@`, `@@@`) and comments (`#` to the end of the line, `/* */`). Stops at
+/// `limit + 1`. An opener without its closer is not skipped (its brackets count), so the scan
+/// never counts fewer levels than the parser would recurse; and once a closer is missing it
+/// is not searched for again, which keeps the scan linear.
+pub fn nesting_depth(text: &[u8], limit: usize) -> usize {
+    /// The index just past the first `needle` at or after `from`.
+    fn after(text: &[u8], from: usize, needle: &[u8]) -> Option<usize> {
+        text.get(from..)?
+            .windows(needle.len())
+            .position(|w| w == needle)
+            .map(|p| from + p + needle.len())
+    }
+    /// The index just past a `q`-quoted string with backslash escapes opened at `at`.
+    fn string_end(text: &[u8], at: usize, q: u8) -> Option<usize> {
+        let mut j = at + 1;
+        while j < text.len() {
+            match text[j] {
+                b'\\' => j += 2,
+                c if c == q => return Some(j + 1),
+                _ => j += 1,
+            }
+        }
+        None
+    }
+    // Per kind of skipped construct (the slots below): its closer was not found once, so it is
+    // not found from any later opener either.
+    let mut missing = [false; 8];
+    let (mut depth, mut deepest, mut i) = (0usize, 0usize, 0usize);
+    while i < text.len() {
+        let rest = &text[i..];
+        let slot = match text[i] {
+            b'(' | b'[' | b'{' => {
+                depth += 1;
+                deepest = deepest.max(depth);
+                if deepest > limit {
+                    return deepest;
                 }
-                Box::new(
-                    openusd::usda::parse(text)
-                        .map_err(|e| UsdReadError::Parse(format!("{e:#}")))?,
-                )
+                i += 1;
+                continue;
+            }
+            b')' | b']' | b'}' => {
+                depth = depth.saturating_sub(1);
+                i += 1;
+                continue;
+            }
+            b'#' => {
+                let eol = rest.iter().position(|&b| b == b'\n' || b == b'\r');
+                i = eol.map_or(text.len(), |p| i + p);
+                continue;
+            }
+            b'"' if rest.starts_with(b"\"\"\"") => 0,
+            b'\'' if rest.starts_with(b"'''") => 1,
+            b'"' => 2,
+            b'\'' => 3,
+            b'/' if rest.starts_with(b"/*") => 4,
+            b'<' => 5,
+            b'@' if rest.starts_with(b"@@@") => 6,
+            b'@' => 7,
+            _ => {
+                i += 1;
+                continue;
             }
         };
-        scene_from_layer(data.as_ref())
-    })
+        if missing[slot] {
+            i += 1;
+            continue;
+        }
+        let end = match slot {
+            0 => after(text, i + 3, b"\"\"\""),
+            1 => after(text, i + 3, b"'''"),
+            2 => string_end(text, i, b'"'),
+            3 => string_end(text, i, b'\''),
+            4 => after(text, i + 2, b"*/"),
+            5 => after(text, i + 1, b">"),
+            6 => after(text, i + 3, b"@@@"),
+            _ => after(text, i + 1, b"@"),
+        };
+        match end {
+            Some(e) => i = e,
+            None => {
+                missing[slot] = true;
+                i += 1;
+            }
+        }
+    }
+    deepest
 }
 
 /// Runs `f`, turning a panic inside the parser into an error.
@@ -138,8 +292,8 @@ fn guarded<T>(f: impl FnOnce() -> Result<T, UsdReadError>) -> Result<T, UsdReadE
 }
 
 /// The first USD layer of a package (USDZ's root layer), inflated under the bounds above.
-fn package_root_layer(bytes: &[u8]) -> Result<(String, Vec<u8>), UsdReadError> {
-    let bad = |m: String| UsdReadError::Package(m);
+fn package_root_layer(bytes: &[u8], limits: &DecodeLimits) -> Result<(String, Vec<u8>), IoError> {
+    let bad = |m: String| IoError::from(UsdReadError::Package(m));
     if !bytes.starts_with(b"PK") {
         return Err(bad("not a zip archive".into()));
     }
@@ -163,6 +317,17 @@ fn package_root_layer(bytes: &[u8]) -> Result<(String, Vec<u8>), UsdReadError> {
         .map_err(|e| bad(format!("{name}: {e}")))?;
     let size = entry.size();
     let compressed = entry.compressed_size();
+    // The declared size against the decode budget first: what exceeds it is too large (413)
+    // whatever else is wrong with it. The layer itself and what parsing it takes both count.
+    let factor = if name.to_ascii_lowercase().ends_with(".usdc") {
+        CRATE_BYTES_PER_BYTE
+    } else {
+        TEXT_BYTES_PER_BYTE
+    };
+    limits.check_bytes(
+        &format!("the USDZ layer {name}, which declares {size} bytes inflated,"),
+        size.saturating_mul(factor),
+    )?;
     match entry.compression() {
         zip::CompressionMethod::Stored => {
             if size > bytes.len() as u64 {
@@ -190,8 +355,9 @@ fn package_root_layer(bytes: &[u8]) -> Result<(String, Vec<u8>), UsdReadError> {
             "{name} declares {size} bytes, over the limit of {MAX_LAYER_BYTES}"
         )));
     }
-    let mut out = Vec::with_capacity(size as usize);
-    // One byte past the declared size tells a lying size from an honest one.
+    let mut out = Vec::with_capacity(usize::try_from(size).unwrap_or(0));
+    // One byte past the declared size tells a lying size from an honest one: inflation never
+    // produces more than `size + 1` bytes, whatever the header says.
     entry
         .take(size + 1)
         .read_to_end(&mut out)
@@ -695,5 +861,22 @@ def Mesh "Quad"
             assert!(read(b, Kind::Package).is_err());
             assert!(read(b, Kind::Crate).is_err());
         }
+    }
+
+    #[test]
+    fn nesting_is_counted_outside_strings_paths_and_comments_only() {
+        assert_eq!(nesting_depth(b"{ [ ( ) ] }", 200), 3);
+        assert_eq!(nesting_depth(br#"{ "{{{" '{{' """{{""" '''{''' }"#, 200), 1);
+        assert_eq!(
+            nesting_depth(b"{ </a{b}> @{{@ @@@{{@@@ # {{{\n /* {{ */ }", 200),
+            1
+        );
+        // An escaped quote does not end a string.
+        assert_eq!(nesting_depth(br#"{ "a\"{{" }"#, 200), 1);
+        // An opener without its closer skips nothing: its brackets count.
+        assert_eq!(nesting_depth(b"\"{{{", 200), 3);
+        assert_eq!(nesting_depth(b"< {{ @ {", 200), 3);
+        // Counting stops past the limit.
+        assert_eq!(nesting_depth(&[b'['; 10_000], 200), 201);
     }
 }

@@ -125,6 +125,10 @@ impl From<BakeError> for ApiError {
                 ApiError::BadOption(detail)
             }
             BakeError::TooManyPoints { .. } => ApiError::TooLarge(detail),
+            // A decode limit (io::DecodeLimits) refused the input before decoding it.
+            BakeError::Io(IoError::TooManyPoints { .. } | IoError::OverBudget { .. }) => {
+                ApiError::TooLarge(detail)
+            }
             BakeError::Io(IoError::UnknownInputFormat(_)) => ApiError::UnsupportedFormat(detail),
             // Only a worker's own cancel flag makes a bake stop; the caller decides what a
             // cancelled job means, this is the fallback.
@@ -177,6 +181,22 @@ mod tests {
                 413,
             ),
             (BakeError::Io(IoError::UnknownInputFormat("x".into())), 415),
+            (
+                BakeError::Io(IoError::TooManyPoints {
+                    what: "the LAZ header".into(),
+                    points: 60_000_000,
+                    limit: 5_000_000,
+                }),
+                413,
+            ),
+            (
+                BakeError::Io(IoError::OverBudget {
+                    what: "the USDZ layer".into(),
+                    bytes: 3 << 30,
+                    limit: 2 << 30,
+                }),
+                413,
+            ),
             (
                 BakeError::Io(IoError::Malformed {
                     format: "PLY",
