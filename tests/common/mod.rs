@@ -1,6 +1,7 @@
 pub mod cli;
 pub mod glb;
 pub mod gpu;
+pub mod hostile;
 pub mod scenes;
 pub mod stats;
 pub mod validator;
