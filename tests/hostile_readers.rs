@@ -44,6 +44,18 @@ fn laz_chunk_table_claiming_4_billion_chunks_is_refused_before_allocating() {
 }
 
 #[test]
+fn laz_with_an_honest_chunk_table_still_reads() {
+    // The same file with the count put back to its one chunk: the pre-scan must accept what
+    // the laz crate writes.
+    let (mut bytes, _, _) = hostile::laz_huge_chunk_table();
+    let data = u32::from_le_bytes(bytes[96..100].try_into().unwrap()) as usize;
+    let table = u64::from_le_bytes(bytes[data..data + 8].try_into().unwrap()) as usize;
+    bytes[table + 4..table + 8].copy_from_slice(&1u32.to_le_bytes());
+    let s = read_bytes_limited(&bytes, InputFormat::Las, None, &DecodeLimits::default()).unwrap();
+    assert_eq!(s.positions.len(), 10);
+}
+
+#[test]
 fn laz_header_declaring_60m_points_is_refused_before_decoding() {
     let (bytes, _, _) = hostile::laz_60m_identical_points();
     assert!(bytes.len() < 2 << 20, "{} bytes", bytes.len());
