@@ -20,9 +20,10 @@
 //! compression method other than stored or deflate, or that is not a zip at all, is an error
 //! before anything is inflated, and inflation stops one byte past the declared size, so a
 //! lying size is caught). USD text is pre-scanned for its bracket nesting before the parser
-//! sees it: the `openusd` parser recurses once per nested prim, dictionary, array or tuple, and
-//! 2 000 levels overflow an 8 MiB stack (an abort, not a panic), so text nested deeper than
-//! [`MAX_NESTING`] is refused. Parsing and the layer walk run on a thread of our own with a
+//! sees it: the `openusd` parser recurses once per nested prim, dictionary, array or tuple;
+//! (measured with openusd 0.6 optimised) 2 000 levels overflow a 2 MiB stack (a tokio
+//! worker's, a test thread's) and 20 000 an 8 MiB main thread: an abort, not a panic. Text
+//! nested deeper than [`MAX_NESTING`] is refused. Parsing and the layer walk run on a thread of our own with a
 //! [`PARSE_STACK`] stack (whatever thread calls us, a tokio worker's 2 MiB included) and under
 //! `catch_unwind`, so a defect in the parser surfaces as an error, not as a crash. Face counts
 //! are checked against the index array before any triangle is allocated.

@@ -176,7 +176,8 @@ const LEAF: &str =
 
 /// USD text whose prims nest `depth` deep (`def Xform "P0" { def Xform "P1" { ... } }`),
 /// with a Points prim innermost: the `openusd` parser recurses once per level (2 000 levels:
-/// about 36 KB, a stack overflow on an 8 MiB stack).
+/// about 36 KB, a stack overflow on a 2 MiB stack such as a tokio worker's or a test
+/// thread's; 20 000 levels overflow an 8 MiB main thread).
 pub fn usda_nested_prims(depth: usize) -> (Vec<u8>, &'static str, &'static str) {
     let mut s = String::from("#usda 1.0\n");
     for i in 0..depth {
