@@ -562,6 +562,7 @@ fn run_bake(args: BakeArgs) -> anyhow::Result<()> {
         limits: DecodeLimits {
             max_points: usize::MAX,
             max_bytes: usize::try_from(memory).unwrap_or(usize::MAX),
+            ..DecodeLimits::UNLIMITED
         },
     };
     let report =

@@ -223,11 +223,12 @@ fn a_decoder_that_crashes_fails_the_job_with_500_and_the_worker_goes_on() {
 #[test]
 fn a_job_cancelled_while_decoding_ends_cancelled_and_its_decoder_is_killed() {
     let dir = tempfile::tempdir().unwrap();
-    // A decoder that never answers (it sleeps), so the job stays in decode until cancelled.
+    // A decoder that takes its job and never answers, so the job stays in decode until
+    // cancelled; a spare waits in `head` for a job before it writes its pid.
     let path = dir.path().join("slow.sh");
     std::fs::write(
         &path,
-        "#!/bin/sh\necho $$ > \"$(dirname \"$0\")/pid\"\nexec sleep 600\n",
+        "#!/bin/sh\nhead -c 1 >/dev/null\necho $$ > \"$(dirname \"$0\")/pid\"\nexec sleep 600\n",
     )
     .unwrap();
     use std::os::unix::fs::PermissionsExt;
@@ -240,7 +241,7 @@ fn a_job_cancelled_while_decoding_ends_cancelled_and_its_decoder_is_killed() {
     assert_eq!(r.status, 202);
     let id = r.json()["id"].as_str().unwrap().to_string();
     let pid_file = dir.path().join("pid");
-    let pid = wait_for(|| {
+    let pid = wait_for("the decoder's pid", || {
         std::fs::read_to_string(&pid_file)
             .ok()
             .filter(|p| p.ends_with('\n'))
@@ -249,7 +250,7 @@ fn a_job_cancelled_while_decoding_ends_cancelled_and_its_decoder_is_killed() {
         .call()
         .expect("delete answers");
     assert_eq!(del.status().as_u16(), 202);
-    wait_for(|| {
+    wait_for("the job to end cancelled", || {
         let mut r = ureq::get(s.url(&format!("/v1/jobs/{id}"))).call().ok()?;
         let v: serde_json::Value =
             serde_json::from_slice(&r.body_mut().read_to_vec().ok()?).ok()?;
@@ -257,17 +258,19 @@ fn a_job_cancelled_while_decoding_ends_cancelled_and_its_decoder_is_killed() {
     });
     // The child is gone (killed and reaped), not left sleeping.
     let proc = format!("/proc/{}", pid.trim());
-    wait_for(|| (!Path::new(&proc).exists()).then_some(()));
+    wait_for("the decoder to be gone", || {
+        (!Path::new(&proc).exists()).then_some(())
+    });
 }
 
-fn wait_for<T>(mut f: impl FnMut() -> Option<T>) -> T {
+fn wait_for<T>(what: &str, mut f: impl FnMut() -> Option<T>) -> T {
     for _ in 0..600 {
         if let Some(v) = f() {
             return v;
         }
         std::thread::sleep(Duration::from_millis(50));
     }
-    panic!("gave up waiting");
+    panic!("gave up waiting for {what}");
 }
 
 #[test]

@@ -105,6 +105,7 @@ fn serve(args: &ChildArgs) -> Result<(), ChildError> {
     let limits = DecodeLimits {
         max_points: usize::try_from(job.max_points).unwrap_or(usize::MAX),
         max_bytes: usize::try_from(job.max_bytes).unwrap_or(usize::MAX),
+        stack_bytes: args.stack_bytes,
     };
     let answer = std::thread::Builder::new()
         .name("decode".into())

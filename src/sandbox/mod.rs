@@ -278,6 +278,7 @@ fn take_child(iso: &Isolation) -> std::io::Result<tokio::process::Child> {
         Some(c) => c,
         None => spawn_child(iso)?,
     };
+
     if iso.keep_spare {
         let iso = iso.clone();
         tokio::spawn(async move {
@@ -385,12 +386,18 @@ async fn run_child(
             None => std::future::pending().await,
         }
     };
-    // Leaving this function drops the child, which kills it (kill_on_drop) and lets the
-    // runtime reap it.
-    let (answer, err, status) = tokio::select! {
-        done = exchange => done,
-        () = cancelled => return Err(DecodeError::Cancelled),
-        () = timeout => return Err(DecodeError::Limit(Limit::WallTime(iso.wall_time.unwrap_or_default()))),
+    let stopped = tokio::select! {
+        done = exchange => Ok(done),
+        () = cancelled => Err(DecodeError::Cancelled),
+        () = timeout => Err(DecodeError::Limit(Limit::WallTime(iso.wall_time.unwrap_or_default()))),
+    };
+    let (answer, err, status) = match stopped {
+        Ok(done) => done,
+        Err(e) => {
+            // Killed and reaped here, so no child outlives its job, not even as a zombie.
+            let _ = proc.kill().await;
+            return Err(e);
+        }
     };
     let status = status.map_err(spawn_error)?;
     let err = String::from_utf8_lossy(&err);

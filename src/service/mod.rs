@@ -267,6 +267,7 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
                         Decoder::Isolated(iso) => iso.memory_bytes as usize,
                         Decoder::InProcess => DecodeLimits::default().max_bytes,
                     },
+                    ..DecodeLimits::default()
                 },
             },
         },
