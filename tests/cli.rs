@@ -439,3 +439,128 @@ fn every_method_and_effect_bakes_a_valid_asset_with_its_stages() {
         assert_eq!(String::from_utf8_lossy(&res.stderr).lines().count(), 1);
     }
 }
+
+/// A `.gltf` of `points` as POINTS whose one buffer is the external file `uri`, and that
+/// buffer's bytes.
+fn gltf_with_external_buffer(points: &[[f32; 3]], uri: &str) -> (Vec<u8>, Vec<u8>) {
+    let bin: Vec<u8> = points
+        .iter()
+        .flatten()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
+    let (mut min, mut max) = ([f32::MAX; 3], [f32::MIN; 3]);
+    for p in points {
+        for a in 0..3 {
+            min[a] = min[a].min(p[a]);
+            max[a] = max[a].max(p[a]);
+        }
+    }
+    let doc = serde_json::json!({
+        "asset": {"version": "2.0"},
+        "buffers": [{"byteLength": bin.len(), "uri": uri}],
+        "bufferViews": [{"buffer": 0, "byteLength": bin.len()}],
+        "accessors": [{"bufferView": 0, "componentType": 5126, "count": points.len(),
+                       "type": "VEC3", "min": min, "max": max}],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "mode": 0}]}],
+        "nodes": [{"mesh": 0}],
+        "scenes": [{"nodes": [0]}],
+        "scene": 0
+    });
+    (serde_json::to_vec(&doc).unwrap(), bin)
+}
+
+fn grid(n: usize) -> Vec<[f32; 3]> {
+    (0..n * n)
+        .map(|i| [(i % n) as f32 * 0.1, (i / n) as f32 * 0.1, 0.0])
+        .collect()
+}
+
+/// Issue 16: a `.gltf` whose buffer URI is a symlink out of its folder. The URI check was
+/// lexical only, so the outside file's bytes were read and baked into the output. Symlinks
+/// whose target stays inside the folder are allowed (documented in src/io/gltf_in.rs).
+#[cfg(unix)]
+#[test]
+fn gltf_buffers_through_symlinks_must_stay_in_the_folder() {
+    use std::os::unix::fs::symlink;
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    let outside = dir.path().join("outside");
+    std::fs::create_dir(&model).unwrap();
+    std::fs::create_dir(&outside).unwrap();
+    let pts = grid(10);
+    let (doc, bin) = gltf_with_external_buffer(&pts, "points.bin");
+    std::fs::write(outside.join("secret.bin"), &bin).unwrap();
+    let input = model.join("scan.gltf");
+    std::fs::write(&input, &doc).unwrap();
+    let out = dir.path().join("out.glb");
+
+    // Out of the folder: to a file, relative or absolute, or through a linked sub-folder.
+    symlink("../outside/secret.bin", model.join("points.bin")).unwrap();
+    let res = bake(&input, &out, &[]);
+    assert_refused(&res, &out, "relative symlink out");
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(stderr.contains("outside the glTF's folder"), "{stderr}");
+    std::fs::remove_file(model.join("points.bin")).unwrap();
+    symlink(outside.join("secret.bin"), model.join("points.bin")).unwrap();
+    assert_refused(&bake(&input, &out, &[]), &out, "absolute symlink out");
+    symlink(&outside, model.join("sub")).unwrap();
+    let (doc_sub, _) = gltf_with_external_buffer(&pts, "sub/secret.bin");
+    let input_sub = model.join("sub.gltf");
+    std::fs::write(&input_sub, &doc_sub).unwrap();
+    assert_refused(&bake(&input_sub, &out, &[]), &out, "linked folder out");
+
+    // Inside: a symlink to a file in a sub-folder of the model's folder is read.
+    std::fs::remove_file(model.join("points.bin")).unwrap();
+    std::fs::create_dir(model.join("data")).unwrap();
+    std::fs::write(model.join("data/real.bin"), &bin).unwrap();
+    symlink("data/real.bin", model.join("points.bin")).unwrap();
+    assert_baked(&bake(&input, &out, &[]), &out, pts.len());
+}
+
+/// Issue 16: the temporary output was `.NAME.PID.tmp`, opened with truncate and without
+/// exclusive create: a symlink planted there made the bake overwrite the link's target (and
+/// left the output a symlink). Symlinks are planted at that name for the pids the child is
+/// likely to get, and for its real pid right after it starts (it writes only after baking).
+#[cfg(unix)]
+#[test]
+fn planted_symlinks_at_temporary_names_are_not_followed() {
+    use std::os::unix::fs::symlink;
+    let dir = tempfile::tempdir().unwrap();
+    let victim = dir.path().join("victim.txt");
+    std::fs::write(&victim, b"keep me").unwrap();
+    let input = dir.path().join("scan.xyz");
+    let pts: Vec<[f64; 3]> = grid(30)
+        .iter()
+        .map(|p| [p[0] as f64, p[1] as f64, ((p[0] * 3.0).sin() * 0.1) as f64])
+        .collect();
+    std::fs::write(&input, xyz(&pts)).unwrap();
+    let out = dir.path().join("out.glb");
+    let plant = |pid: u32| {
+        let link = dir.path().join(format!(".out.glb.{pid}.tmp"));
+        let _ = symlink(&victim, link);
+    };
+    // The last pid the kernel gave out is the fifth field of /proc/loadavg.
+    let last_pid: u32 = std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().nth(4)?.parse().ok())
+        .unwrap_or(0);
+    for pid in last_pid + 1..last_pid + 2000 {
+        plant(pid);
+    }
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_aobake"))
+        .args(["bake", input.to_str().unwrap(), "-o", out.to_str().unwrap()])
+        .env("RUST_BACKTRACE", "0")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    plant(child.id());
+    let res = child.wait_with_output().unwrap();
+    assert_eq!(
+        std::fs::read(&victim).unwrap(),
+        b"keep me",
+        "followed a symlink"
+    );
+    assert!(!std::fs::symlink_metadata(&out).unwrap().is_symlink());
+    assert_baked(&res, &out, pts.len());
+}

@@ -24,10 +24,15 @@
 //!
 //! Buffers: the GLB `BIN` chunk, `data:` URIs (base64), or relative file paths resolved against
 //! `base_dir`. Absolute paths, other URI schemes and paths with `..` are refused, and an external
-//! buffer without a `base_dir` is an error. Bad input of any kind (truncated GLB, random bytes,
-//! accessor ranges outside their buffer, out-of-range indices, unsupported required extensions)
-//! is an [`IoError`], never a panic: every accessor is checked against its buffer before the
-//! `gltf` crate's reader (which indexes and asserts) touches it.
+//! buffer without a `base_dir` is an error. The path is then resolved with every symlink
+//! followed (`std::fs::canonicalize`) and must still lie inside the real `base_dir` and be a
+//! regular file: a symlink out of the folder is refused, one that stays inside it is allowed.
+//! (Images are never read: the reader takes geometry and vertex colours only.)
+//!
+//! Bad input of any kind (truncated GLB, random bytes, accessor ranges outside their buffer,
+//! out-of-range indices, unsupported required extensions) is an [`IoError`], never a panic:
+//! every accessor is checked against its buffer before the `gltf` crate's reader (which indexes
+//! and asserts) touches it.
 
 use std::path::{Component, Path, PathBuf};
 
@@ -320,10 +325,48 @@ fn read_uri(index: usize, uri: &str, base_dir: Option<&Path>) -> Result<Vec<u8>,
         ))
     })?;
     let path = base.join(relative);
-    std::fs::read(&path).map_err(|source| IoError::File {
+    let real = real_path_inside(base, &path).map_err(|source| IoError::File {
+        path: path.display().to_string(),
+        source,
+    })?;
+    std::fs::read(&real).map_err(|source| IoError::File {
         path: path.display().to_string(),
         source,
     })
+}
+
+/// `path`'s real location (every symlink followed), which must be a regular file inside the
+/// real location of `base`. The lexical check of [`safe_relative_path`] alone is not enough: a
+/// symlink inside the folder may point anywhere. A symlink whose target stays inside the folder
+/// is allowed: it reads nothing the folder does not already hold.
+fn real_path_inside(base: &Path, path: &Path) -> std::io::Result<PathBuf> {
+    use std::io::{Error, ErrorKind};
+    // `Path::parent` of a bare file name is "", which names the current folder.
+    let base = if base.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        base
+    };
+    let real_base = std::fs::canonicalize(base)?;
+    let real = std::fs::canonicalize(path)?;
+    if !real.starts_with(&real_base) {
+        return Err(Error::new(
+            ErrorKind::PermissionDenied,
+            format!(
+                "it resolves to {}, outside the glTF's folder {} (through a symlink); \
+                 refusing to read it",
+                real.display(),
+                real_base.display()
+            ),
+        ));
+    }
+    if !std::fs::metadata(&real)?.is_file() {
+        return Err(Error::new(
+            ErrorKind::InvalidInput,
+            "not a regular file (a folder, device or pipe)",
+        ));
+    }
+    Ok(real)
 }
 
 /// A URI reference as a relative path that stays inside the base directory.
@@ -1550,6 +1593,51 @@ mod tests {
         }
         let (doc, _) = external("missing.bin");
         assert!(err(&doc, Some(&inner)).contains("missing.bin"));
+    }
+
+    /// Symlinks are followed before the inside-the-folder check: one out of the folder (to a
+    /// file, or a linked sub-folder) is refused, one whose target stays inside is read.
+    #[cfg(unix)]
+    #[test]
+    fn external_buffers_through_symlinks_must_stay_inside() {
+        use std::os::unix::fs::symlink;
+        let dir = tempfile::tempdir().unwrap();
+        let inner = dir.path().join("model");
+        let outside = dir.path().join("outside");
+        std::fs::create_dir(&inner).unwrap();
+        std::fs::create_dir(&outside).unwrap();
+        let (doc, bin) = external("link.bin");
+        std::fs::write(outside.join("secret.bin"), &bin).unwrap();
+
+        symlink(outside.join("secret.bin"), inner.join("link.bin")).unwrap();
+        let e = err(&doc, Some(&inner));
+        assert!(e.contains("outside the glTF's folder"), "{e}");
+        symlink(&outside, inner.join("sub")).unwrap();
+        let (doc_sub, _) = external("sub/secret.bin");
+        let e = err(&doc_sub, Some(&inner));
+        assert!(e.contains("outside the glTF's folder"), "{e}");
+        // Relative links resolve the same way.
+        std::fs::remove_file(inner.join("link.bin")).unwrap();
+        symlink("../outside/secret.bin", inner.join("link.bin")).unwrap();
+        assert!(err(&doc, Some(&inner)).contains("outside the glTF's folder"));
+
+        // Inside: allowed, also when the base folder itself is reached through a symlink.
+        std::fs::remove_file(inner.join("link.bin")).unwrap();
+        std::fs::create_dir(inner.join("data")).unwrap();
+        std::fs::write(inner.join("data/real.bin"), &bin).unwrap();
+        symlink("data/real.bin", inner.join("link.bin")).unwrap();
+        assert_eq!(read(&doc, Some(&inner)).unwrap().len(), 2);
+        symlink(&inner, dir.path().join("model-link")).unwrap();
+        assert_eq!(
+            read(&doc, Some(&dir.path().join("model-link")))
+                .unwrap()
+                .len(),
+            2
+        );
+
+        // A folder is not a buffer.
+        let (doc_dir, _) = external("data");
+        assert!(err(&doc_dir, Some(&inner)).contains("regular file"));
     }
 
     #[test]

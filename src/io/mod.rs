@@ -264,43 +264,53 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
 /// written in full to a temporary file first, and only then are they renamed into place, the
 /// first one last (the `.gltf` that refers to the others). A failure before the renames leaves
 /// no file behind.
+///
+/// Each temporary file is created exclusively (`O_EXCL`, through the `tempfile` crate) under a
+/// random name `.NAME.XXXXXX.tmp` in the output's folder: a file or symlink planted at a
+/// predictable name is never opened, truncated or followed. The rename replaces a symlink at
+/// the output path itself (it does not write through it). New files get the usual `0666 &
+/// !umask` mode, as `File::create` would give, not the temporary file's private `0600`.
 pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), IoError> {
     use std::io::Write;
-    let mut temps: Vec<std::path::PathBuf> = Vec::with_capacity(files.len());
-    let cleanup = |temps: &[std::path::PathBuf]| {
-        for t in temps {
-            let _ = std::fs::remove_file(t);
-        }
-    };
+    let mut temps: Vec<tempfile::NamedTempFile> = Vec::with_capacity(files.len());
     for (path, bytes) in files {
         let dir = output_folder(path);
         let name = path
             .file_name()
             .and_then(|n| n.to_str())
             .unwrap_or("output");
-        let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
         let result = (|| {
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(bytes)?;
-            f.sync_all()
+            let prefix = format!(".{name}.");
+            let mut builder = tempfile::Builder::new();
+            builder.prefix(&prefix).suffix(".tmp");
+            #[cfg(unix)]
+            {
+                use std::os::unix::fs::PermissionsExt;
+                builder.permissions(std::fs::Permissions::from_mode(0o666));
+            }
+            let mut tmp = builder.tempfile_in(dir)?;
+            tmp.write_all(bytes)?;
+            tmp.as_file().sync_all()?;
+            Ok(tmp)
         })();
-        temps.push(tmp);
-        if let Err(source) = result {
-            cleanup(&temps);
-            return Err(IoError::Write {
-                path: path.display().to_string(),
-                source,
-            });
+        match result {
+            // Dropping `temps` on the error paths deletes every temporary file.
+            Ok(tmp) => temps.push(tmp),
+            Err(source) => {
+                return Err(IoError::Write {
+                    path: path.display().to_string(),
+                    source,
+                })
+            }
         }
     }
-    for i in (0..files.len()).rev() {
-        if let Err(source) = std::fs::rename(&temps[i], files[i].0) {
-            cleanup(&temps[..=i]);
-            return Err(IoError::Write {
-                path: files[i].0.display().to_string(),
-                source,
-            });
-        }
+    for (i, tmp) in temps.into_iter().enumerate().rev() {
+        // On failure the temporary file comes back in the error and is deleted with it, and so
+        // are the ones not yet renamed (the rest of the iterator); files renamed already stay.
+        tmp.persist(files[i].0).map_err(|e| IoError::Write {
+            path: files[i].0.display().to_string(),
+            source: e.error,
+        })?;
     }
     Ok(())
 }
@@ -320,4 +330,86 @@ pub(crate) fn unit_normal(n: glam::Vec3) -> glam::Vec3 {
 
 pub(crate) fn dvec3(x: f64, y: f64, z: f64) -> DVec3 {
     DVec3::new(x, y, z)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn temp_files(dir: &Path) -> Vec<std::path::PathBuf> {
+        std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.to_string_lossy().ends_with(".tmp"))
+            .collect()
+    }
+
+    /// Regression: the temporary file was `.NAME.PID.tmp`, opened with truncate and without
+    /// exclusive create, so a symlink planted at that name made the writer overwrite the
+    /// symlink's target (and then renamed the symlink into place as the output).
+    #[cfg(unix)]
+    #[test]
+    fn planted_symlinks_at_temporary_names_are_not_followed() {
+        let dir = tempfile::tempdir().unwrap();
+        let victim = dir.path().join("victim.txt");
+        std::fs::write(&victim, b"keep me").unwrap();
+        let out = dir.path().join("out.glb");
+        let bin = dir.path().join("out.bin");
+        let mut planted = Vec::new();
+        for name in ["out.glb", "out.bin"] {
+            // The old predictable name, for this very process, and a few plausible others.
+            for middle in [std::process::id().to_string(), "0".into(), "tmp".into()] {
+                let link = dir.path().join(format!(".{name}.{middle}.tmp"));
+                std::os::unix::fs::symlink(&victim, &link).unwrap();
+                planted.push(link);
+            }
+        }
+        write_atomic_all(&[(&out, b"gltf"), (&bin, b"binary")]).unwrap();
+        assert_eq!(std::fs::read(&victim).unwrap(), b"keep me");
+        assert_eq!(std::fs::read(&out).unwrap(), b"gltf");
+        assert_eq!(std::fs::read(&bin).unwrap(), b"binary");
+        assert!(!std::fs::symlink_metadata(&out).unwrap().is_symlink());
+        for link in &planted {
+            assert!(std::fs::symlink_metadata(link).unwrap().is_symlink());
+        }
+        // A symlink at the output path itself is replaced, not written through.
+        std::fs::remove_file(&out).unwrap();
+        std::os::unix::fs::symlink(&victim, &out).unwrap();
+        write_atomic(&out, b"new").unwrap();
+        assert_eq!(std::fs::read(&victim).unwrap(), b"keep me");
+        assert!(!std::fs::symlink_metadata(&out).unwrap().is_symlink());
+        assert_eq!(std::fs::read(&out).unwrap(), b"new");
+    }
+
+    #[test]
+    fn a_failed_group_write_leaves_no_file_behind() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = dir.path().join("scene.gltf");
+        let second = dir.path().join("missing-folder").join("scene.bin");
+        let e = write_atomic_all(&[(&first, b"json"), (&second, b"bin")]).unwrap_err();
+        assert!(e.to_string().contains("scene.bin"), "{e}");
+        assert!(!first.exists());
+        assert!(temp_files(dir.path()).is_empty());
+
+        // And a success leaves no temporary file either, and overwrites an old output.
+        std::fs::write(&first, b"old").unwrap();
+        write_atomic(&first, b"new").unwrap();
+        assert_eq!(std::fs::read(&first).unwrap(), b"new");
+        assert!(temp_files(dir.path()).is_empty());
+    }
+
+    /// The output gets the mode `File::create` gives (0666 less the umask), not the temporary
+    /// file's private 0600.
+    #[cfg(unix)]
+    #[test]
+    fn outputs_get_the_usual_mode() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let reference = dir.path().join("reference");
+        std::fs::File::create(&reference).unwrap();
+        let out = dir.path().join("out.ply");
+        write_atomic(&out, b"ply").unwrap();
+        let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode(&out), mode(&reference));
+    }
 }
