@@ -59,3 +59,34 @@ fn every_fuzz_seed_is_a_valid_model() {
         }
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Found by the fuzz targets on 2026-12-19 in readers owned by branch i16-readers (las.rs,
+// usd_in.rs): kept here, ignored until that branch lands. Run them with `cargo test --test
+// fuzz_regressions -- --ignored`; until the fix each aborts or panics the test process.
+
+/// fuzz target `las`: a LAS 1.4 header whose 64-bit point count times the record length
+/// overflows u64 inside the `las` crate (`raw::Header::offset_to_end_of_points`), a panic
+/// under overflow checks (the test profile) and a wrapped size in release. las.rs could check
+/// the raw header's count against the bytes before `las::Reader::new`.
+#[test]
+#[ignore = "fixed on branch i16-readers: las.rs checks the header's point count before the las crate multiplies it"]
+fn las_point_count_overflows_the_las_crate() {
+    assert!(read("las_point_count_overflow.las", InputFormat::Las).is_some());
+}
+
+/// fuzz target `laz`: a LAZ whose chunk table declares a huge number of chunks; the `laz`
+/// crate allocates the table up front (tens of GB: "memory allocation failed", an abort).
+#[test]
+#[ignore = "fixed on branch i16-readers: LAZ huge chunk tables"]
+fn laz_huge_chunk_table_is_an_error() {
+    assert!(read("laz_huge_chunk_table.laz", InputFormat::Las).is_some());
+}
+
+/// fuzz target `usdc`: a crate file whose compressed TOKENS section declares an uncompressed
+/// size of ~10^17 bytes; `openusd` allocates it before decompressing (an abort).
+#[test]
+#[ignore = "fixed on branch i16-readers: usd_in.rs bounds the crate file's declared section sizes"]
+fn usdc_huge_declared_section_size_is_an_error() {
+    assert!(read("usdc_huge_tokens_size.usdc", InputFormat::Usdc).is_some());
+}
