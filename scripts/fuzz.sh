@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Fuzzes every reader (fuzz/fuzz_targets/*.rs) for a fixed time each; fails on any crash.
 #
-#   scripts/fuzz.sh [SECONDS]      SECONDS per target, default 20
+#   scripts/fuzz.sh [SECONDS]      SECONDS per target, default 20; 0 skips the step
 #
 # Installs cargo-fuzz when it is missing, builds all targets once, then runs each for SECONDS
 # with a 2 GiB RSS limit (AOBAKE_FUZZ_RSS_MB overrides) and a 10 s limit per input, starting
@@ -14,6 +14,10 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 secs=${1:-20}
+if [ "$secs" = 0 ]; then
+  echo "== fuzz: skipped (0 seconds)"
+  exit 0
+fi
 rss_mb=${AOBAKE_FUZZ_RSS_MB:-2048}
 # cargo-fuzz passes -Z flags to rustc (sancov, the sanitizer); a stable toolchain accepts them
 # with RUSTC_BOOTSTRAP=1, so no nightly toolchain is needed.

@@ -89,4 +89,51 @@ fn laz_huge_chunk_table_is_an_error() {
 #[ignore = "fixed on branch i16-readers: usd_in.rs bounds the crate file's declared section sizes"]
 fn usdc_huge_declared_section_size_is_an_error() {
     assert!(read("usdc_huge_tokens_size.usdc", InputFormat::Usdc).is_some());
+    // The same size past isize::MAX: "capacity overflow", a panic.
+    assert!(read("usdc_tokens_size_capacity_overflow.usdc", InputFormat::Usdc).is_some());
+}
+
+/// fuzz target `usdc` (fork mode): token indices past the TOKENS table, which `openusd`
+/// indexes unchecked: in a path (`usdc/reader.rs:404`) and in a field (`:519`), "index out
+/// of bounds" panics.
+#[test]
+#[ignore = "fixed on branch i16-readers: usd_in.rs keeps openusd's panics on hostile crate files from escaping"]
+fn usdc_token_indices_out_of_range_are_errors() {
+    for name in [
+        "usdc_path_token_index_out_of_range.usdc",
+        "usdc_field_token_index_out_of_range.usdc",
+    ] {
+        assert!(read(name, InputFormat::Usdc).is_some(), "{name}");
+    }
+}
+
+/// fuzz target `usda`: 2 KB of nested blocks in a property's metadata (`xformOpOrder = [...`).
+/// openusd's text parser turns each nested level's values into a string through `Debug`
+/// (`usda/parser.rs`, `parse_property_metadata_value`), escaping the level below again, so
+/// the work grows with the nesting: over 15 s here, a denial of service for the service.
+/// Not minimised (each try takes over 10 s).
+#[test]
+#[ignore = "fixed on branch i16-readers: USD deep nesting"]
+fn usda_nested_metadata_blocks_finish_quickly() {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(read(
+            "usda_nested_metadata_blocks_slow.usda",
+            InputFormat::Usda,
+        ));
+    });
+    assert!(
+        rx.recv_timeout(std::time::Duration::from_secs(10)).is_ok(),
+        "reading 2 KB of usda took over 10 s"
+    );
+}
+
+/// fuzz target `laz` (found with `-fork=1 -ignore_crashes=1`, past the two above): a LAZ whose
+/// chunk sizes run past the compressed data; the `laz` crate's chunk iterator splits its
+/// buffer at a size beyond its end (`byteslice.rs`, "mid > len"), a panic while reading
+/// points. Not minimised: `tmin` slid to the header overflow above.
+#[test]
+#[ignore = "fixed on branch i16-readers: las.rs checks LAZ chunk sizes against the bytes (LAZ chunk tables)"]
+fn laz_chunk_past_the_data_is_an_error() {
+    assert!(read("laz_chunk_past_the_data.laz", InputFormat::Las).is_some());
 }
