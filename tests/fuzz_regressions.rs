@@ -89,21 +89,23 @@ fn laz_huge_chunk_table_is_an_error() {
 #[ignore = "fixed on branch i16-readers: usd_in.rs bounds the crate file's declared section sizes"]
 fn usdc_huge_declared_section_size_is_an_error() {
     assert!(read("usdc_huge_tokens_size.usdc", InputFormat::Usdc).is_some());
-    // The same size past isize::MAX: "capacity overflow", a panic.
-    assert!(read("usdc_tokens_size_capacity_overflow.usdc", InputFormat::Usdc).is_some());
 }
 
-/// fuzz target `usdc` (fork mode): token indices past the TOKENS table, which `openusd`
-/// indexes unchecked: in a path (`usdc/reader.rs:404`) and in a field (`:519`), "index out
-/// of bounds" panics.
+/// fuzz target `usdc`, before the USD targets silenced libfuzzer-sys's panic hook: `openusd`
+/// panics on these crate files (token indices past the TOKENS table, in a path at
+/// `usdc/reader.rs:404` and in a field at `:519`; a TOKENS size past isize::MAX, "capacity
+/// overflow"), and usd_in.rs catches the panic and returns an error, which is what this checks.
+/// (libfuzzer-sys's hook aborted on the caught panics: not reader bugs. The panic message still
+/// reaches stderr through the default hook before the error: reported to the reader's owners.)
 #[test]
-#[ignore = "fixed on branch i16-readers: usd_in.rs keeps openusd's panics on hostile crate files from escaping"]
-fn usdc_token_indices_out_of_range_are_errors() {
+fn usdc_panics_inside_openusd_are_errors() {
     for name in [
         "usdc_path_token_index_out_of_range.usdc",
         "usdc_field_token_index_out_of_range.usdc",
+        "usdc_tokens_size_capacity_overflow.usdc",
     ] {
-        assert!(read(name, InputFormat::Usdc).is_some(), "{name}");
+        let e = read(name, InputFormat::Usdc).unwrap_or_else(|| panic!("{name}: read as a model"));
+        assert!(e.contains("USD"), "{name}: {e}");
     }
 }
 
