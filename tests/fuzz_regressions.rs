@@ -117,17 +117,21 @@ fn usdc_panics_inside_openusd_are_errors() {
 #[test]
 #[ignore = "fixed on branch i16-readers: USD deep nesting"]
 fn usda_nested_metadata_blocks_finish_quickly() {
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let _ = tx.send(read(
-            "usda_nested_metadata_blocks_slow.usda",
-            InputFormat::Usda,
-        ));
-    });
-    assert!(
-        rx.recv_timeout(std::time::Duration::from_secs(10)).is_ok(),
-        "reading 2 KB of usda took over 10 s"
-    );
+    // The second, 551 bytes of 130 nested `[`, came from the fork-mode run after the USD
+    // targets' panic hook was silenced.
+    for name in [
+        "usda_nested_metadata_blocks_slow.usda",
+        "usda_nested_brackets_slow.usda",
+    ] {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let _ = tx.send(read(name, InputFormat::Usda));
+        });
+        assert!(
+            rx.recv_timeout(std::time::Duration::from_secs(10)).is_ok(),
+            "{name}: reading it took over 10 s"
+        );
+    }
 }
 
 /// fuzz target `laz` (found with `-fork=1 -ignore_crashes=1`, past the two above): a LAZ whose
