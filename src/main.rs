@@ -318,7 +318,7 @@ enum BenchCommand {
         #[arg(
             long,
             value_delimiter = ',',
-            default_value = "assets/bunny.ply,../shared/data/airplane.ply"
+            default_value = "assets/bunny.ply,assets/airplane.ply"
         )]
         models: Vec<PathBuf>,
         /// Points per case.

@@ -277,7 +277,7 @@ fn pca_normals_agree_with_the_mesh_on_real_models() {
     // as the truth: estimated and oriented normals must point the same way almost everywhere.
     for (path, min_agree) in [
         (scenes::bunny(), 0.999),
-        (scenes::shared_model("airplane.ply"), 0.999),
+        (scenes::asset("airplane.ply"), 0.999),
     ] {
         let mesh = io::read_path(&path).unwrap();
         let s = aobake::geometry::sampling::sample_mesh(&mesh, 50_000, 5).unwrap();

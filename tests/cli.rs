@@ -352,7 +352,7 @@ fn every_method_and_effect_bakes_a_valid_asset_with_its_stages() {
         ("raycast", vec!["--rays", "8", "--radius", "inf"]),
     ] {
         // The mesh (raycast hits triangles) and its vertices as a point cloud (splats).
-        for input in [scenes::bunny(), scenes::shared_model("airplane.ply")] {
+        for input in [scenes::bunny(), scenes::asset("airplane.ply")] {
             let out = dir.path().join(format!("{method}.glb"));
             let report = dir.path().join("report.json");
             let mut args = vec![

@@ -1455,7 +1455,7 @@ mod tests {
 
     fn data(name: &str) -> std::path::PathBuf {
         std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../shared/data")
+            .join("assets")
             .join(name)
     }
 

@@ -6,10 +6,10 @@ use std::path::PathBuf;
 use aobake::scene::Scene;
 use glam::{DVec3, Vec3};
 
-/// The shared test models, `../shared/data/NAME` beside the checkout.
-pub fn shared_model(name: &str) -> PathBuf {
+/// A real model shipped in `assets/` (assets/README.md says where each comes from).
+pub fn asset(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data")
+        .join("assets")
         .join(name)
 }
 
