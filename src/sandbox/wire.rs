@@ -7,7 +7,8 @@
 //! length, `u32::MAX` for none, and the path's bytes); then, when there is no input file, the
 //! model's length (u64) and its bytes.
 //!
-//! The answer (little-endian): the 8-byte magic, a tag byte, then
+//! The answer (the host's byte order: both ends are the same binary on the same machine, so the
+//! arrays cross as they lie in memory): the 8-byte magic, a tag byte, then
 //! - tag 0, a scene: origin (3 x f64), point count n (u64), triangle count t (u64), a flags byte
 //!   (bit 0 normals, bit 1 colours, bit 2 viewpoints), the up axis byte (0 none, 1 y, 2 z), then
 //!   positions (n x 3 f32), normals (n x 3 f32), colours (n x 4 f32), viewpoints (n x 3 f32),
@@ -165,10 +166,10 @@ pub fn encode_scene(scene: &Scene) -> Vec<u8> {
     out.extend_from_slice(MAGIC);
     out.push(TAG_SCENE);
     for c in scene.origin.to_array() {
-        out.extend_from_slice(&c.to_le_bytes());
+        out.extend_from_slice(&c.to_ne_bytes());
     }
-    out.extend_from_slice(&(n as u64).to_le_bytes());
-    out.extend_from_slice(&(scene.triangles.len() as u64).to_le_bytes());
+    out.extend_from_slice(&(n as u64).to_ne_bytes());
+    out.extend_from_slice(&(scene.triangles.len() as u64).to_ne_bytes());
     let flags = u8::from(scene.normals.is_some())
         | u8::from(scene.colors.is_some()) << 1
         | u8::from(scene.viewpoints.is_some()) << 2;
@@ -188,18 +189,12 @@ pub fn encode_scene(scene: &Scene) -> Vec<u8> {
     if let Some(v) = &scene.viewpoints {
         push_floats(&mut out, bytemuck::cast_slice(v));
     }
-    for t in &scene.triangles {
-        for i in t {
-            out.extend_from_slice(&i.to_le_bytes());
-        }
-    }
+    out.extend_from_slice(bytemuck::cast_slice(&scene.triangles));
     out
 }
 
 fn push_floats(out: &mut Vec<u8>, values: &[f32]) {
-    for v in values {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
+    out.extend_from_slice(bytemuck::cast_slice(values));
 }
 
 /// Encodes a refusal.
@@ -208,7 +203,7 @@ pub fn encode_refusal(class: RefusalClass, message: &str) -> Vec<u8> {
     out.extend_from_slice(MAGIC);
     out.push(TAG_REFUSAL);
     out.push(class as u8);
-    out.extend_from_slice(&(message.len() as u32).to_le_bytes());
+    out.extend_from_slice(&(message.len() as u32).to_ne_bytes());
     out.extend_from_slice(message.as_bytes());
     out
 }
@@ -234,43 +229,27 @@ impl<'a> Reader<'a> {
 
     fn u32(&mut self) -> Result<u32, WireError> {
         let b = self.take(4)?;
-        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        Ok(u32::from_ne_bytes([b[0], b[1], b[2], b[3]]))
     }
 
     fn u64(&mut self) -> Result<u64, WireError> {
         let mut a = [0u8; 8];
         a.copy_from_slice(self.take(8)?);
-        Ok(u64::from_le_bytes(a))
+        Ok(u64::from_ne_bytes(a))
     }
 
     fn f64(&mut self) -> Result<f64, WireError> {
         Ok(f64::from_bits(self.u64()?))
     }
 
-    /// `count` groups of `N` little-endian 32-bit words, checked against the bytes left
-    /// before anything is allocated.
-    fn words<const N: usize>(&mut self, count: usize) -> Result<Vec<[u32; N]>, WireError> {
+    /// `count` values of `T`, checked against the bytes left before anything is allocated,
+    /// and copied out (the answer's bytes have no alignment).
+    fn array<T: bytemuck::Pod>(&mut self, count: usize) -> Result<Vec<T>, WireError> {
         let len = count
-            .checked_mul(4 * N)
+            .checked_mul(std::mem::size_of::<T>())
             .filter(|&len| len <= self.bytes.len())
             .ok_or(WireError("an array is longer than the answer"))?;
-        let raw = self.take(len)?;
-        Ok(raw
-            .chunks_exact(4 * N)
-            .map(|c| {
-                std::array::from_fn(|k| {
-                    u32::from_le_bytes([c[4 * k], c[4 * k + 1], c[4 * k + 2], c[4 * k + 3]])
-                })
-            })
-            .collect())
-    }
-
-    fn vec3s(&mut self, count: usize) -> Result<Vec<Vec3>, WireError> {
-        Ok(self
-            .words::<3>(count)?
-            .into_iter()
-            .map(|w| Vec3::from_array(w.map(f32::from_bits)))
-            .collect())
+        Ok(bytemuck::pod_collect_to_vec(self.take(len)?))
     }
 }
 
@@ -316,22 +295,14 @@ fn decode_scene(r: &mut Reader<'_>) -> Result<Scene, WireError> {
     if !origin.is_finite() || n == 0 || flags > 0b111 {
         return Err(WireError("bad scene header"));
     }
-    let positions = r.vec3s(n)?;
+    let positions: Vec<Vec3> = r.array(n)?;
     if positions.iter().any(|p| !p.is_finite()) {
         return Err(WireError("a position is not finite"));
     }
-    let normals = (flags & 1 != 0).then(|| r.vec3s(n)).transpose()?;
-    let colors = (flags & 2 != 0)
-        .then(|| {
-            r.words::<4>(n).map(|w| {
-                w.into_iter()
-                    .map(|c| Vec4::from_array(c.map(f32::from_bits)))
-                    .collect::<Vec<_>>()
-            })
-        })
-        .transpose()?;
-    let viewpoints = (flags & 4 != 0).then(|| r.vec3s(n)).transpose()?;
-    let triangles = r.words::<3>(t)?;
+    let normals = (flags & 1 != 0).then(|| r.array::<Vec3>(n)).transpose()?;
+    let colors = (flags & 2 != 0).then(|| r.array::<Vec4>(n)).transpose()?;
+    let viewpoints = (flags & 4 != 0).then(|| r.array::<Vec3>(n)).transpose()?;
+    let triangles: Vec<[u32; 3]> = r.array(t)?;
     if triangles.iter().flatten().any(|&i| i as usize >= n) {
         return Err(WireError("a triangle index is out of range"));
     }
@@ -419,7 +390,7 @@ mod tests {
         assert!(decode(&encode_scene(&s)).is_err());
         // A count that promises more than the bytes hold is refused before any allocation.
         let mut bytes = encode_scene(&scene());
-        bytes[8 + 1 + 24..8 + 1 + 32].copy_from_slice(&u64::MAX.to_le_bytes());
+        bytes[8 + 1 + 24..8 + 1 + 32].copy_from_slice(&u64::MAX.to_ne_bytes());
         assert!(decode(&bytes).is_err());
     }
 }
