@@ -26,6 +26,9 @@ struct Args {
     /// Runs of each measurement (the median is shown).
     #[arg(long, default_value_t = 40)]
     runs: usize,
+    /// Start each job's child when the job comes, instead of taking a spare started ahead.
+    #[arg(long)]
+    no_spare: bool,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -40,7 +43,10 @@ fn main() -> anyhow::Result<()> {
     let bytes = io::ply_out::write_points(mesh.origin, &s.positions, Some(&s.normals));
     let in_process = Decoding::in_process();
     let isolated = Decoding {
-        decoder: Decoder::Isolated(Isolation::new(&args.program)),
+        decoder: Decoder::Isolated(Isolation {
+            keep_spare: !args.no_spare,
+            ..Isolation::new(&args.program)
+        }),
         limits: DecodeLimits::default(),
     };
     let job = DecodeJob {
@@ -78,11 +84,12 @@ fn main() -> anyhow::Result<()> {
         median(whole_iso),
     );
     println!(
-        "bench_isolation: {} points ({} bytes of binary PLY with normals), median of {} runs, {} threads",
+        "bench_isolation: {} points ({} bytes of binary PLY with normals), median of {} runs, {} threads, {}",
         args.points,
         bytes.len(),
         args.runs,
-        rayon::current_num_threads()
+        rayon::current_num_threads(),
+        if args.no_spare { "a child started per job" } else { "a spare child started ahead" }
     );
     println!();
     println!(
