@@ -84,6 +84,16 @@ impl Isolation {
     }
 }
 
+impl Isolation {
+    /// The error of a child that cannot be run or talked to.
+    fn spawn_error(&self, source: std::io::Error) -> DecodeError {
+        DecodeError::Spawn {
+            program: self.program.display().to_string(),
+            source,
+        }
+    }
+}
+
 /// What to decode.
 #[derive(Debug, Clone, Copy)]
 pub enum Input<'a> {
@@ -299,10 +309,7 @@ fn decode_isolated(
     job: &DecodeJob<'_>,
     observer: &dyn Observer,
 ) -> Result<Scene, DecodeError> {
-    let spawn_error = |source| DecodeError::Spawn {
-        program: iso.program.display().to_string(),
-        source,
-    };
+    let spawn_error = |source| iso.spawn_error(source);
     if tokio::runtime::Handle::try_current().is_ok() {
         // Blocking on the decoders' runtime from inside another would panic.
         return Err(spawn_error(std::io::Error::other(
@@ -323,10 +330,7 @@ async fn run_child(
     job: &DecodeJob<'_>,
     observer: &dyn Observer,
 ) -> Result<Scene, DecodeError> {
-    let spawn_error = |source| DecodeError::Spawn {
-        program: iso.program.display().to_string(),
-        source,
-    };
+    let spawn_error = |source| iso.spawn_error(source);
     let (Some(mut stdin), Some(stdout), Some(stderr)) =
         (proc.stdin.take(), proc.stdout.take(), proc.stderr.take())
     else {
