@@ -347,10 +347,16 @@ pub async fn serve(
             tracing::warn!(%addr, "no --auth-tokens: the API is unauthenticated and reachable from the network");
         }
     }
+    if !config.decoder.is_isolated() {
+        tracing::warn!(
+            "models are decoded in this process: a hostile model can take the service down"
+        );
+    }
     tracing::info!(
         %addr,
         workers = state.pool.live_workers(),
         devices = ?state.pool.devices().iter().map(|d| d.name.clone()).collect::<Vec<_>>(),
+        isolated_decoding = config.decoder.is_isolated(),
         "listening"
     );
     on_ready(addr, Reloader(state.auth.clone()));
