@@ -61,34 +61,38 @@ fn every_fuzz_seed_is_a_valid_model() {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Found by the fuzz targets on 2026-12-19 in readers owned by branch i16-readers (las.rs,
-// usd_in.rs): kept here, ignored until that branch lands. Run them with `cargo test --test
-// fuzz_regressions -- --ignored`; until the fix each aborts or panics the test process.
+// Found by the fuzz targets on 2026-12-19 in las.rs and usd_in.rs, fixed on branch
+// i16-fuzzfix: each is now a typed error from our own checks before the crate runs (or, for
+// the `laz` panic, a caught one).
 
 /// fuzz target `las`: a LAS 1.4 header whose 64-bit point count times the record length
 /// overflows u64 inside the `las` crate (`raw::Header::offset_to_end_of_points`), a panic
 /// under overflow checks (the test profile) and a wrapped size in release. las.rs could check
 /// the raw header's count against the bytes before `las::Reader::new`.
 #[test]
-#[ignore = "fixed on branch i16-readers: las.rs checks the header's point count before the las crate multiplies it"]
 fn las_point_count_overflows_the_las_crate() {
-    assert!(read("las_point_count_overflow.las", InputFormat::Las).is_some());
+    let e = read("las_point_count_overflow.las", InputFormat::Las).expect("read as a model");
+    assert!(e.contains("past any 64-bit file size"), "{e}");
 }
 
 /// fuzz target `laz`: a LAZ whose chunk table declares a huge number of chunks; the `laz`
 /// crate allocates the table up front (tens of GB: "memory allocation failed", an abort).
 #[test]
-#[ignore = "fixed on branch i16-readers: LAZ huge chunk tables"]
 fn laz_huge_chunk_table_is_an_error() {
-    assert!(read("laz_huge_chunk_table.laz", InputFormat::Las).is_some());
+    let e = read("laz_huge_chunk_table.laz", InputFormat::Las).expect("read as a model");
+    assert!(e.contains("invalid LA"), "{e}");
 }
 
 /// fuzz target `usdc`: a crate file whose compressed TOKENS section declares an uncompressed
 /// size of ~10^17 bytes; `openusd` allocates it before decompressing (an abort).
 #[test]
-#[ignore = "fixed on branch i16-readers: usd_in.rs bounds the crate file's declared section sizes"]
 fn usdc_huge_declared_section_size_is_an_error() {
-    assert!(read("usdc_huge_tokens_size.usdc", InputFormat::Usdc).is_some());
+    let e = read("usdc_huge_tokens_size.usdc", InputFormat::Usdc).expect("read as a model");
+    assert!(
+        e.contains("crate file: a compressed block of 81328676083335168 bytes")
+            && e.contains("section TOKENS"),
+        "{e}"
+    );
 }
 
 /// fuzz target `usdc`, before the USD targets silenced libfuzzer-sys's panic hook: `openusd`
@@ -115,7 +119,6 @@ fn usdc_panics_inside_openusd_are_errors() {
 /// the work grows with the nesting: over 15 s here, a denial of service for the service.
 /// Not minimised (each try takes over 10 s).
 #[test]
-#[ignore = "fixed on branch i16-readers: USD deep nesting"]
 fn usda_nested_metadata_blocks_finish_quickly() {
     // The second, 551 bytes of 130 nested `[`, came from the fork-mode run after the USD
     // targets' panic hook was silenced.
@@ -123,14 +126,10 @@ fn usda_nested_metadata_blocks_finish_quickly() {
         "usda_nested_metadata_blocks_slow.usda",
         "usda_nested_brackets_slow.usda",
     ] {
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            let _ = tx.send(read(name, InputFormat::Usda));
-        });
-        assert!(
-            rx.recv_timeout(std::time::Duration::from_secs(10)).is_ok(),
-            "{name}: reading it took over 10 s"
-        );
+        // Refused before parsing by the nesting bounds (usd_in::MAX_NESTING, 200 brackets, for
+        // the first; usd_in::MAX_ARRAY_NESTING, 8 arrays, for the second).
+        let e = read(name, InputFormat::Usda).unwrap_or_else(|| panic!("{name}: read as a model"));
+        assert!(e.contains("nested deeper than"), "{name}: {e}");
     }
 }
 
@@ -139,7 +138,7 @@ fn usda_nested_metadata_blocks_finish_quickly() {
 /// buffer at a size beyond its end (`byteslice.rs`, "mid > len"), a panic while reading
 /// points. Not minimised: `tmin` slid to the header overflow above.
 #[test]
-#[ignore = "fixed on branch i16-readers: las.rs checks LAZ chunk sizes against the bytes (LAZ chunk tables)"]
 fn laz_chunk_past_the_data_is_an_error() {
-    assert!(read("laz_chunk_past_the_data.laz", InputFormat::Las).is_some());
+    let e = read("laz_chunk_past_the_data.laz", InputFormat::Las).expect("read as a model");
+    assert!(e.contains("invalid LA"), "{e}");
 }

@@ -70,6 +70,17 @@ pub enum LasError {
          follow it in the file"
     )]
     ImplausibleEvlr { declared: u64, available: u64 },
+    #[error(
+        "invalid LAS: the header declares {declared} points of {record} bytes after byte \
+         {offset}, past any 64-bit file size"
+    )]
+    CountOverflow {
+        declared: u64,
+        record: u64,
+        offset: u64,
+    },
+    #[error("invalid LAS/LAZ: the {what} crate failed on this file ({message})")]
+    CratePanic { what: &'static str, message: String },
     #[error(transparent)]
     Scene(#[from] SceneError),
 }
@@ -134,6 +145,28 @@ pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
     } else {
         legacy
     };
+    // The `las` crate computes the end of the points as offset + count x record length in
+    // u64, unchecked (`raw::Header::offset_to_end_of_points`): an overflow is a panic under
+    // overflow checks and a wrapped size without. The 64-bit count is the one that can.
+    let record = u64::from(u16_at(bytes, 105));
+    let large = if v14 {
+        u64_at(bytes, 247).unwrap_or(0)
+    } else {
+        0
+    };
+    for count in [declared, large] {
+        if count
+            .checked_mul(record)
+            .and_then(|b| b.checked_add(offset))
+            .is_none()
+        {
+            return Err(LasError::CountOverflow {
+                declared: count,
+                record,
+                offset,
+            });
+        }
+    }
     if v14 {
         let start = u64_at(bytes, 235).unwrap_or(0);
         let count = u32_at(bytes, 243);
@@ -254,7 +287,27 @@ pub fn read_limited(bytes: &[u8], limits: &DecodeLimits) -> Result<Scene, IoErro
         &format!("the {} points the {what} header declares", pre.declared),
         pre.declared,
     )?;
-    Ok(decode(bytes)?)
+    Ok(guarded(|| decode(bytes))?)
+}
+
+/// Runs `f`, turning a panic inside the `las` or `laz` crate into an error. The `laz` crate
+/// panics on chunk sizes that run past its buffer (`byteslice.rs`, "mid > len") while points
+/// are read, which nothing short of decoding the chunk table and every chunk could foresee.
+fn guarded<T>(f: impl FnOnce() -> Result<T, LasError>) -> Result<T, LasError> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(panic) => {
+            let message = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "a panic".into());
+            Err(LasError::CratePanic {
+                what: "las/laz",
+                message,
+            })
+        }
+    }
 }
 
 fn decode(bytes: &[u8]) -> Result<Scene, LasError> {

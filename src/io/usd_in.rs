@@ -52,6 +52,13 @@ pub const MAX_INFLATE_RATIO: u64 = 100;
 /// have. Real layers nest prims a few dozen deep; the parser takes one or more stack frames
 /// per level.
 pub const MAX_NESTING: usize = 200;
+/// The deepest nesting of arrays (`[` among the open brackets) USD text may have. `openusd`
+/// turns each nested array in metadata into a string through `Debug`, escaping the quotes of
+/// the level below again, so the work doubles with every level (`usda/parser.rs`,
+/// `parse_property_metadata_value`; measured in the test profile: 8 levels 16 us, 18 levels
+/// 5 ms, so 30 would take about 20 s). USD's value types are arrays of scalars or tuples,
+/// never arrays of arrays; only metadata and dictionaries nest them, and not deeply.
+pub const MAX_ARRAY_NESTING: usize = 8;
 /// Memory parsing USD text takes per byte of text, an estimate from measurement (a 256 MiB
 /// layer of points peaked at 2.7 GB): checked against the decode budget before parsing.
 pub const TEXT_BYTES_PER_BYTE: u64 = 10;
@@ -69,6 +76,8 @@ pub enum UsdReadError {
         "invalid USD: brackets nested deeper than {limit} (prims, dictionaries, arrays or tuples)"
     )]
     TooDeep { limit: usize },
+    #[error("invalid USD: arrays nested deeper than {limit} (`[` inside `[`)")]
+    ArraysTooDeep { limit: usize },
     #[error("invalid USD: {prim}: {message}")]
     Prim { prim: String, message: String },
     #[error(
@@ -132,10 +141,18 @@ pub fn read_limited(bytes: &[u8], kind: Kind, limits: &DecodeLimits) -> Result<S
         &format!("the {len}-byte {name}"),
         len.saturating_mul(factor),
     )?;
-    if kind != Kind::Crate {
-        let depth = nesting_depth(layer, MAX_NESTING);
+    if kind == Kind::Crate {
+        check_crate_sections(layer, limits)?;
+    } else {
+        let (depth, arrays) = depths(layer, MAX_NESTING);
         if depth > MAX_NESTING {
             return Err(UsdReadError::TooDeep { limit: MAX_NESTING }.into());
+        }
+        if arrays > MAX_ARRAY_NESTING {
+            return Err(UsdReadError::ArraysTooDeep {
+                limit: MAX_ARRAY_NESTING,
+            }
+            .into());
         }
     }
     Ok(on_parse_thread(limits.stack_bytes, || {
@@ -194,6 +211,17 @@ fn parse_and_walk(layer: &[u8], kind: Kind) -> Result<Scene, UsdReadError> {
 /// never counts fewer levels than the parser would recurse; and once a closer is missing it
 /// is not searched for again, which keeps the scan linear.
 pub fn nesting_depth(text: &[u8], limit: usize) -> usize {
+    depths(text, limit).0
+}
+
+/// The deepest nesting of `[]` in USD text (counting only the `[` among the open brackets),
+/// scanned like [`nesting_depth`]; stops past `limit` of either kind.
+pub fn array_nesting_depth(text: &[u8], limit: usize) -> usize {
+    depths(text, limit).1
+}
+
+/// [`nesting_depth`] and [`array_nesting_depth`] in one scan.
+fn depths(text: &[u8], limit: usize) -> (usize, usize) {
     /// The index just past the first `needle` at or after `from`.
     fn after(text: &[u8], from: usize, needle: &[u8]) -> Option<usize> {
         text.get(from..)?
@@ -216,21 +244,30 @@ pub fn nesting_depth(text: &[u8], limit: usize) -> usize {
     // Per kind of skipped construct (the slots below): its closer was not found once, so it is
     // not found from any later opener either.
     let mut missing = [false; 8];
-    let (mut depth, mut deepest, mut i) = (0usize, 0usize, 0usize);
+    let (mut deepest, mut i) = (0usize, 0usize);
+    // The open brackets, innermost last (at most `limit + 1`), and how many of them are `[`.
+    let mut open: Vec<u8> = Vec::new();
+    let (mut squares, mut deepest_squares) = (0usize, 0usize);
     while i < text.len() {
         let rest = &text[i..];
         let slot = match text[i] {
-            b'(' | b'[' | b'{' => {
-                depth += 1;
-                deepest = deepest.max(depth);
+            b @ (b'(' | b'[' | b'{') => {
+                open.push(b);
+                deepest = deepest.max(open.len());
+                if b == b'[' {
+                    squares += 1;
+                    deepest_squares = deepest_squares.max(squares);
+                }
                 if deepest > limit {
-                    return deepest;
+                    return (deepest, deepest_squares);
                 }
                 i += 1;
                 continue;
             }
             b')' | b']' | b'}' => {
-                depth = depth.saturating_sub(1);
+                if open.pop() == Some(b'[') {
+                    squares -= 1;
+                }
                 i += 1;
                 continue;
             }
@@ -274,7 +311,150 @@ pub fn nesting_depth(text: &[u8], limit: usize) -> usize {
             }
         }
     }
-    deepest
+    (deepest, deepest_squares)
+}
+
+/// What one compressed block of a crate file may make `openusd` allocate per byte of it, the
+/// bound [`check_crate_sections`] holds a declared count or size to. LZ4 inflates at most about
+/// 255 times; an encoded integer takes at least 2 bits of the inflated data (4 per byte) and
+/// `openusd` reserves 4.25 bytes per integer: 255 x 4 x 4.25, rounded up.
+const CRATE_ALLOC_PER_BYTE: u64 = 4400;
+/// Slack for the smallest blocks (headers of a few bytes that inflate to a few hundred).
+const CRATE_ALLOC_SLACK: u64 = 4096;
+
+/// Checks the sizes and counts a crate file declares before `openusd` allocates them: the
+/// table of contents and every section inside the file, every compressed block's size inside
+/// the file, and what each block makes `openusd` allocate (a declared count or inflated size,
+/// `vec![0; n]` before anything is read) within [`CRATE_ALLOC_PER_BYTE`] of the block's bytes
+/// and the decode budget. The layout is openusd 0.6's `usdc/reader.rs` (crate versions 0.4.0
+/// and later; older ones `openusd` refuses with a panic that [`guarded`] catches).
+fn check_crate_sections(layer: &[u8], limits: &DecodeLimits) -> Result<(), IoError> {
+    let len = layer.len() as u64;
+    let bad = |m: String| UsdReadError::Parse(format!("crate file: {m}"));
+    let u64_at = |at: u64, what: &str| -> Result<u64, UsdReadError> {
+        usize::try_from(at)
+            .ok()
+            .and_then(|a| layer.get(a..a.checked_add(8)?))
+            .map(|s| u64::from_le_bytes(s.try_into().unwrap()))
+            .ok_or_else(|| {
+                bad(format!(
+                    "{what} at byte {at} lies outside the {len}-byte file"
+                ))
+            })
+    };
+    // Bootstrap: magic [8], version [8], TOC offset u64, reserved [8].
+    if layer.len() < 32 || layer[8] == 0 && layer[9] < 4 {
+        return Ok(()); // openusd reports it (or its unsupported version)
+    }
+    let toc = u64_at(16, "the table of contents offset")?;
+    let count = u64_at(toc, "the table of contents")?;
+    if count == 0 || count >= 64 {
+        return Ok(()); // openusd refuses both before allocating
+    }
+    let mut total = 0u64;
+    for i in 0..count {
+        // A section: name [16], start u64, size u64.
+        let at = toc + 8 + i * 32;
+        let name_at = usize::try_from(at).unwrap_or(usize::MAX);
+        let name = layer
+            .get(name_at..name_at.saturating_add(16))
+            .ok_or_else(|| bad(format!("section {i} lies outside the {len}-byte file")))?;
+        let name = &name[..name.iter().position(|&b| b == 0).unwrap_or(16)];
+        let start = u64_at(at + 16, "a section start")?;
+        let size = u64_at(at + 24, "a section size")?;
+        let end = start
+            .checked_add(size)
+            .filter(|&e| e <= len)
+            .ok_or_else(|| {
+                bad(format!(
+                    "section {} ({size} bytes at byte {start}) runs past the {len}-byte file",
+                    String::from_utf8_lossy(name)
+                ))
+            })?;
+        let section = String::from_utf8_lossy(name).into_owned();
+        let mut pos = start;
+        let mut next = |what: &str| -> Result<u64, UsdReadError> {
+            let v = u64_at(pos, what)?;
+            pos += 8;
+            Ok(v)
+        };
+        // A compressed block: its size u64, then its bytes; `alloc` is what openusd reserves
+        // to inflate it.
+        let block = |pos: &mut u64, alloc: u64, total: &mut u64| -> Result<(), UsdReadError> {
+            let size = u64_at(*pos, "a compressed block's size")?;
+            let data = *pos + 8;
+            if size > end.saturating_sub(data) {
+                return Err(bad(format!(
+                    "a compressed block of {size} bytes at byte {data} runs past section \
+                     {section}, which ends at byte {end}"
+                )));
+            }
+            let most = size
+                .saturating_mul(CRATE_ALLOC_PER_BYTE)
+                .saturating_add(CRATE_ALLOC_SLACK);
+            if alloc > most {
+                return Err(bad(format!(
+                    "section {section} declares {alloc} bytes inflated from a {size}-byte \
+                     block (at most {most})"
+                )));
+            }
+            *total = total.saturating_add(alloc).saturating_add(size);
+            *pos = data + size;
+            Ok(())
+        };
+        let ints = |n: u64| n.saturating_mul(17).div_ceil(4).saturating_add(4);
+        match section.as_str() {
+            "TOKENS" => {
+                let _tokens = next("the token count")?;
+                let inflated = next("the tokens' inflated size")?;
+                block(&mut pos, inflated, &mut total)?;
+            }
+            "STRINGS" => {
+                let n = next("the string count")?;
+                if n.saturating_mul(4) > end.saturating_sub(pos) {
+                    return Err(bad(format!(
+                        "{n} strings do not fit in section STRINGS ({size} bytes)"
+                    ))
+                    .into());
+                }
+            }
+            "FIELDS" => {
+                let n = next("the field count")?;
+                block(&mut pos, ints(n), &mut total)?;
+                block(&mut pos, n.saturating_mul(8), &mut total)?;
+            }
+            "FIELDSETS" => {
+                let n = next("the fieldset count")?;
+                block(&mut pos, ints(n), &mut total)?;
+            }
+            "PATHS" => {
+                let paths = next("the path count")?;
+                let n = next("the encoded path count")?;
+                // vec![Path::default(); paths]: bounded like the encoded ints that fill it.
+                let most = size
+                    .saturating_mul(CRATE_ALLOC_PER_BYTE)
+                    .saturating_add(CRATE_ALLOC_SLACK);
+                if paths > most {
+                    return Err(bad(format!(
+                        "section PATHS declares {paths} paths in {size} bytes"
+                    ))
+                    .into());
+                }
+                total = total.saturating_add(paths.saturating_mul(64));
+                for _ in 0..3 {
+                    block(&mut pos, ints(n), &mut total)?;
+                }
+            }
+            "SPECS" => {
+                let n = next("the spec count")?;
+                for _ in 0..3 {
+                    block(&mut pos, ints(n), &mut total)?;
+                }
+            }
+            _ => {}
+        }
+    }
+    limits.check_bytes("what the USD crate file's sections declare", total)
 }
 
 /// Runs `f`, turning a panic inside the parser into an error.
