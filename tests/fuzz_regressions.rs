@@ -139,6 +139,8 @@ fn usda_nested_metadata_blocks_finish_quickly() {
 /// points. Not minimised: `tmin` slid to the header overflow above.
 #[test]
 fn laz_chunk_past_the_data_is_an_error() {
+    // The panic is caught (las.rs, `guarded`); its message still reaches stderr through the
+    // default hook.
     let e = read("laz_chunk_past_the_data.laz", InputFormat::Las).expect("read as a model");
-    assert!(e.contains("invalid LA"), "{e}");
+    assert!(e.contains("crate failed on this file (mid > len)"), "{e}");
 }
