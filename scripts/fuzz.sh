@@ -29,11 +29,14 @@ secs=${AOBAKE_FUZZ_MAX_SECS:-60}
 # "Budget"); the readers differ in speed by 10 times.
 runs_for() {
   case "$1" in
-    e57) echo 40000 ;;
-    glb) echo 250000 ;;
-    gltf) echo 150000 ;;
-    xyz) echo 300000 ;;
-    usda) echo 80000 ;;
+    e57) echo 220000 ;;
+    glb | obj) echo 550000 ;;
+    gltf) echo 350000 ;;
+    las) echo 800000 ;;
+    ply) echo 300000 ;;
+    usda) echo 60000 ;;
+    usdz) echo 500000 ;;
+    xyz) echo 1300000 ;;
     *) echo 100000 ;;
   esac
 }

@@ -144,3 +144,48 @@ fn laz_chunk_past_the_data_is_an_error() {
     let e = read("laz_chunk_past_the_data.laz", InputFormat::Las).expect("read as a model");
     assert!(e.contains("crate failed on this file (mid > len)"), "{e}");
 }
+
+// ---------------------------------------------------------------------------------------------
+// Found on 2026-12-19 by the deterministic run (scripts/fuzz.sh: -seed=1, fixed -runs) after the
+// fixes above, not fixed yet: ignored, since each aborts the test process. Until they are
+// fixed the `laz` and `usdc` steps of scripts/fuzz.sh fail on them (deterministically).
+
+/// fuzz target `usdc` (5th input from seed 1): a value's array count, read by openusd at the
+/// value's file offset when the reader asks for a field (`read_vec` in `usdc/reader.rs`,
+/// reached from `local_xform` -> `attr` -> `field`), is ~2 * 10^18; openusd allocates
+/// `vec![0u32; count]` before reading, "memory allocation failed", an abort. The section
+/// checks do not see it: it needs the FIELDS value reps (LZ4-compressed) walked and every
+/// array's count checked against the file, or a fix in openusd (docs/upstream,
+/// openusd-crate-declared-sizes.md covers the same pattern). Not minimised.
+#[test]
+#[ignore = "aborts: openusd allocates a value array's declared count (not fixed yet)"]
+fn usdc_huge_value_array_count_is_an_error() {
+    let e = read("usdc_value_array_count_huge.usdc", InputFormat::Usdc).expect("read as a model");
+    assert!(e.contains("USD"), "{e}");
+}
+
+/// fuzz target `laz` (189th input from seed 1): a 749-byte LAZ 1.4 (point format 6, layered
+/// compression) whose compressed point data was mutated (bytes 538-541 became ff ff ff 08),
+/// which peaks at 3.9 GB RSS inside the `laz` crate, over the fuzz step's 2 GiB limit. The
+/// header, the laszip VLR (chunk size 50000, one 30-byte item) and the chunk table are the
+/// seed's; the mutated bytes are where layered chunks keep their point count and layer sizes
+/// (u32 each), so the likely cause, not yet confirmed, is a layer buffer sized from them; a
+/// prescan would check them against the chunk's bytes from the chunk table. Not minimised.
+#[test]
+#[ignore = "allocates about 4 GB inside the laz crate (not fixed yet)"]
+fn laz_huge_layer_sizes_are_an_error() {
+    let e = read("laz_oom_seed1.laz", InputFormat::Las).expect("read as a model");
+    assert!(e.contains("LAZ"), "{e}");
+}
+
+/// fuzz target `las` (from seed 1, after the fixes above): a LAS 1.4 header whose header size
+/// field is 0; the prescan read the 1.4 fields (the EVLR start, the 64-bit count) only for a
+/// header size of 375 or more, while the `las` crate reads them for any 1.4 file, so the first
+/// EVLR's length of 30 GB (`raw/vlr.rs:86`, a buffer resized to it) went unchecked: an abort.
+/// Fixed: the prescan reads them whenever the minor version is 4 or more, and checks every
+/// EVLR in the chain.
+#[test]
+fn las_huge_evlr_with_a_zero_header_size_is_an_error() {
+    let e = read("las_evlr_zero_header_size.las", InputFormat::Las).expect("read as a model");
+    assert!(e.contains("EVLR 0 declares 30064771072 bytes"), "{e}");
+}

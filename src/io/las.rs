@@ -66,10 +66,14 @@ pub enum LasError {
         len: u64,
     },
     #[error(
-        "invalid LAS: the first EVLR declares {declared} bytes of data, but only {available} \
+        "invalid LAS: EVLR {index} declares {declared} bytes of data, but only {available} \
          follow it in the file"
     )]
-    ImplausibleEvlr { declared: u64, available: u64 },
+    ImplausibleEvlr {
+        index: u32,
+        declared: u64,
+        available: u64,
+    },
     #[error(
         "invalid LAS: the header declares {declared} points of {record} bytes after byte \
          {offset}, past any 64-bit file size"
@@ -139,7 +143,9 @@ pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
     let legacy = u64::from(u32_at(bytes, 107));
     // LAS 1.4 (a 375-byte header): the first EVLR at 235, their count at 243, the 64-bit point
     // count at 247.
-    let v14 = minor >= 4 && bytes.len() >= 375 && header_size >= 375;
+    // The `las` crate reads these fields for any minor version of 4 or more, whatever the
+    // header size field says (a fuzz input with a header size of 0 had an EVLR of 30 GB).
+    let v14 = minor >= 4 && bytes.len() >= 375;
     let declared = if v14 {
         u64_at(bytes, 247).unwrap_or(legacy)
     } else {
@@ -170,20 +176,26 @@ pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
     if v14 {
         let start = u64_at(bytes, 235).unwrap_or(0);
         let count = u32_at(bytes, 243);
-        if start > 0 && count > 0 {
+        // Every EVLR, not only the first: the crate reads them all, each with a buffer resized
+        // to its declared length. Each takes at least 60 bytes, so the walk ends at the file's
+        // end whatever the count says.
+        let mut start = start;
+        for i in 0..if start > 0 { count } else { 0 } {
             // An EVLR header is 60 bytes; its data length is the u64 at +20.
             let declared = u64_at(bytes, start.saturating_add(20)).ok_or(LasError::OutOfFile {
-                what: "the first EVLR",
+                what: if i == 0 { "the first EVLR" } else { "an EVLR" },
                 at: start,
                 len,
             })?;
             let available = len.saturating_sub(start.saturating_add(60));
             if declared > available {
                 return Err(LasError::ImplausibleEvlr {
+                    index: i,
                     declared,
                     available,
                 });
             }
+            start = start + 60 + declared;
         }
     }
     if compressed {
@@ -478,6 +490,7 @@ mod tests {
             matches!(
                 e,
                 IoError::Las(LasError::ImplausibleEvlr {
+                    index: 0,
                     declared: 1_099_511_627_776,
                     available: 100
                 })
