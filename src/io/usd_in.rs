@@ -1059,5 +1059,14 @@ def Mesh "Quad"
         assert_eq!(nesting_depth(b"< {{ @ {", 200), 3);
         // Counting stops past the limit.
         assert_eq!(nesting_depth(&[b'['; 10_000], 200), 201);
+        // Arrays count only the `[` among the open brackets.
+        assert_eq!(array_nesting_depth(b"[ ( [ { [ ] } ] ) ] [ ]", 200), 3);
+        assert_eq!(array_nesting_depth(br#"( { ( "[[[" ) } )"#, 200), 0);
+        let text = format!(
+            "#usda 1.0\n(\n  doc = {}\n)\n",
+            "[".repeat(9) + &"]".repeat(9)
+        );
+        let e = read(text.as_bytes(), Kind::Text).unwrap_err().to_string();
+        assert!(e.contains("arrays nested deeper than 8"), "{e}");
     }
 }
