@@ -9,7 +9,7 @@ use std::process::Output;
 
 use common::{glb, scenes, validator};
 
-use common::cli::aobake;
+use common::cli::{aobake, assert_no_repeats, assert_refused};
 
 fn bake(input: &Path, output: &Path, extra: &[&str]) -> Output {
     let mut args = vec![
@@ -44,44 +44,6 @@ fn assert_baked(out: &Output, output: &Path, points: usize) -> glb::BakedPoints 
         assert!((len - 1.0).abs() < 1e-4, "normal length {len}");
     }
     b
-}
-
-/// The bake failed with one line on stderr, a non-zero exit, no panic, and no output file.
-fn assert_refused(out: &Output, output: &Path, what: &str) {
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{what}: should fail");
-    assert_ne!(out.status.code(), Some(101), "{what}: panicked: {stderr}");
-    assert!(!stderr.contains("panicked"), "{what}: {stderr}");
-    assert_eq!(
-        stderr.trim_end().lines().count(),
-        1,
-        "{what}: not one line: {stderr:?}"
-    );
-    assert!(stderr.starts_with("aobake: "), "{what}: {stderr}");
-    assert_no_repeats(&stderr, what);
-    assert!(!output.exists(), "{what}: left an output file");
-    let leftovers: Vec<PathBuf> = std::fs::read_dir(output.parent().unwrap())
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.to_string_lossy().ends_with(".tmp"))
-        .collect();
-    assert!(
-        leftovers.is_empty(),
-        "{what}: temporary files left: {leftovers:?}"
-    );
-}
-
-/// Regression: an error's cause was printed twice, once in the error's own message and once
-/// more as the next link of the chain ("cannot read X: No such file or directory (os error
-/// 2): No such file or directory (os error 2)").
-fn assert_no_repeats(stderr: &str, what: &str) {
-    let parts: Vec<&str> = stderr.trim_end().split(": ").collect();
-    for (i, p) in parts.iter().enumerate() {
-        assert!(
-            p.len() < 12 || !parts[i + 1..].contains(p),
-            "{what}: {p:?} repeated in {stderr:?}"
-        );
-    }
 }
 
 fn xyz(points: &[[f64; 3]]) -> String {

@@ -12,7 +12,7 @@ use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use common::cli::aobake;
+use common::cli::{aobake, assert_refused};
 use common::hostile;
 
 type Case = (&'static str, (Vec<u8>, &'static str, &'static str));
@@ -181,10 +181,7 @@ fn every_hostile_model_given_to_the_cli_is_one_line_and_exit_1_and_no_file() {
             "-o",
             output.to_str().unwrap(),
         ]);
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(out.status.code(), Some(1), "{name}: {stderr}");
-        assert_eq!(stderr.trim().lines().count(), 1, "{name}: {stderr}");
-        assert!(stderr.starts_with("aobake: "), "{name}: {stderr}");
-        assert!(!output.exists(), "{name}: a partial output");
+        assert_eq!(out.status.code(), Some(1), "{name}");
+        assert_refused(&out, &output, name);
     }
 }

@@ -14,7 +14,7 @@ use std::time::Duration;
 use aobake::sandbox::{Decoder, Isolation};
 use aobake::service::pool::GpuWorkers;
 use aobake::service::{Server, ServiceConfig};
-use common::cli::aobake;
+use common::cli::{aobake, assert_refused};
 
 const AOBAKE: &str = env!("CARGO_BIN_EXE_aobake");
 
@@ -289,9 +289,8 @@ fn the_cli_decodes_in_a_child_and_a_crash_is_one_line_with_exit_1() {
     ]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{stderr}");
-    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    assert_refused(&out, &output, "a model over the decode memory");
     assert!(stderr.contains("memory limit of 24 MiB"), "{stderr}");
-    assert!(!output.exists());
     // The same file bakes in the child with the default budget, and the report says so.
     let report = dir.path().join("report.json");
     let small = dir.path().join("small.xyz");
