@@ -1,8 +1,9 @@
 //! The decoder child: `aobake decode-child ...`, started by [`super::Decoder::Isolated`], never
-//! by a user. It limits itself before it reads a byte, waits for one job on stdin (a spare child
-//! waits until a job comes; stdin closing without one ends it quietly), decodes it on a thread
-//! with a known stack, writes the [`super::wire`] answer on stdout and exits 0. Any other exit
-//! (an abort, a signal, a stack overflow) is the parent's to classify.
+//! by a user. It limits itself before it reads a byte of a model, waits for one job on stdin (a spare child
+//! waits until a job comes; stdin closing without one ends it quietly), decodes it (USD's
+//! recursive parser on a thread with the isolation's stack), writes the [`super::wire`] answer
+//! on stdout and exits 0. Any other exit (an abort, a signal, a stack overflow) is the parent's
+//! to classify.
 
 use std::io::Write;
 use std::process::ExitCode;
@@ -17,9 +18,10 @@ pub const COMMAND: &str = "decode-child";
 /// The child's command line: the limits it puts on itself. The job comes on stdin.
 #[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
 pub struct ChildArgs {
-    /// RLIMIT_AS in bytes.
+    /// The decode budget in bytes: RLIMIT_AS is this, the base ([`BASE_ADDRESS_SPACE`]) and,
+    /// for USD, the parse thread's stack.
     #[arg(long)]
-    pub address_space: u64,
+    pub memory_bytes: u64,
     /// RLIMIT_CPU in seconds.
     #[arg(long)]
     pub cpu_seconds: Option<u64>,
@@ -33,10 +35,7 @@ pub struct ChildArgs {
 impl ChildArgs {
     pub(super) fn for_isolation(iso: &Isolation) -> ChildArgs {
         ChildArgs {
-            address_space: iso
-                .memory_bytes
-                .saturating_add(iso.stack_bytes as u64)
-                .saturating_add(BASE_ADDRESS_SPACE),
+            memory_bytes: iso.memory_bytes,
             // RLIMIT_CPU counts whole seconds: round up, never to 0 (which would be no time).
             cpu_seconds: iso
                 .cpu_time
@@ -49,7 +48,7 @@ impl ChildArgs {
     /// The arguments after [`COMMAND`], as clap parses them back.
     pub(super) fn to_args(&self) -> Vec<String> {
         let mut a = vec![
-            format!("--address-space={}", self.address_space),
+            format!("--memory-bytes={}", self.memory_bytes),
             format!("--stack-bytes={}", self.stack_bytes),
             format!("--open-files={}", self.open_files),
         ];
@@ -66,14 +65,10 @@ enum ChildError {
     Format(String),
     #[error("cannot set the {0} limit: {1}")]
     Limit(&'static str, std::io::Error),
-    #[error("cannot start the decode thread: {0}")]
-    Thread(std::io::Error),
     #[error("cannot read the job from stdin: {0}")]
     Stdin(std::io::Error),
     #[error("cannot write the answer: {0}")]
     Stdout(std::io::Error),
-    #[error("the reader panicked")]
-    Panicked,
 }
 
 /// Runs the child. Exit 0 when an answer (a scene or a refusal) was written, or when no job
@@ -96,6 +91,9 @@ fn serve(args: &ChildArgs) -> Result<(), ChildError> {
     };
     let format = InputFormat::from_name(&job.format)
         .ok_or_else(|| ChildError::Format(job.format.clone()))?;
+    // Set once the format is known (the header comes from the parent), before any byte of the
+    // model is read: only USD reserves a parse stack.
+    limit_address_space(args, format)?;
     let bytes = match &job.input {
         // The file is the reader's to open: its error is a refusal like any other.
         Some(_) => Vec::new(),
@@ -107,27 +105,21 @@ fn serve(args: &ChildArgs) -> Result<(), ChildError> {
         max_bytes: usize::try_from(job.max_bytes).unwrap_or(usize::MAX),
         stack_bytes: args.stack_bytes,
     };
-    let answer = std::thread::Builder::new()
-        .name("decode".into())
-        .stack_size(args.stack_bytes)
-        .spawn(move || {
-            let decode = DecodeJob {
-                input: match &job.input {
-                    Some(p) => Input::File(p),
-                    None => Input::Bytes(&bytes),
-                },
-                format,
-                base_dir: job.base_dir.as_deref(),
-                limits,
-            };
-            match super::decode_here(&decode) {
-                Ok(scene) => wire::encode_scene(&scene),
-                Err(e) => wire::encode_refusal(refusal_class(&e), &e.to_string()),
-            }
-        })
-        .map_err(ChildError::Thread)?
-        .join()
-        .map_err(|_| ChildError::Panicked)?;
+    // On the main thread: the one reader that recurses deeply (USD's) runs on a thread of its
+    // own with `limits.stack_bytes`, so no second large stack is reserved here.
+    let decode = DecodeJob {
+        input: match &job.input {
+            Some(p) => Input::File(p),
+            None => Input::Bytes(&bytes),
+        },
+        format,
+        base_dir: job.base_dir.as_deref(),
+        limits,
+    };
+    let answer = match super::decode_here(&decode) {
+        Ok(scene) => wire::encode_scene(&scene),
+        Err(e) => wire::encode_refusal(refusal_class(&e), &e.to_string()),
+    };
     let mut out = std::io::stdout().lock();
     out.write_all(&answer)
         .and_then(|()| out.flush())
@@ -136,20 +128,28 @@ fn serve(args: &ChildArgs) -> Result<(), ChildError> {
 
 /// The child's limits, set before any untrusted byte is read; hard limits equal the soft ones
 /// (the CPU's hard limit one second later, so SIGXCPU comes first), so they cannot be raised.
-fn limit_self(args: &ChildArgs) -> Result<(), ChildError> {
-    let set = |name: &'static str, resource, soft: u64, hard: u64| {
-        let lim = libc::rlimit {
-            rlim_cur: soft as libc::rlim_t,
-            rlim_max: hard as libc::rlim_t,
-        };
-        // SAFETY: setrlimit reads the struct we pass and changes only this process's limits.
-        let rc = unsafe { libc::setrlimit(resource, &lim) };
-        if rc == 0 {
-            Ok(())
-        } else {
-            Err(ChildError::Limit(name, std::io::Error::last_os_error()))
-        }
+/// Sets one limit of this process.
+fn set_limit(
+    name: &'static str,
+    resource: libc::__rlimit_resource_t,
+    soft: u64,
+    hard: u64,
+) -> Result<(), ChildError> {
+    let lim = libc::rlimit {
+        rlim_cur: soft as libc::rlim_t,
+        rlim_max: hard as libc::rlim_t,
     };
+    // SAFETY: setrlimit reads the struct we pass and changes only this process's limits.
+    let rc = unsafe { libc::setrlimit(resource, &lim) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(ChildError::Limit(name, std::io::Error::last_os_error()))
+    }
+}
+
+fn limit_self(args: &ChildArgs) -> Result<(), ChildError> {
+    let set = set_limit;
     set("core", libc::RLIMIT_CORE, 0, 0)?;
     // Nothing is written to files: stdout is a pipe.
     set("file size", libc::RLIMIT_FSIZE, 0, 0)?;
@@ -162,11 +162,18 @@ fn limit_self(args: &ChildArgs) -> Result<(), ChildError> {
     if let Some(s) = args.cpu_seconds {
         set("CPU time", libc::RLIMIT_CPU, s.max(1), s.max(1) + 1)?;
     }
-    set(
-        "address space",
-        libc::RLIMIT_AS,
-        args.address_space,
-        args.address_space,
-    )?;
     Ok(())
+}
+
+/// RLIMIT_AS for a job of `format`: the budget, the base and, for USD, its parse stack.
+fn limit_address_space(args: &ChildArgs, format: InputFormat) -> Result<(), ChildError> {
+    let usd = matches!(
+        format,
+        InputFormat::Usd | InputFormat::Usda | InputFormat::Usdc | InputFormat::Usdz
+    );
+    let bytes = args
+        .memory_bytes
+        .saturating_add(BASE_ADDRESS_SPACE)
+        .saturating_add(if usd { args.stack_bytes as u64 } else { 0 });
+    set_limit("address space", libc::RLIMIT_AS, bytes, bytes)
 }

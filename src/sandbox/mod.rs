@@ -5,7 +5,8 @@
 //! process, and in the service that process holds every other job. [`Decoder::Isolated`]
 //! therefore decodes in a child process of aobake's own binary (the hidden `decode-child`
 //! command, [`child`]), which limits itself before it reads a byte: address space, CPU time,
-//! open files, no core dumps, no files written; the reader runs on a thread with a known stack.
+//! open files, no core dumps, no files written; USD's recursive parser runs on a thread with the
+//! isolation's stack.
 //! The parent adds a wall-clock limit and the job's cancel flag, and reads back the scene in
 //! the checked layout of [`wire`]. Whatever the child does, the parent gets a [`DecodeError`]
 //! that says which limit was exceeded, or that the decoder crashed, and carries on.
@@ -33,10 +34,10 @@ pub use wire::RefusalClass;
 const STDERR_KEPT: u64 = 16 << 10;
 /// How often a waiting parent looks at the cancel flag.
 const CANCEL_POLL: Duration = Duration::from_millis(25);
-/// Address space a child needs beside the decode budget and the decode thread's stack: the
-/// mapped binary and libraries, the main thread's stack, the allocator. A child decoding the
-/// 3 400-vertex bunny runs in 96 MiB with a 64 MiB decode stack and fails at 64 MiB (measured);
-/// this is twice that margin.
+/// Address space a child needs beside the decode budget and the USD parse thread's stack: the
+/// main thread's stack, the allocator's arenas, the runtime (the limit is set once the binary is
+/// mapped, so that does not count). A child decoding a 10 000-point PLY runs under a 24 MiB
+/// limit (measured with `aobake decode-child`); 64 MiB leaves room.
 pub const BASE_ADDRESS_SPACE: u64 = 64 << 20;
 
 /// Where and how decoding runs.
@@ -59,7 +60,8 @@ pub struct Isolation {
     pub cpu_time: Option<Duration>,
     /// Wall-clock time the parent waits before it kills the child; `None`: unlimited.
     pub wall_time: Option<Duration>,
-    /// Stack of the thread that runs the reader.
+    /// Stack of the thread USD's recursive parser runs on (the other readers run on the
+    /// child's main thread).
     pub stack_bytes: usize,
     /// Open files of the child (its stdin, stdout and stderr, the input file, a glTF's
     /// external buffers).
