@@ -26,8 +26,8 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use aobake::ao::horizon::tangent_basis;
 use aobake::ao::raycast::{rotation, Ignore, RayScene, RaySet, Turn};
+use aobake::geometry::tangent_basis;
 use aobake::index::bvh4::OriginCut;
 use aobake::index::Grid;
 use clap::Parser;

@@ -9,7 +9,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use aobake::io::{self, DecodeLimits, InputFormat, OutputFormat};
-use aobake::plan::{self, BakeOptions, Decoding};
+use aobake::options::BakeOptions;
+use aobake::plan::{self, Decoding};
 use aobake::progress::Silent;
 use aobake::sandbox::{DecodeJob, Decoder, Input, Isolation};
 use clap::Parser;

@@ -84,19 +84,20 @@ paths:
       parameters:
       - name: method
         in: query
-        description: 'The estimator: `paper`, `horizon` (the default, as in the CLI) or `raycast`.'
+        description: 'AO estimator [horizon: the accuracy bench''s choice for AO that means something, fast].'
         required: false
         schema:
-          type: string
+          $ref: '#/components/schemas/Method'
       - name: radius
         in: query
         description: Neighbourhood radius in world units (`inf` where the method allows it).
         required: false
         schema:
           type: string
+        example: '0.05'
       - name: radius-scale
         in: query
-        description: Radius as a multiple of the median nearest-neighbour spacing.
+        description: 'Radius as a multiple of the median nearest-neighbour spacing [default: 3 for paper].'
         required: false
         schema:
           type: number
@@ -110,15 +111,14 @@ paths:
           format: float
       - name: points
         in: query
-        description: Points to sample from a mesh (default 100000).
+        description: 'Points to sample from a mesh [default: 100000].'
         required: false
         schema:
           type: integer
-          format: int64
           minimum: 0
       - name: seed
         in: query
-        description: Seed of the mesh sampling.
+        description: Seed of the mesh sampling and of the rays.
         required: false
         schema:
           type: integer
@@ -126,81 +126,83 @@ paths:
           minimum: 0
       - name: rays
         in: query
-        description: Rays per point for `raycast`.
+        description: 'Rays per point for raycast [default: 64].'
         required: false
         schema:
           type: integer
-          format: int32
           minimum: 0
       - name: sectors
         in: query
-        description: Azimuth sectors for `horizon`.
+        description: 'Azimuth sectors for horizon [default: 8].'
         required: false
         schema:
           type: integer
-          format: int32
           minimum: 0
       - name: normals
         in: query
-        description: 'Normals: `auto`, `keep`, `pca` or `paper`.'
+        description: |-
+          Normals: keep the input's when it has them (auto), keep and fill missing ones (keep),
+          or estimate (pca, paper).
         required: false
         schema:
-          type: string
+          $ref: '#/components/schemas/NormalsMode'
       - name: normals-k
         in: query
         description: Neighbours per point for PCA normals.
         required: false
         schema:
           type: integer
-          format: int32
           minimum: 0
       - name: effects
         in: query
-        description: 'Effects, comma separated: `ao`, `bent_normals`, `ground`, `multibounce`.'
+        description: 'Effects, comma separated: ao (always on), bent_normals, ground, multibounce.'
         required: false
         schema:
-          type: string
+          type: array
+          items:
+            $ref: '#/components/schemas/EffectName'
+        style: form
+        explode: false
       - name: up
         in: query
         description: |-
-          Up axis for the ground effect: `y`, `z`, or `auto` (the default: the input's, e.g. USD's
-          `upAxis`, else `y`).
+          Up axis for the ground effect: y (glTF's), z, or auto (the input's, e.g. USD's
+          upAxis, else y).
         required: false
         schema:
-          type: string
+          $ref: '#/components/schemas/UpChoice'
       - name: device
         in: query
-        description: '`auto`, `cpu` or `gpu`: the kind of worker that may run the job.'
+        description: Where the bake runs; in the service, the kind of worker that may run the job.
         required: false
         schema:
-          type: string
+          $ref: '#/components/schemas/DeviceChoice'
       - name: plane-band
         in: query
-        description: 'paper: plane test bound, `radius` or `literal`.'
+        description: 'paper: upper bound of the plane test, e <= r (radius) or e <= 1 world unit (literal).'
         required: false
         schema:
-          type: string
+          $ref: '#/components/schemas/PlaneBand'
       - name: angle-max
         in: query
-        description: 'paper: the angle that maps to fully open, `data` or degrees.'
+        description: 'paper: the angle that maps to fully open: `data` (the cloud''s largest) or degrees.'
         required: false
         schema:
           type: string
+        example: data
       - name: k-smallest
         in: query
         description: 'paper: average the k smallest angles.'
         required: false
         schema:
           type: integer
-          format: int32
           minimum: 0
       - name: output
         in: query
         description: |-
           The result's format: `glb` (default, `model/gltf-binary`), `gltf` (`model/gltf+json`,
           buffer embedded), `ply` (`application/x-ply`), `usda` (`model/vnd.usda`) or `usdz`
-          (`model/vnd.usdz+zip`). Kept with the job: the result
-          route answers in it.
+          (`model/vnd.usdz+zip`). Kept with the job: the result route answers in it.
         required: false
         schema:
           type: string
@@ -301,19 +303,20 @@ paths:
       parameters:
       - name: method
         in: query
-        description: 'The estimator: `paper`, `horizon` (the default, as in the CLI) or `raycast`.'
+        description: 'AO estimator [horizon: the accuracy bench''s choice for AO that means something, fast].'
         required: false
         schema:
-          type: string
+          $ref: '#/components/schemas/Method'
       - name: radius
         in: query
         description: Neighbourhood radius in world units (`inf` where the method allows it).
         required: false
         schema:
           type: string
+        example: '0.05'
       - name: radius-scale
         in: query
-        description: Radius as a multiple of the median nearest-neighbour spacing.
+        description: 'Radius as a multiple of the median nearest-neighbour spacing [default: 3 for paper].'
         required: false
         schema:
           type: number
@@ -327,15 +330,14 @@ paths:
           format: float
       - name: points
         in: query
-        description: Points to sample from a mesh (default 100000).
+        description: 'Points to sample from a mesh [default: 100000].'
         required: false
         schema:
           type: integer
-          format: int64
           minimum: 0
       - name: seed
         in: query
-        description: Seed of the mesh sampling.
+        description: Seed of the mesh sampling and of the rays.
         required: false
         schema:
           type: integer
@@ -343,81 +345,83 @@ paths:
           minimum: 0
       - name: rays
         in: query
-        description: Rays per point for `raycast`.
+        description: 'Rays per point for raycast [default: 64].'
         required: false
         schema:
           type: integer
-          format: int32
           minimum: 0
       - name: sectors
         in: query
-        description: Azimuth sectors for `horizon`.
+        description: 'Azimuth sectors for horizon [default: 8].'
         required: false
         schema:
           type: integer
-          format: int32
           minimum: 0
       - name: normals
         in: query
-        description: 'Normals: `auto`, `keep`, `pca` or `paper`.'
+        description: |-
+          Normals: keep the input's when it has them (auto), keep and fill missing ones (keep),
+          or estimate (pca, paper).
         required: false
         schema:
-          type: string
+          $ref: '#/components/schemas/NormalsMode'
       - name: normals-k
         in: query
         description: Neighbours per point for PCA normals.
         required: false
         schema:
           type: integer
-          format: int32
           minimum: 0
       - name: effects
         in: query
-        description: 'Effects, comma separated: `ao`, `bent_normals`, `ground`, `multibounce`.'
+        description: 'Effects, comma separated: ao (always on), bent_normals, ground, multibounce.'
         required: false
         schema:
-          type: string
+          type: array
+          items:
+            $ref: '#/components/schemas/EffectName'
+        style: form
+        explode: false
       - name: up
         in: query
         description: |-
-          Up axis for the ground effect: `y`, `z`, or `auto` (the default: the input's, e.g. USD's
-          `upAxis`, else `y`).
+          Up axis for the ground effect: y (glTF's), z, or auto (the input's, e.g. USD's
+          upAxis, else y).
         required: false
         schema:
-          type: string
+          $ref: '#/components/schemas/UpChoice'
       - name: device
         in: query
-        description: '`auto`, `cpu` or `gpu`: the kind of worker that may run the job.'
+        description: Where the bake runs; in the service, the kind of worker that may run the job.
         required: false
         schema:
-          type: string
+          $ref: '#/components/schemas/DeviceChoice'
       - name: plane-band
         in: query
-        description: 'paper: plane test bound, `radius` or `literal`.'
+        description: 'paper: upper bound of the plane test, e <= r (radius) or e <= 1 world unit (literal).'
         required: false
         schema:
-          type: string
+          $ref: '#/components/schemas/PlaneBand'
       - name: angle-max
         in: query
-        description: 'paper: the angle that maps to fully open, `data` or degrees.'
+        description: 'paper: the angle that maps to fully open: `data` (the cloud''s largest) or degrees.'
         required: false
         schema:
           type: string
+        example: data
       - name: k-smallest
         in: query
         description: 'paper: average the k smallest angles.'
         required: false
         schema:
           type: integer
-          format: int32
           minimum: 0
       - name: output
         in: query
         description: |-
           The result's format: `glb` (default, `model/gltf-binary`), `gltf` (`model/gltf+json`,
           buffer embedded), `ply` (`application/x-ply`), `usda` (`model/vnd.usda`) or `usdz`
-          (`model/vnd.usdz+zip`). Kept with the job: the result
-          route answers in it.
+          (`model/vnd.usdz+zip`). Kept with the job: the result route answers in it.
         required: false
         schema:
           type: string

@@ -9,6 +9,7 @@ use std::time::Instant;
 
 use glam::Vec3;
 
+use crate::ao::raycast::RayJob;
 use crate::ao::{self, horizon, raycast::RayScene};
 use crate::geometry::spacing;
 use crate::index::{Grid, Pyramid};
@@ -71,7 +72,7 @@ pub fn run_setting(
         Setting::Paper => {
             let knn = spacing::knn_grid(points, 8)?;
             let s = spacing::median_spacing(points, &knn).unwrap_or(radius * 1e-3);
-            let r = crate::plan::DEFAULT_PAPER_RADIUS_SCALE * s;
+            let r = crate::options::DEFAULT_PAPER_RADIUS_SCALE * s;
             let grid = Grid::build(points, r)?;
             ao::paper::paper_ao(&grid, normals, r, &Default::default(), &Silent)?.t
         }
@@ -83,14 +84,38 @@ pub fn run_setting(
         }
         Setting::RaycastSplats { rays } => {
             let scene = RayScene::own_splats(points, normals)?;
-            ao::raycast::raycast_ao(&scene, points, normals, radius, rays, seed, false, &Silent)?.ao
+            ao::raycast::raycast_ao(
+                &scene,
+                &RayJob {
+                    points,
+                    normals,
+                    radius,
+                    rays,
+                    seed,
+                },
+                false,
+                &Silent,
+            )?
+            .ao
         }
         Setting::RaycastMesh { rays } => {
             let (v, t) = mesh.ok_or_else(|| {
-                BakeError::BadOption("raycast against the mesh needs a mesh".into())
+                BakeError::Internal("raycast against the mesh needs a mesh".into())
             })?;
             let scene = RayScene::triangles(v, t)?;
-            ao::raycast::raycast_ao(&scene, points, normals, radius, rays, seed, false, &Silent)?.ao
+            ao::raycast::raycast_ao(
+                &scene,
+                &RayJob {
+                    points,
+                    normals,
+                    radius,
+                    rays,
+                    seed,
+                },
+                false,
+                &Silent,
+            )?
+            .ao
         }
     };
     Ok((ao, start.elapsed().as_secs_f64()))
@@ -227,7 +252,7 @@ impl Case {
         seed: u64,
     ) -> Result<Case, BakeError> {
         let s = crate::geometry::sampling::sample_mesh(scene, points, seed)?;
-        let radius = crate::plan::DEFAULT_SCENE_RADIUS * crate::geometry::diagonal(&s.positions);
+        let radius = crate::options::DEFAULT_SCENE_RADIUS * crate::geometry::diagonal(&s.positions);
         let normals: Vec<Vec3> = s.normals.iter().map(|n| n.normalize_or(Vec3::Z)).collect();
         let (reference, _) = run_setting(
             Setting::RaycastMesh {
@@ -240,7 +265,10 @@ impl Case {
             seed ^ 0xabcd,
         )?;
         Ok(Case {
-            name: format!("{name}, r = {} diagonal", crate::plan::DEFAULT_SCENE_RADIUS),
+            name: format!(
+                "{name}, r = {} diagonal",
+                crate::options::DEFAULT_SCENE_RADIUS
+            ),
             evaluated: (0..s.positions.len()).collect(),
             points: s.positions,
             normals,
@@ -396,7 +424,7 @@ pub fn markdown(rows: &[Row], settings: &[Setting], cases: &[Case], machine: &st
 pub fn plot(rows: &[Row], settings: &[Setting], path: &std::path::Path) -> Result<(), BakeError> {
     use plotters::prelude::*;
     static FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSansMono.ttf");
-    let err = |e: &dyn std::fmt::Display| BakeError::BadOption(format!("plot: {e}"));
+    let err = |e: &dyn std::fmt::Display| BakeError::Internal(format!("plot: {e}"));
     // Registering twice (a second bench in one process) is harmless.
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
     let s = summary(rows, settings);

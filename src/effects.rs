@@ -1,14 +1,14 @@
 //! Effects beyond AO (SPEC section 8), each run as its own stage only when asked for:
 //! `ground` (a virtual infinite floor) and `multibounce` (Jimenez et al. 2016) live here;
-//! `bent_normals` comes from the estimators themselves (see `plan`).
+//! `bent_normals` comes from the estimators themselves (the plan asks the CPU for them).
 
-use glam::Vec3;
+use glam::{Vec3, Vec4};
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
-use crate::ao::horizon::tangent_basis;
-use crate::ao::raycast::{self, Ground};
-use crate::options::UpAxis;
-use crate::plan::{BakeError, BakeOptions};
+use crate::ao::raycast::{self, Ground, RayJob, RayScene};
+use crate::ao::AoError;
+use crate::geometry::{tangent_basis, UpAxis};
 use crate::progress::Observer;
 
 /// Rays per point for the floor's visibility under the non-ray estimators.
@@ -16,10 +16,7 @@ const GROUND_RAYS: usize = 128;
 
 /// The floor: the plane through the lowest point along the up axis.
 pub fn floor(points: &[Vec3], up: UpAxis) -> Ground {
-    let up = match up {
-        UpAxis::Y => Vec3::Y,
-        UpAxis::Z => Vec3::Z,
-    };
+    let up = up.vector();
     let height = points
         .iter()
         .map(|p| p.dot(up))
@@ -30,48 +27,85 @@ pub fn floor(points: &[Vec3], up: UpAxis) -> Ground {
     }
 }
 
+/// The `ground` effect's job: the points it shades and how far it looks.
+#[derive(Debug, Clone, Copy)]
+pub struct GroundJob<'a> {
+    pub positions: &'a [Vec3],
+    pub normals: &'a [Vec3],
+    /// The points whose lowest one sets the floor (the mesh's vertices for a mesh input).
+    pub floor_points: &'a [Vec3],
+    pub up: UpAxis,
+    pub radius: f32,
+    /// The estimator's rays when it traced some (`raycast`): the floor joins them exactly.
+    pub rays: Option<&'a RayScene>,
+    pub rays_per_point: usize,
+    pub seed: u64,
+}
+
+/// How the floor's occlusion joined the estimator's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Combination {
+    /// The estimator's own rays traced against the floor too.
+    Exact,
+    /// The AO times the floor's visibility.
+    Product,
+}
+
+/// The `ground` stage's report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroundReport {
+    pub floor_height: f32,
+    pub combination: Combination,
+}
+
 /// The `ground` effect. For `raycast` it is exact: the same rays as the AO pass are traced
 /// again where the floor is within reach, and a ray the geometry let through but the floor
 /// stops is lost. The other estimators have no rays to share, so their AO is multiplied by the
 /// floor's own visibility (independence of the two occluders: right for a prop above a floor,
 /// slightly too dark where the model already hides the floor).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn ground(
-    index: &crate::plan::IndexRef<'_>,
-    positions: &[Vec3],
-    normals: &[Vec3],
-    floor_points: &[Vec3],
+pub fn ground(
+    job: &GroundJob<'_>,
     ao: &mut [f32],
-    opts: &BakeOptions,
     observer: &dyn Observer,
-    d: &mut serde_json::Map<String, serde_json::Value>,
-) -> Result<(), BakeError> {
-    let g = floor(floor_points, opts.up.unwrap_or_default());
-    d.insert("floor_height".into(), g.height.into());
-    let radius = index.radius;
-    if let Some(scene) = index.rays {
+) -> Result<GroundReport, AoError> {
+    let g = floor(job.floor_points, job.up);
+    let (positions, normals, radius) = (job.positions, job.normals, job.radius);
+    let combination = if let Some(scene) = job.rays {
         let lost = raycast::floor_losses(
-            scene, positions, normals, radius, opts.rays, opts.seed, g, observer,
+            scene,
+            &RayJob {
+                points: positions,
+                normals,
+                radius,
+                rays: job.rays_per_point,
+                seed: job.seed,
+            },
+            g,
+            observer,
         )?;
         for (a, l) in ao.iter_mut().zip(lost) {
             *a = (*a - l).clamp(0.0, 1.0);
         }
-        d.insert("combination".into(), "exact".into());
+        Combination::Exact
     } else {
         let visible: Vec<f32> = positions
             .par_iter()
             .zip(normals)
-            .map(|(&p, &n)| floor_visibility(p, n, g, radius, opts.seed))
+            .map(|(&p, &n)| floor_visibility(p, n, g, radius, job.seed))
             .collect();
         if observer.cancelled() {
-            return Err(crate::ao::AoError::Cancelled.into());
+            return Err(AoError::Cancelled);
         }
         for (a, v) in ao.iter_mut().zip(visible) {
             *a = (*a * v).clamp(0.0, 1.0);
         }
-        d.insert("combination".into(), "product".into());
-    }
-    Ok(())
+        Combination::Product
+    };
+    Ok(GroundReport {
+        floor_height: g.height,
+        combination,
+    })
 }
 
 /// The cosine-weighted fraction of the hemisphere at `p` that the floor leaves open within r.
@@ -89,6 +123,18 @@ fn floor_visibility(p: Vec3, n: Vec3, g: Ground, radius: f32, seed: u64) -> f32 
         }
     }
     open as f32 / GROUND_RAYS as f32
+}
+
+/// The `multibounce` effect over a cloud: per point and channel, the AO brightened by the
+/// albedo of its input colour (white where the input has none).
+pub fn multibounce_all(ao: &[f32], albedo: Option<&[Vec4]>) -> Vec<Vec3> {
+    ao.iter()
+        .enumerate()
+        .map(|(i, &a)| {
+            let base = albedo.map_or(Vec4::ONE, |c| c[i]);
+            multibounce(a, base.truncate())
+        })
+        .collect()
 }
 
 /// Multi-bounce AO of Jimenez et al. 2016 ("Practical Real-Time Strategies for Accurate

@@ -4,6 +4,7 @@
 
 pub mod accuracy;
 pub mod ao;
+pub mod backend;
 pub mod effects;
 pub mod geometry;
 pub mod gpu;
@@ -16,3 +17,4 @@ pub mod progress;
 pub mod sandbox;
 pub mod scene;
 pub mod service;
+pub mod stage;

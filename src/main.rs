@@ -11,7 +11,8 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use aobake::io::DecodeLimits;
-use aobake::plan::{self, BakeOptions, Decoding};
+use aobake::options::{BakeOptions, BakeParams, DeviceChoice};
+use aobake::plan::{self, Decoding, StageName};
 use aobake::progress::{Observer, Silent};
 use aobake::sandbox::{Decoder, Isolation};
 
@@ -181,31 +182,10 @@ fn cli_decode_memory() -> u64 {
 }
 
 #[derive(Clone, Copy, ValueEnum)]
-enum MethodArg {
-    Paper,
-    Horizon,
-    Raycast,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum NormalsArg {
-    Auto,
-    Keep,
-    Pca,
-    Paper,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
 enum DeviceArg {
     Auto,
     Cpu,
     Gpu,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum BandArg {
-    Radius,
-    Literal,
 }
 
 #[derive(Args)]
@@ -215,56 +195,11 @@ struct BakeArgs {
     /// Output asset: .glb, .gltf (+ .bin), .ply, .usda or .usdz
     #[arg(short, long)]
     output: PathBuf,
-    /// AO estimator [horizon: the accuracy bench's choice for AO that means something, fast].
-    #[arg(long, value_enum, default_value = "horizon")]
-    method: MethodArg,
-    /// Neighbourhood radius in world units.
-    #[arg(long, conflicts_with = "radius_scale")]
-    radius: Option<String>,
-    /// Radius as a multiple of the median nearest-neighbour spacing [default: 3 for paper].
-    #[arg(long)]
-    radius_scale: Option<f32>,
-    /// AO intensity in [0, 1]: brightness = 1 - value * (1 - AO).
-    #[arg(long, default_value_t = 1.0)]
-    value: f32,
-    /// Points to sample from a mesh [default: 100000].
-    #[arg(long)]
-    points: Option<usize>,
-    /// Seed of the mesh sampling.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    #[arg(long, value_enum, default_value = "auto")]
-    normals: NormalsArg,
-    /// Neighbours per point for PCA normals.
-    #[arg(long, default_value_t = aobake::normals::DEFAULT_PCA_K)]
-    normals_k: usize,
-    /// Effects, comma separated (ao is always on).
-    #[arg(long, value_delimiter = ',', default_value = "ao")]
-    effects: Vec<String>,
-    #[arg(long, value_enum, default_value = "auto")]
-    device: DeviceArg,
-    /// Rays per point for raycast [default: 64].
-    #[arg(long)]
-    rays: Option<usize>,
-    /// Azimuth sectors for horizon [default: 8].
-    #[arg(long)]
-    sectors: Option<usize>,
-    /// Up axis for the ground effect: y (glTF's) or z [default: the input's, e.g. USD's
-    /// upAxis, else y].
-    #[arg(long)]
-    up: Option<String>,
+    #[command(flatten)]
+    params: BakeParams,
     /// Write the stage report (JSON) here.
     #[arg(long)]
     report: Option<PathBuf>,
-    /// paper: upper bound of the plane test, e <= r (radius) or e <= 1 world unit (literal).
-    #[arg(long, value_enum, default_value = "radius")]
-    plane_band: BandArg,
-    /// paper: the angle that maps to fully open: `data` (the cloud's largest) or degrees.
-    #[arg(long, default_value = "data")]
-    angle_max: String,
-    /// paper: average the k smallest angles.
-    #[arg(long, default_value_t = 1)]
-    k_smallest: usize,
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -458,63 +393,13 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The bake options through the same names as the HTTP API's query parameters, so the CLI and
-/// the service cannot drift apart.
-fn bake_options(args: &BakeArgs) -> anyhow::Result<BakeOptions> {
-    let mut pairs: Vec<(&str, String)> = vec![
-        ("method", args.method.to_possible_value_name()),
-        ("value", args.value.to_string()),
-        ("seed", args.seed.to_string()),
-        ("normals", args.normals.to_possible_value_name()),
-        ("normals-k", args.normals_k.to_string()),
-        ("effects", args.effects.join(",")),
-        ("device", args.device.to_possible_value_name()),
-        ("plane-band", args.plane_band.to_possible_value_name()),
-        ("angle-max", args.angle_max.clone()),
-        ("k-smallest", args.k_smallest.to_string()),
-    ];
-    if let Some(r) = &args.radius {
-        pairs.push(("radius", r.clone()));
-    }
-    if let Some(up) = &args.up {
-        pairs.push(("up", up.clone()));
-    }
-    if let Some(s) = args.radius_scale {
-        pairs.push(("radius-scale", s.to_string()));
-    }
-    if let Some(p) = args.points {
-        pairs.push(("points", p.to_string()));
-    }
-    if let Some(k) = args.rays {
-        pairs.push(("rays", k.to_string()));
-    }
-    if let Some(s) = args.sectors {
-        pairs.push(("sectors", s.to_string()));
-    }
-    let opts = BakeOptions::from_pairs(pairs.iter().map(|(k, v)| (*k, v.as_str())))?;
-    Ok(opts)
-}
-
-/// The name clap shows for a value of an enum argument.
-trait PossibleValueName {
-    fn to_possible_value_name(&self) -> String;
-}
-
-impl<T: ValueEnum> PossibleValueName for T {
-    fn to_possible_value_name(&self) -> String {
-        self.to_possible_value()
-            .map(|v| v.get_name().to_string())
-            .unwrap_or_default()
-    }
-}
-
 /// A progress bar on stderr, shown only when stderr is a terminal.
 struct Bar(ProgressBar);
 
 impl Observer for Bar {
-    fn stage(&self, name: &str) {
+    fn stage(&self, name: StageName) {
         self.0.set_position(0);
-        self.0.set_message(name.to_string());
+        self.0.set_message(name.as_str());
     }
     fn progress(&self, fraction: f32) {
         self.0
@@ -539,7 +424,7 @@ fn one_line(e: &anyhow::Error) -> String {
 }
 
 fn run_bake(args: BakeArgs) -> anyhow::Result<()> {
-    let opts = bake_options(&args)?;
+    let opts = args.params.resolve()?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads.unwrap_or(0))
         .build()
@@ -611,7 +496,11 @@ fn bench_paper_table(
             method: aobake::ao::Method::Paper,
             ..Default::default()
         };
-        opts.set("device", &device.to_possible_value_name())?;
+        opts.device = match device {
+            DeviceArg::Auto => DeviceChoice::Auto,
+            DeviceArg::Cpu => DeviceChoice::Cpu,
+            DeviceArg::Gpu => DeviceChoice::Gpu,
+        };
         let mut rows: Vec<[f64; 6]> = Vec::new();
         let mut used = String::new();
         for _ in 0..runs.max(1) {
@@ -621,12 +510,12 @@ fn bench_paper_table(
             used = report.device.clone();
             let s = |name| report.seconds(name).unwrap_or(0.0);
             rows.push([
-                s("normals"),
-                s("ao"),
+                s(StageName::Normals),
+                s(StageName::Ao),
                 whole,
-                s("decode"),
-                s("index"),
-                s("encode"),
+                s(StageName::Decode),
+                s(StageName::Index),
+                s(StageName::Encode),
             ]);
         }
         let median = |c: usize| {
@@ -772,7 +661,7 @@ fn bench_rays(
     radius: &str,
     runs: usize,
 ) -> anyhow::Result<()> {
-    use aobake::ao::raycast::{raycast_ao, RayScene};
+    use aobake::ao::raycast::{raycast_ao, RayJob, RayScene};
     let scene = aobake::io::read_path(model)?;
     if !scene.is_mesh() {
         bail!("{}: the ray bench needs a mesh", model.display());
@@ -796,11 +685,13 @@ fn bench_rays(
         let start = Instant::now();
         let out = raycast_ao(
             &rs,
-            &samples.positions,
-            &samples.normals,
-            r,
-            rays,
-            1,
+            &RayJob {
+                points: &samples.positions,
+                normals: &samples.normals,
+                radius: r,
+                rays,
+                seed: 1,
+            },
             false,
             &Silent,
         )?;

@@ -1,75 +1,64 @@
-//! Bake options by name: the CLI's flags and the HTTP API's query parameters are the same
-//! names with the same meaning (SPEC sections 6 and 7), so both go through
-//! [`BakeOptions::set`]. A bad name or value is a [`BakeError::BadOption`] (CLI error, HTTP 400).
+//! The bake options, defined once.
+//!
+//! [`BakeParams`] is what a user writes: the CLI parses it with clap (`aobake bake --help`),
+//! the HTTP API with axum's `Query` (the same names as query parameters, `radius_scale`
+//! accepted for `radius-scale`), and utoipa documents it in the OpenAPI document, choices as
+//! enums; the doc comments are the help text of all three. [`BakeParams::resolve`] checks it
+//! and gives the [`BakeOptions`] a bake runs with: typed, complete, validated.
+
+use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-use crate::ao::paper::{AngleMax, PlaneBand};
+use crate::ao::paper::{AngleMax, PaperParams, PlaneBand, MAX_K_SMALLEST};
 use crate::ao::Method;
-use crate::normals::NormalsMode;
-use crate::plan::{BakeError, BakeOptions, RadiusSpec};
+use crate::geometry::UpAxis;
+use crate::gpu::GpuAccess;
+use crate::normals::{NormalsMode, DEFAULT_PCA_K};
+pub use crate::stage::Effect;
 
-/// Extra effects beyond `ao` (SPEC section 8); each runs only when asked for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-pub struct Effects {
-    /// The mean unoccluded direction, written as `_BENT_NORMAL`.
-    pub bent_normals: bool,
-    /// A virtual infinite floor at the model's lowest point along the up axis.
-    pub ground: bool,
-    /// Brightening by the albedo from the input colours (Jimenez et al. 2016).
-    pub multibounce: bool,
-}
+/// Default multiple of the median spacing for the paper's neighbourhood radius.
+pub const DEFAULT_PAPER_RADIUS_SCALE: f32 = 3.0;
+/// Points sampled from a mesh when `--points` is not given.
+pub const DEFAULT_MESH_POINTS: usize = 100_000;
+/// Rays per point for `raycast` when `--rays` is not given.
+pub const DEFAULT_RAYS: usize = 64;
+/// Azimuth sectors for `horizon` when `--sectors` is not given.
+pub const DEFAULT_SECTORS: usize = 8;
+/// Default radius of horizon and raycast, as a fraction of the bounding-box diagonal.
+pub const DEFAULT_SCENE_RADIUS: f32 = 0.25;
 
-impl Effects {
-    pub const NAMES: &'static str = "ao, bent_normals, ground, multibounce";
-
-    /// Parses a comma-separated list; `ao` is always on and may be named.
-    pub fn parse(list: &str) -> Result<Effects, BakeError> {
-        let mut e = Effects::default();
-        for name in list.split(',').map(str::trim) {
-            match name {
-                "" | "ao" => {}
-                "bent_normals" => e.bent_normals = true,
-                "ground" => e.ground = true,
-                "multibounce" => e.multibounce = true,
-                other => {
-                    return Err(BakeError::BadOption(format!(
-                        "unknown effect {other:?} (known: {})",
-                        Effects::NAMES
-                    )))
-                }
-            }
-        }
-        Ok(e)
-    }
-
-    /// The effects asked for, in the order their stages run.
-    pub fn names(&self) -> Vec<&'static str> {
-        let mut v = Vec::new();
-        if self.bent_normals {
-            v.push("bent_normals");
-        }
-        if self.ground {
-            v.push("ground");
-        }
-        if self.multibounce {
-            v.push("multibounce");
-        }
-        v
-    }
-}
-
-/// The up axis (`--up`): where `ground` puts its floor. glTF's convention is +Y.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum UpAxis {
-    #[default]
-    Y,
-    Z,
+/// Options no bake can run with (CLI error, HTTP 400).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum OptionError {
+    #[error("{option} must be {expected}, got {got}")]
+    OutOfRange {
+        option: &'static str,
+        expected: String,
+        got: String,
+    },
+    #[error("radius and radius-scale cannot be given together")]
+    BothRadii,
+    #[error("{option}: {reason}")]
+    Malformed {
+        option: &'static str,
+        reason: String,
+    },
 }
 
 /// Where a bake runs (`--device`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+    utoipa::ToSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum DeviceChoice {
     /// The GPU when one exists and the job is large enough to win, else the CPU.
@@ -79,176 +68,543 @@ pub enum DeviceChoice {
     Gpu,
 }
 
-/// `radius` and `radius-scale` both given (the CLI refuses the pair too).
-fn both_radii() -> BakeError {
-    BakeError::BadOption("radius and radius-scale cannot be given together".into())
+impl DeviceChoice {
+    pub fn name(self) -> &'static str {
+        match self {
+            DeviceChoice::Auto => "auto",
+            DeviceChoice::Cpu => "cpu",
+            DeviceChoice::Gpu => "gpu",
+        }
+    }
 }
 
-fn bad(name: &str, value: &str, expected: &str) -> BakeError {
-    BakeError::BadOption(format!("{name}: {value:?} is not {expected}"))
+/// The up axis as asked for (`--up`): one of the axes, or the input's.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+    utoipa::ToSchema,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum UpChoice {
+    /// The input's (USD's `upAxis`; Z for LAS, LAZ and E57), else y.
+    #[default]
+    #[value(alias = "input")]
+    #[serde(alias = "input")]
+    Auto,
+    #[value(alias = "+y")]
+    #[serde(alias = "+y")]
+    Y,
+    #[value(alias = "+z")]
+    #[serde(alias = "+z")]
+    Z,
 }
 
-fn number<T: std::str::FromStr>(name: &str, value: &str, expected: &str) -> Result<T, BakeError> {
-    value.trim().parse().map_err(|_| bad(name, value, expected))
+impl UpChoice {
+    /// The axis, `None` for the input's.
+    pub fn axis(self) -> Option<UpAxis> {
+        match self {
+            UpChoice::Auto => None,
+            UpChoice::Y => Some(UpAxis::Y),
+            UpChoice::Z => Some(UpAxis::Z),
+        }
+    }
+}
+
+/// An effect's name in `--effects` (SPEC section 8); `ao` is always on and may be named.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum, utoipa::ToSchema,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum EffectName {
+    Ao,
+    /// The mean unoccluded direction, written as `_BENT_NORMAL`.
+    #[value(name = "bent_normals")]
+    BentNormals,
+    /// A virtual infinite floor at the model's lowest point along the up axis.
+    Ground,
+    /// Brightening by the albedo from the input colours (Jimenez et al. 2016).
+    Multibounce,
+}
+
+/// The effects asked for (`--effects ao,ground`: a comma-separated list of [`EffectName`]s).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(try_from = "String")]
+pub struct Effects {
+    pub bent_normals: bool,
+    pub ground: bool,
+    pub multibounce: bool,
+}
+
+impl Effects {
+    pub fn has(&self, effect: Effect) -> bool {
+        match effect {
+            Effect::BentNormals => self.bent_normals,
+            Effect::Ground => self.ground,
+            Effect::Multibounce => self.multibounce,
+        }
+    }
+
+    /// The effects asked for, in the order their stages run.
+    pub fn list(&self) -> impl Iterator<Item = Effect> + '_ {
+        Effect::ALL.into_iter().filter(|e| self.has(*e))
+    }
+
+    pub fn names(&self) -> Vec<&'static str> {
+        self.list().map(Effect::name).collect()
+    }
+}
+
+impl FromStr for Effects {
+    type Err = String;
+
+    fn from_str(list: &str) -> Result<Effects, String> {
+        use clap::ValueEnum;
+        let mut e = Effects::default();
+        for name in list.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+            match EffectName::from_str(name, false)? {
+                EffectName::Ao => {}
+                EffectName::BentNormals => e.bent_normals = true,
+                EffectName::Ground => e.ground = true,
+                EffectName::Multibounce => e.multibounce = true,
+            }
+        }
+        Ok(e)
+    }
+}
+
+impl TryFrom<String> for Effects {
+    type Error = String;
+    fn try_from(s: String) -> Result<Effects, String> {
+        s.parse()
+    }
+}
+
+impl std::fmt::Display for Effects {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let mut names = vec!["ao"];
+        names.extend(self.names());
+        f.write_str(&names.join(","))
+    }
+}
+
+/// A radius in world units as written (`--radius 0.5`, `inf`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(try_from = "String")]
+pub struct Radius(pub f32);
+
+impl FromStr for Radius {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Radius, String> {
+        let v = s.trim();
+        if v.eq_ignore_ascii_case("inf") || v.eq_ignore_ascii_case("infinity") {
+            return Ok(Radius(f32::INFINITY));
+        }
+        v.parse()
+            .map(Radius)
+            .map_err(|_| format!("{s:?} is not a number or inf"))
+    }
+}
+
+impl TryFrom<String> for Radius {
+    type Error = String;
+    fn try_from(s: String) -> Result<Radius, String> {
+        s.parse()
+    }
+}
+
+/// The bake options as the CLI's flags and the HTTP API's query parameters.
+#[derive(Debug, Clone, PartialEq, clap::Args, Deserialize, utoipa::IntoParams)]
+#[serde(rename_all = "kebab-case", default)]
+#[into_params(parameter_in = Query)]
+pub struct BakeParams {
+    /// AO estimator [horizon: the accuracy bench's choice for AO that means something, fast].
+    #[arg(long, value_enum, default_value_t = Method::Horizon)]
+    pub method: Method,
+    /// Neighbourhood radius in world units (`inf` where the method allows it).
+    #[arg(long, conflicts_with = "radius_scale")]
+    #[param(value_type = Option<String>, example = "0.05")]
+    pub radius: Option<Radius>,
+    /// Radius as a multiple of the median nearest-neighbour spacing [default: 3 for paper].
+    #[arg(long)]
+    #[serde(alias = "radius_scale")]
+    pub radius_scale: Option<f32>,
+    /// AO intensity in [0, 1]: brightness = 1 - value * (1 - AO).
+    #[arg(long, default_value_t = 1.0)]
+    pub value: f32,
+    /// Points to sample from a mesh [default: 100000].
+    #[arg(long)]
+    pub points: Option<usize>,
+    /// Seed of the mesh sampling and of the rays.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Rays per point for raycast [default: 64].
+    #[arg(long)]
+    pub rays: Option<usize>,
+    /// Azimuth sectors for horizon [default: 8].
+    #[arg(long)]
+    pub sectors: Option<usize>,
+    /// Normals: keep the input's when it has them (auto), keep and fill missing ones (keep),
+    /// or estimate (pca, paper).
+    #[arg(long, value_enum, default_value_t = NormalsMode::Auto)]
+    pub normals: NormalsMode,
+    /// Neighbours per point for PCA normals.
+    #[arg(long, default_value_t = DEFAULT_PCA_K)]
+    #[serde(alias = "normals_k")]
+    pub normals_k: usize,
+    /// Effects, comma separated: ao (always on), bent_normals, ground, multibounce.
+    #[arg(long, default_value = "ao")]
+    #[param(value_type = Option<Vec<EffectName>>, style = Form, explode = false)]
+    pub effects: Effects,
+    /// Up axis for the ground effect: y (glTF's), z, or auto (the input's, e.g. USD's
+    /// upAxis, else y).
+    #[arg(long, value_enum, default_value_t = UpChoice::Auto)]
+    pub up: UpChoice,
+    /// Where the bake runs; in the service, the kind of worker that may run the job.
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+    pub device: DeviceChoice,
+    /// paper: upper bound of the plane test, e <= r (radius) or e <= 1 world unit (literal).
+    #[arg(long, value_enum, default_value_t = PlaneBand::Radius)]
+    #[serde(alias = "plane_band")]
+    pub plane_band: PlaneBand,
+    /// paper: the angle that maps to fully open: `data` (the cloud's largest) or degrees.
+    #[arg(long, default_value = "data")]
+    #[serde(alias = "angle_max", deserialize_with = "from_text")]
+    #[param(value_type = Option<String>, example = "data")]
+    pub angle_max: AngleMax,
+    /// paper: average the k smallest angles.
+    #[arg(long, default_value_t = 1)]
+    #[serde(alias = "k_smallest")]
+    pub k_smallest: usize,
+}
+
+/// A value read through its `FromStr`, as clap reads it.
+fn from_text<'de, D, T>(d: D) -> Result<T, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: FromStr<Err = String>,
+{
+    let s = String::deserialize(d)?;
+    s.parse().map_err(serde::de::Error::custom)
+}
+
+impl Default for BakeParams {
+    /// The same defaults as the clap attributes above (a test holds them equal).
+    fn default() -> Self {
+        BakeParams {
+            method: Method::Horizon,
+            radius: None,
+            radius_scale: None,
+            value: 1.0,
+            points: None,
+            seed: 0,
+            rays: None,
+            sectors: None,
+            normals: NormalsMode::Auto,
+            normals_k: DEFAULT_PCA_K,
+            effects: Effects::default(),
+            up: UpChoice::Auto,
+            device: DeviceChoice::Auto,
+            plane_band: PlaneBand::Radius,
+            angle_max: AngleMax::Data,
+            k_smallest: 1,
+        }
+    }
+}
+
+impl BakeParams {
+    /// The checked options a bake runs with.
+    pub fn resolve(&self) -> Result<BakeOptions, OptionError> {
+        let radius = match (self.radius, self.radius_scale) {
+            (Some(_), Some(_)) => return Err(OptionError::BothRadii),
+            (Some(Radius(r)), None) => Some(RadiusSpec::Absolute(r)),
+            (None, Some(s)) => Some(RadiusSpec::Scale(s)),
+            (None, None) => None,
+        };
+        let opts = BakeOptions {
+            method: self.method,
+            radius,
+            value: self.value,
+            points: self.points,
+            seed: self.seed,
+            normals: self.normals,
+            normals_k: self.normals_k,
+            paper: PaperParams {
+                band: self.plane_band,
+                angle_max: self.angle_max,
+                k_smallest: self.k_smallest,
+            },
+            rays: self.rays.unwrap_or(DEFAULT_RAYS),
+            sectors: self.sectors.unwrap_or(DEFAULT_SECTORS),
+            effects: self.effects,
+            up: self.up.axis(),
+            device: self.device,
+            gpu: GpuAccess::Preferred,
+        };
+        opts.validate()?;
+        Ok(opts)
+    }
+
+    /// Every option's name, as a flag (without `--`) and as a query parameter.
+    pub fn names() -> Vec<String> {
+        use clap::Args;
+        BakeParams::augment_args(clap::Command::new("aobake"))
+            .get_arguments()
+            .filter_map(|a| a.get_long().map(str::to_string))
+            .collect()
+    }
+
+    /// Options from name/value pairs, read as the HTTP API reads its query (the same
+    /// deserializer), and resolved.
+    pub fn from_pairs<'a>(
+        pairs: impl IntoIterator<Item = (&'a str, &'a str)>,
+    ) -> Result<BakeOptions, OptionError> {
+        let query =
+            serde_urlencoded::to_string(pairs.into_iter().collect::<Vec<_>>()).map_err(|e| {
+                OptionError::Malformed {
+                    option: "query",
+                    reason: e.to_string(),
+                }
+            })?;
+        let params: BakeParams =
+            serde_urlencoded::from_str(&query).map_err(|e| OptionError::Malformed {
+                option: "query",
+                reason: e.to_string(),
+            })?;
+        params.resolve()
+    }
+}
+
+/// How the neighbourhood radius is given.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RadiusSpec {
+    /// World units.
+    Absolute(f32),
+    /// A multiple of the median nearest-neighbour spacing.
+    Scale(f32),
+}
+
+/// Everything a bake needs to know besides the input: typed, complete and checked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BakeOptions {
+    pub method: Method,
+    /// `None` takes the method's default.
+    pub radius: Option<RadiusSpec>,
+    /// AO intensity in [0, 1].
+    pub value: f32,
+    /// Points to sample from a mesh.
+    pub points: Option<usize>,
+    pub seed: u64,
+    pub normals: NormalsMode,
+    /// Neighbours per point for PCA normals.
+    pub normals_k: usize,
+    pub paper: PaperParams,
+    /// Rays per point for `raycast`.
+    pub rays: usize,
+    /// Azimuth sectors for `horizon`.
+    pub sectors: usize,
+    pub effects: Effects,
+    /// The ground effect's up axis; `None` follows the input (USD's `upAxis`), else +Y.
+    pub up: Option<UpAxis>,
+    pub device: DeviceChoice,
+    /// Which GPU the bake may use: set by the caller (the service pins each worker's adapter),
+    /// never by a request.
+    pub gpu: GpuAccess,
+}
+
+impl Default for BakeOptions {
+    fn default() -> Self {
+        BakeOptions {
+            method: Method::default(),
+            radius: None,
+            value: 1.0,
+            points: None,
+            seed: 0,
+            normals: NormalsMode::Auto,
+            normals_k: DEFAULT_PCA_K,
+            paper: PaperParams::default(),
+            rays: DEFAULT_RAYS,
+            sectors: DEFAULT_SECTORS,
+            effects: Effects::default(),
+            up: None,
+            device: DeviceChoice::Auto,
+            gpu: GpuAccess::Preferred,
+        }
+    }
+}
+
+fn out_of_range(
+    option: &'static str,
+    expected: impl Into<String>,
+    got: impl ToString,
+) -> OptionError {
+    OptionError::OutOfRange {
+        option,
+        expected: expected.into(),
+        got: got.to_string(),
+    }
 }
 
 impl BakeOptions {
-    /// Every option name [`BakeOptions::set`] accepts (the CLI's long flags without `--`).
-    pub const NAMES: &'static [&'static str] = &[
-        "method",
-        "radius",
-        "radius-scale",
-        "value",
-        "points",
-        "seed",
-        "rays",
-        "sectors",
-        "normals",
-        "normals-k",
-        "effects",
-        "up",
-        "device",
-        "plane-band",
-        "angle-max",
-        "k-smallest",
-    ];
-
-    /// Sets one option from its CLI name (`radius-scale` or `radius_scale`) and text value.
-    /// Values are checked for form here and for range by [`BakeOptions::validate`].
-    pub fn set(&mut self, name: &str, value: &str) -> Result<(), BakeError> {
-        let key = name.replace('_', "-");
-        let v = value.trim();
-        match key.as_str() {
-            "method" => {
-                self.method = Method::parse(v)
-                    .ok_or_else(|| bad(name, value, &format!("a method ({})", Method::NAMES)))?
-            }
-            "radius" => {
-                let r = if v.eq_ignore_ascii_case("inf") || v.eq_ignore_ascii_case("infinity") {
-                    f32::INFINITY
+    /// Rejects options no bake can run with, before any work is done.
+    pub fn validate(&self) -> Result<(), OptionError> {
+        if !(0.0..=1.0).contains(&self.value) {
+            return Err(out_of_range("value", "in [0, 1]", self.value));
+        }
+        let method = self.method.name();
+        match self.radius {
+            Some(RadiusSpec::Absolute(r))
+                if !(r > 0.0 && (r.is_finite() || self.method.allows_infinite_radius())) =>
+            {
+                let expected = if self.method.allows_infinite_radius() {
+                    format!("positive for the {method} method")
                 } else {
-                    number(name, value, "a number or inf")?
+                    format!("positive and finite for the {method} method")
                 };
-                if matches!(self.radius, Some(RadiusSpec::Scale(_))) {
-                    return Err(both_radii());
-                }
-                self.radius = Some(RadiusSpec::Absolute(r));
+                return Err(out_of_range("radius", expected, r));
             }
-            "radius-scale" => {
-                if matches!(self.radius, Some(RadiusSpec::Absolute(_))) {
-                    return Err(both_radii());
-                }
-                self.radius = Some(RadiusSpec::Scale(number(name, value, "a number")?))
+            Some(RadiusSpec::Scale(r)) if !(r > 0.0 && r.is_finite()) => {
+                let expected = format!("positive and finite for the {method} method");
+                return Err(out_of_range("radius", expected, r));
             }
-            "value" => self.value = number(name, value, "a number in [0, 1]")?,
-            "points" => self.points = Some(number(name, value, "a point count")?),
-            "seed" => self.seed = number(name, value, "an unsigned 64-bit integer")?,
-            "rays" => self.rays = number(name, value, "a ray count")?,
-            "sectors" => self.sectors = number(name, value, "a sector count")?,
-            "normals" => {
-                self.normals = NormalsMode::parse(v)
-                    .ok_or_else(|| bad(name, value, "auto, keep, pca or paper"))?
-            }
-            "normals-k" => self.normals_k = number(name, value, "a neighbour count")?,
-            "effects" => self.effects = Effects::parse(v)?,
-            "up" => {
-                self.up = match v.to_ascii_lowercase().as_str() {
-                    "y" | "+y" => Some(UpAxis::Y),
-                    "z" | "+z" => Some(UpAxis::Z),
-                    // The input's axis (USD's upAxis), else Y: the default.
-                    "auto" | "input" => None,
-                    _ => return Err(bad(name, value, "y, z or auto")),
-                }
-            }
-            "device" => {
-                self.device = match v {
-                    "auto" => DeviceChoice::Auto,
-                    "cpu" => DeviceChoice::Cpu,
-                    "gpu" => DeviceChoice::Gpu,
-                    _ => return Err(bad(name, value, "auto, cpu or gpu")),
-                }
-            }
-            "plane-band" => {
-                self.paper.band = match v {
-                    "radius" => PlaneBand::Radius,
-                    "literal" => PlaneBand::Literal,
-                    _ => return Err(bad(name, value, "radius or literal")),
-                }
-            }
-            "angle-max" => {
-                self.paper.angle_max = match v {
-                    "data" => AngleMax::Data,
-                    deg => AngleMax::Fixed(number(name, deg, "`data` or an angle in degrees")?),
-                }
-            }
-            "k-smallest" => self.paper.k_smallest = number(name, value, "a count")?,
-            _ => {
-                return Err(BakeError::BadOption(format!(
-                    "unknown option {name:?} (known: {})",
-                    BakeOptions::NAMES.join(", ")
-                )))
-            }
+            _ => {}
+        }
+        if !(1..=65_536).contains(&self.rays) {
+            return Err(out_of_range("rays", "in 1..=65536", self.rays));
+        }
+        if !(1..=256).contains(&self.sectors) {
+            return Err(out_of_range("sectors", "in 1..=256", self.sectors));
+        }
+        if !(1..=MAX_K_SMALLEST).contains(&self.paper.k_smallest) {
+            let expected = format!("in 1..={MAX_K_SMALLEST}");
+            return Err(out_of_range("k-smallest", expected, self.paper.k_smallest));
+        }
+        if self.points == Some(0) {
+            return Err(out_of_range("points", "at least 1", 0));
+        }
+        if !(3..=64).contains(&self.normals_k) {
+            return Err(out_of_range("normals-k", "in 3..=64", self.normals_k));
         }
         Ok(())
-    }
-
-    /// Options from name/value pairs over the defaults, validated.
-    pub fn from_pairs<'a>(
-        pairs: impl IntoIterator<Item = (&'a str, &'a str)>,
-    ) -> Result<BakeOptions, BakeError> {
-        let mut opts = BakeOptions::default();
-        for (k, v) in pairs {
-            opts.set(k, v)?;
-        }
-        opts.validate()?;
-        Ok(opts)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use clap::{Parser, ValueEnum};
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        params: BakeParams,
+    }
 
     #[test]
-    fn names_parse_and_bad_values_are_errors() {
-        let o = BakeOptions::from_pairs([
-            ("radius_scale", "2.5"),
-            ("value", "0.5"),
-            ("effects", "ao,ground"),
-            ("up", "z"),
-            ("angle-max", "30"),
-        ])
+    fn clap_and_the_query_have_the_same_defaults() {
+        let cli = Cli::try_parse_from(["aobake"]).unwrap().params;
+        let query: BakeParams = serde_urlencoded::from_str("").unwrap();
+        assert_eq!(cli, BakeParams::default());
+        assert_eq!(query, BakeParams::default());
+        assert_eq!(
+            BakeParams::default().resolve().unwrap(),
+            BakeOptions::default()
+        );
+    }
+
+    #[test]
+    fn clap_and_the_query_read_the_same_values() {
+        let args = [
+            "aobake",
+            "--method",
+            "paper",
+            "--radius-scale",
+            "2.5",
+            "--effects",
+            "ao,ground,bent_normals",
+            "--up",
+            "z",
+            "--angle-max",
+            "30",
+            "--plane-band",
+            "literal",
+            "--device",
+            "cpu",
+        ];
+        let cli = Cli::try_parse_from(args).unwrap().params;
+        let query: BakeParams = serde_urlencoded::from_str(
+            "method=paper&radius_scale=2.5&effects=ao,ground,bent_normals&up=z&angle-max=30\
+             &plane-band=literal&device=cpu",
+        )
         .unwrap();
+        assert_eq!(cli, query);
+        let o = cli.resolve().unwrap();
         assert_eq!(o.radius, Some(RadiusSpec::Scale(2.5)));
-        assert!(o.effects.ground && !o.effects.bent_normals);
+        assert!(o.effects.ground && o.effects.bent_normals && !o.effects.multibounce);
         assert_eq!(o.up, Some(UpAxis::Z));
         assert_eq!(o.paper.angle_max, AngleMax::Fixed(30.0));
+    }
+
+    #[test]
+    fn bad_names_and_values_are_errors() {
         for (k, v) in [
             ("method", "magic"),
             ("effects", "ao,sparkles"),
             ("radius", "-1"),
+            ("radius", "wide"),
             ("value", "1.5"),
             ("value", "x"),
-            ("colour", "red"),
             ("points", "-3"),
+            ("angle-max", "steep"),
         ] {
-            let e = BakeOptions::from_pairs([(k, v)]).unwrap_err();
-            assert!(matches!(e, BakeError::BadOption(_)), "{k}={v}: {e}");
+            assert!(BakeParams::from_pairs([(k, v)]).is_err(), "{k}={v}");
+        }
+        let q = "radius=1&radius-scale=2";
+        let p: BakeParams = serde_urlencoded::from_str(q).unwrap();
+        assert_eq!(p.resolve().unwrap_err(), OptionError::BothRadii);
+    }
+
+    /// The names written by hand for the report (`name()`) are clap's and serde's.
+    #[test]
+    fn every_choice_has_one_name() {
+        fn check<T: ValueEnum + Serialize>(name: impl Fn(&T) -> &'static str) {
+            for v in T::value_variants() {
+                let clap_name = v.to_possible_value().unwrap().get_name().to_string();
+                let serde_name = serde_json::to_value(v).unwrap();
+                assert_eq!(clap_name, name(v));
+                assert_eq!(serde_name, name(v));
+            }
+        }
+        check::<Method>(|m| m.name());
+        check::<NormalsMode>(|m| m.name());
+        check::<DeviceChoice>(|d| d.name());
+        for e in Effect::ALL {
+            assert_eq!(serde_json::to_value(e).unwrap(), e.name());
+            assert!(e.name().parse::<Effects>().unwrap().has(e));
         }
     }
 
-    /// Regression: the HTTP API took `radius` and `radius-scale` together (the last one
-    /// won) where the CLI refuses the pair.
     #[test]
-    fn radius_and_radius_scale_together_are_refused() {
-        for pairs in [
-            [("radius", "1"), ("radius-scale", "2")],
-            [("radius_scale", "2"), ("radius", "inf")],
+    fn names_are_the_flags() {
+        let names = BakeParams::names();
+        for n in [
+            "method",
+            "radius",
+            "radius-scale",
+            "effects",
+            "k-smallest",
+            "angle-max",
         ] {
-            let e = BakeOptions::from_pairs(pairs).unwrap_err();
-            assert!(matches!(e, BakeError::BadOption(_)), "{pairs:?}: {e}");
+            assert!(names.iter().any(|x| x == n), "{n} in {names:?}");
         }
-        // Either alone, or the same one twice, is fine.
-        assert!(BakeOptions::from_pairs([("radius", "1"), ("radius", "2")]).is_ok());
+        assert_eq!(names.len(), 16, "{names:?}");
     }
 }

@@ -6,10 +6,12 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
+use crate::stage::StageName;
+
 /// Receives stage starts and progress; may ask the bake to stop.
 pub trait Observer: Sync {
     /// A stage of the plan starts.
-    fn stage(&self, _name: &str) {}
+    fn stage(&self, _name: StageName) {}
     /// Fraction (0..=1) of the current stage done.
     fn progress(&self, _fraction: f32) {}
     /// True when the bake should stop as soon as possible.

@@ -6,7 +6,7 @@
 
 use glam::{DVec3, Vec3, Vec4};
 
-use crate::options::UpAxis;
+use crate::geometry::UpAxis;
 
 /// Errors found while assembling a scene from decoded data.
 #[derive(Debug, thiserror::Error, PartialEq)]

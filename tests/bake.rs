@@ -5,7 +5,8 @@ mod common;
 
 use aobake::io;
 use aobake::normals::NormalsMode;
-use aobake::plan::{bake, BakeOptions, Baked, Plan, RadiusSpec, StageName};
+use aobake::options::{BakeOptions, RadiusSpec};
+use aobake::plan::{bake, Baked, Plan, Stage, StageName};
 use aobake::progress::Silent;
 use aobake::scene::Scene;
 use common::{scenes, stats};
@@ -21,7 +22,11 @@ fn paper_opts() -> BakeOptions {
 }
 
 fn stage_names(b: &Baked) -> Vec<String> {
-    b.report.stages.iter().map(|s| s.name.clone()).collect()
+    b.report
+        .stage_names()
+        .iter()
+        .map(|s| s.as_str().to_string())
+        .collect()
 }
 
 #[test]
@@ -140,10 +145,7 @@ fn ao_does_not_depend_on_units_or_offsets() {
 }
 
 fn without_timings(mut b: Baked) -> Baked {
-    for s in &mut b.report.stages {
-        s.seconds = 0.0;
-        s.details.retain(|k, _| !k.ends_with("_seconds"));
-    }
+    b.report.zero_timings();
     b
 }
 
@@ -259,7 +261,10 @@ fn zero_given_normals_are_estimated_and_oriented_like_their_neighbours() {
     )
     .unwrap();
     assert_eq!(stage_names(&b), ["normals", "index", "ao"]);
-    assert_eq!(b.report.stages[0].details["estimated"], 600);
+    let Stage::Normals(normals) = &b.report.stages[0].stage else {
+        panic!("the first stage is normals")
+    };
+    assert_eq!(normals.estimated, Some(600));
     for (i, (p, n)) in pts.iter().zip(&b.normals).enumerate() {
         assert!(n.dot(p.normalize().as_vec3()) > 0.9, "{i}");
         if given[i] != glam::Vec3::ZERO {

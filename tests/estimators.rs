@@ -2,7 +2,7 @@
 //! triangle, and the hard cases of ray geometry.
 
 use aobake::accuracy::{run_setting, Errors, Setting};
-use aobake::ao::raycast::{raycast_ao, RayScene};
+use aobake::ao::raycast::{raycast_ao, RayJob, RayScene};
 use aobake::geometry::closed_form::{self, ClosedFormScene};
 use aobake::progress::Silent;
 use glam::Vec3;
@@ -252,7 +252,19 @@ fn ray_geometry_hard_cases_stay_finite() {
     ];
     for radius in [1e-9f32, 1e-3, 1.0, f32::INFINITY] {
         for rays in [1usize, 7, 64] {
-            let ao = raycast_ao(&scene, &points, &normals, radius, rays, 3, true, &Silent).unwrap();
+            let ao = raycast_ao(
+                &scene,
+                &RayJob {
+                    points: &points,
+                    normals: &normals,
+                    radius,
+                    rays,
+                    seed: 3,
+                },
+                true,
+                &Silent,
+            )
+            .unwrap();
             assert!(ao
                 .ao
                 .iter()
@@ -263,20 +275,58 @@ fn ray_geometry_hard_cases_stay_finite() {
     // Inside the closed cube with r = inf every ray is blocked.
     let inside = raycast_ao(
         &scene,
-        &[Vec3::splat(0.5)],
-        &[Vec3::Y],
-        f32::INFINITY,
-        64,
-        1,
+        &RayJob {
+            points: &[Vec3::splat(0.5)],
+            normals: &[Vec3::Y],
+            radius: f32::INFINITY,
+            rays: 64,
+            seed: 1,
+        },
         false,
         &Silent,
     )
     .unwrap();
     assert_eq!(inside.ao, vec![0.0]);
     // Bad parameters are errors, not panics.
-    assert!(raycast_ao(&scene, &points, &normals, 1.0, 0, 1, false, &Silent).is_err());
-    assert!(raycast_ao(&scene, &points, &normals, f32::NAN, 8, 1, false, &Silent).is_err());
+    assert!(raycast_ao(
+        &scene,
+        &RayJob {
+            points: &points,
+            normals: &normals,
+            radius: 1.0,
+            rays: 0,
+            seed: 1
+        },
+        false,
+        &Silent
+    )
+    .is_err());
+    assert!(raycast_ao(
+        &scene,
+        &RayJob {
+            points: &points,
+            normals: &normals,
+            radius: f32::NAN,
+            rays: 8,
+            seed: 1
+        },
+        false,
+        &Silent
+    )
+    .is_err());
     assert!(RayScene::triangles(&v, &[[0, 1, 99]]).is_err());
     // Fewer normals than points: an error (it used to index out of bounds).
-    assert!(raycast_ao(&scene, &points, &normals[..2], 1.0, 8, 1, false, &Silent).is_err());
+    assert!(raycast_ao(
+        &scene,
+        &RayJob {
+            points: &points,
+            normals: &normals[..2],
+            radius: 1.0,
+            rays: 8,
+            seed: 1
+        },
+        false,
+        &Silent
+    )
+    .is_err());
 }

@@ -23,7 +23,8 @@ use std::path::PathBuf;
 
 use aobake::ao::Method;
 use aobake::geometry::sampling::sample_mesh;
-use aobake::plan::{self, BakeOptions, Baked};
+use aobake::options::{BakeOptions, BakeParams};
+use aobake::plan::{self, Baked};
 use aobake::progress::Silent;
 use aobake::scene::Scene;
 use glam::{DVec3, Vec3, Vec4};
@@ -183,7 +184,7 @@ fn variants() -> Vec<(String, BakeOptions)> {
             "multibounce",
             "bent_normals,ground,multibounce",
         ] {
-            let opts = BakeOptions::from_pairs([
+            let opts = BakeParams::from_pairs([
                 ("method", method.name()),
                 ("effects", effects),
                 ("device", "cpu"),
@@ -194,7 +195,7 @@ fn variants() -> Vec<(String, BakeOptions)> {
             v.push((format!("{}/{effects}", method.name()), opts));
         }
         for normals in ["pca", "paper"] {
-            let opts = BakeOptions::from_pairs([
+            let opts = BakeParams::from_pairs([
                 ("method", method.name()),
                 ("normals", normals),
                 ("device", "cpu"),
@@ -243,7 +244,7 @@ fn variants() -> Vec<(String, BakeOptions)> {
         }
         let points = SAMPLES.to_string();
         pairs.push(("points", &points));
-        let opts = BakeOptions::from_pairs(pairs.iter().copied()).expect("valid options");
+        let opts = BakeParams::from_pairs(pairs.iter().copied()).expect("valid options");
         v.push((name.to_string(), opts));
     }
     v

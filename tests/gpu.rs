@@ -14,8 +14,8 @@ use aobake::ao::Method;
 use aobake::geometry::{sampling, spacing};
 use aobake::gpu::{self, GpuContext, GpuError};
 use aobake::index::Grid;
-use aobake::options::DeviceChoice;
-use aobake::plan::{bake, BakeOptions, Baked};
+use aobake::options::{BakeOptions, DeviceChoice};
+use aobake::plan::{bake, Baked, StageName};
 use aobake::progress::Silent;
 use common::gpu::{gpu, repo_path};
 use common::scenes;
@@ -314,13 +314,8 @@ fn hard_cases_on_both(ctx: &GpuContext, method: Method) -> Vec<(&'static str, Ba
         .collect()
 }
 
-fn ao_stage(b: &Baked) -> &serde_json::Map<String, serde_json::Value> {
-    &b.report
-        .stages
-        .iter()
-        .find(|s| s.name == "ao")
-        .expect("an ao stage")
-        .details
+fn ao_stage(b: &Baked) -> serde_json::Value {
+    serde_json::to_value(b.report.stage(StageName::Ao).expect("an ao stage")).unwrap()
 }
 
 #[test]
@@ -347,7 +342,7 @@ fn auto_keeps_small_jobs_and_software_adapters_on_the_cpu() {
     let (pts, _) = scenes::sphere(2000, 2.0);
     let b = bake_with(pts, DeviceChoice::Auto, Method::Paper);
     assert_eq!(b.report.device, "cpu");
-    assert!(!ao_stage(&b).contains_key("fallback"));
+    assert!(!ao_stage(&b).as_object().unwrap().contains_key("fallback"));
     let Some(ctx) = gpu() else { return };
     let big = gpu::select(
         DeviceChoice::Auto,
@@ -411,7 +406,7 @@ fn assert_ray_parity(label: &str, rays: usize, cpu: &[f32], gpu: &[f32]) {
 
 #[test]
 fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
-    use aobake::ao::raycast::{self, RayScene};
+    use aobake::ao::raycast::{self, RayJob, RayScene};
     let Some(ctx) = gpu() else { return };
     let mesh = aobake::io::read_path(&bunny_path()).unwrap();
     let s = sampling::sample_mesh(&mesh, 4000, 3).unwrap();
@@ -457,8 +452,19 @@ fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
             !shades,
         ),
     ] {
-        let cpu =
-            raycast::raycast_ao(scene, points, normals, radius, rays, 9, false, &Silent).unwrap();
+        let cpu = raycast::raycast_ao(
+            scene,
+            &RayJob {
+                points,
+                normals,
+                radius,
+                rays,
+                seed: 9,
+            },
+            false,
+            &Silent,
+        )
+        .unwrap();
         let (gpu, stats) =
             gpu::raycast::raycast_ao(&ctx, scene, points, normals, radius, rays, 9, &Silent)
                 .unwrap();
@@ -486,7 +492,7 @@ fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
 fn raycast_on_the_gpu_matches_the_cpu_on_the_hard_cases_through_the_plan() {
     let Some(ctx) = gpu() else { return };
     for (name, on_cpu, on_gpu) in hard_cases_on_both(&ctx, Method::Raycast) {
-        assert_ray_parity(name, aobake::plan::DEFAULT_RAYS, &on_cpu.ao, &on_gpu.ao);
+        assert_ray_parity(name, aobake::options::DEFAULT_RAYS, &on_cpu.ao, &on_gpu.ao);
     }
 }
 

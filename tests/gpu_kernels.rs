@@ -15,8 +15,8 @@ use aobake::gpu::{self, GpuContext, GpuError};
 use aobake::index::Grid;
 use aobake::normals::orient::orient_normals;
 use aobake::normals::pca;
-use aobake::options::DeviceChoice;
-use aobake::plan::{bake, BakeOptions, Baked};
+use aobake::options::{BakeOptions, DeviceChoice};
+use aobake::plan::{bake, Baked};
 use aobake::progress::Silent;
 use common::gpu::{gpu, repo_path};
 use common::scenes;
@@ -438,13 +438,13 @@ fn bake_points(points: &[Vec3], device: DeviceChoice, method: Method) -> Baked {
     bake(scenes::cloud(world, None), &opts, &Silent).unwrap()
 }
 
-fn stage<'a>(b: &'a Baked, name: &str) -> &'a serde_json::Map<String, serde_json::Value> {
-    &b.report
+fn stage(b: &Baked, name: &str) -> serde_json::Value {
+    let stage = b
+        .report
         .stages
         .iter()
-        .find(|s| s.name == name)
-        .unwrap_or_else(|| panic!("no {name} stage"))
-        .details
+        .find(|s| s.stage.name().as_str() == name);
+    serde_json::to_value(stage.unwrap_or_else(|| panic!("no {name} stage"))).unwrap()
 }
 
 #[test]
@@ -457,7 +457,7 @@ fn the_plan_estimates_normals_on_the_gpu_with_the_ao() {
         let normals = stage(&on_gpu, "normals");
         assert_eq!(normals["device"], "gpu", "{normals:?}");
         assert_eq!(normals["adapter"], ctx.adapter_name());
-        assert!(!normals.contains_key("fallback"));
+        assert!(!normals.as_object().unwrap().contains_key("fallback"));
         assert_eq!(stage(&on_cpu, "normals")["device"], "cpu");
         assert_eq!(on_gpu.report.device, ctx.describe());
         let flipped = on_gpu

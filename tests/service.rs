@@ -369,9 +369,8 @@ fn the_live_routes_and_the_document_agree() {
         })
         .collect();
     params.sort();
-    let mut names: Vec<String> = aobake::plan::BakeOptions::NAMES
-        .iter()
-        .map(|s| s.to_string())
+    let mut names: Vec<String> = aobake::options::BakeParams::names()
+        .into_iter()
         .chain(["output".to_string()])
         .collect();
     names.sort();
@@ -548,7 +547,7 @@ fn usd_in_and_usd_ply_out_over_http() {
         "{}",
         scene.origin
     );
-    assert_eq!(scene.up, Some(aobake::options::UpAxis::Z));
+    assert_eq!(scene.up, Some(aobake::geometry::UpAxis::Z));
     // A job whose result is a USDZ package, and one whose result is PLY.
     for (output, media) in [("usdz", "model/vnd.usdz+zip"), ("ply", "application/x-ply")] {
         let id = submit(&s, &format!("?output={output}"), "model/vnd.usda", &body);

@@ -15,6 +15,7 @@ use glam::Vec3;
 use rayon::prelude::*;
 
 use crate::ao::AoError;
+use crate::geometry::tangent_basis;
 use crate::index::pyramid::{first_lanes, splat, splat3, Candidates, Columns, LANES};
 use crate::index::Pyramid;
 use crate::progress::Observer;
@@ -33,18 +34,6 @@ pub struct HorizonAo {
     pub ao: Vec<f32>,
     /// Mean unoccluded direction per point (unit), when asked for.
     pub bent_normals: Option<Vec<Vec3>>,
-}
-
-/// An orthonormal tangent basis of unit `n` (Duff et al. 2017, branch-free).
-#[inline]
-pub fn tangent_basis(n: Vec3) -> (Vec3, Vec3) {
-    let sign = 1.0f32.copysign(n.z);
-    let a = -1.0 / (sign + n.z);
-    let b = n.x * n.y * a;
-    (
-        Vec3::new(1.0 + sign * n.x * n.x * a, sign * b, -sign * n.x),
-        Vec3::new(b, sign + n.y * n.y * a, -n.y),
-    )
 }
 
 /// atan2 to about 1e-4 radians, a fraction of what one of 256 sectors spans: the scalar form
@@ -530,22 +519,6 @@ mod tests {
                 differ.first().map(|&i| (i, got.ao[i], want.ao[i]))
             );
             assert_eq!(got.bent_normals, want.bent_normals, "{level:?}");
-        }
-    }
-
-    #[test]
-    fn tangent_basis_is_orthonormal() {
-        for n in [
-            Vec3::Z,
-            -Vec3::Z,
-            Vec3::X,
-            Vec3::new(0.3, -0.5, 0.8).normalize(),
-        ] {
-            let (a, b) = tangent_basis(n);
-            for (u, v) in [(a, b), (a, n), (b, n)] {
-                assert!(u.dot(v).abs() < 1e-5);
-            }
-            assert!((a.length() - 1.0).abs() < 1e-5 && (b.length() - 1.0).abs() < 1e-5);
         }
     }
 

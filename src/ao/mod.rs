@@ -8,7 +8,18 @@ pub mod raycast;
 use serde::{Deserialize, Serialize};
 
 /// The estimator of a bake (`--method`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Serialize,
+    Deserialize,
+    Default,
+    clap::ValueEnum,
+    utoipa::ToSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     /// The source paper's min-max normalised smallest angle (SPEC section 4).
@@ -23,22 +34,16 @@ pub enum Method {
 }
 
 impl Method {
-    pub const NAMES: &'static str = "paper, horizon, raycast";
-
-    pub fn parse(s: &str) -> Option<Method> {
-        match s {
-            "paper" => Some(Method::Paper),
-            "horizon" => Some(Method::Horizon),
-            "raycast" => Some(Method::Raycast),
-            _ => None,
-        }
-    }
+    /// Every method, in the order the docs list them.
+    pub const ALL: [Method; 3] = [Method::Paper, Method::Horizon, Method::Raycast];
 
     /// Whether `--radius inf` means something for this method (it does for ray-like ones).
     pub fn allows_infinite_radius(self) -> bool {
         matches!(self, Method::Horizon | Method::Raycast)
     }
 
+    /// The name the CLI, the HTTP API and the report use (clap's and serde's, which a test
+    /// holds equal to this).
     pub fn name(self) -> &'static str {
         match self {
             Method::Paper => "paper",

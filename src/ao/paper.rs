@@ -26,8 +26,19 @@ pub const MAX_K_SMALLEST: usize = 16;
 /// Cells per parallel task (and per progress report).
 const CELLS_PER_TASK: usize = 512;
 
-/// Upper bound of the plane test `e <= band`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+/// Upper bound of the plane test `e <= band` (`--plane-band`).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Serialize,
+    Deserialize,
+    Default,
+    clap::ValueEnum,
+    utoipa::ToSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum PlaneBand {
     /// `e <= r`: the default, independent of the unit of length.
@@ -37,7 +48,8 @@ pub enum PlaneBand {
     Literal,
 }
 
-/// The angle that maps to t = 1.
+/// The angle that maps to t = 1 (`--angle-max`: `data` or degrees). Read from text (the CLI's
+/// flag and the HTTP query parameter) by its `FromStr`; the report writes it as serde derives.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum AngleMax {
@@ -46,6 +58,29 @@ pub enum AngleMax {
     Data,
     /// A fixed angle in degrees (the paper's Algorithm 4 uses 30).
     Fixed(f32),
+}
+
+impl std::str::FromStr for AngleMax {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<AngleMax, String> {
+        match s.trim() {
+            "data" => Ok(AngleMax::Data),
+            deg => deg
+                .parse()
+                .map(AngleMax::Fixed)
+                .map_err(|_| format!("{s:?} is not `data` or an angle in degrees")),
+        }
+    }
+}
+
+impl std::fmt::Display for AngleMax {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            AngleMax::Data => f.write_str("data"),
+            AngleMax::Fixed(deg) => write!(f, "{deg}"),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

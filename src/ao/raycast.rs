@@ -18,8 +18,8 @@
 use glam::Vec3;
 use rayon::prelude::*;
 
-use crate::ao::horizon::tangent_basis;
 use crate::ao::AoError;
+use crate::geometry::tangent_basis;
 use crate::index::bvh4::OriginCut;
 use crate::index::{Bvh, Bvh4, Grid, GridError};
 use crate::progress::Observer;
@@ -707,19 +707,33 @@ pub(crate) fn check_params(
     Ok(())
 }
 
-/// Raycast AO of `points` (unit `normals`) with `rays` rays each, up to `radius` (may be inf).
-/// For a splat scene built from these same points, `points[i]` owns splat i.
-#[allow(clippy::too_many_arguments)]
+/// Where rays start and how they go: `rays` rays from each of `points` (unit `normals`), up to
+/// `radius` (may be inf), their directions rotated per point from `seed`. For a splat scene
+/// built from these same points, `points[i]` owns splat i.
+#[derive(Debug, Clone, Copy)]
+pub struct RayJob<'a> {
+    pub points: &'a [Vec3],
+    pub normals: &'a [Vec3],
+    pub radius: f32,
+    pub rays: usize,
+    pub seed: u64,
+}
+
+/// Raycast AO of the job's points against `scene`; their mean open directions too when
+/// `want_bent`.
 pub fn raycast_ao(
     scene: &RayScene,
-    points: &[Vec3],
-    normals: &[Vec3],
-    radius: f32,
-    rays: usize,
-    seed: u64,
+    job: &RayJob<'_>,
     want_bent: bool,
     observer: &dyn Observer,
 ) -> Result<RayAo, AoError> {
+    let RayJob {
+        points,
+        normals,
+        radius,
+        rays,
+        seed,
+    } = *job;
     check_params(rays, radius, points.len(), normals.len())?;
     let own = scene.own_splat_radii(points.len());
     let set = RaySet::new(rays);
@@ -793,17 +807,19 @@ fn spatial_order(points: &[Vec3]) -> Vec<u32> {
 /// For the `ground` effect: per point, the fraction of the AO pass's rays that the geometry
 /// let through but the floor `ground` stops within `radius` (same rays: same seed, same
 /// rotation, same origins).
-#[allow(clippy::too_many_arguments)]
 pub fn floor_losses(
     scene: &RayScene,
-    points: &[Vec3],
-    normals: &[Vec3],
-    radius: f32,
-    rays: usize,
-    seed: u64,
+    job: &RayJob<'_>,
     ground: Ground,
     observer: &dyn Observer,
 ) -> Result<Vec<f32>, AoError> {
+    let RayJob {
+        points,
+        normals,
+        radius,
+        rays,
+        seed,
+    } = *job;
     let own = scene.own_splat_radii(points.len());
     let set = RaySet::new(rays);
     let tasks = points.len().div_ceil(POINTS_PER_TASK);
@@ -1244,11 +1260,13 @@ mod tests {
         for rays in [7usize, 64] {
             let got = floor_losses(
                 &scene,
-                &pts,
-                &normals,
-                1.5,
-                rays,
-                3,
+                &RayJob {
+                    points: &pts,
+                    normals: &normals,
+                    radius: 1.5,
+                    rays,
+                    seed: 3,
+                },
                 ground,
                 &crate::progress::Silent,
             )
@@ -1299,11 +1317,13 @@ mod tests {
         let normals = vec![Vec3::Y; pts.len()];
         let got = raycast_ao(
             &scene,
-            &pts,
-            &normals,
-            r,
-            1024,
-            1,
+            &RayJob {
+                points: &pts,
+                normals: &normals,
+                radius: r,
+                rays: 1024,
+                seed: 1,
+            },
             false,
             &crate::progress::Silent,
         )

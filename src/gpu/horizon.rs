@@ -16,8 +16,9 @@ use rayon::prelude::*;
 
 use super::gpu_data::{CellRuns, HorizonParams, HorizonPoint};
 use super::{GpuContext, GpuError, GpuStats};
-use crate::ao::horizon::{tangent_basis, HorizonAo, PLANE_EPS};
+use crate::ao::horizon::{HorizonAo, PLANE_EPS};
 use crate::ao::AoError;
+use crate::geometry::tangent_basis;
 use crate::index::{Grid, Pyramid};
 use crate::progress::Observer;
 

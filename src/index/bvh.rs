@@ -231,16 +231,12 @@ fn split(
     let Some((cost, axis, bin)) = best else {
         // All centroids coincide: split in the middle of the list to keep leaves small.
         if count > 4 * MAX_LEAF {
-            children(
-                nodes,
-                at,
-                prims,
+            let halves = Halves {
                 start,
-                start + count / 2,
+                mid: start + count / 2,
                 end,
-                bounds,
-                depth,
-            );
+            };
+            children(nodes, at, prims, halves, bounds, depth);
         } else {
             leaf(nodes);
         }
@@ -256,20 +252,26 @@ fn split(
         + partition(&mut prims[start..end], |p| {
             (((p.1[axis] - lo) * scale) as usize).min(BINS - 1) <= bin
         });
-    children(nodes, at, prims, start, mid, end, bounds, depth);
+    children(nodes, at, prims, Halves { start, mid, end }, bounds, depth);
 }
 
-#[allow(clippy::too_many_arguments)]
+/// A node's primitives `start..end`, split at `mid` between its two children.
+struct Halves {
+    start: usize,
+    mid: usize,
+    end: usize,
+}
+
+/// Makes node `at` an inner node over `bounds` and splits each half further.
 fn children(
     nodes: &mut Vec<BvhNode>,
     at: usize,
     prims: &mut [(Aabb, Vec3, u32)],
-    start: usize,
-    mid: usize,
-    end: usize,
+    halves: Halves,
     bounds: Aabb,
     depth: usize,
 ) {
+    let Halves { start, mid, end } = halves;
     let left = nodes.len();
     let blank = BvhNode {
         min: [0.0; 3],

@@ -323,7 +323,7 @@ mod tests {
                 s.colors.as_ref().unwrap()[0],
                 Vec4::new(0.5, 0.25, 1.0, 1.0)
             );
-            assert_eq!(s.up, Some(crate::options::UpAxis::Z));
+            assert_eq!(s.up, Some(crate::geometry::UpAxis::Z));
         }
         let w = widths(&positions);
         assert!(

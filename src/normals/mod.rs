@@ -8,7 +8,18 @@ pub mod pca;
 use serde::{Deserialize, Serialize};
 
 /// Which normals a bake uses (`--normals`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Serialize,
+    Deserialize,
+    Default,
+    clap::ValueEnum,
+    utoipa::ToSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum NormalsMode {
     /// Keep the input's normals when it has them, else estimate with PCA.
@@ -24,16 +35,7 @@ pub enum NormalsMode {
 }
 
 impl NormalsMode {
-    pub fn parse(s: &str) -> Option<NormalsMode> {
-        match s {
-            "auto" => Some(NormalsMode::Auto),
-            "keep" => Some(NormalsMode::Keep),
-            "pca" => Some(NormalsMode::Pca),
-            "paper" => Some(NormalsMode::Paper),
-            _ => None,
-        }
-    }
-
+    /// The name the CLI, the HTTP API and the report use.
     pub fn name(self) -> &'static str {
         match self {
             NormalsMode::Auto => "auto",

@@ -21,7 +21,7 @@
 
 use glam::{DVec3, Vec3, Vec4};
 
-use crate::options::UpAxis;
+use crate::geometry::UpAxis;
 use crate::scene::Scene;
 
 const MAGIC: &[u8; 8] = b"AOSCENE1";

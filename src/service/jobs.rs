@@ -17,7 +17,8 @@ use uuid::Uuid;
 use super::problem::{ApiError, Problem};
 use crate::gpu::{GpuAccess, GpuContext};
 use crate::io::{InputFormat, OutputFormat};
-use crate::plan::{BakeOptions, Report};
+use crate::options::BakeOptions;
+use crate::plan::{Report, StageName};
 use crate::progress::Observer;
 
 /// Locks a mutex even if a panicking worker poisoned it: every critical section here leaves
@@ -310,27 +311,27 @@ impl<'a> JobObserver<'a> {
 
 /// Rough share of a bake's time per stage, so `progress` moves steadily; the plan skips
 /// stages it does not need, which only makes progress jump, never go back.
-fn stage_weight(name: &str) -> f32 {
+fn stage_weight(name: StageName) -> f32 {
     match name {
-        "decode" | "sample" | "encode" => 0.05,
-        "index" => 0.1,
-        "normals" => 0.3,
-        "ao" => 0.45,
-        _ => 0.05,
+        StageName::Decode | StageName::Sample | StageName::Encode => 0.05,
+        StageName::Index => 0.1,
+        StageName::Normals => 0.3,
+        StageName::Ao => 0.45,
+        StageName::Effect(_) => 0.05,
     }
 }
 
 impl Observer for JobObserver<'_> {
-    fn stage(&self, name: &str) {
+    fn stage(&self, name: StageName) {
         let mut st = lock(&self.stage);
         let start = (st.0 + st.1).min(0.99);
         *st = (start, stage_weight(name));
         drop(st);
         self.job.set_progress(start);
-        if self.job.spec.hook == TestHook::Panic && name == "ao" {
+        if self.job.spec.hook == TestHook::Panic && name == StageName::Ao {
             panic!("test hook: a worker panics inside the bake");
         }
-        if self.job.spec.hook == TestHook::LoseGpu && name == "ao" {
+        if self.job.spec.hook == TestHook::LoseGpu && name == StageName::Ao {
             if let GpuAccess::Adapter(index) = self.gpu {
                 if let Ok(ctx) = GpuContext::for_adapter(index) {
                     ctx.destroy();

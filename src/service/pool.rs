@@ -23,8 +23,9 @@ use super::metrics::{JobOutcome, Metrics};
 use super::problem::ApiError;
 use crate::ao::AoError;
 use crate::gpu::{self, AdapterSummary, GpuAccess};
+use crate::options::BakeOptions;
 use crate::options::DeviceChoice;
-use crate::plan::{self, BakeError, BakeOptions};
+use crate::plan::{self, BakeError};
 use crate::sandbox::DecodeError;
 
 /// What a worker computes on.
@@ -531,7 +532,7 @@ impl Inner {
                 } else {
                     "cpu".to_string()
                 };
-                if let Some(reason) = gpu_fallback(&report) {
+                if let Some(reason) = report.gpu_fallback() {
                     tracing::warn!(job = %job.id, device = %device.name(), reason, "the GPU failed; the job ran on the CPU");
                     self.metrics.gpu_fallbacks(&device.name(), 1);
                 }
@@ -585,18 +586,6 @@ fn decode_failure(e: &BakeError) -> Option<&'static str> {
         BakeError::TooManyPoints { .. } => Some("too_large"),
         _ => None,
     }
-}
-
-/// Why the estimator of a job that wanted a GPU ran on the CPU after all: the `fallback` note
-/// of the ao stage, when the report says the job was bound for a GPU (a GPU failure, not a
-/// small `auto` job kept on the CPU, which has no note).
-fn gpu_fallback(report: &plan::Report) -> Option<&str> {
-    report
-        .stages
-        .iter()
-        .find(|s| s.name == "ao")
-        .and_then(|s| s.details.get("fallback"))
-        .and_then(|v| v.as_str())
 }
 
 fn spawn_worker(inner: &Arc<Inner>, slot: usize) {

@@ -146,6 +146,8 @@ impl From<BakeError> for ApiError {
                 RefusalClass::Invalid => ApiError::Unprocessable(detail),
             },
             BakeError::Sampling(_) | BakeError::Grid(_) => ApiError::Unprocessable(detail),
+            // Ours, never the client's: an invariant broke, or the CPU reported a device error.
+            BakeError::Internal(_) | BakeError::Device(_) => ApiError::Internal(detail),
             BakeError::Decode(ref d) => match d {
                 DecodeError::Io(_)
                 | DecodeError::Refused {
@@ -202,7 +204,11 @@ mod tests {
     #[test]
     fn bake_errors_map_to_the_spec_statuses() {
         let cases = [
-            (BakeError::BadOption("x".into()), 400),
+            (
+                BakeError::BadOption(crate::options::OptionError::BothRadii),
+                400,
+            ),
+            (BakeError::Internal("x".into()), 500),
             (
                 BakeError::TooManyPoints {
                     points: 2,

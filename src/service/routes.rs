@@ -8,8 +8,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::body::{Body, Bytes, HttpBody};
+use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
-use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::{Deserialize, Serialize};
@@ -22,7 +23,7 @@ use super::pool::{DeviceView, Reservation};
 use super::problem::{ApiError, Problem};
 use super::AppState;
 use crate::io::{InputFormat, OutputFormat};
-use crate::plan::BakeOptions;
+use crate::options::{BakeOptions, BakeParams};
 
 pub const GLB: &str = "model/gltf-binary";
 pub const GLTF: &str = "model/gltf+json";
@@ -37,55 +38,17 @@ const INPUT_TYPES: &str = "model/gltf-binary, model/gltf+json, application/x-ply
      text/plain, model/vnd.usda, model/vnd.usdc, model/vnd.usdz+zip, model/vnd.usd, \
      application/vnd.las, application/vnd.laszip or application/e57";
 
-/// The bake options, as query parameters with the CLI's names (`aobake bake --help` has the
-/// same list). Documentation only: requests are parsed by `BakeOptions::from_pairs`, the
-/// parser the CLI uses, and a test checks that this list equals `BakeOptions::NAMES`.
+/// The query parameters of a submission that are not bake options.
 #[allow(dead_code)]
 #[derive(Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
-#[serde(rename_all = "kebab-case")]
-pub struct BakeParams {
-    /// The estimator: `paper`, `horizon` (the default, as in the CLI) or `raycast`.
-    method: Option<String>,
-    /// Neighbourhood radius in world units (`inf` where the method allows it).
-    radius: Option<String>,
-    /// Radius as a multiple of the median nearest-neighbour spacing.
-    radius_scale: Option<f32>,
-    /// AO intensity in [0, 1]: brightness = 1 - value * (1 - AO).
-    value: Option<f32>,
-    /// Points to sample from a mesh (default 100000).
-    points: Option<u64>,
-    /// Seed of the mesh sampling.
-    seed: Option<u64>,
-    /// Rays per point for `raycast`.
-    rays: Option<u32>,
-    /// Azimuth sectors for `horizon`.
-    sectors: Option<u32>,
-    /// Normals: `auto`, `keep`, `pca` or `paper`.
-    normals: Option<String>,
-    /// Neighbours per point for PCA normals.
-    normals_k: Option<u32>,
-    /// Effects, comma separated: `ao`, `bent_normals`, `ground`, `multibounce`.
-    effects: Option<String>,
-    /// Up axis for the ground effect: `y`, `z`, or `auto` (the default: the input's, e.g. USD's
-    /// `upAxis`, else `y`).
-    up: Option<String>,
-    /// `auto`, `cpu` or `gpu`: the kind of worker that may run the job.
-    device: Option<String>,
-    /// paper: plane test bound, `radius` or `literal`.
-    plane_band: Option<String>,
-    /// paper: the angle that maps to fully open, `data` or degrees.
-    angle_max: Option<String>,
-    /// paper: average the k smallest angles.
-    k_smallest: Option<u32>,
+pub struct OutputParams {
     /// The result's format: `glb` (default, `model/gltf-binary`), `gltf` (`model/gltf+json`,
     /// buffer embedded), `ply` (`application/x-ply`), `usda` (`model/vnd.usda`) or `usdz`
-    /// (`model/vnd.usdz+zip`). Kept with the job: the result
-    /// route answers in it.
+    /// (`model/vnd.usdz+zip`). Kept with the job: the result route answers in it.
     output: Option<String>,
 }
 
-/// The query parameters that are not bake options.
 const OUTPUT_PARAM: &str = "output";
 const HOOK_PARAM: &str = "test-hook";
 
@@ -290,17 +253,20 @@ async fn read_body(
     Ok(Bytes::from(buf))
 }
 
-/// What a submission asks for, from its headers and query alone.
+/// What a submission asks for, from its headers and query alone. The bake options are read
+/// by axum's `Query` into [`BakeParams`], the struct the CLI's flags are; a name that is
+/// neither one of them nor the service's own is refused, as the CLI refuses an unknown flag.
 fn parse_submission(
     state: &AppState,
     headers: &HeaderMap,
-    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    uri: &Uri,
 ) -> Result<(InputFormat, OutputFormat, BakeOptions, TestHook), ApiError> {
-    let Query(pairs) = query.map_err(|e| ApiError::BadOption(e.body_text()))?;
+    let bad_query = |e: QueryRejection| ApiError::BadOption(e.body_text());
+    let Query(pairs) = Query::<Vec<(String, String)>>::try_from_uri(uri).map_err(bad_query)?;
     let input_format = input_format(headers)?;
     let mut output_format = OutputFormat::Glb;
     let mut hook = TestHook::None;
-    let mut options = Vec::with_capacity(pairs.len());
+    let known = BakeParams::names();
     for (k, v) in &pairs {
         match k.as_str() {
             OUTPUT_PARAM => {
@@ -310,8 +276,7 @@ fn parse_submission(
                     ))
                 })?
             }
-            // Without `test_hooks` the name falls through to the options parser, which
-            // refuses it as an unknown option like any other.
+            // Without `test_hooks` the name is unknown like any other.
             HOOK_PARAM if state.test_hooks => {
                 hook = match v.as_str() {
                     "panic" => TestHook::Panic,
@@ -321,10 +286,19 @@ fn parse_submission(
                     _ => return Err(ApiError::BadOption(format!("test-hook: {v:?}"))),
                 }
             }
-            _ => options.push((k.as_str(), v.as_str())),
+            name if known.contains(&name.replace('_', "-")) => {}
+            name => {
+                return Err(ApiError::BadOption(format!(
+                    "unknown option {name:?} (known: {})",
+                    known.join(", ")
+                )))
+            }
         }
     }
-    let options = BakeOptions::from_pairs(options)?;
+    let Query(params) = Query::<BakeParams>::try_from_uri(uri).map_err(bad_query)?;
+    let options = params
+        .resolve()
+        .map_err(|e| ApiError::BadOption(e.to_string()))?;
     if let Some(n) = options.points.filter(|&n| n > state.max_points) {
         return Err(ApiError::TooLarge(format!(
             "points={n} exceeds the limit of {} points",
@@ -342,7 +316,7 @@ fn parse_submission(
 async fn new_job(
     state: &AppState,
     headers: &HeaderMap,
-    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    uri: &Uri,
     body: Body,
 ) -> Result<(Arc<Job>, Reservation), ApiError> {
     let declared = declared_length(headers);
@@ -351,7 +325,7 @@ async fn new_job(
     }
     // Nothing is reserved up front (the queue's capacity and the workers are still checked):
     // the body's bytes are charged as they arrive.
-    let admitted = parse_submission(state, headers, query).and_then(|parsed| {
+    let admitted = parse_submission(state, headers, uri).and_then(|parsed| {
         let reservation = state.pool.reserve(0, parsed.2.device)?;
         Ok((parsed, reservation))
     });
@@ -396,7 +370,7 @@ fn asset_response(bytes: Bytes, format: OutputFormat) -> Response {
     post,
     path = "/v1/jobs",
     tag = "jobs",
-    params(BakeParams),
+    params(BakeParams, OutputParams),
     request_body(
         description = "The model; `Content-Type` names its format.",
         content(
@@ -422,11 +396,11 @@ fn asset_response(bytes: Bytes, format: OutputFormat) -> Response {
 )]
 pub async fn create_job(
     State(state): State<AppState>,
-    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    uri: Uri,
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, ApiError> {
-    let (job, reservation) = new_job(&state, &headers, query, body).await?;
+    let (job, reservation) = new_job(&state, &headers, &uri, body).await?;
     let id = job.id;
     state.jobs.insert(job.clone());
     if let Err(e) = state.pool.submit(job, reservation) {
@@ -549,7 +523,7 @@ impl Drop for CancelOnDrop {
     post,
     path = "/v1/bake",
     tag = "jobs",
-    params(BakeParams),
+    params(BakeParams, OutputParams),
     request_body(
         description = "The model; `Content-Type` names its format.",
         content(
@@ -576,11 +550,11 @@ impl Drop for CancelOnDrop {
 )]
 pub async fn bake_sync(
     State(state): State<AppState>,
-    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    uri: Uri,
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, ApiError> {
-    let (job, reservation) = new_job(&state, &headers, query, body).await?;
+    let (job, reservation) = new_job(&state, &headers, &uri, body).await?;
     let mut status = job.subscribe();
     state.pool.submit(job.clone(), reservation)?;
     let guard = CancelOnDrop {

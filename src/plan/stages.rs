@@ -1,0 +1,675 @@
+//! The stages between decode and encode, each a method of [`Bake`]: the state one bake's
+//! stages share, filled in as they run. A stage reads what earlier stages left and returns
+//! its typed report; [`Bake::run`] is the dispatch the plan's stage list drives.
+
+use std::time::Instant;
+
+use glam::{DVec3, Vec3, Vec4};
+
+use super::report::*;
+use super::{BakeError, NormalSource, Plan};
+use crate::ao::raycast::{RayJob, RayScene};
+use crate::ao::{self, Method};
+use crate::backend::{Backend, Backends, Cpu, HorizonJob, PaperJob, PcaNormals, RaycastJob};
+use crate::effects::{self, GroundJob, GroundReport};
+use crate::geometry::{sampling, spacing};
+use crate::index::{Grid, Pyramid};
+use crate::io::PointAsset;
+use crate::normals::{self, orient::orient_normals};
+use crate::options::{BakeOptions, Effect, RadiusSpec, DEFAULT_MESH_POINTS};
+use crate::options::{DEFAULT_PAPER_RADIUS_SCALE, DEFAULT_SCENE_RADIUS};
+use crate::progress::Observer;
+use crate::scene::Scene;
+
+/// The result of a bake: one entry per output point (input order for point input).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Baked {
+    pub origin: DVec3,
+    pub positions: Vec<Vec3>,
+    pub normals: Vec<Vec3>,
+    /// Final linear RGBA: the input colour (white when none) times the brightness.
+    pub colors: Vec<Vec4>,
+    /// AO in [0, 1] before `value` is applied (for `paper`, t).
+    pub ao: Vec<f32>,
+    /// The `bent_normals` effect's directions, when asked for.
+    pub bent_normals: Option<Vec<Vec3>>,
+    pub report: Report,
+}
+
+impl Baked {
+    pub fn asset<'a>(&'a self, extras: &'a serde_json::Value) -> PointAsset<'a> {
+        PointAsset {
+            origin: self.origin,
+            positions: &self.positions,
+            normals: &self.normals,
+            colors: &self.colors,
+            ao: &self.ao,
+            bent_normals: self.bent_normals.as_deref(),
+            extras,
+        }
+    }
+}
+
+/// A mesh kept for the stages that hit it (raycast's occluders, the ground's lowest point).
+struct Mesh {
+    vertices: Vec<Vec3>,
+    triangles: Vec<[u32; 3]>,
+}
+
+/// The k-nearest grid and lists of PCA normals, which the spacing reuses.
+struct Knn {
+    grid: Grid,
+    neighbours: Vec<u32>,
+    k: usize,
+}
+
+/// What the index stage builds for each estimator.
+enum Index {
+    /// A grid of cell r for the paper's 3x3x3 neighbourhoods.
+    Paper { grid: Grid, radius: f32 },
+    /// The level-of-detail pyramid for scene-scale horizons.
+    Horizon { pyramid: Pyramid, radius: f32 },
+    /// Triangles (mesh input) or splats, in a BVH.
+    Raycast { scene: RayScene, radius: f32 },
+}
+
+impl Index {
+    fn radius(&self) -> f32 {
+        match self {
+            Index::Paper { radius, .. }
+            | Index::Horizon { radius, .. }
+            | Index::Raycast { radius, .. } => *radius,
+        }
+    }
+}
+
+/// Where device work runs: given by the caller, or chosen once the point count is known.
+pub(super) enum Devices<'a> {
+    Given(&'a Backends),
+    Select,
+}
+
+/// One bake's state.
+pub(super) struct Bake<'a> {
+    opts: BakeOptions,
+    plan: Plan,
+    observer: &'a dyn Observer,
+    devices: Devices<'a>,
+    selected: Option<Backends>,
+    /// A mesh input until the sample stage turns it into points.
+    unsampled: Option<Scene>,
+    origin: DVec3,
+    positions: Vec<Vec3>,
+    given_normals: Option<Vec<Vec3>>,
+    colors: Option<Vec<Vec4>>,
+    mesh: Option<Mesh>,
+    /// Scanner positions (E57), which estimated normals are turned toward.
+    viewpoints: Option<Vec<Vec3>>,
+    normals: Vec<Vec3>,
+    knn: Option<Knn>,
+    index: Option<Index>,
+    spacing: Option<f32>,
+    ao: Vec<f32>,
+    bent_normals: Option<Vec<Vec3>>,
+    /// The `multibounce` effect's per-channel AO.
+    multibounce: Option<Vec<Vec3>>,
+}
+
+impl<'a> Bake<'a> {
+    pub(super) fn new(
+        scene: Scene,
+        opts: BakeOptions,
+        plan: Plan,
+        observer: &'a dyn Observer,
+        devices: Devices<'a>,
+    ) -> Bake<'a> {
+        let mut bake = Bake {
+            opts,
+            plan,
+            observer,
+            devices,
+            selected: None,
+            unsampled: None,
+            origin: scene.origin,
+            positions: Vec::new(),
+            given_normals: None,
+            colors: None,
+            mesh: None,
+            viewpoints: None,
+            normals: Vec::new(),
+            knn: None,
+            index: None,
+            spacing: None,
+            ao: Vec::new(),
+            bent_normals: None,
+            multibounce: None,
+        };
+        if scene.is_mesh() {
+            bake.unsampled = Some(scene);
+        } else {
+            bake.viewpoints = scene.viewpoints;
+            bake.set_points(scene.positions, scene.normals, scene.colors);
+        }
+        bake
+    }
+
+    /// Points to bake, and the normals the plan starts from: the given ones, else none yet.
+    fn set_points(
+        &mut self,
+        positions: Vec<Vec3>,
+        normals: Option<Vec<Vec3>>,
+        colors: Option<Vec<Vec4>>,
+    ) {
+        let n = positions.len();
+        self.normals = match (self.plan.normal_source, &normals) {
+            (NormalSource::Given | NormalSource::FillMissing, Some(g)) => {
+                g.iter().map(|v| v.normalize_or_zero()).collect()
+            }
+            _ => vec![Vec3::ZERO; n],
+        };
+        self.positions = positions;
+        self.given_normals = normals;
+        self.colors = colors;
+    }
+
+    /// The options, the up axis resolved.
+    pub(super) fn opts(&self) -> &BakeOptions {
+        &self.opts
+    }
+
+    /// The stages to run, in order.
+    pub(super) fn stages(&self) -> Vec<StageName> {
+        self.plan.stages.clone()
+    }
+
+    /// Points the stages after `sample` work on.
+    pub(super) fn points(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// The backends, chosen once before the first stage that may use a device, so that
+    /// opening the device (once per process) is timed as no stage.
+    pub(super) fn prepare(&mut self, stage: StageName) {
+        let uses_device = matches!(stage, StageName::Normals | StageName::Ao);
+        if uses_device && self.selected.is_none() {
+            let o = &self.opts;
+            self.selected = Some(match &self.devices {
+                Devices::Given(b) => (*b).clone(),
+                Devices::Select => Backends::select(o.device, o.method, self.points(), o.gpu),
+            });
+        }
+    }
+
+    fn backends(&self) -> Result<&Backends, BakeError> {
+        self.selected
+            .as_ref()
+            .ok_or_else(|| BakeError::Internal("no backends chosen before a device stage".into()))
+    }
+
+    fn index(&self) -> Result<&Index, BakeError> {
+        self.index
+            .as_ref()
+            .ok_or_else(|| BakeError::Internal("the plan has no index stage before it".into()))
+    }
+
+    /// Runs one stage of the plan.
+    pub(super) fn run(&mut self, stage: StageName) -> Result<Stage, BakeError> {
+        Ok(match stage {
+            StageName::Sample => Stage::Sample(self.sample()?),
+            StageName::Normals => Stage::Normals(self.normals()?),
+            StageName::Index => Stage::Index(self.build_index()?),
+            StageName::Ao => Stage::Ao(self.estimate()?),
+            StageName::Effect(Effect::BentNormals) => Stage::BentNormals(self.bent_normals()?),
+            StageName::Effect(Effect::Ground) => Stage::Ground(self.ground()?),
+            StageName::Effect(Effect::Multibounce) => Stage::Multibounce(self.multibounce()),
+            StageName::Decode | StageName::Encode => {
+                return Err(BakeError::Internal(format!("{stage} is not a bake stage")))
+            }
+        })
+    }
+
+    /// `sample`: points uniformly by area over the mesh; raycast and bent normals keep the
+    /// mesh to hit.
+    fn sample(&mut self) -> Result<SampleReport, BakeError> {
+        let scene = self
+            .unsampled
+            .take()
+            .ok_or_else(|| BakeError::Internal("sample stage without a mesh".into()))?;
+        let count = self.opts.points.unwrap_or(DEFAULT_MESH_POINTS);
+        let s = sampling::sample_mesh(&scene, count, self.opts.seed)?;
+        let report = SampleReport {
+            triangles: scene.triangles.len(),
+            points: s.positions.len(),
+        };
+        if self.opts.method == Method::Raycast || self.opts.effects.bent_normals {
+            self.mesh = Some(Mesh {
+                vertices: scene.positions,
+                triangles: scene.triangles,
+            });
+        }
+        self.set_points(s.positions, Some(s.normals), s.colors);
+        Ok(report)
+    }
+
+    /// `normals`: estimated (PCA or the paper's), then turned toward the scanner when the
+    /// input knows where it stood.
+    fn normals(&mut self) -> Result<NormalsReport, BakeError> {
+        let mut report = match self.plan.normal_source {
+            NormalSource::Paper => self.paper_normals()?,
+            source => self.pca_normals(source == NormalSource::FillMissing)?,
+        };
+        if let Some(flipped) = self.turn_toward_scanners() {
+            report.oriented = Some("toward the scanner".into());
+            report.flipped_toward_scanner = Some(flipped);
+        }
+        Ok(report)
+    }
+
+    fn paper_normals(&mut self) -> Result<NormalsReport, BakeError> {
+        let own;
+        let (grid, radius) = match &self.index {
+            Some(Index::Paper { grid, radius }) => (grid, *radius),
+            _ => {
+                // Another estimator: the paper's neighbourhood at its default.
+                let (r, _) = resolve_radius(&self.positions, &self.opts, Method::Paper, None)?;
+                own = Grid::build(&self.positions, r)?;
+                (&own, r)
+            }
+        };
+        let (sorted, fallbacks) = normals::paper::paper_normals(grid, radius);
+        scatter(grid.order(), &sorted, &mut self.normals);
+        let mut report = NormalsReport::new(NormalEstimator::Paper);
+        report.fallbacks = Some(fallbacks);
+        Ok(report)
+    }
+
+    /// PCA on the device, oriented on the CPU. `fill`: keep the non-zero given normals and
+    /// orient the estimated ones to agree with them.
+    fn pca_normals(&mut self, fill: bool) -> Result<NormalsReport, BakeError> {
+        let k = self.opts.normals_k;
+        let t0 = Instant::now();
+        let (positions, observer) = (&self.positions, self.observer);
+        let (pca, placement) = self
+            .backends()?
+            .run("PCA normals", |b| b.pca_normals(positions, k, observer))?;
+        let pca_seconds = t0.elapsed().as_secs_f64();
+        let PcaNormals {
+            grid,
+            mut normals,
+            neighbours,
+            k: slots,
+            cells,
+        } = pca;
+        let order = grid.as_ref().map(Grid::order);
+        let input_index = |j: usize| order.map_or(j, |o| o[j] as usize);
+        let fixed: Option<Vec<bool>> = fill.then(|| {
+            (0..normals.len())
+                .map(|j| self.normals[input_index(j)] != Vec3::ZERO)
+                .collect()
+        });
+        let mut report = NormalsReport::new(NormalEstimator::Pca);
+        if let Some(fixed) = &fixed {
+            for (j, &keep) in fixed.iter().enumerate() {
+                if keep {
+                    normals[j] = self.normals[input_index(j)];
+                }
+            }
+            report.estimated = Some(fixed.iter().filter(|f| !**f).count());
+        }
+        let t0 = Instant::now();
+        let work_positions = grid
+            .as_ref()
+            .map_or(positions.as_slice(), Grid::sorted_positions);
+        orient_normals(
+            work_positions,
+            &mut normals,
+            &neighbours,
+            slots,
+            fixed.as_deref(),
+        );
+        report.orient_seconds = Some(t0.elapsed().as_secs_f64());
+        match order {
+            Some(order) => scatter(order, &normals, &mut self.normals),
+            None => self.normals.copy_from_slice(&normals),
+        }
+        report.k = Some(k);
+        report.pca_seconds = Some(pca_seconds);
+        report.cells = cells;
+        report.placement = Some(placement);
+        self.knn = grid.map(|grid| Knn {
+            grid,
+            neighbours,
+            k: slots,
+        });
+        Ok(report)
+    }
+
+    /// Turns estimated normals toward the scanner that saw each point; normals the input
+    /// gave stay as they are. The number flipped, when the input has scanner positions.
+    fn turn_toward_scanners(&mut self) -> Option<usize> {
+        let vp = self
+            .viewpoints
+            .as_ref()
+            .filter(|v| v.len() == self.normals.len())?;
+        let fill = self.plan.normal_source == NormalSource::FillMissing;
+        let given = self.given_normals.as_deref();
+        let kept =
+            |i: usize| fill && given.is_some_and(|g| g.get(i).is_some_and(|n| *n != Vec3::ZERO));
+        let mut flipped = 0usize;
+        for (i, nrm) in self.normals.iter_mut().enumerate() {
+            let to_scanner = vp[i] - self.positions[i];
+            if !kept(i) && to_scanner.is_finite() && nrm.dot(to_scanner) < 0.0 {
+                *nrm = -*nrm;
+                flipped += 1;
+            }
+        }
+        Some(flipped)
+    }
+
+    /// `index`: the radius resolved, and the estimator's structure built over the points.
+    fn build_index(&mut self) -> Result<IndexReport, BakeError> {
+        let t0 = Instant::now();
+        let method = self.opts.method;
+        let (radius, spacing) =
+            resolve_radius(&self.positions, &self.opts, method, self.knn.as_ref())?;
+        // Nothing after the spacing reads the k-nearest grid and lists (k slots per point):
+        // free them before the estimator runs.
+        self.knn = None;
+        self.spacing = spacing;
+        let spacing_seconds = t0.elapsed().as_secs_f64();
+        let (index, kind) = match method {
+            Method::Paper => {
+                let grid = Grid::build(&self.positions, radius)?;
+                let cells = grid.cell_count();
+                (Index::Paper { grid, radius }, IndexKind::Grid { cells })
+            }
+            Method::Horizon => {
+                let base = spacing.unwrap_or(radius.min(1.0));
+                let pyramid = Pyramid::build(&self.positions, base, radius)?;
+                let levels = pyramid.levels.len();
+                (
+                    Index::Horizon { pyramid, radius },
+                    IndexKind::Pyramid { levels },
+                )
+            }
+            Method::Raycast => {
+                let scene = match &self.mesh {
+                    Some(m) => RayScene::triangles(&m.vertices, &m.triangles)?,
+                    None => RayScene::own_splats(&self.positions, &self.normals)?,
+                };
+                let kind = IndexKind::Bvh {
+                    occluders: if scene.is_mesh() {
+                        Occluders::Triangles
+                    } else {
+                        Occluders::Splats
+                    },
+                    primitives: scene.len(),
+                    bvh_nodes: scene.nodes(),
+                };
+                (Index::Raycast { scene, radius }, kind)
+            }
+        };
+        self.index = Some(index);
+        Ok(IndexReport {
+            radius,
+            spacing,
+            spacing_seconds,
+            kind,
+        })
+    }
+
+    /// `ao`: the estimator, on the job's device.
+    fn estimate(&mut self) -> Result<AoReport, BakeError> {
+        let (opts, observer) = (&self.opts, self.observer);
+        let (positions, normals) = (&self.positions, &self.normals);
+        let backends = self.backends()?;
+        let (ao, report) = match self.index()? {
+            Index::Paper { grid, radius } => {
+                let job = PaperJob {
+                    grid,
+                    normals,
+                    radius: *radius,
+                    params: &opts.paper,
+                };
+                let (r, placement) =
+                    backends.run("the paper estimator", |b| b.paper_ao(&job, observer))?;
+                let mut report = AoReport::at(placement);
+                report.open_points = Some(r.theta.iter().filter(|t| t.is_none()).count());
+                if let Some((lo, hi)) = r.range {
+                    report.angle_min = Some(lo);
+                    report.angle_max = Some(hi);
+                }
+                (r.t, report)
+            }
+            Index::Horizon { pyramid, radius } => {
+                let job = HorizonJob {
+                    pyramid,
+                    positions,
+                    normals,
+                    radius: *radius,
+                    sectors: opts.sectors,
+                    bent_normals: false,
+                };
+                let (r, placement) =
+                    backends.run("the horizon estimator", |b| b.horizon_ao(&job, observer))?;
+                (r.ao, AoReport::at(placement))
+            }
+            Index::Raycast { scene, radius } => {
+                let job = self.ray_job(scene, *radius, false);
+                let (r, placement) =
+                    backends.run("the raycast estimator", |b| b.raycast_ao(&job, observer))?;
+                let mut report = AoReport::at(placement);
+                report.rays_total = Some(opts.rays * positions.len());
+                (r.ao, report)
+            }
+        };
+        self.ao = ao;
+        Ok(report)
+    }
+
+    fn ray_job<'s>(
+        &'s self,
+        scene: &'s RayScene,
+        radius: f32,
+        bent_normals: bool,
+    ) -> RaycastJob<'s> {
+        RaycastJob {
+            scene,
+            rays: RayJob {
+                points: &self.positions,
+                normals: &self.normals,
+                radius,
+                rays: self.opts.rays,
+                seed: self.opts.seed,
+            },
+            bent_normals,
+        }
+    }
+
+    /// `bent_normals`: the estimator's mean open direction, from a second pass on the CPU
+    /// that tracks directions; the paper's method has none, so its bent normals come from a
+    /// horizon pass over the same neighbourhood radius.
+    fn bent_normals(&mut self) -> Result<BentNormalsReport, BakeError> {
+        let mut report = BentNormalsReport {
+            from: None,
+            rays_total: None,
+        };
+        let bent = match self.index()? {
+            Index::Paper { grid, radius } => {
+                report.from = Some(Method::Horizon);
+                let pyramid = Pyramid::build(&self.positions, grid.cell_size() / 4.0, *radius)?;
+                Cpu.horizon_ao(&self.bent_horizon_job(&pyramid, *radius), self.observer)?
+                    .output
+                    .bent_normals
+            }
+            Index::Horizon { pyramid, radius } => {
+                Cpu.horizon_ao(&self.bent_horizon_job(pyramid, *radius), self.observer)?
+                    .output
+                    .bent_normals
+            }
+            Index::Raycast { scene, radius } => {
+                report.rays_total = Some(self.opts.rays * self.positions.len());
+                let job = self.ray_job(scene, *radius, true);
+                Cpu.raycast_ao(&job, self.observer)?.output.bent_normals
+            }
+        };
+        self.bent_normals =
+            Some(bent.ok_or_else(|| BakeError::Internal("the pass gave no bent normals".into()))?);
+        Ok(report)
+    }
+
+    fn bent_horizon_job<'s>(&'s self, pyramid: &'s Pyramid, radius: f32) -> HorizonJob<'s> {
+        HorizonJob {
+            pyramid,
+            positions: &self.positions,
+            normals: &self.normals,
+            radius,
+            sectors: self.opts.sectors,
+            bent_normals: true,
+        }
+    }
+
+    /// `ground`: a virtual floor at the lowest point occludes like geometry.
+    fn ground(&mut self) -> Result<GroundReport, BakeError> {
+        let mut ao = std::mem::take(&mut self.ao);
+        let index = self.index()?;
+        let job = GroundJob {
+            positions: &self.positions,
+            normals: &self.normals,
+            floor_points: self.mesh.as_ref().map_or(&self.positions, |m| &m.vertices),
+            up: self.opts.up.unwrap_or_default(),
+            radius: index.radius(),
+            rays: match index {
+                Index::Raycast { scene, .. } => Some(scene),
+                _ => None,
+            },
+            rays_per_point: self.opts.rays,
+            seed: self.opts.seed,
+        };
+        let report = effects::ground(&job, &mut ao, self.observer);
+        self.ao = ao;
+        Ok(report?)
+    }
+
+    /// `multibounce`: the AO brightened per channel by the input colours' albedo.
+    fn multibounce(&mut self) -> MultibounceReport {
+        self.multibounce = Some(effects::multibounce_all(&self.ao, self.colors.as_deref()));
+        MultibounceReport {
+            has_colours: self.colors.is_some(),
+        }
+    }
+
+    /// The radius the bake ran with and the spacing it measured, for the report's params.
+    pub(super) fn resolved(&self) -> Option<(f32, Option<f32>)> {
+        self.index.as_ref().map(|i| (i.radius(), self.spacing))
+    }
+
+    /// The output: brightness `1 - value (1 - AO)` (per channel after multibounce) times the
+    /// input colour, and every normal of unit length.
+    pub(super) fn finish(self, report: Report) -> Baked {
+        let value = self.opts.value;
+        let colors = self
+            .ao
+            .iter()
+            .enumerate()
+            .map(|(i, &a)| {
+                let base = self.colors.as_ref().map_or(Vec4::ONE, |c| c[i]);
+                match &self.multibounce {
+                    Some(per_channel) => {
+                        let b = per_channel[i].map(|x| ao::brightness(x, value));
+                        Vec4::new(base.x * b.x, base.y * b.y, base.z * b.z, 1.0)
+                    }
+                    None => {
+                        let b = ao::brightness(a, value);
+                        Vec4::new(base.x * b, base.y * b, base.z * b, 1.0)
+                    }
+                }
+            })
+            .collect();
+        // Normals a stage could not orient or a file left at zero never reach the output.
+        let normals = self
+            .normals
+            .into_iter()
+            .map(|n| n.normalize_or(Vec3::Z))
+            .collect();
+        Baked {
+            origin: self.origin,
+            positions: self.positions,
+            normals,
+            colors,
+            ao: self.ao,
+            bent_normals: self.bent_normals,
+            report,
+        }
+    }
+}
+
+impl AoReport {
+    fn at(placement: crate::backend::Placement) -> AoReport {
+        AoReport {
+            placement,
+            open_points: None,
+            angle_min: None,
+            angle_max: None,
+            rays_total: None,
+        }
+    }
+}
+
+fn scatter(order: &[u32], sorted: &[Vec3], out: &mut [Vec3]) {
+    for (j, &i) in order.iter().enumerate() {
+        out[i as usize] = sorted[j];
+    }
+}
+
+/// The radius of `method` in world units, and the median spacing when it was measured.
+///
+/// Defaults (SPEC section 6) never depend on the unit of length: the paper's method is a
+/// neighbourhood method, `DEFAULT_PAPER_RADIUS_SCALE` spacings; horizon and raycast see
+/// occluders at scene scale, `DEFAULT_SCENE_RADIUS` times the bounding-box diagonal.
+fn resolve_radius(
+    positions: &[Vec3],
+    opts: &BakeOptions,
+    method: Method,
+    knn: Option<&Knn>,
+) -> Result<(f32, Option<f32>), BakeError> {
+    // Horizon needs the spacing for its finest level whatever the radius; otherwise only a
+    // radius given in spacings (or the paper's default) does.
+    let needs_spacing = matches!(
+        (opts.radius, method),
+        (_, Method::Horizon) | (Some(RadiusSpec::Scale(_)), _) | (None, Method::Paper)
+    );
+    let spacing = if needs_spacing {
+        match knn {
+            Some(knn) => spacing::median_spacing_from_lists(
+                positions,
+                &knn.grid,
+                spacing::KnnLists {
+                    neighbours: &knn.neighbours,
+                    k: knn.k,
+                },
+            ),
+            None => spacing::median_spacing(positions, &spacing::knn_grid(positions, 8)?),
+        }
+    } else {
+        None
+    };
+    // All points coincide: any radius gives the same (empty) neighbourhoods; use one that the
+    // grid accepts.
+    let unit = spacing.unwrap_or_else(|| {
+        let scale = positions
+            .first()
+            .map_or(1.0, |p| p.abs().max_element())
+            .max(1.0);
+        scale * 1e-3
+    });
+    let diag = crate::geometry::diagonal(positions);
+    let radius = match (opts.radius, method) {
+        (Some(RadiusSpec::Absolute(r)), _) => r,
+        (Some(RadiusSpec::Scale(s)), _) => s * unit,
+        (None, Method::Paper) => DEFAULT_PAPER_RADIUS_SCALE * unit,
+        (None, _) if diag > 0.0 => DEFAULT_SCENE_RADIUS * diag,
+        (None, _) => unit,
+    };
+    Ok((radius, spacing))
+}
