@@ -2,8 +2,8 @@
 //!
 //! See README.md for use and SPEC (shared/SPEC.md in the project) for the contract.
 
-pub mod accuracy;
 pub mod ao;
+pub mod bench;
 pub mod effects;
 pub mod geometry;
 pub mod gpu;

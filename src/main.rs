@@ -2,11 +2,10 @@
 //! the only place that uses `anyhow`.
 
 use std::io::IsTerminal;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Instant;
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -374,31 +373,7 @@ fn main() -> ExitCode {
         Command::Serve(args) => run_serve(args),
         Command::Bake(args) => run_bake(*args),
         Command::DecodeChild(args) => return aobake::sandbox::child::run(args),
-        Command::Bench(BenchCommand::PaperTable {
-            model,
-            sizes,
-            runs,
-            device,
-        }) => bench_paper_table(&model, &sizes, runs, device),
-        Command::Bench(BenchCommand::Rays {
-            model,
-            points,
-            rays,
-            radius,
-            runs,
-        }) => bench_rays(&model, points, rays, &radius, runs),
-        Command::Bench(BenchCommand::Normals {
-            model,
-            sizes,
-            runs,
-            k,
-        }) => bench_normals(&model, &sizes, runs, k),
-        Command::Bench(BenchCommand::Accuracy {
-            out,
-            models,
-            points,
-            seed,
-        }) => bench_accuracy(&out, &models, points, seed),
+        Command::Bench(command) => run_bench(command),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -578,250 +553,86 @@ fn run_bake(args: BakeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn bench_paper_table(
-    model: &Path,
-    sizes: &[usize],
-    runs: usize,
-    device: DeviceArg,
-) -> anyhow::Result<()> {
-    use aobake::geometry::sampling::sample_mesh;
-    let scene = aobake::io::read_path(model)?;
-    if !scene.is_mesh() {
-        bail!(
-            "{}: the paper table samples a mesh; this model has no triangles",
-            model.display()
-        );
-    }
-    let dir = std::env::temp_dir().join(format!("aobake-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir)?;
-    let threads = rayon::current_num_threads();
-    println!("aobake bench paper-table: {} sampled, point clouds without normals, {threads} threads, median of {runs} runs", model.display());
-    println!();
-    println!("| points | device | normals (ms) | ao (ms) | whole bake (ms) | decode (ms) | index (ms) | encode (ms) |");
-    println!("|---:|---|---:|---:|---:|---:|---:|---:|");
-    for &n in sizes {
-        let samples = sample_mesh(&scene, n, 1)?;
-        let input = dir.join(format!("points-{n}.ply"));
-        let output = dir.join(format!("points-{n}.glb"));
-        std::fs::write(
-            &input,
-            aobake::io::ply_out::write_points(scene.origin, &samples.positions, None),
-        )?;
-        let mut opts = BakeOptions {
-            method: aobake::ao::Method::Paper,
-            ..Default::default()
-        };
-        opts.set("device", &device.to_possible_value_name())?;
-        let mut rows: Vec<[f64; 6]> = Vec::new();
-        let mut used = String::new();
-        for _ in 0..runs.max(1) {
-            let start = Instant::now();
-            let report = plan::bake_file(&input, &output, &opts, &Decoding::in_process(), &Silent)?;
-            let whole = start.elapsed().as_secs_f64();
-            used = report.device.clone();
-            let s = |name| report.seconds(name).unwrap_or(0.0);
-            rows.push([
-                s("normals"),
-                s("ao"),
-                whole,
-                s("decode"),
-                s("index"),
-                s("encode"),
-            ]);
-        }
-        let median = |c: usize| {
-            let mut v: Vec<f64> = rows.iter().map(|r| r[c]).collect();
-            v.sort_by(f64::total_cmp);
-            v[v.len() / 2] * 1e3
-        };
-        println!(
-            "| {n} | {used} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
-            median(0),
-            median(1),
-            median(2),
-            median(3),
-            median(4),
-            median(5)
-        );
-    }
-    let _ = std::fs::remove_dir_all(&dir);
-    Ok(())
-}
-
-fn bench_normals(model: &Path, sizes: &[usize], runs: usize, k: usize) -> anyhow::Result<()> {
-    use aobake::geometry::{sampling::sample_mesh, spacing};
-    let scene = aobake::io::read_path(model)?;
-    if !scene.is_mesh() {
-        bail!("{}: the normals bench samples a mesh", model.display());
-    }
-    if !(3..=64).contains(&k) {
-        bail!("k must be in 3..=64, got {k}");
-    }
-    let ctx = match aobake::gpu::GpuContext::shared() {
-        Ok(ctx) => Some(ctx),
-        Err(e) => {
-            eprintln!("aobake: {e}: GPU columns left empty");
-            None
-        }
+/// Builds the bench's params from its arguments and runs it from the library, the table on
+/// stdout and notes on stderr.
+fn run_bench(command: BenchCommand) -> anyhow::Result<()> {
+    use aobake::bench;
+    let (mut stdout, mut stderr) = (std::io::stdout().lock(), std::io::stderr());
+    let out = bench::Writers {
+        table: &mut stdout,
+        notes: &mut stderr,
     };
-    let device = ctx.as_ref().map_or("none".to_string(), |c| c.describe());
-    println!(
-        "aobake bench normals: {} sampled, k = {k}, {} threads, median of {runs} runs; GPU: {device}",
-        model.display(),
-        rayon::current_num_threads()
-    );
-    println!();
-    println!(
-        "| points | grid cpu (ms) | grid gpu (ms) | pca normals cpu (ms) | pca normals gpu (ms) | orientation cpu (ms) |"
-    );
-    println!("|---:|---:|---:|---:|---:|---:|");
-    let median = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v.get(v.len() / 2).map_or(f64::NAN, |s| s * 1e3)
-    };
-    for &n in sizes {
-        let points = sample_mesh(&scene, n, 1)?.positions;
-        let cell = spacing::knn_cell_guess(&points).unwrap_or(1.0);
-        let (mut grid_cpu, mut grid_gpu, mut pca_cpu, mut pca_gpu, mut orient_cpu) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for _ in 0..runs.max(1) {
-            let t = Instant::now();
-            let grid = aobake::index::Grid::build(&points, cell)?;
-            grid_cpu.push(t.elapsed().as_secs_f64());
-            drop(grid);
-            let t = Instant::now();
-            let grid = spacing::knn_grid(&points, k)?;
-            let mut pca = aobake::normals::pca::pca_normals(&grid, k);
-            pca_cpu.push(t.elapsed().as_secs_f64());
-            // The orientation (a serial minimum spanning tree) after the CPU's PCA, as a bake
-            // runs it after either device's.
-            let t = Instant::now();
-            aobake::normals::orient::orient_normals(
-                grid.sorted_positions(),
-                &mut pca.normals,
-                &pca.neighbours,
-                pca.k,
-                None,
-            );
-            orient_cpu.push(t.elapsed().as_secs_f64());
-            drop(pca);
-            if let Some(ctx) = &ctx {
-                let t = Instant::now();
-                let (_, stats) = aobake::gpu::grid::build_and_wait(ctx, &points, cell)?;
-                grid_gpu.push(t.elapsed().as_secs_f64());
-                tracing::debug!(?stats, "GPU grid build");
-                let t = Instant::now();
-                aobake::gpu::normals::pca_normals(ctx, &points, k, &Silent)?;
-                pca_gpu.push(t.elapsed().as_secs_f64());
-            }
+    match command {
+        BenchCommand::PaperTable {
+            model,
+            sizes,
+            runs,
+            device,
+        } => {
+            let device = match device {
+                DeviceArg::Auto => aobake::options::DeviceChoice::Auto,
+                DeviceArg::Cpu => aobake::options::DeviceChoice::Cpu,
+                DeviceArg::Gpu => aobake::options::DeviceChoice::Gpu,
+            };
+            let params = bench::paper_table::PaperTableParams {
+                model,
+                sizes,
+                runs,
+                device,
+            };
+            bench::paper_table::run(&params, out)?;
         }
-        println!(
-            "| {n} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
-            median(grid_cpu),
-            median(grid_gpu),
-            median(pca_cpu),
-            median(pca_gpu),
-            median(orient_cpu)
-        );
-    }
-    Ok(())
-}
-
-fn bench_accuracy(out: &Path, models: &[PathBuf], points: usize, seed: u64) -> anyhow::Result<()> {
-    let mut meshes = Vec::new();
-    for path in models {
-        if !path.exists() {
-            eprintln!("aobake: skipping {} (not found)", path.display());
-            continue;
-        }
-        let scene = aobake::io::read_path(path)?;
-        if !scene.is_mesh() {
-            bail!("{}: the accuracy bench needs a mesh", path.display());
-        }
-        let name = path
-            .file_stem()
-            .map_or("model".into(), |s| s.to_string_lossy().into_owned());
-        meshes.push((name, scene));
-    }
-    let md = aobake::accuracy::bench(out, &meshes, points, seed, &machine())?;
-    print!("{md}");
-    Ok(())
-}
-
-/// The CPU model and thread count, for benchmark reports.
-fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("model name"))
-                .and_then(|l| l.split(':').nth(1))
-                .map(|m| m.trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown CPU".into());
-    format!(
-        "{cpu}, {} threads, no GPU used",
-        rayon::current_num_threads()
-    )
-}
-
-fn bench_rays(
-    model: &Path,
-    points: usize,
-    rays: usize,
-    radius: &str,
-    runs: usize,
-) -> anyhow::Result<()> {
-    use aobake::ao::raycast::{raycast_ao, RayScene};
-    let scene = aobake::io::read_path(model)?;
-    if !scene.is_mesh() {
-        bail!("{}: the ray bench needs a mesh", model.display());
-    }
-    let samples = aobake::geometry::sampling::sample_mesh(&scene, points, 1)?;
-    let diag = aobake::geometry::diagonal(&scene.positions);
-    let r = if radius == "inf" {
-        f32::INFINITY
-    } else {
-        radius
-            .parse::<f32>()
-            .with_context(|| format!("--radius: {radius:?} is not a number"))?
-            * diag
-    };
-    let build = Instant::now();
-    let rs = RayScene::triangles(&scene.positions, &scene.triangles)?;
-    let build_s = build.elapsed().as_secs_f64();
-    let mut best = f64::INFINITY;
-    let mut mean_ao = 0.0;
-    for _ in 0..runs.max(1) {
-        let start = Instant::now();
-        let out = raycast_ao(
-            &rs,
-            &samples.positions,
-            &samples.normals,
-            r,
+        BenchCommand::Rays {
+            model,
+            points,
             rays,
-            1,
-            false,
-            &Silent,
-        )?;
-        best = best.min(start.elapsed().as_secs_f64());
-        mean_ao = out.ao.iter().map(|a| *a as f64).sum::<f64>() / out.ao.len() as f64;
+            radius,
+            runs,
+        } => {
+            let radius = if radius == "inf" {
+                f32::INFINITY
+            } else {
+                radius
+                    .parse::<f32>()
+                    .with_context(|| format!("--radius: {radius:?} is not a number"))?
+            };
+            let params = bench::rays::RaysParams {
+                model,
+                points,
+                rays,
+                radius,
+                runs,
+            };
+            bench::rays::run(&params, out)?;
+        }
+        BenchCommand::Normals {
+            model,
+            sizes,
+            runs,
+            k,
+        } => {
+            let params = bench::normals::NormalsParams {
+                model,
+                sizes,
+                runs,
+                k,
+            };
+            bench::normals::run(&params, out)?;
+        }
+        BenchCommand::Accuracy {
+            out: dir,
+            models,
+            points,
+            seed,
+        } => {
+            let params = bench::accuracy::AccuracyParams {
+                out: dir,
+                models,
+                points,
+                seed,
+            };
+            bench::accuracy::run(&params, out)?;
+        }
     }
-    let total = (points * rays) as f64;
-    println!(
-        "{}",
-        serde_json::json!({
-            "model": model.display().to_string(),
-            "triangles": scene.triangles.len(),
-            "points": points,
-            "rays_per_point": rays,
-            "radius": if r.is_finite() { serde_json::json!(r) } else { serde_json::json!("inf") },
-            "bvh_build_seconds": build_s,
-            "seconds": best,
-            "rays_per_second": total / best,
-            "mean_ao": mean_ao,
-            "threads": rayon::current_num_threads(),
-        })
-    );
     Ok(())
 }

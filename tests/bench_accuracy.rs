@@ -4,7 +4,7 @@
 
 mod common;
 
-use aobake::accuracy::{self, Setting};
+use aobake::bench::accuracy::{self, Setting};
 use common::scenes;
 
 #[test]

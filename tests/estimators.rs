@@ -1,8 +1,8 @@
 //! Horizon and raycast against the closed forms of SPEC section 2, the BVH against every
 //! triangle, and the hard cases of ray geometry.
 
-use aobake::accuracy::{run_setting, Errors, Setting};
 use aobake::ao::raycast::{raycast_ao, RayScene};
+use aobake::bench::accuracy::{run_setting, Errors, Setting};
 use aobake::geometry::closed_form::{self, ClosedFormScene};
 use aobake::progress::Silent;
 use glam::Vec3;

@@ -5,6 +5,7 @@
 //! estimators and not the normal estimation. The reference is the closed form where there is
 //! one, else raycast against the mesh with [`REFERENCE_RAYS`] rays.
 
+use std::path::PathBuf;
 use std::time::Instant;
 
 use glam::Vec3;
@@ -14,6 +15,8 @@ use crate::geometry::spacing;
 use crate::index::{Grid, Pyramid};
 use crate::plan::BakeError;
 use crate::progress::Silent;
+
+use super::{machine, read_mesh, BenchError, Writers};
 
 /// Rays of the reference where no closed form exists.
 pub const REFERENCE_RAYS: usize = 4096;
@@ -395,7 +398,7 @@ pub fn markdown(rows: &[Row], settings: &[Setting], cases: &[Case], machine: &st
 /// The plot: mean MAE against time per million points, log axes, the Pareto front joined.
 pub fn plot(rows: &[Row], settings: &[Setting], path: &std::path::Path) -> Result<(), BakeError> {
     use plotters::prelude::*;
-    static FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSansMono.ttf");
+    static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSansMono.ttf");
     let err = |e: &dyn std::fmt::Display| BakeError::BadOption(format!("plot: {e}"));
     // Registering twice (a second bench in one process) is harmless.
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
@@ -490,4 +493,36 @@ pub fn bench(
     crate::io::write_atomic(&out.join("accuracy.md"), md.as_bytes())?;
     plot(&rows, &settings, &out.join("accuracy.png"))?;
     Ok(md)
+}
+
+/// What to measure.
+#[derive(Debug, Clone)]
+pub struct AccuracyParams {
+    /// Folder for `accuracy.md` and `accuracy.png`.
+    pub out: PathBuf,
+    /// Meshes to sample; a missing file is skipped with a note.
+    pub models: Vec<PathBuf>,
+    /// Points per case.
+    pub points: usize,
+    pub seed: u64,
+}
+
+/// Reads the models and runs [`bench`]; writes its Markdown to `out.table`, and a note for each
+/// model skipped to `out.notes`.
+pub fn run(params: &AccuracyParams, out: Writers<'_>) -> Result<(), BenchError> {
+    let mut meshes = Vec::new();
+    for path in &params.models {
+        if !path.exists() {
+            writeln!(out.notes, "aobake: skipping {} (not found)", path.display())?;
+            continue;
+        }
+        let scene = read_mesh(path, "the accuracy bench needs a mesh")?;
+        let name = path
+            .file_stem()
+            .map_or("model".into(), |s| s.to_string_lossy().into_owned());
+        meshes.push((name, scene));
+    }
+    let md = bench(&params.out, &meshes, params.points, params.seed, &machine())?;
+    write!(out.table, "{md}")?;
+    Ok(())
 }
