@@ -507,7 +507,7 @@ pub struct AccuracyParams {
     pub seed: u64,
 }
 
-/// Reads the models and runs [`bench`]; writes its Markdown to `out.table`, and a note for each
+/// Reads the models and runs [`bench()`]; writes its Markdown to `out.table`, and a note for each
 /// model skipped to `out.notes`.
 pub fn run(params: &AccuracyParams, out: Writers<'_>) -> Result<(), BenchError> {
     let mut meshes = Vec::new();

@@ -2,7 +2,7 @@
 //! ply-rs-bw.
 //!
 //! ply-rs-bw parses the header, and its `Parser<E>` reads the records into our own element types
-//! ([`generic::Vertex`], [`generic::Face`], [`generic::Skip`] for everything else) rather than its
+//! (`generic::Vertex`, `generic::Face`, `generic::Skip` for everything else) rather than its
 //! map of named properties, one record at a time, so nothing but our output is held in memory.
 //! Only the properties we use are kept: vertex `x y z` (any scalar type), `nx ny nz`,
 //! `red green blue [alpha]`, and the face list `vertex_indices` (or `vertex_index`, of any type);
@@ -10,11 +10,11 @@
 //!
 //! Around the crate:
 //! - Before any record is read, every declared count is checked against the bytes present
-//!   ([`header::check_counts`]), so a header claiming 10^12 vertices fails at once instead of
+//!   (`header::check_counts`), so a header claiming 10^12 vertices fails at once instead of
 //!   looping or allocating (ply-rs-bw only caps what it preallocates).
 //! - ply-rs-bw keeps elements and properties in maps by name, so a second element or property of
 //!   the same name would silently replace the first and shift every later value: such headers
-//!   are rejected ([`header::check_unique_names`]).
+//!   are rejected (`header::check_unique_names`).
 //! - Binary files take two fast paths: vertex elements whose properties all have a fixed size
 //!   (the usual case) are decoded as fixed-stride records, and face elements whose only list is
 //!   the index list are walked directly over the bytes (a 300k-point scan decodes in a few ms
