@@ -34,6 +34,9 @@ struct GridParams {
     _pad: u32,
 }
 
+// cell_hash (shared with shaders/normals.wgsl), invocation_index: shaders/common.wgsl,
+// composed in front of this file.
+
 const WORKGROUP: u32 = 256u;
 // Elements of one scan level each invocation sums serially, and per workgroup.
 const SCAN_PER_INVOCATION: u32 = 16u;
@@ -60,18 +63,7 @@ const SCAN_BLOCK: u32 = 4096u;
 var<workgroup> partial: array<u32, 256>;
 
 fn linear_index(wg: vec3<u32>, local: u32) -> u32 {
-    return (wg.y * params.groups_x + wg.x) * WORKGROUP + local;
-}
-
-// Must equal cell_hash of shaders/normals.wgsl: the kernels there look cells up with it.
-fn cell_hash(c: vec3<u32>) -> u32 {
-    var h = (c.x * 0x9E3779B1u) ^ (c.y * 0x85EBCA77u) ^ (c.z * 0xC2B2AE3Du);
-    h = h ^ (h >> 16u);
-    h = h * 0x7FEB352Du;
-    h = h ^ (h >> 15u);
-    h = h * 0x846CA68Bu;
-    h = h ^ (h >> 16u);
-    return h;
+    return invocation_index(wg, local, params.groups_x, WORKGROUP);
 }
 
 // The CPU's cell_coords: floor((p - min) * inv_cell), clamped into the grid. The same two

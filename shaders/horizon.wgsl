@@ -28,9 +28,7 @@ struct HorizonPoint {
     t2: vec4<f32>,
 }
 
-struct CellRuns {
-    runs: array<vec2<u32>, 9>,
-}
+// CellRuns, invocation_index: shaders/common.wgsl, composed in front of this file.
 
 const WORKGROUP: u32 = 64u;
 // src/ao/horizon.rs MAX_SECTORS.
@@ -75,7 +73,7 @@ fn horizon(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(local_invocation_index) local: u32,
 ) {
-    let i = (wg.y * params.groups_x + wg.x) * WORKGROUP + local;
+    let i = invocation_index(wg, local, params.groups_x, WORKGROUP);
     if (i >= params.points) {
         return;
     }

@@ -38,6 +38,9 @@ struct NormalsParams {
     _pad: u32,
 }
 
+// cell_hash (the one shaders/grid.wgsl filled the table with), invocation_index:
+// shaders/common.wgsl, composed in front of this file.
+
 const WORKGROUP: u32 = 64u;
 // normals_k is at most 64 (src/plan.rs validate).
 const MAX_SLOTS: u32 = 63u;
@@ -69,17 +72,6 @@ var<private> best_d2: array<f32, 64>;
 var<private> best_id: array<u32, 64>;
 var<private> best_at: array<u32, 64>;
 var<private> found: u32;
-
-// Must equal cell_hash of shaders/grid.wgsl.
-fn cell_hash(c: vec3<u32>) -> u32 {
-    var h = (c.x * 0x9E3779B1u) ^ (c.y * 0x85EBCA77u) ^ (c.z * 0xC2B2AE3Du);
-    h = h ^ (h >> 16u);
-    h = h * 0x7FEB352Du;
-    h = h ^ (h >> 15u);
-    h = h * 0x846CA68Bu;
-    h = h ^ (h >> 16u);
-    return h;
-}
 
 fn position(j: u32) -> vec3<f32> {
     return bitcast<vec3<f32>>(sorted[j].xyz);
@@ -276,7 +268,7 @@ fn pca_normals(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(local_invocation_index) local: u32,
 ) {
-    let t = (wg.y * params.groups_x + wg.x) * WORKGROUP + local;
+    let t = invocation_index(wg, local, params.groups_x, WORKGROUP);
     if (t >= params.count) {
         return;
     }

@@ -31,9 +31,7 @@ struct Point {
     cell: u32,
 }
 
-struct CellRuns {
-    runs: array<vec2<u32>, 9>,
-}
+// CellRuns, invocation_index: shaders/common.wgsl, composed in front of this file.
 
 const WORKGROUP: u32 = 64u;
 // src/ao/paper.rs MAX_K_SMALLEST.
@@ -48,7 +46,7 @@ const MAX_K: u32 = 16u;
 // The own point of this invocation, or the point count when there is none (the dispatch is
 // rounded up to whole workgroups and to a 2-D grid).
 fn own_index(wg: vec3<u32>, local: u32) -> u32 {
-    return (wg.y * params.groups_x + wg.x) * WORKGROUP + local;
+    return invocation_index(wg, local, params.groups_x, WORKGROUP);
 }
 
 // k = 1: the largest squared cosine, branch-free in the loop like the CPU's.

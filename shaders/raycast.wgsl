@@ -46,6 +46,8 @@ struct RayPoint {
     t2: vec4<f32>,
 }
 
+// invocation_index: shaders/common.wgsl, composed in front of this file.
+
 const WORKGROUP: u32 = 64u;
 // src/index/bvh.rs MAX_DEPTH + 4.
 const STACK: u32 = 64u;
@@ -162,7 +164,7 @@ fn raycast(
     @builtin(workgroup_id) wg: vec3<u32>,
     @builtin(local_invocation_index) local: u32,
 ) {
-    let i = (wg.y * params.groups_x + wg.x) * WORKGROUP + local;
+    let i = invocation_index(wg, local, params.groups_x, WORKGROUP);
     if (i >= params.points) {
         return;
     }

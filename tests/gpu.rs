@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use aobake::ao::paper::{self, PaperAo, PaperParams};
 use aobake::ao::Method;
 use aobake::geometry::{sampling, spacing};
-use aobake::gpu::{self, GpuContext, GpuError};
+use aobake::gpu::{self, GpuContext, GpuError, Kernel};
 use aobake::index::Grid;
 use aobake::options::DeviceChoice;
 use aobake::plan::{bake, BakeOptions, Baked};
@@ -25,35 +25,75 @@ fn bunny_path() -> PathBuf {
     repo_path("assets/bunny.ply")
 }
 
-fn shaders() -> Vec<PathBuf> {
-    let dir = repo_path("shaders");
-    let mut out: Vec<PathBuf> = std::fs::read_dir(&dir)
+/// Every file in shaders/.
+fn shader_files() -> Vec<String> {
+    let mut out: Vec<String> = std::fs::read_dir(repo_path("shaders"))
         .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "wgsl"))
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|name| name.ends_with(".wgsl"))
         .collect();
     out.sort();
     out
 }
 
-fn parse(path: &std::path::Path) -> naga::Module {
-    let src = std::fs::read_to_string(path).unwrap();
-    naga::front::wgsl::parse_str(&src)
-        .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)))
+/// The WGSL `kernel`'s driver compiles (shaders/common.wgsl, then its own file), parsed.
+fn parse(kernel: Kernel) -> naga::Module {
+    let src = gpu::shader_source(kernel);
+    naga::front::wgsl::parse_str(src)
+        .unwrap_or_else(|e| panic!("{}: {}", kernel.file(), e.emit_to_string(src)))
+}
+
+fn validate(label: &str, module: &naga::Module) {
+    naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::default(),
+    )
+    .validate(module)
+    .unwrap_or_else(|e| panic!("{label}: {e:?}"));
 }
 
 #[test]
 fn every_shader_passes_naga_validation() {
-    let files = shaders();
-    assert!(!files.is_empty(), "no shaders/*.wgsl");
-    for path in files {
-        let module = parse(&path);
-        naga::valid::Validator::new(
-            naga::valid::ValidationFlags::all(),
-            naga::valid::Capabilities::default(),
-        )
-        .validate(&module)
-        .unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
+    // Exactly the sources the drivers compile, each with every entry point they dispatch.
+    for kernel in Kernel::ALL {
+        let module = parse(kernel);
+        validate(kernel.file(), &module);
+        for entry in kernel.entry_points() {
+            assert!(
+                module.entry_points.iter().any(|e| e.name == *entry),
+                "{}: no entry point {entry}",
+                kernel.file()
+            );
+        }
+    }
+    // The shared file alone (it reads no binding), and no file in shaders/ that no kernel uses.
+    let common = std::fs::read_to_string(repo_path("shaders/common.wgsl")).unwrap();
+    let module = naga::front::wgsl::parse_str(&common)
+        .unwrap_or_else(|e| panic!("common.wgsl: {}", e.emit_to_string(&common)));
+    validate("common.wgsl", &module);
+    let mut used: Vec<String> = Kernel::ALL.iter().map(|k| k.file().to_string()).collect();
+    used.push("common.wgsl".into());
+    used.sort();
+    assert_eq!(shader_files(), used, "shaders/ against gpu::Kernel::ALL");
+}
+
+#[test]
+fn shared_wgsl_is_written_once() {
+    // cell_hash (the grid kernel fills its table with it, the normals kernel looks cells up
+    // with it) and the others of common.wgsl live there alone, and reach each kernel once.
+    let common = std::fs::read_to_string(repo_path("shaders/common.wgsl")).unwrap();
+    for shared in ["fn cell_hash(", "fn invocation_index(", "struct CellRuns "] {
+        assert!(common.contains(shared), "common.wgsl: {shared}");
+        for kernel in Kernel::ALL {
+            let own =
+                std::fs::read_to_string(repo_path(&format!("shaders/{}", kernel.file()))).unwrap();
+            assert!(
+                !own.contains(shared),
+                "{} defines {shared} again",
+                kernel.file()
+            );
+            assert_eq!(gpu::shader_source(kernel).matches(shared).count(), 1);
+        }
     }
 }
 
@@ -70,7 +110,7 @@ fn struct_size(module: &naga::Module, file: &str, name: &str) -> usize {
 #[test]
 fn wgsl_structs_have_the_sizes_of_the_rust_ones() {
     use aobake::gpu::gpu_data;
-    let paper = parse(&repo_path("shaders/paper.wgsl"));
+    let paper = parse(Kernel::Paper);
     let size = |name: &str| struct_size(&paper, "paper.wgsl", name);
     assert_eq!(
         size("PaperParams"),
@@ -83,7 +123,7 @@ fn wgsl_structs_have_the_sizes_of_the_rust_ones() {
         size_of::<gpu_data::CellRuns>(),
         "CellRuns"
     );
-    let raycast = parse(&repo_path("shaders/raycast.wgsl"));
+    let raycast = parse(Kernel::Raycast);
     let size = |name: &str| struct_size(&raycast, "raycast.wgsl", name);
     assert_eq!(
         size("RayParams"),

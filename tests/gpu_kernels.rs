@@ -3,7 +3,9 @@
 //!
 //! Tests that need an adapter skip, saying so, only when there is none at all (CI installs
 //! lavapipe, so they run there). naga validation of these shaders is tests/gpu.rs's
-//! `every_shader_passes_naga_validation`, which reads every file in shaders/.
+//! `every_shader_passes_naga_validation`, which validates the source of every kernel as its
+//! driver compiles it (`gpu::shader_source`), and `shared_wgsl_is_written_once` checks that
+//! the two kernels' cell hash is one text (shaders/common.wgsl).
 
 mod common;
 
@@ -11,7 +13,7 @@ use std::collections::HashMap;
 
 use aobake::ao::Method;
 use aobake::geometry::{sampling, spacing};
-use aobake::gpu::{self, GpuContext, GpuError};
+use aobake::gpu::{self, GpuContext, GpuError, Kernel};
 use aobake::index::Grid;
 use aobake::normals::orient::orient_normals;
 use aobake::normals::pca;
@@ -24,17 +26,17 @@ use glam::{DVec3, Vec3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-fn struct_size(file: &str, name: &str) -> usize {
-    let path = repo_path(file);
-    let src = std::fs::read_to_string(&path).unwrap();
-    let module = naga::front::wgsl::parse_str(&src)
-        .unwrap_or_else(|e| panic!("{file}: {}", e.emit_to_string(&src)));
+/// The size naga gives struct `name` in the WGSL `kernel`'s driver compiles.
+fn struct_size(kernel: Kernel, name: &str) -> usize {
+    let src = gpu::shader_source(kernel);
+    let module = naga::front::wgsl::parse_str(src)
+        .unwrap_or_else(|e| panic!("{}: {}", kernel.file(), e.emit_to_string(src)));
     let size = module
         .types
         .iter()
         .find(|(_, t)| t.name.as_deref() == Some(name))
         .map(|(_, t)| t.inner.size(module.to_ctx()) as usize)
-        .unwrap_or_else(|| panic!("no struct {name} in {file}"));
+        .unwrap_or_else(|| panic!("no struct {name} in {}", kernel.file()));
     size
 }
 
@@ -42,25 +44,13 @@ fn struct_size(file: &str, name: &str) -> usize {
 fn wgsl_structs_of_the_grid_and_normals_have_the_sizes_of_the_rust_ones() {
     use aobake::gpu::gpu_data;
     assert_eq!(
-        struct_size("shaders/grid.wgsl", "GridParams"),
+        struct_size(Kernel::Grid, "GridParams"),
         size_of::<gpu_data::GridParams>()
     );
     assert_eq!(
-        struct_size("shaders/normals.wgsl", "NormalsParams"),
+        struct_size(Kernel::Normals, "NormalsParams"),
         size_of::<gpu_data::NormalsParams>()
     );
-}
-
-#[test]
-fn the_two_shaders_hash_cells_alike() {
-    // The normals kernel finds the grid kernel's cells by the same hash: one text for both.
-    let body = |file: &str| {
-        let src = std::fs::read_to_string(repo_path(file)).unwrap();
-        let at = src.find("fn cell_hash").unwrap();
-        let end = at + src[at..].find("\n}\n").unwrap();
-        src[at..end].to_string()
-    };
-    assert_eq!(body("shaders/grid.wgsl"), body("shaders/normals.wgsl"));
 }
 
 /// Random points in a cube of side `scale` around `offset`, every tenth a duplicate.

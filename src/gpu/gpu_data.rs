@@ -39,7 +39,7 @@ pub struct Point {
 }
 const _: () = assert!(std::mem::size_of::<Point>() == 16);
 
-/// `CellRuns` of shaders/paper.wgsl: the up to nine contiguous runs (start, end) of points in
+/// `CellRuns` of shaders/common.wgsl (read by paper.wgsl and horizon.wgsl): the up to nine contiguous runs (start, end) of points in
 /// the chunk's window covering the 3x3x3 cells around one cell; unused runs are (0, 0).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
@@ -179,3 +179,20 @@ pub struct NormalsParams {
     pub _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<NormalsParams>() == 64);
+
+macro_rules! params {
+    ($($name:ident),*) => {$(
+        impl super::dispatch::Params for $name {
+            fn set_groups_x(&mut self, groups_x: u32) {
+                self.groups_x = groups_x;
+            }
+        }
+    )*};
+}
+params!(
+    PaperParams,
+    RayParams,
+    HorizonParams,
+    GridParams,
+    NormalsParams
+);

@@ -25,65 +25,15 @@ use rayon::prelude::*;
 use wgpu::util::DeviceExt;
 
 use super::gpu_data::GridParams;
-use super::{GpuContext, GpuError, GpuStats};
+use super::{GpuContext, GpuError, GpuStats, Kernel};
 use crate::index::GridFrame;
 
-/// Invocations per workgroup; `WORKGROUP` in shaders/grid.wgsl.
-const WORKGROUP: u32 = 256;
 /// Elements one scan invocation sums serially, and per workgroup (`SCAN_PER_INVOCATION`,
 /// `SCAN_BLOCK` in shaders/grid.wgsl).
 const SCAN_PER_INVOCATION: u64 = 16;
-const SCAN_BLOCK: u64 = WORKGROUP as u64 * SCAN_PER_INVOCATION;
+const SCAN_BLOCK: u64 = Kernel::Grid.workgroup() as u64 * SCAN_PER_INVOCATION;
 /// Smallest hash table: small clouds still get a table a scan level can cover.
 const MIN_SLOTS: u64 = 256;
-
-/// The compiled kernels of shaders/grid.wgsl and their bind group layout, made once per
-/// [`GpuContext`].
-pub struct GridPipeline {
-    layout: wgpu::BindGroupLayout,
-    cell_coords: wgpu::ComputePipeline,
-    insert: wgpu::ComputePipeline,
-    scan_blocks: wgpu::ComputePipeline,
-    add_block_sums: wgpu::ComputePipeline,
-    scatter: wgpu::ComputePipeline,
-}
-
-impl GridPipeline {
-    pub(crate) fn new(ctx: &GpuContext) -> Result<GridPipeline, GpuError> {
-        // Bindings 1..=8 of grid.wgsl: positions (read), then cells, owners, counts,
-        // placement, scan_data, scan_sums, sorted.
-        let (layout, pipelines) = ctx.compute_pipeline_with(
-            "grid.wgsl",
-            include_str!("../../shaders/grid.wgsl"),
-            &[
-                "cell_coords",
-                "insert",
-                "scan_blocks",
-                "add_block_sums",
-                "scatter",
-            ],
-            &[true, false, false, false, false, false, false, false],
-        )?;
-        let mut it = pipelines.into_iter();
-        match (it.next(), it.next(), it.next(), it.next(), it.next()) {
-            (
-                Some(cell_coords),
-                Some(insert),
-                Some(scan_blocks),
-                Some(add_block_sums),
-                Some(scatter),
-            ) => Ok(GridPipeline {
-                layout,
-                cell_coords,
-                insert,
-                scan_blocks,
-                add_block_sums,
-                scatter,
-            }),
-            _ => Err(GpuError::Internal("grid pipelines missing".into())),
-        }
-    }
-}
 
 /// A grid on the device (buffers of one job), as shaders/normals.wgsl reads it.
 pub struct DeviceGrid {
@@ -170,7 +120,7 @@ pub(crate) fn build_on_device(
     stats: &mut GpuStats,
 ) -> Result<DeviceGrid, GpuError> {
     check_fits(ctx, n)?;
-    let pipeline = ctx.grid_pipeline()?;
+    let pipeline = ctx.pipeline(Kernel::Grid)?;
     let device = ctx.device();
     let t0 = Instant::now();
     let slots = table_slots(n);
@@ -201,87 +151,63 @@ pub(crate) fn build_on_device(
         let counts = storage("counts", slots * 4 + 4);
         let placement = storage("placement", n as u64 * 8);
         let sorted = storage("sorted", n as u64 * 16);
-        // The scan's levels: the slots, then one sum per SCAN_BLOCK, down to one block; the
-        // last level's block total (n) goes to `total`.
-        let mut levels = vec![(storage("starts", slots * 4), slots)];
-        while let Some(&(_, len)) = levels.last() {
-            if len <= SCAN_BLOCK {
-                break;
-            }
-            let next = len.div_ceil(SCAN_BLOCK);
-            levels.push((storage("scan level", next * 4), next));
+        // The scan's levels: the slots (each cell's first point, `starts`), then one sum per
+        // SCAN_BLOCK, down to one block; the last level's block total (n) goes to `total`.
+        let starts = storage("starts", slots * 4);
+        let mut levels = vec![(&starts, slots)];
+        let mut upper = Vec::new();
+        let mut len = slots;
+        while len > SCAN_BLOCK {
+            len = len.div_ceil(SCAN_BLOCK);
+            upper.push((storage("scan level", len * 4), len));
         }
+        levels.extend(upper.iter().map(|(buffer, len)| (buffer, *len)));
         let total = storage("scan total", 4);
 
         let mut encoder = device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
             label: Some("grid build"),
         });
+        // Every step binds the same buffers but the two of its scan level (data, sums).
         let step = |encoder: &mut wgpu::CommandEncoder,
-                    entry: &wgpu::ComputePipeline,
+                    entry: &str,
                     invocations: u64,
                     scan_len: u64,
                     scan: (&wgpu::Buffer, &wgpu::Buffer)|
          -> Result<(), GpuError> {
-            let (gx, gy) = ctx.workgroups_2d(invocations, WORKGROUP)?;
             let params = GridParams {
-                groups_x: gx,
                 scan_len: scan_len as u32,
                 ..base
             };
-            let uniform = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("grid params"),
-                contents: bytemuck::bytes_of(&params),
-                usage: wgpu::BufferUsages::UNIFORM,
-            });
-            let buffers = [
-                &uniform, positions, &cells, &owners, &counts, &placement, scan.0, scan.1, &sorted,
+            let storage = [
+                positions, &cells, &owners, &counts, &placement, scan.0, scan.1, &sorted,
             ];
-            let bind_group = ctx.bind_group(&pipeline.layout, &buffers);
-            // One pass per step: passes are ordered, and each sees the previous one's writes.
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: None,
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(entry);
-            pass.set_bind_group(0, &bind_group, &[]);
-            pass.dispatch_workgroups(gx, gy, 1);
-            Ok(())
+            pipeline.encode(ctx, encoder, entry, params, invocations, &storage)
         };
-        let level0 = (&levels[0].0, &total);
-        step(&mut encoder, &pipeline.cell_coords, n as u64, 0, level0)?;
-        step(&mut encoder, &pipeline.insert, n as u64, 0, level0)?;
+        let level0 = (&starts, &total);
+        step(&mut encoder, "cell_coords", n as u64, 0, level0)?;
+        step(&mut encoder, "insert", n as u64, 0, level0)?;
         // The counts become level 0 of the scan (and stay as each cell's length).
-        encoder.copy_buffer_to_buffer(&counts, 0, &levels[0].0, 0, slots * 4);
+        encoder.copy_buffer_to_buffer(&counts, 0, &starts, 0, slots * 4);
         // Up the levels: each block's exclusive sums in place, its total one level up.
-        for l in 0..levels.len() {
-            let sums = levels.get(l + 1).map_or(&total, |next| &next.0);
-            let len = levels[l].1;
+        for (l, &(data, len)) in levels.iter().enumerate() {
+            let sums = levels.get(l + 1).map_or(&total, |next| next.0);
             step(
                 &mut encoder,
-                &pipeline.scan_blocks,
+                "scan_blocks",
                 len.div_ceil(SCAN_PER_INVOCATION),
                 len,
-                (&levels[l].0, sums),
+                (data, sums),
             )?;
         }
         // Down again: every element gets the sum of the blocks before its own.
-        for l in (0..levels.len().saturating_sub(1)).rev() {
-            let len = levels[l].1;
-            step(
-                &mut encoder,
-                &pipeline.add_block_sums,
-                len,
-                len,
-                (&levels[l].0, &levels[l + 1].0),
-            )?;
+        for pair in levels.windows(2).rev() {
+            let [(data, len), (sums, _)] = pair else {
+                continue;
+            };
+            step(&mut encoder, "add_block_sums", *len, *len, (data, sums))?;
         }
-        step(&mut encoder, &pipeline.scatter, n as u64, 0, level0)?;
+        step(&mut encoder, "scatter", n as u64, 0, level0)?;
         ctx.queue().submit([encoder.finish()]);
-        let mut levels = levels.into_iter();
-        let starts = levels
-            .next()
-            .map(|(b, _)| b)
-            .ok_or_else(|| GpuError::Internal("no scan level".into()))?;
         Ok(DeviceGrid {
             frame,
             points: n as u32,

@@ -11,39 +11,18 @@
 //! shell and plane tests, so it takes exactly the CPU's candidates; the tangent basis is the
 //! CPU's too.
 
+use std::ops::Range;
+
 use glam::Vec3;
 use rayon::prelude::*;
 
+use super::dispatch::{self, Binding, ChunkedKernel, Dispatcher};
 use super::gpu_data::{CellRuns, HorizonParams, HorizonPoint};
-use super::{GpuContext, GpuError, GpuStats};
+use super::{GpuContext, GpuError, GpuStats, Kernel};
 use crate::ao::horizon::{tangent_basis, HorizonAo, PLANE_EPS};
 use crate::ao::AoError;
 use crate::index::{Grid, Pyramid};
 use crate::progress::Observer;
-
-/// Invocations per workgroup; `WORKGROUP` in shaders/horizon.wgsl.
-const WORKGROUP: u32 = 64;
-
-/// The compiled kernel and its bind group layout, made once per [`GpuContext`].
-pub struct HorizonPipeline {
-    layout: wgpu::BindGroupLayout,
-    pipeline: wgpu::ComputePipeline,
-}
-
-impl HorizonPipeline {
-    pub(crate) fn new(ctx: &GpuContext) -> Result<HorizonPipeline, GpuError> {
-        let (layout, mut pipelines) = ctx.compute_pipeline(
-            "horizon.wgsl",
-            include_str!("../../shaders/horizon.wgsl"),
-            &["horizon"],
-            4,
-        )?;
-        let pipeline = pipelines
-            .pop()
-            .ok_or_else(|| GpuError::Internal("horizon pipeline missing".into()))?;
-        Ok(HorizonPipeline { layout, pipeline })
-    }
-}
 
 /// One tier of candidates: a grid, where its points start in the window, and its shell.
 struct Tier<'a> {
@@ -97,115 +76,163 @@ pub fn horizon_ao_chunked(
         ))
         .into());
     }
-    let mut stats = GpuStats::default();
-    if points.is_empty() {
-        let ao = HorizonAo {
-            ao: Vec::new(),
-            bent_normals: None,
-        };
-        return Ok((ao, stats));
-    }
-    let pipeline = ctx.horizon_pipeline()?;
-    let t0 = std::time::Instant::now();
+    let (ao, stats) = dispatch::run(
+        ctx,
+        observer,
+        max_binding_bytes,
+        GpuStats::default(),
+        |_| HorizonJob::new(ctx, pyramid, normals, radius, sectors),
+    )?;
+    let bent_normals = None;
+    Ok((HorizonAo { ao, bent_normals }, stats))
+}
 
-    // The tiers in the CPU's order: near field (no inner bound), then the levels until one
-    // starts at or beyond the radius.
-    let mut tiers = vec![Tier {
-        grid: &pyramid.near,
-        offset: 0,
-        inner: 0.0,
-        outer: pyramid.near_radius.min(radius),
-    }];
-    let mut offset = pyramid.near.len() as u32;
-    for level in &pyramid.levels {
-        if level.inner >= radius {
-            break;
+/// One job: the window of the pyramid's points, the tiers' shells, and per near cell and tier
+/// the runs of candidates; points go in the grid's order (neighbours in one workgroup read the
+/// same runs).
+struct HorizonJob<'a> {
+    grid: &'a Grid,
+    normals: &'a [Vec3],
+    sectors: usize,
+    tiers: usize,
+    window: Vec<[f32; 4]>,
+    shells: Vec<[f32; 4]>,
+    /// `tiers` runs per near cell.
+    runs: Vec<CellRuns>,
+    /// The near cell of each point, in the grid's (sorted) order.
+    cell_of: Vec<u32>,
+}
+
+impl<'a> HorizonJob<'a> {
+    fn new(
+        ctx: &GpuContext,
+        pyramid: &'a Pyramid,
+        normals: &'a [Vec3],
+        radius: f32,
+        sectors: usize,
+    ) -> Result<HorizonJob<'a>, GpuError> {
+        // The tiers in the CPU's order: near field (no inner bound), then the levels until one
+        // starts at or beyond the radius.
+        let mut tiers = vec![Tier {
+            grid: &pyramid.near,
+            offset: 0,
+            inner: 0.0,
+            outer: pyramid.near_radius.min(radius),
+        }];
+        let mut offset = pyramid.near.len() as u32;
+        for level in &pyramid.levels {
+            if level.inner >= radius {
+                break;
+            }
+            tiers.push(Tier {
+                grid: &level.reps,
+                offset,
+                inner: level.inner,
+                outer: level.outer.min(radius),
+            });
+            offset += level.reps.len() as u32;
         }
-        tiers.push(Tier {
-            grid: &level.reps,
-            offset,
-            inner: level.inner,
-            outer: level.outer.min(radius),
-        });
-        offset += level.reps.len() as u32;
-    }
-    let window: Vec<[f32; 4]> = tiers
-        .iter()
-        .flat_map(|t| {
-            t.grid
-                .sorted_positions()
-                .iter()
-                .map(|p| p.extend(0.0).to_array())
-        })
-        .collect();
-    let shells: Vec<[f32; 4]> = tiers
-        .iter()
-        .map(|t| [t.inner * t.inner, t.outer * t.outer, 0.0, 0.0])
-        .collect();
-    let limit = ctx.max_binding_bytes();
-    if std::mem::size_of_val(window.as_slice()) as u64 > limit {
-        return Err(GpuError::TooLarge(format!(
-            "the pyramid's {} points over the {limit}-byte binding limit",
-            window.len()
-        )));
-    }
-    let per_point = (tiers.len() * std::mem::size_of::<CellRuns>())
-        .max(std::mem::size_of::<HorizonPoint>()) as u64;
-    let per_chunk = (max_binding_bytes.min(limit) / per_point).max(1) as usize;
-
-    // The runs of each near cell and tier: the near grid's 3x3x3 block around the cell, and
-    // each level's block around the cell's centroid (every point's shell lies in it, and so
-    // does every representative the CPU's gathering keeps for the cell). One set per cell,
-    // shared by its points: the runs are the setup's cost (a search per row), and a cell
-    // holds several points.
-    let grid = &pyramid.near;
-    let pts = grid.sorted_positions();
-    let order = grid.order();
-    let cells = grid.cell_count();
-    let runs: Vec<CellRuns> = (0..cells)
-        .into_par_iter()
-        .flat_map_iter(|c| {
-            let centre = pyramid.cell_centroid(c);
-            tiers.iter().enumerate().map(move |(t, tier)| {
-                let found = if t == 0 {
-                    tier.grid.neighbour_runs(c)
-                } else {
-                    tier.grid.neighbour_runs_of_point(centre)
-                };
-                let mut out = CellRuns { runs: [[0; 2]; 9] };
-                for (slot, run) in out.runs.iter_mut().zip(found.iter()) {
-                    *slot = [tier.offset + run.start as u32, tier.offset + run.end as u32];
-                }
-                out
+        let window: Vec<[f32; 4]> = tiers
+            .iter()
+            .flat_map(|t| {
+                t.grid
+                    .sorted_positions()
+                    .iter()
+                    .map(|p| p.extend(0.0).to_array())
             })
-        })
-        .collect();
-    // The near cell of each point, in the grid's (sorted) order.
-    let mut cell_of = vec![0u32; pts.len()];
-    for c in 0..cells {
-        cell_of[grid.cell_points(c)].fill(c as u32);
-    }
-    stats.upload_seconds += t0.elapsed().as_secs_f64();
-
-    // Points go in the grid's order (neighbours in one workgroup read the same runs), in
-    // chunks of at most `per_chunk` points, each with the runs of the cells it touches.
-    let mut sorted_ao = Vec::with_capacity(pts.len());
-    let chunks = pts.len().div_ceil(per_chunk);
-    for chunk in 0..chunks {
-        if observer.cancelled() {
-            return Err(AoError::Cancelled.into());
+            .collect();
+        let shells: Vec<[f32; 4]> = tiers
+            .iter()
+            .map(|t| [t.inner * t.inner, t.outer * t.outer, 0.0, 0.0])
+            .collect();
+        // The window is bound whole, within the device's own limit.
+        let limit = ctx.max_binding_bytes();
+        if std::mem::size_of_val(window.as_slice()) as u64 > limit {
+            return Err(GpuError::TooLarge(format!(
+                "the pyramid's {} points over the {limit}-byte binding limit",
+                window.len()
+            )));
         }
-        let t = std::time::Instant::now();
-        let range = chunk * per_chunk..((chunk + 1) * per_chunk).min(pts.len());
-        let first_cell = cell_of[range.start] as usize;
-        let last_cell = cell_of[range.end - 1] as usize;
+
+        // The runs of each near cell and tier: the near grid's 3x3x3 block around the cell,
+        // and each level's block around the cell's centroid (every point's shell lies in it,
+        // and so does every representative the CPU's gathering keeps for the cell). One set
+        // per cell, shared by its points: the runs are the setup's cost (a search per row),
+        // and a cell holds several points.
+        let grid = &pyramid.near;
+        let cells = grid.cell_count();
+        let runs: Vec<CellRuns> = (0..cells)
+            .into_par_iter()
+            .flat_map_iter(|c| {
+                let centre = pyramid.cell_centroid(c);
+                tiers.iter().enumerate().map(move |(t, tier)| {
+                    let found = if t == 0 {
+                        tier.grid.neighbour_runs(c)
+                    } else {
+                        tier.grid.neighbour_runs_of_point(centre)
+                    };
+                    let mut out = CellRuns { runs: [[0; 2]; 9] };
+                    for (slot, run) in out.runs.iter_mut().zip(found.iter()) {
+                        *slot = [tier.offset + run.start as u32, tier.offset + run.end as u32];
+                    }
+                    out
+                })
+            })
+            .collect();
+        let mut cell_of = vec![0u32; grid.len()];
+        for c in 0..cells {
+            cell_of[grid.cell_points(c)].fill(c as u32);
+        }
+        Ok(HorizonJob {
+            grid,
+            normals,
+            sectors,
+            tiers: tiers.len(),
+            window,
+            shells,
+            runs,
+            cell_of,
+        })
+    }
+}
+
+impl ChunkedKernel for HorizonJob<'_> {
+    const KERNEL: Kernel = Kernel::Horizon;
+    /// Points in the grid's order.
+    type Chunk = Range<usize>;
+    /// Their AO.
+    type Part = Vec<f32>;
+    /// AO in input order.
+    type Output = Vec<f32>;
+
+    fn chunks(&self, max_binding_bytes: u64) -> Result<Vec<Range<usize>>, GpuError> {
+        let per_point = (self.tiers * std::mem::size_of::<CellRuns>())
+            .max(std::mem::size_of::<HorizonPoint>()) as u64;
+        let per_chunk = (max_binding_bytes / per_point).max(1) as usize;
+        let n = self.grid.len();
+        Ok((0..n.div_ceil(per_chunk))
+            .map(|c| c * per_chunk..((c + 1) * per_chunk).min(n))
+            .collect())
+    }
+
+    /// Uploads the chunk's points (with the CPU's tangent basis and their cell among the
+    /// chunk's) and the runs of the cells it touches; the window and shells go up whole.
+    fn dispatch(
+        &self,
+        range: &Range<usize>,
+        gpu: &mut Dispatcher<'_>,
+    ) -> Result<Vec<f32>, GpuError> {
+        let pts = self.grid.sorted_positions();
+        let order = self.grid.order();
+        let first_cell = self.cell_of[range.start] as usize;
+        let last_cell = self.cell_of[range.end - 1] as usize;
         let setup: Vec<HorizonPoint> = range
             .clone()
             .into_par_iter()
             .map(|j| {
-                let n = normals[order[j] as usize];
+                let n = self.normals[order[j] as usize];
                 let (t1, t2) = tangent_basis(n);
-                let local = cell_of[j] - first_cell as u32;
+                let local = self.cell_of[j] - first_cell as u32;
                 HorizonPoint {
                     position: pts[j].extend(f32::from_bits(local)).to_array(),
                     normal: n.extend(0.0).to_array(),
@@ -214,46 +241,37 @@ pub fn horizon_ao_chunked(
                 }
             })
             .collect();
-        let chunk_runs = &runs[first_cell * tiers.len()..(last_cell + 1) * tiers.len()];
-        let mut uniform = HorizonParams {
+        let chunk_runs = &self.runs[first_cell * self.tiers..(last_cell + 1) * self.tiers];
+        let params = HorizonParams {
             points: range.len() as u32,
-            tiers: tiers.len() as u32,
-            sectors: sectors as u32,
+            tiers: self.tiers as u32,
+            sectors: self.sectors as u32,
             groups_x: 0,
-            scale: sectors as f32 / std::f32::consts::TAU,
+            scale: self.sectors as f32 / std::f32::consts::TAU,
             eps2: PLANE_EPS * PLANE_EPS,
             _pad: [0; 2],
         };
-        stats.upload_seconds += t.elapsed().as_secs_f64();
-        let out = ctx.dispatch(
-            &pipeline.layout,
-            &pipeline.pipeline,
-            bytemuck::bytes_of_mut(&mut uniform),
-            std::mem::offset_of!(HorizonParams, groups_x),
-            &[
-                bytemuck::cast_slice(&window),
-                bytemuck::cast_slice(&shells),
-                bytemuck::cast_slice(&setup),
-                bytemuck::cast_slice(chunk_runs),
-            ],
-            range.len() as u64 * 4,
+        gpu.dispatch(
+            "horizon",
+            params,
             range.len() as u32,
-            WORKGROUP,
-            &mut stats,
-        )?;
-        sorted_ao.extend(bytemuck::pod_collect_to_vec::<u8, f32>(&out));
-        observer.progress((chunk + 1) as f32 / chunks as f32);
+            &[
+                Binding::Upload(bytemuck::cast_slice(&self.window)),
+                Binding::Upload(bytemuck::cast_slice(&self.shells)),
+                Binding::Upload(bytemuck::cast_slice(&setup)),
+                Binding::Upload(bytemuck::cast_slice(chunk_runs)),
+                Binding::Output(range.len() as u64 * 4),
+            ],
+        )?
+        .take()
     }
-    stats.chunks = chunks;
-    let mut ao = vec![1.0f32; pts.len()];
-    for (j, a) in sorted_ao.into_iter().enumerate() {
-        ao[order[j] as usize] = a;
+
+    fn finish(
+        self,
+        parts: Vec<Vec<f32>>,
+        _: &GpuContext,
+        _: &mut GpuStats,
+    ) -> Result<Vec<f32>, GpuError> {
+        dispatch::to_input_order(self.grid.order(), &parts.concat(), 1, 1.0)
     }
-    Ok((
-        HorizonAo {
-            ao,
-            bent_normals: None,
-        },
-        stats,
-    ))
 }

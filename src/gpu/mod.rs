@@ -7,12 +7,16 @@
 //! memory, a validation error) never fails the bake: the plan runs it again on the CPU and says
 //! so in the report.
 
+mod dispatch;
 pub mod gpu_data;
 pub mod grid;
 pub mod horizon;
 pub mod normals;
 pub mod paper;
 pub mod raycast;
+mod shader;
+
+pub use shader::{shader_source, Kernel};
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -83,11 +87,7 @@ pub struct GpuContext {
     /// Set by the device-lost callback: the context is then dropped and a new one opened.
     lost: Arc<AtomicBool>,
     /// The pipelines, each compiled on first use.
-    paper: OnceLock<Result<paper::PaperPipeline, GpuError>>,
-    raycast: OnceLock<Result<raycast::RayPipeline, GpuError>>,
-    horizon: OnceLock<Result<horizon::HorizonPipeline, GpuError>>,
-    grid: OnceLock<Result<grid::GridPipeline, GpuError>>,
-    normals: OnceLock<Result<normals::NormalsPipeline, GpuError>>,
+    pipelines: shader::Pipelines,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -223,11 +223,7 @@ impl GpuContext {
             queue,
             info,
             lost,
-            paper: OnceLock::new(),
-            raycast: OnceLock::new(),
-            horizon: OnceLock::new(),
-            grid: OnceLock::new(),
-            normals: OnceLock::new(),
+            pipelines: shader::Pipelines::new(),
         })
     }
 
@@ -308,39 +304,9 @@ impl GpuContext {
         self.device.limits().max_compute_workgroups_per_dimension
     }
 
-    pub(crate) fn paper_pipeline(&self) -> Result<&paper::PaperPipeline, GpuError> {
-        self.paper
-            .get_or_init(|| paper::PaperPipeline::new(self))
-            .as_ref()
-            .map_err(Clone::clone)
-    }
-
-    pub(crate) fn horizon_pipeline(&self) -> Result<&horizon::HorizonPipeline, GpuError> {
-        self.horizon
-            .get_or_init(|| horizon::HorizonPipeline::new(self))
-            .as_ref()
-            .map_err(Clone::clone)
-    }
-
-    pub(crate) fn ray_pipeline(&self) -> Result<&raycast::RayPipeline, GpuError> {
-        self.raycast
-            .get_or_init(|| raycast::RayPipeline::new(self))
-            .as_ref()
-            .map_err(Clone::clone)
-    }
-
-    pub(crate) fn grid_pipeline(&self) -> Result<&grid::GridPipeline, GpuError> {
-        self.grid
-            .get_or_init(|| grid::GridPipeline::new(self))
-            .as_ref()
-            .map_err(Clone::clone)
-    }
-
-    pub(crate) fn normals_pipeline(&self) -> Result<&normals::NormalsPipeline, GpuError> {
-        self.normals
-            .get_or_init(|| normals::NormalsPipeline::new(self))
-            .as_ref()
-            .map_err(Clone::clone)
+    /// The pipeline of `kernel`, compiled on first use.
+    pub(crate) fn pipeline(&self, kernel: Kernel) -> Result<&shader::Pipeline, GpuError> {
+        self.pipelines.get(self, kernel)
     }
 
     pub(crate) fn device(&self) -> &wgpu::Device {
@@ -349,173 +315,6 @@ impl GpuContext {
 
     pub(crate) fn queue(&self) -> &wgpu::Queue {
         &self.queue
-    }
-
-    /// A compute pipeline of `entry` in the WGSL `source`, with bind group 0 of `uniform`
-    /// (binding 0), `inputs` read-only storage buffers (1..) and one read-write output after
-    /// them.
-    pub(crate) fn compute_pipeline(
-        &self,
-        label: &str,
-        source: &str,
-        entries: &[&str],
-        inputs: u32,
-    ) -> Result<(wgpu::BindGroupLayout, Vec<wgpu::ComputePipeline>), GpuError> {
-        let mut storage = vec![true; inputs as usize];
-        storage.push(false);
-        self.compute_pipeline_with(label, source, entries, &storage)
-    }
-
-    /// Compute pipelines of `entries` in the WGSL `source`, with bind group 0 of a uniform
-    /// (binding 0) and one storage buffer per element of `read_only` (bindings 1..), read-only
-    /// where it says so.
-    pub(crate) fn compute_pipeline_with(
-        &self,
-        label: &str,
-        source: &str,
-        entries: &[&str],
-        read_only: &[bool],
-    ) -> Result<(wgpu::BindGroupLayout, Vec<wgpu::ComputePipeline>), GpuError> {
-        let device = &self.device;
-        self.scoped(|| {
-            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(label),
-                source: wgpu::ShaderSource::Wgsl(source.into()),
-            });
-            let entry = |binding, ty| wgpu::BindGroupLayoutEntry {
-                binding,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
-                    ty,
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-                count: None,
-            };
-            let mut layout_entries = vec![entry(0, wgpu::BufferBindingType::Uniform)];
-            for (b, &read_only) in read_only.iter().enumerate() {
-                layout_entries.push(entry(
-                    b as u32 + 1,
-                    wgpu::BufferBindingType::Storage { read_only },
-                ));
-            }
-            let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some(label),
-                entries: &layout_entries,
-            });
-            let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some(label),
-                bind_group_layouts: &[Some(&layout)],
-                immediate_size: 0,
-            });
-            let module = &module;
-            let pipelines = entries
-                .iter()
-                .map(|entry| {
-                    device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                        label: Some(entry),
-                        layout: Some(&pipeline_layout),
-                        module,
-                        entry_point: Some(entry),
-                        compilation_options: Default::default(),
-                        cache: None,
-                    })
-                })
-                .collect();
-            Ok((layout, pipelines))
-        })
-    }
-
-    /// One dispatch of `pipeline` over `invocations` (2-D workgroup grid under the
-    /// per-dimension limit; `groups_x` is written at `groups_x_at` in the uniform, so the
-    /// kernel can rebuild its index), then the output's `out_bytes` read back.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn dispatch(
-        &self,
-        layout: &wgpu::BindGroupLayout,
-        pipeline: &wgpu::ComputePipeline,
-        uniform: &mut [u8],
-        groups_x_at: usize,
-        inputs: &[&[u8]],
-        out_bytes: u64,
-        invocations: u32,
-        workgroup: u32,
-        stats: &mut GpuStats,
-    ) -> Result<Vec<u8>, GpuError> {
-        let device = &self.device;
-        let t0 = std::time::Instant::now();
-        let groups = invocations.div_ceil(workgroup).max(1);
-        let groups_x = groups.min(self.max_workgroups_per_dimension());
-        let groups_y = groups.div_ceil(groups_x);
-        uniform[groups_x_at..groups_x_at + 4].copy_from_slice(&groups_x.to_le_bytes());
-        let staging = self.scoped(|| {
-            use wgpu::util::DeviceExt;
-            let init = |contents: &[u8], usage| {
-                device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: None,
-                    contents,
-                    usage,
-                })
-            };
-            let mut buffers = vec![init(uniform, wgpu::BufferUsages::UNIFORM)];
-            for data in inputs {
-                buffers.push(init(data, wgpu::BufferUsages::STORAGE));
-            }
-            // A zero-sized binding is invalid: outputs hold at least one word.
-            let out_bytes = out_bytes.max(4);
-            buffers.push(device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("output"),
-                size: out_bytes,
-                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-                mapped_at_creation: false,
-            }));
-            let staging = device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("readback"),
-                size: out_bytes,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            let bind_group = self.bind_group(layout, &buffers.iter().collect::<Vec<_>>());
-            let mut encoder =
-                device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
-            {
-                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: None,
-                    timestamp_writes: None,
-                });
-                pass.set_pipeline(pipeline);
-                pass.set_bind_group(0, &bind_group, &[]);
-                pass.dispatch_workgroups(groups_x, groups_y, 1);
-            }
-            if let Some(out) = buffers.last() {
-                encoder.copy_buffer_to_buffer(out, 0, &staging, 0, out_bytes);
-            }
-            self.queue.submit([encoder.finish()]);
-            Ok(staging)
-        })?;
-        stats.upload_seconds += t0.elapsed().as_secs_f64();
-
-        let t1 = std::time::Instant::now();
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
-            // The receiver waits below; if it is gone the job has already failed.
-            let _ = tx.send(r);
-        });
-        self.wait()?;
-        rx.recv()
-            .map_err(|e| GpuError::Readback(e.to_string()))?
-            .map_err(|e| self.readback_failure(e))?;
-        stats.kernel_seconds += t1.elapsed().as_secs_f64();
-        let t2 = std::time::Instant::now();
-        let bytes = {
-            let view = staging
-                .get_mapped_range(..out_bytes)
-                .map_err(|e| GpuError::Readback(e.to_string()))?;
-            view.to_vec()
-        };
-        staging.unmap();
-        stats.readback_seconds += t2.elapsed().as_secs_f64();
-        Ok(bytes)
     }
 
     /// The 2-D workgroup grid `(x, y)` covering `invocations` in workgroups of `workgroup`,
@@ -544,48 +343,70 @@ impl GpuContext {
         buffers: &[(&wgpu::Buffer, u64)],
         stats: &mut GpuStats,
     ) -> Result<Vec<Vec<u8>>, GpuError> {
-        let device = &self.device;
         let t0 = std::time::Instant::now();
         let staging = self.scoped(|| {
-            let mut encoder =
-                device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
-            let staging: Vec<wgpu::Buffer> = buffers
-                .iter()
-                .map(|&(buffer, bytes)| {
-                    let size = bytes.max(4).next_multiple_of(4);
-                    let s = device.create_buffer(&wgpu::BufferDescriptor {
-                        label: Some("readback"),
-                        size,
-                        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                        mapped_at_creation: false,
-                    });
-                    encoder.copy_buffer_to_buffer(buffer, 0, &s, 0, size);
-                    s
-                })
-                .collect();
+            let mut encoder = self
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+            let staging = self.copy_to_staging(&mut encoder, buffers.iter().copied());
             self.queue.submit([encoder.finish()]);
             Ok(staging)
         })?;
+        stats.kernel_seconds += t0.elapsed().as_secs_f64();
+        self.read_staging(&staging, stats)
+    }
+
+    /// Records copies of each `(buffer, bytes)` into a new mappable buffer, for
+    /// [`GpuContext::read_staging`] once `encoder` is submitted.
+    pub(crate) fn copy_to_staging<'a>(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        buffers: impl IntoIterator<Item = (&'a wgpu::Buffer, u64)>,
+    ) -> Vec<(wgpu::Buffer, u64)> {
+        buffers
+            .into_iter()
+            .map(|(buffer, bytes)| {
+                let size = bytes.max(4).next_multiple_of(4);
+                let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("readback"),
+                    size,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
+                (staging, bytes)
+            })
+            .collect()
+    }
+
+    /// Maps the submitted `(staging, bytes)` buffers, waits for the queue (kernel time) and
+    /// copies their first `bytes` out (readback time).
+    pub(crate) fn read_staging(
+        &self,
+        staging: &[(wgpu::Buffer, u64)],
+        stats: &mut GpuStats,
+    ) -> Result<Vec<Vec<u8>>, GpuError> {
+        let t0 = std::time::Instant::now();
         let (tx, rx) = std::sync::mpsc::channel();
-        for (k, s) in staging.iter().enumerate() {
+        for (s, _) in staging {
             let tx = tx.clone();
             s.map_async(wgpu::MapMode::Read, .., move |r| {
                 // The receiver waits below; if it is gone the job has already failed.
-                let _ = tx.send((k, r));
+                let _ = tx.send(r);
             });
         }
         drop(tx);
         self.wait()?;
-        for _ in 0..staging.len() {
+        for _ in staging {
             rx.recv()
-                .map_err(|e| GpuError::Readback(e.to_string()))?
-                .1
+                .map_err(|_| GpuError::Readback("a map callback never ran".into()))?
                 .map_err(|e| self.readback_failure(e))?;
         }
         stats.kernel_seconds += t0.elapsed().as_secs_f64();
         let t1 = std::time::Instant::now();
         let mut out = Vec::with_capacity(staging.len());
-        for (s, &(_, bytes)) in staging.iter().zip(buffers) {
+        for (s, bytes) in staging {
+            let bytes = *bytes;
             let view = s
                 .get_mapped_range(..bytes.max(4).next_multiple_of(4))
                 .map_err(|e| GpuError::Readback(e.to_string()))?;
@@ -646,7 +467,7 @@ impl GpuContext {
 
     /// A failed map of a readback buffer: a lost device says so, anything else is a readback
     /// error.
-    fn readback_failure(&self, e: impl std::fmt::Display) -> GpuError {
+    fn readback_failure(&self, e: wgpu::BufferAsyncError) -> GpuError {
         if self.is_lost() {
             GpuError::Lost(e.to_string())
         } else {
@@ -677,7 +498,15 @@ pub struct GpuStats {
     pub upload_seconds: f64,
     /// From submit to the results mapped (the kernels run here).
     pub kernel_seconds: f64,
+    /// Copying the results out of the mapped buffers, and back into input order.
     pub readback_seconds: f64,
+}
+
+impl GpuStats {
+    /// Upload, kernel and readback seconds together.
+    pub(crate) fn seconds(&self) -> f64 {
+        self.upload_seconds + self.kernel_seconds + self.readback_seconds
+    }
 }
 
 /// Where the estimator of one job runs.

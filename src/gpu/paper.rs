@@ -11,52 +11,21 @@
 //! (128 MiB on lavapipe: 8M points); a cloud that fits is one chunk, one dispatch.
 
 use std::ops::Range;
-use std::time::Instant;
 
 use glam::Vec3;
 use rayon::prelude::*;
 
+use super::dispatch::{self, Binding, ChunkedKernel, Dispatcher};
 use super::gpu_data::{self, CellRuns, Normal, Point};
-use super::{GpuContext, GpuError, GpuStats};
+use super::{GpuContext, GpuError, GpuStats, Kernel};
 use crate::ao::paper::{self as cpu, PaperAo, PaperParams, PLANE_EPS};
 use crate::ao::AoError;
 use crate::index::grid::RunCursor;
 use crate::index::Grid;
 use crate::progress::Observer;
 
-/// Invocations per workgroup; `WORKGROUP` in shaders/paper.wgsl.
-const WORKGROUP: u32 = 64;
 /// Cells per parallel task when the runs are gathered (as in the CPU path).
 const CELLS_PER_TASK: usize = 512;
-
-/// The compiled kernels (k = 1 and k > 1) and their bind group layout: made once per
-/// [`GpuContext`], shared by every job.
-pub struct PaperPipeline {
-    layout: wgpu::BindGroupLayout,
-    smallest: wgpu::ComputePipeline,
-    k_smallest: wgpu::ComputePipeline,
-}
-
-impl PaperPipeline {
-    pub(crate) fn new(ctx: &GpuContext) -> Result<PaperPipeline, GpuError> {
-        let (layout, mut pipelines) = ctx.compute_pipeline(
-            "paper.wgsl",
-            include_str!("../../shaders/paper.wgsl"),
-            &["smallest", "k_smallest"],
-            3,
-        )?;
-        let k_smallest = pipelines.pop();
-        let smallest = pipelines.pop();
-        match (smallest, k_smallest) {
-            (Some(smallest), Some(k_smallest)) => Ok(PaperPipeline {
-                layout,
-                smallest,
-                k_smallest,
-            }),
-            _ => Err(GpuError::Internal("paper pipelines missing".into())),
-        }
-    }
-}
 
 /// [`crate::ao::paper::paper_ao`] on the GPU: the same contract and output.
 pub fn paper_ao(
@@ -98,36 +67,125 @@ pub fn paper_ao_chunked(
         ))
         .into());
     }
-    let pipeline = ctx.paper_pipeline()?;
-    let k = params.k_smallest;
-    let band = cpu::band_of(params, radius);
-    let order = grid.order();
-    let mut stats = GpuStats::default();
-
-    let t0 = Instant::now();
-    let cells = cell_runs(grid);
-    let chunks = plan_chunks(grid, &cells, k, max_binding_bytes)?;
-    stats.upload_seconds += t0.elapsed().as_secs_f64();
-    stats.chunks = chunks.len();
-
-    let mut theta: Vec<Option<f32>> = vec![None; grid.len()];
-    for (done, chunk) in chunks.iter().enumerate() {
-        if observer.cancelled() {
-            return Err(AoError::Cancelled.into());
-        }
-        let slots = run_chunk(
-            ctx, pipeline, grid, normals, &cells, chunk, radius, band, k, &mut stats,
-        )?;
-        let own = grid.cell_points(chunk.cells.start).start;
-        for (i, best) in slots.chunks_exact(k).enumerate() {
-            // Slots are descending with zeros for missing neighbours (a valid one has
-            // c2 > PLANE_EPS^2 > 0).
-            let count = best.iter().take_while(|c2| **c2 > 0.0).count();
-            theta[order[own + i] as usize] = (count > 0).then(|| cpu::mean_angle(&best[..count]));
-        }
-        observer.progress((done + 1) as f32 / chunks.len() as f32);
-    }
+    let (theta, stats) = dispatch::run(
+        ctx,
+        observer,
+        max_binding_bytes,
+        GpuStats::default(),
+        |_| {
+            Ok(PaperJob {
+                grid,
+                normals,
+                cells: cell_runs(grid),
+                radius,
+                band: cpu::band_of(params, radius),
+                k: params.k_smallest,
+            })
+        },
+    )?;
     Ok((cpu::normalise(theta, params), stats))
+}
+
+/// One job: the CPU grid, the normals and every cell's runs.
+struct PaperJob<'a> {
+    grid: &'a Grid,
+    normals: &'a [Vec3],
+    cells: Cells,
+    radius: f32,
+    band: f32,
+    k: usize,
+}
+
+impl ChunkedKernel for PaperJob<'_> {
+    const KERNEL: Kernel = Kernel::Paper;
+    type Chunk = Chunk;
+    /// The mean angle of each own point (cell order), `None` without a valid neighbour.
+    type Part = Vec<Option<f32>>;
+    /// Theta in input order.
+    type Output = Vec<Option<f32>>;
+
+    fn chunks(&self, max_binding_bytes: u64) -> Result<Vec<Chunk>, GpuError> {
+        plan_chunks(self.grid, &self.cells, self.k, max_binding_bytes)
+    }
+
+    /// Uploads one chunk (its window of points, its own points' normals, its cells' runs
+    /// rebased into the window) and reads back `k` slots per own point.
+    fn dispatch(&self, chunk: &Chunk, gpu: &mut Dispatcher<'_>) -> Result<Self::Part, GpuError> {
+        let (grid, k) = (self.grid, self.k);
+        let lo = chunk.window.start;
+        let own =
+            grid.cell_points(chunk.cells.start).start..grid.cell_points(chunk.cells.end - 1).end;
+        let sorted = grid.sorted_positions();
+        let order = grid.order();
+        let mut window: Vec<Point> = sorted[chunk.window.start as usize..chunk.window.end as usize]
+            .par_iter()
+            .map(|p| Point {
+                position: p.to_array(),
+                cell: u32::MAX,
+            })
+            .collect();
+        for (local, c) in chunk.cells.clone().enumerate() {
+            for j in grid.cell_points(c) {
+                window[j - lo as usize].cell = local as u32;
+            }
+        }
+        let own_normals: Vec<Normal> = order[own.clone()]
+            .par_iter()
+            .map(|&i| Normal {
+                normal: self.normals[i as usize].to_array(),
+                _pad: 0.0,
+            })
+            .collect();
+        let runs: Vec<CellRuns> = self.cells.runs[chunk.cells.clone()]
+            .iter()
+            .map(|runs| CellRuns {
+                runs: runs.map(|[s, e]| if e > s { [s - lo, e - lo] } else { [0, 0] }),
+            })
+            .collect();
+        let points = own.len() as u32;
+        let params = gpu_data::PaperParams {
+            radius2: self.radius * self.radius,
+            band: self.band,
+            eps2: PLANE_EPS * PLANE_EPS,
+            points,
+            own_base: own.start as u32 - lo,
+            groups_x: 0,
+            k: k as u32,
+            _pad: 0,
+        };
+        let slots: Vec<f32> = gpu
+            .dispatch(
+                if k == 1 { "smallest" } else { "k_smallest" },
+                params,
+                points,
+                &[
+                    Binding::Upload(bytemuck::cast_slice(&window)),
+                    Binding::Upload(bytemuck::cast_slice(&own_normals)),
+                    Binding::Upload(bytemuck::cast_slice(&runs)),
+                    Binding::Output(own.len() as u64 * k as u64 * 4),
+                ],
+            )?
+            .take()?;
+        Ok(slots
+            .chunks_exact(k)
+            .map(|best| {
+                // Slots are descending with zeros for missing neighbours (a valid one has
+                // c2 > PLANE_EPS^2 > 0).
+                let count = best.iter().take_while(|c2| **c2 > 0.0).count();
+                (count > 0).then(|| cpu::mean_angle(&best[..count]))
+            })
+            .collect())
+    }
+
+    /// The chunks' own points tile the cell order: together, theta in cell order.
+    fn finish(
+        self,
+        parts: Vec<Self::Part>,
+        _: &GpuContext,
+        _: &mut GpuStats,
+    ) -> Result<Self::Output, GpuError> {
+        dispatch::to_input_order(self.grid.order(), &parts.concat(), 1, None)
+    }
 }
 
 /// The nine runs `[start, end)` of one cell (absolute point indices in cell order; unused
@@ -217,83 +275,4 @@ fn plan_chunks(
         });
     }
     Ok(chunks)
-}
-
-/// Uploads one chunk, runs its kernel and reads back `k` slots per own point.
-#[allow(clippy::too_many_arguments)]
-fn run_chunk(
-    ctx: &GpuContext,
-    pipeline: &PaperPipeline,
-    grid: &Grid,
-    normals: &[Vec3],
-    cells: &Cells,
-    chunk: &Chunk,
-    radius: f32,
-    band: f32,
-    k: usize,
-    stats: &mut GpuStats,
-) -> Result<Vec<f32>, GpuError> {
-    let t0 = Instant::now();
-    let lo = chunk.window.start;
-    let own = grid.cell_points(chunk.cells.start).start..grid.cell_points(chunk.cells.end - 1).end;
-    let sorted = grid.sorted_positions();
-    let order = grid.order();
-    let mut window: Vec<Point> = sorted[chunk.window.start as usize..chunk.window.end as usize]
-        .par_iter()
-        .map(|p| Point {
-            position: p.to_array(),
-            cell: u32::MAX,
-        })
-        .collect();
-    for (local, c) in chunk.cells.clone().enumerate() {
-        for j in grid.cell_points(c) {
-            window[j - lo as usize].cell = local as u32;
-        }
-    }
-    let own_normals: Vec<Normal> = order[own.clone()]
-        .par_iter()
-        .map(|&i| Normal {
-            normal: normals[i as usize].to_array(),
-            _pad: 0.0,
-        })
-        .collect();
-    let runs: Vec<CellRuns> = cells.runs[chunk.cells.clone()]
-        .iter()
-        .map(|runs| CellRuns {
-            runs: runs.map(|[s, e]| if e > s { [s - lo, e - lo] } else { [0, 0] }),
-        })
-        .collect();
-    let points = own.len() as u32;
-    let mut uniform = gpu_data::PaperParams {
-        radius2: radius * radius,
-        band,
-        eps2: PLANE_EPS * PLANE_EPS,
-        points,
-        own_base: own.start as u32 - lo,
-        groups_x: 0,
-        k: k as u32,
-        _pad: 0,
-    };
-    stats.upload_seconds += t0.elapsed().as_secs_f64();
-    let out = ctx.dispatch(
-        &pipeline.layout,
-        if k == 1 {
-            &pipeline.smallest
-        } else {
-            &pipeline.k_smallest
-        },
-        bytemuck::bytes_of_mut(&mut uniform),
-        std::mem::offset_of!(gpu_data::PaperParams, groups_x),
-        &[
-            bytemuck::cast_slice(&window),
-            bytemuck::cast_slice(&own_normals),
-            bytemuck::cast_slice(&runs),
-        ],
-        own.len() as u64 * k as u64 * 4,
-        points,
-        WORKGROUP,
-        stats,
-    )?;
-    // Copied out rather than cast in place: the mapping's alignment is the driver's.
-    Ok(bytemuck::pod_collect_to_vec::<u8, f32>(&out))
 }

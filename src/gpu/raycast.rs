@@ -6,39 +6,17 @@
 //! basis are computed here with the CPU path's own functions, so the kernel's rays start from
 //! the same numbers; only sin, cos and the square roots of the directions are the GPU's.
 
+use std::ops::Range;
+
 use bytemuck::Zeroable;
 use glam::Vec3;
 use rayon::prelude::*;
 
+use super::dispatch::{self, Binding, ChunkedKernel, Dispatcher};
 use super::gpu_data::{Prim, RayParams, RayPoint};
-use super::{GpuContext, GpuError, GpuStats};
+use super::{GpuContext, GpuError, GpuStats, Kernel};
 use crate::ao::raycast::{self as cpu, Prims, RayAo, RayScene};
-use crate::ao::AoError;
 use crate::progress::Observer;
-
-/// Invocations per workgroup; `WORKGROUP` in shaders/raycast.wgsl.
-const WORKGROUP: u32 = 64;
-
-/// The compiled kernel and its bind group layout, made once per [`GpuContext`].
-pub struct RayPipeline {
-    layout: wgpu::BindGroupLayout,
-    pipeline: wgpu::ComputePipeline,
-}
-
-impl RayPipeline {
-    pub(crate) fn new(ctx: &GpuContext) -> Result<RayPipeline, GpuError> {
-        let (layout, mut pipelines) = ctx.compute_pipeline(
-            "raycast.wgsl",
-            include_str!("../../shaders/raycast.wgsl"),
-            &["raycast"],
-            5,
-        )?;
-        let pipeline = pipelines
-            .pop()
-            .ok_or_else(|| GpuError::Internal("raycast pipeline missing".into()))?;
-        Ok(RayPipeline { layout, pipeline })
-    }
-}
 
 /// [`crate::ao::raycast::raycast_ao`] on the GPU, without bent normals (the `bent_normals`
 /// effect's pass stays on the CPU).
@@ -82,84 +60,143 @@ pub fn raycast_ao_chunked(
     max_binding_bytes: u64,
 ) -> Result<(RayAo, GpuStats), GpuError> {
     cpu::check_params(rays, radius, points.len(), normals.len())?;
-    if points.is_empty() {
-        return Ok((
-            RayAo {
-                ao: Vec::new(),
-                bent_normals: None,
-            },
-            GpuStats::default(),
-        ));
-    }
-    if scene.ground.is_some() {
+    if scene.ground.is_some() && !points.is_empty() {
         return Err(GpuError::Unsupported("the ground plane in raycast".into()));
     }
-    let pipeline = ctx.ray_pipeline()?;
-    let mut stats = GpuStats::default();
-    let t0 = std::time::Instant::now();
+    let (ao, stats) = dispatch::run(
+        ctx,
+        observer,
+        max_binding_bytes,
+        GpuStats::default(),
+        |_| RayJob::new(ctx, scene, points, normals, radius, rays, seed),
+    )?;
+    let bent_normals = None;
+    Ok((RayAo { ao, bent_normals }, stats))
+}
 
-    let (prims, splat_radius): (Vec<Prim>, Option<&[f32]>) = match &scene.prims {
-        // The CPU keeps primitives in the BVH's leaf order; they go up as they are, and the
-        // kernel indexes them by leaf position (`order` only names a splat's owner).
-        Prims::Triangles { tri, .. } => (
-            tri.iter()
-                .map(|[v0, e1, e2]| Prim {
-                    a: v0.extend(0.0).to_array(),
-                    b: e1.extend(0.0).to_array(),
-                    c: e2.extend(0.0).to_array(),
-                })
-                .collect(),
-            None,
-        ),
-        Prims::Splats { disk, .. } => (
-            disk.iter()
-                .map(|(c, m, r, _)| Prim {
-                    a: c.extend(*r).to_array(),
-                    b: m.extend(0.0).to_array(),
-                    c: [0.0; 4],
-                })
-                .collect(),
-            // Point i owns splat i only when the splats are these points' (as on the CPU).
-            scene.own_splat_radii(points.len()),
-        ),
-    };
-    let nodes = &scene.bvh.nodes;
-    let order = &scene.bvh.order;
-    for (what, bytes) in [
-        ("BVH nodes", std::mem::size_of_val(nodes.as_slice())),
-        ("primitives", std::mem::size_of_val(prims.as_slice())),
-    ] {
-        let limit = ctx.max_binding_bytes();
-        if bytes as u64 > limit {
-            return Err(GpuError::TooLarge(format!(
-                "{what}: {bytes} bytes over the {limit}-byte binding limit"
-            )));
+/// One job: the CPU's scene as the kernel reads it, the ray set, and the points (in input
+/// order: the BVH, not the points, is what rays walk).
+struct RayJob<'a> {
+    scene: &'a RayScene,
+    points: &'a [Vec3],
+    normals: &'a [Vec3],
+    radius: f32,
+    rays: usize,
+    seed: u64,
+    prims: Vec<Prim>,
+    /// Each point's own splat radius, when the splats are these points'.
+    splat_radius: Option<&'a [f32]>,
+    /// The CPU's ray set: (first coordinate, cos, sin of the base azimuth, 0) per ray.
+    base: Vec<[f32; 4]>,
+}
+
+impl<'a> RayJob<'a> {
+    fn new(
+        ctx: &GpuContext,
+        scene: &'a RayScene,
+        points: &'a [Vec3],
+        normals: &'a [Vec3],
+        radius: f32,
+        rays: usize,
+        seed: u64,
+    ) -> Result<RayJob<'a>, GpuError> {
+        let (prims, splat_radius): (Vec<Prim>, Option<&[f32]>) = match &scene.prims {
+            // The CPU keeps primitives in the BVH's leaf order; they go up as they are, and
+            // the kernel indexes them by leaf position (`order` only names a splat's owner).
+            Prims::Triangles { tri, .. } => (
+                tri.iter()
+                    .map(|[v0, e1, e2]| Prim {
+                        a: v0.extend(0.0).to_array(),
+                        b: e1.extend(0.0).to_array(),
+                        c: e2.extend(0.0).to_array(),
+                    })
+                    .collect(),
+                None,
+            ),
+            Prims::Splats { disk, .. } => (
+                disk.iter()
+                    .map(|(c, m, r, _)| Prim {
+                        a: c.extend(*r).to_array(),
+                        b: m.extend(0.0).to_array(),
+                        c: [0.0; 4],
+                    })
+                    .collect(),
+                // Point i owns splat i only when the splats are these points' (as on the CPU).
+                scene.own_splat_radii(points.len()),
+            ),
+        };
+        if !points.is_empty() {
+            for (what, bytes) in [
+                (
+                    "BVH nodes",
+                    std::mem::size_of_val(scene.bvh.nodes.as_slice()),
+                ),
+                ("primitives", std::mem::size_of_val(prims.as_slice())),
+            ] {
+                let limit = ctx.max_binding_bytes();
+                if bytes as u64 > limit {
+                    return Err(GpuError::TooLarge(format!(
+                        "{what}: {bytes} bytes over the {limit}-byte binding limit"
+                    )));
+                }
+            }
         }
+        let base = cpu::RaySet::new(rays)
+            .bases()
+            .iter()
+            .map(|&[u, c, s]| [u, c, s, 0.0])
+            .collect();
+        Ok(RayJob {
+            scene,
+            points,
+            normals,
+            radius,
+            rays,
+            seed,
+            prims,
+            splat_radius,
+            base,
+        })
     }
-    // The CPU's ray set: (first coordinate, cos, sin of the base azimuth, 0) per ray.
-    let base: Vec<[f32; 4]> = cpu::RaySet::new(rays)
-        .bases()
-        .iter()
-        .map(|&[u, c, s]| [u, c, s, 0.0])
-        .collect();
-    let per_chunk = (max_binding_bytes.min(ctx.max_binding_bytes())
-        / std::mem::size_of::<RayPoint>() as u64)
-        .max(1) as usize;
-    stats.upload_seconds += t0.elapsed().as_secs_f64();
+}
 
-    let mut ao = Vec::with_capacity(points.len());
-    let chunks = points.len().div_ceil(per_chunk).max(1);
-    for chunk in 0..chunks {
-        if observer.cancelled() {
-            return Err(AoError::Cancelled.into());
-        }
-        let t = std::time::Instant::now();
-        let range = chunk * per_chunk..((chunk + 1) * per_chunk).min(points.len());
+impl ChunkedKernel for RayJob<'_> {
+    const KERNEL: Kernel = Kernel::Raycast;
+    /// Points, in input order.
+    type Chunk = Range<usize>;
+    /// Their AO.
+    type Part = Vec<f32>;
+    /// AO in input order.
+    type Output = Vec<f32>;
+
+    fn chunks(&self, max_binding_bytes: u64) -> Result<Vec<Range<usize>>, GpuError> {
+        let per_chunk =
+            (max_binding_bytes / std::mem::size_of::<RayPoint>() as u64).max(1) as usize;
+        let n = self.points.len();
+        Ok((0..n.div_ceil(per_chunk))
+            .map(|c| c * per_chunk..((c + 1) * per_chunk).min(n))
+            .collect())
+    }
+
+    /// Uploads the chunk's points, each with what the CPU derives for it (origin, tangent
+    /// basis, the ray set's rotation, the primitive to skip); the scene goes up whole.
+    fn dispatch(
+        &self,
+        range: &Range<usize>,
+        gpu: &mut Dispatcher<'_>,
+    ) -> Result<Vec<f32>, GpuError> {
+        let scene = self.scene;
         let setup: Vec<RayPoint> = range
             .clone()
             .into_par_iter()
             .map(|i| {
-                let f = scene.frame(splat_radius, i, points[i], normals[i], seed);
+                let f = scene.frame(
+                    self.splat_radius,
+                    i,
+                    self.points[i],
+                    self.normals[i],
+                    self.seed,
+                );
                 RayPoint {
                     origin: f.origin.extend(f.t_min).to_array(),
                     normal: f.n.extend(f.rot.0).to_array(),
@@ -168,56 +205,54 @@ pub fn raycast_ao_chunked(
                 }
             })
             .collect();
-        let mut uniform = RayParams {
-            t_max: radius,
-            rays: rays as u32,
+        let order = &scene.bvh.order;
+        let params = RayParams {
+            t_max: self.radius,
+            rays: self.rays as u32,
             points: range.len() as u32,
             groups_x: 0,
             splats: u32::from(matches!(scene.prims, Prims::Splats { .. })),
             prims: order.len() as u32,
-            sheet_cos: crate::ao::raycast::SPLAT_SHEET_COS,
-            near_scale: crate::ao::raycast::SPLAT_T_MIN,
+            sheet_cos: cpu::SPLAT_SHEET_COS,
+            near_scale: cpu::SPLAT_T_MIN,
         };
-        stats.upload_seconds += t.elapsed().as_secs_f64();
         // Storage bindings may not be empty: an empty scene still uploads one node and one
         // primitive (the kernel reads none when `prims` is 0).
         let dummy_order = [0u32];
         let dummy_prim = [Prim::zeroed()];
-        let out = ctx.dispatch(
-            &pipeline.layout,
-            &pipeline.pipeline,
-            bytemuck::bytes_of_mut(&mut uniform),
-            std::mem::offset_of!(RayParams, groups_x),
-            &[
-                bytemuck::cast_slice(nodes),
-                bytemuck::cast_slice(if order.is_empty() {
-                    &dummy_order
-                } else {
-                    order
-                }),
-                bytemuck::cast_slice(if prims.is_empty() {
-                    &dummy_prim
-                } else {
-                    &prims
-                }),
-                bytemuck::cast_slice(&setup),
-                bytemuck::cast_slice(&base),
-            ],
-            range.len() as u64 * 4,
-            range.len() as u32,
-            WORKGROUP,
-            &mut stats,
-        )?;
-        let open: Vec<u32> = bytemuck::pod_collect_to_vec(&out);
-        ao.extend(open.iter().map(|&o| o as f32 / rays as f32));
-        observer.progress((chunk + 1) as f32 / chunks as f32);
+        let open: Vec<u32> = gpu
+            .dispatch(
+                "raycast",
+                params,
+                range.len() as u32,
+                &[
+                    Binding::Upload(bytemuck::cast_slice(&scene.bvh.nodes)),
+                    Binding::Upload(bytemuck::cast_slice(if order.is_empty() {
+                        &dummy_order
+                    } else {
+                        order
+                    })),
+                    Binding::Upload(bytemuck::cast_slice(if self.prims.is_empty() {
+                        &dummy_prim
+                    } else {
+                        &self.prims
+                    })),
+                    Binding::Upload(bytemuck::cast_slice(&setup)),
+                    Binding::Upload(bytemuck::cast_slice(&self.base)),
+                    Binding::Output(range.len() as u64 * 4),
+                ],
+            )?
+            .take()?;
+        Ok(open.iter().map(|&o| o as f32 / self.rays as f32).collect())
     }
-    stats.chunks = chunks;
-    Ok((
-        RayAo {
-            ao,
-            bent_normals: None,
-        },
-        stats,
-    ))
+
+    /// The points went in input order.
+    fn finish(
+        self,
+        parts: Vec<Vec<f32>>,
+        _: &GpuContext,
+        _: &mut GpuStats,
+    ) -> Result<Vec<f32>, GpuError> {
+        Ok(parts.concat())
+    }
 }
