@@ -19,7 +19,7 @@
 use std::time::Instant;
 
 use super::shader::{Kernel, Pipeline};
-use super::{GpuContext, GpuError, GpuStats};
+use super::{Cause, GpuContext, GpuError, GpuStats};
 use crate::ao::AoError;
 use crate::progress::Observer;
 
@@ -126,17 +126,17 @@ pub(crate) fn to_input_order<T: Copy>(
 ) -> Result<Vec<T>, GpuError> {
     let n = order.len();
     if sorted.len() != n * stride {
-        return Err(GpuError::Readback(format!(
+        return Err(GpuError::Readback(Cause::from(format!(
             "{} values for {n} points of {stride}",
             sorted.len()
-        )));
+        ))));
     }
     let mut out = vec![fill; n * stride];
     for (values, &i) in sorted.chunks_exact(stride.max(1)).zip(order) {
         let i = i as usize;
         let slot = out
             .get_mut(i * stride..(i + 1) * stride)
-            .ok_or_else(|| GpuError::Readback(format!("input index {i} of {n} points")))?;
+            .ok_or_else(|| GpuError::Readback(format!("input index {i} of {n} points").into()))?;
         slot.copy_from_slice(values);
     }
     Ok(out)

@@ -294,9 +294,9 @@ impl DeviceGrid {
             if owners[s] == 0 {
                 continue;
             }
-            let owner = cells
-                .get(owners[s] as usize - 1)
-                .ok_or_else(|| GpuError::Readback(format!("slot {s}: owner out of range")))?;
+            let owner = cells.get(owners[s] as usize - 1).ok_or_else(|| {
+                GpuError::Readback(format!("slot {s}: owner out of range").into())
+            })?;
             occupied.push((
                 [owner[0], owner[1], owner[2]],
                 starts[s]..starts[s] + counts[s],

@@ -50,22 +50,27 @@ pub fn auto_min_points() -> usize {
     })
 }
 
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+/// Why a GPU job failed. The variants that come from wgpu keep wgpu's error as their source
+/// (with its own chain: the wgpu-core error under a validation error, say); their message
+/// repeats its text, as most of our errors do, so that the message alone (a report's note)
+/// says what happened. `Clone`: a context remembers a failed pipeline or adapter and hands the
+/// same error to every later job.
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum GpuError {
     #[error("no GPU adapter: {0}")]
-    NoAdapter(String),
+    NoAdapter(#[source] Cause),
     #[error("the GPU device could not be opened: {0}")]
-    Device(String),
+    Device(#[source] wgpu::RequestDeviceError),
     #[error("the GPU device was lost: {0}")]
-    Lost(String),
+    Lost(#[source] Cause),
     #[error("the GPU ran out of memory: {0}")]
-    OutOfMemory(String),
+    OutOfMemory(#[source] Arc<wgpu::Error>),
     #[error("GPU validation error: {0}")]
-    Validation(String),
+    Validation(#[source] Arc<wgpu::Error>),
     #[error("GPU internal error: {0}")]
-    Internal(String),
+    Internal(#[source] Cause),
     #[error("reading results back from the GPU failed: {0}")]
-    Readback(String),
+    Readback(#[source] Cause),
     #[error("the job does not fit the GPU's buffers: {0}")]
     TooLarge(String),
     #[error("not supported on the GPU yet: {0}")]
@@ -77,6 +82,45 @@ pub enum GpuError {
     /// A grid the input cannot have (empty, non-finite): the same on the CPU.
     #[error(transparent)]
     Grid(#[from] crate::index::GridError),
+}
+
+/// What a [`GpuError`] comes from: the wgpu error, where wgpu reported one (transparent: the
+/// same message, and wgpu's own source under it), else what aobake found (no adapter of that
+/// index, a device lost before the job, a readback of the wrong length).
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum Cause {
+    /// Caught by an error scope ([`GpuContext::scoped`]).
+    #[error(transparent)]
+    Scope(Arc<wgpu::Error>),
+    #[error(transparent)]
+    RequestAdapter(#[from] wgpu::RequestAdapterError),
+    #[error(transparent)]
+    Poll(Arc<wgpu::PollError>),
+    #[error(transparent)]
+    Map(#[from] wgpu::BufferAsyncError),
+    #[error(transparent)]
+    MapRange(#[from] wgpu::MapRangeError),
+    /// Not from wgpu.
+    #[error("{0}")]
+    Aobake(String),
+}
+
+impl From<String> for Cause {
+    fn from(s: String) -> Cause {
+        Cause::Aobake(s)
+    }
+}
+
+impl From<&str> for Cause {
+    fn from(s: &str) -> Cause {
+        Cause::Aobake(s.to_string())
+    }
+}
+
+impl From<wgpu::PollError> for Cause {
+    fn from(e: wgpu::PollError) -> Cause {
+        Cause::Poll(Arc::new(e))
+    }
 }
 
 /// The process's GPU: adapter, device and queue, and the pipelines compiled for it.
@@ -185,7 +229,7 @@ impl GpuContext {
                 compatible_surface: None,
                 apply_limit_buckets: false,
             }))
-            .map_err(|e| GpuError::NoAdapter(e.to_string()))?;
+            .map_err(|e| GpuError::NoAdapter(e.into()))?;
         GpuContext::open(adapter)
     }
 
@@ -206,7 +250,7 @@ impl GpuContext {
             required_limits,
             ..Default::default()
         }))
-        .map_err(|e| GpuError::Device(e.to_string()))?;
+        .map_err(GpuError::Device)?;
         let lost = Arc::new(AtomicBool::new(false));
         let flag = lost.clone();
         device.set_device_lost_callback(move |reason, message| {
@@ -239,7 +283,7 @@ impl GpuContext {
         let adapter = pollster::block_on(instance().enumerate_adapters(backends()))
             .into_iter()
             .nth(index)
-            .ok_or_else(|| GpuError::NoAdapter(format!("no adapter number {index}")))?;
+            .ok_or_else(|| GpuError::NoAdapter(format!("no adapter number {index}").into()))?;
         let ctx = Arc::new(GpuContext::open(adapter)?);
         slots.insert(index, ctx.clone());
         Ok(ctx)
@@ -409,7 +453,7 @@ impl GpuContext {
             let bytes = *bytes;
             let view = s
                 .get_mapped_range(..bytes.max(4).next_multiple_of(4))
-                .map_err(|e| GpuError::Readback(e.to_string()))?;
+                .map_err(|e| GpuError::Readback(e.into()))?;
             out.push(view[..bytes as usize].to_vec());
             drop(view);
             s.unmap();
@@ -437,9 +481,11 @@ impl GpuContext {
             return Err(GpuError::Lost("lost during the job".into()));
         }
         match errors.into_iter().flatten().next() {
-            Some(e @ wgpu::Error::OutOfMemory { .. }) => Err(GpuError::OutOfMemory(e.to_string())),
-            Some(e @ wgpu::Error::Validation { .. }) => Err(GpuError::Validation(e.to_string())),
-            Some(e @ wgpu::Error::Internal { .. }) => Err(GpuError::Internal(e.to_string())),
+            Some(e @ wgpu::Error::OutOfMemory { .. }) => Err(GpuError::OutOfMemory(Arc::new(e))),
+            Some(e @ wgpu::Error::Validation { .. }) => Err(GpuError::Validation(Arc::new(e))),
+            Some(e @ wgpu::Error::Internal { .. }) => {
+                Err(GpuError::Internal(Cause::Scope(Arc::new(e))))
+            }
             None => out,
         }
     }
@@ -469,9 +515,9 @@ impl GpuContext {
     /// error.
     fn readback_failure(&self, e: wgpu::BufferAsyncError) -> GpuError {
         if self.is_lost() {
-            GpuError::Lost(e.to_string())
+            GpuError::Lost(e.into())
         } else {
-            GpuError::Readback(e.to_string())
+            GpuError::Readback(e.into())
         }
     }
 
@@ -482,9 +528,9 @@ impl GpuContext {
             .map(|_| ())
             .map_err(|e| {
                 if self.is_lost() {
-                    GpuError::Lost(e.to_string())
+                    GpuError::Lost(e.into())
                 } else {
-                    GpuError::Internal(e.to_string())
+                    GpuError::Internal(e.into())
                 }
             })
     }
@@ -584,5 +630,42 @@ pub fn select(choice: DeviceChoice, method: Method, points: usize, access: GpuAc
             Ok(ctx) if ctx.is_hardware() => Selection::Gpu(ctx),
             _ => Selection::Cpu { note: None },
         },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::error::Error as _;
+
+    use super::*;
+
+    #[test]
+    fn errors_from_wgpu_keep_it_as_their_source() {
+        let wgpu_error = wgpu::Error::Validation {
+            source: Box::new(std::fmt::Error),
+            description: "Buffer is too small".into(),
+        };
+        let e = GpuError::Validation(Arc::new(wgpu_error));
+        assert_eq!(e.to_string(), "GPU validation error: Buffer is too small");
+        let source = e.source().expect("a source");
+        assert!(source.downcast_ref::<Arc<wgpu::Error>>().is_some());
+        // wgpu's own chain goes on under it.
+        assert!(source.source().is_some_and(|s| s.is::<std::fmt::Error>()));
+
+        let e = GpuError::Readback(Cause::Map(wgpu::BufferAsyncError));
+        let source = e.source().expect("a source");
+        assert!(matches!(
+            source.downcast_ref::<Cause>(),
+            Some(Cause::Map(wgpu::BufferAsyncError))
+        ));
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "reading results back from the GPU failed: {}",
+                wgpu::BufferAsyncError
+            )
+        );
+        // Still Clone, for the errors a context keeps (a pipeline that failed to compile).
+        assert_eq!(e.clone().to_string(), e.to_string());
     }
 }

@@ -5,7 +5,7 @@
 //! kernels' `CellRuns`) followed by its own file. [`shader_source`] is that text: what
 //! [`Pipeline::new`] compiles and what the tests validate with naga, so the two cannot drift.
 
-use super::{GpuContext, GpuError};
+use super::{Cause, GpuContext, GpuError};
 
 /// One WGSL kernel and the driver in src/gpu/ that runs it (same name).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -177,7 +177,10 @@ impl Pipeline {
             .position(|e| *e == name)
             .and_then(|at| self.entries.get(at))
             .ok_or_else(|| {
-                GpuError::Internal(format!("no entry point {name} in {}", self.kernel.file()))
+                GpuError::Internal(Cause::from(format!(
+                    "no entry point {name} in {}",
+                    self.kernel.file()
+                )))
             })
     }
 }
