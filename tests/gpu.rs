@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use aobake::ao::paper::{self, PaperAo, PaperParams};
 use aobake::ao::Method;
 use aobake::geometry::{sampling, spacing};
-use aobake::gpu::{self, GpuContext, GpuError};
+use aobake::gpu::{self, GpuContext, GpuError, Kernel};
 use aobake::index::Grid;
 use aobake::options::{BakeOptions, DeviceChoice};
 use aobake::plan::{bake, Baked, StageName};
@@ -25,35 +25,75 @@ fn bunny_path() -> PathBuf {
     repo_path("assets/bunny.ply")
 }
 
-fn shaders() -> Vec<PathBuf> {
-    let dir = repo_path("shaders");
-    let mut out: Vec<PathBuf> = std::fs::read_dir(&dir)
+/// Every file in shaders/.
+fn shader_files() -> Vec<String> {
+    let mut out: Vec<String> = std::fs::read_dir(repo_path("shaders"))
         .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|e| e == "wgsl"))
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|name| name.ends_with(".wgsl"))
         .collect();
     out.sort();
     out
 }
 
-fn parse(path: &std::path::Path) -> naga::Module {
-    let src = std::fs::read_to_string(path).unwrap();
-    naga::front::wgsl::parse_str(&src)
-        .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)))
+/// The WGSL `kernel`'s driver compiles (shaders/common.wgsl, then its own file), parsed.
+fn parse(kernel: Kernel) -> naga::Module {
+    let src = gpu::shader_source(kernel);
+    naga::front::wgsl::parse_str(src)
+        .unwrap_or_else(|e| panic!("{}: {}", kernel.file(), e.emit_to_string(src)))
+}
+
+fn validate(label: &str, module: &naga::Module) {
+    naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::default(),
+    )
+    .validate(module)
+    .unwrap_or_else(|e| panic!("{label}: {e:?}"));
 }
 
 #[test]
 fn every_shader_passes_naga_validation() {
-    let files = shaders();
-    assert!(!files.is_empty(), "no shaders/*.wgsl");
-    for path in files {
-        let module = parse(&path);
-        naga::valid::Validator::new(
-            naga::valid::ValidationFlags::all(),
-            naga::valid::Capabilities::default(),
-        )
-        .validate(&module)
-        .unwrap_or_else(|e| panic!("{}: {e:?}", path.display()));
+    // Exactly the sources the drivers compile, each with every entry point they dispatch.
+    for kernel in Kernel::ALL {
+        let module = parse(kernel);
+        validate(kernel.file(), &module);
+        for entry in kernel.entry_points() {
+            assert!(
+                module.entry_points.iter().any(|e| e.name == *entry),
+                "{}: no entry point {entry}",
+                kernel.file()
+            );
+        }
+    }
+    // The shared file alone (it reads no binding), and no file in shaders/ that no kernel uses.
+    let common = std::fs::read_to_string(repo_path("shaders/common.wgsl")).unwrap();
+    let module = naga::front::wgsl::parse_str(&common)
+        .unwrap_or_else(|e| panic!("common.wgsl: {}", e.emit_to_string(&common)));
+    validate("common.wgsl", &module);
+    let mut used: Vec<String> = Kernel::ALL.iter().map(|k| k.file().to_string()).collect();
+    used.push("common.wgsl".into());
+    used.sort();
+    assert_eq!(shader_files(), used, "shaders/ against gpu::Kernel::ALL");
+}
+
+#[test]
+fn shared_wgsl_is_written_once() {
+    // cell_hash (the grid kernel fills its table with it, the normals kernel looks cells up
+    // with it) and the others of common.wgsl live there alone, and reach each kernel once.
+    let common = std::fs::read_to_string(repo_path("shaders/common.wgsl")).unwrap();
+    for shared in ["fn cell_hash(", "fn invocation_index(", "struct CellRuns "] {
+        assert!(common.contains(shared), "common.wgsl: {shared}");
+        for kernel in Kernel::ALL {
+            let own =
+                std::fs::read_to_string(repo_path(&format!("shaders/{}", kernel.file()))).unwrap();
+            assert!(
+                !own.contains(shared),
+                "{} defines {shared} again",
+                kernel.file()
+            );
+            assert_eq!(gpu::shader_source(kernel).matches(shared).count(), 1);
+        }
     }
 }
 
@@ -70,7 +110,7 @@ fn struct_size(module: &naga::Module, file: &str, name: &str) -> usize {
 #[test]
 fn wgsl_structs_have_the_sizes_of_the_rust_ones() {
     use aobake::gpu::gpu_data;
-    let paper = parse(&repo_path("shaders/paper.wgsl"));
+    let paper = parse(Kernel::Paper);
     let size = |name: &str| struct_size(&paper, "paper.wgsl", name);
     assert_eq!(
         size("PaperParams"),
@@ -83,7 +123,7 @@ fn wgsl_structs_have_the_sizes_of_the_rust_ones() {
         size_of::<gpu_data::CellRuns>(),
         "CellRuns"
     );
-    let raycast = parse(&repo_path("shaders/raycast.wgsl"));
+    let raycast = parse(Kernel::Raycast);
     let size = |name: &str| struct_size(&raycast, "raycast.wgsl", name);
     assert_eq!(
         size("RayParams"),
@@ -344,17 +384,17 @@ fn auto_keeps_small_jobs_and_software_adapters_on_the_cpu() {
     assert_eq!(b.report.device, "cpu");
     assert!(!ao_stage(&b).as_object().unwrap().contains_key("fallback"));
     let Some(ctx) = gpu() else { return };
-    let big = gpu::select(
+    let big = aobake::backend::select(
         DeviceChoice::Auto,
         Method::Paper,
-        gpu::auto_min_points(),
+        aobake::backend::auto_min_points(),
         gpu::GpuAccess::Preferred,
     );
-    match big {
-        gpu::Selection::Gpu(_) => assert!(ctx.is_hardware()),
-        gpu::Selection::Cpu { note } => {
+    match big.primary().adapter() {
+        Some(_) => assert!(ctx.is_hardware()),
+        None => {
             assert!(!ctx.is_hardware());
-            assert_eq!(note, None);
+            assert_eq!(big.note(), None);
         }
     }
 }
@@ -465,9 +505,14 @@ fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
             &Silent,
         )
         .unwrap();
-        let (gpu, stats) =
-            gpu::raycast::raycast_ao(&ctx, scene, points, normals, radius, rays, 9, &Silent)
-                .unwrap();
+        let job = RayJob {
+            points,
+            normals,
+            radius,
+            rays,
+            seed: 9,
+        };
+        let (gpu, stats) = gpu::raycast::raycast_ao(&ctx, scene, &job, &Silent).unwrap();
         assert_eq!(stats.chunks, 1);
         let shaded = cpu.ao.iter().filter(|a| **a < 1.0).count();
         if shading {
@@ -479,10 +524,8 @@ fn raycast_kernel_matches_the_cpu_on_triangles_and_splats() {
         }
         assert_ray_parity(label, rays, &cpu.ao, &gpu.ao);
         // Chunks of 64 KiB (1024 points) change nothing.
-        let (split, many) = gpu::raycast::raycast_ao_chunked(
-            &ctx, scene, points, normals, radius, rays, 9, &Silent, 65_536,
-        )
-        .unwrap();
+        let (split, many) =
+            gpu::raycast::raycast_ao_chunked(&ctx, scene, &job, &Silent, 65_536).unwrap();
         assert_eq!(many.chunks, 4);
         assert_eq!(split.ao, gpu.ao, "{label}: chunked");
     }
@@ -531,16 +574,8 @@ fn horizon_kernel_matches_the_cpu_on_the_bunny() {
         let label = format!("r={radius} S={sectors} levels={}", pyramid.levels.len());
         let cpu =
             horizon::horizon_ao(&pyramid, &s.normals, radius, sectors, false, &Silent).unwrap();
-        let (gpu, stats) = gpu::horizon::horizon_ao(
-            &ctx,
-            &pyramid,
-            &s.positions,
-            &s.normals,
-            radius,
-            sectors,
-            &Silent,
-        )
-        .unwrap();
+        let (gpu, stats) =
+            gpu::horizon::horizon_ao(&ctx, &pyramid, &s.normals, radius, sectors, &Silent).unwrap();
         assert_eq!(stats.chunks, 1);
         let shaded = cpu.ao.iter().filter(|a| **a < 0.99).count();
         assert!(shaded > 200, "{label}: the scene shades ({shaded})");
@@ -548,7 +583,6 @@ fn horizon_kernel_matches_the_cpu_on_the_bunny() {
         let (split, many) = gpu::horizon::horizon_ao_chunked(
             &ctx,
             &pyramid,
-            &s.positions,
             &s.normals,
             radius,
             sectors,

@@ -87,7 +87,6 @@ impl Backend for Gpu {
         let (output, stats) = gpu::horizon::horizon_ao(
             &self.ctx,
             job.pyramid,
-            job.positions,
             job.normals,
             job.radius,
             job.sectors,
@@ -105,16 +104,7 @@ impl Backend for Gpu {
         observer: &dyn Observer,
     ) -> Result<Ran<RayAo>, BackendError> {
         no_bent_normals(job.bent_normals)?;
-        let (output, stats) = gpu::raycast::raycast_ao(
-            &self.ctx,
-            job.scene,
-            job.rays.points,
-            job.rays.normals,
-            job.rays.radius,
-            job.rays.rays,
-            job.rays.seed,
-            observer,
-        )?;
+        let (output, stats) = gpu::raycast::raycast_ao(&self.ctx, job.scene, &job.rays, observer)?;
         Ok(Ran {
             output,
             gpu: Some(stats),

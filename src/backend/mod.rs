@@ -13,6 +13,7 @@
 
 mod cpu;
 mod gpu;
+mod select;
 
 use std::sync::Arc;
 
@@ -22,17 +23,17 @@ use serde::{Deserialize, Serialize};
 use crate::ao::horizon::HorizonAo;
 use crate::ao::paper::{PaperAo, PaperParams};
 use crate::ao::raycast::{RayAo, RayJob, RayScene};
-use crate::ao::{AoError, Method};
-use crate::gpu::{GpuAccess, GpuError, GpuStats, Selection};
+use crate::ao::AoError;
+use crate::gpu::{GpuError, GpuStats};
 use crate::index::{Grid, GridError, Pyramid};
-use crate::options::DeviceChoice;
 use crate::progress::Observer;
 
 pub use cpu::Cpu;
 pub use gpu::Gpu;
+pub use select::{auto_min_points, has_kernel, select, AUTO_MIN_POINTS};
 
 /// Why work failed on a backend.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum BackendError {
     /// The estimator refused its parameters, or the job was cancelled: the same on any device.
     #[error(transparent)]
@@ -220,17 +221,14 @@ impl Backends {
         }
     }
 
-    /// The backends of a job of `points` points (see [`crate::gpu::select`]).
-    pub fn select(
-        choice: DeviceChoice,
-        method: Method,
-        points: usize,
-        access: GpuAccess,
-    ) -> Backends {
-        match crate::gpu::select(choice, method, points, access) {
-            Selection::Gpu(ctx) => Backends::new(Arc::new(Gpu::new(ctx))),
-            Selection::Cpu { note } => Backends::cpu_only(note),
-        }
+    /// The backend device work tries first.
+    pub fn primary(&self) -> &dyn Backend {
+        self.primary.as_ref()
+    }
+
+    /// Why the primary is the CPU although a GPU was asked for.
+    pub fn note(&self) -> Option<&str> {
+        self.note.as_deref()
     }
 
     /// The CPU backend, for work only the CPU does.
@@ -352,7 +350,9 @@ mod tests {
             let b = Backends::new(Arc::new(Failing(e.clone())));
             let points = cloud();
             let got = b.run("normals", |be| be.pca_normals(&points, 8, &Silent));
-            assert_eq!(got.unwrap_err(), e);
+            let got = got.unwrap_err();
+            assert!(matches!(got, BackendError::Ao(_)), "{got}");
+            assert_eq!(got.to_string(), e.to_string());
         }
     }
 

@@ -7,61 +7,44 @@
 //! memory, a validation error) never fails the bake: the plan runs it again on the CPU and says
 //! so in the report.
 
+mod dispatch;
 pub mod gpu_data;
 pub mod grid;
 pub mod horizon;
 pub mod normals;
 pub mod paper;
 pub mod raycast;
+mod shader;
+
+pub use shader::{shader_source, Kernel};
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, Mutex};
 
-use crate::ao::{AoError, Method};
-use crate::options::DeviceChoice;
+use crate::ao::AoError;
 
-/// Smallest job `--device auto` sends to a hardware GPU: below it the fixed cost of a job
-/// (buffers, upload, one submit and readback: a few milliseconds) is a large share of the CPU's
-/// whole time. Not measured on a hardware GPU yet (scripts/device_bench.sh does); software
-/// adapters (lavapipe) are never chosen by `auto`, see [`select`].
-/// `AOBAKE_GPU_AUTO_MIN_POINTS` overrides it (see [`auto_min_points`]).
-pub const AUTO_MIN_POINTS: usize = 50_000;
-
-/// The smallest job `--device auto` sends to a hardware GPU: `AOBAKE_GPU_AUTO_MIN_POINTS` when
-/// set to a count (an operator who has run scripts/device_bench.sh on their GPU sets the size
-/// where its paper table shows the GPU ahead), else [`AUTO_MIN_POINTS`]. Read once.
-pub fn auto_min_points() -> usize {
-    static MIN: OnceLock<usize> = OnceLock::new();
-    *MIN.get_or_init(|| match std::env::var("AOBAKE_GPU_AUTO_MIN_POINTS") {
-        Err(_) => AUTO_MIN_POINTS,
-        Ok(v) => v.trim().parse().unwrap_or_else(|_| {
-            tracing::warn!(
-                value = v,
-                default = AUTO_MIN_POINTS,
-                "AOBAKE_GPU_AUTO_MIN_POINTS is not a count; using the default"
-            );
-            AUTO_MIN_POINTS
-        }),
-    })
-}
-
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+/// Why a GPU job failed. The variants that come from wgpu keep wgpu's error as their source
+/// (with its own chain: the wgpu-core error under a validation error, say); their message
+/// repeats its text, as most of our errors do, so that the message alone (a report's note)
+/// says what happened. `Clone`: a context remembers a failed pipeline or adapter and hands the
+/// same error to every later job.
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum GpuError {
     #[error("no GPU adapter: {0}")]
-    NoAdapter(String),
+    NoAdapter(#[source] Cause),
     #[error("the GPU device could not be opened: {0}")]
-    Device(String),
+    Device(#[source] wgpu::RequestDeviceError),
     #[error("the GPU device was lost: {0}")]
-    Lost(String),
+    Lost(#[source] Cause),
     #[error("the GPU ran out of memory: {0}")]
-    OutOfMemory(String),
+    OutOfMemory(#[source] Arc<wgpu::Error>),
     #[error("GPU validation error: {0}")]
-    Validation(String),
+    Validation(#[source] Arc<wgpu::Error>),
     #[error("GPU internal error: {0}")]
-    Internal(String),
+    Internal(#[source] Cause),
     #[error("reading results back from the GPU failed: {0}")]
-    Readback(String),
+    Readback(#[source] Cause),
     #[error("the job does not fit the GPU's buffers: {0}")]
     TooLarge(String),
     #[error("not supported on the GPU yet: {0}")]
@@ -75,6 +58,45 @@ pub enum GpuError {
     Grid(#[from] crate::index::GridError),
 }
 
+/// What a [`GpuError`] comes from: the wgpu error, where wgpu reported one (transparent: the
+/// same message, and wgpu's own source under it), else what aobake found (no adapter of that
+/// index, a device lost before the job, a readback of the wrong length).
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum Cause {
+    /// Caught by an error scope ([`GpuContext::scoped`]).
+    #[error(transparent)]
+    Scope(Arc<wgpu::Error>),
+    #[error(transparent)]
+    RequestAdapter(#[from] wgpu::RequestAdapterError),
+    #[error(transparent)]
+    Poll(Arc<wgpu::PollError>),
+    #[error(transparent)]
+    Map(#[from] wgpu::BufferAsyncError),
+    #[error(transparent)]
+    MapRange(#[from] wgpu::MapRangeError),
+    /// Not from wgpu.
+    #[error("{0}")]
+    Aobake(String),
+}
+
+impl From<String> for Cause {
+    fn from(s: String) -> Cause {
+        Cause::Aobake(s)
+    }
+}
+
+impl From<&str> for Cause {
+    fn from(s: &str) -> Cause {
+        Cause::Aobake(s.to_string())
+    }
+}
+
+impl From<wgpu::PollError> for Cause {
+    fn from(e: wgpu::PollError) -> Cause {
+        Cause::Poll(Arc::new(e))
+    }
+}
+
 /// The process's GPU: adapter, device and queue, and the pipelines compiled for it.
 pub struct GpuContext {
     device: wgpu::Device,
@@ -83,11 +105,7 @@ pub struct GpuContext {
     /// Set by the device-lost callback: the context is then dropped and a new one opened.
     lost: Arc<AtomicBool>,
     /// The pipelines, each compiled on first use.
-    paper: OnceLock<Result<paper::PaperPipeline, GpuError>>,
-    raycast: OnceLock<Result<raycast::RayPipeline, GpuError>>,
-    horizon: OnceLock<Result<horizon::HorizonPipeline, GpuError>>,
-    grid: OnceLock<Result<grid::GridPipeline, GpuError>>,
-    normals: OnceLock<Result<normals::NormalsPipeline, GpuError>>,
+    pipelines: shader::Pipelines,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -185,7 +203,7 @@ impl GpuContext {
                 compatible_surface: None,
                 apply_limit_buckets: false,
             }))
-            .map_err(|e| GpuError::NoAdapter(e.to_string()))?;
+            .map_err(|e| GpuError::NoAdapter(e.into()))?;
         GpuContext::open(adapter)
     }
 
@@ -206,7 +224,7 @@ impl GpuContext {
             required_limits,
             ..Default::default()
         }))
-        .map_err(|e| GpuError::Device(e.to_string()))?;
+        .map_err(GpuError::Device)?;
         let lost = Arc::new(AtomicBool::new(false));
         let flag = lost.clone();
         device.set_device_lost_callback(move |reason, message| {
@@ -223,11 +241,7 @@ impl GpuContext {
             queue,
             info,
             lost,
-            paper: OnceLock::new(),
-            raycast: OnceLock::new(),
-            horizon: OnceLock::new(),
-            grid: OnceLock::new(),
-            normals: OnceLock::new(),
+            pipelines: shader::Pipelines::new(),
         })
     }
 
@@ -243,7 +257,7 @@ impl GpuContext {
         let adapter = pollster::block_on(instance().enumerate_adapters(backends()))
             .into_iter()
             .nth(index)
-            .ok_or_else(|| GpuError::NoAdapter(format!("no adapter number {index}")))?;
+            .ok_or_else(|| GpuError::NoAdapter(format!("no adapter number {index}").into()))?;
         let ctx = Arc::new(GpuContext::open(adapter)?);
         slots.insert(index, ctx.clone());
         Ok(ctx)
@@ -308,39 +322,9 @@ impl GpuContext {
         self.device.limits().max_compute_workgroups_per_dimension
     }
 
-    pub(crate) fn paper_pipeline(&self) -> Result<&paper::PaperPipeline, GpuError> {
-        self.paper
-            .get_or_init(|| paper::PaperPipeline::new(self))
-            .as_ref()
-            .map_err(Clone::clone)
-    }
-
-    pub(crate) fn horizon_pipeline(&self) -> Result<&horizon::HorizonPipeline, GpuError> {
-        self.horizon
-            .get_or_init(|| horizon::HorizonPipeline::new(self))
-            .as_ref()
-            .map_err(Clone::clone)
-    }
-
-    pub(crate) fn ray_pipeline(&self) -> Result<&raycast::RayPipeline, GpuError> {
-        self.raycast
-            .get_or_init(|| raycast::RayPipeline::new(self))
-            .as_ref()
-            .map_err(Clone::clone)
-    }
-
-    pub(crate) fn grid_pipeline(&self) -> Result<&grid::GridPipeline, GpuError> {
-        self.grid
-            .get_or_init(|| grid::GridPipeline::new(self))
-            .as_ref()
-            .map_err(Clone::clone)
-    }
-
-    pub(crate) fn normals_pipeline(&self) -> Result<&normals::NormalsPipeline, GpuError> {
-        self.normals
-            .get_or_init(|| normals::NormalsPipeline::new(self))
-            .as_ref()
-            .map_err(Clone::clone)
+    /// The pipeline of `kernel`, compiled on first use.
+    pub(crate) fn pipeline(&self, kernel: Kernel) -> Result<&shader::Pipeline, GpuError> {
+        self.pipelines.get(self, kernel)
     }
 
     pub(crate) fn device(&self) -> &wgpu::Device {
@@ -349,173 +333,6 @@ impl GpuContext {
 
     pub(crate) fn queue(&self) -> &wgpu::Queue {
         &self.queue
-    }
-
-    /// A compute pipeline of `entry` in the WGSL `source`, with bind group 0 of `uniform`
-    /// (binding 0), `inputs` read-only storage buffers (1..) and one read-write output after
-    /// them.
-    pub(crate) fn compute_pipeline(
-        &self,
-        label: &str,
-        source: &str,
-        entries: &[&str],
-        inputs: u32,
-    ) -> Result<(wgpu::BindGroupLayout, Vec<wgpu::ComputePipeline>), GpuError> {
-        let mut storage = vec![true; inputs as usize];
-        storage.push(false);
-        self.compute_pipeline_with(label, source, entries, &storage)
-    }
-
-    /// Compute pipelines of `entries` in the WGSL `source`, with bind group 0 of a uniform
-    /// (binding 0) and one storage buffer per element of `read_only` (bindings 1..), read-only
-    /// where it says so.
-    pub(crate) fn compute_pipeline_with(
-        &self,
-        label: &str,
-        source: &str,
-        entries: &[&str],
-        read_only: &[bool],
-    ) -> Result<(wgpu::BindGroupLayout, Vec<wgpu::ComputePipeline>), GpuError> {
-        let device = &self.device;
-        self.scoped(|| {
-            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(label),
-                source: wgpu::ShaderSource::Wgsl(source.into()),
-            });
-            let entry = |binding, ty| wgpu::BindGroupLayoutEntry {
-                binding,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
-                    ty,
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-                count: None,
-            };
-            let mut layout_entries = vec![entry(0, wgpu::BufferBindingType::Uniform)];
-            for (b, &read_only) in read_only.iter().enumerate() {
-                layout_entries.push(entry(
-                    b as u32 + 1,
-                    wgpu::BufferBindingType::Storage { read_only },
-                ));
-            }
-            let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some(label),
-                entries: &layout_entries,
-            });
-            let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some(label),
-                bind_group_layouts: &[Some(&layout)],
-                immediate_size: 0,
-            });
-            let module = &module;
-            let pipelines = entries
-                .iter()
-                .map(|entry| {
-                    device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                        label: Some(entry),
-                        layout: Some(&pipeline_layout),
-                        module,
-                        entry_point: Some(entry),
-                        compilation_options: Default::default(),
-                        cache: None,
-                    })
-                })
-                .collect();
-            Ok((layout, pipelines))
-        })
-    }
-
-    /// One dispatch of `pipeline` over `invocations` (2-D workgroup grid under the
-    /// per-dimension limit; `groups_x` is written at `groups_x_at` in the uniform, so the
-    /// kernel can rebuild its index), then the output's `out_bytes` read back.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn dispatch(
-        &self,
-        layout: &wgpu::BindGroupLayout,
-        pipeline: &wgpu::ComputePipeline,
-        uniform: &mut [u8],
-        groups_x_at: usize,
-        inputs: &[&[u8]],
-        out_bytes: u64,
-        invocations: u32,
-        workgroup: u32,
-        stats: &mut GpuStats,
-    ) -> Result<Vec<u8>, GpuError> {
-        let device = &self.device;
-        let t0 = std::time::Instant::now();
-        let groups = invocations.div_ceil(workgroup).max(1);
-        let groups_x = groups.min(self.max_workgroups_per_dimension());
-        let groups_y = groups.div_ceil(groups_x);
-        uniform[groups_x_at..groups_x_at + 4].copy_from_slice(&groups_x.to_le_bytes());
-        let staging = self.scoped(|| {
-            use wgpu::util::DeviceExt;
-            let init = |contents: &[u8], usage| {
-                device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                    label: None,
-                    contents,
-                    usage,
-                })
-            };
-            let mut buffers = vec![init(uniform, wgpu::BufferUsages::UNIFORM)];
-            for data in inputs {
-                buffers.push(init(data, wgpu::BufferUsages::STORAGE));
-            }
-            // A zero-sized binding is invalid: outputs hold at least one word.
-            let out_bytes = out_bytes.max(4);
-            buffers.push(device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("output"),
-                size: out_bytes,
-                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-                mapped_at_creation: false,
-            }));
-            let staging = device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("readback"),
-                size: out_bytes,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            let bind_group = self.bind_group(layout, &buffers.iter().collect::<Vec<_>>());
-            let mut encoder =
-                device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
-            {
-                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: None,
-                    timestamp_writes: None,
-                });
-                pass.set_pipeline(pipeline);
-                pass.set_bind_group(0, &bind_group, &[]);
-                pass.dispatch_workgroups(groups_x, groups_y, 1);
-            }
-            if let Some(out) = buffers.last() {
-                encoder.copy_buffer_to_buffer(out, 0, &staging, 0, out_bytes);
-            }
-            self.queue.submit([encoder.finish()]);
-            Ok(staging)
-        })?;
-        stats.upload_seconds += t0.elapsed().as_secs_f64();
-
-        let t1 = std::time::Instant::now();
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
-            // The receiver waits below; if it is gone the job has already failed.
-            let _ = tx.send(r);
-        });
-        self.wait()?;
-        rx.recv()
-            .map_err(|e| GpuError::Readback(e.to_string()))?
-            .map_err(|e| self.readback_failure(e))?;
-        stats.kernel_seconds += t1.elapsed().as_secs_f64();
-        let t2 = std::time::Instant::now();
-        let bytes = {
-            let view = staging
-                .get_mapped_range(..out_bytes)
-                .map_err(|e| GpuError::Readback(e.to_string()))?;
-            view.to_vec()
-        };
-        staging.unmap();
-        stats.readback_seconds += t2.elapsed().as_secs_f64();
-        Ok(bytes)
     }
 
     /// The 2-D workgroup grid `(x, y)` covering `invocations` in workgroups of `workgroup`,
@@ -544,51 +361,73 @@ impl GpuContext {
         buffers: &[(&wgpu::Buffer, u64)],
         stats: &mut GpuStats,
     ) -> Result<Vec<Vec<u8>>, GpuError> {
-        let device = &self.device;
         let t0 = std::time::Instant::now();
         let staging = self.scoped(|| {
-            let mut encoder =
-                device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
-            let staging: Vec<wgpu::Buffer> = buffers
-                .iter()
-                .map(|&(buffer, bytes)| {
-                    let size = bytes.max(4).next_multiple_of(4);
-                    let s = device.create_buffer(&wgpu::BufferDescriptor {
-                        label: Some("readback"),
-                        size,
-                        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                        mapped_at_creation: false,
-                    });
-                    encoder.copy_buffer_to_buffer(buffer, 0, &s, 0, size);
-                    s
-                })
-                .collect();
+            let mut encoder = self
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+            let staging = self.copy_to_staging(&mut encoder, buffers.iter().copied());
             self.queue.submit([encoder.finish()]);
             Ok(staging)
         })?;
+        stats.kernel_seconds += t0.elapsed().as_secs_f64();
+        self.read_staging(&staging, stats)
+    }
+
+    /// Records copies of each `(buffer, bytes)` into a new mappable buffer, for
+    /// [`GpuContext::read_staging`] once `encoder` is submitted.
+    pub(crate) fn copy_to_staging<'a>(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        buffers: impl IntoIterator<Item = (&'a wgpu::Buffer, u64)>,
+    ) -> Vec<(wgpu::Buffer, u64)> {
+        buffers
+            .into_iter()
+            .map(|(buffer, bytes)| {
+                let size = bytes.max(4).next_multiple_of(4);
+                let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("readback"),
+                    size,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, size);
+                (staging, bytes)
+            })
+            .collect()
+    }
+
+    /// Maps the submitted `(staging, bytes)` buffers, waits for the queue (kernel time) and
+    /// copies their first `bytes` out (readback time).
+    pub(crate) fn read_staging(
+        &self,
+        staging: &[(wgpu::Buffer, u64)],
+        stats: &mut GpuStats,
+    ) -> Result<Vec<Vec<u8>>, GpuError> {
+        let t0 = std::time::Instant::now();
         let (tx, rx) = std::sync::mpsc::channel();
-        for (k, s) in staging.iter().enumerate() {
+        for (s, _) in staging {
             let tx = tx.clone();
             s.map_async(wgpu::MapMode::Read, .., move |r| {
                 // The receiver waits below; if it is gone the job has already failed.
-                let _ = tx.send((k, r));
+                let _ = tx.send(r);
             });
         }
         drop(tx);
         self.wait()?;
-        for _ in 0..staging.len() {
+        for _ in staging {
             rx.recv()
-                .map_err(|e| GpuError::Readback(e.to_string()))?
-                .1
+                .map_err(|_| GpuError::Readback("a map callback never ran".into()))?
                 .map_err(|e| self.readback_failure(e))?;
         }
         stats.kernel_seconds += t0.elapsed().as_secs_f64();
         let t1 = std::time::Instant::now();
         let mut out = Vec::with_capacity(staging.len());
-        for (s, &(_, bytes)) in staging.iter().zip(buffers) {
+        for (s, bytes) in staging {
+            let bytes = *bytes;
             let view = s
                 .get_mapped_range(..bytes.max(4).next_multiple_of(4))
-                .map_err(|e| GpuError::Readback(e.to_string()))?;
+                .map_err(|e| GpuError::Readback(e.into()))?;
             out.push(view[..bytes as usize].to_vec());
             drop(view);
             s.unmap();
@@ -616,9 +455,11 @@ impl GpuContext {
             return Err(GpuError::Lost("lost during the job".into()));
         }
         match errors.into_iter().flatten().next() {
-            Some(e @ wgpu::Error::OutOfMemory { .. }) => Err(GpuError::OutOfMemory(e.to_string())),
-            Some(e @ wgpu::Error::Validation { .. }) => Err(GpuError::Validation(e.to_string())),
-            Some(e @ wgpu::Error::Internal { .. }) => Err(GpuError::Internal(e.to_string())),
+            Some(e @ wgpu::Error::OutOfMemory { .. }) => Err(GpuError::OutOfMemory(Arc::new(e))),
+            Some(e @ wgpu::Error::Validation { .. }) => Err(GpuError::Validation(Arc::new(e))),
+            Some(e @ wgpu::Error::Internal { .. }) => {
+                Err(GpuError::Internal(Cause::Scope(Arc::new(e))))
+            }
             None => out,
         }
     }
@@ -646,11 +487,11 @@ impl GpuContext {
 
     /// A failed map of a readback buffer: a lost device says so, anything else is a readback
     /// error.
-    fn readback_failure(&self, e: impl std::fmt::Display) -> GpuError {
+    fn readback_failure(&self, e: wgpu::BufferAsyncError) -> GpuError {
         if self.is_lost() {
-            GpuError::Lost(e.to_string())
+            GpuError::Lost(e.into())
         } else {
-            GpuError::Readback(e.to_string())
+            GpuError::Readback(e.into())
         }
     }
 
@@ -661,9 +502,9 @@ impl GpuContext {
             .map(|_| ())
             .map_err(|e| {
                 if self.is_lost() {
-                    GpuError::Lost(e.to_string())
+                    GpuError::Lost(e.into())
                 } else {
-                    GpuError::Internal(e.to_string())
+                    GpuError::Internal(e.into())
                 }
             })
     }
@@ -677,22 +518,15 @@ pub struct GpuStats {
     pub upload_seconds: f64,
     /// From submit to the results mapped (the kernels run here).
     pub kernel_seconds: f64,
+    /// Copying the results out of the mapped buffers, and back into input order.
     pub readback_seconds: f64,
 }
 
-/// Where the estimator of one job runs.
-#[derive(Debug, Clone)]
-pub enum Selection {
-    /// On the CPU; `note` says why when the GPU was asked for (or the fallback of a failure).
-    Cpu {
-        note: Option<String>,
-    },
-    Gpu(Arc<GpuContext>),
-}
-
-/// Whether `method` has a GPU kernel (a new estimator may start without one).
-pub fn has_kernel(method: Method) -> bool {
-    matches!(method, Method::Paper | Method::Horizon | Method::Raycast)
+impl GpuStats {
+    /// Upload, kernel and readback seconds together.
+    pub(crate) fn seconds(&self) -> f64 {
+        self.upload_seconds + self.kernel_seconds + self.readback_seconds
+    }
 }
 
 /// Which GPU a bake may use. Not a user option: the CLI uses the process's preferred adapter,
@@ -710,7 +544,8 @@ pub enum GpuAccess {
 }
 
 impl GpuAccess {
-    fn context(self) -> Result<Arc<GpuContext>, GpuError> {
+    /// The context of the adapter this access names.
+    pub fn context(self) -> Result<Arc<GpuContext>, GpuError> {
         match self {
             GpuAccess::Preferred => GpuContext::shared(),
             GpuAccess::Adapter(index) => GpuContext::for_adapter(index),
@@ -719,41 +554,39 @@ impl GpuAccess {
     }
 }
 
-/// Picks the device of a job of `points` points, among the GPUs `access` allows.
-///
-/// - `cpu`: the CPU.
-/// - `gpu`: the GPU wherever the method has a kernel (all three have one) and an adapter
-///   opens (a software one included: that is how CI tests the path); else the CPU, with a note.
-/// - `auto`: the GPU only when the method has a kernel, the job has at least
-///   [`auto_min_points`] points and the adapter is a hardware GPU. On a software adapter
-///   (lavapipe: Vulkan on the same CPU cores) the kernel was slower than the CPU path at every
-///   size measured (README, "GPU path"), so `auto` keeps the CPU there.
-pub fn select(choice: DeviceChoice, method: Method, points: usize, access: GpuAccess) -> Selection {
-    match choice {
-        DeviceChoice::Cpu => Selection::Cpu { note: None },
-        DeviceChoice::Gpu if !has_kernel(method) => Selection::Cpu {
-            note: Some(format!(
-                "no GPU kernel for {} yet: ran on the CPU",
-                method.name()
-            )),
-        },
-        DeviceChoice::Gpu => match access.context() {
-            Ok(ctx) => Selection::Gpu(ctx),
-            Err(e) => {
-                tracing::warn!(error = %e, "device gpu asked for, none usable: running on the CPU");
-                Selection::Cpu {
-                    note: Some(format!("{e}: ran on the CPU")),
-                }
-            }
-        },
-        DeviceChoice::Auto
-            if !has_kernel(method) || points < auto_min_points() || access == GpuAccess::None =>
-        {
-            Selection::Cpu { note: None }
-        }
-        DeviceChoice::Auto => match access.context() {
-            Ok(ctx) if ctx.is_hardware() => Selection::Gpu(ctx),
-            _ => Selection::Cpu { note: None },
-        },
+#[cfg(test)]
+mod tests {
+    use std::error::Error as _;
+
+    use super::*;
+
+    #[test]
+    fn errors_from_wgpu_keep_it_as_their_source() {
+        let wgpu_error = wgpu::Error::Validation {
+            source: Box::new(std::fmt::Error),
+            description: "Buffer is too small".into(),
+        };
+        let e = GpuError::Validation(Arc::new(wgpu_error));
+        assert_eq!(e.to_string(), "GPU validation error: Buffer is too small");
+        let source = e.source().expect("a source");
+        assert!(source.downcast_ref::<Arc<wgpu::Error>>().is_some());
+        // wgpu's own chain goes on under it.
+        assert!(source.source().is_some_and(|s| s.is::<std::fmt::Error>()));
+
+        let e = GpuError::Readback(Cause::Map(wgpu::BufferAsyncError));
+        let source = e.source().expect("a source");
+        assert!(matches!(
+            source.downcast_ref::<Cause>(),
+            Some(Cause::Map(wgpu::BufferAsyncError))
+        ));
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "reading results back from the GPU failed: {}",
+                wgpu::BufferAsyncError
+            )
+        );
+        // Still Clone, for the errors a context keeps (a pipeline that failed to compile).
+        assert_eq!(e.clone().to_string(), e.to_string());
     }
 }

@@ -195,7 +195,7 @@ impl<'a> Bake<'a> {
             let o = &self.opts;
             self.selected = Some(match &self.devices {
                 Devices::Given(b) => (*b).clone(),
-                Devices::Select => Backends::select(o.device, o.method, self.points(), o.gpu),
+                Devices::Select => crate::backend::select(o.device, o.method, self.points(), o.gpu),
             });
         }
     }

@@ -50,7 +50,7 @@ impl Device {
 
     /// Whether a worker on this device may run a job that asked for `choice`: `auto` goes to
     /// the CPU and to hardware GPUs (whose worker still keeps a small job on the CPU, see
-    /// [`gpu::select`]), never to a software adapter, which is slower than the CPU path.
+    /// [`crate::backend::select`]), never to a software adapter, which is slower than the CPU path.
     pub fn accepts(&self, choice: DeviceChoice) -> bool {
         match self {
             Device::Cpu => matches!(choice, DeviceChoice::Auto | DeviceChoice::Cpu),
