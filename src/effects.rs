@@ -8,8 +8,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::ao::raycast::{self, Ground, RayJob, RayScene};
 use crate::ao::AoError;
-use crate::geometry::{tangent_basis, UpAxis};
+use crate::geometry::tangent_basis;
 use crate::progress::Observer;
+use crate::scene::UpAxis;
 
 /// Rays per point for the floor's visibility under the non-ray estimators.
 const GROUND_RAYS: usize = 128;

@@ -12,9 +12,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::ao::paper::{AngleMax, PaperParams, PlaneBand, MAX_K_SMALLEST};
 use crate::ao::Method;
-use crate::geometry::UpAxis;
 use crate::gpu::GpuAccess;
 use crate::normals::{NormalsMode, DEFAULT_PCA_K};
+use crate::scene::UpAxis;
 pub use crate::stage::Effect;
 
 /// Default multiple of the median spacing for the paper's neighbourhood radius.

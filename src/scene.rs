@@ -5,8 +5,7 @@
 //! glTF node translation) so nothing is moved in world space.
 
 use glam::{DVec3, Vec3, Vec4};
-
-use crate::geometry::UpAxis;
+use serde::{Deserialize, Serialize};
 
 /// Errors found while assembling a scene from decoded data.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -39,6 +38,26 @@ pub enum SceneError {
 /// cloud spanning 6e38: the grid's cell count overflowed and the bake panicked). 1e18 leaves
 /// room for sums of squares; a scan in metres of the solar system's size is still 1e13.
 pub const MAX_EXTENT: f64 = 1e18;
+
+/// An up axis: where the `ground` effect puts its floor. glTF's convention is +Y; USD declares
+/// one (`upAxis`), and the geospatial formats are Z up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum UpAxis {
+    #[default]
+    Y,
+    Z,
+}
+
+impl UpAxis {
+    /// The axis as a unit vector.
+    pub fn vector(self) -> Vec3 {
+        match self {
+            UpAxis::Y => Vec3::Y,
+            UpAxis::Z => Vec3::Z,
+        }
+    }
+}
 
 /// Points (and, for a mesh, the triangles over them) with optional per-vertex attributes.
 #[derive(Debug, Clone, PartialEq)]

@@ -3,11 +3,21 @@
 
 mod common;
 
+use std::sync::Arc;
+
+use aobake::ao::horizon::HorizonAo;
+use aobake::ao::paper::PaperAo;
+use aobake::ao::raycast::RayAo;
+use aobake::ao::{AoError, Method};
+use aobake::backend::{
+    Backend, BackendError, Backends, HorizonJob, PaperJob, PcaNormals, Ran, RaycastJob,
+};
+use aobake::gpu::GpuError;
 use aobake::io;
 use aobake::normals::NormalsMode;
 use aobake::options::{BakeOptions, RadiusSpec};
-use aobake::plan::{bake, Baked, Plan, Stage, StageName};
-use aobake::progress::Silent;
+use aobake::plan::{self, bake, Baked, Plan, Stage, StageName};
+use aobake::progress::{Observer, Silent};
 use aobake::scene::Scene;
 use common::{scenes, stats};
 use glam::DVec3;
@@ -325,4 +335,127 @@ fn pca_normals_agree_with_the_mesh_on_real_models() {
             path.display()
         );
     }
+}
+
+/// A device that loses itself on every job, as a GPU does when its driver resets.
+struct LostDevice;
+
+impl LostDevice {
+    fn lost() -> BackendError {
+        GpuError::Lost("lost for the test".into()).into()
+    }
+}
+
+impl Backend for LostDevice {
+    fn describe(&self) -> String {
+        "gpu (lost, test)".into()
+    }
+    fn adapter(&self) -> Option<String> {
+        Some("lost".into())
+    }
+    fn pca_normals(
+        &self,
+        _: &[glam::Vec3],
+        _: usize,
+        _: &dyn Observer,
+    ) -> Result<Ran<PcaNormals>, BackendError> {
+        Err(LostDevice::lost())
+    }
+    fn paper_ao(&self, _: &PaperJob<'_>, _: &dyn Observer) -> Result<Ran<PaperAo>, BackendError> {
+        Err(LostDevice::lost())
+    }
+    fn horizon_ao(
+        &self,
+        _: &HorizonJob<'_>,
+        _: &dyn Observer,
+    ) -> Result<Ran<HorizonAo>, BackendError> {
+        Err(LostDevice::lost())
+    }
+    fn raycast_ao(&self, _: &RaycastJob<'_>, _: &dyn Observer) -> Result<Ran<RayAo>, BackendError> {
+        Err(LostDevice::lost())
+    }
+}
+
+/// The fallback is decided in one place: a device lost under every stage that runs on it
+/// gives the CPU's result, with the note in each of those stages and the CPU as the device.
+#[test]
+fn a_lost_device_falls_back_to_the_cpus_result_in_every_device_stage() {
+    let backends = Backends::new(Arc::new(LostDevice));
+    for method in Method::ALL {
+        let opts = BakeOptions {
+            method,
+            rays: 16,
+            ..Default::default()
+        };
+        let on_cpu = bake(bunny_cloud(3000), &opts, &Silent).unwrap();
+        let fell_back = plan::bake_with(bunny_cloud(3000), &opts, &backends, &Silent).unwrap();
+        assert_eq!(fell_back.ao, on_cpu.ao, "{method:?}");
+        assert_eq!(fell_back.normals, on_cpu.normals, "{method:?}");
+        assert_eq!(fell_back.report.device, "cpu");
+        for stage in [StageName::Normals, StageName::Ao] {
+            let s = fell_back.report.stage(stage).unwrap();
+            let placement = s.stage.placement().unwrap();
+            assert_eq!(placement.device, "cpu", "{stage}");
+            let note = placement.fallback.as_deref().unwrap_or("");
+            assert!(note.contains("lost for the test"), "{stage}: {note:?}");
+        }
+        assert_eq!(
+            fell_back.report.gpu_fallback(),
+            Some("the GPU device was lost: lost for the test: ran on the CPU")
+        );
+    }
+}
+
+/// Errors of the job itself are not the device's: a cancel is not retried on the CPU.
+#[test]
+fn a_cancelled_job_is_not_retried_on_the_cpu() {
+    struct Cancelling;
+    impl Backend for Cancelling {
+        fn describe(&self) -> String {
+            "gpu (cancelling, test)".into()
+        }
+        fn adapter(&self) -> Option<String> {
+            Some("cancelling".into())
+        }
+        fn pca_normals(
+            &self,
+            _: &[glam::Vec3],
+            _: usize,
+            _: &dyn Observer,
+        ) -> Result<Ran<PcaNormals>, BackendError> {
+            Err(AoError::Cancelled.into())
+        }
+        fn paper_ao(
+            &self,
+            _: &PaperJob<'_>,
+            _: &dyn Observer,
+        ) -> Result<Ran<PaperAo>, BackendError> {
+            Err(AoError::Cancelled.into())
+        }
+        fn horizon_ao(
+            &self,
+            _: &HorizonJob<'_>,
+            _: &dyn Observer,
+        ) -> Result<Ran<HorizonAo>, BackendError> {
+            Err(AoError::Cancelled.into())
+        }
+        fn raycast_ao(
+            &self,
+            _: &RaycastJob<'_>,
+            _: &dyn Observer,
+        ) -> Result<Ran<RayAo>, BackendError> {
+            Err(AoError::Cancelled.into())
+        }
+    }
+    let backends = Backends::new(Arc::new(Cancelling));
+    let got = plan::bake_with(
+        bunny_cloud(500),
+        &BakeOptions::default(),
+        &backends,
+        &Silent,
+    );
+    assert!(
+        matches!(got, Err(plan::BakeError::Ao(AoError::Cancelled))),
+        "{got:?}"
+    );
 }

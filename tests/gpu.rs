@@ -11,8 +11,9 @@ use std::path::PathBuf;
 
 use aobake::ao::paper::{self, PaperAo, PaperParams};
 use aobake::ao::Method;
-use aobake::geometry::{sampling, spacing};
+use aobake::geometry::sampling;
 use aobake::gpu::{self, GpuContext, GpuError, Kernel};
+use aobake::index::spacing;
 use aobake::index::Grid;
 use aobake::options::{BakeOptions, DeviceChoice};
 use aobake::plan::{bake, Baked, StageName};

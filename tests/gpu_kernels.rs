@@ -12,8 +12,9 @@ mod common;
 use std::collections::HashMap;
 
 use aobake::ao::Method;
-use aobake::geometry::{sampling, spacing};
+use aobake::geometry::sampling;
 use aobake::gpu::{self, GpuContext, GpuError, Kernel};
+use aobake::index::spacing;
 use aobake::index::Grid;
 use aobake::normals::orient::orient_normals;
 use aobake::normals::pca;

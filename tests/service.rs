@@ -547,7 +547,7 @@ fn usd_in_and_usd_ply_out_over_http() {
         "{}",
         scene.origin
     );
-    assert_eq!(scene.up, Some(aobake::geometry::UpAxis::Z));
+    assert_eq!(scene.up, Some(aobake::scene::UpAxis::Z));
     // A job whose result is a USDZ package, and one whose result is PLY.
     for (output, media) in [("usdz", "model/vnd.usdz+zip"), ("ply", "application/x-ply")] {
         let id = submit(&s, &format!("?output={output}"), "model/vnd.usda", &body);

@@ -183,7 +183,7 @@ impl RayScene {
     /// The points' own splats: a disk per point, sized by [`splat_radii`] from the distance
     /// to its [`SPLAT_K`]-th nearest neighbour (what a bake of a point cloud traces against).
     pub fn own_splats(points: &[Vec3], normals: &[Vec3]) -> Result<RayScene, GridError> {
-        let knn = crate::geometry::spacing::knn_grid(points, SPLAT_K + 1)?;
+        let knn = crate::index::spacing::knn_grid(points, SPLAT_K + 1)?;
         let radii = splat_radii(points, &knn);
         Ok(RayScene::splats(points, normals, &radii))
     }

@@ -6,7 +6,7 @@ use super::{Backend, BackendError, HorizonJob, PaperJob, PcaNormals, Ran, Raycas
 use crate::ao::horizon::HorizonAo;
 use crate::ao::paper::PaperAo;
 use crate::ao::raycast::RayAo;
-use crate::geometry::spacing;
+use crate::index::spacing;
 use crate::progress::Observer;
 
 /// The CPU: always there, the fallback of every device.

@@ -12,7 +12,7 @@ use glam::Vec3;
 
 use crate::ao::raycast::RayJob;
 use crate::ao::{self, horizon, raycast::RayScene};
-use crate::geometry::spacing;
+use crate::index::spacing;
 use crate::index::{Grid, Pyramid};
 use crate::plan::BakeError;
 use crate::progress::Silent;

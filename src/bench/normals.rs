@@ -6,7 +6,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use super::{median_ms, read_mesh, BenchError, Writers};
-use crate::geometry::{sampling::sample_mesh, spacing};
+use crate::geometry::sampling::sample_mesh;
+use crate::index::spacing;
 use crate::progress::Silent;
 
 /// What to measure.

@@ -1,29 +1,7 @@
-//! Frames: the up axis a scene declares, and a tangent basis around a normal (shared by the
-//! estimators, the ground effect and the GPU drivers).
+//! A tangent basis around a normal, shared by the estimators, the ground effect and the GPU
+//! drivers.
 
 use glam::Vec3;
-use serde::{Deserialize, Serialize};
-
-/// An up axis: where the `ground` effect puts its floor. glTF's convention is +Y; USD declares
-/// one (`upAxis`), and the geospatial formats are Z up.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum UpAxis {
-    #[default]
-    Y,
-    Z,
-}
-
-impl UpAxis {
-    /// The axis as a unit vector.
-    pub fn vector(self) -> Vec3 {
-        match self {
-            UpAxis::Y => Vec3::Y,
-            UpAxis::Z => Vec3::Z,
-        }
-    }
-}
-
 /// An orthonormal tangent basis of unit `n` (Duff et al. 2017, branch-free).
 #[inline]
 pub fn tangent_basis(n: Vec3) -> (Vec3, Vec3) {

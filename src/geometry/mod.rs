@@ -1,14 +1,13 @@
-//! Geometry helpers: mesh sampling, bounds, point spacing, frames, small linear algebra.
+//! Geometry helpers: mesh sampling, bounds, a tangent frame, small linear algebra.
 
 pub mod closed_form;
 pub mod eigen;
 pub mod frame;
 pub mod sampling;
-pub mod spacing;
 
 use glam::Vec3;
 
-pub use frame::{tangent_basis, UpAxis};
+pub use frame::tangent_basis;
 
 /// Axis-aligned bounds of a point set (`None` when it is empty).
 pub fn bounds(points: &[Vec3]) -> Option<(Vec3, Vec3)> {

@@ -20,8 +20,8 @@ use super::gpu_data::NormalsParams;
 use super::grid::{build_on_device, upload_positions, DeviceGrid};
 use super::{GpuContext, GpuError, GpuStats, Kernel};
 use crate::ao::AoError;
-use crate::geometry::spacing;
 use crate::index::grid::MAX_KNN_RINGS;
+use crate::index::spacing;
 use crate::index::GridFrame;
 use crate::progress::Observer;
 

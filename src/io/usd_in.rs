@@ -39,7 +39,7 @@ use glam::{DMat3, DMat4, DQuat, DVec3, Vec3, Vec4};
 use openusd::sdf::{self, AbstractData, SpecType, Specifier, Value};
 
 use super::{DecodeLimits, IoError};
-use crate::geometry::UpAxis;
+use crate::scene::UpAxis;
 use crate::scene::{Scene, SceneError};
 
 /// The largest root layer a `.usdz` may inflate to.

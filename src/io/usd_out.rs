@@ -31,7 +31,7 @@ use glam::Vec3;
 use openusd::gf;
 use openusd::sdf::{self, ChildrenKey, FieldKey, SpecType, Specifier, Value, Variability};
 
-use crate::geometry::spacing;
+use crate::index::spacing;
 use crate::io::PointAsset;
 
 /// The prim's name.
@@ -323,7 +323,7 @@ mod tests {
                 s.colors.as_ref().unwrap()[0],
                 Vec4::new(0.5, 0.25, 1.0, 1.0)
             );
-            assert_eq!(s.up, Some(crate::geometry::UpAxis::Z));
+            assert_eq!(s.up, Some(crate::scene::UpAxis::Z));
         }
         let w = widths(&positions);
         assert!(

@@ -21,8 +21,8 @@
 
 use glam::{DVec3, Vec3, Vec4};
 
-use crate::geometry::UpAxis;
 use crate::scene::Scene;
+use crate::scene::UpAxis;
 
 const MAGIC: &[u8; 8] = b"AOSCENE1";
 const JOB_MAGIC: &[u8; 8] = b"AOJOB001";

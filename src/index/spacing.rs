@@ -4,7 +4,7 @@
 use glam::Vec3;
 use rayon::prelude::*;
 
-use crate::index::{Grid, GridError};
+use super::{Grid, GridError};
 
 /// Queries used for the median: a deterministic stride over the points.
 const MAX_QUERIES: usize = 20_000;
@@ -27,7 +27,7 @@ pub fn knn_grid(points: &[Vec3], k: usize) -> Result<Grid, GridError> {
 /// The first cell size of [`knn_grid`]; `None` when the points span no extent (any cell
 /// does, 1 is used).
 pub fn knn_cell_guess(points: &[Vec3]) -> Option<f32> {
-    let diag = super::diagonal(points);
+    let diag = crate::geometry::diagonal(points);
     let n = points.len().max(1) as f32;
     (diag > 0.0 && diag.is_finite()).then(|| 2.0 * diag / n.sqrt())
 }

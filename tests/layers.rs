@@ -1,0 +1,97 @@
+//! The layers of docs/architecture.md, checked: every `crate::` path a module of `src/` names
+//! belongs to a lower layer, so the dependencies point one way (geometry -> index -> normals /
+//! ao / effects -> gpu -> options -> backend -> plan -> bench, service; the CLI in main.rs on
+//! top).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Each top-level module of the library and its layer (lower layers never name higher ones).
+const LAYERS: &[(&str, u32)] = &[
+    ("stage", 0),
+    ("scene", 0),
+    ("progress", 1),
+    ("geometry", 1),
+    ("index", 2),
+    ("io", 3),
+    ("normals", 3),
+    ("ao", 4),
+    ("sandbox", 4),
+    ("effects", 5),
+    ("gpu", 5),
+    ("options", 6),
+    ("backend", 7),
+    ("plan", 8),
+    ("bench", 9),
+    ("service", 9),
+];
+
+fn sources(path: &Path, out: &mut Vec<PathBuf>) {
+    if path.is_dir() {
+        for entry in std::fs::read_dir(path).unwrap() {
+            sources(&entry.unwrap().path(), out);
+        }
+    } else if path.extension().is_some_and(|e| e == "rs") {
+        out.push(path.to_path_buf());
+    }
+}
+
+/// The modules a file names as `crate::<module>`.
+fn named_modules(text: &str) -> Vec<String> {
+    text.match_indices("crate::")
+        .map(|(i, m)| {
+            text[i + m.len()..]
+                .chars()
+                .take_while(|c| c.is_ascii_alphanumeric() || *c == '_')
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn dependencies_point_down_the_layers() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let layer: BTreeMap<&str, u32> = LAYERS.iter().copied().collect();
+    let mut violations = Vec::new();
+    for (module, rank) in LAYERS {
+        let mut files = Vec::new();
+        let dir = src.join(module);
+        sources(if dir.is_dir() { &dir } else { &src }, &mut files);
+        if !dir.is_dir() {
+            files.retain(|f| f.file_stem().is_some_and(|s| s == *module));
+        }
+        assert!(!files.is_empty(), "no source for module {module}");
+        for file in files {
+            let text = std::fs::read_to_string(&file).unwrap();
+            for used in named_modules(&text) {
+                match layer.get(used.as_str()) {
+                    Some(r) if used != *module && r >= rank => violations.push(format!(
+                        "{} ({module}, layer {rank}) names crate::{used} (layer {r})",
+                        file.display()
+                    )),
+                    None if !used.is_empty() => {
+                        violations.push(format!("{}: crate::{used} has no layer", file.display()))
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+    assert!(violations.is_empty(), "{}", violations.join("\n"));
+}
+
+/// Every module lib.rs declares has a layer, and every layer is a module.
+#[test]
+fn every_module_has_a_layer() {
+    let lib =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("src/lib.rs")).unwrap();
+    let mut declared: Vec<&str> = lib
+        .lines()
+        .filter_map(|l| l.strip_prefix("pub mod "))
+        .map(|l| l.trim_end_matches(';'))
+        .collect();
+    declared.sort();
+    let mut layered: Vec<&str> = LAYERS.iter().map(|(m, _)| *m).collect();
+    layered.sort();
+    assert_eq!(declared, layered);
+}
