@@ -1,6 +1,6 @@
 //! aobake's BVH against a well-kept Rust BVH crate, `obvhs` (a PLOC-built compressed 8-wide
 //! BVH with SIMD traversal), on the same occlusion rays: the measurement issue 3 asks for before
-//! keeping a BVH of our own (README, "Our BVH against obvhs").
+//! keeping a BVH of our own (docs/benchmarks.md, "Our BVH against obvhs").
 //!
 //! The mesh is sampled uniformly by area (aobake's sampler, seed 1); each point casts K
 //! cosine-weighted rays (aobake's ray set, rotated per point) from `p + 1e-5 diag n`, up to a

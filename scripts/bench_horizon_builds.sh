@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The horizon speed of two builds, alternated in one run (the README's "Horizon and raycast at
+# The horizon speed of two builds, alternated in one run (docs/benchmarks.md, "Horizon and raycast at
 # 300 000 points" table): the bunny sampled to 300 000 points, `--device cpu`, the default
 # method (horizon, S = 8) and radius; prints the index and ao stages of each bake, and whether
 # the two builds wrote the same _AO. Repeated runs of one build spread by up to 30% on a shared

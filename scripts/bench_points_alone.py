@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""`horizon` on points alone, timed and ranked against the truth (README, "Against CloudCompare's qPCV").
+"""`horizon` on points alone, timed and ranked against the truth (docs/benchmarks.md, "Against CloudCompare's qPCV").
 
 qPCV works on a bare point cloud, so this bakes one: the mesh is sampled to N points by a
 raycast bake with many rays (the reference, which uses the mesh and its normals); those points

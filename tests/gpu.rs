@@ -1,5 +1,5 @@
 //! The GPU path (issue 5): every shader validates without a GPU; the paper kernel equals the
-//! CPU path within the tolerance stated in README ("GPU path"); `--device` decides as
+//! CPU path within the tolerance stated in docs/gpu.md; `--device` decides as
 //! documented and a failing device never fails a job.
 //!
 //! Tests that need an adapter skip, saying so, only when there is none at all (CI installs
@@ -148,7 +148,7 @@ fn bunny(n: usize) -> (Vec<Vec3>, Vec<Vec3>, f32) {
     (s.positions, s.normals, 3.0 * spacing)
 }
 
-/// The tolerance of README's "GPU path": per point, theta within `THETA_DEG` degrees plus
+/// The tolerance of docs/gpu.md: per point, theta within `THETA_DEG` degrees plus
 /// what a few ULP of the squared cosine become through acos (the conversion's slope grows
 /// as 1 / sin(theta) near 0); t within `T_ABS`; and at most `TIE_FRACTION` of the points may
 /// differ more, for neighbours that sit on a test's boundary (d = r, e = band, e = eps d)
@@ -419,7 +419,7 @@ fn a_lost_device_is_an_error_not_a_panic() {
     );
 }
 
-/// Raycast's tolerance (README, "GPU path"): the rays start from the same numbers, but WGSL's
+/// Raycast's tolerance (docs/gpu.md): the rays start from the same numbers, but WGSL's
 /// sin and cos are less exact than the CPU's (absolute error up to 2^-11 near +-pi), so a ray
 /// that grazes an edge may hit on one side and miss on the other: per point, AO may differ by
 /// a few rays out of K; over the cloud the mean difference stays far below one ray.
@@ -540,7 +540,7 @@ fn raycast_on_the_gpu_matches_the_cpu_on_the_hard_cases_through_the_plan() {
     }
 }
 
-/// Horizon's tolerance (README, "GPU path"): the same candidates and tests in f32, so AO per
+/// Horizon's tolerance (docs/gpu.md): the same candidates and tests in f32, so AO per
 /// point within 1e-5, except where a candidate lies on a sector border within rounding (the
 /// atan2 polynomial may be fused differently) and lands in the neighbouring sector: at most
 /// 0.5% of the points, and the mean difference under 1e-4.

@@ -1,5 +1,5 @@
 //! The wgpu compute path (SPEC section 3): estimators as WGSL compute shaders (`shaders/`),
-//! with results equal to the CPU path within a stated tolerance (README, "GPU path").
+//! with results equal to the CPU path within a stated tolerance (docs/gpu.md).
 //!
 //! One [`GpuContext`] (adapter, device, queue, compiled pipelines) lives for the whole process
 //! and is shared by every job ([`GpuContext::shared`]): opening a Vulkan device and compiling

@@ -7,7 +7,7 @@
 //!
 //! Why our own and not a crate: the traversal must be the same on the CPU and in WGSL, over the
 //! same flat arrays, and the only query needed is "is anything hit closer than t_max"; a
-//! binned-SAH builder and a stack traversal are a couple of hundred lines, measured in the README.
+//! binned-SAH builder and a stack traversal are a couple of hundred lines, measured in docs/benchmarks.md.
 
 use glam::{Vec3, Vec3A};
 

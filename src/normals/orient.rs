@@ -111,7 +111,7 @@ fn grow(graph: &Csr, normals: &mut [Vec3], visited: &mut [bool], heap: &mut Buck
 /// the push, not for every adjacency entry up front: it ignores the normals' signs (which the
 /// growth flips), and a parallel pass over all 3.6 million entries of a 300 000-point cloud
 /// (with its 7 MB array) took as long as the pushes' own dot products and roots, which reach
-/// only the entries whose far end is still unvisited (measured 2026-12-17; README).
+/// only the entries whose far end is still unvisited (measured: docs/benchmarks.md).
 fn push_edges(
     adjacency: &Csr,
     normals: &[Vec3],
