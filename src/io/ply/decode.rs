@@ -205,7 +205,9 @@ impl<'a> Body<'a> {
 // ---------------------------------------------------------------------------------------------
 // Decoding the body
 
-pub(super) struct Plan<'h> {
+/// How the body is read: the elements in order, the vertex layout kept, and whether the
+/// fixed-stride fast path applies.
+pub(super) struct BodyReader<'h> {
     pub(super) elements: &'h [Element<'h>],
     pub(super) vertex_element: usize,
     pub(super) layout: &'h VertexLayout,
@@ -214,7 +216,7 @@ pub(super) struct Plan<'h> {
     pub(super) fast: bool,
 }
 
-impl Plan<'_> {
+impl BodyReader<'_> {
     pub(super) fn decode(&self, body: &mut Body) -> Result<Decoded, IoError> {
         let vertex_count = self.elements[self.vertex_element].count;
         // check_counts bounded every count by the body length, so this cannot fail on a 64-bit

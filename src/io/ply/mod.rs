@@ -23,11 +23,11 @@
 //! As in ply-rs-bw, an ASCII record is one line.
 //!
 //! The files, in the order a file is read:
-//! - `mod.rs`: the entry point, [`read`]: header, then the decode plan, then the [`Scene`].
+//! - `mod.rs`: the entry point, [`read`]: header, then the body reader, then the [`Scene`].
 //! - `header.rs`: parsing the header with ply-rs-bw, the property types, and the checks made
 //!   before any record is read (unique names, counts that fit in the body).
 //! - `decode.rs`: which vertex properties are kept and where they go, the cursor over the body,
-//!   and the plan that reads each element by the fast or the generic path.
+//!   and the body reader that reads each element by the fast or the generic path.
 //! - `generic.rs`: the generic path, one record at a time through ply-rs-bw's parser into our
 //!   element types (every encoding, ASCII included).
 //! - `fast.rs`: the binary fast paths (fixed-stride vertex records, faces walked over the bytes).
@@ -42,7 +42,7 @@ use ply_rs_bw::ply::Encoding as PlyEncoding;
 
 use crate::io::IoError;
 use crate::scene::Scene;
-use decode::{Body, Plan, VertexLayout};
+use decode::{Body, BodyReader, VertexLayout};
 use header::{check_counts, is_index_list, parse_header, Element, Encoding, Kind};
 
 const FORMAT: &str = "PLY";
@@ -88,7 +88,7 @@ fn read_impl(bytes: &[u8], fast: bool) -> Result<Scene, IoError> {
             .position(|p| matches!(p.kind, Kind::List { .. }) && is_index_list(&p.name))
             .map(|p| (e, p))
     });
-    let plan = Plan {
+    let reader = BodyReader {
         elements: &elements,
         vertex_element,
         layout: &layout,
@@ -108,7 +108,7 @@ fn read_impl(bytes: &[u8], fast: bool) -> Result<Scene, IoError> {
             big_endian: encoding == Encoding::BigEndian,
         },
     };
-    let decoded = plan.decode(&mut body)?;
+    let decoded = reader.decode(&mut body)?;
     Ok(Scene::from_world(
         decoded.positions,
         decoded.normals,
