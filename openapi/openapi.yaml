@@ -84,7 +84,7 @@ paths:
       parameters:
       - name: method
         in: query
-        description: 'AO estimator [horizon: the accuracy bench''s choice for AO that means something, fast].'
+        description: AO estimator (docs/estimators.md compares their error and time).
         required: false
         schema:
           $ref: '#/components/schemas/Method'
@@ -303,7 +303,7 @@ paths:
       parameters:
       - name: method
         in: query
-        description: 'AO estimator [horizon: the accuracy bench''s choice for AO that means something, fast].'
+        description: AO estimator (docs/estimators.md compares their error and time).
         required: false
         schema:
           $ref: '#/components/schemas/Method'

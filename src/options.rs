@@ -168,7 +168,10 @@ impl FromStr for Effects {
         use clap::ValueEnum;
         let mut e = Effects::default();
         for name in list.split(',').map(str::trim).filter(|n| !n.is_empty()) {
-            match EffectName::from_str(name, false)? {
+            let known = "ao, bent_normals, ground, multibounce";
+            let effect = EffectName::from_str(name, false)
+                .map_err(|_| format!("unknown effect {name:?} (known: {known})"))?;
+            match effect {
                 EffectName::Ao => {}
                 EffectName::BentNormals => e.bent_normals = true,
                 EffectName::Ground => e.ground = true,
@@ -225,7 +228,7 @@ impl TryFrom<String> for Radius {
 #[serde(rename_all = "kebab-case", default)]
 #[into_params(parameter_in = Query)]
 pub struct BakeParams {
-    /// AO estimator [horizon: the accuracy bench's choice for AO that means something, fast].
+    /// AO estimator (docs/estimators.md compares their error and time).
     #[arg(long, value_enum, default_value_t = Method::Horizon)]
     pub method: Method,
     /// Neighbourhood radius in world units (`inf` where the method allows it).

@@ -22,14 +22,15 @@ use serde::{Deserialize, Serialize};
 )]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
-    /// The source paper's min-max normalised smallest angle (SPEC section 4).
+    /// The source paper's method: the smallest angle to a neighbour above the tangent plane,
+    /// min-max normalised over the cloud. Fastest; relative shading, not AO in the strict sense.
     Paper,
-    /// Highest neighbour elevation in S tangent-plane sectors (SPEC section 3). The default:
-    /// on the accuracy bench's Pareto front, AO that means something at a few seconds per
-    /// million points.
+    /// The highest neighbour in each of S tangent-plane sectors: AO that means something, at a
+    /// few seconds per million points (the default: on the accuracy bench's Pareto front).
     #[default]
     Horizon,
-    /// Monte-Carlo cosine-weighted rays against triangles or splats (SPEC section 3).
+    /// Cosine-weighted rays against the triangles (mesh input) or splats: the reference,
+    /// slowest.
     Raycast,
 }
 
