@@ -197,6 +197,18 @@ paths:
         schema:
           type: integer
           minimum: 0
+      - name: color-depth
+        in: query
+        description: 'PLY output: bits per colour channel (8 reads everywhere; 16 bands less in dark tones).'
+        required: false
+        schema:
+          $ref: '#/components/schemas/ColorDepth'
+      - name: rgb-shade
+        in: query
+        description: 'LAS/LAZ output: also write the baked shade into RGB (the AO is its own `ao` dimension).'
+        required: false
+        schema:
+          type: boolean
       - name: output
         in: query
         description: |-
@@ -416,6 +428,18 @@ paths:
         schema:
           type: integer
           minimum: 0
+      - name: color-depth
+        in: query
+        description: 'PLY output: bits per colour channel (8 reads everywhere; 16 bands less in dark tones).'
+        required: false
+        schema:
+          $ref: '#/components/schemas/ColorDepth'
+      - name: rgb-shade
+        in: query
+        description: 'LAS/LAZ output: also write the baked shade into RGB (the AO is its own `ao` dimension).'
+        required: false
+        schema:
+          type: boolean
       - name: output
         in: query
         description: |-

@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::ao::paper::{AngleMax, PaperParams, PlaneBand, MAX_K_SMALLEST};
 use crate::ao::Method;
 use crate::gpu::GpuAccess;
+use crate::io::{ColorDepth, WriteOptions};
 use crate::normals::{NormalsMode, DEFAULT_PCA_K};
 use crate::scene::UpAxis;
 pub use crate::stage::Effect;
@@ -286,6 +287,14 @@ pub struct BakeParams {
     #[arg(long, default_value_t = 1)]
     #[serde(alias = "k_smallest")]
     pub k_smallest: usize,
+    /// PLY output: bits per colour channel (8 reads everywhere; 16 bands less in dark tones).
+    #[arg(long, value_enum, default_value_t = ColorDepth::Eight)]
+    #[serde(alias = "color_depth")]
+    pub color_depth: ColorDepth,
+    /// LAS/LAZ output: also write the baked shade into RGB (the AO is its own `ao` dimension).
+    #[arg(long)]
+    #[serde(alias = "rgb_shade")]
+    pub rgb_shade: bool,
 }
 
 /// A value read through its `FromStr`, as clap reads it.
@@ -318,6 +327,8 @@ impl Default for BakeParams {
             plane_band: PlaneBand::Radius,
             angle_max: AngleMax::Data,
             k_smallest: 1,
+            color_depth: ColorDepth::Eight,
+            rgb_shade: false,
         }
     }
 }
@@ -350,6 +361,10 @@ impl BakeParams {
             up: self.up.axis(),
             device: self.device,
             gpu: GpuAccess::Preferred,
+            write: WriteOptions {
+                color_depth: self.color_depth,
+                rgb_shade: self.rgb_shade,
+            },
         };
         opts.validate()?;
         Ok(opts)
@@ -421,6 +436,8 @@ pub struct BakeOptions {
     /// Which GPU the bake may use: set by the caller (the service pins each worker's adapter),
     /// never by a request.
     pub gpu: GpuAccess,
+    /// How the result is written (PLY colour depth, LAS shade).
+    pub write: WriteOptions,
 }
 
 impl Default for BakeOptions {
@@ -440,6 +457,7 @@ impl Default for BakeOptions {
             up: None,
             device: DeviceChoice::Auto,
             gpu: GpuAccess::Preferred,
+            write: WriteOptions::default(),
         }
     }
 }
@@ -608,6 +626,6 @@ mod tests {
         ] {
             assert!(names.iter().any(|x| x == n), "{n} in {names:?}");
         }
-        assert_eq!(names.len(), 16, "{names:?}");
+        assert_eq!(names.len(), 18, "{names:?}");
     }
 }

@@ -50,6 +50,7 @@ impl Points {
             ao: &self.ao,
             bent_normals: None,
             extras: &self.extras,
+            write: aobake::io::WriteOptions::default(),
         }
     }
 }

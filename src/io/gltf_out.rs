@@ -340,6 +340,7 @@ mod tests {
             ao: &d.ao,
             bent_normals: None,
             extras: &d.extras,
+            write: crate::io::WriteOptions::default(),
         }
     }
 

@@ -364,6 +364,40 @@ pub struct PointAsset<'a> {
     pub bent_normals: Option<&'a [Vec3]>,
     /// Recorded under `extras.aobake` on the mesh: method, parameters, stage report.
     pub extras: &'a serde_json::Value,
+    pub write: WriteOptions,
+}
+
+/// Bits per colour channel in PLY output (`--color-depth`): 8 by default, which every
+/// point-cloud tool reads; 16 on request (dark tones band less).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+    utoipa::ToSchema,
+)]
+pub enum ColorDepth {
+    #[default]
+    #[value(name = "8")]
+    #[serde(rename = "8")]
+    Eight,
+    #[value(name = "16")]
+    #[serde(rename = "16")]
+    Sixteen,
+}
+
+/// How a baked point set is written, beyond its format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct WriteOptions {
+    /// PLY: bits per colour channel.
+    pub color_depth: ColorDepth,
+    /// LAS/LAZ: write the baked shade into RGB (the AO is always its own `ao` dimension).
+    pub rgb_shade: bool,
 }
 
 /// Encodes a baked point set.

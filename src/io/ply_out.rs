@@ -139,6 +139,7 @@ mod tests {
             ao: &ao,
             bent_normals: None,
             extras: &extras,
+            write: crate::io::WriteOptions::default(),
         };
         let bytes = write_baked(&asset).unwrap();
         let s = crate::io::ply::read(&bytes).unwrap();

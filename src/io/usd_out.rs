@@ -306,6 +306,7 @@ mod tests {
             ao: &ao,
             bent_normals: None,
             extras: &extras,
+            write: crate::io::WriteOptions::default(),
         };
         for (kind, read_kind) in [
             (Kind::Text, crate::io::usd_in::Kind::Text),

@@ -15,7 +15,7 @@ use crate::effects::{self, GroundJob, GroundReport};
 use crate::geometry::sampling;
 use crate::index::spacing;
 use crate::index::{Grid, Pyramid};
-use crate::io::PointAsset;
+use crate::io::{PointAsset, WriteOptions};
 use crate::normals::{self, orient::orient_normals};
 use crate::options::{BakeOptions, Effect, RadiusSpec, DEFAULT_MESH_POINTS};
 use crate::options::{DEFAULT_PAPER_RADIUS_SCALE, DEFAULT_SCENE_RADIUS};
@@ -34,6 +34,8 @@ pub struct Baked {
     pub ao: Vec<f32>,
     /// The `bent_normals` effect's directions, when asked for.
     pub bent_normals: Option<Vec<Vec3>>,
+    /// How the asset is to be written (colour depth, LAS shade).
+    pub write: WriteOptions,
     pub report: Report,
 }
 
@@ -47,6 +49,7 @@ impl Baked {
             ao: &self.ao,
             bent_normals: self.bent_normals.as_deref(),
             extras,
+            write: self.write,
         }
     }
 }
@@ -600,6 +603,7 @@ impl<'a> Bake<'a> {
             colors,
             ao: self.ao,
             bent_normals: self.bent_normals,
+            write: self.opts.write,
             report,
         }
     }

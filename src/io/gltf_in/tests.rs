@@ -183,6 +183,7 @@ fn round_trip_through_the_writer() {
         ao: &ao,
         bent_normals: None,
         extras: &extras,
+        write: crate::io::WriteOptions::default(),
     };
     for bytes in [
         gltf_out::write_glb(&asset).unwrap(),
@@ -449,6 +450,7 @@ fn valid_glb() -> Vec<u8> {
         ao: &ao,
         bent_normals: None,
         extras: &extras,
+        write: crate::io::WriteOptions::default(),
     })
     .unwrap()
 }
