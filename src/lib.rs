@@ -20,6 +20,7 @@
 
 pub mod ao;
 pub mod backend;
+pub mod batch;
 pub mod bench;
 pub mod effects;
 pub mod geometry;

@@ -2,18 +2,21 @@
 //! the only place that uses `anyhow`.
 
 use std::io::IsTerminal;
-use std::path::PathBuf;
+use std::os::unix::fs::DirBuilderExt;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use aobake::io::DecodeLimits;
 use aobake::options::{BakeParams, DeviceChoice};
-use aobake::plan::{self, Decoding, StageName};
-use aobake::progress::{Observer, Silent};
+use aobake::plan::Decoding;
 use aobake::sandbox::{Decoder, Isolation};
+
+mod cli;
+use cli::bake::{BakeJob, Target};
+use cli::UsageError;
 
 #[derive(Parser)]
 #[command(
@@ -181,15 +184,41 @@ fn cli_decode_memory() -> u64 {
 }
 
 #[derive(Args)]
+#[command(allow_negative_numbers = true)]
 struct BakeArgs {
-    /// Input model: .glb .gltf .ply .obj .xyz .txt .usd .usda .usdc .usdz .las .laz .e57
-    input: PathBuf,
-    /// Output asset: .glb, .gltf (+ .bin), .ply, .usda or .usdz
+    /// Input models, folders of models or glob patterns: .glb .gltf .ply .obj .xyz .txt .usd
+    /// .usda .usdc .usdz .las .laz .e57
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    /// Output asset of one input: .glb, .gltf (+ .bin), .ply, .usda or .usdz
+    #[arg(
+        short,
+        long,
+        required_unless_present = "out_dir",
+        conflicts_with = "out_dir"
+    )]
+    output: Option<PathBuf>,
+    /// Folder for the outputs of many inputs (a folder input's subfolders are kept).
+    #[arg(long)]
+    out_dir: Option<PathBuf>,
+    /// Output format with --out-dir: glb, gltf, ply, usda or usdz [default: glb].
+    #[arg(long, requires = "out_dir")]
+    format: Option<String>,
+    /// Models baked at once with --out-dir; each bake uses every core.
+    #[arg(long, default_value_t = 1, requires = "out_dir")]
+    jobs: usize,
+    /// One JSON line per model on stdout: input, output, status, points, seconds, error.
+    #[arg(long)]
+    json: bool,
+    /// Leave an output that is newer than its input as it is.
+    #[arg(long)]
+    skip_existing: bool,
+    /// No progress bar and no summary line.
     #[arg(short, long)]
-    output: PathBuf,
+    quiet: bool,
     #[command(flatten)]
     params: BakeParams,
-    /// Write the stage report (JSON) here.
+    /// Write the stage report (JSON) here (one input).
     #[arg(long)]
     report: Option<PathBuf>,
     /// Worker threads (default: all cores).
@@ -277,6 +306,7 @@ enum BenchCommand {
 }
 
 fn main() -> ExitCode {
+    quiet_mesa();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {
@@ -285,10 +315,10 @@ fn main() -> ExitCode {
                 print!("{e}");
                 return ExitCode::SUCCESS;
             }
-            // One line: clap's message without its usage block.
+            // Clap's whole message (what is missing, the possible values, a similar name),
+            // under our name.
             let text = e.to_string();
-            let first = text.lines().next().unwrap_or("invalid arguments");
-            eprintln!("aobake: {}", first.trim_start_matches("error: "));
+            eprint!("aobake: {}", text.trim_start_matches("error: "));
             return ExitCode::from(2);
         }
     };
@@ -298,17 +328,42 @@ fn main() -> ExitCode {
     };
     init_logging(cli.verbose, log_format);
     let result = match cli.command {
-        Command::Serve(args) => run_serve(args),
+        Command::Serve(args) => run_serve(args).map(|()| ExitCode::SUCCESS),
         Command::Bake(args) => run_bake(*args),
         Command::DecodeChild(args) => return aobake::sandbox::child::run(args),
-        Command::Bench(command) => run_bench(command),
+        Command::Bench(command) => run_bench(command).map(|()| ExitCode::SUCCESS),
     };
     match result {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         Err(e) => {
             eprintln!("aobake: {}", one_line(&e));
-            ExitCode::FAILURE
+            if e.is::<UsageError>() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::FAILURE
+            }
         }
+    }
+}
+
+/// Mesa's Vulkan drivers print "XDG_RUNTIME_DIR is invalid or not set" whenever wgpu lists
+/// the adapters without that variable (containers, CI, cron jobs); aobake never opens a
+/// window, so a private empty folder satisfies the check and keeps stderr to our own lines.
+/// Set before any thread starts, as the environment must be.
+fn quiet_mesa() {
+    let valid = std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|d| Path::new(&d).is_dir());
+    if valid {
+        return;
+    }
+    // SAFETY: getuid has no preconditions and cannot fail.
+    let uid = unsafe { libc::getuid() };
+    let dir = std::env::temp_dir().join(format!("aobake-runtime-{uid}"));
+    let made = std::fs::DirBuilder::new()
+        .recursive(true)
+        .mode(0o700)
+        .create(&dir);
+    if made.is_ok() {
+        std::env::set_var("XDG_RUNTIME_DIR", &dir);
     }
 }
 
@@ -361,20 +416,6 @@ fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A progress bar on stderr, shown only when stderr is a terminal.
-struct Bar(ProgressBar);
-
-impl Observer for Bar {
-    fn stage(&self, name: StageName) {
-        self.0.set_position(0);
-        self.0.set_message(name.as_str());
-    }
-    fn progress(&self, fraction: f32) {
-        self.0
-            .set_position((fraction.clamp(0.0, 1.0) * 1000.0) as u64);
-    }
-}
-
 /// The error and its causes on one line, each cause once: most of our errors already print
 /// their source in their own message, and `{:#}` would repeat it.
 fn one_line(e: &anyhow::Error) -> String {
@@ -391,44 +432,55 @@ fn one_line(e: &anyhow::Error) -> String {
     line.replace('\n', " ")
 }
 
-fn run_bake(args: BakeArgs) -> anyhow::Result<()> {
-    let opts = args.params.resolve()?;
-    let pool = rayon::ThreadPoolBuilder::new()
+/// `aobake bake`: the options resolved, the target chosen, the decoder set up; the run is
+/// `cli::bake`'s.
+fn run_bake(args: BakeArgs) -> anyhow::Result<ExitCode> {
+    let options = args.params.resolve()?;
+    // One pool for the process: a batch's models run on their own threads and share it.
+    rayon::ThreadPoolBuilder::new()
         .num_threads(args.threads.unwrap_or(0))
-        .build()
+        .build_global()
         .context("cannot start worker threads")?;
-    let bar = std::io::stderr().is_terminal().then(|| {
-        let pb = ProgressBar::new(1000);
-        pb.set_style(
-            ProgressStyle::with_template("{msg:>8} [{bar:40}] {percent:>3}%")
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        Bar(pb)
-    });
-    let observer: &dyn Observer = match &bar {
-        Some(b) => b,
-        None => &Silent,
+    let target = match (args.output, args.out_dir) {
+        (Some(file), _) => Target::File(file),
+        (None, Some(dir)) => {
+            let extension = args
+                .format
+                .unwrap_or_else(|| "glb".into())
+                .to_ascii_lowercase();
+            if aobake::io::OutputFormat::from_name(&extension).is_none() {
+                let known = "glb, gltf, ply, usda or usdz";
+                return Err(UsageError(format!("--format {extension}: not {known}")).into());
+            }
+            Target::Folder { dir, extension }
+        }
+        (None, None) => return Err(UsageError("give -o FILE or --out-dir DIR".into()).into()),
     };
-    let memory = args.decode.decode_memory.unwrap_or_else(cli_decode_memory);
+    // Each model's decoder may use its share of three quarters of the machine's memory.
+    let jobs = args.jobs.max(1);
+    let memory = args
+        .decode
+        .decode_memory
+        .unwrap_or_else(|| cli_decode_memory() / jobs as u64);
     let decoding = Decoding {
-        decoder: args.decode.decoder(memory, None, false)?,
+        decoder: args.decode.decoder(memory, None, jobs > 1)?,
         limits: DecodeLimits {
             max_points: usize::MAX,
             max_bytes: usize::try_from(memory).unwrap_or(usize::MAX),
             ..DecodeLimits::UNLIMITED
         },
     };
-    let report =
-        pool.install(|| plan::bake_file(&args.input, &args.output, &opts, &decoding, observer));
-    if let Some(b) = &bar {
-        b.0.finish_and_clear();
-    }
-    let report = report?;
-    if let Some(path) = &args.report {
-        let json = serde_json::to_vec_pretty(&report)?;
-        aobake::io::write_atomic(path, &json)?;
-    }
-    Ok(())
+    cli::bake::run(BakeJob {
+        inputs: args.inputs,
+        target,
+        options,
+        decoding,
+        report: args.report,
+        jobs,
+        json: args.json,
+        skip_existing: args.skip_existing,
+        quiet: args.quiet,
+    })
 }
 
 /// Builds the bench's params from its arguments and runs it from the library, the table on

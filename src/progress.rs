@@ -5,6 +5,7 @@
 //! `Cancelled` when [`Observer::cancelled`] turns true.
 
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
 
 use crate::stage::StageName;
 
@@ -33,5 +34,41 @@ pub struct CancelFlag(pub AtomicBool);
 impl Observer for CancelFlag {
     fn cancelled(&self) -> bool {
         self.0.load(Ordering::Relaxed)
+    }
+}
+
+/// Rough share of a bake's time per stage, so overall progress moves steadily; the plan skips
+/// stages it does not need, which only makes progress jump, never go back.
+pub fn stage_share(name: StageName) -> f32 {
+    match name {
+        StageName::Decode | StageName::Sample | StageName::Encode => 0.05,
+        StageName::Index => 0.1,
+        StageName::Normals => 0.3,
+        StageName::Ao => 0.45,
+        StageName::Effect(_) => 0.05,
+    }
+}
+
+/// A whole bake's progress in [0, 0.99] from its stages' starts and their own fractions (the
+/// last hundredth is the caller's, once the result is there).
+#[derive(Debug, Default)]
+pub struct Overall {
+    /// (progress at the start of the current stage, share of the current stage).
+    stage: Mutex<(f32, f32)>,
+}
+
+impl Overall {
+    /// A stage starts: the progress so far.
+    pub fn stage(&self, name: StageName) -> f32 {
+        let mut st = self.stage.lock().unwrap_or_else(|e| e.into_inner());
+        let start = (st.0 + st.1).min(0.99);
+        *st = (start, stage_share(name));
+        start
+    }
+
+    /// The current stage is `fraction` done: the progress of the whole bake.
+    pub fn at(&self, fraction: f32) -> f32 {
+        let (start, share) = *self.stage.lock().unwrap_or_else(|e| e.into_inner());
+        (start + share * fraction.clamp(0.0, 1.0)).min(0.99)
     }
 }

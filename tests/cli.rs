@@ -5,11 +5,11 @@ mod common;
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::process::Output;
+use std::process::{Command, Output};
 
 use common::{glb, scenes, validator};
 
-use common::cli::{aobake, assert_no_repeats, assert_refused};
+use common::cli::{aobake, assert_no_repeats, assert_refused, assert_usage_error};
 
 fn bake(input: &Path, output: &Path, extra: &[&str]) -> Output {
     let mut args = vec![
@@ -254,19 +254,33 @@ fn bad_input_is_one_line_and_no_file() {
             started.elapsed()
         );
     }
-    // Bad options, also one line each.
+    // Bad option values, also one line each. Regression: `--radius -1` read as a flag.
     let input = write("ok.xyz", b"0 0 0\n1 0 0\n0 1 0\n");
     for opts in [
         &["--value", "2"][..],
         &["--radius", "-1"],
         // The paper's method is a neighbourhood method: no infinite radius.
         &["--method", "paper", "--radius", "inf"],
-        &["--method", "magic"],
-        &["--effects", "ao,sparkle"],
         &["--k-smallest", "0"],
-        &["--angle-max", "sideways"],
     ] {
         assert_refused(&bake(&input, &out, opts), &out, &format!("{opts:?}"));
+    }
+    // Values clap refuses: its whole message (which argument, the possible values), exit 2.
+    for (opts, says) in [
+        (
+            &["--method", "magic"][..],
+            "[possible values: paper, horizon, raycast]",
+        ),
+        (
+            &["--effects", "ao,sparkle"],
+            "known: ao, bent_normals, ground, multibounce",
+        ),
+        (&["--angle-max", "sideways"], "an angle in degrees"),
+    ] {
+        let res = bake(&input, &out, opts);
+        assert_usage_error(&res, &out, &format!("{opts:?}"));
+        let stderr = String::from_utf8_lossy(&res.stderr);
+        assert!(stderr.contains(says), "{opts:?}: {stderr}");
     }
     // Regression: 10^12 points asked of a mesh ran out of memory and was killed without a
     // word; more than a bake can index is refused at once.
@@ -394,11 +408,12 @@ fn every_method_and_effect_bakes_a_valid_asset_with_its_stages() {
     assert_eq!(r["stages"][1]["name"], "index", "{r}");
     assert_eq!(r["stages"][1]["occluders"], "splats", "{r}");
     assert!(b.ao.iter().any(|a| *a < 0.7));
-    // Unknown effects and methods are one-line errors.
+    // Unknown effects and methods are usage errors naming the argument.
+    let never = out.with_file_name("never-written.glb");
     for bad in [["--effects", "ao,sparkles"], ["--method", "magic"]] {
-        let res = bake(&xyz_in, &out, &bad);
-        assert!(!res.status.success());
-        assert_eq!(String::from_utf8_lossy(&res.stderr).lines().count(), 1);
+        let res = bake(&xyz_in, &never, &bad);
+        assert_usage_error(&res, &never, &format!("{bad:?}"));
+        assert!(String::from_utf8_lossy(&res.stderr).contains(bad[0]));
     }
 }
 
@@ -525,4 +540,173 @@ fn planted_symlinks_at_temporary_names_are_not_followed() {
     );
     assert!(!std::fs::symlink_metadata(&out).unwrap().is_symlink());
     assert_baked(&res, &out, pts.len());
+}
+
+/// A point cloud of `n` points on a wavy sheet, as XYZ text.
+fn sheet_xyz(n: usize) -> Vec<u8> {
+    let side = (n as f64).sqrt().ceil() as usize;
+    let mut text = String::new();
+    for i in 0..n {
+        let (x, z) = ((i % side) as f64 * 0.01, (i / side) as f64 * 0.01);
+        text.push_str(&format!("{x} {} {z}\n", (x * 20.0).sin() * 0.02));
+    }
+    text.into_bytes()
+}
+
+/// Batch baking for pipelines (issue 19, row 7): folders and patterns in, one output per
+/// model under --out-dir (subfolders kept), past a bad file, one JSON line per model, exit 1
+/// when some failed; --skip-existing leaves up-to-date outputs; usage errors exit 2.
+#[test]
+fn a_batch_bakes_folders_and_patterns_past_a_bad_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let models = dir.path().join("models");
+    std::fs::create_dir_all(models.join("deep")).unwrap();
+    std::fs::write(models.join("a.xyz"), sheet_xyz(400)).unwrap();
+    std::fs::write(models.join("deep/b.xyz"), sheet_xyz(300)).unwrap();
+    std::fs::write(
+        models.join("broken.ply"),
+        b"ply\nformat ascii 1.0\nelement vertex 9\n",
+    )
+    .unwrap();
+    std::fs::write(dir.path().join("c.xyz"), sheet_xyz(200)).unwrap();
+    let out = dir.path().join("out");
+    let pattern = dir.path().join("*.xyz");
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "bake",
+            models.to_str().unwrap(),
+            pattern.to_str().unwrap(),
+            "--out-dir",
+            out.to_str().unwrap(),
+            "--json",
+            "--jobs",
+            "2",
+            "--method",
+            "paper",
+        ];
+        args.extend_from_slice(extra);
+        aobake(&args)
+    };
+    let res = run(&[]);
+    assert_eq!(
+        res.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&res.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 4, "{lines:?}");
+    let status = |name: &str| {
+        lines
+            .iter()
+            .find(|l| l["input"].as_str().unwrap().ends_with(name))
+            .map(|l| l["status"].as_str().unwrap().to_string())
+    };
+    assert_eq!(status("a.xyz").as_deref(), Some("ok"));
+    assert_eq!(status("b.xyz").as_deref(), Some("ok"));
+    assert_eq!(status("c.xyz").as_deref(), Some("ok"));
+    assert_eq!(status("broken.ply").as_deref(), Some("failed"));
+    let failed = lines.iter().find(|l| l["status"] == "failed").unwrap();
+    assert!(
+        failed["error"].as_str().unwrap().contains("PLY"),
+        "{failed}"
+    );
+    for (file, points) in [("a.glb", 400), ("deep/b.glb", 300), ("c.glb", 200)] {
+        let baked = glb::read(&out.join(file));
+        assert_eq!(baked.ao.len(), points, "{file}");
+    }
+    assert!(!out.join("broken.glb").exists());
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        stderr.contains("3 baked, 1 failed, 0 up to date"),
+        "{stderr}"
+    );
+    // Again with --skip-existing: the three are up to date, the bad one fails again.
+    let again = run(&["--skip-existing"]);
+    assert_eq!(again.status.code(), Some(1));
+    let stdout = String::from_utf8_lossy(&again.stdout);
+    assert_eq!(stdout.matches("\"skipped\"").count(), 3, "{stdout}");
+    // Usage errors: -o with several inputs, two inputs for one output, an unknown format.
+    let c = dir.path().join("c.xyz");
+    let other = dir.path().join("other");
+    std::fs::create_dir(&other).unwrap();
+    std::fs::write(other.join("c.xyz"), sheet_xyz(10)).unwrap();
+    let (c, oc, o) = (
+        c.to_str().unwrap(),
+        other.join("c.xyz"),
+        out.to_str().unwrap(),
+    );
+    for (args, says) in [
+        (vec!["bake", c, c, "-o", "x.glb"], "use --out-dir"),
+        (
+            vec!["bake", c, oc.to_str().unwrap(), "--out-dir", o],
+            "would both be written",
+        ),
+        (
+            vec!["bake", c, "--out-dir", o, "--format", "stl"],
+            "--format stl",
+        ),
+        (
+            vec!["bake", "no-such-model.ply", "--out-dir", o],
+            "no such file",
+        ),
+    ] {
+        let res = aobake(&args);
+        let stderr = String::from_utf8_lossy(&res.stderr);
+        assert_eq!(res.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.contains(says), "{args:?}: {stderr}");
+    }
+}
+
+/// CLI messages (issue 19, row 6): one summary line after a bake unless --quiet; a folder
+/// given as input or output "is a directory"; clap's whole message for a missing argument;
+/// no Mesa warning about XDG_RUNTIME_DIR when the GPU is probed.
+#[test]
+fn messages_say_what_happened_and_nothing_else() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("sheet.xyz");
+    std::fs::write(&input, sheet_xyz(500)).unwrap();
+    let out = dir.path().join("sheet.glb");
+    let res = Command::new(env!("CARGO_BIN_EXE_aobake"))
+        .args([
+            "bake",
+            input.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--device",
+            "gpu",
+        ])
+        .env_remove("XDG_RUNTIME_DIR")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(res.status.success(), "{stderr}");
+    assert!(!stderr.contains("XDG_RUNTIME_DIR"), "{stderr}");
+    let summary = format!("aobake: {}: 500 points in ", out.display());
+    assert!(stderr.lines().any(|l| l.starts_with(&summary)), "{stderr}");
+    let quiet = bake(&input, &out, &["--quiet"]);
+    assert!(quiet.status.success());
+    assert_eq!(String::from_utf8_lossy(&quiet.stderr), "");
+    // Folders where files belong.
+    let folder_in = bake(dir.path(), &out, &[]);
+    assert_refused(
+        &folder_in,
+        &dir.path().join("never.glb"),
+        "a folder as input",
+    );
+    assert!(String::from_utf8_lossy(&folder_in.stderr).contains("is a directory"));
+    assert_eq!(folder_in.status.code(), Some(2));
+    let folder_out = bake(&input, dir.path(), &[]);
+    assert!(String::from_utf8_lossy(&folder_out.stderr).contains("is a directory"));
+    // A missing argument: clap's message, with the usage line.
+    let missing = aobake(&["bake", input.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&missing.stderr);
+    assert_eq!(missing.status.code(), Some(2));
+    assert!(
+        stderr.contains("--output") && stderr.contains("Usage:"),
+        "{stderr}"
+    );
 }

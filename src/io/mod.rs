@@ -419,7 +419,7 @@ pub fn check_output_path(path: &Path) -> Result<(), IoError> {
     let problem = if !dir.is_dir() {
         Some((ErrorKind::NotFound, format!("no folder {}", dir.display())))
     } else if path.is_dir() {
-        Some((ErrorKind::IsADirectory, "it is a folder".to_string()))
+        Some((ErrorKind::IsADirectory, "is a directory".to_string()))
     } else {
         None
     };

@@ -69,9 +69,9 @@ pub fn bake_file(
     observer: &dyn Observer,
 ) -> Result<Report, BakeError> {
     opts.validate()?;
+    io::check_output_path(output)?;
     let out_format = io::OutputFormat::from_path(output)?;
     let in_format = io::InputFormat::from_path(input)?;
-    io::check_output_path(output)?;
     let job = DecodeJob {
         input: Input::File(input),
         format: in_format,

@@ -19,7 +19,7 @@ use crate::gpu::{GpuAccess, GpuContext};
 use crate::io::{InputFormat, OutputFormat};
 use crate::options::BakeOptions;
 use crate::plan::{Report, StageName};
-use crate::progress::Observer;
+use crate::progress::{Observer, Overall};
 
 /// Locks a mutex even if a panicking worker poisoned it: every critical section here leaves
 /// the data consistent before anything that can panic runs, so the data is still good.
@@ -291,8 +291,7 @@ impl Job {
 /// Observes a running bake for its job: progress across stages and the cancel flag.
 pub struct JobObserver<'a> {
     job: &'a Job,
-    /// (progress at the start of the current stage, weight of the current stage).
-    stage: Mutex<(f32, f32)>,
+    overall: Overall,
     paused: AtomicBool,
     /// The GPU of the worker running the job (for [`TestHook::LoseGpu`]).
     gpu: GpuAccess,
@@ -302,32 +301,16 @@ impl<'a> JobObserver<'a> {
     pub fn new(job: &'a Job, gpu: GpuAccess) -> JobObserver<'a> {
         JobObserver {
             job,
-            stage: Mutex::new((0.0, 0.0)),
+            overall: Overall::default(),
             paused: AtomicBool::new(false),
             gpu,
         }
     }
 }
 
-/// Rough share of a bake's time per stage, so `progress` moves steadily; the plan skips
-/// stages it does not need, which only makes progress jump, never go back.
-fn stage_weight(name: StageName) -> f32 {
-    match name {
-        StageName::Decode | StageName::Sample | StageName::Encode => 0.05,
-        StageName::Index => 0.1,
-        StageName::Normals => 0.3,
-        StageName::Ao => 0.45,
-        StageName::Effect(_) => 0.05,
-    }
-}
-
 impl Observer for JobObserver<'_> {
     fn stage(&self, name: StageName) {
-        let mut st = lock(&self.stage);
-        let start = (st.0 + st.1).min(0.99);
-        *st = (start, stage_weight(name));
-        drop(st);
-        self.job.set_progress(start);
+        self.job.set_progress(self.overall.stage(name));
         if self.job.spec.hook == TestHook::Panic && name == StageName::Ao {
             panic!("test hook: a worker panics inside the bake");
         }
@@ -341,9 +324,7 @@ impl Observer for JobObserver<'_> {
     }
 
     fn progress(&self, fraction: f32) {
-        let (start, weight) = *lock(&self.stage);
-        self.job
-            .set_progress((start + weight * fraction.clamp(0.0, 1.0)).min(0.99));
+        self.job.set_progress(self.overall.at(fraction));
         if self.job.spec.hook == TestHook::Pause && !self.paused.swap(true, Ordering::Relaxed) {
             std::thread::sleep(Duration::from_secs(1));
         }

@@ -38,6 +38,17 @@ pub fn assert_refused(out: &Output, output: &Path, what: &str) {
     );
 }
 
+/// A usage error (a bad flag or value clap itself refuses): exit 2, clap's whole message under
+/// our name (the first line names the argument; possible values and tips follow), no panic,
+/// no output file.
+pub fn assert_usage_error(out: &Output, output: &Path, what: &str) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{what}: {stderr}");
+    assert!(stderr.starts_with("aobake: "), "{what}: {stderr}");
+    assert!(!stderr.contains("panicked"), "{what}: {stderr}");
+    assert!(!output.exists(), "{what}: left an output file");
+}
+
 /// Regression: an error's cause was printed twice, once in the error's own message and once
 /// more as the next link of the chain ("cannot read X: No such file or directory (os error
 /// 2): No such file or directory (os error 2)").
