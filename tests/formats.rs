@@ -104,7 +104,11 @@ fn fixture(args: &[&str]) -> Value {
         "formats_fixtures.py {args:?} failed: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    serde_json::from_slice(&out.stdout).expect("the fixture prints JSON")
+    // The JSON is the last line: a library may print warnings on stdout before it (Open3D does).
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let last = stdout.lines().rfind(|l| !l.trim().is_empty()).unwrap_or("");
+    serde_json::from_str(last)
+        .unwrap_or_else(|e| panic!("formats_fixtures.py {args:?} printed no JSON ({e}): {stdout}"))
 }
 
 fn p(path: &Path) -> &str {
@@ -409,6 +413,75 @@ fn usd_written_by_aobake_is_read_by_usd_core_value_by_value() {
                 (widths[i] - 0.02).abs() < 1e-3,
                 "{ext}: width {i} = {}",
                 widths[i]
+            );
+        }
+    }
+}
+
+/// Issue 19: usd-core's validators (all of them, as `usdchecker` runs them) find no error in
+/// our USD; `metersPerUnit` is authored as 1 (glTF's metre: unauthored, usd-core and Blender
+/// take centimetres), `upAxis` is kept, and the Points prim's `extent` is what usd-core
+/// computes from its points and widths, placed in the world by the translate (the cloud sits at
+/// 5e5 m, so an extent that left out or doubled the offset would be far off).
+#[test]
+fn usd_output_passes_usd_core_validation_with_units_and_extent() {
+    if !have_python("pxr") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let mut xyz = String::new();
+    for i in 0..30 {
+        for j in 0..30 {
+            let (x, y) = (f64::from(i) * 0.02, f64::from(j) * 0.03);
+            let z = 0.05 * (x * 7.0).sin() * (y * 5.0).cos();
+            xyz.push_str(&format!("{} {} {}\n", 5.0e5 + x, 4.0e6 + y, 300.0 + z));
+        }
+    }
+    let input = dir.path().join("far.xyz");
+    std::fs::write(&input, xyz).unwrap();
+    for (ext, extra, up) in [
+        ("usda", &[][..], "Y"),
+        ("usdz", &[][..], "Y"),
+        (
+            "usda",
+            &["--up", "z", "--effects", "ao,bent_normals"][..],
+            "Z",
+        ),
+    ] {
+        let out = dir.path().join(format!("far.{ext}"));
+        assert_ok(&bake(&input, &out, extra), ext);
+        let v = fixture(&["usd-validate", p(&out)]);
+        let what = format!("{ext} {extra:?}");
+        assert!(v["validators"].as_u64().unwrap() > 10, "{what}: {v}");
+        let errors: Vec<&Value> = v["issues"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|e| e["type"] == "Error")
+            .collect();
+        assert!(errors.is_empty(), "{what}: usd-core reports {errors:?}");
+        assert_eq!(v["meters_per_unit_authored"], true, "{what}");
+        assert_eq!(v["meters_per_unit"], 1.0, "{what}");
+        assert_eq!(v["up_authored"], true, "{what}");
+        assert_eq!(v["up"], up, "{what}");
+        assert_eq!(v["extent_authored"], true, "{what}");
+        let extent = vec3s(&v["extent"]);
+        let computed = vec3s(&v["computed_extent"]);
+        for c in 0..2 {
+            assert!(
+                dist(extent[c], computed[c]) < 1e-6,
+                "{what}: extent {extent:?}, usd-core computes {computed:?}"
+            );
+        }
+        // World bound (from the authored extent) = the world points' bounds grown by at most
+        // half a width (the grid's spacing, 0.02 to 0.03).
+        let bound = vec3s(&v["world_bound"]);
+        let points = vec3s(&v["world_points"]);
+        for k in 0..3 {
+            let (lo, hi) = (points[0][k] - bound[0][k], bound[1][k] - points[1][k]);
+            assert!(
+                (0.0..0.02).contains(&lo) && (0.0..0.02).contains(&hi),
+                "{what}: axis {k}: world bound {bound:?} around points {points:?}"
             );
         }
     }

@@ -14,8 +14,16 @@
 //! - `customData = { string aobake = "<report JSON>" }` on the prim: method, parameters and
 //!   the stage report, as glTF's `extras.aobake`.
 //!
+//! - `float3[] extent`: the bounds of `points` each grown by half its width, as usd-core's
+//!   `UsdGeom.Points.ComputeExtent` gives them. An extent lives in the prim's own space, before
+//!   its `xformOp`s: the bounds of the points as written, the translate then carries it (and
+//!   them) to the world.
+//!
 //! The layer declares `upAxis` (the up axis the bake used: `--up`, else the input's, else Y)
-//! and `metersPerUnit`-free units: positions keep the input's units. `.usdz` packages the
+//! and `metersPerUnit` = [`METERS_PER_UNIT`]: positions keep the input's units, and no reader
+//! hands a unit on (a [`crate::scene::Scene`] carries none), so they are taken as glTF's metre.
+//! Without it usd-core's `usdGeomValidators:StageMetadataChecker` reports an error and tools
+//! fall back to USD's centimetre (Blender imports the points at 1/100 scale). `.usdz` packages the
 //! text layer as `aobake.usda`, stored (uncompressed) and 64-byte aligned as the USDZ spec
 //! asks.
 //!
@@ -36,6 +44,9 @@ use crate::io::PointAsset;
 
 /// The prim's name.
 pub const PRIM: &str = "aobake";
+
+/// The layer's `metersPerUnit`: glTF's metre, since no input unit reaches the writers.
+pub const METERS_PER_UNIT: f64 = 1.0;
 
 #[derive(Debug, thiserror::Error)]
 pub enum UsdWriteError {
@@ -106,6 +117,18 @@ fn up_axis(asset: &PointAsset<'_>) -> &'static str {
     }
 }
 
+/// The extent of points drawn as disks of `widths`: each point's bounds grown by half its
+/// width, the way `UsdGeomPoints::ComputeExtent` computes it (in f32).
+pub fn extent(positions: &[Vec3], widths: &[f32]) -> [Vec3; 2] {
+    positions.iter().zip(widths).fold(
+        [Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)],
+        |[lo, hi], (p, w)| {
+            let r = Vec3::splat(w * 0.5);
+            [lo.min(*p - r), hi.max(*p + r)]
+        },
+    )
+}
+
 fn vec3f(v: Vec3) -> gf::Vec3f {
     gf::Vec3f {
         x: v.x,
@@ -145,12 +168,15 @@ fn layer(asset: &PointAsset<'_>) -> Result<sdf::Data, UsdWriteError> {
     );
     root.add(FieldKey::DefaultPrim.as_str(), Value::Token(PRIM.into()));
     root.add("upAxis", Value::Token(up_axis(asset).into()));
+    root.add("metersPerUnit", Value::Double(METERS_PER_UNIT));
     root.add(
         FieldKey::Documentation.as_str(),
         Value::String(concat!("aobake ", env!("CARGO_PKG_VERSION")).into()),
     );
 
     let prim_path = path(&format!("/{PRIM}"))?;
+    let widths = widths(asset.positions);
+    let [lo, hi] = extent(asset.positions, &widths);
     let mut props: Vec<(&str, &str, Value, Option<&str>, bool)> = vec![
         (
             "xformOp:translate",
@@ -191,9 +217,16 @@ fn layer(asset: &PointAsset<'_>) -> Result<sdf::Data, UsdWriteError> {
             false,
         ),
         (
+            "extent",
+            "float3[]",
+            Value::Vec3fVec(vec![vec3f(lo), vec3f(hi)]),
+            None,
+            false,
+        ),
+        (
             "widths",
             "float[]",
-            Value::FloatVec(widths(asset.positions)),
+            Value::FloatVec(widths),
             Some("vertex"),
             false,
         ),
@@ -313,6 +346,11 @@ mod tests {
             (Kind::Package, crate::io::usd_in::Kind::Package),
         ] {
             let bytes = write(&asset, kind).unwrap();
+            if kind == Kind::Text {
+                let text = String::from_utf8_lossy(&bytes);
+                assert!(text.contains("metersPerUnit = 1"), "{text}");
+                assert!(text.contains("float3[] extent = [("), "{text}");
+            }
             let s = crate::io::usd_in::read(&bytes, read_kind).unwrap();
             assert_eq!(s.len(), 3);
             let w = s.origin + s.positions[1].as_dvec3();
@@ -330,6 +368,18 @@ mod tests {
         assert!(
             (w[0] - 0.001).abs() < 1e-6 && (w[2] - 0.002).abs() < 1e-6,
             "{w:?}"
+        );
+        let [lo, hi] = extent(&positions, &w);
+        assert!(
+            (lo - Vec3::new(-0.001, -0.0005, -0.001))
+                .abs()
+                .max_element()
+                < 1e-6,
+            "{lo}"
+        );
+        assert!(
+            (hi - Vec3::new(0.0015, 0.003, 0.001)).abs().max_element() < 1e-6,
+            "{hi}"
         );
     }
 }

@@ -7,6 +7,7 @@ object on stdout: what the Rust test compares against.
     formats_fixtures.py usd-mesh OUT.(usda|usdc)     a quad Mesh under an xform
     formats_fixtures.py usdz IN.usdc OUT.usdz        packages a layer (UsdUtils)
     formats_fixtures.py usd-read FILE                 what usd-core sees in aobake's output
+    formats_fixtures.py usd-validate FILE             usd-core's validators, units and extent
     formats_fixtures.py las OUT.las OUT.laz           a coloured scan around 1e6 m
     formats_fixtures.py zip-bomb OUT.usdz             a deflated entry of zeros (ratio ~1000)
 """
@@ -138,6 +139,61 @@ def usd_read(path):
     )
 
 
+def usd_validate(path):
+    """Every validator usd-core registers (what `usdchecker` runs), and the stage's units and
+    the Points prim's extent next to what usd-core computes for it."""
+    from pxr import Usd, UsdGeom, UsdValidation
+
+    stage = Usd.Stage.Open(path)
+    if stage is None:
+        raise SystemExit(f"usd-core cannot open {path}")
+    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
+    found = UsdValidation.ValidationContext(validators).Validate(stage)
+
+    def describe(e):
+        v = e.GetValidator()
+        return {
+            "type": str(e.GetType()).rsplit(".", 1)[-1],
+            "name": str(e.GetName()),
+            "message": e.GetMessage(),
+            "validator": v.GetMetadata().name if v else None,
+        }
+
+    prim = stage.GetDefaultPrim()
+    pts = UsdGeom.Points(prim)
+    time = Usd.TimeCode.Default()
+    extent = pts.GetExtentAttr()
+    computed = UsdGeom.Boundable.ComputeExtentFromPlugins(pts, time)
+    bound = (
+        UsdGeom.BBoxCache(time, [UsdGeom.Tokens.default_])
+        .ComputeWorldBound(prim)
+        .ComputeAlignedRange()
+    )
+    world = world_points(prim)
+    print(
+        json.dumps(
+            {
+                "validators": len(validators),
+                "issues": [describe(e) for e in found],
+                "meters_per_unit": UsdGeom.GetStageMetersPerUnit(stage),
+                "meters_per_unit_authored": stage.HasAuthoredMetadata(
+                    UsdGeom.Tokens.metersPerUnit
+                ),
+                "up": UsdGeom.GetStageUpAxis(stage),
+                "up_authored": stage.HasAuthoredMetadata(UsdGeom.Tokens.upAxis),
+                "extent_authored": extent.HasAuthoredValue(),
+                "extent": [list(v) for v in extent.Get()] if extent.HasAuthoredValue() else None,
+                "computed_extent": [list(v) for v in computed] if computed else None,
+                "world_bound": [list(bound.GetMin()), list(bound.GetMax())],
+                "world_points": [
+                    [min(p[k] for p in world) for k in range(3)],
+                    [max(p[k] for p in world) for k in range(3)],
+                ],
+            }
+        )
+    )
+
+
 def las(out_las, out_laz):
     import numpy as np
     import laspy
@@ -186,6 +242,7 @@ if __name__ == "__main__":
         "usd-mesh": usd_mesh,
         "usdz": usdz,
         "usd-read": usd_read,
+        "usd-validate": usd_validate,
         "las": las,
         "zip-bomb": zip_bomb,
     }[cmd](*args)
