@@ -82,7 +82,7 @@ fn have_python(modules: &str) -> bool {
         .is_ok_and(|o| o.status.success());
     if !ok {
         let reason = format!(
-            "{} cannot import {modules} (pip install usd-core laspy lazrs)",
+            "{} cannot import {modules} (pip install usd-core laspy lazrs open3d plyfile)",
             python()
         );
         assert!(!py_required(), "AOBAKE_REQUIRE_PY=1 but {reason}");
@@ -124,6 +124,8 @@ struct Glb {
     colors: Vec<[f32; 4]>,
     ao: Vec<f32>,
     normals: Vec<[f32; 3]>,
+    /// `_BENT_NORMAL`, empty without the bent_normals effect.
+    bent_normals: Vec<[f32; 3]>,
     json: Value,
 }
 
@@ -165,12 +167,17 @@ fn parse_gltf(json: Value, bin: &[u8]) -> Glb {
     let nrm = get("NORMAL");
     let col = get("COLOR_0");
     let ao = get("_AO");
+    let bent = match attrs["_BENT_NORMAL"].as_u64() {
+        Some(a) => floats(bin, &json, a as usize),
+        None => Vec::new(),
+    };
     Glb {
         translation,
         positions: pos.chunks(3).map(|c| [c[0], c[1], c[2]]).collect(),
         normals: nrm.chunks(3).map(|c| [c[0], c[1], c[2]]).collect(),
         colors: col.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
         ao,
+        bent_normals: bent.chunks(3).map(|c| [c[0], c[1], c[2]]).collect(),
         json,
     }
 }
@@ -201,6 +208,29 @@ fn vec3s(v: &Value) -> Vec<[f64; 3]> {
             ]
         })
         .collect()
+}
+
+fn linear_to_srgb(c: f64) -> f64 {
+    if c <= 0.003_130_8 {
+        c * 12.92
+    } else {
+        1.055 * c.powf(1.0 / 2.4) - 0.055
+    }
+}
+
+/// The sRGB value of a linear colour channel over `scale` (255 or 65535), unrounded: a byte
+/// written for it is within half a step (and a little, for f32 against f64 at a half).
+fn srgb_at(linear: f32, scale: f64) -> f64 {
+    linear_to_srgb(f64::from(linear).clamp(0.0, 1.0)) * scale
+}
+
+/// `got` is `srgb_at(linear, scale)` rounded, either way at an exact half.
+fn assert_srgb(got: f64, linear: f32, scale: f64, what: &str) {
+    let want = srgb_at(linear, scale);
+    assert!(
+        (got - want).abs() <= 0.5 + 1e-2,
+        "{what}: {got}, the sRGB value of linear {linear} is {want} of {scale}"
+    );
 }
 
 fn srgb_to_linear(c: f64) -> f64 {
@@ -813,25 +843,287 @@ fn ply_output_reads_back_with_positions_colours_normals_and_ao() {
         + 11;
     let header = std::str::from_utf8(&bytes[..header_end]).unwrap();
     assert!(header.contains("element vertex 900"));
-    assert!(header.contains("property float ao"));
+    assert!(header.contains("property uchar red\n"), "{header}");
+    assert!(header.contains("property float scalar_ao\n"), "{header}");
+    assert!(!header.contains("bent_nx"), "{header}");
     // Our own reader takes it back (positions, normals, colours).
     let s = aobake::io::read_path(&ply).unwrap();
     assert_eq!(s.len(), 900);
     let normals = s.normals.as_ref().unwrap();
     let colors = s.colors.as_ref().unwrap();
     let body = &bytes[header_end..];
-    assert_eq!(body.len(), 900 * 46);
+    // double x y z, float nx ny nz, uchar red green blue, float scalar_ao.
+    const PER: usize = 24 + 12 + 3 + 4;
+    assert_eq!(body.len(), 900 * PER);
     for i in 0..900 {
         let q = s.origin + s.positions[i].as_dvec3();
         assert!(dist([q.x, q.y, q.z], g.world(i)) < 1e-6, "point {i}");
-        let rec = &body[i * 46..(i + 1) * 46];
-        let ao = f32::from_le_bytes(rec[42..46].try_into().unwrap());
+        let rec = &body[i * PER..(i + 1) * PER];
+        let ao = f32::from_le_bytes(rec[39..43].try_into().unwrap());
         assert_eq!(ao, g.ao[i], "ao {i}");
         for k in 0..3 {
             assert!((normals[i][k] - g.normals[i][k]).abs() < 1e-6);
-            // 16-bit sRGB: within a 16-bit step of the linear colour.
-            assert!((colors[i][k] - g.colors[i][k]).abs() < 1e-4, "colour {i}");
+            // 8-bit sRGB: the byte is the linear colour's, and reads back as that byte.
+            assert_srgb(f64::from(rec[36 + k]), g.colors[i][k], 255.0, "colour");
+            let back = linear_to_srgb(f64::from(colors[i][k])) * 255.0;
+            assert!((back - f64::from(rec[36 + k])).abs() < 1e-3, "colour {i}");
         }
+    }
+}
+
+/// A coloured cloud far from the origin (1e6 m in x), baked to glTF (the reference values) and
+/// to PLY with the given extra arguments: (glTF, PLY path).
+fn coloured_cloud(dir: &Path, name: &str, extra: &[&str]) -> (Glb, PathBuf) {
+    let input = dir.join("coloured.ply");
+    if !input.exists() {
+        let mut ply = String::from(
+            "ply\nformat ascii 1.0\nelement vertex 900\nproperty double x\nproperty double y\n\
+             property double z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n\
+             end_header\n",
+        );
+        for i in 0..30 {
+            for j in 0..30 {
+                let (x, y) = (f64::from(i) * 0.1, f64::from(j) * 0.1);
+                let z = 0.3 * (x * 2.0).sin() * (y * 1.5).cos();
+                // Dark to bright in red, bright to dark in green: every byte value is exercised
+                // across both ends of the sRGB curve.
+                let (r, gr, b) = (i * 255 / 29, 255 - j * 255 / 29, (i * j) % 256);
+                ply.push_str(&format!("{} {y} {z} {r} {gr} {b}\n", 1.0e6 + x));
+            }
+        }
+        std::fs::write(&input, ply).unwrap();
+    }
+    let glb = dir.join(format!("{name}.glb"));
+    let out = dir.join(format!("{name}.ply"));
+    assert_ok(&bake(&input, &glb, extra), "glb");
+    assert_ok(&bake(&input, &out, extra), "ply");
+    (read_glb(&glb), out)
+}
+
+fn cloudcompare_required() -> bool {
+    std::env::var("AOBAKE_REQUIRE_CLOUDCOMPARE").is_ok_and(|v| v == "1")
+}
+
+/// Whether CloudCompare and xvfb-run are on PATH; `false` (after saying why) lets the test skip,
+/// unless AOBAKE_REQUIRE_CLOUDCOMPARE=1 (set by .ci/run).
+fn have_cloudcompare() -> bool {
+    let found = |tool: &str| {
+        std::env::var_os("PATH")
+            .is_some_and(|path| std::env::split_paths(&path).any(|d| d.join(tool).is_file()))
+    };
+    let ok = found("CloudCompare") && found("xvfb-run");
+    if !ok {
+        let reason = "CloudCompare or xvfb-run is not on PATH (apt-get install cloudcompare xvfb)";
+        assert!(
+            !cloudcompare_required(),
+            "AOBAKE_REQUIRE_CLOUDCOMPARE=1 but {reason}"
+        );
+        eprintln!("skipping: {reason}");
+    }
+    ok
+}
+
+/// Runs `command`, killing it after `limit`; its output.
+fn run_with_limit(command: &mut Command, limit: std::time::Duration) -> Output {
+    let mut child = command
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("cannot start the command");
+    let start = std::time::Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if start.elapsed() > limit {
+            child.kill().unwrap();
+            let out = child.wait_with_output().unwrap();
+            panic!(
+                "{command:?} ran past {limit:?}: {}",
+                String::from_utf8_lossy(&out.stdout)
+            );
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}
+
+/// Issue 19: CloudCompare (Debian's 2.11, headless under xvfb, in its command-line mode) loads
+/// our PLY with the colours we wrote (8-bit sRGB of the baked linear colour, within 1 of 255;
+/// 16-bit colours came back as their low byte) and the AO as a scalar field named "ao" with our
+/// values (a property without the `scalar_` prefix is not loaded), bent normals beside them.
+#[test]
+fn ply_output_opens_in_cloudcompare_with_its_colours_and_the_ao_scalar_field() {
+    if !have_cloudcompare() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (g, ply) = coloured_cloud(dir.path(), "cc", &["--effects", "ao,bent_normals"]);
+    let asc = dir.path().join("cc.asc");
+    let started = std::time::Instant::now();
+    let out = run_with_limit(
+        Command::new("xvfb-run")
+            // The shift a user confirms in the GUI: without it the command line keeps f32
+            // coordinates at 1e6 m (6 cm steps).
+            .args(["-a", "CloudCompare", "-SILENT", "-AUTO_SAVE", "OFF"])
+            .args(["-O", "-GLOBAL_SHIFT", "AUTO"])
+            .arg(&ply)
+            .args(["-C_EXPORT_FMT", "ASC", "-ADD_HEADER", "-PREC", "12"])
+            .args(["-SAVE_CLOUDS", "FILE"])
+            .arg(&asc),
+        std::time::Duration::from_secs(60),
+    );
+    let log =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && asc.exists(), "CloudCompare: {log}");
+    eprintln!("CloudCompare took {:?}", started.elapsed());
+    let text = std::fs::read_to_string(&asc).unwrap();
+    let mut lines = text.lines();
+    let columns: Vec<&str> = lines
+        .next()
+        .unwrap()
+        .trim_start_matches("//")
+        .split_whitespace()
+        .collect();
+    let col = |name: &str| {
+        columns
+            .iter()
+            .position(|c| *c == name)
+            .unwrap_or_else(|| panic!("CloudCompare exported no {name}: {columns:?}\n{log}"))
+    };
+    let (x, r, ao) = (col("X"), col("R"), col("ao"));
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split_whitespace().map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 900);
+    for (i, row) in rows.iter().enumerate() {
+        let w = g.world(i);
+        // CloudCompare keeps a shifted copy in f32; back in world coordinates within 1 mm.
+        assert!(
+            dist([row[x], row[x + 1], row[x + 2]], w) < 1e-3,
+            "point {i}: {row:?} vs {w:?}"
+        );
+        for k in 0..3 {
+            let want = srgb_at(g.colors[i][k], 255.0);
+            assert!(
+                (row[r + k] - want).abs() <= 1.0,
+                "point {i} channel {k}: CloudCompare shows {}, the colour is {want} of 255",
+                row[r + k]
+            );
+        }
+        assert!(
+            (row[ao] - f64::from(g.ao[i])).abs() < 1e-6,
+            "point {i}: scalar field ao {} vs {}",
+            row[ao],
+            g.ao[i]
+        );
+    }
+    // The colours are not all one value (the check above would pass on a flat cloud too).
+    let reds: std::collections::BTreeSet<i64> = rows.iter().map(|row| row[r] as i64).collect();
+    assert!(reds.len() > 20, "{reds:?}");
+}
+
+/// Issue 19: Open3D's legacy reader (`o3d.io`) gets our colours as the 8-bit sRGB values over
+/// 255 (it divided 16-bit ones by 255 too: up to 257), and the tensor reader (`o3d.t.io`)
+/// gets the AO as `scalar_ao` and the bent normals as `bent_nx bent_ny bent_nz`, all float32.
+/// With `--color-depth 16` plyfile (a second, independent reader) reads `ushort` colours: the
+/// 16-bit sRGB values, the same curve as the 8-bit ones.
+#[test]
+fn ply_output_opens_in_open3d_and_plyfile_with_colours_ao_and_bent_normals() {
+    if !have_python("open3d, plyfile") {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (g, ply) = coloured_cloud(dir.path(), "o3d", &["--effects", "ao,bent_normals"]);
+    let started = std::time::Instant::now();
+    let o = fixture(&["ply-open3d", p(&ply)]);
+    eprintln!("Open3D took {:?}", started.elapsed());
+    let points = vec3s(&o["legacy_points"]);
+    let colors = vec3s(&o["legacy_colors"]);
+    let normals = vec3s(&o["legacy_normals"]);
+    assert_eq!(points.len(), 900);
+    assert_eq!(
+        colors.len(),
+        900,
+        "Open3D's legacy reader loaded no colours"
+    );
+    let t = &o["tensor"];
+    let loaded: Vec<&String> = t.as_object().unwrap().keys().collect();
+    for (name, dtype) in [
+        ("scalar_ao", "float32"),
+        ("bent_nx", "float32"),
+        ("bent_ny", "float32"),
+        ("bent_nz", "float32"),
+        ("colors", "uint8"),
+    ] {
+        assert_eq!(t[name]["dtype"], dtype, "{name}: Open3D loaded {loaded:?}");
+    }
+    let column = |name: &str| -> Vec<f64> {
+        t[name]["values"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v[0].as_f64().unwrap())
+            .collect()
+    };
+    let ao = column("scalar_ao");
+    let bent = [column("bent_nx"), column("bent_ny"), column("bent_nz")];
+    let tensor_colors = &t["colors"]["values"];
+    assert_eq!(g.bent_normals.len(), 900);
+    for i in 0..900 {
+        assert!(dist(points[i], g.world(i)) < 1e-6, "point {i}");
+        assert_eq!(ao[i] as f32, g.ao[i], "ao {i}");
+        for k in 0..3 {
+            let c = g.colors[i][k];
+            assert_srgb(colors[i][k] * 255.0, c, 255.0, "Open3D legacy colour");
+            let byte = tensor_colors[i][k].as_f64().unwrap();
+            assert_srgb(byte, c, 255.0, "Open3D tensor colour");
+            // The legacy reader's float is the byte over 255.
+            assert!((colors[i][k] * 255.0 - byte).abs() < 1e-6);
+            assert!((normals[i][k] - f64::from(g.normals[i][k])).abs() < 1e-6);
+            assert_eq!(bent[k][i] as f32, g.bent_normals[i][k], "bent normal {i}");
+        }
+    }
+
+    // 16-bit on request: `ushort` colours, sRGB over 65535, read by plyfile.
+    let (g16, ply16) = coloured_cloud(dir.path(), "deep", &["--color-depth", "16"]);
+    let v = fixture(&["ply-plyfile", p(&ply16)]);
+    let props: Vec<(String, String)> = v["properties"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| (p[0].as_str().unwrap().into(), p[1].as_str().unwrap().into()))
+        .collect();
+    let names: Vec<&str> = props.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(
+        names,
+        [
+            "x",
+            "y",
+            "z",
+            "nx",
+            "ny",
+            "nz",
+            "red",
+            "green",
+            "blue",
+            "scalar_ao"
+        ]
+    );
+    for (name, ty) in &props {
+        let want = match name.as_str() {
+            "x" | "y" | "z" => "f8",
+            "red" | "green" | "blue" => "u2",
+            _ => "f4",
+        };
+        assert_eq!(ty, want, "{name}");
+    }
+    let values = &v["values"];
+    for (k, channel) in ["red", "green", "blue"].into_iter().enumerate() {
+        for i in 0..900 {
+            let got = values[channel][i].as_f64().unwrap();
+            assert_srgb(got, g16.colors[i][k], 65535.0, channel);
+        }
+    }
+    for i in 0..900 {
+        assert_eq!(values["scalar_ao"][i].as_f64().unwrap() as f32, g16.ao[i]);
     }
 }
 

@@ -1,10 +1,10 @@
 //! Binary little-endian PLY output: [`write_points`] (positions, optional normals) is how the
 //! benches hand a sampled cloud to `aobake bake` as a file; [`write_baked`] is the `.ply`
-//! output of a bake.
+//! output of a bake, laid out for the point-cloud tools (CloudCompare, Open3D) that read it.
 
 use glam::{DVec3, Vec3};
 
-use crate::io::{IoError, PointAsset};
+use crate::io::{ColorDepth, IoError, PointAsset};
 
 /// Encodes points (world = origin + position, written as f32) and optional normals.
 pub fn write_points(origin: DVec3, positions: &[Vec3], normals: Option<&[Vec3]>) -> Vec<u8> {
@@ -35,10 +35,23 @@ pub fn write_points(origin: DVec3, positions: &[Vec3], normals: Option<&[Vec3]>)
 }
 
 /// Encodes a baked point set as binary little-endian PLY, one vertex per point, in point order:
-/// `double x y z` (world coordinates: origin + position, so a georeferenced cloud keeps its
-/// precision without a transform PLY could not carry), `float nx ny nz` (unit), `ushort red
-/// green blue` (the baked colour, sRGB-encoded over 16 bits as PLY colours are, so dark tones
-/// do not band) and `float ao` (the AO before `value`, as glTF's `_AO`).
+/// - `double x y z`: world coordinates (origin + position), so a georeferenced cloud keeps its
+///   precision without a transform PLY could not carry;
+/// - `float nx ny nz`: unit normals;
+/// - `uchar red green blue` (the default) or `ushort red green blue` (with
+///   [`ColorDepth::Sixteen`]): the baked colour, sRGB-encoded. Our colours are linear; PLY
+///   readers take 8-bit colours as display values (CloudCompare, Open3D and MeshLab show the
+///   bytes as they are), so both depths carry the sRGB transfer function of the linear colour,
+///   scaled to 255 or 65535. 8-bit is the default because CloudCompare 2.11 keeps only the low
+///   byte of a `ushort` colour (65500 shows as 220) and Open3D's legacy reader divides any
+///   colour by 255;
+/// - `float scalar_ao`: the AO before `value`, as glTF's `_AO`. The one name every tool sees:
+///   CloudCompare loads `scalar_`-prefixed properties as scalar fields (this one as "ao") and
+///   skips the others, Open3D's tensor reader (`o3d.t.io`) keeps every float property under its
+///   own name. No second `ao` copy: CloudCompare would not load it, it would cost 4 bytes a
+///   point, and two copies could disagree once one tool edits a scalar field;
+/// - `float bent_nx bent_ny bent_nz` when the `bent_normals` effect ran (glTF's `_BENT_NORMAL`,
+///   unit).
 pub fn write_baked(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
     let n = asset.positions.len();
     if n == 0 {
@@ -48,6 +61,7 @@ pub fn write_baked(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
         ("normals", asset.normals.len()),
         ("colors", asset.colors.len()),
         ("ao", asset.ao.len()),
+        ("bent normals", asset.bent_normals.map_or(n, |b| b.len())),
     ] {
         if len != n {
             return Err(IoError::malformed(
@@ -59,17 +73,23 @@ pub fn write_baked(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
     if !asset.origin.is_finite() {
         return Err(IoError::malformed(FORMAT, "the origin is not finite"));
     }
-    let header = format!(
+    let sixteen = asset.write.color_depth == ColorDepth::Sixteen;
+    let (color_type, color_bytes) = if sixteen { ("ushort", 6) } else { ("uchar", 3) };
+    let mut header = format!(
         "ply\nformat binary_little_endian 1.0\ncomment written by aobake {}\n\
          element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n\
          property float nx\nproperty float ny\nproperty float nz\n\
-         property ushort red\nproperty ushort green\nproperty ushort blue\n\
-         property float ao\nend_header\n",
+         property {color_type} red\nproperty {color_type} green\nproperty {color_type} blue\n\
+         property float scalar_ao\n",
         env!("CARGO_PKG_VERSION"),
     );
-    const PER: usize = 24 + 12 + 6 + 4;
+    if asset.bent_normals.is_some() {
+        header.push_str("property float bent_nx\nproperty float bent_ny\nproperty float bent_nz\n");
+    }
+    header.push_str("end_header\n");
+    let per = 24 + 12 + color_bytes + 4 + if asset.bent_normals.is_some() { 12 } else { 0 };
     let bytes = n
-        .checked_mul(PER)
+        .checked_mul(per)
         .and_then(|b| b.checked_add(header.len()))
         .ok_or_else(|| IoError::malformed(FORMAT, format!("{n} points is too many")))?;
     let mut out = Vec::with_capacity(bytes);
@@ -95,7 +115,11 @@ pub fn write_baked(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
             } else {
                 1.0
             };
-            out.extend_from_slice(&((s * 65535.0).round() as u16).to_le_bytes());
+            if sixteen {
+                out.extend_from_slice(&((s * 65535.0).round() as u16).to_le_bytes());
+            } else {
+                out.push((s * 255.0).round() as u8);
+            }
         }
         let a = asset.ao[i];
         let a = if a.is_finite() {
@@ -104,6 +128,11 @@ pub fn write_baked(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
             1.0
         };
         out.extend_from_slice(&a.to_le_bytes());
+        if let Some(bent) = asset.bent_normals {
+            for v in super::unit_normal(bent[i]).to_array() {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
     }
     Ok(out)
 }
@@ -130,25 +159,76 @@ mod tests {
         let normals = vec![Vec3::new(0.0, 0.0, 2.0), Vec3::X];
         let colors = vec![Vec4::new(0.5, 0.01, 1.0, 1.0), Vec4::splat(0.2)];
         let ao = vec![0.5, 0.75];
+        let bent = [Vec3::new(0.0, 3.0, 0.0), Vec3::new(1.0, 1.0, 0.0)];
+        let extras = serde_json::json!({});
+        for (depth, ty, step) in [
+            (ColorDepth::Eight, "uchar", 255.0),
+            (ColorDepth::Sixteen, "ushort", 65535.0),
+        ] {
+            for bent_normals in [None, Some(&bent[..])] {
+                let asset = PointAsset {
+                    origin: DVec3::new(1.0e6, 2.0e6, 10.0),
+                    positions: &positions,
+                    normals: &normals,
+                    colors: &colors,
+                    ao: &ao,
+                    bent_normals,
+                    extras: &extras,
+                    write: crate::io::WriteOptions {
+                        color_depth: depth,
+                        ..Default::default()
+                    },
+                };
+                let bytes = write_baked(&asset).unwrap();
+                let text = String::from_utf8_lossy(&bytes);
+                assert!(text.contains(&format!("property {ty} red\n")), "{text}");
+                assert!(text.contains("property float scalar_ao\n"), "{text}");
+                assert!(!text.contains("property float ao\n"), "{text}");
+                assert_eq!(
+                    text.contains("property float bent_nx\n"),
+                    bent_normals.is_some()
+                );
+                let s = crate::io::ply::read(&bytes).unwrap();
+                let w = s.origin + s.positions[1].as_dvec3();
+                assert!((w - DVec3::new(1.0e6 - 0.25, 2.0e6 + 0.5, 11.0)).length() < 1e-6);
+                let n = s.normals.unwrap();
+                assert_eq!(n[0], Vec3::Z);
+                // Both depths hold sRGB values: within half a step of the linear colour's.
+                let c = s.colors.unwrap();
+                for (got, want) in c.iter().zip(&colors) {
+                    for k in 0..3 {
+                        let d = (linear_to_srgb(got[k]) - linear_to_srgb(want[k])).abs();
+                        assert!(d <= 0.5 / step + 1e-5, "{depth:?}: {got} for {want}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn eight_bit_colours_are_the_srgb_bytes_and_bent_normals_follow_the_ao() {
+        let positions = vec![Vec3::ZERO];
+        let normals = vec![Vec3::Z];
+        // Linear 0.2158605 is sRGB 128 of 255; 0.0 and 1.0 are the ends.
+        let colors = vec![Vec4::new(0.0, 0.215_860_5, 1.0, 1.0)];
+        let ao = vec![0.25];
+        let bent = vec![Vec3::new(0.0, 0.0, -2.0)];
         let extras = serde_json::json!({});
         let asset = PointAsset {
-            origin: DVec3::new(1.0e6, 2.0e6, 10.0),
+            origin: DVec3::ZERO,
             positions: &positions,
             normals: &normals,
             colors: &colors,
             ao: &ao,
-            bent_normals: None,
+            bent_normals: Some(&bent),
             extras: &extras,
             write: crate::io::WriteOptions::default(),
         };
         let bytes = write_baked(&asset).unwrap();
-        let s = crate::io::ply::read(&bytes).unwrap();
-        let w = s.origin + s.positions[1].as_dvec3();
-        assert!((w - DVec3::new(1.0e6 - 0.25, 2.0e6 + 0.5, 11.0)).length() < 1e-6);
-        let n = s.normals.unwrap();
-        assert_eq!(n[0], Vec3::Z);
-        let c = s.colors.unwrap();
-        assert!((c[0] - Vec4::new(0.5, 0.01, 1.0, 1.0)).abs().max_element() < 1e-4);
-        assert!(bytes.windows(17).any(|w| w == b"property float ao"));
+        let body = &bytes[bytes.len() - (24 + 12 + 3 + 4 + 12)..];
+        assert_eq!(&body[36..39], &[0, 128, 255]);
+        assert_eq!(f32::from_le_bytes(body[39..43].try_into().unwrap()), 0.25);
+        let bz = f32::from_le_bytes(body[51..55].try_into().unwrap());
+        assert_eq!(bz, -1.0);
     }
 }

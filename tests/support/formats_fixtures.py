@@ -1,6 +1,6 @@
 """Fixtures and checks for tests/formats.rs, made with the reference libraries.
 
-USD with Pixar's usd-core (`pxr`), LAS/LAZ with laspy (+ lazrs). Every command prints one JSON
+USD with Pixar's usd-core (`pxr`), LAS/LAZ with laspy (+ lazrs), PLY with Open3D and plyfile. Every command prints one JSON
 object on stdout: what the Rust test compares against.
 
     formats_fixtures.py usd-points OUT.(usda|usdc)   Points under a translate/rotate/scale xform
@@ -8,6 +8,8 @@ object on stdout: what the Rust test compares against.
     formats_fixtures.py usdz IN.usdc OUT.usdz        packages a layer (UsdUtils)
     formats_fixtures.py usd-read FILE                 what usd-core sees in aobake's output
     formats_fixtures.py usd-validate FILE             usd-core's validators, units and extent
+    formats_fixtures.py ply-open3d FILE               what Open3D's legacy and tensor readers see
+    formats_fixtures.py ply-plyfile FILE              the properties and values plyfile reads
     formats_fixtures.py las OUT.las OUT.laz           a coloured scan around 1e6 m
     formats_fixtures.py zip-bomb OUT.usdz             a deflated entry of zeros (ratio ~1000)
 """
@@ -194,6 +196,45 @@ def usd_validate(path):
     )
 
 
+def ply_open3d(path):
+    """What Open3D's two readers take from a PLY: the legacy `o3d.io` (points, normals, colours
+    as floats) and the tensor `o3d.t.io` (every property by name, with its dtype)."""
+    import numpy as np
+    import open3d as o3d
+
+    legacy = o3d.io.read_point_cloud(path)
+    t = o3d.t.io.read_point_cloud(path)
+    attributes = {}
+    for name in sorted(t.point):
+        a = t.point[name].numpy()
+        attributes[name] = {"dtype": str(a.dtype), "values": a.reshape(len(a), -1).tolist()}
+    print(
+        json.dumps(
+            {
+                "legacy_points": np.asarray(legacy.points).tolist(),
+                "legacy_normals": np.asarray(legacy.normals).tolist(),
+                "legacy_colors": np.asarray(legacy.colors).tolist(),
+                "tensor": attributes,
+            }
+        )
+    )
+
+
+def ply_plyfile(path):
+    """The vertex element as plyfile reads it: each property's type and values."""
+    from plyfile import PlyData
+
+    vertex = PlyData.read(path)["vertex"]
+    print(
+        json.dumps(
+            {
+                "properties": [[p.name, p.val_dtype] for p in vertex.properties],
+                "values": {p.name: vertex[p.name].tolist() for p in vertex.properties},
+            }
+        )
+    )
+
+
 def las(out_las, out_laz):
     import numpy as np
     import laspy
@@ -243,6 +284,8 @@ if __name__ == "__main__":
         "usdz": usdz,
         "usd-read": usd_read,
         "usd-validate": usd_validate,
+        "ply-open3d": ply_open3d,
+        "ply-plyfile": ply_plyfile,
         "las": las,
         "zip-bomb": zip_bomb,
     }[cmd](*args)
