@@ -1,11 +1,13 @@
 //! The formats users have (issue 6): USD in and out (checked against Pixar's usd-core), LAS/LAZ
 //! at georeferenced coordinates (made with laspy), E57 with two posed scans, PLY and .gltf+.bin
-//! output, and hostile files of each kind.
+//! output, and hostile files of each kind; our PLY and USD opened by the tools their users have
+//! (issue 19: usd-core's validators, CloudCompare, Open3D, plyfile).
 //!
 //! Fixtures are made at test time by `tests/support/formats_fixtures.py` (usd-core, laspy,
-//! lazrs) and by the `e57` crate's writer; nothing binary is committed. Without the Python
-//! packages a test that needs them skips with the reason on stderr, unless
-//! `AOBAKE_REQUIRE_PY=1` (set by .ci/run), where their absence is a failure.
+//! lazrs, open3d, plyfile) and by the `e57` crate's writer; nothing binary is committed.
+//! Without the Python packages a test that needs them skips with the reason on stderr, unless
+//! `AOBAKE_REQUIRE_PY=1` (set by .ci/run), where their absence is a failure; CloudCompare (and
+//! xvfb-run) likewise with `AOBAKE_REQUIRE_CLOUDCOMPARE=1`.
 
 // Parallel arrays (ours and the reference's) are compared index by index.
 #![allow(clippy::needless_range_loop)]
