@@ -1,12 +1,15 @@
 """Fixtures and checks for tests/formats.rs, made with the reference libraries.
 
-USD with Pixar's usd-core (`pxr`), LAS/LAZ with laspy (+ lazrs). Every command prints one JSON
+USD with Pixar's usd-core (`pxr`), LAS/LAZ with laspy (+ lazrs), PLY with Open3D and plyfile. Every command prints one JSON
 object on stdout: what the Rust test compares against.
 
     formats_fixtures.py usd-points OUT.(usda|usdc)   Points under a translate/rotate/scale xform
     formats_fixtures.py usd-mesh OUT.(usda|usdc)     a quad Mesh under an xform
     formats_fixtures.py usdz IN.usdc OUT.usdz        packages a layer (UsdUtils)
     formats_fixtures.py usd-read FILE                 what usd-core sees in aobake's output
+    formats_fixtures.py usd-validate FILE             usd-core's validators, units and extent
+    formats_fixtures.py ply-open3d FILE               what Open3D's legacy and tensor readers see
+    formats_fixtures.py ply-plyfile FILE              the properties and values plyfile reads
     formats_fixtures.py las OUT.las OUT.laz           a coloured scan around 1e6 m
     formats_fixtures.py zip-bomb OUT.usdz             a deflated entry of zeros (ratio ~1000)
 """
@@ -138,6 +141,100 @@ def usd_read(path):
     )
 
 
+def usd_validate(path):
+    """Every validator usd-core registers (what `usdchecker` runs), and the stage's units and
+    the Points prim's extent next to what usd-core computes for it."""
+    from pxr import Usd, UsdGeom, UsdValidation
+
+    stage = Usd.Stage.Open(path)
+    if stage is None:
+        raise SystemExit(f"usd-core cannot open {path}")
+    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
+    found = UsdValidation.ValidationContext(validators).Validate(stage)
+
+    def describe(e):
+        v = e.GetValidator()
+        return {
+            "type": str(e.GetType()).rsplit(".", 1)[-1],
+            "name": str(e.GetName()),
+            "message": e.GetMessage(),
+            "validator": v.GetMetadata().name if v else None,
+        }
+
+    prim = stage.GetDefaultPrim()
+    pts = UsdGeom.Points(prim)
+    time = Usd.TimeCode.Default()
+    extent = pts.GetExtentAttr()
+    computed = UsdGeom.Boundable.ComputeExtentFromPlugins(pts, time)
+    bound = (
+        UsdGeom.BBoxCache(time, [UsdGeom.Tokens.default_])
+        .ComputeWorldBound(prim)
+        .ComputeAlignedRange()
+    )
+    world = world_points(prim)
+    print(
+        json.dumps(
+            {
+                "validators": len(validators),
+                "issues": [describe(e) for e in found],
+                "meters_per_unit": UsdGeom.GetStageMetersPerUnit(stage),
+                "meters_per_unit_authored": stage.HasAuthoredMetadata(
+                    UsdGeom.Tokens.metersPerUnit
+                ),
+                "up": UsdGeom.GetStageUpAxis(stage),
+                "up_authored": stage.HasAuthoredMetadata(UsdGeom.Tokens.upAxis),
+                "extent_authored": extent.HasAuthoredValue(),
+                "extent": [list(v) for v in extent.Get()] if extent.HasAuthoredValue() else None,
+                "computed_extent": [list(v) for v in computed] if computed else None,
+                "world_bound": [list(bound.GetMin()), list(bound.GetMax())],
+                "world_points": [
+                    [min(p[k] for p in world) for k in range(3)],
+                    [max(p[k] for p in world) for k in range(3)],
+                ],
+            }
+        )
+    )
+
+
+def ply_open3d(path):
+    """What Open3D's two readers take from a PLY: the legacy `o3d.io` (points, normals, colours
+    as floats) and the tensor `o3d.t.io` (every property by name, with its dtype)."""
+    import numpy as np
+    import open3d as o3d
+
+    legacy = o3d.io.read_point_cloud(path)
+    t = o3d.t.io.read_point_cloud(path)
+    attributes = {}
+    for name in sorted(t.point):
+        a = t.point[name].numpy()
+        attributes[name] = {"dtype": str(a.dtype), "values": a.reshape(len(a), -1).tolist()}
+    print(
+        json.dumps(
+            {
+                "legacy_points": np.asarray(legacy.points).tolist(),
+                "legacy_normals": np.asarray(legacy.normals).tolist(),
+                "legacy_colors": np.asarray(legacy.colors).tolist(),
+                "tensor": attributes,
+            }
+        )
+    )
+
+
+def ply_plyfile(path):
+    """The vertex element as plyfile reads it: each property's type and values."""
+    from plyfile import PlyData
+
+    vertex = PlyData.read(path)["vertex"]
+    print(
+        json.dumps(
+            {
+                "properties": [[p.name, p.val_dtype] for p in vertex.properties],
+                "values": {p.name: vertex[p.name].tolist() for p in vertex.properties},
+            }
+        )
+    )
+
+
 def las(out_las, out_laz):
     import numpy as np
     import laspy
@@ -186,6 +283,9 @@ if __name__ == "__main__":
         "usd-mesh": usd_mesh,
         "usdz": usdz,
         "usd-read": usd_read,
+        "usd-validate": usd_validate,
+        "ply-open3d": ply_open3d,
+        "ply-plyfile": ply_plyfile,
         "las": las,
         "zip-bomb": zip_bomb,
     }[cmd](*args)
