@@ -245,7 +245,7 @@ pub enum OutputFormat {
     /// glTF JSON with the buffer embedded as a data URI, one file (the HTTP API's `gltf`; the
     /// CLI writes a `.gltf` with a separate `.bin`, see [`gltf_out::write_gltf_external`]).
     Gltf,
-    /// Binary little-endian PLY with normals, linear colours and `ao`.
+    /// Binary little-endian PLY: normals, 8-bit sRGB colours (16-bit on request), `scalar_ao`.
     Ply,
     /// USD text: one UsdGeomPoints prim.
     Usda,
