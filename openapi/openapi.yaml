@@ -17,6 +17,17 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Alive'
+        '405':
+          description: The path has no such method
+          headers:
+            Allow:
+              schema:
+                type: string
+              description: The methods the path has
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /livez:
     get:
       tags:
@@ -30,6 +41,17 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Alive'
+        '405':
+          description: The path has no such method
+          headers:
+            Allow:
+              schema:
+                type: string
+              description: The methods the path has
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /metrics:
     get:
       tags:
@@ -43,6 +65,17 @@ paths:
             text/plain; version=0.0.4:
               schema:
                 type: string
+        '405':
+          description: The path has no such method
+          headers:
+            Allow:
+              schema:
+                type: string
+              description: The methods the path has
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /openapi.json:
     get:
       tags:
@@ -56,6 +89,17 @@ paths:
             application/json:
               schema:
                 type: object
+        '405':
+          description: The path has no such method
+          headers:
+            Allow:
+              schema:
+                type: string
+              description: The methods the path has
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /readyz:
     get:
       tags:
@@ -69,6 +113,17 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Ready'
+        '405':
+          description: The path has no such method
+          headers:
+            Allow:
+              schema:
+                type: string
+              description: The methods the path has
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '503':
           description: No worker is up, or shutting down
           content:
@@ -212,36 +267,132 @@ paths:
       - name: output
         in: query
         description: |-
-          The result's format: `glb` (default, `model/gltf-binary`), `gltf` (`model/gltf+json`,
-          buffer embedded), `ply` (`application/x-ply`), `usda` (`model/vnd.usda`) or `usdz`
-          (`model/vnd.usdz+zip`). Kept with the job: the result route answers in it.
+          The result's format (default `glb`), kept with the job: the result route answers in
+          it, with its media type.
         required: false
         schema:
           type: string
+          enum:
+          - glb
+          - gltf
+          - ply
+          - usda
+          - usdz
+      - name: format
+        in: query
+        description: |-
+          The model's format. Needed for an `application/octet-stream` or multipart body whose
+          first bytes do not show it (OBJ and XYZ text are recognised by their first line);
+          when given, it overrides the `Content-Type`.
+        required: false
+        schema:
+          type: string
+          enum:
+          - glb
+          - gltf
+          - ply
+          - obj
+          - xyz
+          - usd
+          - usda
+          - usdc
+          - usdz
+          - las
+          - e57
+          - laz
       requestBody:
-        description: The model; `Content-Type` names its format.
+        description: 'The model. Its format: the `format` query parameter when given, else the `Content-Type` when that is a model type, else (`application/octet-stream`, or the multipart part''s own type or file name) recognised from its first bytes.'
         content:
-          application/e57: {}
-          application/vnd.las: {}
-          application/vnd.laszip: {}
-          application/x-ply: {}
-          model/gltf+json: {}
-          model/gltf-binary: {}
-          model/obj: {}
-          model/vnd.usd: {}
-          model/vnd.usda: {}
-          model/vnd.usdc: {}
-          model/vnd.usdz+zip: {}
-          text/plain: {}
+          application/e57:
+            schema:
+              type: string
+              format: binary
+          application/octet-stream:
+            schema:
+              type: string
+              format: binary
+          application/vnd.las:
+            schema:
+              type: string
+              format: binary
+          application/vnd.laszip:
+            schema:
+              type: string
+              format: binary
+          application/x-ply:
+            schema:
+              type: string
+              format: binary
+          model/gltf+json:
+            schema:
+              type: object
+              description: A glTF JSON document, its buffers as data URIs (the service fetches nothing)
+          model/gltf-binary:
+            schema:
+              type: string
+              format: binary
+          model/obj:
+            schema:
+              type: string
+              format: binary
+          model/vnd.usd:
+            schema:
+              type: string
+              format: binary
+          model/vnd.usda:
+            schema:
+              type: string
+              format: binary
+          model/vnd.usdc:
+            schema:
+              type: string
+              format: binary
+          model/vnd.usdz+zip:
+            schema:
+              type: string
+              format: binary
+          multipart/form-data:
+            schema:
+              type: object
+              required:
+              - file
+              properties:
+                file:
+                  type: string
+                  format: binary
+          text/plain:
+            schema:
+              type: string
+              format: binary
+        required: true
       responses:
         '200':
-          description: The baked asset
+          description: The baked asset, with the media type of the job's `output` format (`application/octet-stream` when the request's `Accept` names that and not the format's type)
           content:
-            model/gltf-binary: {}
-            model/gltf+json: {}
-            application/x-ply: {}
-            model/vnd.usda: {}
-            model/vnd.usdz+zip: {}
+            application/octet-stream:
+              schema:
+                type: string
+                format: binary
+            model/gltf-binary:
+              schema:
+                type: string
+                format: binary
+            model/gltf+json:
+              schema:
+                type: string
+                format: binary
+            application/x-ply:
+              schema:
+                type: string
+                format: binary
+            model/vnd.usda:
+              schema:
+                type: string
+                format: binary
+            model/vnd.usdz+zip:
+              schema:
+                type: string
+                format: binary
         '400':
           description: Bad option
           content:
@@ -250,6 +401,17 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '401':
           description: Missing or unknown bearer token
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '405':
+          description: The path has no such method
+          headers:
+            Allow:
+              schema:
+                type: string
+              description: The methods the path has
           content:
             application/problem+json:
               schema:
@@ -443,27 +605,104 @@ paths:
       - name: output
         in: query
         description: |-
-          The result's format: `glb` (default, `model/gltf-binary`), `gltf` (`model/gltf+json`,
-          buffer embedded), `ply` (`application/x-ply`), `usda` (`model/vnd.usda`) or `usdz`
-          (`model/vnd.usdz+zip`). Kept with the job: the result route answers in it.
+          The result's format (default `glb`), kept with the job: the result route answers in
+          it, with its media type.
         required: false
         schema:
           type: string
+          enum:
+          - glb
+          - gltf
+          - ply
+          - usda
+          - usdz
+      - name: format
+        in: query
+        description: |-
+          The model's format. Needed for an `application/octet-stream` or multipart body whose
+          first bytes do not show it (OBJ and XYZ text are recognised by their first line);
+          when given, it overrides the `Content-Type`.
+        required: false
+        schema:
+          type: string
+          enum:
+          - glb
+          - gltf
+          - ply
+          - obj
+          - xyz
+          - usd
+          - usda
+          - usdc
+          - usdz
+          - las
+          - e57
+          - laz
       requestBody:
-        description: The model; `Content-Type` names its format.
+        description: 'The model. Its format: the `format` query parameter when given, else the `Content-Type` when that is a model type, else (`application/octet-stream`, or the multipart part''s own type or file name) recognised from its first bytes.'
         content:
-          application/e57: {}
-          application/vnd.las: {}
-          application/vnd.laszip: {}
-          application/x-ply: {}
-          model/gltf+json: {}
-          model/gltf-binary: {}
-          model/obj: {}
-          model/vnd.usd: {}
-          model/vnd.usda: {}
-          model/vnd.usdc: {}
-          model/vnd.usdz+zip: {}
-          text/plain: {}
+          application/e57:
+            schema:
+              type: string
+              format: binary
+          application/octet-stream:
+            schema:
+              type: string
+              format: binary
+          application/vnd.las:
+            schema:
+              type: string
+              format: binary
+          application/vnd.laszip:
+            schema:
+              type: string
+              format: binary
+          application/x-ply:
+            schema:
+              type: string
+              format: binary
+          model/gltf+json:
+            schema:
+              type: object
+              description: A glTF JSON document, its buffers as data URIs (the service fetches nothing)
+          model/gltf-binary:
+            schema:
+              type: string
+              format: binary
+          model/obj:
+            schema:
+              type: string
+              format: binary
+          model/vnd.usd:
+            schema:
+              type: string
+              format: binary
+          model/vnd.usda:
+            schema:
+              type: string
+              format: binary
+          model/vnd.usdc:
+            schema:
+              type: string
+              format: binary
+          model/vnd.usdz+zip:
+            schema:
+              type: string
+              format: binary
+          multipart/form-data:
+            schema:
+              type: object
+              required:
+              - file
+              properties:
+                file:
+                  type: string
+                  format: binary
+          text/plain:
+            schema:
+              type: string
+              format: binary
+        required: true
       responses:
         '202':
           description: Queued; `Location` is the job's URL.
@@ -484,6 +723,17 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '401':
           description: Missing or unknown bearer token
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '405':
+          description: The path has no such method
+          headers:
+            Allow:
+              schema:
+                type: string
+              description: The methods the path has
           content:
             application/problem+json:
               schema:
@@ -560,6 +810,17 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '405':
+          description: The path has no such method
+          headers:
+            Allow:
+              schema:
+                type: string
+              description: The methods the path has
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
       security:
       - {}
       - bearer: []
@@ -602,6 +863,17 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '405':
+          description: The path has no such method
+          headers:
+            Allow:
+              schema:
+                type: string
+              description: The methods the path has
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
       security:
       - {}
       - bearer: []
@@ -620,13 +892,32 @@ paths:
           type: string
       responses:
         '200':
-          description: The baked asset
+          description: The baked asset, with the media type of the job's `output` format (`application/octet-stream` when the request's `Accept` names that and not the format's type)
           content:
-            model/gltf-binary: {}
-            model/gltf+json: {}
-            application/x-ply: {}
-            model/vnd.usda: {}
-            model/vnd.usdz+zip: {}
+            application/octet-stream:
+              schema:
+                type: string
+                format: binary
+            model/gltf-binary:
+              schema:
+                type: string
+                format: binary
+            model/gltf+json:
+              schema:
+                type: string
+                format: binary
+            application/x-ply:
+              schema:
+                type: string
+                format: binary
+            model/vnd.usda:
+              schema:
+                type: string
+                format: binary
+            model/vnd.usdz+zip:
+              schema:
+                type: string
+                format: binary
         '401':
           description: Missing or unknown bearer token
           content:
@@ -635,6 +926,17 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '404':
           description: No such job (or its result expired)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '405':
+          description: The path has no such method
+          headers:
+            Allow:
+              schema:
+                type: string
+              description: The methods the path has
           content:
             application/problem+json:
               schema:
@@ -659,6 +961,21 @@ components:
         status:
           type: string
           description: Always `ok`.
+    ColorDepth:
+      type: string
+      description: |-
+        Bits per colour channel in PLY output (`--color-depth`): 8 by default, which every
+        point-cloud tool reads; 16 on request (dark tones band less).
+      enum:
+      - '8'
+      - '16'
+    DeviceChoice:
+      type: string
+      description: Where a bake runs (`--device`).
+      enum:
+      - auto
+      - cpu
+      - gpu
     DeviceView:
       type: object
       description: A device in `/readyz`.
@@ -697,6 +1014,14 @@ components:
           type: integer
           description: Workers bound to this device that are up.
           minimum: 0
+    EffectName:
+      type: string
+      description: An effect's name in `--effects` (SPEC section 8); `ao` is always on and may be named.
+      enum:
+      - ao
+      - bent_normals
+      - ground
+      - multibounce
     JobCreated:
       type: object
       description: '`POST /v1/jobs`''s answer.'
@@ -736,6 +1061,27 @@ components:
           description: The stage report (SPEC section 8) of a succeeded job.
         status:
           $ref: '#/components/schemas/Status'
+    Method:
+      type: string
+      description: The estimator of a bake (`--method`).
+      enum:
+      - paper
+      - horizon
+      - raycast
+    NormalsMode:
+      type: string
+      description: Which normals a bake uses (`--normals`).
+      enum:
+      - auto
+      - keep
+      - pca
+      - paper
+    PlaneBand:
+      type: string
+      description: Upper bound of the plane test `e <= band` (`--plane-band`).
+      enum:
+      - radius
+      - literal
     Problem:
       type: object
       description: The RFC 9457 body.
@@ -802,6 +1148,13 @@ components:
       - succeeded
       - failed
       - cancelled
+    UpChoice:
+      type: string
+      description: 'The up axis as asked for (`--up`): one of the axes, or the input''s.'
+      enum:
+      - auto
+      - y
+      - z
   securitySchemes:
     bearer:
       type: http

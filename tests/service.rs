@@ -371,7 +371,7 @@ fn the_live_routes_and_the_document_agree() {
     params.sort();
     let mut names: Vec<String> = aobake::options::BakeParams::names()
         .into_iter()
-        .chain(["output".to_string()])
+        .chain(["output".to_string(), "format".to_string()])
         .collect();
     names.sort();
     assert_eq!(params, names);
@@ -515,6 +515,135 @@ fn bad_requests_get_the_spec_statuses_as_problem_json() {
     get(&s.url("/v1/jobs/1")).problem(404);
     // A bad request never takes a worker down.
     let r = bake("", Some(XYZ), &body);
+    assert_eq!(r.status, 200);
+}
+
+/// A multipart part: name, file name, Content-Type, bytes.
+type Part<'a> = (&'a str, Option<&'a str>, Option<&'a str>, &'a [u8]);
+
+/// A multipart/form-data body of these parts, and its Content-Type.
+fn multipart(parts: &[Part]) -> (String, Vec<u8>) {
+    let boundary = "aobake-test-boundary";
+    let mut body = Vec::new();
+    for (name, file, ct, bytes) in parts {
+        body.extend_from_slice(format!("--{boundary}\r\n").as_bytes());
+        let mut disposition = format!("Content-Disposition: form-data; name=\"{name}\"");
+        if let Some(file) = file {
+            disposition.push_str(&format!("; filename=\"{file}\""));
+        }
+        body.extend_from_slice(format!("{disposition}\r\n").as_bytes());
+        if let Some(ct) = ct {
+            body.extend_from_slice(format!("Content-Type: {ct}\r\n").as_bytes());
+        }
+        body.extend_from_slice(b"\r\n");
+        body.extend_from_slice(bytes);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+/// Issue 19: bodies as generated clients send them. `application/octet-stream` with the format
+/// recognised from the bytes or named by `format` (which also overrides a model type), and
+/// multipart with one part, under the same limits as a raw body; a 405 is problem+json with
+/// `Allow`.
+#[test]
+fn octet_stream_and_multipart_bodies_bake_with_the_format_named_or_recognised() {
+    const OCTET: &str = "application/octet-stream";
+    let s = start(ServiceConfig {
+        max_body: 4 << 20,
+        ..config()
+    });
+    let bake = |query: &str, ct: Option<&str>, body: &[u8]| {
+        post(&s.url(&format!("/v1/bake{query}")), ct, body)
+    };
+    // Recognised: PLY by its magic, XYZ and OBJ by their first statement.
+    let ply = bunny();
+    let r = bake("?points=1000", Some(OCTET), &ply);
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_asset(&r.body, "sniffed-ply.glb", 1000);
+    let r = bake("", Some(OCTET), &cloud(500));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_asset(&r.body, "sniffed-xyz.glb", 500);
+    let triangle = b"# a triangle\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n";
+    let r = bake("?points=300", Some(OCTET), triangle);
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    // Named: `format` for bytes that show nothing, and over a model type (and a missing one).
+    let p = bake("", Some(OCTET), b"\x89PNG\r\n\x1a\n").problem(415);
+    assert!(p["detail"].as_str().unwrap().contains("`format`"), "{p}");
+    let r = bake("?points=300&format=obj", Some("text/plain"), triangle);
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let r = bake("?format=xyz", None, &cloud(400));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    // The named format is the one read: these bytes are no E57.
+    bake("?format=e57", Some(OCTET), &ply).problem(422);
+    let p = bake("?format=png", Some(OCTET), &ply).problem(400);
+    assert!(p["detail"].as_str().unwrap().contains("laz"), "{p}");
+
+    // Multipart: the part's file name, its own type, its bytes; `format` over all of them.
+    for (file, ct) in [
+        (Some("bunny.ply"), None),
+        (None, Some("application/x-ply")),
+        (Some("blob"), Some(OCTET)),
+    ] {
+        let (mct, body) = multipart(&[("file", file, ct, &ply)]);
+        let r = bake("?points=800", Some(&mct), &body);
+        assert_eq!(
+            r.status,
+            200,
+            "{file:?} {ct:?}: {}",
+            String::from_utf8_lossy(&r.body)
+        );
+        assert_asset(&r.body, "multipart.glb", 800);
+    }
+    let (mct, body) = multipart(&[("file", Some("cloud.ply"), None, &cloud(300))]);
+    let r = bake("?format=xyz", Some(&mct), &body);
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    // As a job, fetched as bytes when the client asks for them.
+    let (mct, body) = multipart(&[("model", Some("bunny.ply"), None, &ply)]);
+    let id = submit(&s, "?points=700", &mct, &body);
+    assert_eq!(poll(&s, &id, finished)["status"], "succeeded");
+    let r = finish(
+        agent()
+            .get(&s.url(&format!("/v1/jobs/{id}/result")))
+            .header("Accept", OCTET)
+            .call(),
+    );
+    assert_eq!(r.header("content-type"), Some(OCTET));
+    assert_asset(&r.body, "job.glb", 700);
+    let r = get(&s.url(&format!("/v1/jobs/{id}/result")));
+    assert_eq!(r.header("content-type"), Some("model/gltf-binary"));
+    // Refused: two parts, no part, no boundary, a malformed body; over --max-body.
+    let (mct, body) = multipart(&[("file", None, None, &ply), ("more", None, None, b"x")]);
+    bake("", Some(&mct), &body).problem(400);
+    let (mct, body) = multipart(&[]);
+    bake("", Some(&mct), &body).problem(400);
+    bake("", Some("multipart/form-data"), &ply).problem(400);
+    bake("", Some("multipart/form-data; boundary=zz"), &ply).problem(400);
+    let big = vec![b'0'; (4 << 20) + 1];
+    // Streamed without a length, past the limit (a declared one is refused unread, as for
+    // any body).
+    let (mct, body) = multipart(&[("file", Some("big.xyz"), None, &big)]);
+    let mut chunked = format!(
+        "POST /v1/bake HTTP/1.1\r\nHost: x\r\nContent-Type: {mct}\r\n\
+         Transfer-Encoding: chunked\r\nConnection: close\r\n\r\n"
+    )
+    .into_bytes();
+    for piece in body.chunks(64 << 10) {
+        chunked.extend_from_slice(format!("{:x}\r\n", piece.len()).as_bytes());
+        chunked.extend_from_slice(piece);
+        chunked.extend_from_slice(b"\r\n");
+    }
+    chunked.extend_from_slice(b"0\r\n\r\n");
+    let (status, text) = raw(&s, &chunked);
+    assert_eq!(status, 413, "{text}");
+
+    // 405, documented on every operation: problem+json with the path's methods.
+    let r = finish(agent().put(&s.url("/v1/bake")).send(&b""[..]));
+    assert_eq!(r.header("allow"), Some("POST"));
+    r.problem(405);
+    // A bad request never takes a worker down.
+    let r = bake("", Some(OCTET), &cloud(300));
     assert_eq!(r.status, 200);
 }
 

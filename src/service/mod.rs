@@ -2,6 +2,8 @@
 //! workers bound to devices, with health, metrics and the OpenAPI document.
 //!
 //! - [`routes`]: the endpoints and their OpenAPI description,
+//! - [`upload`]: how a model arrives: its format, its body (raw or multipart) and the body's
+//!   limits,
 //! - [`jobs`]: jobs, their progress and cancellation, the store with its TTL,
 //! - [`pool`]: the bounded queue and the workers,
 //! - [`problem`]: every error as `application/problem+json`,
@@ -16,6 +18,7 @@ pub mod metrics;
 pub mod pool;
 pub mod problem;
 pub mod routes;
+pub mod upload;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -145,7 +148,7 @@ pub struct AppState {
     pub auth: Option<Arc<Auth>>,
     pub max_body: usize,
     pub max_points: usize,
-    pub body: routes::BodyLimits,
+    pub body: upload::BodyLimits,
     pub test_hooks: bool,
     pub openapi_json: Arc<String>,
 }
@@ -182,12 +185,31 @@ pub fn openapi() -> OpenApi {
     );
     api.info.license = None;
     api.info.contact = None;
+    routes::complete_document(&mut api);
     let components = api.components.get_or_insert_with(Default::default);
+    // The option types the query parameters refer to: utoipa registers the schemas of bodies
+    // and responses, not of parameters (the references dangled, and generators gave up).
+    add_schema::<crate::ao::Method>(components);
+    add_schema::<crate::normals::NormalsMode>(components);
+    add_schema::<crate::options::EffectName>(components);
+    add_schema::<crate::options::UpChoice>(components);
+    add_schema::<crate::options::DeviceChoice>(components);
+    add_schema::<crate::ao::paper::PlaneBand>(components);
+    add_schema::<crate::io::ColorDepth>(components);
     components.add_security_scheme(
         "bearer",
         SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
     );
     api
+}
+
+fn add_schema<T: utoipa::ToSchema>(components: &mut utoipa::openapi::Components) {
+    let mut nested = Vec::new();
+    T::schemas(&mut nested);
+    components.schemas.extend(nested);
+    components
+        .schemas
+        .insert(T::name().into_owned(), T::schema());
 }
 
 static REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
@@ -283,7 +305,7 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
         auth: auth.clone(),
         max_body: config.max_body,
         max_points: config.max_points,
-        body: routes::BodyLimits {
+        body: upload::BodyLimits {
             timeout: config.body_timeout,
             min_rate: config.min_body_rate,
         },

@@ -2,55 +2,63 @@
 //! (`#[utoipa::path]`); the router is built from the same annotations (utoipa-axum), so the
 //! served document cannot list a route the server lacks or miss one it has.
 
-use std::future::poll_fn;
-use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Duration;
 
-use axum::body::{Body, Bytes, HttpBody};
+use axum::body::{Body, Bytes};
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::{Deserialize, Serialize};
+use utoipa::openapi::header::HeaderBuilder;
+use utoipa::openapi::request_body::{RequestBody, RequestBodyBuilder};
+use utoipa::openapi::response::{Response as DocResponse, ResponseBuilder};
+use utoipa::openapi::schema::{KnownFormat, Object, ObjectBuilder, Schema, SchemaFormat, Type};
+use utoipa::openapi::{Content, ContentBuilder, OpenApi, Ref, RefOr, Required};
 use utoipa::{IntoParams, ToSchema};
 use uuid::Uuid;
 
 use super::jobs::{Job, JobSpec, JobView, Status, TestHook};
-use super::metrics::ConnOutcome;
 use super::pool::{DeviceView, Reservation};
-use super::problem::{ApiError, Problem};
+use super::problem::{ApiError, Problem, PROBLEM_JSON};
+use super::upload::{self, SlowBody, Upload};
 use super::AppState;
 use crate::io::{InputFormat, OutputFormat};
 use crate::options::{BakeOptions, BakeParams};
-
-pub const GLB: &str = "model/gltf-binary";
-pub const GLTF: &str = "model/gltf+json";
-pub const USDA: &str = "model/vnd.usda";
-pub const USDC: &str = "model/vnd.usdc";
-pub const USDZ: &str = "model/vnd.usdz+zip";
-pub const LAS: &str = "application/vnd.las";
-pub const LAZ: &str = "application/vnd.laszip";
-pub const E57: &str = "application/e57";
-/// Every input media type, for error messages.
-const INPUT_TYPES: &str = "model/gltf-binary, model/gltf+json, application/x-ply, model/obj, \
-     text/plain, model/vnd.usda, model/vnd.usdc, model/vnd.usdz+zip, model/vnd.usd, \
-     application/vnd.las, application/vnd.laszip or application/e57";
 
 /// The query parameters of a submission that are not bake options.
 #[allow(dead_code)]
 #[derive(Deserialize, IntoParams)]
 #[into_params(parameter_in = Query)]
-pub struct OutputParams {
-    /// The result's format: `glb` (default, `model/gltf-binary`), `gltf` (`model/gltf+json`,
-    /// buffer embedded), `ply` (`application/x-ply`), `usda` (`model/vnd.usda`) or `usdz`
-    /// (`model/vnd.usdz+zip`). Kept with the job: the result route answers in it.
+pub struct SubmissionParams {
+    /// The result's format (default `glb`), kept with the job: the result route answers in
+    /// it, with its media type.
     output: Option<String>,
+    /// The model's format. Needed for an `application/octet-stream` or multipart body whose
+    /// first bytes do not show it (OBJ and XYZ text are recognised by their first line);
+    /// when given, it overrides the `Content-Type`.
+    format: Option<String>,
 }
 
 const OUTPUT_PARAM: &str = "output";
 const HOOK_PARAM: &str = "test-hook";
+
+/// The names `output` takes: of the format names, those [`OutputFormat::from_name`] knows
+/// (so a format the writers learn is offered without a change here).
+pub fn output_names() -> Vec<&'static str> {
+    upload::format_names()
+        .into_iter()
+        .filter(|n| OutputFormat::from_name(n).is_some())
+        .collect()
+}
+
+fn string_enum(names: Vec<&'static str>) -> Object {
+    ObjectBuilder::new()
+        .schema_type(Type::String)
+        .enum_values(Some(names))
+        .build()
+}
 
 /// `POST /v1/jobs`'s answer.
 #[derive(Debug, Serialize, ToSchema)]
@@ -84,175 +92,6 @@ pub struct Ready {
     pub queue: QueueView,
 }
 
-/// The input format named by a request's `Content-Type` (parameters such as `charset` ignored).
-fn input_format(headers: &HeaderMap) -> Result<InputFormat, ApiError> {
-    let raw = headers
-        .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .ok_or_else(|| {
-            ApiError::UnsupportedFormat(format!(
-                "no Content-Type: name the model's format ({INPUT_TYPES})"
-            ))
-        })?;
-    let media = raw
-        .split(';')
-        .next()
-        .unwrap_or("")
-        .trim()
-        .to_ascii_lowercase();
-    match media.as_str() {
-        GLB => Ok(InputFormat::Glb),
-        GLTF => Ok(InputFormat::Gltf),
-        "application/x-ply" | "application/ply" => Ok(InputFormat::Ply),
-        "model/obj" => Ok(InputFormat::Obj),
-        "text/plain" => Ok(InputFormat::Xyz),
-        USDA => Ok(InputFormat::Usda),
-        USDC => Ok(InputFormat::Usdc),
-        USDZ => Ok(InputFormat::Usdz),
-        "model/vnd.usd" => Ok(InputFormat::Usd),
-        LAS | LAZ => Ok(InputFormat::Las),
-        E57 | "application/vnd.e57" => Ok(InputFormat::E57),
-        _ => Err(ApiError::UnsupportedFormat(format!(
-            "unsupported Content-Type {media:?} (expected {INPUT_TYPES})"
-        ))),
-    }
-}
-
-fn declared_length(headers: &HeaderMap) -> Option<u64> {
-    headers
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<u64>().ok())
-}
-
-fn too_large(max: usize) -> ApiError {
-    ApiError::TooLarge(format!("the model exceeds the limit of {max} bytes"))
-}
-
-/// How slowly a request body may come (SPEC section 10: body timeouts).
-#[derive(Debug, Clone, Copy)]
-pub struct BodyLimits {
-    /// The longest pause between two frames, and the time a body has before `min_rate`
-    /// applies.
-    pub timeout: Duration,
-    /// Bytes a second a body must average once `timeout` has passed; 0: none.
-    pub min_rate: u64,
-}
-
-/// A request body read frame by frame under [`BodyLimits`]: a frame must come within
-/// `timeout` of the previous one, and by `timeout + n / min_rate` after the start at least
-/// `n` bytes must have come. The pause bound alone (what a per-frame timeout such as
-/// tower-http's `TimeoutBody` gives) lets a client trickle a byte just inside it forever; the
-/// rate bound ends that, and `timeout` keeps slow starts and small bodies from being cut.
-struct SlowBody<'a> {
-    body: Body,
-    limits: BodyLimits,
-    state: &'a AppState,
-    start: tokio::time::Instant,
-    last: tokio::time::Instant,
-    received: u64,
-}
-
-impl<'a> SlowBody<'a> {
-    fn new(body: Body, state: &'a AppState) -> SlowBody<'a> {
-        let now = tokio::time::Instant::now();
-        SlowBody {
-            body,
-            limits: state.body,
-            state,
-            start: now,
-            last: now,
-            received: 0,
-        }
-    }
-
-    /// When the wait for the next frame ends.
-    fn deadline(&self) -> tokio::time::Instant {
-        let pause = self.last + self.limits.timeout;
-        if self.limits.min_rate == 0 {
-            return pause;
-        }
-        let earned = Duration::from_secs_f64(self.received as f64 / self.limits.min_rate as f64);
-        pause.min(self.start + self.limits.timeout + earned)
-    }
-
-    /// The next data chunk; `None` at the end of the body.
-    async fn next(&mut self) -> Result<Option<Bytes>, ApiError> {
-        loop {
-            let deadline = self.deadline();
-            let frame = tokio::time::timeout_at(
-                deadline,
-                poll_fn(|cx| Pin::new(&mut self.body).poll_frame(cx)),
-            )
-            .await
-            .map_err(|_| self.timed_out())?;
-            let Some(frame) = frame else {
-                return Ok(None);
-            };
-            let frame =
-                frame.map_err(|e| ApiError::BadRequest(format!("cannot read the body: {e}")))?;
-            self.last = tokio::time::Instant::now();
-            if let Ok(data) = frame.into_data() {
-                self.received += data.len() as u64;
-                return Ok(Some(data));
-            }
-        }
-    }
-
-    fn timed_out(&self) -> ApiError {
-        self.state.metrics.connection(ConnOutcome::BodyTimeout, 1);
-        let secs = self.start.elapsed().as_secs_f64();
-        ApiError::RequestTimeout(format!(
-            "the request body came too slowly: {} bytes in {secs:.1} s (the limits: a pause of at \
-             most {} s, and from then on at least {} bytes/s on average)",
-            self.received,
-            self.limits.timeout.as_secs_f64(),
-            self.limits.min_rate
-        ))
-    }
-
-    /// Reads and discards the rest of the body (at most `max` bytes, and no slower than the
-    /// limits allow), so that a client still sending gets the answer rather than a broken
-    /// pipe when the server closes.
-    async fn drain(mut self, max: usize) {
-        while let Ok(Some(_)) = self.next().await {
-            if self.received > max as u64 {
-                return;
-            }
-        }
-    }
-}
-
-/// Reads the body up to `max` bytes, counting its bytes against the byte budget as they
-/// arrive (never as declared: a client that declares 64 MiB and sends a byte a second holds
-/// no budget it has not sent); past `max` is a 413, past the budget a 429, too slow a 408.
-async fn read_body(
-    body: Body,
-    state: &AppState,
-    declared: Option<u64>,
-    max: usize,
-    reservation: &mut Reservation,
-) -> Result<Bytes, ApiError> {
-    // The declared length is only a hint for the first allocation, bounded so that a
-    // declared length alone does not take memory either.
-    const FIRST_ALLOCATION: usize = 1 << 20;
-    let mut body = SlowBody::new(body, state);
-    let hint = declared.map_or(0, |n| usize::try_from(n).unwrap_or(usize::MAX));
-    let mut buf = Vec::with_capacity(hint.min(max).min(FIRST_ALLOCATION));
-    while let Some(data) = body.next().await? {
-        if buf.len() + data.len() > max {
-            body.drain(max).await;
-            return Err(too_large(max));
-        }
-        if let Err(e) = reservation.grow(data.len()) {
-            body.drain(max).await;
-            return Err(e);
-        }
-        buf.extend_from_slice(&data);
-    }
-    Ok(Bytes::from(buf))
-}
-
 /// What a submission asks for, from its headers and query alone. The bake options are read
 /// by axum's `Query` into [`BakeParams`], the struct the CLI's flags are; a name that is
 /// neither one of them nor the service's own is refused, as the CLI refuses an unknown flag.
@@ -260,11 +99,11 @@ fn parse_submission(
     state: &AppState,
     headers: &HeaderMap,
     uri: &Uri,
-) -> Result<(InputFormat, OutputFormat, BakeOptions, TestHook), ApiError> {
+) -> Result<(Upload, OutputFormat, BakeOptions, TestHook), ApiError> {
     let bad_query = |e: QueryRejection| ApiError::BadOption(e.body_text());
     let Query(pairs) = Query::<Vec<(String, String)>>::try_from_uri(uri).map_err(bad_query)?;
-    let input_format = input_format(headers)?;
     let mut output_format = OutputFormat::Glb;
+    let mut input_format = None;
     let mut hook = TestHook::None;
     let known = BakeParams::names();
     for (k, v) in &pairs {
@@ -272,9 +111,18 @@ fn parse_submission(
             OUTPUT_PARAM => {
                 output_format = OutputFormat::from_name(v).ok_or_else(|| {
                     ApiError::BadOption(format!(
-                        "output: {v:?} is not glb, gltf, ply, usda or usdz"
+                        "output: {v:?} is not one of {}",
+                        output_names().join(", ")
                     ))
                 })?
+            }
+            upload::FORMAT_PARAM => {
+                input_format = Some(upload::format_from_name(v).ok_or_else(|| {
+                    ApiError::BadOption(format!(
+                        "format: {v:?} is not one of {}",
+                        upload::format_names().join(", ")
+                    ))
+                })?)
             }
             // Without `test_hooks` the name is unknown like any other.
             HOOK_PARAM if state.test_hooks => {
@@ -305,7 +153,8 @@ fn parse_submission(
             state.max_points
         )));
     }
-    Ok((input_format, output_format, options, hook))
+    let upload = upload::upload_kind(headers, input_format)?;
+    Ok((upload, output_format, options, hook))
 }
 
 /// A job from a submission, checked and received under a byte reservation, ready to queue.
@@ -319,9 +168,9 @@ async fn new_job(
     uri: &Uri,
     body: Body,
 ) -> Result<(Arc<Job>, Reservation), ApiError> {
-    let declared = declared_length(headers);
+    let declared = upload::declared_length(headers);
     if declared.is_some_and(|n| n > state.max_body as u64) {
-        return Err(too_large(state.max_body));
+        return Err(upload::too_large(state.max_body));
     }
     // Nothing is reserved up front (the queue's capacity and the workers are still checked):
     // the body's bytes are charged as they arrive.
@@ -329,14 +178,22 @@ async fn new_job(
         let reservation = state.pool.reserve(0, parsed.2.device)?;
         Ok((parsed, reservation))
     });
-    let ((input_format, output_format, options, hook), mut reservation) = match admitted {
+    let ((upload, output_format, options, hook), mut reservation) = match admitted {
         Ok(a) => a,
         Err(e) => {
             SlowBody::new(body, state).drain(state.max_body).await;
             return Err(e);
         }
     };
-    let input = read_body(body, state, declared, state.max_body, &mut reservation).await?;
+    let (input_format, input) = upload::receive(
+        body,
+        state,
+        declared,
+        upload,
+        state.max_body,
+        &mut reservation,
+    )
+    .await?;
     let job = Job::new(
         JobSpec {
             input_format,
@@ -361,8 +218,35 @@ fn find(state: &AppState, id: &str) -> Result<Arc<Job>, ApiError> {
         .ok_or_else(|| ApiError::JobNotFound(id.to_string()))
 }
 
-fn asset_response(bytes: Bytes, format: OutputFormat) -> Response {
-    ([(header::CONTENT_TYPE, format.media_type())], bytes).into_response()
+/// The media type an asset is sent with: its format's, unless the request's `Accept` names
+/// `application/octet-stream` and no range covering the format's type (a client may ask for
+/// bytes whatever the format).
+fn asset_type(headers: &HeaderMap, format: OutputFormat) -> &'static str {
+    let own = format.media_type();
+    let Some(accept) = headers.get(header::ACCEPT).and_then(|v| v.to_str().ok()) else {
+        return own;
+    };
+    let top = own.split('/').next().unwrap_or("");
+    let ranges: Vec<&str> = accept
+        .split(',')
+        .map(|r| r.split(';').next().unwrap_or("").trim())
+        .collect();
+    let covers = |r: &&str| {
+        r.eq_ignore_ascii_case(own)
+            || *r == "*/*"
+            || r.strip_suffix("/*")
+                .is_some_and(|t| t.eq_ignore_ascii_case(top))
+    };
+    let bytes = |r: &&str| r.eq_ignore_ascii_case(upload::OCTET_STREAM);
+    if !ranges.iter().any(covers) && ranges.iter().any(bytes) {
+        upload::OCTET_STREAM
+    } else {
+        own
+    }
+}
+
+fn asset_response(headers: &HeaderMap, bytes: Bytes, format: OutputFormat) -> Response {
+    ([(header::CONTENT_TYPE, asset_type(headers, format))], bytes).into_response()
 }
 
 /// Submit a bake job.
@@ -370,16 +254,8 @@ fn asset_response(bytes: Bytes, format: OutputFormat) -> Response {
     post,
     path = "/v1/jobs",
     tag = "jobs",
-    params(BakeParams, OutputParams),
-    request_body(
-        description = "The model; `Content-Type` names its format.",
-        content(
-            ("model/gltf-binary"), ("model/gltf+json"), ("application/x-ply"), ("model/obj"),
-            ("text/plain"), ("model/vnd.usda"), ("model/vnd.usdc"), ("model/vnd.usdz+zip"),
-            ("model/vnd.usd"), ("application/vnd.las"), ("application/vnd.laszip"),
-            ("application/e57")
-        )
-    ),
+    params(BakeParams, SubmissionParams),
+    // The body (the model) is described by `complete_document`, from the media types read.
     responses(
         (status = 202, description = "Queued; `Location` is the job's URL.", body = JobCreated,
             headers(("Location" = String, description = "/v1/jobs/{id}"))),
@@ -486,7 +362,8 @@ pub async fn delete_job(
     tag = "jobs",
     params(("id" = String, Path, description = "The job id (UUID)")),
     responses(
-        (status = 200, description = "The baked asset", content(("model/gltf-binary"), ("model/gltf+json"), ("application/x-ply"), ("model/vnd.usda"), ("model/vnd.usdz+zip"))),
+        // Its media types: `complete_document`, from the output formats.
+        (status = 200, description = "The baked asset, with the media type of the job's `output` format (`application/octet-stream` when the request's `Accept` names that and not the format's type)"),
         (status = 401, description = "Missing or unknown bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such job (or its result expired)", body = Problem, content_type = "application/problem+json"),
         (status = 409, description = "Not done: queued, running, failed or cancelled", body = Problem, content_type = "application/problem+json"),
@@ -496,9 +373,10 @@ pub async fn delete_job(
 pub async fn get_result(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let (bytes, format) = find(&state, &id)?.result()?;
-    Ok(asset_response(bytes, format))
+    Ok(asset_response(&headers, bytes, format))
 }
 
 /// Cancels the job of a synchronous bake whose client went away (the handler future is
@@ -523,18 +401,11 @@ impl Drop for CancelOnDrop {
     post,
     path = "/v1/bake",
     tag = "jobs",
-    params(BakeParams, OutputParams),
-    request_body(
-        description = "The model; `Content-Type` names its format.",
-        content(
-            ("model/gltf-binary"), ("model/gltf+json"), ("application/x-ply"), ("model/obj"),
-            ("text/plain"), ("model/vnd.usda"), ("model/vnd.usdc"), ("model/vnd.usdz+zip"),
-            ("model/vnd.usd"), ("application/vnd.las"), ("application/vnd.laszip"),
-            ("application/e57")
-        )
-    ),
+    params(BakeParams, SubmissionParams),
+    // The body (the model) is described by `complete_document`, from the media types read.
     responses(
-        (status = 200, description = "The baked asset", content(("model/gltf-binary"), ("model/gltf+json"), ("application/x-ply"), ("model/vnd.usda"), ("model/vnd.usdz+zip"))),
+        // Its media types: `complete_document`, from the output formats.
+        (status = 200, description = "The baked asset, with the media type of the job's `output` format (`application/octet-stream` when the request's `Accept` names that and not the format's type)"),
         (status = 400, description = "Bad option", body = Problem, content_type = "application/problem+json"),
         (status = 401, description = "Missing or unknown bearer token", body = Problem, content_type = "application/problem+json"),
         (status = 408, description = "The body came too slowly", body = Problem, content_type = "application/problem+json"),
@@ -567,7 +438,7 @@ pub async fn bake_sync(
     match job.status() {
         Status::Succeeded => {
             let (bytes, format) = job.result()?;
-            Ok(asset_response(bytes, format))
+            Ok(asset_response(&headers, bytes, format))
         }
         Status::Cancelled => Err(job.error().unwrap_or(ApiError::ShuttingDown)),
         _ => Err(job
@@ -652,4 +523,143 @@ pub async fn no_route(uri: axum::http::Uri) -> ApiError {
 
 pub async fn method_not_allowed() -> ApiError {
     ApiError::MethodNotAllowed
+}
+
+/// A binary string: what generators turn into a file (`File` in openapi-python-client).
+fn binary() -> Object {
+    ObjectBuilder::new()
+        .schema_type(Type::String)
+        .format(Some(SchemaFormat::KnownFormat(KnownFormat::Binary)))
+        .build()
+}
+
+/// A model of this format in a body: a binary string, but glTF JSON a JSON object (a `+json`
+/// type is JSON to generators: openapi-python-client sends it with `json=`).
+fn model_content(format: InputFormat) -> Content {
+    let schema = match format {
+        InputFormat::Gltf => ObjectBuilder::new()
+            .schema_type(Type::Object)
+            .description(Some(
+                "A glTF JSON document, its buffers as data URIs (the service fetches nothing)",
+            ))
+            .build(),
+        _ => binary(),
+    };
+    ContentBuilder::new().schema(Some(schema)).build()
+}
+
+/// The model body of the submission routes: each model media type, and
+/// `application/octet-stream` and `multipart/form-data` (one `file` part) for clients that
+/// send files only so; every one a binary string.
+fn model_body() -> RequestBody {
+    let raw = || ContentBuilder::new().schema(Some(binary())).build();
+    let mut body = RequestBodyBuilder::new()
+        .description(Some(
+            "The model. Its format: the `format` query parameter when given, else the \
+             `Content-Type` when that is a model type, else (`application/octet-stream`, or the \
+             multipart part's own type or file name) recognised from its first bytes.",
+        ))
+        .required(Some(Required::True));
+    for (media, format) in upload::MODEL_TYPES {
+        body = body.content(media, model_content(format));
+    }
+    let multipart = ObjectBuilder::new()
+        .property(upload::FILE_PART, binary())
+        .required(upload::FILE_PART)
+        .build();
+    body.content(upload::OCTET_STREAM, raw())
+        .content(
+            upload::MULTIPART,
+            ContentBuilder::new().schema(Some(multipart)).build(),
+        )
+        .build()
+}
+
+/// An asset response: `application/octet-stream` first (generators read the first type they
+/// know: that one as bytes, while a `+json` type would be parsed as JSON), then the output
+/// formats' media types; each a binary string.
+fn describe_assets(ok: &mut DocResponse) {
+    let binary = || RefOr::T(ContentBuilder::new().schema(Some(binary())).build());
+    ok.content.clear();
+    ok.content
+        .insert(upload::OCTET_STREAM.to_string(), binary());
+    for name in output_names() {
+        if let Some(format) = OutputFormat::from_name(name) {
+            ok.content
+                .entry(format.media_type().to_string())
+                .or_insert_with(binary);
+        }
+    }
+}
+
+/// Completes the document with what the annotations cannot take from the code's own
+/// tables: the model bodies of the submission routes ([`model_body`]), the assets' media types
+/// of the result routes, and on every operation the 405 its path answers for a method it
+/// lacks ([`method_not_allowed`]). Generated clients need each: openapi-python-client
+/// generates no function for a body without a schema, nor a `File` for one without
+/// `format: binary`.
+pub fn complete_document(api: &mut OpenApi) {
+    for path in ["/v1/jobs", "/v1/bake"] {
+        if let Some(op) = api.paths.paths.get_mut(path).and_then(|p| p.post.as_mut()) {
+            op.request_body = Some(RefOr::T(model_body()));
+        }
+    }
+    // The choices of `output` and `format`, from the formats the code knows.
+    for item in api.paths.paths.values_mut() {
+        let params = item
+            .post
+            .iter_mut()
+            .flat_map(|op| op.parameters.iter_mut().flatten());
+        for param in params {
+            if let RefOr::T(param) = param {
+                let names = match param.name.as_str() {
+                    OUTPUT_PARAM => output_names(),
+                    upload::FORMAT_PARAM => upload::format_names(),
+                    _ => continue,
+                };
+                param.schema = Some(RefOr::T(Schema::Object(string_enum(names))));
+            }
+        }
+    }
+    for (path, item) in api.paths.paths.iter_mut() {
+        let op = match path.as_str() {
+            "/v1/bake" => item.post.as_mut(),
+            "/v1/jobs/{id}/result" => item.get.as_mut(),
+            _ => None,
+        };
+        if let Some(RefOr::T(ok)) = op.and_then(|op| op.responses.responses.get_mut("200")) {
+            describe_assets(ok);
+        }
+    }
+    let not_allowed = ResponseBuilder::new()
+        .description("The path has no such method")
+        .header(
+            "Allow",
+            HeaderBuilder::new()
+                .schema(Some(ObjectBuilder::new().schema_type(Type::String).build()))
+                .description(Some("The methods the path has"))
+                .build(),
+        )
+        .content(
+            PROBLEM_JSON,
+            ContentBuilder::new()
+                .schema(Some(Ref::from_schema_name("Problem")))
+                .build(),
+        )
+        .build();
+    for item in api.paths.paths.values_mut() {
+        let ops = [
+            &mut item.get,
+            &mut item.put,
+            &mut item.post,
+            &mut item.delete,
+            &mut item.patch,
+        ];
+        for op in ops.into_iter().flatten() {
+            op.responses
+                .responses
+                .entry("405".to_string())
+                .or_insert_with(|| RefOr::T(not_allowed.clone()));
+        }
+    }
 }
