@@ -327,6 +327,7 @@ paths:
             schema:
               type: object
               description: A glTF JSON document, its buffers as data URIs (the service fetches nothing)
+              additionalProperties: true
           model/gltf-binary:
             schema:
               type: string
@@ -665,6 +666,7 @@ paths:
             schema:
               type: object
               description: A glTF JSON document, its buffers as data URIs (the service fetches nothing)
+              additionalProperties: true
           model/gltf-binary:
             schema:
               type: string

@@ -14,7 +14,9 @@ use serde::{Deserialize, Serialize};
 use utoipa::openapi::header::HeaderBuilder;
 use utoipa::openapi::request_body::{RequestBody, RequestBodyBuilder};
 use utoipa::openapi::response::{Response as DocResponse, ResponseBuilder};
-use utoipa::openapi::schema::{KnownFormat, Object, ObjectBuilder, Schema, SchemaFormat, Type};
+use utoipa::openapi::schema::{
+    AdditionalProperties, KnownFormat, Object, ObjectBuilder, Schema, SchemaFormat, Type,
+};
 use utoipa::openapi::{Content, ContentBuilder, OpenApi, Ref, RefOr, Required};
 use utoipa::{IntoParams, ToSchema};
 use uuid::Uuid;
@@ -537,8 +539,10 @@ fn binary() -> Object {
 /// type is JSON to generators: openapi-python-client sends it with `json=`).
 fn model_content(format: InputFormat) -> Content {
     let schema = match format {
+        // Free-form: openapi-typescript types a bare object `Record<string, never>`.
         InputFormat::Gltf => ObjectBuilder::new()
             .schema_type(Type::Object)
+            .additional_properties(Some(AdditionalProperties::FreeForm(true)))
             .description(Some(
                 "A glTF JSON document, its buffers as data URIs (the service fetches nothing)",
             ))
