@@ -96,3 +96,38 @@ fn every_module_has_a_layer() {
     layered.sort();
     assert_eq!(declared, layered);
 }
+
+/// The repository stands alone (issue 19, row 1): no test, bench, example, script or CI step
+/// reads a model from beside the checkout, as `../shared/data/` once was.
+#[test]
+fn nothing_reads_from_beside_the_checkout() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut files = Vec::new();
+    for dir in ["src", "tests", "examples", "scripts", "fuzz/fuzz_targets", ".ci"] {
+        collect(&root.join(dir), &mut files);
+    }
+    let outside: Vec<String> = files
+        .iter()
+        .filter(|f| f.file_name().is_some_and(|n| n != "layers.rs"))
+        .filter_map(|f| {
+            let text = std::fs::read_to_string(f).ok()?;
+            (text.contains("../shared") || text.contains("shared/data"))
+                .then(|| f.display().to_string())
+        })
+        .collect();
+    assert!(outside.is_empty(), "read from beside the checkout: {outside:?}");
+}
+
+/// Every file under `path` (text or not; unreadable ones are skipped by the caller).
+fn collect(path: &Path, out: &mut Vec<PathBuf>) {
+    if path.is_dir() {
+        for entry in std::fs::read_dir(path).unwrap() {
+            let p = entry.unwrap().path();
+            if !p.ends_with("node_modules") {
+                collect(&p, out);
+            }
+        }
+    } else if path.is_file() {
+        out.push(path.to_path_buf());
+    }
+}
