@@ -78,6 +78,99 @@ pub struct Scene {
     /// Per point, the position (relative to `origin`) of the scanner that saw it, when the
     /// input knows it (E57 poses): estimated normals are turned toward it.
     pub viewpoints: Option<Vec<Vec3>>,
+    /// A LAS/LAZ input's own point records, one per point in order, so that a LAS/LAZ output
+    /// writes every dimension back as it was; `None` for every other input.
+    pub las: Option<LasSource>,
+}
+
+/// The point records of a LAS or LAZ input as the file held them (decompressed), and what of
+/// its header a LAS/LAZ output needs to write them back unchanged: the records keep every
+/// dimension (intensity, returns, classification, GPS time, RGB, NIR, waveform, extra bytes)
+/// bit for bit, and the scale and offset keep the integer coordinates exact.
+///
+/// Memory: the records are a second copy of the scan beside the decoded positions and colours,
+/// `record_len` bytes per point (20 to 67 for the standard formats, plus the extra bytes),
+/// about doubling what a big scan takes. They are kept in the file's own packed layout, the
+/// most compact form the `las` crate reads and writes (a `las::Point` per point would take
+/// over 100 bytes and a heap allocation for its extra bytes).
+#[derive(Clone, PartialEq)]
+pub struct LasSource {
+    /// The point data record format, 0 to 10 (uncompressed numbering).
+    pub format: u8,
+    /// Bytes per record: the format's own ([`las_record_len`]) plus the extra bytes.
+    pub record_len: u16,
+    /// The header's scale per axis (x, y, z).
+    pub scale: [f64; 3],
+    /// The header's offset per axis.
+    pub offset: [f64; 3],
+    /// The header's global encoding bits (bit 0: GPS time is standard, not week time; bit 4:
+    /// the CRS is WKT).
+    pub global_encoding: u16,
+    pub file_source_id: u16,
+    /// The data of the EXTRA_BYTES VLR (LASF_Spec, record 4): 192 bytes per described extra
+    /// dimension; empty when the input has none.
+    pub extra_bytes_vlr: Vec<u8>,
+    /// Every other VLR and EVLR (the CRS, ...), except laszip's and COPC's, which describe a
+    /// compressed layout the output does not keep.
+    pub vlrs: Vec<LasVlr>,
+    /// The records, `record_len` bytes each, in file order.
+    pub records: Vec<u8>,
+}
+
+/// A variable length record of a LAS header, kept as the input had it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LasVlr {
+    /// At most 16 bytes.
+    pub user_id: String,
+    pub record_id: u16,
+    /// At most 32 bytes.
+    pub description: String,
+    /// An EVLR (after the points) rather than a VLR (before them).
+    pub extended: bool,
+    pub data: Vec<u8>,
+}
+
+impl LasSource {
+    /// The number of records held (0 when `record_len` is 0).
+    pub fn len(&self) -> usize {
+        self.records
+            .len()
+            .checked_div(usize::from(self.record_len))
+            .unwrap_or(0)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.records.is_empty()
+    }
+
+    /// The extra bytes at the end of each record.
+    pub fn extra_bytes(&self) -> u16 {
+        las_record_len(self.format).map_or(0, |base| self.record_len.saturating_sub(base))
+    }
+}
+
+impl std::fmt::Debug for LasSource {
+    /// The records are the whole scan: only their count is printed.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LasSource")
+            .field("format", &self.format)
+            .field("record_len", &self.record_len)
+            .field("scale", &self.scale)
+            .field("offset", &self.offset)
+            .field("global_encoding", &self.global_encoding)
+            .field("extra_bytes_vlr", &self.extra_bytes_vlr.len())
+            .field("vlrs", &self.vlrs.len())
+            .field("records", &self.len())
+            .finish()
+    }
+}
+
+/// The record length of LAS point data format `format` without extra bytes (LAS 1.4 R15,
+/// the point format tables), or `None` for a format number past 10.
+pub fn las_record_len(format: u8) -> Option<u16> {
+    [20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67]
+        .get(usize::from(format))
+        .copied()
 }
 
 impl Scene {
@@ -164,6 +257,7 @@ impl Scene {
             triangles: tris,
             up: None,
             viewpoints: None,
+            las: None,
         })
     }
 

@@ -10,19 +10,28 @@
 //! The answer (the host's byte order: both ends are the same binary on the same machine, so the
 //! arrays cross as they lie in memory): the 8-byte magic, a tag byte, then
 //! - tag 0, a scene: origin (3 x f64), point count n (u64), triangle count t (u64), a flags byte
-//!   (bit 0 normals, bit 1 colours, bit 2 viewpoints), the up axis byte (0 none, 1 y, 2 z), then
-//!   positions (n x 3 f32), normals (n x 3 f32), colours (n x 4 f32), viewpoints (n x 3 f32),
-//!   each present only when its flag is set, and triangles (t x 3 u32);
+//!   (bit 0 normals, bit 1 colours, bit 2 viewpoints, bit 3 LAS records), the up axis byte (0
+//!   none, 1 y, 2 z), then positions (n x 3 f32), normals (n x 3 f32), colours (n x 4 f32),
+//!   viewpoints (n x 3 f32), each present only when its flag is set, triangles (t x 3 u32),
+//!   and when bit 3 is set a LAS/LAZ input's records ([`LasSource`]): the point format (u8),
+//!   the record length (u16), the global encoding and file source id (u16 each), scale and
+//!   offset (3 x f64 each), the EXTRA_BYTES VLR's data (a u32 length and the bytes), the VLR
+//!   count (u32) and each VLR (user id and description, each a length byte and UTF-8; the
+//!   record id, u16; an EVLR byte; its data, a u64 length and the bytes), then the n records
+//!   (n x the record length bytes);
 //! - tag 1, a refusal: a class byte ([`RefusalClass`]), the message's length (u32) and its UTF-8.
 //!
 //! The parent treats the child as untrusted (it has just parsed hostile bytes): every length
 //! is checked against the bytes present, positions must be finite and triangle indices in range,
-//! the same invariants [`Scene::from_world`] establishes.
+//! the same invariants [`Scene::from_world`] establishes. The LAS records are checked the same
+//! way: a known point format, a record length no shorter than the format's, finite non-zero
+//! scales, exactly one record per point, and every length (VLR data, the records) against the
+//! bytes that follow it before anything is allocated for it; the parent's allocations are then
+//! bounded by the answer's size, which the parent caps ([`super`]).
 
 use glam::{DVec3, Vec3, Vec4};
 
-use crate::scene::Scene;
-use crate::scene::UpAxis;
+use crate::scene::{las_record_len, LasSource, LasVlr, Scene, UpAxis};
 
 const MAGIC: &[u8; 8] = b"AOSCENE1";
 const JOB_MAGIC: &[u8; 8] = b"AOJOB001";
@@ -172,7 +181,8 @@ pub fn encode_scene(scene: &Scene) -> Vec<u8> {
     out.extend_from_slice(&(scene.triangles.len() as u64).to_ne_bytes());
     let flags = u8::from(scene.normals.is_some())
         | u8::from(scene.colors.is_some()) << 1
-        | u8::from(scene.viewpoints.is_some()) << 2;
+        | u8::from(scene.viewpoints.is_some()) << 2
+        | u8::from(scene.las.is_some()) << 3;
     out.push(flags);
     out.push(match scene.up {
         None => 0,
@@ -190,8 +200,49 @@ pub fn encode_scene(scene: &Scene) -> Vec<u8> {
         push_floats(&mut out, bytemuck::cast_slice(v));
     }
     out.extend_from_slice(bytemuck::cast_slice(&scene.triangles));
+    if let Some(las) = &scene.las {
+        encode_las(&mut out, las);
+    }
     out
 }
+
+/// The strings of a VLR longer than LAS allows are cut (at a character boundary): the child's
+/// reader never makes one, and the parent refuses them.
+fn push_short_str(out: &mut Vec<u8>, s: &str, max: usize) {
+    let mut end = s.len().min(max);
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    out.push(end as u8);
+    out.extend_from_slice(&s.as_bytes()[..end]);
+}
+
+fn encode_las(out: &mut Vec<u8>, las: &LasSource) {
+    out.reserve(64 + las.extra_bytes_vlr.len() + las.records.len());
+    out.push(las.format);
+    out.extend_from_slice(&las.record_len.to_ne_bytes());
+    out.extend_from_slice(&las.global_encoding.to_ne_bytes());
+    out.extend_from_slice(&las.file_source_id.to_ne_bytes());
+    for v in las.scale.iter().chain(&las.offset) {
+        out.extend_from_slice(&v.to_ne_bytes());
+    }
+    out.extend_from_slice(&(las.extra_bytes_vlr.len() as u32).to_ne_bytes());
+    out.extend_from_slice(&las.extra_bytes_vlr);
+    out.extend_from_slice(&(las.vlrs.len() as u32).to_ne_bytes());
+    for v in &las.vlrs {
+        push_short_str(out, &v.user_id, VLR_USER_ID);
+        out.extend_from_slice(&v.record_id.to_ne_bytes());
+        push_short_str(out, &v.description, VLR_DESCRIPTION);
+        out.push(u8::from(v.extended));
+        out.extend_from_slice(&(v.data.len() as u64).to_ne_bytes());
+        out.extend_from_slice(&v.data);
+    }
+    out.extend_from_slice(&las.records);
+}
+
+/// The longest user id and description of a VLR (LAS 1.4 R15).
+const VLR_USER_ID: usize = 16;
+const VLR_DESCRIPTION: usize = 32;
 
 fn push_floats(out: &mut Vec<u8>, values: &[f32]) {
     out.extend_from_slice(bytemuck::cast_slice(values));
@@ -225,6 +276,28 @@ impl<'a> Reader<'a> {
 
     fn u8(&mut self) -> Result<u8, WireError> {
         Ok(self.take(1)?[0])
+    }
+
+    fn u16(&mut self) -> Result<u16, WireError> {
+        let b = self.take(2)?;
+        Ok(u16::from_ne_bytes([b[0], b[1]]))
+    }
+
+    /// A string of at most `max` bytes after its length byte.
+    fn short_str(&mut self, max: usize) -> Result<String, WireError> {
+        let len = usize::from(self.u8()?);
+        if len > max {
+            return Err(WireError("a VLR string is longer than LAS allows"));
+        }
+        std::str::from_utf8(self.take(len)?)
+            .map(str::to_string)
+            .map_err(|_| WireError("a VLR string is not UTF-8"))
+    }
+
+    /// `len` bytes, checked against the bytes left (a u64 length from the child).
+    fn bytes(&mut self, len: u64) -> Result<Vec<u8>, WireError> {
+        let len = usize::try_from(len).map_err(|_| WireError("a length past the address space"))?;
+        Ok(self.take(len)?.to_vec())
     }
 
     fn u32(&mut self) -> Result<u32, WireError> {
@@ -292,7 +365,7 @@ fn decode_scene(r: &mut Reader<'_>) -> Result<Scene, WireError> {
         2 => Some(UpAxis::Z),
         _ => return Err(WireError("unknown up axis")),
     };
-    if !origin.is_finite() || n == 0 || flags > 0b111 {
+    if !origin.is_finite() || n == 0 || flags > 0b1111 {
         return Err(WireError("bad scene header"));
     }
     let positions: Vec<Vec3> = r.array(n)?;
@@ -306,6 +379,10 @@ fn decode_scene(r: &mut Reader<'_>) -> Result<Scene, WireError> {
     if triangles.iter().flatten().any(|&i| i as usize >= n) {
         return Err(WireError("a triangle index is out of range"));
     }
+    let las = (flags & 8 != 0).then(|| decode_las(r, n)).transpose()?;
+    if las.is_some() && t > 0 {
+        return Err(WireError("a mesh with LAS records"));
+    }
     Ok(Scene {
         origin,
         positions,
@@ -314,6 +391,71 @@ fn decode_scene(r: &mut Reader<'_>) -> Result<Scene, WireError> {
         triangles,
         up,
         viewpoints,
+        las,
+    })
+}
+
+/// The records of a LAS/LAZ input, one per point of the scene's `n`.
+fn decode_las(r: &mut Reader<'_>, n: usize) -> Result<LasSource, WireError> {
+    let format = r.u8()?;
+    let record_len = r.u16()?;
+    let base = las_record_len(format).ok_or(WireError("unknown LAS point format"))?;
+    if record_len < base {
+        return Err(WireError("a LAS record shorter than its format"));
+    }
+    let global_encoding = r.u16()?;
+    let file_source_id = r.u16()?;
+    let mut scale = [0.0; 3];
+    let mut offset = [0.0; 3];
+    for v in scale.iter_mut().chain(&mut offset) {
+        *v = r.f64()?;
+    }
+    if scale.iter().any(|s| !s.is_finite() || *s == 0.0) || offset.iter().any(|o| !o.is_finite())
+    {
+        return Err(WireError("a LAS scale or offset is not finite"));
+    }
+    let len = r.u32()?;
+    let extra_bytes_vlr = r.bytes(u64::from(len))?;
+    // The count is not trusted for a capacity: each VLR takes at least 13 bytes, so a count
+    // larger than the answer ends in "it ends early".
+    let count = r.u32()?;
+    let mut vlrs = Vec::new();
+    for _ in 0..count {
+        let user_id = r.short_str(VLR_USER_ID)?;
+        let record_id = r.u16()?;
+        let description = r.short_str(VLR_DESCRIPTION)?;
+        let extended = match r.u8()? {
+            0 => false,
+            1 => true,
+            _ => return Err(WireError("a VLR's EVLR byte is neither 0 nor 1")),
+        };
+        let len = r.u64()?;
+        let data = r.bytes(len)?;
+        if !extended && data.len() > usize::from(u16::MAX) {
+            return Err(WireError("a VLR longer than 65535 bytes"));
+        }
+        vlrs.push(LasVlr {
+            user_id,
+            record_id,
+            description,
+            extended,
+            data,
+        });
+    }
+    let len = n
+        .checked_mul(usize::from(record_len))
+        .ok_or(WireError("the LAS records are longer than the answer"))?;
+    let records = r.bytes(len as u64)?;
+    Ok(LasSource {
+        format,
+        record_len,
+        scale,
+        offset,
+        global_encoding,
+        file_source_id,
+        extra_bytes_vlr,
+        vlrs,
+        records,
     })
 }
 
@@ -330,7 +472,42 @@ mod tests {
             triangles: vec![[0, 1, 2]],
             up: Some(UpAxis::Z),
             viewpoints: None,
+            las: None,
         }
+    }
+
+    /// A point cloud with LAS records: format 1 (28 bytes) and 2 extra bytes each.
+    fn las_scene() -> Scene {
+        let mut s = scene();
+        s.triangles.clear();
+        s.normals = None;
+        s.las = Some(LasSource {
+            format: 1,
+            record_len: 30,
+            scale: [0.001, 0.001, 0.01],
+            offset: [1e6, 2e6, 0.0],
+            global_encoding: 1,
+            file_source_id: 7,
+            extra_bytes_vlr: vec![5; 192],
+            vlrs: vec![
+                LasVlr {
+                    user_id: "LASF_Projection".into(),
+                    record_id: 2112,
+                    description: "OGC WKT".into(),
+                    extended: false,
+                    data: b"PROJCS[...]".to_vec(),
+                },
+                LasVlr {
+                    user_id: "aobake".into(),
+                    record_id: 1,
+                    description: String::new(),
+                    extended: true,
+                    data: vec![9; 70_000],
+                },
+            ],
+            records: (0..90u8).collect(),
+        });
+        s
     }
 
     #[test]
@@ -345,6 +522,63 @@ mod tests {
                 message: "too many points".into()
             })
         );
+    }
+
+    #[test]
+    fn las_records_round_trip_and_every_truncation_is_refused() {
+        let s = las_scene();
+        let bytes = encode_scene(&s);
+        assert_eq!(decode(&bytes), Ok(Answer::Scene(s)));
+        for len in 0..bytes.len() {
+            assert!(decode(&bytes[..len]).is_err(), "accepted {len} bytes");
+        }
+    }
+
+    /// A child that lies about a length gets an error, never an allocation for the length:
+    /// each one is checked against the bytes that follow it.
+    #[test]
+    fn a_lying_child_cannot_make_the_parent_allocate_for_las_lengths() {
+        let s = las_scene();
+        let bytes = encode_scene(&s);
+        // The LAS block starts after the scene's header (8 + 1 + 24 + 16 + 2), the positions
+        // (3 x 12) and colours (3 x 16).
+        let las = 8 + 1 + 24 + 16 + 2 + 36 + 48;
+        assert_eq!(bytes[las], 1, "the point format");
+        let extra_len = las + 1 + 2 + 2 + 2 + 48;
+        let vlr_count = extra_len + 4 + 192;
+        let first_vlr_data = vlr_count + 4 + 1 + 15 + 2 + 1 + 7 + 1;
+        let lies: [(usize, &[u8], &str); 6] = [
+            (extra_len, &u32::MAX.to_ne_bytes(), "EXTRA_BYTES length"),
+            (vlr_count, &u32::MAX.to_ne_bytes(), "VLR count"),
+            (first_vlr_data, &u64::MAX.to_ne_bytes(), "VLR data length"),
+            (first_vlr_data, &(1u64 << 40).to_ne_bytes(), "VLR data length"),
+            (las + 1, &u16::MAX.to_ne_bytes(), "record length"),
+            (las + 1, &20u16.to_ne_bytes(), "record length below the format's"),
+        ];
+        for (at, value, what) in lies {
+            let mut b = bytes.clone();
+            b[at..at + value.len()].copy_from_slice(value);
+            assert!(decode(&b).is_err(), "accepted a lying {what}");
+        }
+        // An unknown format, a zero scale, LAS records on a mesh.
+        let mut b = bytes.clone();
+        b[las] = 11;
+        assert_eq!(decode(&b), Err(WireError("unknown LAS point format")));
+        let mut b = bytes.clone();
+        b[las + 7..las + 15].copy_from_slice(&0.0f64.to_ne_bytes());
+        assert!(decode(&b).is_err());
+        let mut m = las_scene();
+        m.triangles = vec![[0, 1, 2]];
+        assert_eq!(
+            decode(&encode_scene(&m)),
+            Err(WireError("a mesh with LAS records"))
+        );
+        // One record too few for the points.
+        let mut short = las_scene();
+        if let Some(l) = &mut short.las {
+            l.records.truncate(60);
+        }
+        assert!(decode(&encode_scene(&short)).is_err());
     }
 
     #[test]
