@@ -5,7 +5,8 @@
 //! Colours are normalised by the file's colour limits and taken as sRGB. Where a scan's
 //! scanner position is known (it has a pose, or it stores spherical coordinates, whose origin
 //! is the scanner) it is recorded per point in [`Scene::viewpoints`], and estimated normals are
-//! turned toward it: a scan sees the side of a surface that faces its scanner.
+//! turned toward it: a scan sees the side of a surface that faces its scanner. The scene is
+//! Z up ([`Scene::up`]), as scans are.
 //!
 //! Hostile input: the header's lengths are checked against the bytes before the crate reads
 //! anything, every page's CRC-32C is verified as it is read (a flipped byte is an error naming
@@ -20,7 +21,7 @@ use std::io::Cursor;
 use glam::{DMat3, DQuat, DVec3, Vec3, Vec4};
 
 use super::{DecodeLimits, IoError};
-use crate::scene::{srgb_to_linear, Scene, SceneError};
+use crate::scene::{srgb_to_linear, Scene, SceneError, UpAxis};
 
 /// E57's fixed page: 1020 bytes of data and a 4-byte CRC.
 const PAGE: u64 = 1024;
@@ -228,6 +229,9 @@ fn decode(mut reader: e57::E57Reader<Cursor<&[u8]>>, len: u64) -> Result<Scene, 
         return Err(E57Error::NoCoordinates);
     }
     let mut scene = Scene::from_world(world, None, any_color.then_some(colors), Vec::new())?;
+    // E57 is a geospatial format: scanners and surveying tools write Z up (SPEC section 8), so
+    // the ground effect puts its floor under the lowest Z unless `--up` says otherwise.
+    scene.up = Some(UpAxis::Z);
     if any_viewpoint {
         let origin = scene.origin;
         scene.viewpoints = Some(

@@ -21,8 +21,8 @@ use std::io::Cursor;
 
 use glam::{DVec3, Vec4};
 
-use super::{DecodeLimits, IoError};
-use crate::scene::{srgb_to_linear, Scene, SceneError};
+use super::{DecodeLimits, IoError, BYTES_PER_DECODED_POINT};
+use crate::scene::{srgb_to_linear, LasSource, LasVlr, Scene, SceneError, UpAxis};
 
 /// Points decoded per batch: bounds what one read allocates whatever the header claims.
 const BATCH: u64 = 1 << 16;
@@ -116,6 +116,8 @@ pub struct Prescan {
     /// The point count the `las` crate will use (LAS 1.4's 64-bit count, else the legacy one).
     pub declared: u64,
     pub compressed: bool,
+    /// Bytes per point record, as the header declares it.
+    pub record: u64,
 }
 
 /// laszip's VLR: user id "laszip encoded", record id 22204.
@@ -204,6 +206,7 @@ pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
     Ok(Prescan {
         declared,
         compressed,
+        record,
     })
 }
 
@@ -295,9 +298,11 @@ pub fn read_limited(bytes: &[u8], limits: &DecodeLimits) -> Result<Scene, IoErro
     let pre = prescan(bytes)?;
     let what = if pre.compressed { "LAZ" } else { "LAS" };
     limits.check_points(&format!("the {what} header"), pre.declared)?;
-    limits.check_decode(
+    // Each point costs its decoded form and its record, kept for a LAS/LAZ output.
+    limits.check_bytes(
         &format!("the {} points the {what} header declares", pre.declared),
-        pre.declared,
+        pre.declared
+            .saturating_mul(BYTES_PER_DECODED_POINT.saturating_add(pre.record)),
     )?;
     Ok(guarded(|| decode(bytes))?)
 }
@@ -363,6 +368,11 @@ fn decode(bytes: &[u8]) -> Result<Scene, LasError> {
     } else {
         Vec::new()
     };
+    // The records as the file holds them, for a LAS/LAZ output (`LasSource`): grown as the
+    // batches come, from what the bytes can hold, so a LAZ header's count promises nothing.
+    let record_len = usize::from(format.len());
+    let mut records: Vec<u8> =
+        Vec::with_capacity(capacity.saturating_mul(record_len).min(bytes.len()));
     let mut batch = las::PointDataBuilder::new().for_header(&header).build();
     let mut read = 0u64;
     while read < declared {
@@ -374,6 +384,7 @@ fn decode(bytes: &[u8]) -> Result<Scene, LasError> {
         if got == 0 {
             return Err(LasError::Truncated { declared, read });
         }
+        records.extend_from_slice(batch.raw_bytes());
         for p in batch.points() {
             let p = p.map_err(read_err)?;
             world.push(DVec3::new(p.x, p.y, p.z));
@@ -398,7 +409,63 @@ fn decode(bytes: &[u8]) -> Result<Scene, LasError> {
             })
             .collect()
     });
-    Ok(Scene::from_world(world, None, colors, Vec::new())?)
+    let mut scene = Scene::from_world(world, None, colors, Vec::new())?;
+    // Geospatial coordinates are Z up (SPEC section 8): the ground effect's floor lies under
+    // the lowest Z unless `--up` says otherwise.
+    scene.up = Some(UpAxis::Z);
+    scene.las = Some(source(bytes, &header, records)?);
+    Ok(scene)
+}
+
+/// laszip's and COPC's records describe the input's compressed layout (its chunks, its
+/// octree), which a written file does not keep; the EXTRA_BYTES VLR is kept on its own.
+fn kept_vlr(v: &las::Vlr) -> bool {
+    let id = v.user_id.as_str();
+    !(id == "laszip encoded" || id == "copc" || (id == EXTRA_BYTES_USER_ID && v.record_id == 4))
+}
+
+/// The EXTRA_BYTES VLR: user id "LASF_Spec", record id 4 (LAS 1.4 R15).
+pub const EXTRA_BYTES_USER_ID: &str = "LASF_Spec";
+pub const EXTRA_BYTES_RECORD_ID: u16 = 4;
+
+/// What a LAS/LAZ output needs of the input: its records and the header fields that give them
+/// their meaning.
+fn source(bytes: &[u8], header: &las::Header, records: Vec<u8>) -> Result<LasSource, LasError> {
+    let mut format = *header.point_format();
+    format.is_compressed = false;
+    let number = format.to_u8().map_err(read_err)?;
+    let t = header.transforms();
+    let extra_bytes_vlr = header
+        .vlrs()
+        .iter()
+        .chain(header.evlrs())
+        .find(|v| v.user_id == EXTRA_BYTES_USER_ID && v.record_id == EXTRA_BYTES_RECORD_ID)
+        .map(|v| v.data.clone())
+        .unwrap_or_default();
+    let mut vlrs = Vec::new();
+    for (extended, list) in [(false, header.vlrs()), (true, header.evlrs())] {
+        for v in list.iter().filter(|v| kept_vlr(v)) {
+            vlrs.push(LasVlr {
+                user_id: v.user_id.clone(),
+                record_id: v.record_id,
+                description: v.description.clone(),
+                extended,
+                data: v.data.clone(),
+            });
+        }
+    }
+    Ok(LasSource {
+        format: number,
+        record_len: format.len(),
+        scale: [t.x.scale, t.y.scale, t.z.scale],
+        offset: [t.x.offset, t.y.offset, t.z.offset],
+        // Bytes 4..8 of every LAS header: file source id, global encoding.
+        file_source_id: u16_at(bytes, 4),
+        global_encoding: u16_at(bytes, 6),
+        extra_bytes_vlr,
+        vlrs,
+        records,
+    })
 }
 
 #[cfg(test)]
