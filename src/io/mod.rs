@@ -8,6 +8,7 @@ pub mod e57;
 pub mod gltf_in;
 pub mod gltf_out;
 pub mod las;
+pub mod las_out;
 mod limits;
 pub mod obj;
 pub mod ply;
@@ -20,7 +21,7 @@ use std::path::Path;
 
 use glam::{DVec3, Vec3, Vec4};
 
-use crate::scene::{Scene, SceneError};
+use crate::scene::{LasSource, Scene, SceneError};
 
 /// Everything that can go wrong while reading or writing a model.
 #[derive(Debug, thiserror::Error)]
@@ -30,7 +31,10 @@ pub enum IoError {
          .usda, .usdc, .usdz, .las, .laz or .e57)"
     )]
     UnknownInputFormat(String),
-    #[error("unsupported output format {0:?} (expected .glb, .gltf, .ply, .usda or .usdz)")]
+    #[error(
+        "unsupported output format {0:?} (expected .glb, .gltf, .ply, .usda, .usdz, .las or \
+         .laz)"
+    )]
     UnknownOutputFormat(String),
     #[error("cannot read {path}: {source}")]
     File {
@@ -55,6 +59,8 @@ pub enum IoError {
     UsdOut(#[from] usd_out::UsdWriteError),
     #[error(transparent)]
     Las(#[from] las::LasError),
+    #[error(transparent)]
+    LasOut(#[from] las_out::LasWriteError),
     #[error(transparent)]
     E57(#[from] e57::E57Error),
     /// A declared (or decoded) point count above [`DecodeLimits::max_points`]; `what` names
@@ -251,6 +257,10 @@ pub enum OutputFormat {
     Usda,
     /// A USDZ package holding the `.usda` layer.
     Usdz,
+    /// LAS 1.4: a LAS/LAZ input's records kept, the AO as the extra-bytes dimension `ao`.
+    Las,
+    /// LAZ: the same, compressed.
+    Laz,
 }
 
 impl OutputFormat {
@@ -262,6 +272,8 @@ impl OutputFormat {
             "ply" => Ok(OutputFormat::Ply),
             "usda" => Ok(OutputFormat::Usda),
             "usdz" => Ok(OutputFormat::Usdz),
+            "las" => Ok(OutputFormat::Las),
+            "laz" => Ok(OutputFormat::Laz),
             _ => Err(IoError::UnknownOutputFormat(ext)),
         }
     }
@@ -274,6 +286,8 @@ impl OutputFormat {
             "ply" => OutputFormat::Ply,
             "usda" => OutputFormat::Usda,
             "usdz" => OutputFormat::Usdz,
+            "las" => OutputFormat::Las,
+            "laz" => OutputFormat::Laz,
             _ => return None,
         })
     }
@@ -286,6 +300,8 @@ impl OutputFormat {
             OutputFormat::Ply => "application/x-ply",
             OutputFormat::Usda => "model/vnd.usda",
             OutputFormat::Usdz => "model/vnd.usdz+zip",
+            OutputFormat::Las => "application/vnd.las",
+            OutputFormat::Laz => "application/vnd.laszip",
         }
     }
 }
@@ -367,6 +383,17 @@ pub struct PointAsset<'a> {
     pub write: WriteOptions,
 }
 
+/// What of the input a writer may keep beside the baked asset: its colours before shading and,
+/// for a LAS/LAZ input, its point records. Only the LAS/LAZ writer reads it; the other formats
+/// are written from the [`PointAsset`] alone.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct InputData<'a> {
+    /// The input's linear RGBA colours, one per point, when it had colours.
+    pub colors: Option<&'a [Vec4]>,
+    /// A LAS/LAZ input's records, one per point in order.
+    pub las: Option<&'a LasSource>,
+}
+
 /// Bits per colour channel in PLY output (`--color-depth`): 8 by default, which every
 /// point-cloud tool reads; 16 on request (dark tones band less).
 #[derive(
@@ -400,14 +427,27 @@ pub struct WriteOptions {
     pub rgb_shade: bool,
 }
 
-/// Encodes a baked point set.
+/// Encodes a baked point set from the asset alone (a LAS/LAZ output then holds XYZ, `ao`, and
+/// RGB only with [`WriteOptions::rgb_shade`]); [`write_bytes_with`] keeps the input's records.
 pub fn write_bytes(asset: &PointAsset<'_>, format: OutputFormat) -> Result<Vec<u8>, IoError> {
+    write_bytes_with(asset, &InputData::default(), format)
+}
+
+/// Encodes a baked point set; a LAS/LAZ output keeps what `input` holds of the input (its
+/// records, its colours).
+pub fn write_bytes_with(
+    asset: &PointAsset<'_>,
+    input: &InputData<'_>,
+    format: OutputFormat,
+) -> Result<Vec<u8>, IoError> {
     match format {
         OutputFormat::Glb => gltf_out::write_glb(asset),
         OutputFormat::Gltf => gltf_out::write_gltf_embedded(asset),
         OutputFormat::Ply => ply_out::write_baked(asset),
         OutputFormat::Usda => Ok(usd_out::write(asset, usd_out::Kind::Text)?),
         OutputFormat::Usdz => Ok(usd_out::write(asset, usd_out::Kind::Package)?),
+        OutputFormat::Las => las_out::write(asset, input, false),
+        OutputFormat::Laz => las_out::write(asset, input, true),
     }
 }
 

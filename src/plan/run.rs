@@ -6,7 +6,7 @@ use std::path::Path;
 use super::report::{DecodeReport, EncodeReport, Report, Stage, StageName};
 use super::{bake_stages, run_stage, stages, BakeError};
 use crate::ao::AoError;
-use crate::io::{self, DecodeLimits, IoError, PointAsset};
+use crate::io::{self, DecodeLimits, InputData, IoError, PointAsset};
 use crate::options::{BakeOptions, DEFAULT_MESH_POINTS};
 use crate::progress::Observer;
 use crate::sandbox::{DecodeError, DecodeJob, Decoder, Input};
@@ -50,8 +50,8 @@ pub fn bake_bytes(
         base_dir,
         limits: decoding.limits,
     };
-    bake_and_encode(&job, &decoding.decoder, opts, observer, |asset| {
-        let out = io::write_bytes(asset, out_format)?;
+    bake_and_encode(&job, &decoding.decoder, opts, observer, |asset, input| {
+        let out = io::write_bytes_with(asset, input, out_format)?;
         let len = out.len();
         Ok((out, len))
     })
@@ -87,14 +87,14 @@ pub fn bake_file(
             .unwrap_or("asset");
         let bin_name = format!("{stem}.bin");
         let bin_path = output.with_file_name(&bin_name);
-        bake_and_encode(&job, decoder, opts, observer, |asset| {
+        bake_and_encode(&job, decoder, opts, observer, |asset, _| {
             let (json, bin) = io::gltf_out::write_gltf_external(asset, &bin_name)?;
             io::write_atomic_all(&[(output, &json), (&bin_path, &bin)])?;
             Ok(((), json.len() + bin.len()))
         })?
     } else {
-        bake_and_encode(&job, decoder, opts, observer, |asset| {
-            let out = io::write_bytes(asset, out_format)?;
+        bake_and_encode(&job, decoder, opts, observer, |asset, input| {
+            let out = io::write_bytes_with(asset, input, out_format)?;
             io::write_atomic(output, &out)?;
             Ok(((), out.len()))
         })?
@@ -131,15 +131,15 @@ fn decode(
     Ok((s, Stage::Decode(report)))
 }
 
-/// Decodes, bakes and hands the asset to `encode`, which returns what it made and its size in
-/// bytes. The asset's own copy of the report (glTF `extras`) lists the stages up to the last
+/// Decodes, bakes and hands the asset to `encode`, with what of the input a writer may keep
+/// (its colours, a LAS/LAZ input's records), which returns what it made and its size in bytes. The asset's own copy of the report (glTF `extras`) lists the stages up to the last
 /// effect: the encode stage's time cannot be inside the file it writes.
 fn bake_and_encode<T>(
     job: &DecodeJob<'_>,
     decoder: &Decoder,
     opts: &BakeOptions,
     observer: &dyn Observer,
-    encode: impl FnOnce(&PointAsset<'_>) -> Result<(T, usize), IoError>,
+    encode: impl FnOnce(&PointAsset<'_>, &InputData<'_>) -> Result<(T, usize), IoError>,
 ) -> Result<(T, Report), BakeError> {
     opts.validate()?;
     let mut report = Report::new(opts);
@@ -151,7 +151,7 @@ fn bake_and_encode<T>(
         .map_err(|e| BakeError::Internal(format!("the report is not JSON: {e}")))?;
     let out = run_stage(&mut report, StageName::Encode, observer, || {
         let baked = bake.finish(Report::new(opts));
-        let (out, bytes) = encode(&baked.asset(&extras))?;
+        let (out, bytes) = encode(&baked.asset(&extras), &baked.input())?;
         Ok((out, Stage::Encode(EncodeReport { bytes })))
     })?;
     Ok((out, report))

@@ -15,12 +15,12 @@ use crate::effects::{self, GroundJob, GroundReport};
 use crate::geometry::sampling;
 use crate::index::spacing;
 use crate::index::{Grid, Pyramid};
-use crate::io::{PointAsset, WriteOptions};
+use crate::io::{InputData, PointAsset, WriteOptions};
 use crate::normals::{self, orient::orient_normals};
 use crate::options::{BakeOptions, Effect, RadiusSpec, DEFAULT_MESH_POINTS};
 use crate::options::{DEFAULT_PAPER_RADIUS_SCALE, DEFAULT_SCENE_RADIUS};
 use crate::progress::Observer;
-use crate::scene::Scene;
+use crate::scene::{LasSource, Scene};
 
 /// The result of a bake: one entry per output point (input order for point input).
 #[derive(Debug, Clone, PartialEq)]
@@ -36,10 +36,25 @@ pub struct Baked {
     pub bent_normals: Option<Vec<Vec3>>,
     /// How the asset is to be written (colour depth, LAS shade).
     pub write: WriteOptions,
+    /// The input's colours before shading (linear RGBA), when it had colours: a LAS output
+    /// writes them as its RGB unless asked for the shade.
+    pub input_colors: Option<Vec<Vec4>>,
+    /// A LAS/LAZ input's own records, carried from decode to encode so that a LAS/LAZ output
+    /// keeps every dimension; `None` for other inputs and for meshes (whose sampled points
+    /// have no records).
+    pub las: Option<LasSource>,
     pub report: Report,
 }
 
 impl Baked {
+    /// What of the input a writer may keep beside the asset ([`crate::io::write_bytes_with`]).
+    pub fn input(&self) -> InputData<'_> {
+        InputData {
+            colors: self.input_colors.as_deref(),
+            las: self.las.as_ref(),
+        }
+    }
+
     pub fn asset<'a>(&'a self, extras: &'a serde_json::Value) -> PointAsset<'a> {
         PointAsset {
             origin: self.origin,
@@ -109,6 +124,8 @@ pub(super) struct Bake<'a> {
     mesh: Option<Mesh>,
     /// Scanner positions (E57), which estimated normals are turned toward.
     viewpoints: Option<Vec<Vec3>>,
+    /// A LAS/LAZ input's records, untouched until encode.
+    las: Option<LasSource>,
     normals: Vec<Vec3>,
     knn: Option<Knn>,
     index: Option<Index>,
@@ -140,6 +157,7 @@ impl<'a> Bake<'a> {
             colors: None,
             mesh: None,
             viewpoints: None,
+            las: None,
             normals: Vec::new(),
             knn: None,
             index: None,
@@ -152,6 +170,7 @@ impl<'a> Bake<'a> {
             bake.unsampled = Some(scene);
         } else {
             bake.viewpoints = scene.viewpoints;
+            bake.las = scene.las;
             bake.set_points(scene.positions, scene.normals, scene.colors);
         }
         bake
@@ -604,6 +623,8 @@ impl<'a> Bake<'a> {
             ao: self.ao,
             bent_normals: self.bent_normals,
             write: self.opts.write,
+            input_colors: self.colors,
+            las: self.las,
             report,
         }
     }
