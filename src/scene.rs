@@ -80,7 +80,7 @@ pub struct Scene {
     pub viewpoints: Option<Vec<Vec3>>,
     /// A LAS/LAZ input's own point records, one per point in order, so that a LAS/LAZ output
     /// writes every dimension back as it was; `None` for every other input.
-    pub las: Option<LasSource>,
+    pub las: Option<Box<LasSource>>,
 }
 
 /// The point records of a LAS or LAZ input as the file held them (decompressed), and what of

@@ -413,7 +413,7 @@ fn decode(bytes: &[u8]) -> Result<Scene, LasError> {
     // Geospatial coordinates are Z up (SPEC section 8): the ground effect's floor lies under
     // the lowest Z unless `--up` says otherwise.
     scene.up = Some(UpAxis::Z);
-    scene.las = Some(source(bytes, &header, records)?);
+    scene.las = Some(Box::new(source(bytes, &header, records)?));
     Ok(scene)
 }
 

@@ -132,7 +132,11 @@ fn rgb16(linear: [f32; 3]) -> [u8; 6] {
 }
 
 fn ao_bytes(a: f32) -> [u8; 4] {
-    let a = if a.is_finite() { a.clamp(0.0, 1.0) } else { 1.0 };
+    let a = if a.is_finite() {
+        a.clamp(0.0, 1.0)
+    } else {
+        1.0
+    };
     a.to_le_bytes()
 }
 
@@ -306,7 +310,12 @@ fn new_records(asset: &PointAsset<'_>, input: &InputData<'_>) -> Result<Parts, I
         y: t(asset.origin.y),
         z: t(asset.origin.z),
     };
-    Ok((format, transforms, builder_with(ao_descriptor().to_vec()), records))
+    Ok((
+        format,
+        transforms,
+        builder_with(ao_descriptor().to_vec()),
+        records,
+    ))
 }
 
 /// The power of ten that puts `half` (the largest coordinate about the offset) at about 2^30
@@ -355,7 +364,9 @@ fn descriptor_len(data_type: u8, options: u8) -> Option<usize> {
 /// they do; followed by undocumented ones for bytes they leave out; replaced by undocumented
 /// ones when they cannot be parsed or describe more bytes than there are.
 fn input_descriptors(vlr: &[u8], extra: usize) -> Vec<u8> {
-    let described = (vlr.len() % DESCRIPTOR == 0)
+    let described = vlr
+        .len()
+        .is_multiple_of(DESCRIPTOR)
         .then(|| {
             vlr.chunks_exact(DESCRIPTOR)
                 .map(|d| descriptor_len(d[2], d[3]))

@@ -42,7 +42,7 @@ pub struct Baked {
     /// A LAS/LAZ input's own records, carried from decode to encode so that a LAS/LAZ output
     /// keeps every dimension; `None` for other inputs and for meshes (whose sampled points
     /// have no records).
-    pub las: Option<LasSource>,
+    pub las: Option<Box<LasSource>>,
     pub report: Report,
 }
 
@@ -51,7 +51,7 @@ impl Baked {
     pub fn input(&self) -> InputData<'_> {
         InputData {
             colors: self.input_colors.as_deref(),
-            las: self.las.as_ref(),
+            las: self.las.as_deref(),
         }
     }
 
@@ -125,7 +125,7 @@ pub(super) struct Bake<'a> {
     /// Scanner positions (E57), which estimated normals are turned toward.
     viewpoints: Option<Vec<Vec3>>,
     /// A LAS/LAZ input's records, untouched until encode.
-    las: Option<LasSource>,
+    las: Option<Box<LasSource>>,
     normals: Vec<Vec3>,
     knn: Option<Knn>,
     index: Option<Index>,

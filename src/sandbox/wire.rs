@@ -379,7 +379,9 @@ fn decode_scene(r: &mut Reader<'_>) -> Result<Scene, WireError> {
     if triangles.iter().flatten().any(|&i| i as usize >= n) {
         return Err(WireError("a triangle index is out of range"));
     }
-    let las = (flags & 8 != 0).then(|| decode_las(r, n)).transpose()?;
+    let las = (flags & 8 != 0)
+        .then(|| decode_las(r, n).map(Box::new))
+        .transpose()?;
     if las.is_some() && t > 0 {
         return Err(WireError("a mesh with LAS records"));
     }
@@ -410,8 +412,7 @@ fn decode_las(r: &mut Reader<'_>, n: usize) -> Result<LasSource, WireError> {
     for v in scale.iter_mut().chain(&mut offset) {
         *v = r.f64()?;
     }
-    if scale.iter().any(|s| !s.is_finite() || *s == 0.0) || offset.iter().any(|o| !o.is_finite())
-    {
+    if scale.iter().any(|s| !s.is_finite() || *s == 0.0) || offset.iter().any(|o| !o.is_finite()) {
         return Err(WireError("a LAS scale or offset is not finite"));
     }
     let len = r.u32()?;
@@ -481,7 +482,7 @@ mod tests {
         let mut s = scene();
         s.triangles.clear();
         s.normals = None;
-        s.las = Some(LasSource {
+        s.las = Some(Box::new(LasSource {
             format: 1,
             record_len: 30,
             scale: [0.001, 0.001, 0.01],
@@ -506,7 +507,7 @@ mod tests {
                 },
             ],
             records: (0..90u8).collect(),
-        });
+        }));
         s
     }
 
@@ -551,9 +552,17 @@ mod tests {
             (extra_len, &u32::MAX.to_ne_bytes(), "EXTRA_BYTES length"),
             (vlr_count, &u32::MAX.to_ne_bytes(), "VLR count"),
             (first_vlr_data, &u64::MAX.to_ne_bytes(), "VLR data length"),
-            (first_vlr_data, &(1u64 << 40).to_ne_bytes(), "VLR data length"),
+            (
+                first_vlr_data,
+                &(1u64 << 40).to_ne_bytes(),
+                "VLR data length",
+            ),
             (las + 1, &u16::MAX.to_ne_bytes(), "record length"),
-            (las + 1, &20u16.to_ne_bytes(), "record length below the format's"),
+            (
+                las + 1,
+                &20u16.to_ne_bytes(),
+                "record length below the format's",
+            ),
         ];
         for (at, value, what) in lies {
             let mut b = bytes.clone();
