@@ -78,6 +78,9 @@ pub struct Scene {
     /// Per point, the position (relative to `origin`) of the scanner that saw it, when the
     /// input knows it (E57 poses): estimated normals are turned toward it.
     pub viewpoints: Option<Vec<Vec3>>,
+    /// Metres per unit of the input's coordinates, when it declares them (USD's
+    /// `metersPerUnit`): a USD output declares the same, since positions keep their units.
+    pub meters_per_unit: Option<f64>,
     /// A LAS/LAZ input's own point records, one per point in order, so that a LAS/LAZ output
     /// writes every dimension back as it was; `None` for every other input.
     pub las: Option<Box<LasSource>>,
@@ -257,6 +260,7 @@ impl Scene {
             triangles: tris,
             up: None,
             viewpoints: None,
+            meters_per_unit: None,
             las: None,
         })
     }

@@ -103,7 +103,14 @@ fn every_module_has_a_layer() {
 fn nothing_reads_from_beside_the_checkout() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut files = Vec::new();
-    for dir in ["src", "tests", "examples", "scripts", "fuzz/fuzz_targets", ".ci"] {
+    for dir in [
+        "src",
+        "tests",
+        "examples",
+        "scripts",
+        "fuzz/fuzz_targets",
+        ".ci",
+    ] {
         collect(&root.join(dir), &mut files);
     }
     let outside: Vec<String> = files
@@ -115,7 +122,10 @@ fn nothing_reads_from_beside_the_checkout() {
                 .then(|| f.display().to_string())
         })
         .collect();
-    assert!(outside.is_empty(), "read from beside the checkout: {outside:?}");
+    assert!(
+        outside.is_empty(),
+        "read from beside the checkout: {outside:?}"
+    );
 }
 
 /// Every file under `path` (text or not; unreadable ones are skipped by the caller).

@@ -496,6 +496,7 @@ mod tests {
         let input = InputData {
             colors: None,
             las: Some(&src),
+            meters_per_unit: None,
         };
         let e = write(&asset, &input, false).unwrap_err().to_string();
         assert!(e.contains("3 LAS records") && e.contains("2 baked"), "{e}");

@@ -384,14 +384,16 @@ pub struct PointAsset<'a> {
 }
 
 /// What of the input a writer may keep beside the baked asset: its colours before shading and,
-/// for a LAS/LAZ input, its point records. Only the LAS/LAZ writer reads it; the other formats
-/// are written from the [`PointAsset`] alone.
+/// for a LAS/LAZ input, its point records; for a USD input, its unit. The LAS/LAZ writer reads
+/// the records and colours, the USD writer the unit; the others write the [`PointAsset`] alone.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct InputData<'a> {
     /// The input's linear RGBA colours, one per point, when it had colours.
     pub colors: Option<&'a [Vec4]>,
     /// A LAS/LAZ input's records, one per point in order.
     pub las: Option<&'a LasSource>,
+    /// Metres per unit of the input's coordinates, when it declared them (USD).
+    pub meters_per_unit: Option<f64>,
 }
 
 /// Bits per colour channel in PLY output (`--color-depth`): 8 by default, which every
@@ -444,8 +446,8 @@ pub fn write_bytes_with(
         OutputFormat::Glb => gltf_out::write_glb(asset),
         OutputFormat::Gltf => gltf_out::write_gltf_embedded(asset),
         OutputFormat::Ply => ply_out::write_baked(asset),
-        OutputFormat::Usda => Ok(usd_out::write(asset, usd_out::Kind::Text)?),
-        OutputFormat::Usdz => Ok(usd_out::write(asset, usd_out::Kind::Package)?),
+        OutputFormat::Usda => Ok(usd_out::write(asset, usd_out::Kind::Text, input)?),
+        OutputFormat::Usdz => Ok(usd_out::write(asset, usd_out::Kind::Package, input)?),
         OutputFormat::Las => las_out::write(asset, input, false),
         OutputFormat::Laz => las_out::write(asset, input, true),
     }

@@ -832,6 +832,11 @@ fn scene_from_layer(data: &dyn AbstractData) -> Result<Scene, UsdReadError> {
             _ => None,
         })
     });
+    let meters_per_unit = field(data, &root, "metersPerUnit").and_then(|v| match v {
+        Value::Double(m) if m.is_finite() && m > 0.0 => Some(m),
+        Value::Float(m) if m.is_finite() && m > 0.0 => Some(f64::from(m)),
+        _ => None,
+    });
     let mut paths: Vec<sdf::Path> = data
         .spec_paths()
         .into_iter()
@@ -962,6 +967,7 @@ fn scene_from_layer(data: &dyn AbstractData) -> Result<Scene, UsdReadError> {
     let colors = g.any_colors.then_some(g.colors);
     let mut scene = Scene::from_world(g.world, normals, colors, g.triangles)?;
     scene.up = up;
+    scene.meters_per_unit = meters_per_unit;
     Ok(scene)
 }
 

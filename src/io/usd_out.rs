@@ -20,8 +20,9 @@
 //!   them) to the world.
 //!
 //! The layer declares `upAxis` (the up axis the bake used: `--up`, else the input's, else Y)
-//! and `metersPerUnit` = [`METERS_PER_UNIT`]: positions keep the input's units, and no reader
-//! hands a unit on (a [`crate::scene::Scene`] carries none), so they are taken as glTF's metre.
+//! and `metersPerUnit`: positions keep the input's units, so the input's own (a USD input's
+//! `metersPerUnit`, [`crate::scene::Scene::meters_per_unit`]), else glTF's metre
+//! ([`METERS_PER_UNIT`]).
 //! Without it usd-core's `usdGeomValidators:StageMetadataChecker` reports an error and tools
 //! fall back to USD's centimetre (Blender imports the points at 1/100 scale). `.usdz` packages the
 //! text layer as `aobake.usda`, stored (uncompressed) and 64-byte aligned as the USDZ spec
@@ -40,12 +41,12 @@ use openusd::gf;
 use openusd::sdf::{self, ChildrenKey, FieldKey, SpecType, Specifier, Value, Variability};
 
 use crate::index::spacing;
-use crate::io::PointAsset;
+use crate::io::{InputData, PointAsset};
 
 /// The prim's name.
 pub const PRIM: &str = "aobake";
 
-/// The layer's `metersPerUnit`: glTF's metre, since no input unit reaches the writers.
+/// The layer's `metersPerUnit` when the input declares none: glTF's metre.
 pub const METERS_PER_UNIT: f64 = 1.0;
 
 #[derive(Debug, thiserror::Error)]
@@ -67,9 +68,14 @@ fn write_err(e: impl std::fmt::Display) -> UsdWriteError {
     UsdWriteError::Write(e.to_string())
 }
 
-/// Encodes a baked point set as a USD layer or package.
-pub fn write(asset: &PointAsset<'_>, kind: Kind) -> Result<Vec<u8>, UsdWriteError> {
-    let data = layer(asset)?;
+/// Encodes a baked point set as a USD layer or package, in the input's unit when it declared
+/// one.
+pub fn write(
+    asset: &PointAsset<'_>,
+    kind: Kind,
+    input: &InputData<'_>,
+) -> Result<Vec<u8>, UsdWriteError> {
+    let data = layer(asset, input.meters_per_unit.unwrap_or(METERS_PER_UNIT))?;
     let mut text = Vec::new();
     openusd::usda::TextWriter::write(&data, &mut text).map_err(write_err)?;
     match kind {
@@ -137,7 +143,7 @@ fn vec3f(v: Vec3) -> gf::Vec3f {
     }
 }
 
-fn layer(asset: &PointAsset<'_>) -> Result<sdf::Data, UsdWriteError> {
+fn layer(asset: &PointAsset<'_>, meters_per_unit: f64) -> Result<sdf::Data, UsdWriteError> {
     let n = asset.positions.len();
     if n == 0 {
         return Err(UsdWriteError::Invalid("no points to write".into()));
@@ -168,7 +174,7 @@ fn layer(asset: &PointAsset<'_>) -> Result<sdf::Data, UsdWriteError> {
     );
     root.add(FieldKey::DefaultPrim.as_str(), Value::Token(PRIM.into()));
     root.add("upAxis", Value::Token(up_axis(asset).into()));
-    root.add("metersPerUnit", Value::Double(METERS_PER_UNIT));
+    root.add("metersPerUnit", Value::Double(meters_per_unit));
     root.add(
         FieldKey::Documentation.as_str(),
         Value::String(concat!("aobake ", env!("CARGO_PKG_VERSION")).into()),
@@ -345,7 +351,7 @@ mod tests {
             (Kind::Text, crate::io::usd_in::Kind::Text),
             (Kind::Package, crate::io::usd_in::Kind::Package),
         ] {
-            let bytes = write(&asset, kind).unwrap();
+            let bytes = write(&asset, kind, &InputData::default()).unwrap();
             if kind == Kind::Text {
                 let text = String::from_utf8_lossy(&bytes);
                 assert!(text.contains("metersPerUnit = 1"), "{text}");
@@ -363,6 +369,15 @@ mod tests {
                 Vec4::new(0.5, 0.25, 1.0, 1.0)
             );
             assert_eq!(s.up, Some(crate::scene::UpAxis::Z));
+            assert_eq!(s.meters_per_unit, Some(1.0));
+            // A unit the input declared is kept: positions keep the input's units.
+            let in_cm = InputData {
+                meters_per_unit: Some(0.01),
+                ..InputData::default()
+            };
+            let bytes = write(&asset, kind, &in_cm).unwrap();
+            let s = crate::io::usd_in::read(&bytes, read_kind).unwrap();
+            assert_eq!(s.meters_per_unit, Some(0.01));
         }
         let w = widths(&positions);
         assert!(

@@ -43,6 +43,8 @@ pub struct Baked {
     /// keeps every dimension; `None` for other inputs and for meshes (whose sampled points
     /// have no records).
     pub las: Option<Box<LasSource>>,
+    /// Metres per unit the input declared (USD), which a USD output declares too.
+    pub meters_per_unit: Option<f64>,
     pub report: Report,
 }
 
@@ -52,6 +54,7 @@ impl Baked {
         InputData {
             colors: self.input_colors.as_deref(),
             las: self.las.as_deref(),
+            meters_per_unit: self.meters_per_unit,
         }
     }
 
@@ -126,6 +129,8 @@ pub(super) struct Bake<'a> {
     viewpoints: Option<Vec<Vec3>>,
     /// A LAS/LAZ input's records, untouched until encode.
     las: Option<Box<LasSource>>,
+    /// The input's declared unit, untouched until encode.
+    meters_per_unit: Option<f64>,
     normals: Vec<Vec3>,
     knn: Option<Knn>,
     index: Option<Index>,
@@ -165,6 +170,7 @@ impl<'a> Bake<'a> {
             ao: Vec::new(),
             bent_normals: None,
             multibounce: None,
+            meters_per_unit: scene.meters_per_unit,
         };
         if scene.is_mesh() {
             bake.unsampled = Some(scene);
@@ -625,6 +631,7 @@ impl<'a> Bake<'a> {
             write: self.opts.write,
             input_colors: self.colors,
             las: self.las,
+            meters_per_unit: self.meters_per_unit,
             report,
         }
     }

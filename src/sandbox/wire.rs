@@ -11,7 +11,7 @@
 //! arrays cross as they lie in memory): the 8-byte magic, a tag byte, then
 //! - tag 0, a scene: origin (3 x f64), point count n (u64), triangle count t (u64), a flags byte
 //!   (bit 0 normals, bit 1 colours, bit 2 viewpoints, bit 3 LAS records), the up axis byte (0
-//!   none, 1 y, 2 z), then positions (n x 3 f32), normals (n x 3 f32), colours (n x 4 f32),
+//!   none, 1 y, 2 z), the metres per unit (f64, NaN when none), then positions (n x 3 f32), normals (n x 3 f32), colours (n x 4 f32),
 //!   viewpoints (n x 3 f32), each present only when its flag is set, triangles (t x 3 u32),
 //!   and when bit 3 is set a LAS/LAZ input's records ([`LasSource`]): the point format (u8),
 //!   the record length (u16), the global encoding and file source id (u16 each), scale and
@@ -189,6 +189,8 @@ pub fn encode_scene(scene: &Scene) -> Vec<u8> {
         Some(UpAxis::Y) => 1,
         Some(UpAxis::Z) => 2,
     });
+    // NaN: the input declares no unit.
+    out.extend_from_slice(&scene.meters_per_unit.unwrap_or(f64::NAN).to_ne_bytes());
     push_floats(&mut out, bytemuck::cast_slice(&scene.positions));
     if let Some(v) = &scene.normals {
         push_floats(&mut out, bytemuck::cast_slice(v));
@@ -365,6 +367,11 @@ fn decode_scene(r: &mut Reader<'_>) -> Result<Scene, WireError> {
         2 => Some(UpAxis::Z),
         _ => return Err(WireError("unknown up axis")),
     };
+    let meters_per_unit = match r.f64()? {
+        m if m.is_nan() => None,
+        m if m.is_finite() && m > 0.0 => Some(m),
+        _ => return Err(WireError("metres per unit neither positive nor absent")),
+    };
     if !origin.is_finite() || n == 0 || flags > 0b1111 {
         return Err(WireError("bad scene header"));
     }
@@ -393,6 +400,7 @@ fn decode_scene(r: &mut Reader<'_>) -> Result<Scene, WireError> {
         triangles,
         up,
         viewpoints,
+        meters_per_unit,
         las,
     })
 }
@@ -473,6 +481,7 @@ mod tests {
             triangles: vec![[0, 1, 2]],
             up: Some(UpAxis::Z),
             viewpoints: None,
+            meters_per_unit: Some(0.01),
             las: None,
         }
     }
@@ -515,6 +524,11 @@ mod tests {
     fn a_scene_and_a_refusal_round_trip() {
         let s = scene();
         assert_eq!(decode(&encode_scene(&s)), Ok(Answer::Scene(s)));
+        let unitless = Scene {
+            meters_per_unit: None,
+            ..scene()
+        };
+        assert_eq!(decode(&encode_scene(&unitless)), Ok(Answer::Scene(unitless)));
         let r = encode_refusal(RefusalClass::TooLarge, "too many points");
         assert_eq!(
             decode(&r),
@@ -541,9 +555,9 @@ mod tests {
     fn a_lying_child_cannot_make_the_parent_allocate_for_las_lengths() {
         let s = las_scene();
         let bytes = encode_scene(&s);
-        // The LAS block starts after the scene's header (8 + 1 + 24 + 16 + 2), the positions
-        // (3 x 12) and colours (3 x 16).
-        let las = 8 + 1 + 24 + 16 + 2 + 36 + 48;
+        // The LAS block starts after the scene's header (8 + 1 + 24 + 16 + 2 + 8), the
+        // positions (3 x 12) and colours (3 x 16).
+        let las = 8 + 1 + 24 + 16 + 2 + 8 + 36 + 48;
         assert_eq!(bytes[las], 1, "the point format");
         let extra_len = las + 1 + 2 + 2 + 2 + 48;
         let vlr_count = extra_len + 4 + 192;
