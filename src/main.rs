@@ -190,7 +190,7 @@ struct BakeArgs {
     /// .usda .usdc .usdz .las .laz .e57
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
-    /// Output asset of one input: .glb, .gltf (+ .bin), .ply, .usda or .usdz
+    /// Output asset of one input: .glb, .gltf (+ .bin), .ply, .usda, .usdz, .las or .laz
     #[arg(
         short,
         long,
@@ -201,7 +201,7 @@ struct BakeArgs {
     /// Folder for the outputs of many inputs (a folder input's subfolders are kept).
     #[arg(long)]
     out_dir: Option<PathBuf>,
-    /// Output format with --out-dir: glb, gltf, ply, usda or usdz [default: glb].
+    /// Output format with --out-dir: glb, gltf, ply, usda, usdz, las or laz [default: glb].
     #[arg(long, requires = "out_dir")]
     format: Option<String>,
     /// Models baked at once with --out-dir; each bake uses every core.
@@ -449,8 +449,14 @@ fn run_bake(args: BakeArgs) -> anyhow::Result<ExitCode> {
                 .unwrap_or_else(|| "glb".into())
                 .to_ascii_lowercase();
             if aobake::io::OutputFormat::from_name(&extension).is_none() {
-                let known = "glb, gltf, ply, usda or usdz";
-                return Err(UsageError(format!("--format {extension}: not {known}")).into());
+                let known: Vec<&str> = aobake::io::InputFormat::ALL
+                    .iter()
+                    .map(|f| f.name())
+                    .chain(["laz"])
+                    .filter(|n| aobake::io::OutputFormat::from_name(n).is_some())
+                    .collect();
+                let known = known.join(", ");
+                return Err(UsageError(format!("--format {extension}: not one of {known}")).into());
             }
             Target::Folder { dir, extension }
         }
