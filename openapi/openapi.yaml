@@ -278,6 +278,8 @@ paths:
           - ply
           - usda
           - usdz
+          - las
+          - laz
       - name: format
         in: query
         description: |-
@@ -391,6 +393,14 @@ paths:
                 type: string
                 format: binary
             model/vnd.usdz+zip:
+              schema:
+                type: string
+                format: binary
+            application/vnd.las:
+              schema:
+                type: string
+                format: binary
+            application/vnd.laszip:
               schema:
                 type: string
                 format: binary
@@ -617,6 +627,8 @@ paths:
           - ply
           - usda
           - usdz
+          - las
+          - laz
       - name: format
         in: query
         description: |-
@@ -917,6 +929,14 @@ paths:
                 type: string
                 format: binary
             model/vnd.usdz+zip:
+              schema:
+                type: string
+                format: binary
+            application/vnd.las:
+              schema:
+                type: string
+                format: binary
+            application/vnd.laszip:
               schema:
                 type: string
                 format: binary
