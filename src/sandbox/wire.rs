@@ -528,7 +528,10 @@ mod tests {
             meters_per_unit: None,
             ..scene()
         };
-        assert_eq!(decode(&encode_scene(&unitless)), Ok(Answer::Scene(unitless)));
+        assert_eq!(
+            decode(&encode_scene(&unitless)),
+            Ok(Answer::Scene(unitless))
+        );
         let r = encode_refusal(RefusalClass::TooLarge, "too many points");
         assert_eq!(
             decode(&r),
