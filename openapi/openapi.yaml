@@ -164,13 +164,17 @@ paths:
         schema:
           type: number
           format: float
+          default: 1.0
+          maximum: 1
+          minimum: 0
       - name: points
         in: query
         description: 'Points to sample from a mesh [default: 100000].'
         required: false
         schema:
           type: integer
-          minimum: 0
+          default: 100000
+          minimum: 1
       - name: seed
         in: query
         description: Seed of the mesh sampling and of the rays.
@@ -178,6 +182,7 @@ paths:
         schema:
           type: integer
           format: int64
+          default: 0
           minimum: 0
       - name: rays
         in: query
@@ -185,14 +190,18 @@ paths:
         required: false
         schema:
           type: integer
-          minimum: 0
+          default: 64
+          maximum: 65536
+          minimum: 1
       - name: sectors
         in: query
         description: 'Azimuth sectors for horizon [default: 8].'
         required: false
         schema:
           type: integer
-          minimum: 0
+          default: 8
+          maximum: 256
+          minimum: 1
       - name: normals
         in: query
         description: |-
@@ -207,7 +216,9 @@ paths:
         required: false
         schema:
           type: integer
-          minimum: 0
+          default: 12
+          maximum: 64
+          minimum: 3
       - name: effects
         in: query
         description: 'Effects, comma separated: ao (always on), bent_normals, ground, multibounce.'
@@ -251,7 +262,9 @@ paths:
         required: false
         schema:
           type: integer
-          minimum: 0
+          default: 1
+          maximum: 16
+          minimum: 1
       - name: color-depth
         in: query
         description: 'PLY output: bits per colour channel (8 reads everywhere; 16 bands less in dark tones).'
@@ -264,6 +277,7 @@ paths:
         required: false
         schema:
           type: boolean
+          default: false
       - name: output
         in: query
         description: |-
@@ -513,13 +527,17 @@ paths:
         schema:
           type: number
           format: float
+          default: 1.0
+          maximum: 1
+          minimum: 0
       - name: points
         in: query
         description: 'Points to sample from a mesh [default: 100000].'
         required: false
         schema:
           type: integer
-          minimum: 0
+          default: 100000
+          minimum: 1
       - name: seed
         in: query
         description: Seed of the mesh sampling and of the rays.
@@ -527,6 +545,7 @@ paths:
         schema:
           type: integer
           format: int64
+          default: 0
           minimum: 0
       - name: rays
         in: query
@@ -534,14 +553,18 @@ paths:
         required: false
         schema:
           type: integer
-          minimum: 0
+          default: 64
+          maximum: 65536
+          minimum: 1
       - name: sectors
         in: query
         description: 'Azimuth sectors for horizon [default: 8].'
         required: false
         schema:
           type: integer
-          minimum: 0
+          default: 8
+          maximum: 256
+          minimum: 1
       - name: normals
         in: query
         description: |-
@@ -556,7 +579,9 @@ paths:
         required: false
         schema:
           type: integer
-          minimum: 0
+          default: 12
+          maximum: 64
+          minimum: 3
       - name: effects
         in: query
         description: 'Effects, comma separated: ao (always on), bent_normals, ground, multibounce.'
@@ -600,7 +625,9 @@ paths:
         required: false
         schema:
           type: integer
-          minimum: 0
+          default: 1
+          maximum: 16
+          minimum: 1
       - name: color-depth
         in: query
         description: 'PLY output: bits per colour channel (8 reads everywhere; 16 bands less in dark tones).'
@@ -613,6 +640,7 @@ paths:
         required: false
         schema:
           type: boolean
+          default: false
       - name: output
         in: query
         description: |-

@@ -242,18 +242,23 @@ pub struct BakeParams {
     pub radius_scale: Option<f32>,
     /// AO intensity in [0, 1]: brightness = 1 - value * (1 - AO).
     #[arg(long, default_value_t = 1.0)]
+    #[param(default = 1.0, minimum = 0.0, maximum = 1.0)]
     pub value: f32,
     /// Points to sample from a mesh [default: 100000].
     #[arg(long)]
+    #[param(default = 100_000, minimum = 1)]
     pub points: Option<usize>,
     /// Seed of the mesh sampling and of the rays.
     #[arg(long, default_value_t = 0)]
+    #[param(default = 0)]
     pub seed: u64,
     /// Rays per point for raycast [default: 64].
     #[arg(long)]
+    #[param(default = 64, minimum = 1, maximum = 65_536)]
     pub rays: Option<usize>,
     /// Azimuth sectors for horizon [default: 8].
     #[arg(long)]
+    #[param(default = 8, minimum = 1, maximum = 256)]
     pub sectors: Option<usize>,
     /// Normals: keep the input's when it has them (auto), keep and fill missing ones (keep),
     /// or estimate (pca, paper).
@@ -262,6 +267,7 @@ pub struct BakeParams {
     /// Neighbours per point for PCA normals.
     #[arg(long, default_value_t = DEFAULT_PCA_K)]
     #[serde(alias = "normals_k")]
+    #[param(default = 12, minimum = 3, maximum = 64)]
     pub normals_k: usize,
     /// Effects, comma separated: ao (always on), bent_normals, ground, multibounce.
     #[arg(long, default_value = "ao")]
@@ -286,6 +292,7 @@ pub struct BakeParams {
     /// paper: average the k smallest angles.
     #[arg(long, default_value_t = 1)]
     #[serde(alias = "k_smallest")]
+    #[param(default = 1, minimum = 1, maximum = 16)]
     pub k_smallest: usize,
     /// PLY output: bits per colour channel (8 reads everywhere; 16 bands less in dark tones).
     #[arg(long, value_enum, default_value_t = ColorDepth::Eight)]
@@ -294,6 +301,7 @@ pub struct BakeParams {
     /// LAS/LAZ output: also write the baked shade into RGB (the AO is its own `ao` dimension).
     #[arg(long)]
     #[serde(alias = "rgb_shade")]
+    #[param(default = false)]
     pub rgb_shade: bool,
 }
 
@@ -610,6 +618,49 @@ mod tests {
         for e in Effect::ALL {
             assert_eq!(serde_json::to_value(e).unwrap(), e.name());
             assert!(e.name().parse::<Effects>().unwrap().has(e));
+        }
+    }
+
+    /// The defaults and ranges the OpenAPI document states are the ones the code applies.
+    #[test]
+    fn the_documented_defaults_and_ranges_are_the_codes() {
+        use utoipa::IntoParams;
+        let params = serde_json::to_value(BakeParams::into_params(|| None)).unwrap();
+        let schema = |name: &str| {
+            let p = params
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|p| p["name"] == name);
+            p.unwrap_or_else(|| panic!("no {name}"))["schema"].clone()
+        };
+        let defaults = BakeOptions::default();
+        assert_eq!(schema("rays")["default"], DEFAULT_RAYS);
+        assert_eq!(schema("sectors")["default"], DEFAULT_SECTORS);
+        assert_eq!(schema("points")["default"], DEFAULT_MESH_POINTS);
+        assert_eq!(schema("normals-k")["default"], defaults.normals_k);
+        assert_eq!(schema("k-smallest")["maximum"], MAX_K_SMALLEST);
+        assert_eq!(schema("value")["default"], f64::from(defaults.value));
+        for (name, good, bad) in [
+            ("rays", "65536", "65537"),
+            ("sectors", "256", "257"),
+            ("normals-k", "3", "2"),
+            ("k-smallest", "16", "17"),
+            ("value", "0", "-0.1"),
+        ] {
+            assert!(
+                BakeParams::from_pairs([(name, good)]).is_ok(),
+                "{name}={good}"
+            );
+            assert!(
+                BakeParams::from_pairs([(name, bad)]).is_err(),
+                "{name}={bad}"
+            );
+            let s = schema(name);
+            assert!(
+                s.get("minimum").is_some() || s.get("maximum").is_some(),
+                "{name}: {s}"
+            );
         }
     }
 
