@@ -44,8 +44,8 @@ pub enum BatchError {
 }
 
 fn known_extensions() -> String {
-    let mut names: Vec<&str> = InputFormat::ALL.iter().map(|f| f.name()).collect();
-    names.extend(["laz", "txt"]);
+    let mut names = InputFormat::names();
+    names.push("txt");
     names.join(", ")
 }
 

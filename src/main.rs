@@ -449,11 +449,9 @@ fn run_bake(args: BakeArgs) -> anyhow::Result<ExitCode> {
                 .unwrap_or_else(|| "glb".into())
                 .to_ascii_lowercase();
             if aobake::io::OutputFormat::from_name(&extension).is_none() {
-                let known: Vec<&str> = aobake::io::InputFormat::ALL
+                let known: Vec<&str> = aobake::io::OutputFormat::ALL
                     .iter()
                     .map(|f| f.name())
-                    .chain(["laz"])
-                    .filter(|n| aobake::io::OutputFormat::from_name(n).is_some())
                     .collect();
                 let known = known.join(", ");
                 return Err(UsageError(format!("--format {extension}: not one of {known}")).into());

@@ -218,6 +218,13 @@ impl InputFormat {
         }
     }
 
+    /// Every name a `format` may be given as: the formats' names, and `laz` for LAS.
+    pub fn names() -> Vec<&'static str> {
+        let mut names: Vec<&'static str> = InputFormat::ALL.iter().map(|f| f.name()).collect();
+        names.push("laz");
+        names
+    }
+
     /// The format of [`InputFormat::name`].
     pub fn from_name(name: &str) -> Option<InputFormat> {
         InputFormat::ALL.into_iter().find(|f| f.name() == name)
@@ -264,32 +271,39 @@ pub enum OutputFormat {
 }
 
 impl OutputFormat {
-    pub fn from_path(path: &Path) -> Result<OutputFormat, IoError> {
-        let ext = extension(path);
-        match ext.as_str() {
-            "glb" => Ok(OutputFormat::Glb),
-            "gltf" => Ok(OutputFormat::Gltf),
-            "ply" => Ok(OutputFormat::Ply),
-            "usda" => Ok(OutputFormat::Usda),
-            "usdz" => Ok(OutputFormat::Usdz),
-            "las" => Ok(OutputFormat::Las),
-            "laz" => Ok(OutputFormat::Laz),
-            _ => Err(IoError::UnknownOutputFormat(ext)),
+    /// Every output format.
+    pub const ALL: [OutputFormat; 7] = [
+        OutputFormat::Glb,
+        OutputFormat::Gltf,
+        OutputFormat::Ply,
+        OutputFormat::Usda,
+        OutputFormat::Usdz,
+        OutputFormat::Las,
+        OutputFormat::Laz,
+    ];
+
+    /// The format's name: its extension, and the HTTP API's `output` value.
+    pub fn name(self) -> &'static str {
+        match self {
+            OutputFormat::Glb => "glb",
+            OutputFormat::Gltf => "gltf",
+            OutputFormat::Ply => "ply",
+            OutputFormat::Usda => "usda",
+            OutputFormat::Usdz => "usdz",
+            OutputFormat::Las => "las",
+            OutputFormat::Laz => "laz",
         }
     }
 
-    /// The format's name as the HTTP API's `output` parameter takes it.
+    pub fn from_path(path: &Path) -> Result<OutputFormat, IoError> {
+        let ext = extension(path);
+        OutputFormat::from_name(&ext).ok_or(IoError::UnknownOutputFormat(ext))
+    }
+
+    /// The format of [`OutputFormat::name`] (case-insensitive).
     pub fn from_name(name: &str) -> Option<OutputFormat> {
-        Some(match name.to_ascii_lowercase().as_str() {
-            "glb" => OutputFormat::Glb,
-            "gltf" => OutputFormat::Gltf,
-            "ply" => OutputFormat::Ply,
-            "usda" => OutputFormat::Usda,
-            "usdz" => OutputFormat::Usdz,
-            "las" => OutputFormat::Las,
-            "laz" => OutputFormat::Laz,
-            _ => return None,
-        })
+        let name = name.to_ascii_lowercase();
+        OutputFormat::ALL.into_iter().find(|f| f.name() == name)
     }
 
     /// The media type of an encoded asset.

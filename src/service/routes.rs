@@ -46,13 +46,9 @@ pub struct SubmissionParams {
 const OUTPUT_PARAM: &str = "output";
 const HOOK_PARAM: &str = "test-hook";
 
-/// The names `output` takes: of the format names, those [`OutputFormat::from_name`] knows
-/// (so a format the writers learn is offered without a change here).
+/// The names `output` takes.
 pub fn output_names() -> Vec<&'static str> {
-    upload::format_names()
-        .into_iter()
-        .filter(|n| OutputFormat::from_name(n).is_some())
-        .collect()
+    OutputFormat::ALL.iter().map(|f| f.name()).collect()
 }
 
 fn string_enum(names: Vec<&'static str>) -> Object {

@@ -71,9 +71,7 @@ fn accepted_types() -> String {
 
 /// The names `format` takes: the input formats' names, and `laz` (read by the LAS reader).
 pub fn format_names() -> Vec<&'static str> {
-    let mut names: Vec<&'static str> = InputFormat::ALL.iter().map(|f| f.name()).collect();
-    names.push("laz");
-    names
+    InputFormat::names()
 }
 
 /// The format a `format` value names (case-insensitive).
