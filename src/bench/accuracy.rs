@@ -85,40 +85,23 @@ pub fn run_setting(
             let pyramid = Pyramid::build(points, s, radius)?;
             horizon::horizon_ao(&pyramid, normals, radius, sectors, false, &Silent)?.ao
         }
-        Setting::RaycastSplats { rays } => {
-            let scene = RayScene::own_splats(points, normals)?;
-            ao::raycast::raycast_ao(
-                &scene,
-                &RayJob {
-                    points,
-                    normals,
-                    radius,
-                    rays,
-                    seed,
-                },
-                false,
-                &Silent,
-            )?
-            .ao
-        }
-        Setting::RaycastMesh { rays } => {
-            let (v, t) = mesh.ok_or_else(|| {
-                BakeError::Internal("raycast against the mesh needs a mesh".into())
-            })?;
-            let scene = RayScene::triangles(v, t)?;
-            ao::raycast::raycast_ao(
-                &scene,
-                &RayJob {
-                    points,
-                    normals,
-                    radius,
-                    rays,
-                    seed,
-                },
-                false,
-                &Silent,
-            )?
-            .ao
+        Setting::RaycastSplats { rays } | Setting::RaycastMesh { rays } => {
+            let scene = match (setting, mesh) {
+                (Setting::RaycastMesh { .. }, Some((v, t))) => RayScene::triangles(v, t)?,
+                (Setting::RaycastMesh { .. }, None) => {
+                    let e = "raycast against the mesh needs a mesh";
+                    return Err(BakeError::Internal(e.into()));
+                }
+                _ => RayScene::own_splats(points, normals)?,
+            };
+            let job = RayJob {
+                points,
+                normals,
+                radius,
+                rays,
+                seed,
+            };
+            ao::raycast::raycast_ao(&scene, &job, false, &Silent)?.ao
         }
     };
     Ok((ao, start.elapsed().as_secs_f64()))
