@@ -378,13 +378,17 @@ impl BakeParams {
         Ok(opts)
     }
 
-    /// Every option's name, as a flag (without `--`) and as a query parameter.
-    pub fn names() -> Vec<String> {
-        use clap::Args;
-        BakeParams::augment_args(clap::Command::new("aobake"))
-            .get_arguments()
-            .filter_map(|a| a.get_long().map(str::to_string))
-            .collect()
+    /// Every option's name, as a flag (without `--`) and as a query parameter; read from clap
+    /// once (the service checks every request's names against it).
+    pub fn names() -> &'static [String] {
+        static NAMES: std::sync::OnceLock<Vec<String>> = std::sync::OnceLock::new();
+        NAMES.get_or_init(|| {
+            use clap::Args;
+            BakeParams::augment_args(clap::Command::new("aobake"))
+                .get_arguments()
+                .filter_map(|a| a.get_long().map(str::to_string))
+                .collect()
+        })
     }
 
     /// Options from name/value pairs, read as the HTTP API reads its query (the same

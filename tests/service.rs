@@ -370,7 +370,8 @@ fn the_live_routes_and_the_document_agree() {
         .collect();
     params.sort();
     let mut names: Vec<String> = aobake::options::BakeParams::names()
-        .into_iter()
+        .iter()
+        .cloned()
         .chain(["output".to_string(), "format".to_string()])
         .collect();
     names.sort();
