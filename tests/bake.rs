@@ -337,21 +337,24 @@ fn pca_normals_agree_with_the_mesh_on_real_models() {
     }
 }
 
-/// A device that loses itself on every job, as a GPU does when its driver resets.
-struct LostDevice;
+/// A device that fails every job with the error `fail` makes: a lost device, as a GPU's when
+/// its driver resets, or an error of the job itself.
+struct Failing(fn() -> BackendError);
 
-impl LostDevice {
-    fn lost() -> BackendError {
-        GpuError::Lost("lost for the test".into()).into()
-    }
+fn lost() -> BackendError {
+    GpuError::Lost("lost for the test".into()).into()
 }
 
-impl Backend for LostDevice {
+fn cancelled() -> BackendError {
+    AoError::Cancelled.into()
+}
+
+impl Backend for Failing {
     fn describe(&self) -> String {
-        "gpu (lost, test)".into()
+        "gpu (failing, test)".into()
     }
     fn adapter(&self) -> Option<String> {
-        Some("lost".into())
+        Some("failing".into())
     }
     fn pca_normals(
         &self,
@@ -359,20 +362,20 @@ impl Backend for LostDevice {
         _: usize,
         _: &dyn Observer,
     ) -> Result<Ran<PcaNormals>, BackendError> {
-        Err(LostDevice::lost())
+        Err((self.0)())
     }
     fn paper_ao(&self, _: &PaperJob<'_>, _: &dyn Observer) -> Result<Ran<PaperAo>, BackendError> {
-        Err(LostDevice::lost())
+        Err((self.0)())
     }
     fn horizon_ao(
         &self,
         _: &HorizonJob<'_>,
         _: &dyn Observer,
     ) -> Result<Ran<HorizonAo>, BackendError> {
-        Err(LostDevice::lost())
+        Err((self.0)())
     }
     fn raycast_ao(&self, _: &RaycastJob<'_>, _: &dyn Observer) -> Result<Ran<RayAo>, BackendError> {
-        Err(LostDevice::lost())
+        Err((self.0)())
     }
 }
 
@@ -380,7 +383,7 @@ impl Backend for LostDevice {
 /// gives the CPU's result, with the note in each of those stages and the CPU as the device.
 #[test]
 fn a_lost_device_falls_back_to_the_cpus_result_in_every_device_stage() {
-    let backends = Backends::new(Arc::new(LostDevice));
+    let backends = Backends::new(Arc::new(Failing(lost)));
     for method in Method::ALL {
         let opts = BakeOptions {
             method,
@@ -409,45 +412,7 @@ fn a_lost_device_falls_back_to_the_cpus_result_in_every_device_stage() {
 /// Errors of the job itself are not the device's: a cancel is not retried on the CPU.
 #[test]
 fn a_cancelled_job_is_not_retried_on_the_cpu() {
-    struct Cancelling;
-    impl Backend for Cancelling {
-        fn describe(&self) -> String {
-            "gpu (cancelling, test)".into()
-        }
-        fn adapter(&self) -> Option<String> {
-            Some("cancelling".into())
-        }
-        fn pca_normals(
-            &self,
-            _: &[glam::Vec3],
-            _: usize,
-            _: &dyn Observer,
-        ) -> Result<Ran<PcaNormals>, BackendError> {
-            Err(AoError::Cancelled.into())
-        }
-        fn paper_ao(
-            &self,
-            _: &PaperJob<'_>,
-            _: &dyn Observer,
-        ) -> Result<Ran<PaperAo>, BackendError> {
-            Err(AoError::Cancelled.into())
-        }
-        fn horizon_ao(
-            &self,
-            _: &HorizonJob<'_>,
-            _: &dyn Observer,
-        ) -> Result<Ran<HorizonAo>, BackendError> {
-            Err(AoError::Cancelled.into())
-        }
-        fn raycast_ao(
-            &self,
-            _: &RaycastJob<'_>,
-            _: &dyn Observer,
-        ) -> Result<Ran<RayAo>, BackendError> {
-            Err(AoError::Cancelled.into())
-        }
-    }
-    let backends = Backends::new(Arc::new(Cancelling));
+    let backends = Backends::new(Arc::new(Failing(cancelled)));
     let got = plan::bake_with(
         bunny_cloud(500),
         &BakeOptions::default(),
