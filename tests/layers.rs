@@ -28,13 +28,8 @@ const LAYERS: &[(&str, u32)] = &[
 ];
 
 fn sources(path: &Path, out: &mut Vec<PathBuf>) {
-    if path.is_dir() {
-        for entry in std::fs::read_dir(path).unwrap() {
-            sources(&entry.unwrap().path(), out);
-        }
-    } else if path.extension().is_some_and(|e| e == "rs") {
-        out.push(path.to_path_buf());
-    }
+    collect(path, out);
+    out.retain(|f| f.extension().is_some_and(|e| e == "rs"));
 }
 
 /// The modules a file names as `crate::<module>`.
@@ -98,7 +93,11 @@ fn every_module_has_a_layer() {
 }
 
 /// The repository stands alone (issue 19, row 1): no test, bench, example, script or CI step
-/// reads a model from beside the checkout, as `../shared/data/` once was.
+/// reads a file from beside the checkout, where a user who clones it has nothing. Every string
+/// literal starting with `../` is resolved where it would be (the file's folder for
+/// `include_bytes!` / `include_str!`, the checkout, the tests' working directory, otherwise)
+/// and must not name an existing file or folder outside the checkout. (Fixtures of hostile
+/// inputs that point outside a temporary folder name nothing that exists, and pass.)
 #[test]
 fn nothing_reads_from_beside_the_checkout() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -113,19 +112,77 @@ fn nothing_reads_from_beside_the_checkout() {
     ] {
         collect(&root.join(dir), &mut files);
     }
-    let outside: Vec<String> = files
-        .iter()
-        .filter(|f| f.file_name().is_some_and(|n| n != "layers.rs"))
-        .filter_map(|f| {
-            let text = std::fs::read_to_string(f).ok()?;
-            (text.contains("../shared") || text.contains("shared/data"))
-                .then(|| f.display().to_string())
-        })
-        .collect();
+    let mut outside = Vec::new();
+    for file in &files {
+        let Ok(text) = std::fs::read_to_string(file) else {
+            continue;
+        };
+        for (at, path) in climbing_literals(&text) {
+            let before = text[..at].trim_end();
+            let included = ["include_bytes!(", "include_str!(", "concat!("]
+                .iter()
+                .any(|m| before.ends_with(m));
+            let base = match file.parent() {
+                Some(folder) if included => folder,
+                _ => root,
+            };
+            if names_something_outside(root, base, path) {
+                outside.push(format!("{}: {path:?}", file.display()));
+            }
+        }
+    }
     assert!(
         outside.is_empty(),
-        "read from beside the checkout: {outside:?}"
+        "files read from beside the checkout: {outside:?}"
     );
+}
+
+/// Each string literal that starts with `../`, with the offset of its opening quote.
+fn climbing_literals(text: &str) -> Vec<(usize, &str)> {
+    let needle = format!("{}../", '"');
+    let mut out = Vec::new();
+    let mut rest = 0;
+    while let Some(open) = text[rest..].find(&needle).map(|i| rest + i) {
+        let start = open + 1;
+        let end = text[start..].find('"').map_or(text.len(), |i| start + i);
+        out.push((open, &text[start..end]));
+        rest = (end + 1).min(text.len());
+    }
+    out
+}
+
+/// Whether `path`, resolved from `base`, is an existing file or folder outside `root`.
+fn names_something_outside(root: &Path, base: &Path, path: &str) -> bool {
+    let (Ok(root), Ok(target)) = (root.canonicalize(), base.join(path).canonicalize()) else {
+        return false;
+    };
+    !target.starts_with(root)
+}
+
+#[test]
+fn a_path_to_a_sibling_of_the_checkout_is_found() {
+    let dir = tempfile::tempdir().unwrap();
+    let (repo, sibling) = (dir.path().join("repo"), dir.path().join("models"));
+    std::fs::create_dir_all(repo.join("tests")).unwrap();
+    std::fs::create_dir_all(&sibling).unwrap();
+    std::fs::write(sibling.join("bunny.ply"), b"ply").unwrap();
+    assert!(names_something_outside(&repo, &repo, "../models/bunny.ply"));
+    assert!(!names_something_outside(
+        &repo,
+        &repo,
+        "../nothing/bunny.ply"
+    ));
+    assert!(!names_something_outside(
+        &repo,
+        &repo.join("tests"),
+        "../tests"
+    ));
+    let text = r#"include_bytes!("../../a.ttf") and "../b""#;
+    let found: Vec<&str> = climbing_literals(text)
+        .into_iter()
+        .map(|(_, p)| p)
+        .collect();
+    assert_eq!(found, ["../../a.ttf", "../b"]);
 }
 
 /// Every file under `path` (text or not; unreadable ones are skipped by the caller).
