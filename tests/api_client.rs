@@ -17,31 +17,15 @@ use std::time::Instant;
 use aobake::sandbox::{Decoder, Isolation};
 use aobake::service::pool::GpuWorkers;
 use aobake::service::{Server, ServiceConfig};
+use common::python::{self, python};
 use serde_json::Value;
 
-fn python() -> String {
-    std::env::var("AOBAKE_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
-/// Whether the generator and what its clients import are there; `false` (after saying why)
-/// lets the test skip, unless AOBAKE_REQUIRE_PY=1.
+/// Whether the generator and what its clients import are there, else the test skips.
 fn have_generator() -> bool {
-    let ok = Command::new(python())
-        .args(["-c", "import openapi_python_client, httpx, attrs, dateutil"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        let reason = format!(
-            "{} cannot import openapi_python_client (pip install openapi-python-client)",
-            python()
-        );
-        assert!(
-            !std::env::var("AOBAKE_REQUIRE_PY").is_ok_and(|v| v == "1"),
-            "AOBAKE_REQUIRE_PY=1 but {reason}"
-        );
-        eprintln!("skipping: {reason}");
-    }
-    ok
+    python::have(
+        "openapi_python_client, httpx, attrs, dateutil",
+        "openapi-python-client",
+    )
 }
 
 fn document() -> Value {

@@ -21,6 +21,7 @@ use common::validator;
 use serde_json::Value;
 
 use common::cli::aobake;
+use common::python;
 
 fn bake(input: &Path, output: &Path, extra: &[&str]) -> Output {
     let mut args = vec![
@@ -67,50 +68,13 @@ fn assert_refused(out: &Output, output: &Path, what: &str) -> String {
 // ---------------------------------------------------------------------------------------------
 // Python fixtures
 
-fn py_required() -> bool {
-    std::env::var("AOBAKE_REQUIRE_PY").is_ok_and(|v| v == "1")
-}
-
-fn python() -> String {
-    std::env::var("AOBAKE_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
-/// Whether `python3` can import `modules`; `false` (after saying why) lets the test skip, unless
-/// AOBAKE_REQUIRE_PY=1.
+/// Whether Python has `modules`, else the test skips (see tests/common/python.rs).
 fn have_python(modules: &str) -> bool {
-    let ok = Command::new(python())
-        .args(["-c", &format!("import {modules}")])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        let reason = format!(
-            "{} cannot import {modules} (pip install usd-core laspy lazrs open3d plyfile)",
-            python()
-        );
-        assert!(!py_required(), "AOBAKE_REQUIRE_PY=1 but {reason}");
-        eprintln!("skipping: {reason}");
-    }
-    ok
+    python::have(modules, "usd-core laspy lazrs open3d plyfile")
 }
 
-/// Runs a fixture command; returns its JSON.
 fn fixture(args: &[&str]) -> Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/formats_fixtures.py");
-    let out = Command::new(python())
-        .arg(&script)
-        .args(args)
-        .output()
-        .expect("cannot run python3");
-    assert!(
-        out.status.success(),
-        "formats_fixtures.py {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    // The JSON is the last line: a library may print warnings on stdout before it (Open3D does).
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let last = stdout.lines().rfind(|l| !l.trim().is_empty()).unwrap_or("");
-    serde_json::from_str(last)
-        .unwrap_or_else(|e| panic!("formats_fixtures.py {args:?} printed no JSON ({e}): {stdout}"))
+    python::fixture("formats_fixtures.py", args)
 }
 
 fn p(path: &Path) -> &str {

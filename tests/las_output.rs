@@ -10,9 +10,9 @@
 mod common;
 
 use std::path::Path;
-use std::process::Command;
 
 use common::cli::aobake;
+use common::python;
 use serde_json::Value;
 
 fn bake(input: &Path, output: &Path, extra: &[&str]) {
@@ -37,42 +37,12 @@ fn bake(input: &Path, output: &Path, extra: &[&str]) {
     );
 }
 
-fn python() -> String {
-    std::env::var("AOBAKE_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
 fn have_laspy() -> bool {
-    let ok = Command::new(python())
-        .args(["-c", "import laspy, lazrs"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        let reason = format!(
-            "{} cannot import laspy, lazrs (pip install laspy lazrs)",
-            python()
-        );
-        assert!(
-            std::env::var("AOBAKE_REQUIRE_PY").as_deref() != Ok("1"),
-            "AOBAKE_REQUIRE_PY=1 but {reason}"
-        );
-        eprintln!("skipping: {reason}");
-    }
-    ok
+    python::have("laspy, lazrs", "laspy lazrs")
 }
 
 fn py(args: &[&str]) -> Value {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/support/las_fixtures.py");
-    let out = Command::new(python())
-        .arg(&script)
-        .args(args)
-        .output()
-        .expect("cannot run python3");
-    assert!(
-        out.status.success(),
-        "las_fixtures.py {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("the fixture prints JSON")
+    python::fixture("las_fixtures.py", args)
 }
 
 fn p(path: &Path) -> &str {
