@@ -4,5 +4,6 @@ pub mod gpu;
 pub mod hostile;
 pub mod python;
 pub mod scenes;
+pub mod servers;
 pub mod stats;
 pub mod validator;
