@@ -67,11 +67,8 @@ fn postgres_serves_the_databases_it_creates_and_stops_when_dropped() {
     );
 
     // Not a server that answers anything: a database nobody created is an error.
-    let out = psql(
-        &pg,
-        &pg.url().replace("/postgres", "/never_created"),
-        "select 1",
-    );
+    let uncreated = format!("postgres://aobake@127.0.0.1:{port}/never_created");
+    let out = psql(&pg, &uncreated, "select 1");
     assert!(
         !out.status.success(),
         "psql reached a database never created"
