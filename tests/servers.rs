@@ -130,6 +130,10 @@ fn s3_keeps_signed_objects_in_its_bucket_and_refuses_other_requests() {
     );
 
     assert_eq!(refusal(&v, "put_if_absent_existing").1, 412, "{v}");
+    assert_eq!(
+        v["get_after"], v["body"],
+        "the refused put changed the object"
+    );
     assert_eq!(v["put_if_absent_new"], "accepted", "{v}");
     for what in [
         "wrong_secret_put",
