@@ -30,7 +30,7 @@ x-aobake: &aobake
       condition: service_completed_successfully
   # Longer than --shutdown-grace (30 s by default), so running jobs can finish before the kill.
   stop_grace_period: 40s
-  # Every node serves /readyz (worker nodes on their default loopback listener). The image has
+  # Every node serves /readyz (worker nodes on loopback: /readyz and /metrics only). The image has
   # no curl: bash's /dev/tcp sends the request, and the status line must say 200.
   healthcheck:
     test:
@@ -63,6 +63,7 @@ x-worker: &worker
   <<: *aobake
   command:
     - worker
+    - --listen=127.0.0.1:8080
     - --queue=postgres://aobake:aobake@postgres/aobake
     - --store=s3://aobake/jobs
 
@@ -135,6 +136,7 @@ services:
     profiles: [gpu]
     command:
       - worker
+      - --listen=127.0.0.1:8080
       - --queue=postgres://aobake:aobake@postgres/aobake
       - --store=s3://aobake/jobs
       - --gpu-workers=all

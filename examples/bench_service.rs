@@ -44,6 +44,16 @@ struct Args {
     /// Overload: the server's --max-queued-bytes.
     #[arg(long, default_value_t = 8 << 20)]
     overload_queued_bytes: usize,
+    /// More arguments for every `aobake serve` (e.g. `--server-arg=--data-dir=/tmp/d`).
+    #[arg(long, allow_hyphen_values = true)]
+    server_arg: Vec<String>,
+    /// Worker processes (`aobake worker`) beside the server, for a server started with
+    /// `--workers 0` and a shared --queue and --store.
+    #[arg(long, default_value_t = 0)]
+    worker_processes: usize,
+    /// Arguments for every `aobake worker` (its --queue and --store, --workers, ...).
+    #[arg(long, allow_hyphen_values = true)]
+    worker_arg: Vec<String>,
 }
 
 /// At most this many requests per client and run, whatever the time.
@@ -56,8 +66,12 @@ struct Server {
 
 impl Server {
     fn start(bin: &PathBuf, extra: &[String]) -> Server {
+        Server::start_as(bin, "serve", extra)
+    }
+
+    fn start_as(bin: &PathBuf, role: &str, extra: &[String]) -> Server {
         let mut child = Command::new(bin)
-            .args(["serve", "--listen", "127.0.0.1:0"])
+            .args([role, "--listen", "127.0.0.1:0"])
             .args(extra)
             .env("RUST_LOG", "warn")
             .stdout(Stdio::piped())
@@ -270,6 +284,14 @@ fn summarize(samples: &[Sample]) -> (usize, usize, usize, f64, f64) {
     )
 }
 
+fn probe_ready(base: &str) -> u16 {
+    match agent().get(format!("{base}/readyz")).call() {
+        Ok(r) => r.status().as_u16(),
+        Err(ureq::Error::StatusCode(code)) => code,
+        Err(_) => 0,
+    }
+}
+
 fn cloud(points: usize) -> Vec<u8> {
     let bunny = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/bunny.ply");
     let scene = aobake::io::read_path(&bunny).expect("the bunny reads");
@@ -289,12 +311,21 @@ fn main() {
         args.seconds
     );
 
-    // The main run: default server settings (but --workers when given).
-    let workers: Vec<String> = args
+    // The main run: default server settings (but --workers and --server-arg when given).
+    let mut workers: Vec<String> = args
         .workers
         .map(|w| vec!["--workers".to_string(), w.to_string()])
         .unwrap_or_default();
+    workers.extend(args.server_arg.iter().cloned());
     let server = Server::start(&args.server, &workers);
+    let worker_nodes: Vec<Server> = (0..args.worker_processes)
+        .map(|_| Server::start_as(&args.server, "worker", &args.worker_arg))
+        .collect();
+    let until = Instant::now() + Duration::from_secs(60);
+    while probe_ready(&server.base) != 200 {
+        assert!(Instant::now() < until, "the service never got ready");
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let probe = agent();
     // Warm up (first-touch allocations) outside the measurement.
     for _ in 0..3 {
@@ -313,9 +344,12 @@ fn main() {
     );
     let cpu = CpuUse::now(&server).since(&cpu0, args.seconds, cores);
     let (ok, rejected, other, p50, p99) = summarize(&samples);
-    let label = args
+    let mut label = args
         .workers
         .map_or("default workers".to_string(), |w| format!("--workers {w}"));
+    if args.worker_processes > 0 {
+        label.push_str(&format!(", {} worker processes", args.worker_processes));
+    }
     println!(
         "| {} clients, {label} | {:.1} bakes/s | p50 {:.1} ms | p99 {:.1} ms | {} ok, {} 429, {} other errors | peak RSS {:.0} MiB | {cpu} |",
         args.clients,
@@ -328,6 +362,9 @@ fn main() {
         server.peak_rss_mib()
     );
     server.stop();
+    for w in worker_nodes {
+        w.stop();
+    }
 
     if args.no_overload {
         return;

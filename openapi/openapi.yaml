@@ -1034,6 +1034,11 @@ components:
       - workers
       - threads
       properties:
+        accepts:
+          type: array
+          items:
+            type: string
+          description: The `device` choices its workers take (`auto`, `cpu`, `gpu`).
         adapter:
           type:
           - string
@@ -1091,7 +1096,12 @@ components:
       - id
       - status
       - progress
+      - attempts
       properties:
+        attempts:
+          type: integer
+          format: int64
+          description: 'Times a worker claimed the job (more than 1: a worker was lost and the job ran again).'
         error:
           oneOf:
           - $ref: '#/components/schemas/Problem'
@@ -1103,7 +1113,9 @@ components:
         progress:
           type: number
           format: float
-          description: Fraction of the bake done, in [0, 1].
+          description: |-
+            Fraction of the bake done, in [0, 1] (back to 0 when the job runs again after its
+            worker was lost).
         report:
           type:
           - object
@@ -1118,6 +1130,23 @@ components:
       - paper
       - horizon
       - raycast
+    NodeView:
+      type: object
+      description: A node in `/readyz`.
+      required:
+      - id
+      - role
+      - devices
+      properties:
+        devices:
+          type: array
+          items:
+            $ref: '#/components/schemas/DeviceView'
+        id:
+          type: string
+        role:
+          type: string
+          description: '`api` (serves the API, perhaps with local workers) or `worker`.'
     NormalsMode:
       type: string
       description: Which normals a bake uses (`--normals`).
@@ -1177,18 +1206,33 @@ components:
       description: '`/readyz`''s answer.'
       required:
       - ready
+      - node
       - devices
+      - nodes
       - queue
+      - store
       properties:
         devices:
           type: array
           items:
             $ref: '#/components/schemas/DeviceView'
+          description: The fleet's devices, with their live workers.
+        node:
+          type: string
+          description: This node's id.
+        nodes:
+          type: array
+          items:
+            $ref: '#/components/schemas/NodeView'
+          description: The live nodes (this one first) and their devices.
         queue:
           $ref: '#/components/schemas/QueueView'
+          description: The job store's queue (every node sees the same).
         ready:
           type: boolean
-          description: Whether a worker is up and the service accepts jobs.
+          description: Whether this node accepts jobs, both stores answer and a worker of the fleet is up.
+        store:
+          $ref: '#/components/schemas/StoreView'
     Status:
       type: string
       description: Where a job is in its life.
@@ -1198,6 +1242,29 @@ components:
       - succeeded
       - failed
       - cancelled
+    StoreView:
+      type: object
+      description: The stores in `/readyz`.
+      required:
+      - queue
+      - blobs
+      properties:
+        blobs:
+          type: string
+          description: The blob store (a folder or `s3://bucket/prefix`).
+        blobs_error:
+          type:
+          - string
+          - 'null'
+          description: Why the blob store did not answer, when it did not.
+        queue:
+          type: string
+          description: The job store (`sqlite://...` or `postgres://...`, without a password).
+        queue_error:
+          type:
+          - string
+          - 'null'
+          description: Why the job store did not answer, when it did not.
     UpChoice:
       type: string
       description: 'The up axis as asked for (`--up`): one of the axes, or the input''s.'

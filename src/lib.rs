@@ -35,6 +35,7 @@ pub mod sandbox;
 pub mod scene;
 pub mod service;
 pub mod stage;
+pub mod store;
 
 pub use options::{BakeOptions, BakeParams};
 pub use plan::{bake, bake_bytes, bake_file, bake_with, BakeError, Baked, Decoding, Report};

@@ -13,6 +13,7 @@ use aobake::io::DecodeLimits;
 use aobake::options::{BakeParams, DeviceChoice};
 use aobake::plan::Decoding;
 use aobake::sandbox::{Decoder, Isolation};
+use aobake::service::Role;
 
 mod cli;
 use cli::bake::{BakeJob, Target};
@@ -41,6 +42,9 @@ enum Command {
     Bench(BenchCommand),
     /// Serve the HTTP API (jobs, health, metrics, OpenAPI at /openapi.json).
     Serve(ServeArgs),
+    /// A worker node: claims jobs from the job store (--queue, --store) and bakes them;
+    /// serves only /livez, /readyz and /metrics.
+    Worker(ServeArgs),
     /// Internal: decodes one model under limits for an isolated decoder (src/sandbox).
     #[command(name = aobake::sandbox::child::COMMAND, hide = true)]
     DecodeChild(aobake::sandbox::child::ChildArgs),
@@ -61,9 +65,12 @@ enum LogFormat {
 
 #[derive(Args)]
 struct ServeArgs {
-    /// Address to listen on. Without --auth-tokens keep it on loopback.
-    #[arg(long, default_value = "127.0.0.1:8080")]
-    listen: std::net::SocketAddr,
+    /// Address to listen on (serve: the API; worker: /readyz and /metrics) [default: serve
+    /// 127.0.0.1:8080, worker 127.0.0.1:9090]. Without --auth-tokens keep it on loopback.
+    #[arg(long)]
+    listen: Option<std::net::SocketAddr>,
+    #[command(flatten)]
+    store: StoreArgs,
     /// CPU workers [default: 1]; each GPU adapter gets its own worker beside them.
     #[arg(long)]
     workers: Option<usize>,
@@ -122,6 +129,51 @@ struct ServeArgs {
     /// Tests only: lets requests name the `test-hook` parameter (a worker panic, a held job).
     #[arg(long, hide = true)]
     test_hooks: bool,
+}
+
+/// Where jobs are kept (docs/service.md, "Durable jobs").
+#[derive(Args)]
+struct StoreArgs {
+    /// Folder of the embedded job store: the SQLite database and, without --store, the
+    /// blobs. A restart with the same folder loses no job.
+    #[arg(long, default_value = "aobake-data")]
+    data_dir: PathBuf,
+    /// The job store of a fleet, `postgres://user:password@host/db`, shared by every API and
+    /// worker node [default: sqlite in --data-dir].
+    #[arg(long)]
+    queue: Option<String>,
+    /// Where inputs and results go: a folder (shared by the fleet's nodes) or
+    /// `s3://bucket/prefix` (endpoint and credentials from AWS_* variables) [default:
+    /// --data-dir/blobs].
+    #[arg(long)]
+    store: Option<String>,
+    /// Claims of one job before it fails: a job whose worker dies every time is failed, not
+    /// retried for ever.
+    #[arg(long, default_value_t = 3)]
+    max_attempts: u32,
+    /// Seconds a worker holds a job without a heartbeat; then the job runs again elsewhere.
+    #[arg(long, default_value_t = 10)]
+    lease: u64,
+    /// This node's name in /readyz and the nodes table [default: host name, role and a
+    /// random suffix].
+    #[arg(long)]
+    node_id: Option<String>,
+    /// Answer a submission whose model bytes and options equal a finished job's with a copy
+    /// of that job's result (its report says `reused_from`) instead of baking again.
+    #[arg(long)]
+    reuse_results: bool,
+}
+
+impl StoreArgs {
+    fn config(&self) -> aobake::store::StoreConfig {
+        let embedded = aobake::store::StoreConfig::data_dir(&self.data_dir);
+        aobake::store::StoreConfig {
+            queue: self.queue.clone().unwrap_or(embedded.queue),
+            blobs: self.store.clone().unwrap_or(embedded.blobs),
+            max_attempts: self.max_attempts,
+            lease: std::time::Duration::from_secs(self.lease.max(1)),
+        }
+    }
 }
 
 /// Where each model is decoded (docs/service-limits.md).
@@ -264,6 +316,23 @@ enum BenchCommand {
         #[arg(long, default_value_t = 3)]
         runs: usize,
     },
+    /// What the durable job store costs: per job (every store call of a job's life, without
+    /// the bake) and claims per second with concurrent claimers (docs/benchmarks.md).
+    Store {
+        /// `sqlite://FILE?mode=rwc` or `postgres://...`.
+        #[arg(long)]
+        queue: String,
+        /// Blob folder or `s3://bucket/prefix`.
+        #[arg(long)]
+        blobs: String,
+        #[arg(long, default_value_t = 1000)]
+        jobs: usize,
+        #[arg(long, default_value_t = 32)]
+        claimers: usize,
+        /// Bytes of each input and result blob.
+        #[arg(long, default_value_t = 250_000)]
+        blob_bytes: usize,
+    },
     /// What accuracy costs in time: every estimator setting against closed forms and against
     /// raycast on the mesh; writes DIR/accuracy.md and DIR/accuracy.png.
     Accuracy {
@@ -323,12 +392,13 @@ fn main() -> ExitCode {
         }
     };
     let log_format = match &cli.command {
-        Command::Serve(args) => Some(args.log_format),
+        Command::Serve(args) | Command::Worker(args) => Some(args.log_format),
         _ => None,
     };
     init_logging(cli.verbose, log_format);
     let result = match cli.command {
-        Command::Serve(args) => run_serve(args).map(|()| ExitCode::SUCCESS),
+        Command::Serve(args) => run_serve(args, Role::Api).map(|()| ExitCode::SUCCESS),
+        Command::Worker(args) => run_serve(args, Role::Worker).map(|()| ExitCode::SUCCESS),
         Command::Bake(args) => run_bake(*args),
         Command::DecodeChild(args) => return aobake::sandbox::child::run(args),
         Command::Bench(command) => run_bench(command).map(|()| ExitCode::SUCCESS),
@@ -386,10 +456,28 @@ fn init_logging(verbose: u8, log_format: Option<LogFormat>) {
     }
 }
 
-fn run_serve(args: ServeArgs) -> anyhow::Result<()> {
+fn run_serve(args: ServeArgs, role: Role) -> anyhow::Result<()> {
     use std::time::Duration;
+    let default_listen = match role {
+        Role::Api => ([127, 0, 0, 1], 8080),
+        Role::Worker => ([127, 0, 0, 1], 9090),
+    };
+    if args.store.queue.is_none() && role == Role::Worker {
+        return Err(UsageError(
+            "aobake worker needs --queue: postgres://... for a fleet, or the sqlite://FILE \
+             of an `aobake serve --data-dir` on this host"
+                .into(),
+        )
+        .into());
+    }
     let config = aobake::service::ServiceConfig {
-        listen: args.listen,
+        listen: args
+            .listen
+            .unwrap_or_else(|| std::net::SocketAddr::from(default_listen)),
+        store: Some(args.store.config()),
+        role,
+        node_id: args.store.node_id.clone(),
+        reuse_results: args.store.reuse_results,
         workers: args.workers,
         gpu_workers: match args.gpu_workers {
             GpuWorkersArg::Hardware => aobake::service::pool::GpuWorkers::Hardware,
@@ -497,6 +585,22 @@ fn run_bench(command: BenchCommand) -> anyhow::Result<()> {
         notes: &mut stderr,
     };
     match command {
+        BenchCommand::Store {
+            queue,
+            blobs,
+            jobs,
+            claimers,
+            blob_bytes,
+        } => {
+            let params = bench::store::StoreParams {
+                queue,
+                blobs,
+                jobs,
+                claimers,
+                blob_bytes,
+            };
+            bench::store::run(&params, out)?;
+        }
         BenchCommand::PaperTable {
             model,
             sizes,

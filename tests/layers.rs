@@ -22,6 +22,7 @@ const LAYERS: &[(&str, u32)] = &[
     ("options", 6),
     ("backend", 7),
     ("plan", 8),
+    ("store", 8),
     ("batch", 9),
     ("bench", 9),
     ("service", 9),

@@ -987,6 +987,8 @@ fn the_binary_reloads_on_sighup_and_shuts_down_gracefully_on_sigterm() {
     let mut child = Command::new(env!("CARGO_BIN_EXE_aobake"))
         .args(["serve", "--listen", "127.0.0.1:0", "--test-hooks"])
         .args(["--shutdown-grace", "1", "--log-format", "json"])
+        .arg("--data-dir")
+        .arg(dir.path().join("data"))
         .arg("--auth-tokens")
         .arg(&tokens)
         .stdout(Stdio::piped())

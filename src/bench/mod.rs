@@ -9,11 +9,13 @@
 //! - [`normals`]: the grid build and PCA normals, CPU against GPU.
 //! - [`rays`]: raycast throughput against a mesh, one JSON line.
 //! - [`accuracy`]: every estimator setting against closed forms and raycast on the mesh.
+//! - [`store`]: the durable job store's cost per job and its claims per second.
 
 pub mod accuracy;
 pub mod normals;
 pub mod paper_table;
 pub mod rays;
+pub mod store;
 
 use std::path::Path;
 

@@ -1,57 +1,30 @@
-//! Jobs and the store that keeps them: each job's state machine (queued, running, then one of
-//! succeeded, failed or cancelled), its progress and cancel flag, and the finished jobs'
-//! results, which are dropped `ttl` after the job ended (or earlier, oldest first, when the
-//! stored results would exceed their byte budget).
+//! A job as this node sees it: what it bakes ([`JobSpec`], stored as JSON in its row), how the
+//! API shows it ([`JobView`], from its row), and a running attempt's live state on the worker
+//! that holds it ([`RunningJob`]: the cancel flag the heartbeat sets, the progress it
+//! publishes). The rows themselves are the job store's ([`crate::store`]).
 
-use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::sync::{Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
-use axum::body::Bytes;
-use serde::Serialize;
-use tokio::sync::watch;
+use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 use uuid::Uuid;
 
 use super::problem::{ApiError, Problem};
 use crate::gpu::{GpuAccess, GpuContext};
 use crate::io::{InputFormat, OutputFormat};
-use crate::options::BakeOptions;
-use crate::plan::{Report, StageName};
+use crate::options::{BakeOptions, BakeParams};
+use crate::plan::StageName;
 use crate::progress::{Observer, Overall};
+use crate::store::{Claim, JobRow};
+
+pub use crate::store::Status;
 
 /// Locks a mutex even if a panicking worker poisoned it: every critical section here leaves
 /// the data consistent before anything that can panic runs, so the data is still good.
 pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(PoisonError::into_inner)
-}
-
-/// Where a job is in its life.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum Status {
-    Queued,
-    Running,
-    Succeeded,
-    Failed,
-    Cancelled,
-}
-
-impl Status {
-    pub fn is_finished(self) -> bool {
-        matches!(self, Status::Succeeded | Status::Failed | Status::Cancelled)
-    }
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Status::Queued => "queued",
-            Status::Running => "running",
-            Status::Succeeded => "succeeded",
-            Status::Failed => "failed",
-            Status::Cancelled => "cancelled",
-        }
-    }
 }
 
 /// A hook only tests can switch on (`ServiceConfig::test_hooks`): without it the query
@@ -74,6 +47,29 @@ pub enum TestHook {
     LoseGpu,
 }
 
+impl TestHook {
+    pub const NAMES: [(&'static str, TestHook); 4] = [
+        ("panic", TestHook::Panic),
+        ("hold", TestHook::Hold),
+        ("pause", TestHook::Pause),
+        ("lose-gpu", TestHook::LoseGpu),
+    ];
+
+    pub fn from_name(name: &str) -> Option<TestHook> {
+        TestHook::NAMES
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, h)| *h)
+    }
+
+    pub fn name(self) -> Option<&'static str> {
+        TestHook::NAMES
+            .iter()
+            .find(|(_, h)| *h == self)
+            .map(|(n, _)| *n)
+    }
+}
+
 /// What a job bakes.
 #[derive(Debug, Clone)]
 pub struct JobSpec {
@@ -83,30 +79,46 @@ pub struct JobSpec {
     pub hook: TestHook,
 }
 
-#[derive(Debug)]
-struct State {
-    status: Status,
-    error: Option<ApiError>,
-    report: Option<Report>,
-    result: Option<Bytes>,
-    finished_at: Option<Instant>,
+/// A job's spec as its row keeps it: the bake options as the request's own name/value
+/// pairs, resolved again by the worker that claims it (one option model for every node).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StoredSpec {
+    pub input: String,
+    pub output: String,
+    pub options: Vec<(String, String)>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hook: Option<String>,
 }
 
-/// One bake job.
-#[derive(Debug)]
-pub struct Job {
-    pub id: Uuid,
-    pub spec: JobSpec,
-    /// Size of the input, counted against the queued-bytes limit until the job ends.
-    pub input_len: usize,
-    input: Mutex<Option<Bytes>>,
-    cancel: AtomicBool,
-    /// f32 bits of the progress in [0, 1]; positive floats order like their bits, so
-    /// `fetch_max` keeps it monotonic when rayon threads report out of order.
-    progress: AtomicU32,
-    state: Mutex<State>,
-    /// The status, for waiters (the synchronous bake) that need to know when it ends.
-    status_tx: watch::Sender<Status>,
+impl StoredSpec {
+    pub fn to_json(&self) -> String {
+        // Strings and pairs of strings always serialise.
+        serde_json::to_string(self).unwrap_or_default()
+    }
+
+    /// The spec a worker runs; a row this build cannot read is an internal error.
+    pub fn resolve(json: &str) -> Result<JobSpec, ApiError> {
+        let bad =
+            |why: String| ApiError::Internal(format!("a job spec that cannot be read: {why}"));
+        let stored: StoredSpec = serde_json::from_str(json).map_err(|e| bad(e.to_string()))?;
+        let input_format = InputFormat::from_name(&stored.input)
+            .ok_or_else(|| bad(format!("input format {:?}", stored.input)))?;
+        let output_format = OutputFormat::from_name(&stored.output)
+            .ok_or_else(|| bad(format!("output format {:?}", stored.output)))?;
+        let options =
+            BakeParams::from_pairs(stored.options.iter().map(|(k, v)| (k.as_str(), v.as_str())))
+                .map_err(|e| bad(e.to_string()))?;
+        let hook = match stored.hook.as_deref() {
+            None => TestHook::None,
+            Some(name) => TestHook::from_name(name).ok_or_else(|| bad(format!("hook {name:?}")))?,
+        };
+        Ok(JobSpec {
+            input_format,
+            output_format,
+            options,
+            hook,
+        })
+    }
 }
 
 /// The JSON of `GET /v1/jobs/{id}`.
@@ -115,60 +127,109 @@ pub struct JobView {
     #[schema(value_type = String, format = "uuid")]
     pub id: Uuid,
     pub status: Status,
-    /// Fraction of the bake done, in [0, 1].
+    /// Fraction of the bake done, in [0, 1] (back to 0 when the job runs again after its
+    /// worker was lost).
     pub progress: f32,
+    /// Times a worker claimed the job (more than 1: a worker was lost and the job ran again).
+    pub attempts: i64,
     /// Why the job failed (or was cancelled by the service), as a problem object.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<Problem>,
     /// The stage report (SPEC section 8) of a succeeded job.
     #[serde(skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<Object>)]
-    pub report: Option<Report>,
+    pub report: Option<serde_json::Value>,
 }
 
-/// A finished job's outcome, as the worker hands it over.
+impl JobView {
+    /// The view of a row; its problem and report are JSON the service wrote.
+    pub fn of(row: &JobRow) -> JobView {
+        JobView {
+            id: row.id,
+            status: row.status,
+            progress: row.progress.clamp(0.0, 1.0),
+            attempts: row.attempt,
+            error: row
+                .error
+                .as_deref()
+                .and_then(|e| serde_json::from_str(e).ok()),
+            report: row
+                .report
+                .as_deref()
+                .and_then(|r| serde_json::from_str(r).ok()),
+        }
+    }
+}
+
+/// A finished attempt's outcome, as the worker hands it over.
 pub enum Outcome {
     Succeeded {
         result: Vec<u8>,
-        report: Report,
+        report: crate::plan::Report,
     },
     Failed(ApiError),
     /// Stopped by its cancel flag; the reason when the service (not the client) cancelled it.
     Cancelled(Option<ApiError>),
 }
 
-impl Job {
-    pub fn new(spec: JobSpec, input: Bytes) -> Arc<Job> {
-        let (status_tx, _) = watch::channel(Status::Queued);
-        Arc::new(Job {
-            // UUID v4: 122 random bits, so one client cannot guess another's job (SPEC 7).
-            id: Uuid::new_v4(),
+/// An attempt a worker of this node holds.
+#[derive(Debug)]
+pub struct RunningJob {
+    pub id: Uuid,
+    /// The claim's fencing token.
+    pub attempt: i64,
+    pub spec: JobSpec,
+    /// A client asked to cancel (seen by the heartbeat), or the service stops the bake.
+    cancel: AtomicBool,
+    /// This attempt no longer holds the job (its lease expired and another took it): what it
+    /// makes is discarded.
+    lost: AtomicBool,
+    /// The service is shutting down: the job goes back to the queue rather than ending.
+    release: AtomicBool,
+    /// f32 bits of the progress in [0, 1]; positive floats order like their bits, so
+    /// `fetch_max` keeps it monotonic when rayon threads report out of order.
+    progress: AtomicU32,
+}
+
+impl RunningJob {
+    pub fn new(claim: &Claim, spec: JobSpec) -> RunningJob {
+        RunningJob {
+            id: claim.id,
+            attempt: claim.attempt,
             spec,
-            input_len: input.len(),
-            input: Mutex::new(Some(input)),
             cancel: AtomicBool::new(false),
+            lost: AtomicBool::new(false),
+            release: AtomicBool::new(false),
             progress: AtomicU32::new(0f32.to_bits()),
-            state: Mutex::new(State {
-                status: Status::Queued,
-                error: None,
-                report: None,
-                result: None,
-                finished_at: None,
-            }),
-            status_tx,
-        })
-    }
-
-    pub fn status(&self) -> Status {
-        lock(&self.state).status
-    }
-
-    pub fn subscribe(&self) -> watch::Receiver<Status> {
-        self.status_tx.subscribe()
+        }
     }
 
     pub fn cancel_requested(&self) -> bool {
         self.cancel.load(Ordering::Relaxed)
+    }
+
+    pub fn request_cancel(&self) {
+        self.cancel.store(true, Ordering::Relaxed);
+    }
+
+    /// The lease is gone: stop, and keep nothing.
+    pub fn mark_lost(&self) {
+        self.lost.store(true, Ordering::Relaxed);
+        self.request_cancel();
+    }
+
+    pub fn is_lost(&self) -> bool {
+        self.lost.load(Ordering::Relaxed)
+    }
+
+    /// Shutdown: stop the bake and give the job back to the queue.
+    pub fn release(&self) {
+        self.release.store(true, Ordering::Relaxed);
+        self.request_cancel();
+    }
+
+    pub fn is_released(&self) -> bool {
+        self.release.load(Ordering::Relaxed)
     }
 
     pub fn progress(&self) -> f32 {
@@ -179,118 +240,11 @@ impl Job {
         let f = fraction.clamp(0.0, 1.0);
         self.progress.fetch_max(f.to_bits(), Ordering::Relaxed);
     }
-
-    /// Queued to running, handing the worker the input (which the job no longer holds);
-    /// `None`, and nothing changes, when it was cancelled first.
-    pub fn start(&self) -> Option<Bytes> {
-        let mut st = lock(&self.state);
-        if st.status != Status::Queued {
-            return None;
-        }
-        st.status = Status::Running;
-        drop(st);
-        self.status_tx.send_replace(Status::Running);
-        Some(lock(&self.input).take().unwrap_or_default())
-    }
-
-    /// Asks the job to stop. A queued job is cancelled at once (true); a running one is
-    /// flagged and the bake stops at its next check (false). No effect on a finished job.
-    pub fn cancel(&self) -> bool {
-        self.cancel.store(true, Ordering::Relaxed);
-        let mut st = lock(&self.state);
-        if st.status == Status::Queued {
-            st.status = Status::Cancelled;
-            st.finished_at = Some(Instant::now());
-            drop(st);
-            lock(&self.input).take();
-            self.status_tx.send_replace(Status::Cancelled);
-            return true;
-        }
-        false
-    }
-
-    /// Records the outcome; returns the final status, or `None` when the job had already
-    /// finished (it is never overwritten).
-    pub fn finish(&self, outcome: Outcome) -> Option<Status> {
-        let mut st = lock(&self.state);
-        if st.status.is_finished() {
-            return None;
-        }
-        st.status = match outcome {
-            Outcome::Succeeded { result, report } => {
-                st.result = Some(Bytes::from(result));
-                st.report = Some(report);
-                self.set_progress(1.0);
-                Status::Succeeded
-            }
-            Outcome::Failed(e) => {
-                st.error = Some(e);
-                Status::Failed
-            }
-            Outcome::Cancelled(why) => {
-                st.error = why;
-                Status::Cancelled
-            }
-        };
-        st.finished_at = Some(Instant::now());
-        let status = st.status;
-        drop(st);
-        lock(&self.input).take();
-        self.status_tx.send_replace(status);
-        Some(status)
-    }
-
-    /// Cancels a job on behalf of the service (shutdown), with the reason in its `error`.
-    pub fn cancel_with(&self, why: ApiError) {
-        self.cancel.store(true, Ordering::Relaxed);
-        let mut st = lock(&self.state);
-        if st.status == Status::Queued {
-            st.status = Status::Cancelled;
-            st.error = Some(why);
-            st.finished_at = Some(Instant::now());
-            drop(st);
-            lock(&self.input).take();
-            self.status_tx.send_replace(Status::Cancelled);
-        }
-    }
-
-    pub fn view(&self) -> JobView {
-        let st = lock(&self.state);
-        JobView {
-            id: self.id,
-            status: st.status,
-            progress: self.progress(),
-            error: st.error.as_ref().map(ApiError::problem),
-            report: st.report.clone(),
-        }
-    }
-
-    /// The result and the output format, or the state that has none.
-    pub fn result(&self) -> Result<(Bytes, OutputFormat), ApiError> {
-        let st = lock(&self.state);
-        match (&st.result, st.status) {
-            (Some(bytes), _) => Ok((bytes.clone(), self.spec.output_format)),
-            (None, status) => Err(ApiError::NotDone(status.as_str())),
-        }
-    }
-
-    /// The error of a failed job.
-    pub fn error(&self) -> Option<ApiError> {
-        lock(&self.state).error.clone()
-    }
-
-    fn result_len(&self) -> usize {
-        lock(&self.state).result.as_ref().map_or(0, |r| r.len())
-    }
-
-    fn finished_at(&self) -> Option<Instant> {
-        lock(&self.state).finished_at
-    }
 }
 
 /// Observes a running bake for its job: progress across stages and the cancel flag.
 pub struct JobObserver<'a> {
-    job: &'a Job,
+    job: &'a RunningJob,
     overall: Overall,
     paused: AtomicBool,
     /// The GPU of the worker running the job (for [`TestHook::LoseGpu`]).
@@ -298,7 +252,7 @@ pub struct JobObserver<'a> {
 }
 
 impl<'a> JobObserver<'a> {
-    pub fn new(job: &'a Job, gpu: GpuAccess) -> JobObserver<'a> {
+    pub fn new(job: &'a RunningJob, gpu: GpuAccess) -> JobObserver<'a> {
         JobObserver {
             job,
             overall: Overall::default(),
@@ -342,115 +296,46 @@ impl Observer for JobObserver<'_> {
     }
 }
 
-/// The jobs clients can see, by id.
-#[derive(Debug)]
-pub struct JobStore {
-    jobs: Mutex<HashMap<Uuid, Arc<Job>>>,
-    ttl: Duration,
-    max_result_bytes: usize,
-}
-
-impl JobStore {
-    pub fn new(ttl: Duration, max_result_bytes: usize) -> JobStore {
-        JobStore {
-            jobs: Mutex::new(HashMap::new()),
-            ttl,
-            max_result_bytes,
-        }
-    }
-
-    pub fn insert(&self, job: Arc<Job>) {
-        lock(&self.jobs).insert(job.id, job);
-    }
-
-    pub fn get(&self, id: &Uuid) -> Option<Arc<Job>> {
-        lock(&self.jobs).get(id).cloned()
-    }
-
-    pub fn remove(&self, id: &Uuid) -> Option<Arc<Job>> {
-        lock(&self.jobs).remove(id)
-    }
-
-    pub fn len(&self) -> usize {
-        lock(&self.jobs).len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// Drops finished jobs older than the TTL, then the oldest finished ones while the stored
-    /// results exceed their budget. Returns how many were dropped.
-    pub fn expire(&self, now: Instant) -> usize {
-        let mut jobs = lock(&self.jobs);
-        let before = jobs.len();
-        jobs.retain(|_, j| {
-            j.finished_at()
-                .is_none_or(|t| now.saturating_duration_since(t) < self.ttl)
-        });
-        let mut finished: Vec<(Instant, Uuid, usize)> = jobs
-            .values()
-            .filter_map(|j| j.finished_at().map(|t| (t, j.id, j.result_len())))
-            .collect();
-        let mut total: usize = finished.iter().map(|f| f.2).sum();
-        if total > self.max_result_bytes {
-            finished.sort_by_key(|f| f.0);
-            for (_, id, len) in finished {
-                if total <= self.max_result_bytes {
-                    break;
-                }
-                jobs.remove(&id);
-                total -= len;
-            }
-        }
-        before - jobs.len()
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn job() -> Arc<Job> {
-        Job::new(
-            JobSpec {
-                input_format: InputFormat::Xyz,
-                output_format: OutputFormat::Glb,
-                options: BakeOptions::default(),
-                hook: TestHook::None,
-            },
-            Bytes::from_static(b"0 0 0\n"),
-        )
+    #[test]
+    fn a_stored_spec_resolves_to_the_options_it_was_made_from() {
+        let stored = StoredSpec {
+            input: "xyz".into(),
+            output: "ply".into(),
+            options: vec![
+                ("method".into(), "horizon".into()),
+                ("effects".into(), "ao,ground".into()),
+            ],
+            hook: Some("hold".into()),
+        };
+        let spec = StoredSpec::resolve(&stored.to_json()).unwrap();
+        assert_eq!(spec.input_format, InputFormat::Xyz);
+        assert_eq!(spec.output_format, OutputFormat::Ply);
+        assert_eq!(spec.hook, TestHook::Hold);
+        let want =
+            BakeParams::from_pairs([("method", "horizon"), ("effects", "ao,ground")]).unwrap();
+        assert_eq!(spec.options, want);
+        for bad in [
+            r#"{"input":"png","output":"glb","options":[]}"#,
+            "{",
+            r#"{"input":"xyz","output":"glb","options":[["radius","-1"]]}"#,
+        ] {
+            assert!(
+                matches!(StoredSpec::resolve(bad), Err(ApiError::Internal(_))),
+                "{bad}"
+            );
+        }
     }
 
     #[test]
-    fn a_cancelled_queued_job_never_starts_and_finished_jobs_stay_finished() {
-        let j = job();
-        assert!(j.cancel());
-        assert_eq!(j.status(), Status::Cancelled);
-        assert!(j.start().is_none());
-        assert_eq!(
-            j.finish(Outcome::Failed(ApiError::Internal("x".into()))),
-            None
-        );
-        assert_eq!(j.status(), Status::Cancelled);
-
-        let j = job();
-        assert!(j.start().is_some());
-        assert!(!j.cancel(), "a running job is only flagged");
-        assert!(j.cancel_requested());
-        assert_eq!(j.finish(Outcome::Cancelled(None)), Some(Status::Cancelled));
-    }
-
-    #[test]
-    fn expiry_drops_old_finished_jobs_and_keeps_unfinished_ones() {
-        let store = JobStore::new(Duration::from_secs(10), usize::MAX);
-        let (a, b) = (job(), job());
-        store.insert(a.clone());
-        store.insert(b.clone());
-        a.cancel();
-        assert_eq!(store.expire(Instant::now()), 0);
-        assert_eq!(store.expire(Instant::now() + Duration::from_secs(11)), 1);
-        assert!(store.get(&a.id).is_none() && store.get(&b.id).is_some());
+    fn hook_names_round_trip() {
+        for (name, hook) in TestHook::NAMES {
+            assert_eq!(TestHook::from_name(name), Some(hook));
+            assert_eq!(hook.name(), Some(name));
+        }
+        assert_eq!(TestHook::None.name(), None);
     }
 }

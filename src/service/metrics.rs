@@ -17,6 +17,15 @@ pub const WORKERS: &str = "aobake_workers";
 pub const GPU_FALLBACKS: &str = "aobake_gpu_fallbacks_total";
 pub const DECODE_FAILURES: &str = "aobake_decode_failures_total";
 pub const CONNECTIONS_TOTAL: &str = "aobake_connections_total";
+pub const RUNNING: &str = "aobake_jobs_running";
+pub const LEASE_EXPIRIES: &str = "aobake_lease_expiries_total";
+pub const RETRIES: &str = "aobake_job_retries_total";
+pub const STALE_RESULTS: &str = "aobake_stale_results_total";
+pub const ATTEMPTS: &str = "aobake_job_attempts";
+pub const REUSED: &str = "aobake_results_reused_total";
+
+/// Claims a committed job took (1: no worker was lost on it).
+const ATTEMPT_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 5.0, 10.0];
 
 /// Explicit buckets (seconds): from a 10k-point bake (a few ms) to a multi-million-point one.
 const DURATION_BUCKETS: &[f64] = &[
@@ -112,6 +121,7 @@ impl Metrics {
     pub fn new() -> Result<Metrics, MetricsError> {
         let recorder = PrometheusBuilder::new()
             .set_buckets_for_metric(Matcher::Full(JOB_DURATION.into()), DURATION_BUCKETS)?
+            .set_buckets_for_metric(Matcher::Full(ATTEMPTS.into()), ATTEMPT_BUCKETS)?
             .build_recorder();
         let handle = recorder.handle();
         recorder.describe_counter(
@@ -124,7 +134,41 @@ impl Metrics {
             Some(Unit::Seconds),
             "Bake duration on a worker, by method and device".into(),
         );
-        recorder.describe_gauge(QUEUE_DEPTH.into(), None, "Jobs waiting for a worker".into());
+        recorder.describe_gauge(
+            QUEUE_DEPTH.into(),
+            None,
+            "Jobs waiting for a worker, in the whole job store (every node sees the same)".into(),
+        );
+        recorder.describe_gauge(
+            RUNNING.into(),
+            None,
+            "Jobs a worker holds, in the whole job store".into(),
+        );
+        recorder.describe_counter(
+            LEASE_EXPIRIES.into(),
+            None,
+            "Leases this node's reaper found expired (a worker died or stalled)".into(),
+        );
+        recorder.describe_counter(
+            RETRIES.into(),
+            None,
+            "Jobs this node's reaper sent back to the queue for another attempt".into(),
+        );
+        recorder.describe_counter(
+            STALE_RESULTS.into(),
+            None,
+            "Outcomes of this node's workers discarded because a later attempt held the job".into(),
+        );
+        recorder.describe_histogram(
+            ATTEMPTS.into(),
+            None,
+            "Claims each job committed by this node's workers took".into(),
+        );
+        recorder.describe_counter(
+            REUSED.into(),
+            None,
+            "Submissions answered with an earlier job's result (same input and options)".into(),
+        );
         recorder.describe_counter(POINTS_TOTAL.into(), None, "Points baked".into());
         recorder.describe_gauge(WORKERS.into(), None, "Live workers by device".into());
         recorder.describe_counter(
@@ -164,7 +208,11 @@ impl Metrics {
                 .increment(0);
         }
         m.set_queue_depth(0);
+        m.set_running(0);
         m.counter(POINTS_TOTAL, vec![]).increment(0);
+        for name in [LEASE_EXPIRIES, RETRIES, STALE_RESULTS, REUSED] {
+            m.counter(name, vec![]).increment(0);
+        }
         Ok(m)
     }
 
@@ -208,6 +256,34 @@ impl Metrics {
         self.recorder
             .register_gauge(&Key::from_name(QUEUE_DEPTH), &METADATA)
             .set(depth as f64);
+    }
+
+    pub fn set_running(&self, n: usize) {
+        self.recorder
+            .register_gauge(&Key::from_name(RUNNING), &METADATA)
+            .set(n as f64);
+    }
+
+    pub fn lease_expiries(&self, n: u64) {
+        self.counter(LEASE_EXPIRIES, vec![]).increment(n);
+    }
+
+    pub fn retries(&self, n: u64) {
+        self.counter(RETRIES, vec![]).increment(n);
+    }
+
+    pub fn stale_results(&self, n: u64) {
+        self.counter(STALE_RESULTS, vec![]).increment(n);
+    }
+
+    pub fn reused(&self) {
+        self.counter(REUSED, vec![]).increment(1);
+    }
+
+    pub fn attempts(&self, attempt: i64) {
+        self.recorder
+            .register_histogram(&Key::from_name(ATTEMPTS), &METADATA)
+            .record(attempt as f64);
     }
 
     /// `n` more jobs of a GPU worker fell back to the CPU (0 registers the series).

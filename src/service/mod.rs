@@ -4,8 +4,9 @@
 //! - [`routes`]: the endpoints and their OpenAPI description,
 //! - [`upload`]: how a model arrives: its format, its body (raw or multipart) and the body's
 //!   limits,
-//! - [`jobs`]: jobs, their progress and cancellation, the store with its TTL,
-//! - [`pool`]: the bounded queue and the workers,
+//! - [`jobs`]: what a job bakes, how the API shows it, a running attempt's live state,
+//! - [`pool`]: this node's workers (claims, heartbeats, fenced commits) and its view of the
+//!   fleet's queue; the queue itself is the job store's ([`crate::store`]),
 //! - [`problem`]: every error as `application/problem+json`,
 //! - [`metrics`]: the Prometheus metrics,
 //! - [`auth`]: bearer tokens,
@@ -39,12 +40,12 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use self::auth::{Auth, AuthError};
-use self::jobs::JobStore;
 use self::metrics::{Metrics, MetricsError};
 use self::pool::{Pool, PoolConfig};
 use crate::io::DecodeLimits;
 use crate::plan::Decoding;
 use crate::sandbox::Decoder;
+use crate::store::{JobStore, StoreConfig, StoreError};
 
 /// Everything `aobake serve` can be told.
 #[derive(Debug, Clone)]
@@ -88,6 +89,16 @@ pub struct ServiceConfig {
     pub max_connections: usize,
     /// Bearer tokens, one per line; `None`: no authentication.
     pub auth_tokens: Option<PathBuf>,
+    /// Where jobs and blobs are kept; `None`: a fresh temporary folder, deleted at exit (for
+    /// tests and embedding; `aobake serve` always names one).
+    pub store: Option<StoreConfig>,
+    /// An API node (the `/v1` routes and, with workers, the bakes) or a worker node (only
+    /// the operations routes: `/livez`, `/readyz`, `/metrics`).
+    pub role: Role,
+    /// This node's id in the nodes table; `None`: the host name and a random suffix.
+    pub node_id: Option<String>,
+    /// Reuse a finished job's result for a submission with the same input bytes and options.
+    pub reuse_results: bool,
     /// Lets requests name test hooks (`test-hook=panic|hold|pause`). Off in production: the CLI
     /// flag that sets it is hidden, and without it the parameter is an unknown option.
     pub test_hooks: bool,
@@ -113,13 +124,38 @@ impl Default for ServiceConfig {
             min_body_rate: 16 << 10,
             max_connections: 512,
             auth_tokens: None,
+            store: None,
+            role: Role::Api,
+            node_id: None,
+            reuse_results: false,
             test_hooks: false,
+        }
+    }
+}
+
+/// What a node does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Role {
+    /// `aobake serve`: the API, with local workers unless `--workers 0`.
+    #[default]
+    Api,
+    /// `aobake worker`: claims jobs; serves only the operations routes.
+    Worker,
+}
+
+impl Role {
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Api => "api",
+            Role::Worker => "worker",
         }
     }
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
     #[error("cannot listen on {addr}: {source}")]
     Bind {
         addr: SocketAddr,
@@ -143,18 +179,28 @@ pub enum ServiceError {
 #[derive(Debug, Clone)]
 pub struct AppState {
     pub pool: Pool,
-    pub jobs: Arc<JobStore>,
     pub metrics: Arc<Metrics>,
     pub auth: Option<Arc<Auth>>,
     pub max_body: usize,
     pub max_points: usize,
     pub body: upload::BodyLimits,
     pub test_hooks: bool,
+    /// Answer a submission whose input and options match a finished job's with that job's
+    /// result (copied; the report says `reused_from`).
+    pub reuse_results: bool,
     pub openapi_json: Arc<String>,
+    /// The temporary data folder of a service started without a store (deleted with it).
+    pub scratch: Option<Arc<tempfile::TempDir>>,
 }
 
 /// The routes with their OpenAPI description; `auth` guards the `/v1` ones.
 fn api_router(auth: Option<Arc<Auth>>) -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .merge(v1_router(auth))
+        .merge(ops_router())
+}
+
+fn v1_router(auth: Option<Arc<Auth>>) -> OpenApiRouter<AppState> {
     let mut v1 = OpenApiRouter::new()
         .routes(routes!(routes::create_job))
         .routes(routes!(routes::get_job, routes::delete_job))
@@ -163,13 +209,16 @@ fn api_router(auth: Option<Arc<Auth>>) -> OpenApiRouter<AppState> {
     if let Some(auth) = auth {
         v1 = v1.route_layer(middleware::from_fn_with_state(auth, auth::require_bearer));
     }
-    let ops = OpenApiRouter::new()
+    v1
+}
+
+fn ops_router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
         .routes(routes!(routes::livez))
         .routes(routes!(routes::healthz))
         .routes(routes!(routes::readyz))
         .routes(routes!(routes::metrics))
-        .routes(routes!(routes::openapi_json));
-    OpenApiRouter::new().merge(v1).merge(ops)
+        .routes(routes!(routes::openapi_json))
 }
 
 /// The OpenAPI 3.1 document of the service (committed as openapi/openapi.yaml; a test keeps
@@ -247,7 +296,21 @@ struct Built {
     state: AppState,
 }
 
-fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
+/// This node's id: the host name and a random suffix, so that two nodes on one host differ.
+fn node_id(config: &ServiceConfig) -> String {
+    if let Some(id) = &config.node_id {
+        return id.clone();
+    }
+    let host = std::fs::read_to_string("/etc/hostname")
+        .ok()
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "node".into());
+    let suffix = uuid::Uuid::new_v4().simple().to_string();
+    format!("{host}-{}-{}", config.role.name(), &suffix[..8])
+}
+
+async fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
     if config.queue_capacity == 0 {
         return Err(ServiceError::Config(
             "queue-capacity must be at least 1".into(),
@@ -272,6 +335,17 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
         Some(path) => Some(Arc::new(Auth::load(path)?)),
         None => None,
     };
+    let (store_config, scratch) = match &config.store {
+        Some(c) => (c.clone(), None),
+        None => {
+            let dir = tempfile::Builder::new()
+                .prefix("aobake-data-")
+                .tempdir()
+                .map_err(|e| ServiceError::Config(format!("a temporary data folder: {e}")))?;
+            (StoreConfig::data_dir(dir.path()), Some(Arc::new(dir)))
+        }
+    };
+    let store = JobStore::open(&store_config).await?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let devices = pool::discover_devices(config.gpu_workers);
     let workers = pool::plan_workers(&devices, config.workers, cores);
@@ -281,6 +355,8 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
             workers,
             queue_capacity: config.queue_capacity,
             max_queued_bytes: config.max_queued_bytes,
+            node: node_id(config),
+            role: config.role.name(),
             decoding: Decoding {
                 decoder: config.decoder.clone(),
                 limits: DecodeLimits {
@@ -294,13 +370,14 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
             },
         },
         metrics.clone(),
+        store,
+        tokio::runtime::Handle::current(),
     );
     let openapi_json = openapi()
         .to_json()
         .map_err(|e| ServiceError::OpenApi(e.to_string()))?;
     let state = AppState {
         pool,
-        jobs: Arc::new(JobStore::new(config.result_ttl, config.max_result_bytes)),
         metrics,
         auth: auth.clone(),
         max_body: config.max_body,
@@ -310,9 +387,15 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
             min_rate: config.min_body_rate,
         },
         test_hooks: config.test_hooks,
+        reuse_results: config.reuse_results,
         openapi_json: Arc::new(openapi_json),
+        scratch,
     };
-    let (router, _) = api_router(auth).split_for_parts();
+    let routes = match config.role {
+        Role::Api => api_router(auth),
+        Role::Worker => ops_router(),
+    };
+    let (router, _) = routes.split_for_parts();
     let app = router
         .fallback(routes::no_route)
         .method_not_allowed_fallback(routes::method_not_allowed)
@@ -321,16 +404,58 @@ fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
     Ok(Built { app, state })
 }
 
-/// Drops expired jobs and keeps the metrics' histograms drained.
-async fn housekeeping(state: AppState, ttl: Duration) {
-    let tick = (ttl / 4).clamp(Duration::from_millis(100), Duration::from_secs(5));
+/// Each second: this node in the nodes table, the fleet read, expired leases re-queued
+/// ([`Pool::tend`]); and finished jobs past their TTL (or the result budget) deleted with their
+/// blobs, and the metrics' histograms drained.
+async fn housekeeping(state: AppState, ttl: Duration, max_result_bytes: usize) {
+    let tick = Duration::from_secs(1).min((ttl / 4).max(Duration::from_millis(100)));
     loop {
-        tokio::time::sleep(tick).await;
-        let dropped = state.jobs.expire(Instant::now());
-        if dropped > 0 {
-            tracing::debug!(dropped, "expired finished jobs");
+        if let Err(e) = state.pool.tend().await {
+            tracing::error!(error = %e, "the job store did not answer the node's upkeep");
+        }
+        match state
+            .pool
+            .store()
+            .expire(ttl, max_result_bytes as u64)
+            .await
+        {
+            Ok(0) => {}
+            Ok(n) => tracing::debug!(deleted = n, "expired finished jobs"),
+            Err(e) => tracing::error!(error = %e, "cannot expire finished jobs"),
         }
         state.metrics.upkeep();
+        tokio::time::sleep(tick).await;
+    }
+}
+
+/// On PostgreSQL: wakes this node's idle workers on `NOTIFY aobake_jobs` (a job was queued
+/// or re-queued anywhere), and flags a running job on `NOTIFY aobake_cancel`, instead of
+/// polling. Reconnects after a lost connection.
+async fn listen(state: AppState, url: String) {
+    loop {
+        let mut listener = match state.pool.store().listener(&url).await {
+            Ok(Some(l)) => l,
+            Ok(None) => return,
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot LISTEN on the job store; workers poll meanwhile");
+                tokio::time::sleep(Duration::from_secs(2)).await;
+                continue;
+            }
+        };
+        loop {
+            match listener.recv().await {
+                Ok(n) if n.channel() == "aobake_cancel" => {
+                    if let Ok(id) = uuid::Uuid::parse_str(n.payload()) {
+                        state.pool.cancel_local(id);
+                    }
+                }
+                Ok(_) => state.pool.wake(),
+                Err(e) => {
+                    tracing::warn!(error = %e, "the LISTEN connection failed; reconnecting");
+                    break;
+                }
+            }
+        }
     }
 }
 
@@ -351,8 +476,8 @@ impl Reloader {
 }
 
 /// Serves on `listener` until `shutdown` resolves, then shuts down gracefully: stops accepting
-/// connections and jobs (queued jobs are cancelled), lets running jobs finish within the grace
-/// period, cancels those still running, drops the connections still open after the grace
+/// connections and jobs (queued jobs stay queued in the store), lets running jobs finish within the grace
+/// period, gives those still running back to the queue, drops the connections still open after the grace
 /// (see [`conn`]), and returns once the workers have stopped.
 pub async fn serve(
     listener: TcpListener,
@@ -360,7 +485,7 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
     on_ready: impl FnOnce(SocketAddr, Reloader),
 ) -> Result<(), ServiceError> {
-    let Built { app, state } = build(&config)?;
+    let Built { app, state } = build(&config).await?;
     let addr = listener.local_addr().map_err(ServiceError::Serve)?;
     if state.auth.is_none() {
         if addr.ip().is_loopback() {
@@ -374,15 +499,28 @@ pub async fn serve(
             "models are decoded in this process: a hostile model can take the service down"
         );
     }
+    if let Err(e) = state.pool.tend().await {
+        tracing::error!(error = %e, "the job store does not answer");
+    }
     tracing::info!(
         %addr,
+        node = state.pool.node(),
+        role = config.role.name(),
+        queue = %state.pool.store().describe,
+        blobs = %state.pool.store().blobs.describe,
         workers = state.pool.live_workers(),
         devices = ?state.pool.devices().iter().map(|d| d.name.clone()).collect::<Vec<_>>(),
         isolated_decoding = config.decoder.is_isolated(),
         "listening"
     );
     on_ready(addr, Reloader(state.auth.clone()));
-    let housekeeping = tokio::spawn(housekeeping(state.clone(), config.result_ttl));
+    let housekeeping = tokio::spawn(housekeeping(
+        state.clone(),
+        config.result_ttl,
+        config.max_result_bytes,
+    ));
+    let queue_url = config.store.as_ref().map(|c| c.queue.clone());
+    let listening = queue_url.map(|url| tokio::spawn(listen(state.clone(), url)));
 
     // The shutdown sequence runs beside the connections' drain: a synchronous bake holds its
     // connection until its job ends, so the grace timer cannot wait for the connections.
@@ -398,8 +536,8 @@ pub async fn serve(
         let _ = drain_tx.send(true);
         let mut cancelled = false;
         if !pool::wait_idle(&pool, grace).await {
-            tracing::warn!("grace period over: cancelling the running jobs");
-            pool.cancel_running();
+            tracing::warn!("grace period over: the running jobs go back to the queue");
+            pool.release_running();
             cancelled = true;
             // Cancelled bakes stop at their next check; their handlers then answer 503.
             pool::wait_idle(&pool, Duration::from_secs(5)).await;
@@ -423,10 +561,18 @@ pub async fn serve(
     .await;
     let _ = sequence.await;
     housekeeping.abort();
+    if let Some(l) = listening {
+        l.abort();
+    }
     // Cancelled bakes stop at their next check; give them a bounded moment to do so.
     if !pool::wait_stopped(&state.pool, Duration::from_secs(10)).await {
         tracing::warn!("workers still busy after shutdown; exiting anyway");
     }
+    let store = state.pool.store();
+    if let Err(e) = store.unregister_node(state.pool.node()).await {
+        tracing::warn!(error = %e, "cannot remove this node from the nodes table");
+    }
+    store.close().await;
     tracing::info!("stopped");
     Ok(())
 }

@@ -1,32 +1,39 @@
-//! The bounded job queue and the workers that drain it.
+//! This node's workers and its view of the fleet's queue.
 //!
-//! Each worker is an OS thread bound to one [`Device`] and takes the oldest queued job that its
-//! device can run, so CPU and (later) GPU workers share one queue and a job asking for
-//! `device=cpu` never lands on a GPU. A CPU worker runs the CLI's plan inside its own rayon
-//! pool. A worker that panics fails its job with a 500 problem and is replaced by a fresh
-//! thread (with a fresh rayon pool): no job stays `running` and none is lost.
+//! The queue is the job store's ([`crate::store`]): each worker is an OS thread bound to one
+//! [`Device`] that claims the oldest queued job its device can run (so a job asking for
+//! `device=cpu` never lands on a GPU), holds it under a lease its heartbeat renews, and commits
+//! the outcome only while its attempt still holds the job. A CPU worker runs the CLI's plan
+//! inside its own rayon pool. A worker that panics fails its job with a 500 problem and is
+//! replaced by a fresh thread; a worker whose process dies leaves a lease that expires, and the
+//! job runs again elsewhere.
 //!
 //! Memory is bounded by the queue's capacity and by the bytes of the inputs of queued and
-//! running jobs (`max_queued_bytes`); each job's own size by the body and point limits.
+//! running jobs (`max_queued_bytes`, counted by the store, plus the bodies this node is
+//! receiving); each job's own size by the body and point limits.
 
-use std::collections::VecDeque;
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Mutex};
 use std::thread;
 use std::time::{Duration, Instant};
 
-use axum::body::Bytes;
-use serde::Serialize;
+use bytes::Bytes;
+use serde::{Deserialize, Serialize};
+use tokio::runtime::Handle;
+use tokio::sync::{broadcast, watch};
 use utoipa::ToSchema;
+use uuid::Uuid;
 
-use super::jobs::{lock, Job, JobObserver, Outcome};
+use super::jobs::{lock, JobObserver, Outcome, RunningJob, StoredSpec};
 use super::metrics::{JobOutcome, Metrics};
 use super::problem::ApiError;
 use crate::ao::AoError;
 use crate::gpu::{self, AdapterSummary, GpuAccess};
-use crate::options::BakeOptions;
-use crate::options::DeviceChoice;
+use crate::options::{BakeOptions, DeviceChoice};
 use crate::plan::{self, BakeError};
 use crate::sandbox::DecodeError;
+use crate::store::{
+    Blobs, Cancelled, Claim, Created, Finish, JobStore, Lease, NewJob, Reaped, StoreError,
+};
 
 /// What a worker computes on.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -138,13 +145,17 @@ pub struct PoolConfig {
     pub workers: Vec<WorkerSpec>,
     pub queue_capacity: usize,
     pub max_queued_bytes: usize,
+    /// This node's id in the nodes table (and in its workers' names).
+    pub node: String,
+    /// `api` or `worker`.
+    pub role: &'static str,
     /// How each job's model is decoded (isolated in a child, in production) and within which
     /// limits (the point limit among them).
     pub decoding: plan::Decoding,
 }
 
 /// A device in `/readyz`.
-#[derive(Debug, Clone, Serialize, ToSchema)]
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct DeviceView {
     /// `cpu`, or `gpu0`, `gpu1`, ... (the adapter's place in wgpu's enumeration): the `device`
     /// label of the metrics.
@@ -163,6 +174,9 @@ pub struct DeviceView {
     pub workers: usize,
     /// rayon threads per worker (CPU); 0 when the device has no worker.
     pub threads: usize,
+    /// The `device` choices its workers take (`auto`, `cpu`, `gpu`).
+    #[serde(default)]
+    pub accepts: Vec<String>,
 }
 
 /// A device without its workers counted yet.
@@ -178,10 +192,24 @@ fn view(device: &Device) -> DeviceView {
         device_type: gpu.map(|a| a.device_type.to_string()),
         workers: 0,
         threads: 0,
+        accepts: accepted_choices(device)
+            .into_iter()
+            .map(String::from)
+            .collect(),
     }
 }
 
-/// Input bytes counted against the byte budget for an upload not yet queued; released on drop.
+/// The `device` choices a worker on `device` claims.
+pub fn accepted_choices(device: &Device) -> Vec<&'static str> {
+    [DeviceChoice::Auto, DeviceChoice::Cpu, DeviceChoice::Gpu]
+        .into_iter()
+        .filter(|c| device.accepts(*c))
+        .map(DeviceChoice::name)
+        .collect()
+}
+
+/// Input bytes of an upload this node is receiving, counted against the byte budget until
+/// its job is queued (then the store counts them); released on drop.
 #[derive(Debug)]
 pub struct Reservation {
     inner: Arc<Inner>,
@@ -189,18 +217,20 @@ pub struct Reservation {
 }
 
 impl Reservation {
-    /// Counts `more` bytes (a body longer than declared, or one sent without a length);
-    /// 429 when the budget has no room.
+    /// Counts `more` bytes as they arrive; 429 when the budget has no room.
     pub fn grow(&mut self, more: usize) -> Result<(), ApiError> {
         let mut st = lock(&self.inner.state);
-        if st.bytes.saturating_add(more) > self.inner.config.max_queued_bytes {
+        let stored = st.stored_bytes;
+        if stored.saturating_add(st.uploading).saturating_add(more)
+            > self.inner.config.max_queued_bytes
+        {
             drop(st);
             self.inner.metrics.job_finished(JobOutcome::Rejected);
             return Err(ApiError::QueueFull {
                 retry_after_secs: 1,
             });
         }
-        st.bytes += more;
+        st.uploading += more;
         self.bytes += more;
         Ok(())
     }
@@ -210,58 +240,83 @@ impl Drop for Reservation {
     fn drop(&mut self) {
         if self.bytes > 0 {
             let mut st = lock(&self.inner.state);
-            st.bytes = st.bytes.saturating_sub(self.bytes);
+            st.uploading = st.uploading.saturating_sub(self.bytes);
         }
     }
 }
 
 #[derive(Debug)]
-struct QueueState {
-    queue: VecDeque<Arc<Job>>,
-    running: Vec<Arc<Job>>,
-    /// Input bytes of queued and running jobs.
-    bytes: usize,
+struct LocalState {
+    /// Attempts this node's workers hold.
+    running: Vec<Arc<RunningJob>>,
     /// Per worker slot: whether its thread is up.
     live: Vec<bool>,
     accepting: bool,
-    /// Workers exit instead of taking another job.
+    /// Workers exit instead of claiming another job.
     stopping: bool,
+    /// Bytes of bodies this node is receiving.
+    uploading: usize,
+    /// Input bytes of the store's queued and running jobs, as last read.
+    stored_bytes: usize,
     /// Moving average of bake seconds, for Retry-After.
     avg_seconds: f64,
+    /// The fleet's live devices, as the nodes table said at the last look.
+    fleet: Vec<NodeView>,
 }
 
 #[derive(Debug)]
 struct Inner {
-    state: Mutex<QueueState>,
-    wake: Condvar,
+    state: Mutex<LocalState>,
     config: PoolConfig,
     metrics: Arc<Metrics>,
+    store: JobStore,
+    runtime: Handle,
+    /// Bumped whenever a job may have become claimable (a submission here, a NOTIFY, a
+    /// requeue): idle workers wait on it, with a poll as the fallback.
+    wake: watch::Sender<u64>,
+    /// The ids of jobs this node's workers finished, for its synchronous waiters.
+    done: broadcast::Sender<Uuid>,
 }
 
-/// The queue and its workers.
+/// This node's workers, and its view of the fleet's queue.
 #[derive(Debug, Clone)]
 pub struct Pool {
     inner: Arc<Inner>,
 }
 
+/// How long an idle worker waits for a wake-up before it looks at the queue again.
+const IDLE_POLL: Duration = Duration::from_millis(1000);
+
+/// A node is live while it said so within this.
+pub const NODE_TIMEOUT: Duration = Duration::from_secs(5);
+
 impl Pool {
-    /// Starts the workers. A worker that cannot start is logged and stays down (`/readyz`
-    /// shows it, and a job no worker can run gets 503).
-    pub fn start(config: PoolConfig, metrics: Arc<Metrics>) -> Pool {
+    /// Starts the workers on their threads; `runtime` runs their store calls. A worker that
+    /// cannot start is logged and stays down (`/readyz` shows it).
+    pub fn start(
+        config: PoolConfig,
+        metrics: Arc<Metrics>,
+        store: JobStore,
+        runtime: Handle,
+    ) -> Pool {
         let slots = config.workers.len();
         let inner = Arc::new(Inner {
-            state: Mutex::new(QueueState {
-                queue: VecDeque::new(),
+            state: Mutex::new(LocalState {
                 running: Vec::new(),
-                bytes: 0,
                 live: vec![false; slots],
                 accepting: true,
                 stopping: false,
+                uploading: 0,
+                stored_bytes: 0,
                 avg_seconds: 0.05,
+                fleet: Vec::new(),
             }),
-            wake: Condvar::new(),
+            wake: watch::channel(0).0,
+            done: broadcast::channel(1024).0,
             config,
             metrics,
+            store,
+            runtime,
         });
         for d in &inner.config.devices {
             if matches!(d, Device::Gpu(_)) {
@@ -276,44 +331,72 @@ impl Pool {
         Pool { inner }
     }
 
-    /// Why a job asking for `choice` cannot be admitted now, if it cannot: 503 when the
-    /// service is stopping or no live worker can run it, 429 (with a retry delay) when the
+    pub fn store(&self) -> &JobStore {
+        &self.inner.store
+    }
+
+    pub fn node(&self) -> &str {
+        &self.inner.config.node
+    }
+
+    /// Why a job asking for `choice` cannot be admitted now, if it cannot: 503 when this node
+    /// is stopping or no live worker of the fleet can run it, 429 (with a retry delay) when the
     /// queue is full or `extra` more input bytes would pass the byte budget.
-    fn refusal(&self, st: &QueueState, choice: DeviceChoice, extra: usize) -> Option<ApiError> {
+    async fn refusal(&self, choice: DeviceChoice, extra: usize) -> Result<(), ApiError> {
+        let depth = self.inner.store.depth().await.map_err(store_error)?;
         let inner = &self.inner;
+        inner.metrics.set_queue_depth(depth.queued as usize);
+        inner.metrics.set_running(depth.running as usize);
+        let mut st = lock(&inner.state);
+        st.stored_bytes = depth.bytes as usize;
         if !st.accepting {
-            return Some(ApiError::ShuttingDown);
+            return Err(ApiError::ShuttingDown);
         }
-        let able = inner
+        let able = self.able_workers(&st, choice);
+        if able == 0 {
+            return Err(ApiError::NoWorker(format!(
+                "no worker is up that can run device={}",
+                choice.name()
+            )));
+        }
+        let bytes = st
+            .stored_bytes
+            .saturating_add(st.uploading)
+            .saturating_add(extra);
+        if depth.queued as usize >= inner.config.queue_capacity
+            || bytes > inner.config.max_queued_bytes
+        {
+            // The time the jobs ahead need on the workers that can take this one.
+            let ahead = (depth.queued + depth.running) as f64;
+            let secs = (st.avg_seconds * ahead / able as f64)
+                .ceil()
+                .clamp(1.0, 60.0);
+            return Err(ApiError::QueueFull {
+                retry_after_secs: secs as u64,
+            });
+        }
+        Ok(())
+    }
+
+    /// Live workers, here and on the other nodes, that can run `choice`.
+    fn able_workers(&self, st: &LocalState, choice: DeviceChoice) -> usize {
+        let here = self
+            .inner
             .config
             .workers
             .iter()
             .zip(&st.live)
             .filter(|(w, live)| **live && w.device.accepts(choice))
             .count();
-        if able == 0 {
-            return Some(ApiError::NoWorker(format!(
-                "no worker is up that can run device={}",
-                match choice {
-                    DeviceChoice::Auto => "auto",
-                    DeviceChoice::Cpu => "cpu",
-                    DeviceChoice::Gpu => "gpu",
-                }
-            )));
-        }
-        if st.queue.len() >= inner.config.queue_capacity
-            || st.bytes.saturating_add(extra) > inner.config.max_queued_bytes
-        {
-            // The time the jobs ahead need on the workers that can take this one.
-            let ahead = (st.queue.len() + st.running.len()) as f64;
-            let secs = (st.avg_seconds * ahead / able as f64)
-                .ceil()
-                .clamp(1.0, 60.0);
-            return Some(ApiError::QueueFull {
-                retry_after_secs: secs as u64,
-            });
-        }
-        None
+        let elsewhere: usize = st
+            .fleet
+            .iter()
+            .filter(|n| n.id != self.inner.config.node)
+            .flat_map(|n| &n.devices)
+            .filter(|d| d.accepts.iter().any(|a| a == choice.name()))
+            .map(|d| d.workers)
+            .sum();
+        here + elsewhere
     }
 
     fn refused<T>(&self, e: ApiError) -> Result<T, ApiError> {
@@ -321,59 +404,84 @@ impl Pool {
         Err(e)
     }
 
-    /// Admits an upload for a job asking for `choice` with `bytes` counted at once (the
-    /// routes pass 0 and [`Reservation::grow`] adds the body's bytes as they arrive, so that a
-    /// declared length alone holds nothing), or says why not. The bytes count against
-    /// `max_queued_bytes` from now until the job ends, so bodies being received are bounded
-    /// with the queued and running inputs.
-    pub fn reserve(&self, bytes: usize, choice: DeviceChoice) -> Result<Reservation, ApiError> {
-        let mut st = lock(&self.inner.state);
-        if let Some(e) = self.refusal(&st, choice, bytes) {
+    /// Admits an upload for a job asking for `choice`, or says why not. The routes pass 0
+    /// bytes and [`Reservation::grow`] adds the body's bytes as they arrive, so that a
+    /// declared length alone holds nothing.
+    pub async fn reserve(
+        &self,
+        bytes: usize,
+        choice: DeviceChoice,
+    ) -> Result<Reservation, ApiError> {
+        if let Err(e) = self.refusal(choice, bytes).await {
             return self.refused(e);
         }
-        st.bytes += bytes;
-        Ok(Reservation {
+        let mut reservation = Reservation {
             inner: self.inner.clone(),
-            bytes,
-        })
+            bytes: 0,
+        };
+        reservation.grow(bytes)?;
+        Ok(reservation)
     }
 
-    /// Queues a job whose input was received under `reservation`, or says why not (as
-    /// [`Pool::reserve`]; the bytes were checked then).
-    pub fn submit(&self, job: Arc<Job>, mut reservation: Reservation) -> Result<(), ApiError> {
-        let inner = &self.inner;
-        let mut st = lock(&inner.state);
-        if let Some(e) = self.refusal(&st, job.spec.options.device, 0) {
-            drop(st);
+    /// Queues a job whose input is in the blob store (received under `reservation`), or says
+    /// why not (as [`Pool::reserve`]).
+    pub async fn submit(
+        &self,
+        job: &NewJob,
+        choice: DeviceChoice,
+        reservation: Reservation,
+    ) -> Result<Created, ApiError> {
+        if let Err(e) = self.refusal(choice, 0).await {
             return self.refused(e);
         }
-        // The reservation becomes the job's: released when the job ends.
-        st.bytes = st.bytes - reservation.bytes.min(st.bytes) + job.input_len;
-        reservation.bytes = 0;
-        st.queue.push_back(job);
-        inner.metrics.set_queue_depth(st.queue.len());
-        drop(st);
-        // Workers differ by device: wake them all, the able ones take it.
-        inner.wake.notify_all();
-        Ok(())
+        let created = self.inner.store.create(job).await.map_err(store_error)?;
+        drop(reservation);
+        if matches!(created, Created::New(_)) {
+            self.wake();
+        }
+        Ok(created)
     }
 
-    /// Cancels a job: at once when queued (it leaves the queue), by its flag when running.
-    pub fn cancel(&self, job: &Arc<Job>) {
-        if job.cancel() {
-            self.inner.metrics.job_finished(JobOutcome::Cancelled);
-            let mut st = lock(&self.inner.state);
-            // A worker that took it meanwhile found it cancelled and released it instead.
-            if let Some(pos) = st.queue.iter().position(|j| Arc::ptr_eq(j, job)) {
-                st.queue.remove(pos);
-                st.bytes = st.bytes.saturating_sub(job.input_len);
-                self.inner.metrics.set_queue_depth(st.queue.len());
-            }
+    /// Tells idle workers here that a job may be waiting.
+    pub fn wake(&self) {
+        self.inner.wake.send_modify(|n| *n = n.wrapping_add(1));
+    }
+
+    /// The ids of the jobs this node's workers finish from now on.
+    pub fn finished(&self) -> broadcast::Receiver<Uuid> {
+        self.inner.done.subscribe()
+    }
+
+    /// Cancels a job: at once when queued, by its worker's next heartbeat when running (at
+    /// once when that worker is on this node).
+    pub async fn cancel(&self, id: Uuid) -> Result<Cancelled, ApiError> {
+        let cancelled = self
+            .inner
+            .store
+            .cancel(id, None)
+            .await
+            .map_err(store_error)?;
+        match cancelled {
+            Cancelled::Now => self.inner.metrics.job_finished(JobOutcome::Cancelled),
+            Cancelled::Requested => self.cancel_local(id),
+            _ => {}
+        }
+        Ok(cancelled)
+    }
+
+    /// Flags a job running on this node (a cancel request seen in the store).
+    pub fn cancel_local(&self, id: Uuid) {
+        for job in lock(&self.inner.state)
+            .running
+            .iter()
+            .filter(|j| j.id == id)
+        {
+            job.request_cancel();
         }
     }
 
-    /// The devices with their live workers, for `/readyz`.
-    pub fn devices(&self) -> Vec<DeviceView> {
+    /// The devices of this node's workers, for the nodes table.
+    pub fn local_devices(&self) -> Vec<DeviceView> {
         let st = lock(&self.inner.state);
         // Every device found, with or without workers, so /readyz shows what is missing.
         let mut out: Vec<DeviceView> = self.inner.config.devices.iter().map(view).collect();
@@ -392,54 +500,167 @@ impl Pool {
         out
     }
 
+    /// The live nodes of the fleet, this one first (as it is now; the others as the table
+    /// said at the last look).
+    pub fn nodes(&self) -> Vec<NodeView> {
+        let me = NodeView {
+            id: self.inner.config.node.clone(),
+            role: self.inner.config.role.to_string(),
+            devices: self.local_devices(),
+        };
+        let st = lock(&self.inner.state);
+        std::iter::once(me)
+            .chain(
+                st.fleet
+                    .iter()
+                    .filter(|n| n.id != self.inner.config.node)
+                    .cloned(),
+            )
+            .collect()
+    }
+
+    /// Says in the nodes table that this node is up, reads the others, and sends expired
+    /// leases back to the queue. Every node does this each second.
+    pub async fn tend(&self) -> Result<(), StoreError> {
+        let inner = &self.inner;
+        let devices = self.local_devices();
+        let workers: usize = devices.iter().map(|d| d.workers).sum();
+        let json = serde_json::to_string(&devices).unwrap_or_else(|_| "[]".into());
+        inner
+            .store
+            .register_node(&inner.config.node, inner.config.role, &json, workers)
+            .await?;
+        let rows = inner.store.live_nodes(NODE_TIMEOUT).await?;
+        let fleet: Vec<NodeView> = rows
+            .into_iter()
+            .map(|r| NodeView {
+                devices: serde_json::from_str(&r.devices).unwrap_or_default(),
+                id: r.id,
+                role: r.role,
+            })
+            .collect();
+        lock(&inner.state).fleet = fleet;
+        let max = inner.store.max_attempts;
+        let reaped = inner
+            .store
+            .reap(|attempts| {
+                problem_json(&ApiError::Internal(format!(
+                    "the job's worker was lost {attempts} times (its lease expired each time, \
+                     as when the process is killed); after {max} attempts the job fails"
+                )))
+            })
+            .await?;
+        if reaped != Reaped::default() {
+            tracing::warn!(
+                requeued = reaped.requeued,
+                failed = reaped.failed,
+                cancelled = reaped.cancelled,
+                "expired leases"
+            );
+            inner
+                .metrics
+                .lease_expiries(reaped.requeued + reaped.failed + reaped.cancelled);
+            inner.metrics.retries(reaped.requeued);
+            for _ in 0..reaped.failed {
+                inner.metrics.job_finished(JobOutcome::Failed);
+            }
+            for _ in 0..reaped.cancelled {
+                inner.metrics.job_finished(JobOutcome::Cancelled);
+            }
+            if reaped.requeued > 0 {
+                self.wake();
+            }
+        }
+        let depth = inner.store.depth().await?;
+        inner.metrics.set_queue_depth(depth.queued as usize);
+        inner.metrics.set_running(depth.running as usize);
+        Ok(())
+    }
+
+    /// The fleet's live devices, merged by name and adapter, for `/readyz`.
+    pub fn devices(&self) -> Vec<DeviceView> {
+        let mut out: Vec<DeviceView> = Vec::new();
+        for d in self.nodes().into_iter().flat_map(|n| n.devices) {
+            match out
+                .iter_mut()
+                .find(|o| o.name == d.name && o.adapter == d.adapter)
+            {
+                Some(o) => o.workers += d.workers,
+                None => out.push(d),
+            }
+        }
+        out
+    }
+
+    /// Live workers of this node.
     pub fn live_workers(&self) -> usize {
         lock(&self.inner.state).live.iter().filter(|l| **l).count()
+    }
+
+    /// Live workers of the fleet, this node's included.
+    pub fn fleet_workers(&self) -> usize {
+        self.nodes()
+            .iter()
+            .flat_map(|n| &n.devices)
+            .map(|d| d.workers)
+            .sum()
     }
 
     pub fn accepting(&self) -> bool {
         lock(&self.inner.state).accepting
     }
 
-    /// (queued, running) jobs.
-    pub fn depth(&self) -> (usize, usize) {
-        let st = lock(&self.inner.state);
-        (st.queue.len(), st.running.len())
+    /// Attempts this node's workers hold.
+    pub fn running_here(&self) -> usize {
+        lock(&self.inner.state).running.len()
     }
 
     pub fn capacity(&self) -> usize {
         self.inner.config.queue_capacity
     }
 
-    /// Shutdown, step 1: refuse new jobs and cancel the queued ones (they would not start
-    /// before the grace period ends); running jobs go on.
+    /// Shutdown, step 1: refuse new jobs and stop claiming; queued jobs stay in the store for
+    /// the next start (or another node); running jobs go on.
     pub fn stop_accepting(&self) {
         let mut st = lock(&self.inner.state);
         st.accepting = false;
-        let queued: Vec<Arc<Job>> = st.queue.drain(..).collect();
-        for job in &queued {
-            st.bytes = st.bytes.saturating_sub(job.input_len);
-            job.cancel_with(ApiError::ShuttingDown);
-            self.inner.metrics.job_finished(JobOutcome::Cancelled);
-        }
-        self.inner.metrics.set_queue_depth(0);
         st.stopping = true;
         drop(st);
         // Idle workers exit now; busy ones after their job.
-        self.inner.wake.notify_all();
+        self.wake();
     }
 
-    /// Shutdown, step 2 (the grace period is over): flag the running jobs; each bake stops at
-    /// its next check and the job ends `cancelled`.
-    pub fn cancel_running(&self) {
-        let st = lock(&self.inner.state);
-        for job in &st.running {
-            job.cancel_with(ApiError::ShuttingDown);
+    /// Shutdown, step 2 (the grace period is over): stop the running bakes and give their
+    /// jobs back to the queue, without spending one of their attempts.
+    pub fn release_running(&self) {
+        for job in &lock(&self.inner.state).running {
+            job.release();
         }
     }
 }
 
+/// A node in `/readyz`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct NodeView {
+    pub id: String,
+    /// `api` (serves the API, perhaps with local workers) or `worker`.
+    pub role: String,
+    pub devices: Vec<DeviceView>,
+}
+
+/// A store failure as the API's: the job store or the blob store did not answer.
+pub fn store_error(e: StoreError) -> ApiError {
+    tracing::error!(error = %e, "the job store failed");
+    ApiError::StoreUnavailable(e.to_string())
+}
+
+/// An API problem as the JSON a row keeps.
+pub fn problem_json(e: &ApiError) -> String {
+    serde_json::to_string(&e.problem()).unwrap_or_default()
+}
+
 impl Inner {
-    fn publish_workers(&self, st: &QueueState) {
+    fn publish_workers(&self, st: &LocalState) {
         let mut names: Vec<String> = self.config.devices.iter().map(Device::name).collect();
         for w in &self.config.workers {
             if !names.contains(&w.device.name()) {
@@ -458,51 +679,101 @@ impl Inner {
         }
     }
 
-    /// Blocks until a job this device can run is queued (and hands over its input), or
-    /// returns `None` when the pool stops.
-    fn next_job(&self, device: &Device) -> Option<(Arc<Job>, Bytes)> {
-        let mut st = lock(&self.state);
+    fn stopping(&self) -> bool {
+        lock(&self.state).stopping
+    }
+
+    /// Claims the next job this device can run, waiting while there is none; `None` when the
+    /// pool stops.
+    fn next_claim(&self, worker: &str, accepts: &[&'static str]) -> Option<Claim> {
+        let mut wake = self.wake.subscribe();
         loop {
-            if st.stopping {
+            if self.stopping() {
                 return None;
             }
-            if let Some(pos) = st
-                .queue
-                .iter()
-                .position(|j| device.accepts(j.spec.options.device))
-            {
-                let job = st.queue.remove(pos)?;
-                self.metrics.set_queue_depth(st.queue.len());
-                match job.start() {
-                    Some(input) => {
-                        st.running.push(job.clone());
-                        return Some((job, input));
-                    }
-                    // Cancelled between the check and here: it was the queue's to release.
-                    None => st.bytes = st.bytes.saturating_sub(job.input_len),
+            wake.borrow_and_update();
+            match self.runtime.block_on(self.store.claim(worker, accepts)) {
+                Ok(Some(claim)) => return Some(claim),
+                Ok(None) => {}
+                Err(e) => {
+                    tracing::error!(worker, error = %e, "cannot claim from the job store; retrying");
                 }
-                continue;
             }
-            st = self
-                .wake
-                .wait(st)
-                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            self.runtime.block_on(async {
+                let _ = tokio::time::timeout(IDLE_POLL, wake.changed()).await;
+            });
         }
     }
 
-    /// A job left the worker (done or failed by a panic): release its bytes and slot.
-    fn job_done(&self, job: &Arc<Job>, seconds: Option<f64>) {
-        let mut st = lock(&self.state);
-        st.running.retain(|j| !Arc::ptr_eq(j, job));
-        st.bytes = st.bytes.saturating_sub(job.input_len);
-        if let Some(s) = seconds {
-            st.avg_seconds = 0.8 * st.avg_seconds + 0.2 * s;
-        }
-    }
-
-    /// Runs one job on this worker's rayon pool: the CLI's plan, with the point limit.
-    fn run(&self, job: &Arc<Job>, input: Bytes, pool: &rayon::ThreadPool, device: &Device) {
+    /// Runs one claimed attempt to its end: the input from the blob store, the bake under a
+    /// heartbeat, the outcome committed only while the attempt holds the job.
+    fn run_claim(
+        &self,
+        claim: Claim,
+        pool: &rayon::ThreadPool,
+        device: &Device,
+        guard: &mut WorkerGuard,
+    ) {
+        let spec = match StoredSpec::resolve(&claim.spec) {
+            Ok(spec) => spec,
+            Err(e) => {
+                self.commit_failure(&claim, e);
+                return;
+            }
+        };
+        let input = match self
+            .runtime
+            .block_on(self.store.blobs.get(&claim.input_key))
+        {
+            Ok(bytes) => bytes,
+            Err(e) => {
+                tracing::error!(job = %claim.id, error = %e, "cannot read the job's input");
+                self.commit_failure(
+                    &claim,
+                    ApiError::Internal(format!(
+                        "the job's input cannot be read from the blob store: {e}"
+                    )),
+                );
+                return;
+            }
+        };
+        let job = Arc::new(RunningJob::new(&claim, spec));
+        lock(&self.state).running.push(job.clone());
+        guard.job = Some(job.clone());
+        let heartbeat = self
+            .runtime
+            .spawn(heartbeat(self.store.clone(), job.clone()));
         let start = Instant::now();
+        let outcome = self.bake(&job, input, pool, device);
+        let seconds = start.elapsed().as_secs_f64();
+        heartbeat.abort();
+        self.settle(&job, outcome, device, seconds);
+        guard.job = None;
+        self.job_done(&job, Some(seconds));
+    }
+
+    /// A claim that cannot even start (an unreadable spec or input) fails at once.
+    fn commit_failure(&self, claim: &Claim, e: ApiError) {
+        let finish = Finish::Failed {
+            error: problem_json(&e),
+        };
+        if let Ok(true) = self
+            .runtime
+            .block_on(self.store.finish(claim.id, claim.attempt, &finish))
+        {
+            self.metrics.job_finished(JobOutcome::Failed);
+            let _ = self.done.send(claim.id);
+        }
+    }
+
+    /// The bake itself, on this worker's rayon pool: the CLI's plan, with the point limit.
+    fn bake(
+        &self,
+        job: &RunningJob,
+        input: Bytes,
+        pool: &rayon::ThreadPool,
+        device: &Device,
+    ) -> Outcome {
         let observer = JobObserver::new(job, device.gpu_access());
         let spec = &job.spec;
         let options = BakeOptions {
@@ -522,32 +793,12 @@ impl Inner {
             )
         });
         drop(input);
-        let seconds = start.elapsed().as_secs_f64();
-        let outcome = match result {
-            Ok((bytes, report)) => {
-                // The device that ran the estimator: a GPU worker keeps a small `auto` job on
-                // the CPU, and a failed GPU run falls back to it.
-                let ran_on = if report.device.starts_with("gpu") {
-                    device.name()
-                } else {
-                    "cpu".to_string()
-                };
-                if let Some(reason) = report.gpu_fallback() {
-                    tracing::warn!(job = %job.id, device = %device.name(), reason, "the GPU failed; the job ran on the CPU");
-                    self.metrics.gpu_fallbacks(&device.name(), 1);
-                }
-                self.metrics
-                    .job_duration(spec.options.method.name(), &ran_on, seconds);
-                self.metrics.points(report.points);
-                Outcome::Succeeded {
-                    result: bytes,
-                    report,
-                }
-            }
-            Err(BakeError::Ao(AoError::Cancelled)) => {
-                let stopping = lock(&self.state).stopping;
-                Outcome::Cancelled(stopping.then_some(ApiError::ShuttingDown))
-            }
+        match result {
+            Ok((bytes, report)) => Outcome::Succeeded {
+                result: bytes,
+                report,
+            },
+            Err(BakeError::Ao(AoError::Cancelled)) => Outcome::Cancelled(None),
             Err(e) => {
                 if let Some(reason) = decode_failure(&e) {
                     self.metrics
@@ -561,19 +812,148 @@ impl Inner {
                 }
                 Outcome::Failed(ApiError::from(e))
             }
+        }
+    }
+
+    /// Commits an attempt's outcome, fenced by its attempt number; a lost or released
+    /// attempt commits nothing.
+    fn settle(&self, job: &RunningJob, outcome: Outcome, device: &Device, seconds: f64) {
+        if job.is_lost() {
+            tracing::warn!(job = %job.id, attempt = job.attempt, "the lease was lost during the bake: its result is discarded");
+            self.metrics.stale_results(1);
+            return;
+        }
+        if job.is_released() && matches!(outcome, Outcome::Cancelled(_)) {
+            match self
+                .runtime
+                .block_on(self.store.release(job.id, job.attempt))
+            {
+                Ok(_) => {
+                    tracing::info!(job = %job.id, "shutting down: the job goes back to the queue")
+                }
+                Err(e) => {
+                    tracing::error!(job = %job.id, error = %e, "cannot release the job; its lease will expire")
+                }
+            }
+            return;
+        }
+        let (finish, kind) = match self.finish_of(job, outcome, device, seconds) {
+            Some(f) => f,
+            // The result could not be stored: the lease expires and another attempt runs.
+            None => return,
         };
-        // The slot and bytes first: whoever the outcome wakes sees the pool without this job.
-        self.job_done(job, Some(seconds));
-        // Counted before the outcome is published, so a client that has its answer also
-        // finds it in /metrics. A running job's outcome is never refused (only a worker
-        // finishes a running job).
-        self.metrics.job_finished(match &outcome {
-            Outcome::Succeeded { .. } => JobOutcome::Succeeded,
-            Outcome::Cancelled(_) => JobOutcome::Cancelled,
-            Outcome::Failed(_) => JobOutcome::Failed,
-        });
-        if let Some(status) = job.finish(outcome) {
-            tracing::info!(job = %job.id, status = status.as_str(), seconds, device = %device.name(), "job finished");
+        match self
+            .runtime
+            .block_on(self.store.finish(job.id, job.attempt, &finish))
+        {
+            Ok(true) => {
+                self.metrics.job_finished(kind);
+                self.metrics.attempts(job.attempt);
+                if let Err(e) = self.runtime.block_on(self.store.drop_input(job.id)) {
+                    tracing::warn!(job = %job.id, error = %e, "cannot delete the job's input blob");
+                }
+                tracing::info!(job = %job.id, status = ?kind, seconds, attempt = job.attempt, device = %device.name(), "job finished");
+                let _ = self.done.send(job.id);
+            }
+            Ok(false) => {
+                tracing::warn!(job = %job.id, attempt = job.attempt, "a later attempt holds the job: this result is discarded");
+                self.metrics.stale_results(1);
+                if let Finish::Succeeded { result_key, .. } = &finish {
+                    let _ = self.runtime.block_on(self.store.blobs.delete(result_key));
+                }
+            }
+            Err(e) => {
+                tracing::error!(job = %job.id, error = %e, "cannot commit the outcome; the lease will expire and the job runs again");
+            }
+        }
+    }
+
+    /// What to commit for `outcome` (the result blob written first, under this attempt's key).
+    fn finish_of(
+        &self,
+        job: &RunningJob,
+        outcome: Outcome,
+        device: &Device,
+        seconds: f64,
+    ) -> Option<(Finish, JobOutcome)> {
+        Some(match outcome {
+            Outcome::Succeeded { result, report } => {
+                // The device that ran the estimator: a GPU worker keeps a small `auto` job on
+                // the CPU, and a failed GPU run falls back to it.
+                let ran_on = if report.device.starts_with("gpu") {
+                    device.name()
+                } else {
+                    "cpu".to_string()
+                };
+                if let Some(reason) = report.gpu_fallback() {
+                    tracing::warn!(job = %job.id, device = %device.name(), reason, "the GPU failed; the job ran on the CPU");
+                    self.metrics.gpu_fallbacks(&device.name(), 1);
+                }
+                self.metrics
+                    .job_duration(job.spec.options.method.name(), &ran_on, seconds);
+                self.metrics.points(report.points);
+                let key = Blobs::result_key(job.id, job.attempt);
+                let len = result.len() as u64;
+                if let Err(e) = self
+                    .runtime
+                    .block_on(self.store.blobs.put(&key, Bytes::from(result)))
+                {
+                    tracing::error!(job = %job.id, error = %e, "cannot store the result; the lease will expire and the job runs again");
+                    return None;
+                }
+                let report = serde_json::to_string(&report).unwrap_or_else(|_| "{}".into());
+                (
+                    Finish::Succeeded {
+                        result_key: key,
+                        result_len: len,
+                        report,
+                    },
+                    JobOutcome::Succeeded,
+                )
+            }
+            Outcome::Failed(e) => (
+                Finish::Failed {
+                    error: problem_json(&e),
+                },
+                JobOutcome::Failed,
+            ),
+            Outcome::Cancelled(why) => (
+                Finish::Cancelled {
+                    error: why.as_ref().map(problem_json),
+                },
+                JobOutcome::Cancelled,
+            ),
+        })
+    }
+
+    /// An attempt left the worker (done, or failed by a panic): free its slot.
+    fn job_done(&self, job: &Arc<RunningJob>, seconds: Option<f64>) {
+        let mut st = lock(&self.state);
+        st.running.retain(|j| !Arc::ptr_eq(j, job));
+        if let Some(s) = seconds {
+            st.avg_seconds = 0.8 * st.avg_seconds + 0.2 * s;
+        }
+    }
+}
+
+/// Renews a running attempt's lease and publishes its progress, often enough that a cancel
+/// from any API node reaches the bake within a second; marks the attempt lost when another
+/// holds the job.
+async fn heartbeat(store: JobStore, job: Arc<RunningJob>) {
+    let every = (store.lease / 3).min(Duration::from_millis(300));
+    loop {
+        tokio::time::sleep(every).await;
+        match store.heartbeat(job.id, job.attempt, job.progress()).await {
+            Ok(Lease::Held { cancel }) => {
+                if cancel {
+                    job.request_cancel();
+                }
+            }
+            Ok(Lease::Lost) => {
+                job.mark_lost();
+                return;
+            }
+            Err(e) => tracing::warn!(job = %job.id, error = %e, "heartbeat failed; retrying"),
         }
     }
 }
@@ -609,7 +989,7 @@ fn spawn_worker(inner: &Arc<Inner>, slot: usize) {
 struct WorkerGuard {
     inner: Arc<Inner>,
     slot: usize,
-    job: Option<Arc<Job>>,
+    job: Option<Arc<RunningJob>>,
 }
 
 impl Drop for WorkerGuard {
@@ -618,15 +998,24 @@ impl Drop for WorkerGuard {
             if let Some(job) = self.job.take() {
                 tracing::error!(job = %job.id, slot = self.slot, "a worker panicked during the job; the job fails and the worker is replaced");
                 self.inner.job_done(&job, None);
-                self.inner.metrics.job_finished(JobOutcome::Failed);
-                job.finish(Outcome::Failed(ApiError::Internal(
+                let e = ApiError::Internal(
                     "the worker running this job failed (an internal error); the job was not \
                      completed and the worker has been replaced"
                         .into(),
-                )));
+                );
+                let finish = Finish::Failed {
+                    error: problem_json(&e),
+                };
+                if let Ok(true) = self.inner.runtime.block_on(self.inner.store.finish(
+                    job.id,
+                    job.attempt,
+                    &finish,
+                )) {
+                    self.inner.metrics.job_finished(JobOutcome::Failed);
+                    let _ = self.inner.done.send(job.id);
+                }
             }
-            let stopping = lock(&self.inner.state).stopping;
-            if !stopping {
+            if !self.inner.stopping() {
                 spawn_worker(&self.inner, self.slot);
                 return;
             }
@@ -655,24 +1044,20 @@ fn worker_main(inner: Arc<Inner>, slot: usize) {
             return;
         }
     };
-    tracing::debug!(
-        slot,
-        device = %spec.device.name(),
-        threads = spec.threads,
-        "worker up"
-    );
-    while let Some((job, input)) = inner.next_job(&spec.device) {
-        guard.job = Some(job.clone());
-        inner.run(&job, input, &pool, &spec.device);
-        guard.job = None;
+    let accepts = accepted_choices(&spec.device);
+    let name = format!("{}/{slot}", inner.config.node);
+    tracing::debug!(slot, device = %spec.device.name(), threads = spec.threads, "worker up");
+    while let Some(claim) = inner.next_claim(&name, &accepts) {
+        inner.run_claim(claim, &pool, &spec.device, &mut guard);
     }
 }
 
-/// Waits (polling, from async code) until no job runs or `timeout` passes; true when idle.
+/// Waits (polling, from async code) until this node's workers hold no job or `timeout`
+/// passes; true when idle.
 pub async fn wait_idle(pool: &Pool, timeout: Duration) -> bool {
     let until = Instant::now() + timeout;
     loop {
-        if pool.depth().1 == 0 {
+        if pool.running_here() == 0 {
             return true;
         }
         if Instant::now() >= until {

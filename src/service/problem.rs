@@ -4,7 +4,7 @@
 
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::ao::AoError;
@@ -59,10 +59,20 @@ pub enum ApiError {
     /// A bug: a worker panicked or an invariant broke. The detail never carries user data.
     #[error("{0}")]
     Internal(String),
+    /// The job store or the blob store does not answer.
+    #[error("the job store is unavailable: {0}")]
+    StoreUnavailable(String),
+    /// An `Idempotency-Key` that names a job of another request.
+    #[error("{0}")]
+    IdempotencyKeyReused(String),
+    /// A problem a job recorded (a failed job's, replayed by a synchronous bake that another
+    /// node's worker ran).
+    #[error("{}", .0.detail)]
+    Recorded(Problem),
 }
 
 /// The RFC 9457 body.
-#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Problem {
     /// A URI naming the kind of problem (`urn:aobake:problem:...`; not meant to be fetched).
     #[serde(rename = "type")]
@@ -90,6 +100,11 @@ impl ApiError {
             ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
             ApiError::NoWorker(_) | ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            ApiError::StoreUnavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::IdempotencyKeyReused(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::Recorded(p) => {
+                StatusCode::from_u16(p.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR)
+            }
         }
     }
 
@@ -110,10 +125,16 @@ impl ApiError {
             ApiError::NoWorker(_) => "no-worker",
             ApiError::ShuttingDown => "shutting-down",
             ApiError::Internal(_) => "internal",
+            ApiError::StoreUnavailable(_) => "store-unavailable",
+            ApiError::IdempotencyKeyReused(_) => "idempotency-key-reused",
+            ApiError::Recorded(_) => "recorded",
         }
     }
 
     pub fn problem(&self) -> Problem {
+        if let ApiError::Recorded(p) = self {
+            return p.clone();
+        }
         let status = self.status();
         Problem {
             kind: format!("urn:aobake:problem:{}", self.slug()),

@@ -2,8 +2,6 @@
 //! (`#[utoipa::path]`); the router is built from the same annotations (utoipa-axum), so the
 //! served document cannot list a route the server lacks or miss one it has.
 
-use std::sync::Arc;
-
 use axum::body::{Body, Bytes};
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
@@ -21,13 +19,18 @@ use utoipa::openapi::{Content, ContentBuilder, OpenApi, Ref, RefOr, Required};
 use utoipa::{IntoParams, ToSchema};
 use uuid::Uuid;
 
-use super::jobs::{Job, JobSpec, JobView, Status, TestHook};
-use super::pool::{DeviceView, Reservation};
+use std::time::Duration;
+
+use sha2::{Digest, Sha256};
+
+use super::jobs::{JobView, Status, StoredSpec, TestHook};
+use super::pool::{store_error, DeviceView, NodeView, Reservation};
 use super::problem::{ApiError, Problem, PROBLEM_JSON};
-use super::upload::{self, SlowBody, Upload};
+use super::upload::{self, Sink, SlowBody, Upload};
 use super::AppState;
 use crate::io::{InputFormat, OutputFormat};
-use crate::options::{BakeOptions, BakeParams};
+use crate::options::{BakeOptions, BakeParams, DeviceChoice};
+use crate::store::{Blobs, Cancelled, Created, JobRow, NewJob, StoreError};
 
 /// The query parameters of a submission that are not bake options.
 #[allow(dead_code)]
@@ -45,6 +48,8 @@ pub struct SubmissionParams {
 
 const OUTPUT_PARAM: &str = "output";
 const HOOK_PARAM: &str = "test-hook";
+/// The header that makes `POST /v1/jobs` idempotent (SPEC section 10).
+pub const IDEMPOTENCY_KEY: &str = "idempotency-key";
 
 /// The names `output` takes.
 pub fn output_names() -> Vec<&'static str> {
@@ -81,28 +86,60 @@ pub struct QueueView {
     pub capacity: usize,
 }
 
+/// The stores in `/readyz`.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct StoreView {
+    /// The job store (`sqlite://...` or `postgres://...`, without a password).
+    pub queue: String,
+    /// The blob store (a folder or `s3://bucket/prefix`).
+    pub blobs: String,
+    /// Why the job store did not answer, when it did not.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub queue_error: Option<String>,
+    /// Why the blob store did not answer, when it did not.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub blobs_error: Option<String>,
+}
+
 /// `/readyz`'s answer.
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Ready {
-    /// Whether a worker is up and the service accepts jobs.
+    /// Whether this node accepts jobs, both stores answer and a worker of the fleet is up.
     pub ready: bool,
+    /// This node's id.
+    pub node: String,
+    /// The fleet's devices, with their live workers.
     pub devices: Vec<DeviceView>,
+    /// The live nodes (this one first) and their devices.
+    pub nodes: Vec<NodeView>,
+    /// The job store's queue (every node sees the same).
     pub queue: QueueView,
+    pub store: StoreView,
 }
 
 /// What a submission asks for, from its headers and query alone. The bake options are read
 /// by axum's `Query` into [`BakeParams`], the struct the CLI's flags are; a name that is
 /// neither one of them nor the service's own is refused, as the CLI refuses an unknown flag.
+struct Submission {
+    upload: Upload,
+    output_format: OutputFormat,
+    options: BakeOptions,
+    hook: TestHook,
+    /// The bake options as sent, sorted by name: what the job's row keeps.
+    option_pairs: Vec<(String, String)>,
+}
+
 fn parse_submission(
     state: &AppState,
     headers: &HeaderMap,
     uri: &Uri,
-) -> Result<(Upload, OutputFormat, BakeOptions, TestHook), ApiError> {
+) -> Result<Submission, ApiError> {
     let bad_query = |e: QueryRejection| ApiError::BadOption(e.body_text());
     let Query(pairs) = Query::<Vec<(String, String)>>::try_from_uri(uri).map_err(bad_query)?;
     let mut output_format = OutputFormat::Glb;
     let mut input_format = None;
     let mut hook = TestHook::None;
+    let mut option_pairs = Vec::new();
     let known = BakeParams::names();
     for (k, v) in &pairs {
         match k.as_str() {
@@ -124,15 +161,12 @@ fn parse_submission(
             }
             // Without `test_hooks` the name is unknown like any other.
             HOOK_PARAM if state.test_hooks => {
-                hook = match v.as_str() {
-                    "panic" => TestHook::Panic,
-                    "hold" => TestHook::Hold,
-                    "pause" => TestHook::Pause,
-                    "lose-gpu" => TestHook::LoseGpu,
-                    _ => return Err(ApiError::BadOption(format!("test-hook: {v:?}"))),
-                }
+                hook = TestHook::from_name(v)
+                    .ok_or_else(|| ApiError::BadOption(format!("test-hook: {v:?}")))?
             }
-            name if known.contains(&name.replace('_', "-")) => {}
+            name if known.contains(&name.replace('_', "-")) => {
+                option_pairs.push((k.clone(), v.clone()))
+            }
             name => {
                 return Err(ApiError::BadOption(format!(
                     "unknown option {name:?} (known: {})",
@@ -152,10 +186,26 @@ fn parse_submission(
         )));
     }
     let upload = upload::upload_kind(headers, input_format)?;
-    Ok((upload, output_format, options, hook))
+    option_pairs.sort();
+    Ok(Submission {
+        upload,
+        output_format,
+        options,
+        hook,
+        option_pairs,
+    })
 }
 
-/// A job from a submission, checked and received under a byte reservation, ready to queue.
+/// A submission whose model is in the blob store, ready to queue.
+struct Received {
+    job: NewJob,
+    choice: DeviceChoice,
+    hook: TestHook,
+    reservation: Reservation,
+}
+
+/// A job from a submission: checked, its body streamed into the blob store under a byte
+/// reservation.
 ///
 /// A refusal found before the body is read still reads (and discards) the body first: a
 /// client still sending when the server answers and closes gets a broken pipe instead of the
@@ -165,55 +215,208 @@ async fn new_job(
     headers: &HeaderMap,
     uri: &Uri,
     body: Body,
-) -> Result<(Arc<Job>, Reservation), ApiError> {
+) -> Result<Received, ApiError> {
     let declared = upload::declared_length(headers);
     if declared.is_some_and(|n| n > state.max_body as u64) {
         return Err(upload::too_large(state.max_body));
     }
     // Nothing is reserved up front (the queue's capacity and the workers are still checked):
     // the body's bytes are charged as they arrive.
-    let admitted = parse_submission(state, headers, uri).and_then(|parsed| {
-        let reservation = state.pool.reserve(0, parsed.2.device)?;
-        Ok((parsed, reservation))
-    });
-    let ((upload, output_format, options, hook), mut reservation) = match admitted {
+    let admitted = match parse_submission(state, headers, uri) {
+        Ok(sub) => state
+            .pool
+            .reserve(0, sub.options.device)
+            .await
+            .map(|r| (sub, r)),
+        Err(e) => Err(e),
+    };
+    let (sub, mut reservation) = match admitted {
         Ok(a) => a,
         Err(e) => {
             SlowBody::new(body, state).drain(state.max_body).await;
             return Err(e);
         }
     };
-    let (input_format, input) = upload::receive(
+    let idempotency_key = idempotency_key(headers)?;
+    let id = Uuid::new_v4();
+    let input_key = Blobs::input_key(id);
+    let writer = match state.pool.store().blobs.writer(&input_key).await {
+        Ok(w) => w,
+        Err(e) => {
+            SlowBody::new(body, state).drain(state.max_body).await;
+            return Err(store_error(e));
+        }
+    };
+    let mut sink = Sink::new(writer);
+    let received = upload::receive(
         body,
         state,
-        declared,
-        upload,
+        sub.upload,
         state.max_body,
         &mut reservation,
+        &mut sink,
     )
-    .await?;
-    let job = Job::new(
-        JobSpec {
-            input_format,
-            output_format,
-            options,
-            hook,
+    .await;
+    let input_format = match received {
+        Ok(f) => f,
+        Err(e) => {
+            sink.abort().await;
+            return Err(e);
+        }
+    };
+    let input_len = sink.len();
+    let digest = sink.finish().await?;
+    let spec = StoredSpec {
+        input: input_format.name().to_string(),
+        output: sub.output_format.name().to_string(),
+        options: sub.option_pairs,
+        hook: sub.hook.name().map(String::from),
+    }
+    .to_json();
+    let request_hash = request_hash(&digest, &spec);
+    Ok(Received {
+        job: NewJob {
+            id,
+            spec,
+            device: sub.options.device.name(),
+            input_key,
+            input_len,
+            request_hash,
+            idempotency_key,
         },
-        input,
-    );
-    Ok((job, reservation))
+        choice: sub.options.device,
+        hook: sub.hook,
+        reservation,
+    })
+}
+
+/// The `Idempotency-Key` header: printable ASCII, at most 255 bytes.
+fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
+    let Some(v) = headers.get(IDEMPOTENCY_KEY) else {
+        return Ok(None);
+    };
+    match v.to_str() {
+        Ok(k) if !k.is_empty() && k.len() <= 255 => Ok(Some(k.to_string())),
+        _ => Err(ApiError::BadRequest(
+            "Idempotency-Key must be 1 to 255 printable ASCII characters".into(),
+        )),
+    }
+}
+
+/// The hash that says two requests are the same: the model's bytes and what is done to them.
+fn request_hash(input_sha256: &[u8; 32], spec: &str) -> String {
+    let mut h = Sha256::new();
+    h.update(input_sha256);
+    h.update(spec.as_bytes());
+    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Queues a received job, or answers it from an earlier job with the same request (a
+/// finished result is reused; the same Idempotency-Key and request give the same job).
+async fn enqueue(state: &AppState, received: Received) -> Result<Uuid, ApiError> {
+    let Received {
+        job,
+        choice,
+        hook,
+        reservation,
+    } = received;
+    let store = state.pool.store();
+    if state.reuse_results && hook == TestHook::None && job.idempotency_key.is_none() {
+        if let Some(id) = reuse(state, &job).await? {
+            return Ok(id);
+        }
+    }
+    match state.pool.submit(&job, choice, reservation).await {
+        Ok(Created::New(id)) => Ok(id),
+        Ok(Created::Existing(id)) => {
+            let _ = store.blobs.delete(&job.input_key).await;
+            Ok(id)
+        }
+        Ok(Created::KeyReused(id)) => {
+            let _ = store.blobs.delete(&job.input_key).await;
+            Err(ApiError::IdempotencyKeyReused(format!(
+                "this Idempotency-Key was used for job {id}, with another body or other options"
+            )))
+        }
+        Err(e) => {
+            let _ = store.blobs.delete(&job.input_key).await;
+            Err(e)
+        }
+    }
+}
+
+/// A new job answered by an earlier job's result: the same input bytes and options give the
+/// same bytes out (the bake is deterministic on one build), so the result is copied and the
+/// report says `reused_from`.
+async fn reuse(state: &AppState, job: &NewJob) -> Result<Option<Uuid>, ApiError> {
+    let store = state.pool.store();
+    let Some(earlier) = store
+        .reusable(&job.request_hash)
+        .await
+        .map_err(store_error)?
+    else {
+        return Ok(None);
+    };
+    let (Some(from), Some(report)) = (&earlier.result_key, &earlier.report) else {
+        return Ok(None);
+    };
+    let key = Blobs::result_key(job.id, 0);
+    if store.blobs.copy(from, &key).await.is_err() {
+        // Expired meanwhile: bake it again.
+        return Ok(None);
+    }
+    let mut report: serde_json::Value =
+        serde_json::from_str(report).unwrap_or(serde_json::Value::Null);
+    if let Some(obj) = report.as_object_mut() {
+        obj.insert("reused_from".into(), earlier.id.to_string().into());
+    }
+    store
+        .create_finished(job, &key, earlier.result_len, &report.to_string())
+        .await
+        .map_err(store_error)?;
+    let _ = store.blobs.delete(&job.input_key).await;
+    state.metrics.reused();
+    Ok(Some(job.id))
 }
 
 fn parse_id(id: &str) -> Result<Uuid, ApiError> {
     Uuid::parse_str(id).map_err(|_| ApiError::JobNotFound(id.to_string()))
 }
 
-fn find(state: &AppState, id: &str) -> Result<Arc<Job>, ApiError> {
+async fn find(state: &AppState, id: &str) -> Result<JobRow, ApiError> {
     let uuid = parse_id(id)?;
     state
-        .jobs
-        .get(&uuid)
+        .pool
+        .store()
+        .get(uuid)
+        .await
+        .map_err(store_error)?
         .ok_or_else(|| ApiError::JobNotFound(id.to_string()))
+}
+
+/// A succeeded job's result, streamed from the blob store; the state of one that has none.
+async fn result_of(
+    state: &AppState,
+    row: &JobRow,
+    headers: &HeaderMap,
+) -> Result<Response, ApiError> {
+    let (Status::Succeeded, Some(key)) = (row.status, &row.result_key) else {
+        return Err(ApiError::NotDone(row.status.as_str()));
+    };
+    let spec = StoredSpec::resolve(&row.spec)?;
+    let bytes = state
+        .pool
+        .store()
+        .blobs
+        .get(key)
+        .await
+        .map_err(|e| match e {
+            StoreError::Blob(object_store::Error::NotFound { .. }) => {
+                ApiError::JobNotFound(format!("{} (its result expired)", row.id))
+            }
+            other => store_error(other),
+        })?;
+    Ok(asset_response(headers, bytes, spec.output_format))
 }
 
 /// The media type an asset is sent with: its format's, unless the request's `Accept` names
@@ -274,23 +477,15 @@ pub async fn create_job(
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, ApiError> {
-    let (job, reservation) = new_job(&state, &headers, &uri, body).await?;
-    let id = job.id;
-    state.jobs.insert(job.clone());
-    if let Err(e) = state.pool.submit(job, reservation) {
-        state.jobs.remove(&id);
-        return Err(e);
-    }
+    let received = new_job(&state, &headers, &uri, body).await?;
+    let id = enqueue(&state, received).await?;
+    let status = match state.pool.store().get(id).await.map_err(store_error)? {
+        Some(row) => row.status,
+        None => Status::Queued,
+    };
     let location = HeaderValue::from_str(&format!("/v1/jobs/{id}"))
         .map_err(|e| ApiError::Internal(e.to_string()))?;
-    let mut resp = (
-        StatusCode::ACCEPTED,
-        Json(JobCreated {
-            id,
-            status: Status::Queued,
-        }),
-    )
-        .into_response();
+    let mut resp = (StatusCode::ACCEPTED, Json(JobCreated { id, status })).into_response();
     resp.headers_mut().insert(header::LOCATION, location);
     Ok(resp)
 }
@@ -312,7 +507,7 @@ pub async fn get_job(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
-    Ok(Json(find(&state, &id)?.view()))
+    Ok(Json(JobView::of(&find(&state, &id).await?)))
 }
 
 /// Cancel a job (queued or running), or delete a finished one and its result.
@@ -334,23 +529,22 @@ pub async fn delete_job(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let job = find(&state, &id)?;
-    match job.status() {
-        Status::Queued | Status::Running => {
-            state.pool.cancel(&job);
-            let view = job.view();
-            let code = if view.status == Status::Running {
-                StatusCode::ACCEPTED
-            } else {
-                StatusCode::OK
-            };
-            Ok((code, Json(view)).into_response())
-        }
-        _ => {
-            state.jobs.remove(&job.id);
-            Ok(StatusCode::NO_CONTENT.into_response())
-        }
+    let row = find(&state, &id).await?;
+    if row.status.is_finished() {
+        state
+            .pool
+            .store()
+            .delete(row.id)
+            .await
+            .map_err(store_error)?;
+        return Ok(StatusCode::NO_CONTENT.into_response());
     }
+    let code = match state.pool.cancel(row.id).await? {
+        Cancelled::Requested => StatusCode::ACCEPTED,
+        _ => StatusCode::OK,
+    };
+    let row = find(&state, &id).await?;
+    Ok((code, Json(JobView::of(&row))).into_response())
 }
 
 /// A succeeded job's baked asset.
@@ -373,22 +567,51 @@ pub async fn get_result(
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let (bytes, format) = find(&state, &id)?.result()?;
-    Ok(asset_response(&headers, bytes, format))
+    let row = find(&state, &id).await?;
+    result_of(&state, &row, &headers).await
 }
 
 /// Cancels the job of a synchronous bake whose client went away (the handler future is
 /// dropped): nobody would fetch its result.
 struct CancelOnDrop {
     state: AppState,
-    job: Option<Arc<Job>>,
+    job: Option<Uuid>,
 }
 
 impl Drop for CancelOnDrop {
     fn drop(&mut self) {
-        if let Some(job) = self.job.take() {
-            if !job.status().is_finished() {
-                self.state.pool.cancel(&job);
+        if let Some(id) = self.job.take() {
+            let pool = self.state.pool.clone();
+            tokio::spawn(async move {
+                if let Err(e) = pool.cancel(id).await {
+                    tracing::warn!(job = %id, error = %e, "cannot cancel an abandoned synchronous job");
+                }
+            });
+        }
+    }
+}
+
+/// Waits until job `id` ends: woken when a worker of this node finishes it, and looking at
+/// the store at least twice a second for one that another node's worker runs. `None` when
+/// this node stops accepting while the job still waits in the queue.
+async fn wait_finished(state: &AppState, id: Uuid) -> Result<Option<JobRow>, ApiError> {
+    let mut finished = state.pool.finished();
+    loop {
+        if let Some(row) = state.pool.store().get(id).await.map_err(store_error)? {
+            if row.status.is_finished() {
+                return Ok(Some(row));
+            }
+            if row.status == Status::Queued && !state.pool.accepting() {
+                return Ok(None);
+            }
+        } else {
+            return Err(ApiError::JobNotFound(id.to_string()));
+        }
+        let deadline = tokio::time::Instant::now() + Duration::from_millis(500);
+        loop {
+            match tokio::time::timeout_at(deadline, finished.recv()).await {
+                Ok(Ok(done)) if done != id => continue,
+                _ => break,
             }
         }
     }
@@ -423,25 +646,31 @@ pub async fn bake_sync(
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, ApiError> {
-    let (job, reservation) = new_job(&state, &headers, &uri, body).await?;
-    let mut status = job.subscribe();
-    state.pool.submit(job.clone(), reservation)?;
+    let received = new_job(&state, &headers, &uri, body).await?;
+    let id = enqueue(&state, received).await?;
     let guard = CancelOnDrop {
         state: state.clone(),
-        job: Some(job.clone()),
+        job: Some(id),
     };
-    // The sender lives in the job, which this handler holds: the wait ends with the job.
-    let _ = status.wait_for(|s| s.is_finished()).await;
-    drop(guard);
-    match job.status() {
-        Status::Succeeded => {
-            let (bytes, format) = job.result()?;
-            Ok(asset_response(&headers, bytes, format))
-        }
-        Status::Cancelled => Err(job.error().unwrap_or(ApiError::ShuttingDown)),
-        _ => Err(job
-            .error()
-            .unwrap_or_else(|| ApiError::Internal("the job failed".into()))),
+    let row = wait_finished(&state, id).await;
+    let row = match row {
+        Ok(Some(row)) => row,
+        // Shutting down before a worker took it: the guard cancels it.
+        Ok(None) => return Err(ApiError::ShuttingDown),
+        Err(e) => return Err(e),
+    };
+    let mut guard = guard;
+    guard.job = None;
+    let recorded = || {
+        row.error
+            .as_deref()
+            .and_then(|e| serde_json::from_str::<Problem>(e).ok())
+            .map(ApiError::Recorded)
+    };
+    match row.status {
+        Status::Succeeded => result_of(&state, &row, &headers).await,
+        Status::Cancelled => Err(recorded().unwrap_or(ApiError::ShuttingDown)),
+        _ => Err(recorded().unwrap_or_else(|| ApiError::Internal("the job failed".into()))),
     }
 }
 
@@ -468,16 +697,30 @@ pub async fn healthz() -> Json<Alive> {
         (status = 503, description = "No worker is up, or shutting down", body = Ready),
     ))]
 pub async fn readyz(State(state): State<AppState>) -> Response {
+    let store = state.pool.store();
+    let database = store.ping().await.err().map(|e| e.to_string());
+    let blobs = store.blobs.ping().await.err().map(|e| e.to_string());
+    let depth = store.depth().await.unwrap_or_default();
     let devices = state.pool.devices();
-    let (queued, running) = state.pool.depth();
-    let ready = state.pool.accepting() && devices.iter().any(|d| d.workers > 0);
+    let ready = state.pool.accepting()
+        && database.is_none()
+        && blobs.is_none()
+        && devices.iter().any(|d| d.workers > 0);
     let body = Ready {
         ready,
+        node: state.pool.node().to_string(),
         devices,
+        nodes: state.pool.nodes(),
         queue: QueueView {
-            queued,
-            running,
+            queued: depth.queued as usize,
+            running: depth.running as usize,
             capacity: state.pool.capacity(),
+        },
+        store: StoreView {
+            queue: store.describe.clone(),
+            blobs: store.blobs.describe.clone(),
+            queue_error: database,
+            blobs_error: blobs,
         },
     };
     let code = if ready {

@@ -14,11 +14,14 @@ use std::time::Duration;
 use axum::body::{Body, Bytes, HttpBody};
 use axum::http::{header, HeaderMap};
 
+use sha2::{Digest, Sha256};
+
 use super::metrics::ConnOutcome;
-use super::pool::Reservation;
+use super::pool::{store_error, Reservation};
 use super::problem::ApiError;
 use super::AppState;
 use crate::io::InputFormat;
+use crate::store::BlobWriter;
 
 pub const OCTET_STREAM: &str = "application/octet-stream";
 pub const MULTIPART: &str = "multipart/form-data";
@@ -311,50 +314,95 @@ impl<'a> SlowBody<'a> {
     }
 }
 
-/// Reads the model of a submission: the whole body, or the one part of a multipart body;
-/// then its format, from `upload` or recognised from the bytes. Never holds more than `max`
-/// bytes of the body (past it is a 413), and counts the model's bytes against the byte
-/// budget as they arrive (past it a 429); too slow a body is a 408.
+/// Where a model's bytes go as they arrive: the blob store (in parts), a SHA-256 of them
+/// (the request hash), and the first bytes, kept to recognise the format.
+pub struct Sink {
+    writer: BlobWriter,
+    hasher: Sha256,
+    head: Vec<u8>,
+    len: u64,
+}
+
+/// How many first bytes [`sniff`] is given.
+const HEAD: usize = 64 << 10;
+
+impl Sink {
+    pub fn new(writer: BlobWriter) -> Sink {
+        Sink {
+            writer,
+            hasher: Sha256::new(),
+            head: Vec::new(),
+            len: 0,
+        }
+    }
+
+    async fn write(&mut self, data: &[u8]) -> Result<(), ApiError> {
+        self.hasher.update(data);
+        let room = HEAD.saturating_sub(self.head.len());
+        self.head.extend_from_slice(&data[..room.min(data.len())]);
+        self.len += data.len() as u64;
+        self.writer.write(data).await.map_err(store_error)
+    }
+
+    pub fn len(&self) -> u64 {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Completes the upload; the SHA-256 of the bytes.
+    pub async fn finish(self) -> Result<[u8; 32], ApiError> {
+        self.writer.finish().await.map_err(store_error)?;
+        Ok(self.hasher.finalize().into())
+    }
+
+    /// Gives the upload up: nothing stays in the store.
+    pub async fn abort(self) {
+        self.writer.abort().await;
+    }
+}
+
+/// Reads the model of a submission into `sink`: the whole body, or the one part of a
+/// multipart body; then its format, from `upload` or recognised from the first bytes. Never
+/// takes more than `max` bytes of the body (past it is a 413), and counts the model's bytes
+/// against the byte budget as they arrive (past it a 429); too slow a body is a 408.
 pub async fn receive(
     body: Body,
     state: &AppState,
-    declared: Option<u64>,
     upload: Upload,
     max: usize,
     reservation: &mut Reservation,
-) -> Result<(InputFormat, Bytes), ApiError> {
-    let (known, bytes) = match upload {
-        Upload::Raw(format) => (
-            format,
-            read_body(body, state, declared, max, reservation).await?,
-        ),
+    sink: &mut Sink,
+) -> Result<InputFormat, ApiError> {
+    let known = match upload {
+        Upload::Raw(format) => {
+            read_body(body, state, max, reservation, sink).await?;
+            format
+        }
         Upload::Multipart { boundary, format } => {
-            let part = read_part(body, state, boundary, max, reservation).await?;
-            (format.or(part.format), part.bytes)
+            let part = read_part(body, state, boundary, max, reservation, sink).await?;
+            format.or(part)
         }
     };
-    let format = known.or_else(|| sniff(&bytes)).ok_or_else(unrecognised)?;
-    Ok((format, bytes))
+    known.or_else(|| sniff(&sink.head)).ok_or_else(unrecognised)
 }
 
-/// Reads the body up to `max` bytes, counting its bytes against the byte budget as they
-/// arrive (never as declared: a client that declares 64 MiB and sends a byte a second holds
-/// no budget it has not sent); past `max` is a 413, past the budget a 429, too slow a 408.
+/// Reads the body into `sink` up to `max` bytes, counting its bytes against the byte budget
+/// as they arrive (never as declared: a client that declares 64 MiB and sends a byte a second
+/// holds no budget it has not sent); past `max` is a 413, past the budget a 429, too slow a
+/// 408.
 async fn read_body(
     body: Body,
     state: &AppState,
-    declared: Option<u64>,
     max: usize,
     reservation: &mut Reservation,
-) -> Result<Bytes, ApiError> {
-    // The declared length is only a hint for the first allocation, bounded so that a
-    // declared length alone does not take memory either.
-    const FIRST_ALLOCATION: usize = 1 << 20;
+    sink: &mut Sink,
+) -> Result<(), ApiError> {
     let mut body = SlowBody::new(body, state);
-    let hint = declared.map_or(0, |n| usize::try_from(n).unwrap_or(usize::MAX));
-    let mut buf = Vec::with_capacity(hint.min(max).min(FIRST_ALLOCATION));
     while let Some(data) = body.next().await? {
-        if buf.len() + data.len() > max {
+        if sink.len() + data.len() as u64 > max as u64 {
             body.drain(max).await;
             return Err(too_large(max));
         }
@@ -362,17 +410,9 @@ async fn read_body(
             body.drain(max).await;
             return Err(e);
         }
-        buf.extend_from_slice(&data);
+        sink.write(&data).await?;
     }
-    Ok(Bytes::from(buf))
-}
-
-/// The model part of a multipart body.
-struct Part {
-    bytes: Bytes,
-    /// What the part says of its format: its `Content-Type` when that is a model type, else
-    /// its file name's extension.
-    format: Option<InputFormat>,
+    Ok(())
 }
 
 /// Reads a multipart body whose one part is the model, streaming it through `multer` under
@@ -385,7 +425,8 @@ async fn read_part(
     boundary: String,
     max: usize,
     reservation: &mut Reservation,
-) -> Result<Part, ApiError> {
+    sink: &mut Sink,
+) -> Result<Option<InputFormat>, ApiError> {
     // The body is shared with the parser's stream, so that it can be drained after the
     // parser stops (on an error the client may still be sending).
     let body = tokio::sync::Mutex::new(SlowBody::new(body, state));
@@ -403,7 +444,7 @@ async fn read_part(
         }
     });
     let mut multipart = multer::Multipart::new(chunks, boundary);
-    let result = parts(&mut multipart, max, reservation).await;
+    let result = parts(&mut multipart, max, reservation, sink).await;
     drop(multipart);
     if result.is_err() {
         body.into_inner().drain(max).await;
@@ -411,12 +452,15 @@ async fn read_part(
     result
 }
 
+/// The one part's bytes into `sink`; what the part says of its format: its `Content-Type`
+/// when that is a model type, else its file name's extension.
 async fn parts(
     multipart: &mut multer::Multipart<'_>,
     max: usize,
     reservation: &mut Reservation,
-) -> Result<Part, ApiError> {
-    let mut model: Option<Part> = None;
+    sink: &mut Sink,
+) -> Result<Option<InputFormat>, ApiError> {
+    let mut model: Option<Option<InputFormat>> = None;
     while let Some(mut field) = multipart.next_field().await.map_err(multipart_error)? {
         if model.is_some() {
             return Err(ApiError::BadRequest(format!(
@@ -432,18 +476,14 @@ async fn parts(
                     .file_name()
                     .and_then(|n| InputFormat::from_path(std::path::Path::new(n)).ok())
             });
-        let mut buf = Vec::new();
         while let Some(data) = field.chunk().await.map_err(multipart_error)? {
-            if buf.len() + data.len() > max {
+            if sink.len() + data.len() as u64 > max as u64 {
                 return Err(too_large(max));
             }
             reservation.grow(data.len())?;
-            buf.extend_from_slice(&data);
+            sink.write(&data).await?;
         }
-        model = Some(Part {
-            bytes: Bytes::from(buf),
-            format,
-        });
+        model = Some(format);
     }
     model.ok_or_else(|| {
         ApiError::BadRequest(format!(
