@@ -17,8 +17,28 @@ use serde_json::Value;
 const XYZ: &str = "text/plain";
 const PLY: &str = "application/x-ply";
 
+/// The job store of every server here: a fresh SQLite file (the default), or with
+/// `AOBAKE_TEST_QUEUE=postgres` a fresh database of one throwaway PostgreSQL cluster, so that
+/// the SPEC section 7 tests run on both engines (CI runs both).
+fn test_store() -> Option<aobake::store::StoreConfig> {
+    if std::env::var("AOBAKE_TEST_QUEUE").ok()? != "postgres" {
+        return None;
+    }
+    let pg = common::servers::Postgres::shared()
+        .expect("AOBAKE_TEST_QUEUE=postgres needs PostgreSQL (apt-get install -y postgresql)");
+    // Inside the cluster's folder, removed with it at exit.
+    let blobs = pg.dir().join(format!("blobs-{}", uuid::Uuid::new_v4()));
+    Some(aobake::store::StoreConfig {
+        queue: pg.fresh_database(),
+        blobs: blobs.display().to_string(),
+        max_attempts: 3,
+        lease: Duration::from_secs(10),
+    })
+}
+
 fn config() -> ServiceConfig {
     ServiceConfig {
+        store: test_store(),
         listen: "127.0.0.1:0".parse().unwrap(),
         test_hooks: true,
         // The same pool whatever GPUs the machine has; the GPU workers have their own tests.

@@ -313,7 +313,8 @@ fn request_hash(input_sha256: &[u8; 32], spec: &str) -> String {
 
 /// Queues a received job, or answers it from an earlier job with the same request (a
 /// finished result is reused; the same Idempotency-Key and request give the same job).
-async fn enqueue(state: &AppState, received: Received) -> Result<Uuid, ApiError> {
+/// The job's id, and whether it is a new queued job.
+async fn enqueue(state: &AppState, received: Received) -> Result<(Uuid, bool), ApiError> {
     let Received {
         job,
         choice,
@@ -323,14 +324,14 @@ async fn enqueue(state: &AppState, received: Received) -> Result<Uuid, ApiError>
     let store = state.pool.store();
     if state.reuse_results && hook == TestHook::None && job.idempotency_key.is_none() {
         if let Some(id) = reuse(state, &job).await? {
-            return Ok(id);
+            return Ok((id, false));
         }
     }
     match state.pool.submit(&job, choice, reservation).await {
-        Ok(Created::New(id)) => Ok(id),
+        Ok(Created::New(id)) => Ok((id, true)),
         Ok(Created::Existing(id)) => {
             let _ = store.blobs.delete(&job.input_key).await;
-            Ok(id)
+            Ok((id, false))
         }
         Ok(Created::KeyReused(id)) => {
             let _ = store.blobs.delete(&job.input_key).await;
@@ -478,10 +479,18 @@ pub async fn create_job(
     body: Body,
 ) -> Result<Response, ApiError> {
     let received = new_job(&state, &headers, &uri, body).await?;
-    let id = enqueue(&state, received).await?;
-    let status = match state.pool.store().get(id).await.map_err(store_error)? {
-        Some(row) => row.status,
-        None => Status::Queued,
+    let (id, new) = enqueue(&state, received).await?;
+    // A new job was queued when it was accepted (a worker may hold it already); a job named
+    // by its Idempotency-Key (or reused) is where it is now.
+    let status = match new {
+        true => Status::Queued,
+        false => state
+            .pool
+            .store()
+            .get(id)
+            .await
+            .map_err(store_error)?
+            .map_or(Status::Queued, |row| row.status),
     };
     let location = HeaderValue::from_str(&format!("/v1/jobs/{id}"))
         .map_err(|e| ApiError::Internal(e.to_string()))?;
@@ -647,7 +656,7 @@ pub async fn bake_sync(
     body: Body,
 ) -> Result<Response, ApiError> {
     let received = new_job(&state, &headers, &uri, body).await?;
-    let id = enqueue(&state, received).await?;
+    let (id, _) = enqueue(&state, received).await?;
     let guard = CancelOnDrop {
         state: state.clone(),
         job: Some(id),

@@ -211,10 +211,42 @@ impl Postgres {
     }
 }
 
-impl Drop for Postgres {
-    fn drop(&mut self) {
+static SHARED: std::sync::OnceLock<Option<Postgres>> = std::sync::OnceLock::new();
+
+extern "C" fn stop_shared() {
+    if let Some(Some(pg)) = SHARED.get() {
+        pg.stop();
+        let _ = std::fs::remove_dir_all(pg.dir());
+    }
+}
+
+impl Postgres {
+    /// One cluster for the whole test process (each test takes a database of its own), stopped
+    /// when the process exits; `None` as [`Postgres::start`].
+    pub fn shared() -> Option<&'static Postgres> {
+        SHARED
+            .get_or_init(|| {
+                let pg = Postgres::start()?;
+                // SAFETY: registers a plain function, run once at exit; statics are not
+                // dropped, so this is what stops the server.
+                unsafe {
+                    libc::atexit(stop_shared);
+                }
+                Some(pg)
+            })
+            .as_ref()
+    }
+
+    /// A fresh database of the cluster with a unique name.
+    pub fn fresh_database(&self) -> String {
+        static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.create_database(&format!("db{}_{n}", std::process::id()))
+    }
+
+    fn stop(&self) {
         if self.port != 0 {
-            // Immediate: nothing to flush in a throwaway cluster. The folder goes with `dir`.
+            // Immediate: nothing to flush in a throwaway cluster.
             let _ = self
                 .server_tool("pg_ctl")
                 .arg("-D")
@@ -224,6 +256,13 @@ impl Drop for Postgres {
                 .stderr(Stdio::null())
                 .status();
         }
+    }
+}
+
+impl Drop for Postgres {
+    fn drop(&mut self) {
+        // The folder goes with `dir`.
+        self.stop();
     }
 }
 
