@@ -425,3 +425,55 @@ fn blobs_round_trip_through_an_s3_compatible_server_whole_and_in_parts() {
         .join("jobs/results/a/1")
         .is_file());
 }
+
+#[test]
+fn a_cancel_asked_of_a_lost_or_released_attempt_ends_the_job_cancelled_not_queued() {
+    let e = engines("cancel-lost", Duration::from_millis(100), 3);
+    let rt = runtime();
+    for (engine, store) in &e.stores {
+        rt.block_on(async {
+            // Lost: the worker died after the cancel was asked.
+            let lost = new_job("cl", None);
+            store.create(&lost).await.unwrap();
+            store.claim("w", &["auto"]).await.unwrap().unwrap();
+            assert_eq!(
+                store.cancel(lost.id, None).await.unwrap(),
+                Cancelled::Requested
+            );
+            tokio::time::sleep(Duration::from_millis(150)).await;
+            let reaped = store.reap(|_| "lost".into()).await.unwrap();
+            assert_eq!(reaped.cancelled, 1, "{engine}: {reaped:?}");
+            assert_eq!(reaped.requeued, 0, "{engine}");
+            assert_eq!(
+                store.get(lost.id).await.unwrap().unwrap().status,
+                Status::Cancelled
+            );
+            // Released by a shutdown after the cancel was asked.
+            let released = new_job("cr", None);
+            store.create(&released).await.unwrap();
+            let c = store.claim("w", &["auto"]).await.unwrap().unwrap();
+            store.cancel(released.id, None).await.unwrap();
+            assert!(store.release(c.id, c.attempt).await.unwrap());
+            assert_eq!(
+                store.get(released.id).await.unwrap().unwrap().status,
+                Status::Cancelled,
+                "{engine}"
+            );
+            // Released without one: queued again, and the attempt is still fenced.
+            let plain = new_job("cp", None);
+            store.create(&plain).await.unwrap();
+            let c = store.claim("w", &["auto"]).await.unwrap().unwrap();
+            assert!(store.release(c.id, c.attempt).await.unwrap());
+            assert_eq!(
+                store.get(plain.id).await.unwrap().unwrap().status,
+                Status::Queued
+            );
+            let again = store.claim("w2", &["auto"]).await.unwrap().unwrap();
+            assert_eq!(again.attempt, c.attempt + 1, "{engine}");
+            assert!(!store
+                .finish(c.id, c.attempt, &succeeded("stale"))
+                .await
+                .unwrap());
+        });
+    }
+}

@@ -431,6 +431,17 @@ impl Pool {
         choice: DeviceChoice,
         reservation: Reservation,
     ) -> Result<Created, ApiError> {
+        // A retry of an accepted submission gets its job even when the queue is full now.
+        if let Some(key) = &job.idempotency_key {
+            let known = self
+                .inner
+                .store
+                .by_idempotency_key(key, &job.request_hash)
+                .await;
+            if let Some(found) = known.map_err(store_error)? {
+                return Ok(found);
+            }
+        }
         if let Err(e) = self.refusal(choice, 0).await {
             return self.refused(e);
         }
@@ -462,7 +473,10 @@ impl Pool {
             .await
             .map_err(store_error)?;
         match cancelled {
-            Cancelled::Now => self.inner.metrics.job_finished(JobOutcome::Cancelled),
+            Cancelled::Now => {
+                self.inner.metrics.job_finished(JobOutcome::Cancelled);
+                let _ = self.inner.store.drop_input(id).await;
+            }
             Cancelled::Requested => self.cancel_local(id),
             _ => {}
         }
@@ -721,38 +735,40 @@ impl Inner {
                 return;
             }
         };
+        let job = Arc::new(RunningJob::new(&claim, spec));
+        lock(&self.state).running.push(job.clone());
+        guard.job = Some(job.clone());
+        // From the claim to the commit, blob transfers included: a slow store must not let
+        // the lease expire under a live worker.
+        let heartbeat = self
+            .runtime
+            .spawn(heartbeat(self.store.clone(), job.clone()));
+        guard.heartbeat = Some(heartbeat.abort_handle());
         let input = match self
             .runtime
             .block_on(self.store.blobs.get(&claim.input_key))
         {
             Ok(bytes) => bytes,
             Err(e) => {
-                tracing::error!(job = %claim.id, error = %e, "cannot read the job's input");
-                self.commit_failure(
-                    &claim,
-                    ApiError::Internal(format!(
-                        "the job's input cannot be read from the blob store: {e}"
-                    )),
-                );
+                heartbeat.abort();
+                guard.heartbeat = None;
+                self.input_unreadable(&claim, e);
+                guard.job = None;
+                self.job_done(&job, None);
                 return;
             }
         };
-        let job = Arc::new(RunningJob::new(&claim, spec));
-        lock(&self.state).running.push(job.clone());
-        guard.job = Some(job.clone());
-        let heartbeat = self
-            .runtime
-            .spawn(heartbeat(self.store.clone(), job.clone()));
         let start = Instant::now();
         let outcome = self.bake(&job, input, pool, device);
         let seconds = start.elapsed().as_secs_f64();
-        heartbeat.abort();
         self.settle(&job, outcome, device, seconds);
+        heartbeat.abort();
+        guard.heartbeat = None;
         guard.job = None;
         self.job_done(&job, Some(seconds));
     }
 
-    /// A claim that cannot even start (an unreadable spec or input) fails at once.
+    /// A claim that cannot even start (an unreadable spec, a missing input) fails at once.
     fn commit_failure(&self, claim: &Claim, e: ApiError) {
         let finish = Finish::Failed {
             error: problem_json(&e),
@@ -762,7 +778,22 @@ impl Inner {
             .block_on(self.store.finish(claim.id, claim.attempt, &finish))
         {
             self.metrics.job_finished(JobOutcome::Failed);
+            let _ = self.runtime.block_on(self.store.drop_input(claim.id));
             let _ = self.done.send(claim.id);
+        }
+    }
+
+    /// The input blob is gone (the job fails) or the store did not answer (nothing is
+    /// committed: the lease expires and the job runs again, spending an attempt).
+    fn input_unreadable(&self, claim: &Claim, e: StoreError) {
+        tracing::error!(job = %claim.id, error = %e, "cannot read the job's input");
+        if let StoreError::Blob(object_store::Error::NotFound { .. }) = e {
+            self.commit_failure(
+                claim,
+                ApiError::Internal(format!(
+                    "the job's input is missing from the blob store: {e}"
+                )),
+            );
         }
     }
 
@@ -990,10 +1021,15 @@ struct WorkerGuard {
     inner: Arc<Inner>,
     slot: usize,
     job: Option<Arc<RunningJob>>,
+    /// The running job's heartbeat: stopped first when the worker panics.
+    heartbeat: Option<tokio::task::AbortHandle>,
 }
 
 impl Drop for WorkerGuard {
     fn drop(&mut self) {
+        if let Some(h) = self.heartbeat.take() {
+            h.abort();
+        }
         if thread::panicking() {
             if let Some(job) = self.job.take() {
                 tracing::error!(job = %job.id, slot = self.slot, "a worker panicked during the job; the job fails and the worker is replaced");
@@ -1012,6 +1048,10 @@ impl Drop for WorkerGuard {
                     &finish,
                 )) {
                     self.inner.metrics.job_finished(JobOutcome::Failed);
+                    let _ = self
+                        .inner
+                        .runtime
+                        .block_on(self.inner.store.drop_input(job.id));
                     let _ = self.inner.done.send(job.id);
                 }
             }
@@ -1032,6 +1072,7 @@ fn worker_main(inner: Arc<Inner>, slot: usize) {
         inner: inner.clone(),
         slot,
         job: None,
+        heartbeat: None,
     };
     let pool = match rayon::ThreadPoolBuilder::new()
         .num_threads(spec.threads)

@@ -222,22 +222,23 @@ async fn new_job(
     }
     // Nothing is reserved up front (the queue's capacity and the workers are still checked):
     // the body's bytes are charged as they arrive.
-    let admitted = match parse_submission(state, headers, uri) {
-        Ok(sub) => state
+    let admitted = match parse_submission(state, headers, uri)
+        .and_then(|sub| Ok((sub, idempotency_key(headers)?)))
+    {
+        Ok((sub, key)) => state
             .pool
             .reserve(0, sub.options.device)
             .await
-            .map(|r| (sub, r)),
+            .map(|r| (sub, key, r)),
         Err(e) => Err(e),
     };
-    let (sub, mut reservation) = match admitted {
+    let (sub, idempotency_key, mut reservation) = match admitted {
         Ok(a) => a,
         Err(e) => {
             SlowBody::new(body, state).drain(state.max_body).await;
             return Err(e);
         }
     };
-    let idempotency_key = idempotency_key(headers)?;
     let id = Uuid::new_v4();
     let input_key = Blobs::input_key(id);
     let writer = match state.pool.store().blobs.writer(&input_key).await {
@@ -371,11 +372,14 @@ async fn reuse(state: &AppState, job: &NewJob) -> Result<Option<Uuid>, ApiError>
     if let Some(obj) = report.as_object_mut() {
         obj.insert("reused_from".into(), earlier.id.to_string().into());
     }
-    store
+    let created = store
         .create_finished(job, &key, earlier.result_len, &report.to_string())
-        .await
-        .map_err(store_error)?;
+        .await;
     let _ = store.blobs.delete(&job.input_key).await;
+    if let Err(e) = created {
+        let _ = store.blobs.delete(&key).await;
+        return Err(store_error(e));
+    }
     state.metrics.reused();
     Ok(Some(job.id))
 }
@@ -656,10 +660,13 @@ pub async fn bake_sync(
     body: Body,
 ) -> Result<Response, ApiError> {
     let received = new_job(&state, &headers, &uri, body).await?;
-    let (id, _) = enqueue(&state, received).await?;
+    let keyed = received.job.idempotency_key.is_some();
+    let (id, new) = enqueue(&state, received).await?;
+    // Only a job this request made, and that no retry can name, is cancelled when its client
+    // goes away.
     let guard = CancelOnDrop {
         state: state.clone(),
-        job: Some(id),
+        job: (new && !keyed).then_some(id),
     };
     let row = wait_finished(&state, id).await;
     let row = match row {

@@ -346,7 +346,9 @@ impl JobStore {
         }
     }
 
-    async fn by_idempotency_key(
+    /// The job an Idempotency-Key names: [`Created::Existing`] for the same request,
+    /// [`Created::KeyReused`] for another.
+    pub async fn by_idempotency_key(
         &self,
         key: &str,
         request_hash: &str,
@@ -531,19 +533,39 @@ impl JobStore {
     /// write of this claim is still fenced off.
     pub async fn release(&self, id: Uuid, attempt: i64) -> Result<bool, StoreError> {
         let done = sqlx::query(
-            "UPDATE jobs SET status = 'queued', worker = NULL, lease_until = NULL, \
-             progress = 0, max_attempts = max_attempts + 1 \
+            "UPDATE jobs SET worker = NULL, lease_until = NULL, \
+             status = CASE WHEN cancel_requested <> 0 THEN 'cancelled' ELSE 'queued' END, \
+             finished_ms = CASE WHEN cancel_requested <> 0 THEN $3 ELSE NULL END, \
+             progress = CASE WHEN cancel_requested <> 0 THEN progress ELSE 0 END, \
+             max_attempts = max_attempts + 1 \
              WHERE id = $1 AND attempt = $2 AND status = 'running'",
         )
         .bind(id.to_string())
         .bind(attempt)
+        .bind(now_ms())
         .execute(&self.pool)
         .await?;
         Ok(done.rows_affected() == 1)
     }
 
-    /// Cancels a queued job now, or asks a running job's worker to stop.
+    /// Cancels a queued job now, or asks a running job's worker to stop. A job that moves
+    /// between the two (claimed, or re-queued by a reaper) is tried again.
     pub async fn cancel(&self, id: Uuid, error: Option<&str>) -> Result<Cancelled, StoreError> {
+        for _ in 0..8 {
+            match self.cancel_once(id, error).await? {
+                Cancelled::Finished(Status::Queued | Status::Running) => continue,
+                other => return Ok(other),
+            }
+        }
+        // Still moving after eight tries: ask, and let the worker or reaper end it.
+        sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1")
+            .bind(id.to_string())
+            .execute(&self.pool)
+            .await?;
+        Ok(Cancelled::Requested)
+    }
+
+    async fn cancel_once(&self, id: Uuid, error: Option<&str>) -> Result<Cancelled, StoreError> {
         let now = sqlx::query(
             "UPDATE jobs SET status = 'cancelled', finished_ms = $1, error = $2 \
              WHERE id = $3 AND status = 'queued'",
@@ -644,7 +666,8 @@ impl JobStore {
         .rows_affected();
         let requeued = sqlx::query(
             "UPDATE jobs SET status = 'queued', worker = NULL, lease_until = NULL, progress = 0 \
-             WHERE status = 'running' AND lease_until < $1 AND attempt < max_attempts",
+             WHERE status = 'running' AND lease_until < $1 AND attempt < max_attempts \
+             AND cancel_requested = 0",
         )
         .bind(now)
         .execute(&self.pool)
@@ -652,7 +675,8 @@ impl JobStore {
         .rows_affected();
         let out_of_attempts = sqlx::query(
             "SELECT id, attempt FROM jobs \
-             WHERE status = 'running' AND lease_until < $1 AND attempt >= max_attempts",
+             WHERE status = 'running' AND lease_until < $1 AND attempt >= max_attempts \
+             AND cancel_requested = 0",
         )
         .bind(now)
         .fetch_all(&self.pool)
@@ -664,7 +688,7 @@ impl JobStore {
             failed += sqlx::query(
                 "UPDATE jobs SET status = 'failed', error = $1, finished_ms = $2, \
                  lease_until = NULL WHERE id = $3 AND attempt = $4 AND status = 'running' \
-                 AND lease_until < $2",
+                 AND lease_until < $2 AND cancel_requested = 0",
             )
             .bind(lost_error(attempt))
             .bind(now)
