@@ -1,4 +1,6 @@
--- Workers wake on LISTEN aobake_jobs instead of polling: a new or re-queued job notifies.
+-- Nodes LISTEN instead of polling: a new or re-queued job wakes idle workers (aobake_jobs), a
+-- cancel request reaches the worker holding the job (aobake_cancel), and a job's end reaches
+-- the API node whose synchronous client waits for it (aobake_done).
 CREATE FUNCTION aobake_notify_job() RETURNS trigger AS $$
 BEGIN
     IF NEW.status = 'queued' THEN
@@ -6,6 +8,10 @@ BEGIN
     END IF;
     IF NEW.cancel_requested <> 0 THEN
         PERFORM pg_notify('aobake_cancel', NEW.id);
+    END IF;
+    IF NEW.status IN ('succeeded', 'failed', 'cancelled')
+        AND (TG_OP = 'INSERT' OR OLD.status IS DISTINCT FROM NEW.status) THEN
+        PERFORM pg_notify('aobake_done', NEW.id);
     END IF;
     RETURN NULL;
 END;

@@ -429,8 +429,8 @@ async fn housekeeping(state: AppState, ttl: Duration, max_result_bytes: usize) {
 }
 
 /// On PostgreSQL: wakes this node's idle workers on `NOTIFY aobake_jobs` (a job was queued
-/// or re-queued anywhere), and flags a running job on `NOTIFY aobake_cancel`, instead of
-/// polling. Reconnects after a lost connection.
+/// or re-queued anywhere), flags a running job on `NOTIFY aobake_cancel`, and wakes the
+/// synchronous waiters of a job on `NOTIFY aobake_done`, instead of polling. Reconnects after a lost connection.
 async fn listen(state: AppState, url: String) {
     loop {
         let mut listener = match state.pool.store().listener(&url).await {
@@ -447,6 +447,11 @@ async fn listen(state: AppState, url: String) {
                 Ok(n) if n.channel() == "aobake_cancel" => {
                     if let Ok(id) = uuid::Uuid::parse_str(n.payload()) {
                         state.pool.cancel_local(id);
+                    }
+                }
+                Ok(n) if n.channel() == "aobake_done" => {
+                    if let Ok(id) = uuid::Uuid::parse_str(n.payload()) {
+                        state.pool.announce_finished(id);
                     }
                 }
                 Ok(_) => state.pool.wake(),

@@ -458,9 +458,14 @@ impl Pool {
         self.inner.wake.send_modify(|n| *n = n.wrapping_add(1));
     }
 
-    /// The ids of the jobs this node's workers finish from now on.
+    /// The ids of the jobs that finish from now on (here, or elsewhere as NOTIFY says).
     pub fn finished(&self) -> broadcast::Receiver<Uuid> {
         self.inner.done.subscribe()
+    }
+
+    /// A job ended on another node.
+    pub fn announce_finished(&self, id: Uuid) {
+        let _ = self.inner.done.send(id);
     }
 
     /// Cancels a job: at once when queued, by its worker's next heartbeat when running (at

@@ -604,8 +604,8 @@ impl Drop for CancelOnDrop {
     }
 }
 
-/// Waits until job `id` ends: woken when a worker of this node finishes it, and looking at
-/// the store at least twice a second for one that another node's worker runs. `None` when
+/// Waits until job `id` ends: woken when a worker of this node finishes it or (PostgreSQL)
+/// a NOTIFY says another node's did, and looking at the store five times a second meanwhile. `None` when
 /// this node stops accepting while the job still waits in the queue.
 async fn wait_finished(state: &AppState, id: Uuid) -> Result<Option<JobRow>, ApiError> {
     let mut finished = state.pool.finished();
@@ -620,7 +620,7 @@ async fn wait_finished(state: &AppState, id: Uuid) -> Result<Option<JobRow>, Api
         } else {
             return Err(ApiError::JobNotFound(id.to_string()));
         }
-        let deadline = tokio::time::Instant::now() + Duration::from_millis(500);
+        let deadline = tokio::time::Instant::now() + Duration::from_millis(200);
         loop {
             match tokio::time::timeout_at(deadline, finished.recv()).await {
                 Ok(Ok(done)) if done != id => continue,

@@ -280,7 +280,19 @@ impl JobStore {
         if engine == Engine::Sqlite {
             create_parent(&config.queue)?;
         }
+        let is_sqlite = engine == Engine::Sqlite;
         let options = AnyPoolOptions::new()
+            .after_connect(move |conn, _meta| {
+                Box::pin(async move {
+                    if is_sqlite {
+                        // With the WAL, NORMAL keeps every commit through a crash or kill -9 of
+                        // the process (only a power loss may take the last ones) at a fraction
+                        // of FULL's fsyncs per commit.
+                        sqlx::Executor::execute(&mut *conn, "PRAGMA synchronous = NORMAL").await?;
+                    }
+                    Ok(())
+                })
+            })
             .max_connections(match engine {
                 // One writer at a time in SQLite anyway; a few readers beside it.
                 Engine::Sqlite => 4,
@@ -817,7 +829,7 @@ impl JobStore {
         }
         let mut listener = sqlx::postgres::PgListener::connect(url).await?;
         listener
-            .listen_all(["aobake_jobs", "aobake_cancel"])
+            .listen_all(["aobake_jobs", "aobake_cancel", "aobake_done"])
             .await?;
         Ok(Some(listener))
     }
