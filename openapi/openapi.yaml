@@ -447,6 +447,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '409':
+          description: The job was cancelled (`DELETE /v1/jobs/{id}`) before it finished
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '413':
           description: Body or point count over the limit
           content:

@@ -59,6 +59,9 @@ pub enum ApiError {
     /// A bug: a worker panicked or an invariant broke. The detail never carries user data.
     #[error("{0}")]
     Internal(String),
+    /// A synchronous bake's job was cancelled by a `DELETE` before it finished.
+    #[error("job {0} was cancelled before it finished")]
+    Cancelled(String),
     /// The job store or the blob store does not answer.
     #[error("the job store is unavailable: {0}")]
     StoreUnavailable(String),
@@ -100,6 +103,7 @@ impl ApiError {
             ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
             ApiError::NoWorker(_) | ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            ApiError::Cancelled(_) => StatusCode::CONFLICT,
             ApiError::StoreUnavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::IdempotencyKeyReused(_) => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::Recorded(p) => {
@@ -125,6 +129,7 @@ impl ApiError {
             ApiError::NoWorker(_) => "no-worker",
             ApiError::ShuttingDown => "shutting-down",
             ApiError::Internal(_) => "internal",
+            ApiError::Cancelled(_) => "cancelled",
             ApiError::StoreUnavailable(_) => "store-unavailable",
             ApiError::IdempotencyKeyReused(_) => "idempotency-key-reused",
             ApiError::Recorded(_) => "recorded",

@@ -648,6 +648,7 @@ async fn wait_finished(state: &AppState, id: Uuid) -> Result<Option<JobRow>, Api
         (status = 422, description = "The model cannot be read or is invalid", body = Problem, content_type = "application/problem+json"),
         (status = 429, description = "Queue full", body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds"))),
+        (status = 409, description = "The job was cancelled (`DELETE /v1/jobs/{id}`) before it finished", body = Problem, content_type = "application/problem+json"),
         (status = 500, description = "The worker failed", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "No worker, or shutting down", body = Problem, content_type = "application/problem+json"),
     ),
@@ -685,7 +686,8 @@ pub async fn bake_sync(
     };
     match row.status {
         Status::Succeeded => result_of(&state, &row, &headers).await,
-        Status::Cancelled => Err(recorded().unwrap_or(ApiError::ShuttingDown)),
+        // Cancelled by the service (its problem is recorded), or by a client's DELETE.
+        Status::Cancelled => Err(recorded().unwrap_or(ApiError::Cancelled(id.to_string()))),
         _ => Err(recorded().unwrap_or_else(|| ApiError::Internal("the job failed".into()))),
     }
 }
