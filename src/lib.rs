@@ -31,6 +31,7 @@ pub mod normals;
 pub mod options;
 pub mod plan;
 pub mod progress;
+pub mod render;
 pub mod sandbox;
 pub mod scene;
 pub mod service;

@@ -42,6 +42,9 @@ enum Command {
     Bench(BenchCommand),
     /// Serve the HTTP API (jobs, health, metrics, OpenAPI at /openapi.json).
     Serve(ServeArgs),
+    /// Pictures of a bake: INPUT baked (with each --compare setting) and drawn as oriented
+    /// disks from fixed views into a PNG grid, labelled with the setting and its time.
+    Render(Box<RenderArgs>),
     /// A worker node: claims jobs from the job store (--queue, --store) and bakes them;
     /// serves only /livez, /readyz and /metrics.
     Worker(ServeArgs),
@@ -129,6 +132,35 @@ struct ServeArgs {
     /// Tests only: lets requests name the `test-hook` parameter (a worker panic, a held job).
     #[arg(long, hide = true)]
     test_hooks: bool,
+}
+
+#[derive(Args)]
+#[command(allow_negative_numbers = true)]
+struct RenderArgs {
+    /// A model in any input format (a baked output is baked again).
+    input: PathBuf,
+    /// The picture, .png.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Views, one column each: front, side, back, top, iso.
+    #[arg(long, value_delimiter = ',', default_value = "iso")]
+    views: Vec<String>,
+    /// Pixels of each view, WIDTHxHEIGHT.
+    #[arg(long, default_value = "512x512")]
+    size: String,
+    /// What the points show.
+    #[arg(long, value_enum, default_value = "color")]
+    channel: aobake::render::Channel,
+    /// Methods to bake side by side, one row each (e.g. paper,horizon,raycast); the other
+    /// options are shared.
+    #[arg(long, value_delimiter = ',')]
+    compare: Vec<aobake::ao::Method>,
+    /// Disk radius as a multiple of the median point spacing (1.5 closes the gaps of a
+    /// uniformly sampled surface).
+    #[arg(long, default_value_t = 1.5)]
+    splat_scale: f32,
+    #[command(flatten)]
+    params: BakeParams,
 }
 
 /// Where jobs are kept (docs/service.md, "Durable jobs").
@@ -399,6 +431,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Serve(args) => run_serve(args, Role::Api).map(|()| ExitCode::SUCCESS),
         Command::Worker(args) => run_serve(args, Role::Worker).map(|()| ExitCode::SUCCESS),
+        Command::Render(args) => run_render(*args).map(|()| ExitCode::SUCCESS),
         Command::Bake(args) => run_bake(*args),
         Command::DecodeChild(args) => return aobake::sandbox::child::run(args),
         Command::Bench(command) => run_bench(command).map(|()| ExitCode::SUCCESS),
@@ -501,6 +534,71 @@ fn run_serve(args: ServeArgs, role: Role) -> anyhow::Result<()> {
         decoder: args.decode.decoder(1 << 30, Some(60), true)?,
     };
     aobake::service::run(config)?;
+    Ok(())
+}
+
+/// `aobake render`: the settings from the flags, the scene read, the picture written.
+fn run_render(args: RenderArgs) -> anyhow::Result<()> {
+    use aobake::render::{raster::View, RenderOptions, Setting};
+    if !args
+        .output
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("png"))
+    {
+        return Err(UsageError(format!("{}: the picture is a .png", args.output.display())).into());
+    }
+    let views = args
+        .views
+        .iter()
+        .map(|v| {
+            View::from_name(v).ok_or_else(|| {
+                UsageError(format!(
+                    "--views {v}: not one of front, side, back, top, iso"
+                ))
+            })
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let (width, height) = args
+        .size
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.parse::<u32>().ok()?, h.parse::<u32>().ok()?)))
+        .ok_or_else(|| UsageError(format!("--size {}: WIDTHxHEIGHT", args.size)))?;
+    let methods = if args.compare.is_empty() {
+        vec![args.params.method]
+    } else {
+        args.compare.clone()
+    };
+    let settings = methods
+        .into_iter()
+        .map(|method| {
+            let params = BakeParams {
+                method,
+                ..args.params.clone()
+            };
+            Ok(Setting {
+                label: method.name().to_string(),
+                options: params.resolve()?,
+            })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let scene = aobake::io::read_path(&args.input)?;
+    let opts = RenderOptions {
+        views,
+        width,
+        height,
+        channel: args.channel,
+        splat_scale: args.splat_scale,
+    };
+    let image = aobake::render::render_settings(&scene, &settings, &opts)?;
+    aobake::render::write_png(&image, &args.output)?;
+    eprintln!(
+        "aobake: {}: {}x{} ({} settings x {} views)",
+        args.output.display(),
+        image.width,
+        image.height,
+        settings.len(),
+        opts.views.len()
+    );
     Ok(())
 }
 

@@ -25,6 +25,7 @@ const LAYERS: &[(&str, u32)] = &[
     ("store", 8),
     ("batch", 9),
     ("bench", 9),
+    ("render", 9),
     ("service", 9),
 ];
 
