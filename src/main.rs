@@ -161,6 +161,8 @@ struct RenderArgs {
     splat_scale: f32,
     #[command(flatten)]
     params: BakeParams,
+    #[command(flatten)]
+    decode: DecodeArgs,
 }
 
 /// Where jobs are kept (docs/service.md, "Durable jobs").
@@ -581,7 +583,16 @@ fn run_render(args: RenderArgs) -> anyhow::Result<()> {
             })
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let scene = aobake::io::read_path(&args.input)?;
+    // Decoded as `aobake bake` decodes: in a child with limits, so a hostile file is a
+    // one-line error.
+    let decoder = args.decode.decoder(cli_decode_memory(), None, false)?;
+    let job = aobake::sandbox::DecodeJob {
+        input: aobake::sandbox::Input::File(&args.input),
+        format: aobake::io::InputFormat::from_path(&args.input)?,
+        base_dir: args.input.parent(),
+        limits: DecodeLimits::default(),
+    };
+    let scene = decoder.decode(&job, &aobake::progress::Silent)?;
     let opts = RenderOptions {
         views,
         width,

@@ -152,3 +152,26 @@ fn the_cli_writes_a_png_of_the_grid_and_refuses_bad_flags_without_a_file() {
         assert!(!bad.exists(), "{flag} {value} left a file");
     }
 }
+
+#[test]
+fn a_hostile_model_is_one_line_and_no_picture() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("huge.ply");
+    // A header declaring a billion vertices, and no data.
+    std::fs::write(
+        &model,
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n",
+    )
+    .unwrap();
+    let out = dir.path().join("huge.png");
+    let o = aobake(&[
+        "render",
+        model.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(!out.exists());
+}

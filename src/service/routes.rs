@@ -754,6 +754,11 @@ pub async fn readyz(State(state): State<AppState>) -> Response {
     responses((status = 200, description = "Prometheus text", body = String,
         content_type = "text/plain; version=0.0.4")))]
 pub async fn metrics(State(state): State<AppState>) -> Response {
+    // The store's gauges as of this scrape, not of the last upkeep.
+    if let Ok(depth) = state.pool.store().depth().await {
+        state.metrics.set_queue_depth(depth.queued as usize);
+        state.metrics.set_running(depth.running as usize);
+    }
     (
         [(
             header::CONTENT_TYPE,
