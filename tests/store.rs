@@ -19,6 +19,9 @@ use common::servers::{Postgres, S3};
 /// A store on each engine that can run here, with `lease` and `max_attempts`; the guards
 /// keep the folder and the cluster alive.
 struct Engines {
+    /// The runtime the pools were opened on: their connections live on it, so every test
+    /// drives them with this one.
+    rt: tokio::runtime::Runtime,
     stores: Vec<(&'static str, JobStore)>,
     _dirs: Vec<tempfile::TempDir>,
     _pg: Option<Postgres>,
@@ -43,6 +46,7 @@ fn engines(name: &str, lease: Duration, max_attempts: u32) -> Engines {
         stores.push(("postgres", rt.block_on(JobStore::open(&config)).unwrap()));
     }
     Engines {
+        rt,
         stores,
         _dirs: vec![dir, pg_dir],
         _pg: pg,
@@ -81,7 +85,7 @@ fn succeeded(key: &str) -> Finish {
 #[test]
 fn a_late_result_of_a_lost_attempt_is_discarded_and_the_next_attempt_commits() {
     let e = engines("fencing", Duration::from_millis(200), 3);
-    let rt = runtime();
+    let rt = &e.rt;
     for (engine, store) in &e.stores {
         rt.block_on(async {
             let job = new_job("h-fence", None);
@@ -142,7 +146,7 @@ fn a_late_result_of_a_lost_attempt_is_discarded_and_the_next_attempt_commits() {
 #[test]
 fn a_job_whose_worker_is_lost_every_time_fails_after_the_attempt_limit() {
     let e = engines("poison", Duration::from_millis(100), 2);
-    let rt = runtime();
+    let rt = &e.rt;
     for (engine, store) in &e.stores {
         rt.block_on(async {
             let job = new_job("h-poison", None);
@@ -167,7 +171,7 @@ fn a_job_whose_worker_is_lost_every_time_fails_after_the_attempt_limit() {
 #[test]
 fn concurrent_claimers_take_each_job_exactly_once() {
     let e = engines("claims", Duration::from_secs(30), 3);
-    let rt = runtime();
+    let rt = &e.rt;
     for (engine, store) in &e.stores {
         let ids: HashSet<Uuid> = rt.block_on(async {
             let mut ids = HashSet::new();
@@ -208,7 +212,7 @@ fn concurrent_claimers_take_each_job_exactly_once() {
 #[test]
 fn workers_claim_only_the_devices_they_accept() {
     let e = engines("devices", Duration::from_secs(30), 3);
-    let rt = runtime();
+    let rt = &e.rt;
     for (engine, store) in &e.stores {
         rt.block_on(async {
             let mut gpu = new_job("h-gpu", None);
@@ -231,7 +235,7 @@ fn workers_claim_only_the_devices_they_accept() {
 #[test]
 fn an_idempotency_key_gives_one_job_per_request_and_refuses_another_request() {
     let e = engines("idempotency", Duration::from_secs(30), 3);
-    let rt = runtime();
+    let rt = &e.rt;
     for (engine, store) in &e.stores {
         rt.block_on(async {
             let first = new_job("same", Some("key-1"));
@@ -271,7 +275,7 @@ fn an_idempotency_key_gives_one_job_per_request_and_refuses_another_request() {
 #[test]
 fn cancel_ends_a_queued_job_and_reaches_a_running_one_through_its_heartbeat() {
     let e = engines("cancel", Duration::from_secs(30), 3);
-    let rt = runtime();
+    let rt = &e.rt;
     for (engine, store) in &e.stores {
         rt.block_on(async {
             let queued = new_job("q", None);
@@ -317,7 +321,7 @@ fn cancel_ends_a_queued_job_and_reaches_a_running_one_through_its_heartbeat() {
 #[test]
 fn blobs_round_trip_and_deleting_a_finished_job_deletes_them() {
     let e = engines("blobs", Duration::from_secs(30), 3);
-    let rt = runtime();
+    let rt = &e.rt;
     for (engine, store) in &e.stores {
         rt.block_on(async {
             let job = new_job("b", None);
@@ -364,7 +368,7 @@ fn blobs_round_trip_and_deleting_a_finished_job_deletes_them() {
 #[test]
 fn depth_counts_queued_and_running_jobs_and_their_bytes() {
     let e = engines("depth", Duration::from_secs(30), 3);
-    let rt = runtime();
+    let rt = &e.rt;
     for (engine, store) in &e.stores {
         rt.block_on(async {
             for i in 0..3 {
@@ -429,7 +433,7 @@ fn blobs_round_trip_through_an_s3_compatible_server_whole_and_in_parts() {
 #[test]
 fn a_cancel_asked_of_a_lost_or_released_attempt_ends_the_job_cancelled_not_queued() {
     let e = engines("cancel-lost", Duration::from_millis(100), 3);
-    let rt = runtime();
+    let rt = &e.rt;
     for (engine, store) in &e.stores {
         rt.block_on(async {
             // Lost: the worker died after the cancel was asked.
