@@ -431,9 +431,9 @@ async fn housekeeping(state: AppState, ttl: Duration, max_result_bytes: usize) {
 /// On PostgreSQL: wakes this node's idle workers on `NOTIFY aobake_jobs` (a job was queued
 /// or re-queued anywhere), flags a running job on `NOTIFY aobake_cancel`, and wakes the
 /// synchronous waiters of a job on `NOTIFY aobake_done`, instead of polling. Reconnects after a lost connection.
-async fn listen(state: AppState, url: String) {
+async fn listen(state: AppState) {
     loop {
-        let mut listener = match state.pool.store().listener(&url).await {
+        let mut listener = match state.pool.store().listener().await {
             Ok(Some(l)) => l,
             Ok(None) => return,
             Err(e) => {
@@ -524,8 +524,7 @@ pub async fn serve(
         config.result_ttl,
         config.max_result_bytes,
     ));
-    let queue_url = config.store.as_ref().map(|c| c.queue.clone());
-    let listening = queue_url.map(|url| tokio::spawn(listen(state.clone(), url)));
+    let listening = tokio::spawn(listen(state.clone()));
 
     // The shutdown sequence runs beside the connections' drain: a synchronous bake holds its
     // connection until its job ends, so the grace timer cannot wait for the connections.
@@ -566,9 +565,7 @@ pub async fn serve(
     .await;
     let _ = sequence.await;
     housekeeping.abort();
-    if let Some(l) = listening {
-        l.abort();
-    }
+    listening.abort();
     // Cancelled bakes stop at their next check; give them a bounded moment to do so.
     if !pool::wait_stopped(&state.pool, Duration::from_secs(10)).await {
         tracing::warn!("workers still busy after shutdown; exiting anyway");

@@ -616,15 +616,6 @@ impl Pool {
         lock(&self.inner.state).live.iter().filter(|l| **l).count()
     }
 
-    /// Live workers of the fleet, this node's included.
-    pub fn fleet_workers(&self) -> usize {
-        self.nodes()
-            .iter()
-            .flat_map(|n| &n.devices)
-            .map(|d| d.workers)
-            .sum()
-    }
-
     pub fn accepting(&self) -> bool {
         lock(&self.inner.state).accepting
     }

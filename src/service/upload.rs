@@ -344,12 +344,8 @@ impl Sink {
         self.writer.write(data).await.map_err(store_error)
     }
 
-    pub fn len(&self) -> u64 {
+    pub(crate) fn len(&self) -> u64 {
         self.len
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
     }
 
     /// Completes the upload; the SHA-256 of the bytes.

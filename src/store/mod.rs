@@ -255,6 +255,8 @@ pub struct JobStore {
     pub lease: Duration,
     /// The queue's URL without its password, for logs.
     pub describe: String,
+    /// The queue's URL, for the PostgreSQL listener's own connection.
+    url: String,
 }
 
 const JOB_COLUMNS: &str =
@@ -318,6 +320,7 @@ impl JobStore {
             max_attempts: config.max_attempts.max(1),
             lease: config.lease,
             describe: redact(&config.queue),
+            url: config.queue.clone(),
         })
     }
 
@@ -808,11 +811,6 @@ impl JobStore {
             .collect()
     }
 
-    /// Attempts of finished jobs, per job, for the metrics and the tests.
-    pub async fn attempts(&self, id: Uuid) -> Result<Option<i64>, StoreError> {
-        Ok(self.get(id).await?.map(|r| r.attempt))
-    }
-
     /// Whether the database answers (for `/readyz`).
     pub async fn ping(&self) -> Result<(), StoreError> {
         sqlx::query("SELECT 1").execute(&self.pool).await?;
@@ -820,14 +818,11 @@ impl JobStore {
     }
 
     /// A PostgreSQL listener on the channels the workers wake on; `None` on SQLite.
-    pub async fn listener(
-        &self,
-        url: &str,
-    ) -> Result<Option<sqlx::postgres::PgListener>, StoreError> {
+    pub async fn listener(&self) -> Result<Option<sqlx::postgres::PgListener>, StoreError> {
         if self.engine != Engine::Postgres {
             return Ok(None);
         }
-        let mut listener = sqlx::postgres::PgListener::connect(url).await?;
+        let mut listener = sqlx::postgres::PgListener::connect(&self.url).await?;
         listener
             .listen_all(["aobake_jobs", "aobake_cancel", "aobake_done"])
             .await?;
