@@ -481,3 +481,74 @@ fn a_cancel_asked_of_a_lost_or_released_attempt_ends_the_job_cancelled_not_queue
         });
     }
 }
+
+#[test]
+fn expiry_deletes_old_finished_jobs_with_their_blobs_and_the_oldest_past_the_result_budget() {
+    let e = engines("expire", Duration::from_secs(30), 3);
+    let rt = &e.rt;
+    for (engine, store) in &e.stores {
+        rt.block_on(async {
+            let mut keys = Vec::new();
+            for i in 0..3 {
+                let job = new_job(&format!("x{i}"), None);
+                store
+                    .blobs
+                    .put(&job.input_key, Bytes::from_static(b"in"))
+                    .await
+                    .unwrap();
+                store.create(&job).await.unwrap();
+                let c = store.claim("w", &["auto"]).await.unwrap().unwrap();
+                let key = Blobs::result_key(c.id, c.attempt);
+                store
+                    .blobs
+                    .put(&key, Bytes::from_static(b"glb"))
+                    .await
+                    .unwrap();
+                assert!(store
+                    .finish(c.id, c.attempt, &succeeded(&key))
+                    .await
+                    .unwrap());
+                keys.push((job.id, job.input_key.clone(), key));
+                // Finish times in order.
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+            let running = new_job("still-running", None);
+            store.create(&running).await.unwrap();
+            store.claim("w", &["auto"]).await.unwrap().unwrap();
+            // Results of 3 bytes each, 7 allowed: the oldest goes, the two newest stay.
+            assert_eq!(
+                store.expire(Duration::from_secs(3600), 7).await.unwrap(),
+                1,
+                "{engine}"
+            );
+            let (old, old_input, old_result) = &keys[0];
+            assert!(store.get(*old).await.unwrap().is_none(), "{engine}");
+            assert!(
+                store.blobs.get(old_result).await.is_err(),
+                "{engine}: result kept"
+            );
+            assert!(
+                store.blobs.get(old_input).await.is_err(),
+                "{engine}: input kept"
+            );
+            assert!(store.get(keys[2].0).await.unwrap().is_some());
+            // Past the TTL every finished job goes; the running one stays.
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            assert_eq!(
+                store
+                    .expire(Duration::from_millis(10), u64::MAX)
+                    .await
+                    .unwrap(),
+                2
+            );
+            for (id, _, result) in &keys[1..] {
+                assert!(store.get(*id).await.unwrap().is_none(), "{engine}");
+                assert!(store.blobs.get(result).await.is_err(), "{engine}");
+            }
+            assert!(
+                store.get(running.id).await.unwrap().is_some(),
+                "{engine}: running job expired"
+            );
+        });
+    }
+}
