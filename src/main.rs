@@ -155,8 +155,8 @@ struct RenderArgs {
     /// options are shared.
     #[arg(long, value_delimiter = ',')]
     compare: Vec<aobake::ao::Method>,
-    /// Disk radius as a multiple of the median point spacing (1.5 closes the gaps of a
-    /// uniformly sampled surface).
+    /// Disk radius as a multiple of the median point spacing (at 1.0 the gaps between
+    /// randomly sampled points show through).
     #[arg(long, default_value_t = 1.5)]
     splat_scale: f32,
     #[command(flatten)]
