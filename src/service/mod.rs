@@ -20,6 +20,7 @@ pub mod pool;
 pub mod problem;
 pub mod routes;
 pub mod upload;
+pub mod viewer;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -396,6 +397,10 @@ async fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
         Role::Worker => ops_router(),
     };
     let (router, _) = routes.split_for_parts();
+    let router = match config.role {
+        Role::Api => router.merge(viewer::router()),
+        Role::Worker => router,
+    };
     let app = router
         .fallback(routes::no_route)
         .method_not_allowed_fallback(routes::method_not_allowed)
