@@ -14,6 +14,9 @@ COPY src src
 COPY shaders shaders
 COPY assets/fonts assets/fonts
 COPY migrations migrations
+# The viewer page (src/service/viewer.rs embeds both; the bundle is committed, no Node needed).
+COPY viewer/index.html viewer/index.html
+COPY viewer/dist viewer/dist
 # The registry and the target folder are BuildKit caches: a rebuild after a source change
 # recompiles aobake, not its dependencies. The binary is copied out of the cached target.
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
