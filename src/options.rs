@@ -28,6 +28,9 @@ pub const DEFAULT_RAYS: usize = 64;
 pub const DEFAULT_SECTORS: usize = 8;
 /// Default radius of horizon and raycast, as a fraction of the bounding-box diagonal.
 pub const DEFAULT_SCENE_RADIUS: f32 = 0.25;
+/// The most the default radius of horizon and raycast reaches on an input that declares its
+/// unit (scans: LAS, LAZ, E57 in metres; USD's metersPerUnit), in metres.
+pub const DEFAULT_SCAN_RADIUS_METRES: f32 = 10.0;
 
 /// Options no bake can run with (CLI error, HTTP 400).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -424,3 +424,127 @@ fn a_cancelled_job_is_not_retried_on_the_cpu() {
         "{got:?}"
     );
 }
+
+/// A scan-like LAS tile (metres, Z up, a projected CRS's offsets): 160 m of ground with a
+/// 12 m building, no normals. Written with the `las` crate as a scanner's software would.
+fn las_scan(path: &std::path::Path) {
+    use las::{Builder, Point, Transform, Vector, Writer};
+    let mut builder = Builder::from((1, 4));
+    builder.point_format = las::point::Format::new(0).unwrap();
+    let t = |offset| Transform {
+        scale: 0.001,
+        offset,
+    };
+    builder.transforms = Vector {
+        x: t(500_000.0),
+        y: t(4_000_000.0),
+        z: t(0.0),
+    };
+    let header = builder.into_header().unwrap();
+    let mut writer = Writer::from_path(path, header).unwrap();
+    let mut put = |x: f64, y: f64, z: f64| {
+        let point = Point {
+            x: 500_000.0 + x,
+            y: 4_000_000.0 + y,
+            z,
+            ..Default::default()
+        };
+        writer.write_point(point).unwrap();
+    };
+    let inside = |x: f64, y: f64| (70.0..90.0).contains(&x) && (70.0..90.0).contains(&y);
+    for i in 0..320 {
+        for j in 0..320 {
+            let (x, y) = (i as f64 * 0.5, j as f64 * 0.5);
+            if !inside(x, y) {
+                put(x, y, 0.0);
+            }
+        }
+    }
+    for k in 0..160 {
+        let s = 70.0 + k as f64 * 0.125;
+        for h in 1..24 {
+            let z = h as f64 * 0.5;
+            put(s, 70.0, z);
+            put(s, 90.0, z);
+            put(70.0, s, z);
+            put(90.0, s, z);
+        }
+    }
+    writer.close().unwrap();
+}
+
+/// Issue 20, item 3: a scan's default radius is 10 m, not a quarter of its diagonal, and its
+/// estimated normals face the sky (the centroid rule alone turns an open ground sheet down).
+#[test]
+fn a_las_scan_gets_a_ten_metre_radius_and_normals_facing_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let (input, output, report) = (
+        dir.path().join("scan.las"),
+        dir.path().join("scan.glb"),
+        dir.path().join("scan.json"),
+    );
+    las_scan(&input);
+    let out = common::cli::aobake(&[
+        "bake",
+        input.to_str().unwrap(),
+        "-o",
+        output.to_str().unwrap(),
+        "--report",
+        report.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(report["method"], "horizon");
+    assert_eq!(report["params"]["radius"], 10.0, "{}", report["params"]);
+    let normals = &report["stages"][1];
+    assert_eq!(normals["name"], "normals");
+    assert!(normals["turned_up"].as_u64().unwrap() > 0, "{normals}");
+
+    let baked = common::glb::read(&output);
+    // Local metres: the node's translation holds the projected CRS's offset.
+    let t = baked.translation.map(f64::from);
+    let local = |i: usize| {
+        let p = baked.positions[i].map(f64::from);
+        (
+            p[0] + t[0] - 500_000.0,
+            p[1] + t[1] - 4_000_000.0,
+            p[2] + t[2],
+        )
+    };
+    let near_building = |x: f64, y: f64| (68.0..92.0).contains(&x) && (68.0..92.0).contains(&y);
+    let ground: Vec<usize> = (0..baked.positions.len())
+        .filter(|&i| {
+            let (x, y, z) = local(i);
+            z.abs() < 0.01 && !near_building(x, y)
+        })
+        .collect();
+    assert!(ground.len() > 90_000, "{} ground points", ground.len());
+    let up = ground
+        .iter()
+        .filter(|&&i| baked.normals[i][2] > 0.99)
+        .count();
+    assert_eq!(up, ground.len(), "ground normals facing up");
+    // Within 10 m of a wall the ground is shaded; 40 m away it is open.
+    let ao_at = |x: f64, y: f64| {
+        let d = |i: usize| {
+            let (px, py, _) = local(i);
+            (px - x).powi(2) + (py - y).powi(2)
+        };
+        let nearest = ground
+            .iter()
+            .copied()
+            .min_by(|&a, &b| d(a).total_cmp(&d(b)));
+        baked.ao[nearest.unwrap()]
+    };
+    let (foot, open) = (ao_at(80.0, 67.0), ao_at(80.0, 30.0));
+    assert!(
+        foot < 0.8 && open > 0.99,
+        "AO at the wall's foot {foot}, 40 m away {open}"
+    );
+}

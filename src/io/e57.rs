@@ -232,6 +232,9 @@ fn decode(mut reader: e57::E57Reader<Cursor<&[u8]>>, len: u64) -> Result<Scene, 
     // E57 is a geospatial format: scanners and surveying tools write Z up (SPEC section 8), so
     // the ground effect puts its floor under the lowest Z unless `--up` says otherwise.
     scene.up = Some(UpAxis::Z);
+    // Their coordinates are metres (projected CRSs in feet are the rare exception, which
+    // `--radius` covers): the default radius of a scan is capped in metres.
+    scene.meters_per_unit = Some(1.0);
     if any_viewpoint {
         let origin = scene.origin;
         scene.viewpoints = Some(

@@ -413,6 +413,9 @@ fn decode(bytes: &[u8]) -> Result<Scene, LasError> {
     // Geospatial coordinates are Z up (SPEC section 8): the ground effect's floor lies under
     // the lowest Z unless `--up` says otherwise.
     scene.up = Some(UpAxis::Z);
+    // Their coordinates are metres (projected CRSs in feet are the rare exception, which
+    // `--radius` covers): the default radius of a scan is capped in metres.
+    scene.meters_per_unit = Some(1.0);
     scene.las = Some(Box::new(source(bytes, &header, records)?));
     Ok(scene)
 }

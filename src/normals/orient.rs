@@ -10,6 +10,12 @@
 //! side, and users with a preferred side pass their normals (`--normals keep`).
 //! Points with a fixed normal (given by the input) are seeds that are never flipped.
 //!
+//! Where the up axis is known (a scan, or `--up`), it decides each component's side instead:
+//! a scan is an open sheet whose farthest point is a corner of the ground, which the
+//! centroid rule turns downward, so every ground normal would face the soil. A component
+//! whose decisively vertical normals face down more than twice as often as up is flipped
+//! whole (a closed object, whose top and bottom balance, keeps the centroid's outward side).
+//!
 //! Prim's queue is a bucket queue over quantised weights rather than a binary heap: the tree is
 //! then minimal up to the quantum (0.1 degree), which no orientation decision depends on, and
 //! each push and pop is O(1) (a heap made this stage 20 times slower than the AO scan).
@@ -22,6 +28,9 @@ const GRAPH_K: usize = 6;
 /// two normals (`sqrt(1 - |cos|)`), about 0.1 degree per bucket.
 const BUCKETS: usize = 1024;
 
+/// A normal this close to the up axis (the cosine) is "decisively" up or down.
+const UP_DECISIVE: f32 = 0.5;
+
 /// Orients `normals` in place. `neighbours` holds `k` slots per point (`u32::MAX` unused).
 pub fn orient_normals(
     positions: &[Vec3],
@@ -30,11 +39,34 @@ pub fn orient_normals(
     k: usize,
     fixed: Option<&[bool]>,
 ) {
+    orient_normals_with_up(positions, normals, neighbours, k, fixed, None);
+}
+
+/// [`orient_normals`], then each component without a fixed normal turned to face `up` when
+/// its normals say it faces down (module docs). Returns the points so turned.
+pub fn orient_normals_with_up(
+    positions: &[Vec3],
+    normals: &mut [Vec3],
+    neighbours: &[u32],
+    k: usize,
+    fixed: Option<&[bool]>,
+    up: Option<Vec3>,
+) -> usize {
     let n = positions.len();
     if n == 0 {
-        return;
+        return 0;
     }
     let graph = &symmetric_adjacency(n, neighbours, k, GRAPH_K.min(k));
+    orient_on(graph, positions, normals, fixed);
+    match up {
+        Some(up) => face_up(graph, normals, fixed, up),
+        None => 0,
+    }
+}
+
+/// The propagation itself, over the symmetric graph.
+fn orient_on(graph: &Csr, positions: &[Vec3], normals: &mut [Vec3], fixed: Option<&[bool]>) {
+    let n = positions.len();
     let mut visited = vec![false; n];
     let mut heap = BucketQueue::new();
 
@@ -77,6 +109,49 @@ pub fn orient_normals(
             seed_from(seed as usize, &mut visited, &mut heap);
         }
     }
+}
+
+/// Flips every connected component (of the orientation graph) that faces down and holds no
+/// fixed normal; returns the points flipped.
+fn face_up(graph: &Csr, normals: &mut [Vec3], fixed: Option<&[bool]>, up: Vec3) -> usize {
+    let n = normals.len();
+    let mut component = vec![u32::MAX; n];
+    let mut members = Vec::new();
+    let mut turned = 0;
+    for start in 0..n {
+        if component[start] != u32::MAX {
+            continue;
+        }
+        component[start] = start as u32;
+        members.clear();
+        members.push(start as u32);
+        let mut next = 0;
+        while next < members.len() {
+            let i = members[next] as usize;
+            next += 1;
+            for &j in graph.row(i) {
+                if component[j as usize] == u32::MAX {
+                    component[j as usize] = start as u32;
+                    members.push(j);
+                }
+            }
+        }
+        let pinned = fixed.is_some_and(|f| members.iter().any(|&i| f[i as usize]));
+        let (facing_up, facing_down) = members.iter().fold((0usize, 0usize), |(u, d), &i| {
+            let c = normals[i as usize].dot(up);
+            (
+                u + (c > UP_DECISIVE) as usize,
+                d + (c < -UP_DECISIVE) as usize,
+            )
+        });
+        if !pinned && facing_down > 2 * facing_up {
+            for &i in &members {
+                normals[i as usize] = -normals[i as usize];
+            }
+            turned += members.len();
+        }
+    }
+    turned
 }
 
 /// True when the largest component of `n` is positive: a sign rule for normals that no
@@ -295,5 +370,94 @@ mod tests {
             Some(&fixed),
         );
         assert!(pca.normals.iter().all(|n| n.y < -0.99));
+    }
+
+    /// A ground sheet with a wall, as a scan sees them: the centroid rule turns the ground
+    /// down (its farthest point is a ground corner below the centroid); the up prior turns
+    /// the whole sheet up, and a fixed normal still wins over it.
+    #[test]
+    fn a_known_up_turns_a_scan_to_face_the_sky() {
+        let mut pts = Vec::new();
+        for i in 0..40 {
+            for j in 0..40 {
+                pts.push(Vec3::new(i as f32, j as f32, 0.0));
+            }
+        }
+        for i in 0..40 {
+            for h in 1..10 {
+                pts.push(Vec3::new(i as f32, 20.0, h as f32));
+            }
+        }
+        let grid = Grid::build(&pts, 1.5).unwrap();
+        let pca = pca_normals(&grid, 8);
+        let ground = |p: &Vec3| p.z == 0.0 && (p.y - 20.0).abs() > 2.0;
+        let sorted = grid.sorted_positions();
+        let oriented = |up: Option<Vec3>, fixed: Option<&[bool]>| {
+            let mut normals = pca.normals.clone();
+            let turned =
+                orient_normals_with_up(sorted, &mut normals, &pca.neighbours, pca.k, fixed, up);
+            (normals, turned)
+        };
+        let (plain, none) = oriented(None, None);
+        assert_eq!(none, 0);
+        assert!(sorted
+            .iter()
+            .zip(&plain)
+            .filter(|(p, _)| ground(p))
+            .all(|(_, n)| n.z < -0.99));
+        let (faced, turned) = oriented(Some(Vec3::Z), None);
+        assert_eq!(turned, pts.len());
+        assert!(sorted
+            .iter()
+            .zip(&faced)
+            .filter(|(p, _)| ground(p))
+            .all(|(_, n)| n.z > 0.99));
+        // Oriented again from the result: the same normals.
+        let mut again = faced.clone();
+        orient_normals_with_up(
+            sorted,
+            &mut again,
+            &pca.neighbours,
+            pca.k,
+            None,
+            Some(Vec3::Z),
+        );
+        assert!(again == faced);
+
+        let mut fixed = vec![false; pts.len()];
+        let pin = sorted.iter().position(ground).unwrap();
+        fixed[pin] = true;
+        let mut normals = pca.normals.clone();
+        normals[pin] = -Vec3::Z;
+        let turned = orient_normals_with_up(
+            sorted,
+            &mut normals,
+            &pca.neighbours,
+            pca.k,
+            Some(&fixed),
+            Some(Vec3::Z),
+        );
+        assert_eq!(turned, 0);
+        assert!(normals[pin].z < -0.99);
+    }
+
+    /// A closed sphere: top and bottom balance, the outward normals stay outward.
+    #[test]
+    fn a_closed_surface_keeps_its_outward_normals_under_an_up_prior() {
+        let sphere = fibonacci_sphere(3000, 2.0);
+        let grid = Grid::build(&sphere, 0.3).unwrap();
+        let mut pca = pca_normals(&grid, 12);
+        let turned = orient_normals_with_up(
+            grid.sorted_positions(),
+            &mut pca.normals,
+            &pca.neighbours,
+            pca.k,
+            None,
+            Some(Vec3::Z),
+        );
+        assert_eq!(turned, 0);
+        for (p, n) in grid.sorted_positions().iter().zip(&pca.normals) {
+            assert!(n.dot(*p) > 0.0, "{p} {n}");
+        }
     }
 }

@@ -183,6 +183,8 @@ fn bake_stages<'a>(
     report: &mut Report,
 ) -> Result<stages::Bake<'a>, BakeError> {
     opts.validate()?;
+    // Orientation trusts only an up axis someone named: the option's or the input's.
+    let up_prior = opts.up.or(scene.up);
     // The ground's up axis: the option's, else the input's (USD's upAxis), else +Y.
     let opts = BakeOptions {
         up: Some(opts.up.or(scene.up).unwrap_or_default()),
@@ -190,6 +192,7 @@ fn bake_stages<'a>(
     };
     let plan = Plan::new(&scene, &opts);
     let mut bake = stages::Bake::new(scene, opts, plan, observer, devices);
+    bake.set_up_prior(up_prior);
     for stage in bake.stages() {
         bake.prepare(stage);
         run_stage(report, stage, observer, || Ok(((), bake.run(stage)?)))?;

@@ -62,6 +62,9 @@ pub struct NormalsReport {
     pub oriented: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flipped_toward_scanner: Option<usize>,
+    /// With a known up axis (a scan, `--up`): points of components turned to face up.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turned_up: Option<usize>,
 }
 
 impl NormalsReport {
@@ -77,6 +80,7 @@ impl NormalsReport {
             cells: None,
             oriented: None,
             flipped_toward_scanner: None,
+            turned_up: None,
         }
     }
 }

@@ -16,11 +16,13 @@ use crate::geometry::sampling;
 use crate::index::spacing;
 use crate::index::{Grid, Pyramid};
 use crate::io::{InputData, PointAsset, WriteOptions};
-use crate::normals::{self, orient::orient_normals};
+use crate::normals::{self, orient::orient_normals_with_up};
 use crate::options::{BakeOptions, Effect, RadiusSpec, DEFAULT_MESH_POINTS};
-use crate::options::{DEFAULT_PAPER_RADIUS_SCALE, DEFAULT_SCENE_RADIUS};
+use crate::options::{
+    DEFAULT_PAPER_RADIUS_SCALE, DEFAULT_SCAN_RADIUS_METRES, DEFAULT_SCENE_RADIUS,
+};
 use crate::progress::Observer;
-use crate::scene::{LasSource, Scene};
+use crate::scene::{LasSource, Scene, UpAxis};
 
 /// The result of a bake: one entry per output point (input order for point input).
 #[derive(Debug, Clone, PartialEq)]
@@ -129,8 +131,11 @@ pub(super) struct Bake<'a> {
     viewpoints: Option<Vec<Vec3>>,
     /// A LAS/LAZ input's records, untouched until encode.
     las: Option<Box<LasSource>>,
-    /// The input's declared unit, untouched until encode.
+    /// The input's declared unit: caps the default radius of scans, and is written out.
     meters_per_unit: Option<f64>,
+    /// The up axis the user or the input named (none for glTF's mere convention): the side
+    /// orientation turns open sheets to.
+    up_prior: Option<UpAxis>,
     normals: Vec<Vec3>,
     knn: Option<Knn>,
     index: Option<Index>,
@@ -171,6 +176,7 @@ impl<'a> Bake<'a> {
             bent_normals: None,
             multibounce: None,
             meters_per_unit: scene.meters_per_unit,
+            up_prior: None,
         };
         if scene.is_mesh() {
             bake.unsampled = Some(scene);
@@ -199,6 +205,11 @@ impl<'a> Bake<'a> {
         self.positions = positions;
         self.given_normals = normals;
         self.colors = colors;
+    }
+
+    /// Orient estimated normals to face `up` where a component's normals face down.
+    pub(super) fn set_up_prior(&mut self, up: Option<UpAxis>) {
+        self.up_prior = up;
     }
 
     /// The options, the up axis resolved.
@@ -300,7 +311,8 @@ impl<'a> Bake<'a> {
             Some(Index::Paper { grid, radius }) => (grid, *radius),
             _ => {
                 // Another estimator: the paper's neighbourhood at its default.
-                let (r, _) = resolve_radius(&self.positions, &self.opts, Method::Paper, None)?;
+                let (r, _) =
+                    resolve_radius(&self.positions, &self.opts, Method::Paper, None, None)?;
                 own = Grid::build(&self.positions, r)?;
                 (&own, r)
             }
@@ -349,13 +361,15 @@ impl<'a> Bake<'a> {
         let work_positions = grid
             .as_ref()
             .map_or(positions.as_slice(), Grid::sorted_positions);
-        orient_normals(
+        let turned = orient_normals_with_up(
             work_positions,
             &mut normals,
             &neighbours,
             slots,
             fixed.as_deref(),
+            self.up_prior.map(UpAxis::vector),
         );
+        report.turned_up = self.up_prior.map(|_| turned);
         report.orient_seconds = Some(t0.elapsed().as_secs_f64());
         match order {
             Some(order) => scatter(order, &normals, &mut self.normals),
@@ -399,8 +413,13 @@ impl<'a> Bake<'a> {
     fn build_index(&mut self) -> Result<IndexReport, BakeError> {
         let t0 = Instant::now();
         let method = self.opts.method;
-        let (radius, spacing) =
-            resolve_radius(&self.positions, &self.opts, method, self.knn.as_ref())?;
+        let (radius, spacing) = resolve_radius(
+            &self.positions,
+            &self.opts,
+            method,
+            self.knn.as_ref(),
+            self.meters_per_unit,
+        )?;
         // Nothing after the spacing reads the k-nearest grid and lists (k slots per point):
         // free them before the estimator runs.
         self.knn = None;
@@ -659,12 +678,17 @@ fn scatter(order: &[u32], sorted: &[Vec3], out: &mut [Vec3]) {
 ///
 /// Defaults (SPEC section 6) never depend on the unit of length: the paper's method is a
 /// neighbourhood method, `DEFAULT_PAPER_RADIUS_SCALE` spacings; horizon and raycast see
-/// occluders at scene scale, `DEFAULT_SCENE_RADIUS` times the bounding-box diagonal.
+/// occluders at scene scale, `DEFAULT_SCENE_RADIUS` times the bounding-box diagonal, but no
+/// farther than `DEFAULT_SCAN_RADIUS_METRES` where the input declares its unit (a scan: LAS,
+/// LAZ and E57 are in metres; USD's metersPerUnit), so that a 2 km tile is shaded at the
+/// scale of its buildings, not of its horizon (docs/benchmarks.md, "The default radius of
+/// scans").
 fn resolve_radius(
     positions: &[Vec3],
     opts: &BakeOptions,
     method: Method,
     knn: Option<&Knn>,
+    meters_per_unit: Option<f64>,
 ) -> Result<(f32, Option<f32>), BakeError> {
     // Horizon needs the spacing for its finest level whatever the radius; otherwise only a
     // radius given in spacings (or the paper's default) does.
@@ -701,8 +725,19 @@ fn resolve_radius(
         (Some(RadiusSpec::Absolute(r)), _) => r,
         (Some(RadiusSpec::Scale(s)), _) => s * unit,
         (None, Method::Paper) => DEFAULT_PAPER_RADIUS_SCALE * unit,
-        (None, _) if diag > 0.0 => DEFAULT_SCENE_RADIUS * diag,
+        (None, _) if diag > 0.0 => scene_radius(diag, meters_per_unit),
         (None, _) => unit,
     };
     Ok((radius, spacing))
+}
+
+/// The default radius of horizon and raycast for a scene of diagonal `diag`.
+fn scene_radius(diag: f32, meters_per_unit: Option<f64>) -> f32 {
+    let scene = DEFAULT_SCENE_RADIUS * diag;
+    match meters_per_unit {
+        Some(m) if m.is_finite() && m > 0.0 => {
+            scene.min((f64::from(DEFAULT_SCAN_RADIUS_METRES) / m) as f32)
+        }
+        _ => scene,
+    }
 }
