@@ -50,6 +50,7 @@ impl Points {
             ao: &self.ao,
             bent_normals: None,
             extras: &self.extras,
+            up: aobake::scene::UpAxis::Y,
             write: aobake::io::WriteOptions::default(),
         }
     }

@@ -340,6 +340,7 @@ mod tests {
             ao: &d.ao,
             bent_normals: None,
             extras: &d.extras,
+            up: crate::scene::UpAxis::Y,
             write: crate::io::WriteOptions::default(),
         }
     }

@@ -447,6 +447,7 @@ mod tests {
             ao: &ao,
             bent_normals: None,
             extras: &extras,
+            up: crate::scene::UpAxis::Z,
             write: WriteOptions {
                 rgb_shade: true,
                 ..WriteOptions::default()
@@ -480,6 +481,7 @@ mod tests {
             ao: &ao,
             bent_normals: None,
             extras: &extras,
+            up: crate::scene::UpAxis::Z,
             write: WriteOptions::default(),
         };
         let src = LasSource {

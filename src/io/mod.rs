@@ -21,7 +21,7 @@ use std::path::Path;
 
 use glam::{DVec3, Vec3, Vec4};
 
-use crate::scene::{LasSource, Scene, SceneError};
+use crate::scene::{LasSource, Scene, SceneError, UpAxis};
 
 /// Everything that can go wrong while reading or writing a model.
 #[derive(Debug, thiserror::Error)]
@@ -392,6 +392,9 @@ pub struct PointAsset<'a> {
     pub ao: &'a [f32],
     /// The `bent_normals` effect's unit directions, written as `_BENT_NORMAL` when present.
     pub bent_normals: Option<&'a [Vec3]>,
+    /// The up axis of the positions (the bake's: `--up`, else the input's, else +Y): USD's
+    /// `upAxis`, and how a 3D Tiles output (Z up) turns the points upright.
+    pub up: UpAxis,
     /// Recorded under `extras.aobake` on the mesh: method, parameters, stage report.
     pub extras: &'a serde_json::Value,
     pub write: WriteOptions,

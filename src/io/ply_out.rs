@@ -174,6 +174,7 @@ mod tests {
                     ao: &ao,
                     bent_normals,
                     extras: &extras,
+                    up: crate::scene::UpAxis::Y,
                     write: crate::io::WriteOptions {
                         color_depth: depth,
                         ..Default::default()
@@ -222,6 +223,7 @@ mod tests {
             ao: &ao,
             bent_normals: Some(&bent),
             extras: &extras,
+            up: crate::scene::UpAxis::Y,
             write: crate::io::WriteOptions::default(),
         };
         let bytes = write_baked(&asset).unwrap();

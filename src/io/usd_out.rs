@@ -19,7 +19,7 @@
 //!   its `xformOp`s: the bounds of the points as written, the translate then carries it (and
 //!   them) to the world.
 //!
-//! The layer declares `upAxis` (the up axis the bake used: `--up`, else the input's, else Y)
+//! The layer declares `upAxis` ([`PointAsset::up`]: the bake's `--up`, else the input's, else Y)
 //! and `metersPerUnit`: positions keep the input's units, so the input's own (a USD input's
 //! `metersPerUnit`, [`crate::scene::Scene::meters_per_unit`]), else glTF's metre
 //! ([`METERS_PER_UNIT`]).
@@ -42,6 +42,7 @@ use openusd::sdf::{self, ChildrenKey, FieldKey, SpecType, Specifier, Value, Vari
 
 use crate::index::spacing;
 use crate::io::{InputData, PointAsset};
+use crate::scene::UpAxis;
 
 /// The prim's name.
 pub const PRIM: &str = "aobake";
@@ -117,9 +118,9 @@ pub fn widths(positions: &[Vec3]) -> Vec<f32> {
 }
 
 fn up_axis(asset: &PointAsset<'_>) -> &'static str {
-    match asset.extras["params"]["up"].as_str() {
-        Some("z") | Some("Z") => "Z",
-        _ => "Y",
+    match asset.up {
+        UpAxis::Z => "Z",
+        UpAxis::Y => "Y",
     }
 }
 
@@ -345,6 +346,7 @@ mod tests {
             ao: &ao,
             bent_normals: None,
             extras: &extras,
+            up: crate::scene::UpAxis::Z,
             write: crate::io::WriteOptions::default(),
         };
         for (kind, read_kind) in [

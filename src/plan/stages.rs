@@ -20,7 +20,7 @@ use crate::normals::{self, orient::orient_normals};
 use crate::options::{BakeOptions, Effect, RadiusSpec, DEFAULT_MESH_POINTS};
 use crate::options::{DEFAULT_PAPER_RADIUS_SCALE, DEFAULT_SCENE_RADIUS};
 use crate::progress::Observer;
-use crate::scene::{LasSource, Scene};
+use crate::scene::{LasSource, Scene, UpAxis};
 
 /// The result of a bake: one entry per output point (input order for point input).
 #[derive(Debug, Clone, PartialEq)]
@@ -34,6 +34,8 @@ pub struct Baked {
     pub ao: Vec<f32>,
     /// The `bent_normals` effect's directions, when asked for.
     pub bent_normals: Option<Vec<Vec3>>,
+    /// The up axis the bake used (`--up`, else the input's, else +Y).
+    pub up: UpAxis,
     /// How the asset is to be written (colour depth, LAS shade).
     pub write: WriteOptions,
     /// The input's colours before shading (linear RGBA), when it had colours: a LAS output
@@ -66,6 +68,7 @@ impl Baked {
             colors: &self.colors,
             ao: &self.ao,
             bent_normals: self.bent_normals.as_deref(),
+            up: self.up,
             extras,
             write: self.write,
         }
@@ -628,6 +631,7 @@ impl<'a> Bake<'a> {
             colors,
             ao: self.ao,
             bent_normals: self.bent_normals,
+            up: self.opts.up.unwrap_or_default(),
             write: self.opts.write,
             input_colors: self.colors,
             las: self.las,

@@ -183,6 +183,7 @@ fn round_trip_through_the_writer() {
         ao: &ao,
         bent_normals: None,
         extras: &extras,
+        up: crate::scene::UpAxis::Y,
         write: crate::io::WriteOptions::default(),
     };
     for bytes in [
@@ -450,6 +451,7 @@ fn valid_glb() -> Vec<u8> {
         ao: &ao,
         bent_normals: None,
         extras: &extras,
+        up: crate::scene::UpAxis::Y,
         write: crate::io::WriteOptions::default(),
     })
     .unwrap()
