@@ -23,10 +23,12 @@ use serde_json::{json, Value};
 use crate::io::{IoError, PointAsset};
 
 const FORMAT: &str = "glTF output";
-const ARRAY_BUFFER: u32 = 34962;
-const FLOAT: u32 = 5126;
-const POINTS: u32 = 0;
-const UNLIT: &str = "KHR_materials_unlit";
+pub(crate) const ARRAY_BUFFER: u32 = 34962;
+pub(crate) const FLOAT: u32 = 5126;
+pub(crate) const POINTS: u32 = 0;
+pub(crate) const UNLIT: &str = "KHR_materials_unlit";
+/// `asset.generator` of every output.
+pub(crate) const GENERATOR: &str = concat!("aobake ", env!("CARGO_PKG_VERSION"));
 
 fn bad(msg: impl Into<String>) -> IoError {
     IoError::malformed(FORMAT, msg)
@@ -36,7 +38,14 @@ fn bad(msg: impl Into<String>) -> IoError {
 pub fn write_glb(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
     let (bin, views) = encode_buffer(asset)?;
     let doc = document(asset, &views, bin.len(), None)?;
-    let mut json_bytes = serde_json::to_vec(&doc).map_err(|e| bad(e.to_string()))?;
+    glb_container(&doc, bin)
+}
+
+/// The GLB container of a glTF document and its one binary buffer: the 12-byte header, the
+/// JSON chunk padded with spaces and the BIN chunk padded with zeros to 4 bytes, as the GLB
+/// layout asks. Shared with the 3D Tiles writer, whose tiles are GLBs.
+pub(crate) fn glb_container(doc: &Value, bin: Vec<u8>) -> Result<Vec<u8>, IoError> {
+    let mut json_bytes = serde_json::to_vec(doc).map_err(|e| bad(e.to_string()))?;
     while !json_bytes.len().is_multiple_of(4) {
         json_bytes.push(b' ');
     }
@@ -110,9 +119,10 @@ struct ViewInfo {
     length: usize,
 }
 
-/// Checks the asset and packs the four attributes into one little-endian buffer, in the order
-/// POSITION, NORMAL, COLOR_0, _AO.
-fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, Vec<ViewInfo>), IoError> {
+/// What every writer of glTF (a `.glb`, a 3D Tiles tile) refuses: an empty set, slices of
+/// different lengths, and a non-finite origin, position, colour or AO (a bug upstream, which
+/// glTF cannot hold).
+pub(crate) fn check_asset(asset: &PointAsset<'_>) -> Result<(), IoError> {
     let n = asset.positions.len();
     if n == 0 {
         return Err(bad("no points to write"));
@@ -148,6 +158,14 @@ fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, Vec<ViewInfo>), IoE
             asset.ao[i]
         )));
     }
+    Ok(())
+}
+
+/// Checks the asset and packs the four attributes into one little-endian buffer, in the order
+/// POSITION, NORMAL, COLOR_0, _AO.
+fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, Vec<ViewInfo>), IoError> {
+    check_asset(asset)?;
+    let n = asset.positions.len();
     let bytes = n
         .checked_mul(12 + 12 + 16 + 4 + if asset.bent_normals.is_some() { 12 } else { 0 })
         .filter(|&b| b <= u32::MAX as usize)
@@ -193,7 +211,7 @@ fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, Vec<ViewInfo>), IoE
 }
 
 /// Appends floats little-endian, as glTF stores them.
-fn put(buf: &mut Vec<u8>, values: &[f32]) {
+pub(crate) fn put(buf: &mut Vec<u8>, values: &[f32]) {
     for v in values {
         buf.extend_from_slice(&v.to_le_bytes());
     }
@@ -205,6 +223,20 @@ fn bounds(positions: &[Vec3]) -> (Vec3, Vec3) {
         (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
         |(lo, hi), p| (lo.min(*p), hi.max(*p)),
     )
+}
+
+/// The one material of every output: unlit (`KHR_materials_unlit`, named in `extensionsUsed`),
+/// white, so viewers show the baked `COLOR_0` as it is.
+pub(crate) fn unlit_material() -> Value {
+    json!({
+        "name": "aobake unlit",
+        "pbrMetallicRoughness": {
+            "baseColorFactor": [1.0, 1.0, 1.0, 1.0],
+            "metallicFactor": 0.0,
+            "roughnessFactor": 1.0,
+        },
+        "extensions": { UNLIT: {} },
+    })
 }
 
 fn document(
@@ -267,7 +299,7 @@ fn document(
     Ok(json!({
         "asset": {
             "version": "2.0",
-            "generator": concat!("aobake ", env!("CARGO_PKG_VERSION")),
+            "generator": GENERATOR,
         },
         "extensionsUsed": [UNLIT],
         "scene": 0,
@@ -281,15 +313,7 @@ fn document(
             }],
             "extras": { "aobake": asset.extras.clone() },
         }],
-        "materials": [{
-            "name": "aobake unlit",
-            "pbrMetallicRoughness": {
-                "baseColorFactor": [1.0, 1.0, 1.0, 1.0],
-                "metallicFactor": 0.0,
-                "roughnessFactor": 1.0,
-            },
-            "extensions": { UNLIT: {} },
-        }],
+        "materials": [unlit_material()],
         "accessors": accessors,
         "bufferViews": buffer_views,
         "buffers": [buffer],
