@@ -13,6 +13,7 @@ mod limits;
 pub mod obj;
 pub mod ply;
 pub mod ply_out;
+pub mod tiles_out;
 pub mod usd_in;
 pub mod usd_out;
 pub mod xyz;
@@ -32,8 +33,8 @@ pub enum IoError {
     )]
     UnknownInputFormat(String),
     #[error(
-        "unsupported output format {0:?} (expected .glb, .gltf, .ply, .usda, .usdz, .las or \
-         .laz)"
+        "unsupported output format {0:?} (expected .glb, .gltf, .ply, .usda, .usdz, .las, .laz \
+         or .json for a 3D Tiles tileset)"
     )]
     UnknownOutputFormat(String),
     #[error("cannot read {path}: {source}")]
@@ -63,6 +64,8 @@ pub enum IoError {
     LasOut(#[from] las_out::LasWriteError),
     #[error(transparent)]
     E57(#[from] e57::E57Error),
+    #[error(transparent)]
+    Tiles(#[from] tiles_out::TilesError),
     /// A declared (or decoded) point count above [`DecodeLimits::max_points`]; `what` names
     /// where the count comes from ("the LAZ header").
     #[error("{what} declares {points} points, more than the limit of {limit}")]
@@ -317,6 +320,25 @@ impl OutputFormat {
             OutputFormat::Las => "application/vnd.las",
             OutputFormat::Laz => "application/vnd.laszip",
         }
+    }
+}
+
+/// What an output path names: one file of an [`OutputFormat`], or a 3D Tiles tileset (a
+/// `.json`, usually `tileset.json`, with its tiles in a folder beside it). Tilesets are written
+/// by the CLI only: the HTTP API returns one file, so [`OutputFormat`] has no tileset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OutputTarget {
+    File(OutputFormat),
+    Tileset,
+}
+
+impl OutputTarget {
+    /// The target named by a path's extension (case-insensitive): `.json` is a tileset.
+    pub fn from_path(path: &Path) -> Result<OutputTarget, IoError> {
+        if extension(path) == "json" {
+            return Ok(OutputTarget::Tileset);
+        }
+        OutputFormat::from_path(path).map(OutputTarget::File)
     }
 }
 

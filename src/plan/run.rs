@@ -60,7 +60,9 @@ pub fn bake_bytes(
 /// Reads `input`, bakes it and writes `output` atomically (a temporary file renamed into
 /// place, so a failed bake leaves no partial file). The decode stage's time includes the read,
 /// the encode stage's the write. A `.gltf` output is JSON with its buffer in a separate `.bin`
-/// beside it (same stem), both written in full before either is renamed into place.
+/// beside it (same stem), both written in full before either is renamed into place. A `.json`
+/// output is a 3D Tiles tileset whose tiles go into a new folder beside it
+/// ([`io::tiles_out::write_tileset`]).
 pub fn bake_file(
     input: &Path,
     output: &Path,
@@ -70,7 +72,7 @@ pub fn bake_file(
 ) -> Result<Report, BakeError> {
     opts.validate()?;
     io::check_output_path(output)?;
-    let out_format = io::OutputFormat::from_path(output)?;
+    let target = io::OutputTarget::from_path(output)?;
     let in_format = io::InputFormat::from_path(input)?;
     let job = DecodeJob {
         input: Input::File(input),
@@ -79,27 +81,46 @@ pub fn bake_file(
         limits: decoding.limits,
     };
     let decoder = &decoding.decoder;
-    let ((), report) = if out_format == io::OutputFormat::Gltf {
-        let stem = output
-            .file_stem()
-            .and_then(|s| s.to_str())
-            .filter(|s| !s.is_empty())
-            .unwrap_or("asset");
-        let bin_name = format!("{stem}.bin");
-        let bin_path = output.with_file_name(&bin_name);
-        bake_and_encode(&job, decoder, opts, observer, |asset, _| {
-            let (json, bin) = io::gltf_out::write_gltf_external(asset, &bin_name)?;
-            io::write_atomic_all(&[(output, &json), (&bin_path, &bin)])?;
-            Ok(((), json.len() + bin.len()))
-        })?
-    } else {
-        bake_and_encode(&job, decoder, opts, observer, |asset, input| {
-            let out = io::write_bytes_with(asset, input, out_format)?;
-            io::write_atomic(output, &out)?;
-            Ok(((), out.len()))
-        })?
+    let ((), report) = match target {
+        io::OutputTarget::Tileset => bake_and_encode(&job, decoder, opts, observer, |asset, _| {
+            let opts = io::tiles_out::TileOptions::default();
+            let written = io::tiles_out::write_tileset(asset, output, &opts)?;
+            Ok(((), written.bytes))
+        })?,
+        io::OutputTarget::File(io::OutputFormat::Gltf) => {
+            bake_gltf(&job, decoder, opts, output, observer)?
+        }
+        io::OutputTarget::File(out_format) => {
+            bake_and_encode(&job, decoder, opts, observer, |asset, input| {
+                let out = io::write_bytes_with(asset, input, out_format)?;
+                io::write_atomic(output, &out)?;
+                Ok(((), out.len()))
+            })?
+        }
     };
     Ok(report)
+}
+
+/// [`bake_file`] to a `.gltf` and the `.bin` of the same stem beside it.
+fn bake_gltf(
+    job: &DecodeJob<'_>,
+    decoder: &Decoder,
+    opts: &BakeOptions,
+    output: &Path,
+    observer: &dyn Observer,
+) -> Result<((), Report), BakeError> {
+    let stem = output
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .filter(|s| !s.is_empty())
+        .unwrap_or("asset");
+    let bin_name = format!("{stem}.bin");
+    let bin_path = output.with_file_name(&bin_name);
+    bake_and_encode(job, decoder, opts, observer, |asset, _| {
+        let (json, bin) = io::gltf_out::write_gltf_external(asset, &bin_name)?;
+        io::write_atomic_all(&[(output, &json), (&bin_path, &bin)])?;
+        Ok(((), json.len() + bin.len()))
+    })
 }
 
 /// The decode stage: the scene, refused when it has more points than the limits allow.
