@@ -36,6 +36,8 @@ pub struct Baked {
     pub ao: Vec<f32>,
     /// The `bent_normals` effect's directions, when asked for.
     pub bent_normals: Option<Vec<Vec3>>,
+    /// The up axis the bake used (`--up`, else the input's, else +Y).
+    pub up: UpAxis,
     /// How the asset is to be written (colour depth, LAS shade).
     pub write: WriteOptions,
     /// The input's colours before shading (linear RGBA), when it had colours: a LAS output
@@ -68,6 +70,7 @@ impl Baked {
             colors: &self.colors,
             ao: &self.ao,
             bent_normals: self.bent_normals.as_deref(),
+            up: self.up,
             extras,
             write: self.write,
         }
@@ -647,6 +650,7 @@ impl<'a> Bake<'a> {
             colors,
             ao: self.ao,
             bent_normals: self.bent_normals,
+            up: self.opts.up.unwrap_or_default(),
             write: self.opts.write,
             input_colors: self.colors,
             las: self.las,
