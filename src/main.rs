@@ -157,7 +157,7 @@ struct RenderArgs {
     compare: Vec<aobake::ao::Method>,
     /// Disk radius as a multiple of the median point spacing (at 1.0 the gaps between
     /// randomly sampled points show through).
-    #[arg(long, default_value_t = 1.5)]
+    #[arg(long, default_value_t = aobake::render::DEFAULT_SPLAT_SCALE)]
     splat_scale: f32,
     #[command(flatten)]
     params: BakeParams,

@@ -60,7 +60,11 @@ pub struct RenderOptions {
 }
 
 /// Height of the label band above each row.
-const LABEL_BAND: u32 = 22;
+pub const LABEL_BAND: u32 = 22;
+
+/// Disk radius as a multiple of the median point spacing, unless asked otherwise: at 1.0 the
+/// gaps between randomly sampled points show through.
+pub const DEFAULT_SPLAT_SCALE: f32 = 1.5;
 
 /// Bakes `scene` with each setting and lays the pictures out: one row per setting, one column
 /// per view, a label band above each row ("label - seconds").
@@ -137,41 +141,84 @@ fn spacing(baked: &Baked) -> f32 {
         Stage::Index(i) => i.spacing,
         _ => None,
     });
-    measured.filter(|s| *s > 0.0).unwrap_or_else(|| {
-        let (lo, hi) = baked.positions.iter().fold(
-            (Vec3::splat(f32::MAX), Vec3::splat(f32::MIN)),
-            |(lo, hi), p| (lo.min(*p), hi.max(*p)),
-        );
-        let diag = (hi - lo).length();
-        (diag / (baked.positions.len().max(1) as f32).sqrt()).max(f32::MIN_POSITIVE)
-    })
+    measured
+        .filter(|s| *s > 0.0)
+        .unwrap_or_else(|| box_spacing(&baked.positions))
+}
+
+/// The median nearest-neighbour spacing of `positions`, as the index stage measures it (for
+/// pictures of points that were not baked here), else one estimated from the bounding box.
+pub fn point_spacing(positions: &[Vec3]) -> f32 {
+    let measured = crate::index::spacing::knn_grid(positions, 8)
+        .ok()
+        .and_then(|grid| crate::index::spacing::median_spacing(positions, &grid));
+    measured
+        .filter(|s| *s > 0.0)
+        .unwrap_or_else(|| box_spacing(positions))
+}
+
+/// A spacing from the bounding box: its diagonal over the square root of the point count.
+fn box_spacing(positions: &[Vec3]) -> f32 {
+    let (lo, hi) = positions.iter().fold(
+        (Vec3::splat(f32::MAX), Vec3::splat(f32::MIN)),
+        |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+    );
+    let diag = (hi - lo).length();
+    (diag / (positions.len().max(1) as f32).sqrt()).max(f32::MIN_POSITIVE)
 }
 
 /// Writes the labels into their bands with the embedded font.
 fn draw_labels(canvas: &mut Image, labels: &[(String, u32)]) -> Result<(), RenderError> {
+    let captions: Vec<Caption> = labels
+        .iter()
+        .map(|(text, y)| Caption {
+            text: text.clone(),
+            x: 6,
+            y: *y as i32 + 4,
+            size: 15,
+        })
+        .collect();
+    draw_captions(canvas, &captions)
+}
+
+/// A line of white text whose top-left corner is at (`x`, `y`), `size` pixels high.
+#[derive(Debug, Clone)]
+pub struct Caption {
+    pub text: String,
+    pub x: i32,
+    pub y: i32,
+    pub size: u32,
+}
+
+/// Writes `captions` into `canvas` with the embedded font (white: the pictures' background is
+/// [`raster::BACKGROUND`]).
+pub fn draw_captions(canvas: &mut Image, captions: &[Caption]) -> Result<(), RenderError> {
     use plotters::prelude::*;
     static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSansMono.ttf");
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    let failed = |e: &dyn std::fmt::Display| RenderError::BadParam(format!("label: {e}"));
     let (w, h) = (canvas.width, canvas.height);
     let root = BitMapBackend::with_buffer(&mut canvas.rgb, (w, h)).into_drawing_area();
-    let style = ("sans-serif", 15).into_font().color(&WHITE);
-    for (text, y) in labels {
-        root.draw(&Text::new(text.as_str(), (6, *y as i32 + 4), style.clone()))
-            .map_err(|e| RenderError::BadParam(format!("label: {e}")))?;
+    for c in captions {
+        let style = ("sans-serif", c.size).into_font().color(&WHITE);
+        root.draw(&Text::new(c.text.as_str(), (c.x, c.y), style))
+            .map_err(|e| failed(&e))?;
     }
-    root.present()
-        .map_err(|e| RenderError::BadParam(format!("label: {e}")))?;
+    root.present().map_err(|e| failed(&e))?;
     Ok(())
 }
 
 /// Writes `image` as PNG to `path` (atomically: a failed write leaves no partial file).
 pub fn write_png(image: &Image, path: &Path) -> Result<(), RenderError> {
+    use image::codecs::png::{CompressionType, FilterType, PngEncoder};
     let failed = |why: String| RenderError::Write {
         path: path.display().to_string(),
         why,
     };
     let mut png = Vec::new();
-    image::codecs::png::PngEncoder::new(&mut png)
+    // The best zlib level: pictures are committed to the docs, and the accuracy bench's error
+    // maps came out 19 % to 79 % smaller than at the encoder's default (fast) level.
+    PngEncoder::new_with_quality(&mut png, CompressionType::Best, FilterType::Adaptive)
         .write_image(
             &image.rgb,
             image.width,

@@ -83,6 +83,16 @@ impl Image {
         [self.rgb[i], self.rgb[i + 1], self.rgb[i + 2]]
     }
 
+    /// Fills the `w` x `h` rectangle whose top-left corner is (`x`, `y`), clipped to this image.
+    pub fn fill_rect(&mut self, x: u32, y: u32, w: u32, h: u32, rgb: [u8; 3]) {
+        for py in y..y.saturating_add(h).min(self.height) {
+            for px in x..x.saturating_add(w).min(self.width) {
+                let i = (py as usize * self.width as usize + px as usize) * 3;
+                self.rgb[i..i + 3].copy_from_slice(&rgb);
+            }
+        }
+    }
+
     /// Copies `tile` with its top-left corner at (`x`, `y`), clipped to this image.
     pub fn blit(&mut self, tile: &Image, x: u32, y: u32) {
         for ty in 0..tile.height {
@@ -108,7 +118,7 @@ const MIN_FACING: f32 = 0.25;
 
 /// The camera's axes for `view` with `up` the world's up axis: right, up, and the direction
 /// towards the camera.
-fn camera(view: View, up: Vec3) -> (Vec3, Vec3, Vec3) {
+pub fn camera(view: View, up: Vec3) -> (Vec3, Vec3, Vec3) {
     let (az, el) = (view.azimuth.to_radians(), view.elevation.to_radians());
     // In a y-up frame: from +z at azimuth 0, turning towards +x.
     let towards_y = Vec3::new(el.cos() * az.sin(), el.sin(), el.cos() * az.cos());
