@@ -5,7 +5,7 @@
 //! estimators and not the normal estimation. The reference is the closed form where there is
 //! one, else raycast against the mesh with [`REFERENCE_RAYS`] rays.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use glam::Vec3;
@@ -17,7 +17,7 @@ use crate::index::{Grid, Pyramid};
 use crate::plan::BakeError;
 use crate::progress::Silent;
 
-use super::{machine, read_mesh, BenchError, Writers};
+use super::{labels, machine, read_mesh, BenchError, Writers};
 
 /// Rays of the reference where no closed form exists.
 pub const REFERENCE_RAYS: usize = 4096;
@@ -406,16 +406,36 @@ pub fn markdown(rows: &[Row], settings: &[Setting], cases: &[Case], machine: &st
     md
 }
 
-/// The plot: mean MAE against time per million points, log axes, the Pareto front joined.
-pub fn plot(rows: &[Row], settings: &[Setting], path: &std::path::Path) -> Result<(), BakeError> {
+/// A point of the plot: seconds per million points, mean MAE, the label, on the front.
+type PlotPoint = (f64, f64, String, bool);
+
+/// The plot's pixel backend and its root area.
+type Root<'a> =
+    plotters::drawing::DrawingArea<plotters::backend::BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// Radius of a point's marker in pixels.
+const MARKER: i32 = 5;
+
+fn plot_err(e: &dyn std::fmt::Display) -> BenchError {
+    BenchError::Plot(e.to_string())
+}
+
+/// The style of the labels and the legend.
+fn label_style() -> plotters::style::TextStyle<'static> {
+    use plotters::style::IntoFont;
+    ("sans-serif", 14).into_font().into()
+}
+
+/// The plot: mean MAE against time per million points, log axes, the Pareto front joined,
+/// each point labelled where [`labels::place`] finds room (no label over another, a marker
+/// or the legend, none outside the plot area).
+pub fn plot(rows: &[Row], settings: &[Setting], path: &Path) -> Result<(), BenchError> {
     use plotters::prelude::*;
     static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSansMono.ttf");
-    let err = |e: &dyn std::fmt::Display| BakeError::Internal(format!("plot: {e}"));
     // Registering twice (a second bench in one process) is harmless.
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
-    let s = summary(rows, settings);
     let floor = 1e-4;
-    let pts: Vec<(f64, f64, String, bool)> = s
+    let pts: Vec<PlotPoint> = summary(rows, settings)
         .iter()
         .map(|(st, mae, _, t, p)| (t.max(1e-3), mae.max(floor), st.label(), *p))
         .collect();
@@ -426,7 +446,7 @@ pub fn plot(rows: &[Row], settings: &[Setting], path: &std::path::Path) -> Resul
         .iter()
         .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
     let root = BitMapBackend::new(path, (1000, 700)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
+    root.fill(&WHITE).map_err(|e| plot_err(&e))?;
     let mut chart = ChartBuilder::on(&root)
         .caption("aobake: AO error against time", ("sans-serif", 26))
         .margin(20)
@@ -436,42 +456,124 @@ pub fn plot(rows: &[Row], settings: &[Setting], path: &std::path::Path) -> Resul
             (tmin / 2.0..tmax * 2.0).log_scale(),
             (emin / 2.0..emax * 2.0).log_scale(),
         )
-        .map_err(|e| err(&e))?;
+        .map_err(|e| plot_err(&e))?;
     chart
         .configure_mesh()
         .x_desc("seconds per million points (2-core CPU)")
         .y_desc("mean absolute error")
         .label_style(("sans-serif", 15))
         .draw()
-        .map_err(|e| err(&e))?;
+        .map_err(|e| plot_err(&e))?;
     let mut front: Vec<(f64, f64)> = pts.iter().filter(|p| p.3).map(|p| (p.0, p.1)).collect();
     front.sort_by(|a, b| a.0.total_cmp(&b.0));
     chart
         .draw_series(LineSeries::new(front, RED.stroke_width(2)))
-        .map_err(|e| err(&e))?
-        .label("Pareto front")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
-    for (t, e, label, pareto) in &pts {
+        .map_err(|e| plot_err(&e))?;
+    for (t, e, _, pareto) in &pts {
         let colour = if *pareto { RED } else { BLUE };
+        let marker = Circle::new((*t, *e), MARKER, colour.filled());
         chart
-            .draw_series(std::iter::once(Circle::new((*t, *e), 5, colour.filled())))
-            .map_err(|e| err(&e))?;
-        chart
-            .draw_series(std::iter::once(Text::new(
-                label.clone(),
-                (*t * 1.08, *e),
-                ("sans-serif", 14),
-            )))
-            .map_err(|e| err(&e))?;
+            .draw_series(std::iter::once(marker))
+            .map_err(|e| plot_err(&e))?;
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE)
-        .border_style(BLACK)
-        .label_font(("sans-serif", 15))
-        .draw()
-        .map_err(|e| err(&e))?;
-    root.present().map_err(|e| err(&e))?;
+    let anchors: Vec<(i32, i32)> = pts
+        .iter()
+        .map(|p| chart.backend_coord(&(p.0, p.1)))
+        .collect();
+    let (xs, ys) = chart.plotting_area().get_pixel_range();
+    let area = labels::Rect {
+        x0: xs.start,
+        y0: ys.start,
+        x1: xs.end,
+        y1: ys.end,
+    };
+    let legend = draw_legend(&root, area)?;
+    let names: Vec<&str> = pts.iter().map(|p| p.2.as_str()).collect();
+    draw_point_labels(&root, area, legend, &anchors, &names)?;
+    root.present().map_err(|e| plot_err(&e))?;
+    Ok(())
+}
+
+/// The legend, in the plot area's lower left corner (where no setting can be: fast and
+/// accurate at once); returns its box, which the labels keep clear of.
+fn draw_legend(root: &Root<'_>, area: labels::Rect) -> Result<labels::Rect, BenchError> {
+    use plotters::prelude::*;
+    let style = label_style();
+    let entries = [
+        ("on the Pareto front", RED),
+        ("another setting is faster and more accurate", BLUE),
+    ];
+    let (pad, row, key) = (8, 20, 28);
+    let mut text_w = 0;
+    for (text, _) in &entries {
+        let (w, _) = root
+            .estimate_text_size(text, &style)
+            .map_err(|e| plot_err(&e))?;
+        text_w = text_w.max(w as i32);
+    }
+    let size = (3 * pad + key + text_w, 2 * pad + row * entries.len() as i32);
+    let rect = labels::Rect::at(area.x0 + 12, area.y1 - 12 - size.1, size);
+    let corners = [(rect.x0, rect.y0), (rect.x1 - 1, rect.y1 - 1)];
+    let draw = |e: Result<(), _>| e.map_err(|e| plot_err(&e));
+    draw(root.draw(&Rectangle::new(corners, WHITE.filled())))?;
+    draw(root.draw(&Rectangle::new(corners, BLACK)))?;
+    for (i, (text, colour)) in entries.iter().enumerate() {
+        let y = rect.y0 + pad + i as i32 * row + row / 2;
+        let x = rect.x0 + pad;
+        if *colour == RED {
+            let line = PathElement::new(vec![(x, y), (x + key, y)], RED.stroke_width(2));
+            draw(root.draw(&line))?;
+        }
+        draw(root.draw(&Circle::new((x + key / 2, y), MARKER, colour.filled())))?;
+        let at = (x + key + pad, y - 8);
+        draw(root.draw(&Text::new(*text, at, style.clone())))?;
+    }
+    Ok(rect)
+}
+
+/// Places and draws the label of every point: leader lines first, then each label on a
+/// white box that keeps it readable over the grid and the front's line.
+fn draw_point_labels(
+    root: &Root<'_>,
+    area: labels::Rect,
+    legend: labels::Rect,
+    anchors: &[(i32, i32)],
+    names: &[&str],
+) -> Result<(), BenchError> {
+    use plotters::prelude::*;
+    let style = label_style();
+    let pad = 3;
+    let mut boxes = Vec::with_capacity(names.len());
+    for (name, &anchor) in names.iter().zip(anchors) {
+        let (w, h) = root
+            .estimate_text_size(name, &style)
+            .map_err(|e| plot_err(&e))?;
+        let size = (w + 2 * pad as u32, h + 2 * pad as u32);
+        boxes.push(labels::Label { anchor, size });
+    }
+    let mut obstacles: Vec<labels::Rect> = anchors
+        .iter()
+        .map(|&a| labels::Rect::around(a, MARKER + 1))
+        .collect();
+    obstacles.push(legend);
+    let layout = labels::Layout {
+        area,
+        obstacles,
+        marker: MARKER + 1,
+        gap: 3,
+    };
+    let placed = labels::place(&boxes, &layout)?;
+    let draw = |e: Result<(), _>| e.map_err(|e| plot_err(&e));
+    for (p, &a) in placed.iter().zip(anchors).filter(|(p, _)| p.leader) {
+        let line = PathElement::new(vec![a, p.rect.nearest(a)], BLACK.mix(0.6));
+        draw(root.draw(&line))?;
+    }
+    for (p, name) in placed.iter().zip(names) {
+        let r = p.rect;
+        let corners = [(r.x0, r.y0), (r.x1 - 1, r.y1 - 1)];
+        draw(root.draw(&Rectangle::new(corners, WHITE.mix(0.85).filled())))?;
+        draw(root.draw(&Text::new(*name, (r.x0 + pad, r.y0 + pad), style.clone())))?;
+    }
     Ok(())
 }
 
@@ -483,7 +585,7 @@ pub fn bench(
     points: usize,
     seed: u64,
     machine: &str,
-) -> Result<String, BakeError> {
+) -> Result<String, BenchError> {
     use crate::geometry::closed_form as cf;
     let mut cases = vec![
         Case::from_closed_form(cf::floor_and_wall(1.0, points, seed)?),

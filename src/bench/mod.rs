@@ -8,10 +8,12 @@
 //! - [`paper_table`]: the paper's timing table, whole bakes of a sampled mesh per size.
 //! - [`normals`]: the grid build and PCA normals, CPU against GPU.
 //! - [`rays`]: raycast throughput against a mesh, one JSON line.
-//! - [`accuracy`]: every estimator setting against closed forms and raycast on the mesh.
+//! - [`accuracy`]: every estimator setting against closed forms and raycast on the mesh; its
+//!   plot's labels are placed by [`labels`].
 //! - [`store`]: the durable job store's cost per job and its claims per second.
 
 pub mod accuracy;
+pub mod labels;
 pub mod normals;
 pub mod paper_table;
 pub mod rays;
@@ -50,6 +52,11 @@ pub enum BenchError {
     Ao(#[from] AoError),
     #[error(transparent)]
     Gpu(#[from] GpuError),
+    /// Drawing the accuracy plot.
+    #[error("plot: {0}")]
+    Plot(String),
+    #[error(transparent)]
+    Labels(#[from] labels::LabelError),
     /// A temporary file, or the output writers.
     #[error(transparent)]
     Io(#[from] std::io::Error),
