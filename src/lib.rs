@@ -16,7 +16,8 @@
 //! The modules are layers, each naming only those below it (docs/architecture.md has the
 //! diagram, the path of one bake, and how to add an estimator, a format or a backend):
 //! `scene`, `stage` -> `geometry` -> `index` -> `io`, `normals` -> `ao`, `sandbox` ->
-//! `effects`, `gpu` -> `options` -> `backend` -> `plan` -> `bench`, `service`.
+//! `effects`, `gpu` -> `options` -> `backend` -> `plan` -> `batch`, `render`, `service` ->
+//! `bench`.
 
 pub mod ao;
 pub mod backend;

@@ -1,7 +1,7 @@
 //! The layers of docs/architecture.md, checked: every `crate::` path a module of `src/` names
 //! belongs to a lower layer, so the dependencies point one way (geometry -> index -> normals /
-//! ao / effects -> gpu -> options -> backend -> plan -> bench, service; the CLI in main.rs on
-//! top).
+//! ao / effects -> gpu -> options -> backend -> plan -> batch, render, service -> bench; the CLI
+//! in main.rs on top).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -24,9 +24,10 @@ const LAYERS: &[(&str, u32)] = &[
     ("plan", 8),
     ("store", 8),
     ("batch", 9),
-    ("bench", 9),
     ("render", 9),
     ("service", 9),
+    // The accuracy bench draws its error maps with render's rasterizer.
+    ("bench", 10),
 ];
 
 fn sources(path: &Path, out: &mut Vec<PathBuf>) {

@@ -17,7 +17,7 @@ use crate::index::{Grid, Pyramid};
 use crate::plan::BakeError;
 use crate::progress::Silent;
 
-use super::{labels, machine, read_mesh, BenchError, Writers};
+use super::{error_map, labels, machine, read_mesh, BenchError, Writers};
 
 /// Rays of the reference where no closed form exists.
 pub const REFERENCE_RAYS: usize = 4096;
@@ -139,21 +139,25 @@ impl Errors {
     /// Errors after the least-squares affine map of `estimate` onto `reference` (for the
     /// paper's min-max normalised values, which only rank points).
     pub fn after_affine_fit(estimate: &[f32], reference: &[f32]) -> Errors {
-        let n = estimate.len().max(1) as f64;
-        let mx = estimate.iter().map(|&x| x as f64).sum::<f64>() / n;
-        let my = reference.iter().map(|&y| y as f64).sum::<f64>() / n;
-        let (mut sxy, mut sxx) = (0.0, 0.0);
-        for (x, y) in estimate.iter().zip(reference) {
-            sxy += (*x as f64 - mx) * (*y as f64 - my);
-            sxx += (*x as f64 - mx).powi(2);
-        }
-        let a = if sxx > 0.0 { sxy / sxx } else { 0.0 };
-        let fitted: Vec<f32> = estimate
-            .iter()
-            .map(|&x| (my + a * (x as f64 - mx)) as f32)
-            .collect();
-        Errors::of(&fitted, reference)
+        Errors::of(&affine_fit(estimate, reference), reference)
     }
+}
+
+/// `estimate` under the least-squares affine map onto `reference`.
+pub fn affine_fit(estimate: &[f32], reference: &[f32]) -> Vec<f32> {
+    let n = estimate.len().max(1) as f64;
+    let mx = estimate.iter().map(|&x| x as f64).sum::<f64>() / n;
+    let my = reference.iter().map(|&y| y as f64).sum::<f64>() / n;
+    let (mut sxy, mut sxx) = (0.0, 0.0);
+    for (x, y) in estimate.iter().zip(reference) {
+        sxy += (*x as f64 - mx) * (*y as f64 - my);
+        sxx += (*x as f64 - mx).powi(2);
+    }
+    let a = if sxx > 0.0 { sxy / sxx } else { 0.0 };
+    estimate
+        .iter()
+        .map(|&x| (my + a * (x as f64 - mx)) as f32)
+        .collect()
 }
 
 fn ranks(v: &[f32]) -> Vec<f64> {
@@ -205,6 +209,8 @@ pub struct Case {
     pub vertices: Vec<Vec3>,
     pub triangles: Vec<[u32; 3]>,
     pub radius: f32,
+    /// The up axis, for the pictures' views.
+    pub up: Vec3,
     /// Indices evaluated, and their reference AO.
     pub evaluated: Vec<usize>,
     pub reference: Vec<f32>,
@@ -223,6 +229,7 @@ impl Case {
             vertices: s.vertices,
             triangles: s.triangles,
             radius: s.radius,
+            up: Vec3::Y,
             evaluated,
             reference,
             reference_name: "closed form".into(),
@@ -261,6 +268,10 @@ impl Case {
             vertices: scene.positions.clone(),
             triangles: scene.triangles.clone(),
             radius,
+            up: match scene.up {
+                Some(crate::scene::UpAxis::Z) => Vec3::Z,
+                _ => Vec3::Y,
+            },
             reference,
             reference_name: format!("raycast mesh K={REFERENCE_RAYS}"),
         })
@@ -278,6 +289,9 @@ pub struct Row {
     pub seconds_per_million: f64,
     /// Whether the reference varies, so that a rank correlation means something.
     pub ranked: bool,
+    /// Estimate minus reference at each evaluated point (`paper`: after its affine fit), for
+    /// the error maps.
+    pub signed_errors: Vec<f32>,
 }
 
 /// Runs every setting on every case.
@@ -294,6 +308,16 @@ pub fn measure(cases: &[Case], settings: &[Setting], seed: u64) -> Result<Vec<Ro
                 seed,
             )?;
             let est: Vec<f32> = case.evaluated.iter().map(|&i| ao[i]).collect();
+            let shown = if setting == Setting::Paper {
+                affine_fit(&est, &case.reference)
+            } else {
+                est.clone()
+            };
+            let signed_errors = shown
+                .iter()
+                .zip(&case.reference)
+                .map(|(e, r)| e - r)
+                .collect();
             rows.push(Row {
                 case: case.name.clone(),
                 setting,
@@ -305,6 +329,7 @@ pub fn measure(cases: &[Case], settings: &[Setting], seed: u64) -> Result<Vec<Ro
                     .reference
                     .iter()
                     .any(|r| (r - case.reference[0]).abs() > 1e-6),
+                signed_errors,
             });
             tracing::info!(case = %case.name, setting = %setting.label(), "measured");
         }
@@ -373,7 +398,14 @@ pub fn markdown(rows: &[Row], settings: &[Setting], cases: &[Case], machine: &st
         );
     }
     let _ = writeln!(md, "\n## Every case\n");
-    for case in cases {
+    let _ = writeln!(
+        md,
+        "Under each table, its error map: the case's points coloured by each setting's \
+         estimate minus the reference (white: right; blue: darker, red: brighter, the ends at \
+         {range:.2} or more; grey: no reference), drawn as `aobake render` draws points.\n",
+        range = error_map::RANGE
+    );
+    for (case, picture) in cases.iter().zip(error_map::file_names(cases)) {
         let _ = writeln!(
             md,
             "### {} ({} points, {} evaluated, reference: {})\n",
@@ -401,7 +433,11 @@ pub fn markdown(rows: &[Row], settings: &[Setting], cases: &[Case], machine: &st
                 r.seconds_per_million
             );
         }
-        let _ = writeln!(md);
+        let _ = writeln!(
+            md,
+            "\n![AO error of every setting on {}: estimate minus reference]({picture})\n",
+            case.name
+        );
     }
     md
 }
@@ -578,7 +614,8 @@ fn draw_point_labels(
 }
 
 /// The whole bench: closed-form scenes and the given meshes, every setting; writes
-/// `out/accuracy.md` and `out/accuracy.png` and returns the Markdown.
+/// `out/accuracy.md`, `out/accuracy.png` and an error map per case (`out/errors-<case>.png`,
+/// [`error_map`]) and returns the Markdown.
 pub fn bench(
     out: &std::path::Path,
     meshes: &[(String, crate::scene::Scene)],
@@ -605,13 +642,14 @@ pub fn bench(
     })?;
     crate::io::write_atomic(&out.join("accuracy.md"), md.as_bytes())?;
     plot(&rows, &settings, &out.join("accuracy.png"))?;
+    error_map::write_all(&cases, &rows, out)?;
     Ok(md)
 }
 
 /// What to measure.
 #[derive(Debug, Clone)]
 pub struct AccuracyParams {
-    /// Folder for `accuracy.md` and `accuracy.png`.
+    /// Folder for `accuracy.md`, `accuracy.png` and the error maps.
     pub out: PathBuf,
     /// Meshes to sample; a missing file is skipped with a note.
     pub models: Vec<PathBuf>,

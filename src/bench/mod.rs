@@ -9,10 +9,11 @@
 //! - [`normals`]: the grid build and PCA normals, CPU against GPU.
 //! - [`rays`]: raycast throughput against a mesh, one JSON line.
 //! - [`accuracy`]: every estimator setting against closed forms and raycast on the mesh; its
-//!   plot's labels are placed by [`labels`].
+//!   plot's labels are placed by [`labels`], its error maps drawn by [`error_map`].
 //! - [`store`]: the durable job store's cost per job and its claims per second.
 
 pub mod accuracy;
+pub mod error_map;
 pub mod labels;
 pub mod normals;
 pub mod paper_table;
@@ -57,6 +58,8 @@ pub enum BenchError {
     Plot(String),
     #[error(transparent)]
     Labels(#[from] labels::LabelError),
+    #[error(transparent)]
+    ErrorMap(#[from] error_map::ErrorMapError),
     /// A temporary file, or the output writers.
     #[error(transparent)]
     Io(#[from] std::io::Error),
