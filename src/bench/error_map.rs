@@ -27,8 +27,10 @@ pub const NO_REFERENCE: Vec3 = Vec3::splat(0.3);
 /// 1 % here.
 pub const SPLAT_SCALE: f32 = 2.5;
 
-/// Panels per row of the picture, and the side of a panel in pixels.
+/// Panels per row of the picture (the bench's 12 settings: paper and horizon, raycast on
+/// splats, raycast on the mesh, one family a row).
 pub const COLUMNS: u32 = 4;
+/// The side of a panel in pixels: 4 x 256 keeps the bunny's map, the busiest, under 300 kB.
 pub const PANEL: u32 = 256;
 
 /// The title band's height (two lines) and the colour bar band's height.
