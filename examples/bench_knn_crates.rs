@@ -5,11 +5,12 @@
 //!
 //! Two clouds: the bunny mesh sampled to `--points` points (aobake's sampler, seed 1), as the
 //! paper table bakes it, and a seeded scan-like town tile (`--scan-points`: ground, box
-//! buildings' walls and roofs, sampled by area with 1 cm of noise). For each `k` of `--ks`
+//! buildings' walls and roofs, sampled by area with +-1 cm of noise;
+//! `--scan-tilt` turns it off the axes). For each `k` of `--ks`
 //! (neighbours besides the point itself: the normals stage at `--normals-k K` asks for K - 1),
 //! every searcher finds the k nearest other points of every point, and each run times, in
 //! turn (alternated, `--runs` rounds, the median reported; all on the same rayon pool of
-//! `--threads` threads):
+//! `--threads` threads; `x ours` is the median over rounds of the round's total over ours):
 //!
 //! - `aobake grid`: the normals stage's own search, `spacing::knn_grid(points, k + 1)` (a grid
 //!   sized for the k-nearest query, built twice when the first guess of its cell is off) and
@@ -42,7 +43,7 @@ use anyhow::{bail, ensure, Context};
 use aobake::index::{spacing, Grid};
 use aobake::scene::Scene;
 use clap::Parser;
-use glam::{DVec3, Vec3};
+use glam::{DVec3, Quat, Vec3};
 use kiddo::kd_tree::KdTree;
 use kiddo::leaf_strategy::FlatVec;
 use kiddo::stem_strategy::Eytzinger;
@@ -61,6 +62,10 @@ struct Args {
     /// Points of the scan-like town tile (0: skip it).
     #[arg(long, default_value_t = 1_000_000)]
     scan_points: usize,
+    /// Degrees the town tile is turned about the axis (1, 1, 0), so that its ground, walls and
+    /// roofs lie along no coordinate axis (0: as built, Z up).
+    #[arg(long, default_value_t = 0.0)]
+    scan_tilt: f32,
     /// Neighbours per point besides itself, one table row each.
     #[arg(long, value_delimiter = ',', default_value = "6,12,24")]
     ks: Vec<usize>,
@@ -73,7 +78,7 @@ struct Args {
     /// Points checked against a brute-force scan, per cloud and k.
     #[arg(long, default_value_t = 2000)]
     check_points: usize,
-    /// Time only aobake's grid, without checks (for a profiler).
+    /// Time only aobake's grid, without checks or statistics (for a profiler).
     #[arg(long)]
     only_ours: bool,
 }
@@ -289,8 +294,12 @@ fn main() -> anyhow::Result<()> {
     }
     if args.scan_points > 0 {
         clouds.push((
-            "scan-like town tile".to_string(),
-            town(args.scan_points, 7)?,
+            if args.scan_tilt == 0.0 {
+                "scan-like town tile".to_string()
+            } else {
+                format!("town tile turned {} degrees", args.scan_tilt)
+            },
+            town(args.scan_points, 7, args.scan_tilt)?,
         ));
     }
     println!(
@@ -348,13 +357,16 @@ fn measure(name: &str, points: &[Vec3], k: usize, args: &Args) -> anyhow::Result
             t.push(time);
         }
     }
-    let (candidates, rings, per_cell) = block_stats(points, k)?;
+    let (candidates, rings, per_cell) = if args.only_ours {
+        (f64::NAN, f64::NAN, f64::NAN)
+    } else {
+        block_stats(points, k)?
+    };
     eprintln!(
         "{name}, k = {k}: {per_cell:.2} points per occupied cell, {candidates:.1} candidates \
          per point in its 3x3x3 block, {:.2} % of points go on with the ring search",
         rings * 100.0
     );
-    let ours_total = median(times[0].iter().map(Times::total));
     for (s, t) in searchers.iter().zip(&times) {
         let total = median(t.iter().map(Times::total));
         let ms = |f: fn(&Times) -> f64| median(t.iter().map(f)) * 1e3;
@@ -383,7 +395,9 @@ fn measure(name: &str, points: &[Vec3], k: usize, args: &Args) -> anyhow::Result
             blank_or(!ours, ms(|t| t.tree)),
             ms(|t| t.query),
             total * 1e3,
-            total / ours_total,
+            // Each round's ratio to ours in that round, then their median: robust to the
+            // machine's speed drifting between rounds.
+            median(t.iter().zip(&times[0]).map(|(a, o)| a.total() / o.total())),
             blank_or(ours, candidates),
         );
     }
@@ -527,9 +541,9 @@ fn block_stats(points: &[Vec3], k: usize) -> anyhow::Result<(f64, f64, f64)> {
 
 /// A seeded scan-like town tile of about `count` points: 8 x 8 blocks of 50 m with streets,
 /// most blocks one box building 6 to 30 m high (walls and a flat roof, no ground under it),
-/// a quarter of them open plazas; sampled uniformly by area with aobake's sampler, then 1 cm
-/// of noise on each coordinate.
-fn town(count: usize, seed: u64) -> anyhow::Result<Vec<Vec3>> {
+/// a quarter of them open plazas; sampled uniformly by area with aobake's sampler, then uniform
+/// noise of +-1 cm on each coordinate, then turned `tilt_degrees` about (1, 1, 0).
+fn town(count: usize, seed: u64, tilt_degrees: f32) -> anyhow::Result<Vec<Vec3>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut world: Vec<DVec3> = Vec::new();
     let mut triangles: Vec<[u64; 3]> = Vec::new();
@@ -586,9 +600,13 @@ fn town(count: usize, seed: u64) -> anyhow::Result<Vec<Vec3>> {
     let scene = Scene::from_world(world, None, None, triangles)?;
     let samples = aobake::geometry::sampling::sample_mesh(&scene, count, seed)?;
     let mut noise = || (rng.random::<f32>() - 0.5) * 0.02;
+    let turn = Quat::from_axis_angle(
+        Vec3::new(1.0, 1.0, 0.0).normalize(),
+        tilt_degrees.to_radians(),
+    );
     Ok(samples
         .positions
         .into_iter()
-        .map(|p| p + Vec3::new(noise(), noise(), noise()))
+        .map(|p| turn * (p + Vec3::new(noise(), noise(), noise())))
         .collect())
 }
