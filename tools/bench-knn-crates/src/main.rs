@@ -32,7 +32,7 @@
 //! where distances tie), and on `--check-points` points spread over the cloud, both equal a
 //! brute-force scan of all points.
 //!
-//!     cargo run --release --example bench_knn_crates -- [--model assets/bunny.ply]
+//!     cargo run --release --manifest-path tools/bench-knn-crates/Cargo.toml -- [--model assets/bunny.ply]
 //!         [--points 300000] [--scan-points 1000000] [--ks 6,12,24] [--runs 5]
 
 use std::num::NonZeroUsize;
