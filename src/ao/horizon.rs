@@ -10,6 +10,7 @@
 //! so a scene-scale radius costs a few hundred candidates per point instead of thousands.
 
 use std::ops::Range;
+use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering};
 
 use glam::Vec3;
 use rayon::prelude::*;
@@ -283,45 +284,29 @@ impl CellJob<'_> {
         check_params(self.sectors, self.radius, grid.len(), self.normals.len())?;
         let groups = CellGroups::of(grid);
         let tasks = groups.len().div_ceil(GROUPS_PER_TASK);
-        let done = std::sync::atomic::AtomicUsize::new(0);
-        let results: Vec<Vec<(u32, f32, Vec3)>> = (0..tasks)
-            .into_par_iter()
-            .map(|task| {
-                if observer.cancelled() {
-                    return Err(AoError::Cancelled);
-                }
-                let range =
-                    task * GROUPS_PER_TASK..((task + 1) * GROUPS_PER_TASK).min(groups.len());
-                // The kernel is compiled for every SIMD level fearless_simd knows; `level`'s
-                // runs (the CPU's best, from horizon_ao).
-                let out = dispatch!(level, simd => self.groups_ao(simd, &groups, range));
-                let finished = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                observer.progress(finished as f32 / tasks.max(1) as f32);
-                Ok(out)
-            })
-            .collect::<Result<_, _>>()?;
-        let mut ao = vec![1.0f32; grid.len()];
-        let mut bent = self.want_bent.then(|| vec![Vec3::ZERO; grid.len()]);
-        for (i, a, b) in results.into_iter().flatten() {
-            ao[i as usize] = a;
-            if let Some(bent) = &mut bent {
-                bent[i as usize] = b;
+        let done = AtomicUsize::new(0);
+        // Each point's results go straight to its input index (every index is written once,
+        // by the task of its cell), as relaxed atomic stores, which are plain stores: no
+        // per-task lists beside the output.
+        let out = Output::new(grid.len(), self.want_bent);
+        (0..tasks).into_par_iter().try_for_each(|task| {
+            if observer.cancelled() {
+                return Err(AoError::Cancelled);
             }
-        }
-        Ok(HorizonAo {
-            ao,
-            bent_normals: bent,
-        })
+            let range = task * GROUPS_PER_TASK..((task + 1) * GROUPS_PER_TASK).min(groups.len());
+            // The kernel is compiled for every SIMD level fearless_simd knows; `level`'s
+            // runs (the CPU's best, from horizon_ao).
+            dispatch!(level, simd => self.groups_ao(simd, &groups, range, &out));
+            let finished = done.fetch_add(1, Ordering::Relaxed) + 1;
+            observer.progress(finished as f32 / tasks.max(1) as f32);
+            Ok(())
+        })?;
+        Ok(out.into_results())
     }
 
-    /// `(input index, AO, bent normal)` of every point of the cell groups `groups`.
+    /// The AO (and bent normal) of every point of the cell groups `range`, into `out`.
     #[inline(always)]
-    fn groups_ao<S: Simd>(
-        &self,
-        simd: S,
-        groups: &CellGroups,
-        range: Range<usize>,
-    ) -> Vec<(u32, f32, Vec3)> {
+    fn groups_ao<S: Simd>(&self, simd: S, groups: &CellGroups, range: Range<usize>, out: &Output) {
         let grid = &self.pyramid.near;
         let (pts, order) = (grid.sorted_positions(), grid.order());
         let sectors = self.sectors;
@@ -329,7 +314,6 @@ impl CellJob<'_> {
         let mut best = vec![0.0f32; sectors];
         let mut cands = Candidates::new(self.pyramid, self.normals);
         let mut scratch = Scratch::default();
-        let mut out = Vec::new();
         for g in range {
             let cells = groups.group(g);
             cands.gather_group(simd, cells, self.radius);
@@ -350,16 +334,52 @@ impl CellJob<'_> {
                         &mut best,
                     );
                     let ao = 1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / sectors as f32;
-                    let bent = if self.want_bent {
-                        bent_from_sectors(&best, n, t1, t2)
-                    } else {
-                        Vec3::ZERO
-                    };
-                    out.push((i, ao.clamp(0.0, 1.0), bent));
+                    out.set_ao(i, ao.clamp(0.0, 1.0));
+                    if self.want_bent {
+                        out.set_bent(i, bent_from_sectors(&best, n, t1, t2));
+                    }
                 }
             }
         }
-        out
+    }
+}
+
+/// The estimator's output while the tasks fill it, by input index.
+struct Output {
+    ao: Vec<AtomicU32>,
+    bent: Option<Vec<[AtomicU32; 3]>>,
+}
+
+impl Output {
+    fn new(n: usize, want_bent: bool) -> Output {
+        let bits = |v: f32| AtomicU32::new(v.to_bits());
+        Output {
+            ao: (0..n).map(|_| bits(1.0)).collect(),
+            bent: want_bent.then(|| (0..n).map(|_| [bits(0.0), bits(0.0), bits(0.0)]).collect()),
+        }
+    }
+
+    fn set_ao(&self, i: u32, ao: f32) {
+        self.ao[i as usize].store(ao.to_bits(), Ordering::Relaxed);
+    }
+
+    fn set_bent(&self, i: u32, d: Vec3) {
+        if let Some(bent) = &self.bent {
+            for (slot, v) in bent[i as usize].iter().zip(d.to_array()) {
+                slot.store(v.to_bits(), Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// The plain vectors, in place (an atomic has its value's size and alignment).
+    fn into_results(self) -> HorizonAo {
+        let f = |a: AtomicU32| f32::from_bits(a.into_inner());
+        HorizonAo {
+            ao: self.ao.into_iter().map(f).collect(),
+            bent_normals: self
+                .bent
+                .map(|b| b.into_iter().map(|v| Vec3::from_array(v.map(f))).collect()),
+        }
     }
 }
 

@@ -9,6 +9,10 @@ use glam::Vec3;
 
 pub use frame::tangent_basis;
 
+/// The most points of one bake: point indices are u32 throughout (with u32::MAX for "no
+/// point"), and the orientation's queue keeps a flag in the top bit of each.
+pub const MAX_POINTS: usize = (1 << 31) - 1;
+
 /// Axis-aligned bounds of a point set (`None` when it is empty).
 pub fn bounds(points: &[Vec3]) -> Option<(Vec3, Vec3)> {
     points.iter().fold(None, |acc, p| match acc {

@@ -25,9 +25,9 @@ pub enum SamplingError {
     TooManyPoints(usize),
 }
 
-/// Most points a mesh is sampled to: point indices are u32 throughout, and u32::MAX marks
-/// "no point" (a CLI request for 10^12 points ran out of memory before this bound).
-pub const MAX_SAMPLES: usize = u32::MAX as usize - 1;
+/// Most points a mesh is sampled to, [`super::MAX_POINTS`] (a CLI request for 10^12 points ran
+/// out of memory before this bound).
+pub const MAX_SAMPLES: usize = super::MAX_POINTS;
 
 /// Points sampled from a mesh, with interpolated attributes.
 #[derive(Debug, Clone, PartialEq)]

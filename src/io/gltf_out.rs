@@ -16,6 +16,8 @@
 //! the node translation as f32; the output is checked by the Khronos glTF-Validator in
 //! `tests/gltf_validator.rs`.
 
+use std::io::Write;
+
 use base64::Engine as _;
 use glam::{Vec3, Vec4};
 use serde_json::{json, Value};
@@ -34,42 +36,109 @@ fn bad(msg: impl Into<String>) -> IoError {
     IoError::malformed(FORMAT, msg)
 }
 
-/// Encodes the asset as binary glTF (`.glb`).
+/// Encodes the asset as binary glTF (`.glb`), in memory: one buffer the size of the file.
 pub fn write_glb(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
-    let (bin, views) = encode_buffer(asset)?;
-    let doc = document(asset, &views, bin.len(), None)?;
-    glb_container(&doc, bin)
+    let glb = Glb::new(asset)?;
+    let mut out = Vec::with_capacity(glb.len());
+    glb.write_to(&mut out).map_err(|e| bad(e.to_string()))?;
+    Ok(out)
+}
+
+/// A `.glb` of an asset, checked and laid out, ready to be written to any writer without
+/// building its buffer in memory (the attributes are encoded as they are written): a file
+/// output then needs no memory of its own size.
+pub struct Glb<'a> {
+    asset: &'a PointAsset<'a>,
+    json: Vec<u8>,
+    bin_len: usize,
+}
+
+impl<'a> Glb<'a> {
+    /// Checks the asset ([`check_asset`]) and makes the JSON chunk: every error comes here,
+    /// before a byte is written.
+    pub fn new(asset: &'a PointAsset<'a>) -> Result<Glb<'a>, IoError> {
+        let views = buffer_layout(asset)?;
+        let bin_len = views.last().map_or(0, |v| v.offset + v.length);
+        let doc = document(asset, &views, bin_len, None)?;
+        let json = json_chunk(&doc)?;
+        let glb = Glb {
+            asset,
+            json,
+            bin_len,
+        };
+        u32::try_from(glb.len()).map_err(|_| {
+            bad(format!(
+                "{} bytes is too large for a GLB (limit 4 GiB)",
+                glb.len()
+            ))
+        })?;
+        Ok(glb)
+    }
+
+    /// Bytes of the whole file.
+    pub fn len(&self) -> usize {
+        12 + 8 + self.json.len() + 8 + self.bin_len
+    }
+
+    /// Never empty: a GLB has its header and two chunks.
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// Writes the file: the 12-byte header, the JSON chunk, then the BIN chunk attribute by
+    /// attribute through a small buffer (the attributes are all f32, so the chunk needs no
+    /// padding).
+    pub fn write_to(&self, w: &mut impl Write) -> std::io::Result<()> {
+        w.write_all(&glb_header(self.len(), self.json.len()))?;
+        w.write_all(&self.json)?;
+        w.write_all(&(self.bin_len as u32).to_le_bytes())?;
+        w.write_all(b"BIN\0")?;
+        write_buffer(self.asset, w)
+    }
 }
 
 /// The GLB container of a glTF document and its one binary buffer: the 12-byte header, the
 /// JSON chunk padded with spaces and the BIN chunk padded with zeros to 4 bytes, as the GLB
 /// layout asks. Shared with the 3D Tiles writer, whose tiles are GLBs.
 pub(crate) fn glb_container(doc: &Value, bin: Vec<u8>) -> Result<Vec<u8>, IoError> {
-    let mut json_bytes = serde_json::to_vec(doc).map_err(|e| bad(e.to_string()))?;
-    while !json_bytes.len().is_multiple_of(4) {
-        json_bytes.push(b' ');
-    }
+    let json_bytes = json_chunk(doc)?;
     let mut bin_padded = bin;
     while !bin_padded.len().is_multiple_of(4) {
         bin_padded.push(0);
     }
     let total = 12 + 8 + json_bytes.len() + 8 + bin_padded.len();
-    let total32 = u32::try_from(total).map_err(|_| {
+    u32::try_from(total).map_err(|_| {
         bad(format!(
             "{total} bytes is too large for a GLB (limit 4 GiB)"
         ))
     })?;
     let mut out = Vec::with_capacity(total);
-    out.extend_from_slice(b"glTF");
-    out.extend_from_slice(&2u32.to_le_bytes());
-    out.extend_from_slice(&total32.to_le_bytes());
-    out.extend_from_slice(&(json_bytes.len() as u32).to_le_bytes());
-    out.extend_from_slice(b"JSON");
+    out.extend_from_slice(&glb_header(total, json_bytes.len()));
     out.extend_from_slice(&json_bytes);
     out.extend_from_slice(&(bin_padded.len() as u32).to_le_bytes());
     out.extend_from_slice(b"BIN\0");
     out.extend_from_slice(&bin_padded);
     Ok(out)
+}
+
+/// The document as a GLB's JSON chunk: padded with spaces to 4 bytes.
+fn json_chunk(doc: &Value) -> Result<Vec<u8>, IoError> {
+    let mut json_bytes = serde_json::to_vec(doc).map_err(|e| bad(e.to_string()))?;
+    while !json_bytes.len().is_multiple_of(4) {
+        json_bytes.push(b' ');
+    }
+    Ok(json_bytes)
+}
+
+/// The GLB header and the JSON chunk's header (lengths checked to fit by the callers).
+fn glb_header(total: usize, json_len: usize) -> [u8; 20] {
+    let mut h = [0u8; 20];
+    h[0..4].copy_from_slice(b"glTF");
+    h[4..8].copy_from_slice(&2u32.to_le_bytes());
+    h[8..12].copy_from_slice(&(total as u32).to_le_bytes());
+    h[12..16].copy_from_slice(&(json_len as u32).to_le_bytes());
+    h[16..20].copy_from_slice(b"JSON");
+    h
 }
 
 /// Encodes the asset as glTF JSON (`.gltf`) with its one buffer embedded as a base64 data URI.
@@ -162,53 +231,85 @@ pub(crate) fn check_asset(asset: &PointAsset<'_>) -> Result<(), IoError> {
 }
 
 /// Checks the asset and packs the four attributes into one little-endian buffer, in the order
-/// POSITION, NORMAL, COLOR_0, _AO.
+/// POSITION, NORMAL, COLOR_0, _AO (and _BENT_NORMAL).
 fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, Vec<ViewInfo>), IoError> {
-    check_asset(asset)?;
-    let n = asset.positions.len();
-    let bytes = n
-        .checked_mul(12 + 12 + 16 + 4 + if asset.bent_normals.is_some() { 12 } else { 0 })
-        .filter(|&b| b <= u32::MAX as usize)
-        .ok_or_else(|| bad(format!("{n} points is too many for one glTF buffer")))?;
-    let mut bin = Vec::with_capacity(bytes);
-    let mut views: Vec<ViewInfo> = Vec::with_capacity(4);
-    let mut section = |bin: &mut Vec<u8>, write: &dyn Fn(&mut Vec<u8>)| {
-        let offset = bin.len();
-        write(bin);
-        views.push(ViewInfo {
-            offset,
-            length: bin.len() - offset,
-        });
-    };
-    section(&mut bin, &|b| {
-        for p in asset.positions {
-            put(b, &p.to_array());
-        }
-    });
-    section(&mut bin, &|b| {
-        for nrm in asset.normals {
-            put(b, &super::unit_normal(*nrm).to_array());
-        }
-    });
-    section(&mut bin, &|b| {
-        for c in asset.colors {
-            put(b, &c.clamp(Vec4::ZERO, Vec4::ONE).to_array());
-        }
-    });
-    section(&mut bin, &|b| {
-        for a in asset.ao {
-            put(b, &[a.clamp(0.0, 1.0)]);
-        }
-    });
-    if let Some(bent) = asset.bent_normals {
-        section(&mut bin, &|b| {
-            for d in bent {
-                put(b, &super::unit_normal(*d).to_array());
-            }
-        });
-    }
+    let views = buffer_layout(asset)?;
+    let len = views.last().map_or(0, |v| v.offset + v.length);
+    let mut bin = Vec::with_capacity(len);
+    write_buffer(asset, &mut bin).map_err(|e| bad(e.to_string()))?;
     Ok((bin, views))
 }
+
+/// Checks the asset and places its attributes in the buffer: 12, 12, 16 and 4 bytes a point
+/// (and 12 for bent normals), one after the other.
+fn buffer_layout(asset: &PointAsset<'_>) -> Result<Vec<ViewInfo>, IoError> {
+    check_asset(asset)?;
+    let n = asset.positions.len();
+    let mut widths = vec![12, 12, 16, 4];
+    if asset.bent_normals.is_some() {
+        widths.push(12);
+    }
+    let bytes = n
+        .checked_mul(widths.iter().sum())
+        .filter(|&b| b <= u32::MAX as usize)
+        .ok_or_else(|| bad(format!("{n} points is too many for one glTF buffer")))?;
+    let mut offset = 0;
+    let views = widths
+        .iter()
+        .map(|w| {
+            let view = ViewInfo {
+                offset,
+                length: n * w,
+            };
+            offset += n * w;
+            view
+        })
+        .collect();
+    debug_assert_eq!(offset, bytes);
+    Ok(views)
+}
+
+/// Writes the attributes in [`buffer_layout`]'s order, little-endian, through a buffer of
+/// [`CHUNK`] bytes.
+fn write_buffer(asset: &PointAsset<'_>, w: &mut impl Write) -> std::io::Result<()> {
+    let mut chunk = Vec::with_capacity(CHUNK + 16);
+    let mut section = |values: &mut dyn Iterator<Item = [f32; 4]>, width: usize| {
+        for v in values {
+            put(&mut chunk, &v[..width]);
+            if chunk.len() >= CHUNK {
+                w.write_all(&chunk)?;
+                chunk.clear();
+            }
+        }
+        w.write_all(&chunk)?;
+        chunk.clear();
+        Ok::<(), std::io::Error>(())
+    };
+    let v3 = |v: Vec3| v.extend(0.0).to_array();
+    section(&mut asset.positions.iter().map(|p| v3(*p)), 3)?;
+    section(
+        &mut asset.normals.iter().map(|n| v3(super::unit_normal(*n))),
+        3,
+    )?;
+    section(
+        &mut asset
+            .colors
+            .iter()
+            .map(|c| c.clamp(Vec4::ZERO, Vec4::ONE).to_array()),
+        4,
+    )?;
+    section(
+        &mut asset.ao.iter().map(|a| [a.clamp(0.0, 1.0), 0.0, 0.0, 0.0]),
+        1,
+    )?;
+    if let Some(bent) = asset.bent_normals {
+        section(&mut bent.iter().map(|d| v3(super::unit_normal(*d))), 3)?;
+    }
+    Ok(())
+}
+
+/// Bytes [`write_buffer`] encodes before each write.
+const CHUNK: usize = 64 << 10;
 
 /// Appends floats little-endian, as glTF stores them.
 pub(crate) fn put(buf: &mut Vec<u8>, values: &[f32]) {
@@ -366,6 +467,43 @@ mod tests {
             extras: &d.extras,
             up: crate::scene::UpAxis::Y,
             write: crate::io::WriteOptions::default(),
+        }
+    }
+
+    /// The streamed GLB (its attributes encoded chunk by chunk as they are written) is, byte
+    /// for byte, the container of the whole buffer made in memory, across many chunks and with
+    /// bent normals.
+    #[test]
+    fn the_streamed_glb_is_the_container_of_the_whole_buffer() {
+        let n = 20_000;
+        let f = |i: usize, k: f32| (i as f32 * 0.37 + k).sin();
+        let d = Data {
+            positions: (0..n)
+                .map(|i| Vec3::new(f(i, 0.0), f(i, 1.0), f(i, 2.0)))
+                .collect(),
+            normals: (0..n)
+                .map(|i| Vec3::new(f(i, 3.0), 1.0, f(i, 4.0)))
+                .collect(),
+            colors: (0..n)
+                .map(|i| Vec4::new(f(i, 5.0), 0.5, 1.5, 1.0))
+                .collect(),
+            ao: (0..n).map(|i| f(i, 6.0)).collect(),
+            extras: json!({"method": "horizon"}),
+        };
+        let bent: Vec<Vec3> = (0..n).map(|i| Vec3::new(1.0, f(i, 7.0), 0.0)).collect();
+        for bent in [None, Some(&bent[..])] {
+            let mut a = asset(&d, DVec3::new(10.0, 0.0, -5.0));
+            a.bent_normals = bent;
+            let (bin, views) = encode_buffer(&a).unwrap();
+            assert!(bin.len() > 8 * CHUNK);
+            let reference =
+                glb_container(&document(&a, &views, bin.len(), None).unwrap(), bin).unwrap();
+            let glb = Glb::new(&a).unwrap();
+            let mut streamed = Vec::new();
+            glb.write_to(&mut streamed).unwrap();
+            assert_eq!(glb.len(), reference.len());
+            assert!(streamed == reference);
+            assert!(write_glb(&a).unwrap() == reference);
         }
     }
 

@@ -541,21 +541,8 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), IoError> {
     use std::io::Write;
     let mut temps: Vec<tempfile::NamedTempFile> = Vec::with_capacity(files.len());
     for (path, bytes) in files {
-        let dir = output_folder(path);
-        let name = path
-            .file_name()
-            .and_then(|n| n.to_str())
-            .unwrap_or("output");
         let result = (|| {
-            let prefix = format!(".{name}.");
-            let mut builder = tempfile::Builder::new();
-            builder.prefix(&prefix).suffix(".tmp");
-            #[cfg(unix)]
-            {
-                use std::os::unix::fs::PermissionsExt;
-                builder.permissions(std::fs::Permissions::from_mode(0o666));
-            }
-            let mut tmp = builder.tempfile_in(dir)?;
+            let mut tmp = temp_file_beside(path)?;
             tmp.write_all(bytes)?;
             tmp.as_file().sync_all()?;
             Ok(tmp)
@@ -580,6 +567,52 @@ pub fn write_atomic_all(files: &[(&Path, &[u8])]) -> Result<(), IoError> {
         })?;
     }
     Ok(())
+}
+
+/// [`write_atomic`] of a file that `write` streams (through a buffered writer) instead of
+/// bytes made beforehand: an output that is never whole in memory. On any error of `write`
+/// the temporary file is deleted and `path` is untouched.
+pub fn write_atomic_with(
+    path: &Path,
+    write: impl FnOnce(&mut std::io::BufWriter<&std::fs::File>) -> std::io::Result<()>,
+) -> Result<(), IoError> {
+    use std::io::Write;
+    let result = (|| {
+        let tmp = temp_file_beside(path)?;
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, tmp.as_file());
+        write(&mut w)?;
+        w.flush()?;
+        drop(w);
+        tmp.as_file().sync_all()?;
+        Ok(tmp)
+    })();
+    let tmp = result.map_err(|source| IoError::Write {
+        path: path.display().to_string(),
+        source,
+    })?;
+    tmp.persist(path).map_err(|e| IoError::Write {
+        path: path.display().to_string(),
+        source: e.error,
+    })?;
+    Ok(())
+}
+
+/// A new temporary file `.NAME.XXXXXX.tmp` in `path`'s folder ([`write_atomic_all`] says why
+/// so), with the mode `File::create` would give.
+fn temp_file_beside(path: &Path) -> std::io::Result<tempfile::NamedTempFile> {
+    let name = path
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("output");
+    let prefix = format!(".{name}.");
+    let mut builder = tempfile::Builder::new();
+    builder.prefix(&prefix).suffix(".tmp");
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        builder.permissions(std::fs::Permissions::from_mode(0o666));
+    }
+    builder.tempfile_in(output_folder(path))
 }
 
 /// Helper shared by the readers: a world position from three f64 values.
@@ -662,6 +695,30 @@ mod tests {
         std::fs::write(&first, b"old").unwrap();
         write_atomic(&first, b"new").unwrap();
         assert_eq!(std::fs::read(&first).unwrap(), b"new");
+        assert!(temp_files(dir.path()).is_empty());
+    }
+
+    /// A streamed write that fails part way leaves the old output as it was and no temporary
+    /// file; one that succeeds replaces it whole.
+    #[test]
+    fn a_failed_streamed_write_leaves_the_old_file() {
+        use std::io::Write;
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("out.glb");
+        std::fs::write(&out, b"old").unwrap();
+        let e = write_atomic_with(&out, |w| {
+            w.write_all(&[7u8; 3 << 20])?;
+            Err(std::io::Error::other("the encoder gave up"))
+        })
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("out.glb") && e.to_string().contains("gave up"),
+            "{e}"
+        );
+        assert_eq!(std::fs::read(&out).unwrap(), b"old");
+        assert!(temp_files(dir.path()).is_empty());
+        write_atomic_with(&out, |w| w.write_all(b"new")).unwrap();
+        assert_eq!(std::fs::read(&out).unwrap(), b"new");
         assert!(temp_files(dir.path()).is_empty());
     }
 

@@ -23,7 +23,7 @@
 use glam::Vec3;
 
 /// Nearest neighbours per point that make edges of the graph (before symmetrisation).
-const GRAPH_K: usize = 6;
+pub const GRAPH_K: usize = 6;
 /// Buckets of the priority queue: edge weights are quantised, linear in the angle between the
 /// two normals (`sqrt(1 - |cos|)`), about 0.1 degree per bucket.
 const BUCKETS: usize = 1024;
@@ -52,11 +52,22 @@ pub fn orient_normals_with_up(
     fixed: Option<&[bool]>,
     up: Option<Vec3>,
 ) -> usize {
-    let n = positions.len();
-    if n == 0 {
+    let graph = NeighbourGraph::from_lists(positions.len(), neighbours, k);
+    orient_on_graph(&graph, positions, normals, fixed, up)
+}
+
+/// [`orient_normals_with_up`] over a graph built beforehand, so that a caller can free the
+/// k-nearest lists (k slots per point) before the propagation's own buffers are made.
+pub fn orient_on_graph(
+    graph: &NeighbourGraph,
+    positions: &[Vec3],
+    normals: &mut [Vec3],
+    fixed: Option<&[bool]>,
+    up: Option<Vec3>,
+) -> usize {
+    if positions.is_empty() {
         return 0;
     }
-    let graph = &symmetric_adjacency(n, neighbours, k, GRAPH_K.min(k));
     orient_on(graph, positions, normals, fixed);
     match up {
         Some(up) => face_up(graph, normals, fixed, up),
@@ -65,7 +76,12 @@ pub fn orient_normals_with_up(
 }
 
 /// The propagation itself, over the symmetric graph.
-fn orient_on(graph: &Csr, positions: &[Vec3], normals: &mut [Vec3], fixed: Option<&[bool]>) {
+fn orient_on(
+    graph: &NeighbourGraph,
+    positions: &[Vec3],
+    normals: &mut [Vec3],
+    fixed: Option<&[bool]>,
+) {
     let n = positions.len();
     let mut visited = vec![false; n];
     let mut heap = BucketQueue::new();
@@ -113,7 +129,12 @@ fn orient_on(graph: &Csr, positions: &[Vec3], normals: &mut [Vec3], fixed: Optio
 
 /// Flips every connected component (of the orientation graph) that faces down and holds no
 /// fixed normal; returns the points flipped.
-fn face_up(graph: &Csr, normals: &mut [Vec3], fixed: Option<&[bool]>, up: Vec3) -> usize {
+fn face_up(
+    graph: &NeighbourGraph,
+    normals: &mut [Vec3],
+    fixed: Option<&[bool]>,
+    up: Vec3,
+) -> usize {
     let n = normals.len();
     let mut component = vec![u32::MAX; n];
     let mut members = Vec::new();
@@ -168,14 +189,19 @@ pub fn canonical(n: Vec3) -> bool {
 }
 
 /// Lazy Prim: pop the lightest edge to an unvisited point, orient it from its parent.
-fn grow(graph: &Csr, normals: &mut [Vec3], visited: &mut [bool], heap: &mut BucketQueue) {
-    while let Some((node, parent)) = heap.pop() {
-        let node = node as usize;
+fn grow(
+    graph: &NeighbourGraph,
+    normals: &mut [Vec3],
+    visited: &mut [bool],
+    heap: &mut BucketQueue,
+) {
+    while let Some(entry) = heap.pop() {
+        let node = (entry & NODE_MASK) as usize;
         if visited[node] {
             continue;
         }
         visited[node] = true;
-        if normals[node].dot(normals[parent as usize]) < 0.0 {
+        if entry & FLIP != 0 {
             normals[node] = -normals[node];
         }
         push_edges(graph, normals, visited, node, heap);
@@ -187,8 +213,10 @@ fn grow(graph: &Csr, normals: &mut [Vec3], visited: &mut [bool], heap: &mut Buck
 /// growth flips), and a parallel pass over all 3.6 million entries of a 300 000-point cloud
 /// (with its 7 MB array) took as long as the pushes' own dot products and roots, which reach
 /// only the entries whose far end is still unvisited (measured: docs/benchmarks.md).
+/// The flip is decided here too: `from` is final, and `to`'s normal changes only when `to`
+/// is visited, so the sign of their dot product at the pop is the sign now.
 fn push_edges(
-    adjacency: &Csr,
+    adjacency: &NeighbourGraph,
     normals: &[Vec3],
     visited: &[bool],
     from: usize,
@@ -197,8 +225,9 @@ fn push_edges(
     let nf = normals[from];
     for &to in adjacency.row(from) {
         if !visited[to as usize] {
-            let bucket = bucket_of(1.0 - nf.dot(normals[to as usize]).abs().min(1.0));
-            heap.push(bucket, to, from as u32);
+            let cos = nf.dot(normals[to as usize]);
+            let bucket = bucket_of(1.0 - cos.abs().min(1.0));
+            heap.push(bucket, to | if cos < 0.0 { FLIP } else { 0 });
         }
     }
 }
@@ -208,9 +237,17 @@ fn bucket_of(weight: f32) -> u16 {
     ((weight.max(0.0).sqrt() * (BUCKETS - 1) as f32) as usize).min(BUCKETS - 1) as u16
 }
 
-/// A monotone priority queue of (node, parent) by quantised weight; LIFO within a bucket.
+/// A queue entry's flag: the node's normal is flipped when it is reached (a bake has fewer
+/// than 2^31 points).
+const FLIP: u32 = 1 << 31;
+/// A queue entry's node.
+const NODE_MASK: u32 = FLIP - 1;
+
+/// A monotone priority queue of entries (a node and its [`FLIP`] flag) by quantised weight;
+/// LIFO within a bucket. Four bytes an entry: at its high water it holds two to three
+/// entries per point, at the peak of a bake's memory.
 struct BucketQueue {
-    buckets: Vec<Vec<(u32, u32)>>,
+    buckets: Vec<Vec<u32>>,
     cursor: usize,
 }
 
@@ -222,13 +259,13 @@ impl BucketQueue {
         }
     }
 
-    fn push(&mut self, bucket: u16, node: u32, parent: u32) {
+    fn push(&mut self, bucket: u16, entry: u32) {
         let b = bucket as usize;
-        self.buckets[b].push((node, parent));
+        self.buckets[b].push(entry);
         self.cursor = self.cursor.min(b);
     }
 
-    fn pop(&mut self) -> Option<(u32, u32)> {
+    fn pop(&mut self) -> Option<u32> {
         while self.cursor < BUCKETS {
             if let Some(item) = self.buckets[self.cursor].pop() {
                 return Some(item);
@@ -239,13 +276,90 @@ impl BucketQueue {
     }
 }
 
-/// Compressed adjacency lists.
-struct Csr {
+/// The symmetric k-nearest graph of the orientation, as compressed rows: every edge of the
+/// first [`GRAPH_K`] nearest of each point in both directions (a point that no one lists
+/// among its nearest must still be reachable from its own neighbours).
+///
+/// A row is, in order: the points before it that list it, its own nearest, the points after
+/// it that list it. A mutual pair (each among the other's nearest) would appear twice in each
+/// of its rows; only the later of the two is kept. Both copies are pushed by one
+/// [`push_edges`] with one weight, and the queue pops the later first (LIFO), which leaves the
+/// earlier stale: dropping it changes no orientation, and halves the rows where most pairs
+/// are mutual (on scanned and sampled surfaces, about nine in ten).
+pub struct NeighbourGraph {
     offsets: Vec<u32>,
     targets: Vec<u32>,
 }
 
-impl Csr {
+impl NeighbourGraph {
+    /// The graph of `n` points' k-nearest lists (`k` slots per point, nearest first,
+    /// `u32::MAX` unused), of which the first [`GRAPH_K`] make edges. `n` is below 2^31, the
+    /// queue's bits of node ([`crate::geometry::MAX_POINTS`]).
+    pub fn from_lists(n: usize, neighbours: &[u32], k: usize) -> NeighbourGraph {
+        debug_assert!(n < FLIP as usize);
+        let used = GRAPH_K.min(k);
+        let edges = |i: usize| {
+            neighbours[i * k..i * k + used]
+                .iter()
+                .copied()
+                .filter(move |&j| j != u32::MAX && j as usize != i)
+        };
+        let lists = |j: usize, i: usize| edges(j).any(|q| q as usize == i);
+        // For each listed edge i -> j: whether i's row keeps j (its own nearest) and whether
+        // j's row keeps i (a point that lists it), by the rule of the type's docs.
+        let kept = |i: usize, j: usize| {
+            let mutual = lists(j, i);
+            (!(mutual && j > i), !(mutual && i < j))
+        };
+        // Counts into offsets[i + 1], then a prefix sum: no separate degree array.
+        let mut offsets = vec![0u32; n + 1];
+        for i in 0..n {
+            for j in edges(i) {
+                let (forward, backward) = kept(i, j as usize);
+                offsets[i + 1] += forward as u32;
+                offsets[j as usize + 1] += backward as u32;
+            }
+        }
+        for i in 0..n {
+            offsets[i + 1] += offsets[i];
+        }
+        // Filled with offsets[i] as row i's cursor, which ends at the row's end, the next
+        // row's start: shifted back by one after.
+        let mut targets = vec![0u32; offsets[n] as usize];
+        for i in 0..n {
+            for j in edges(i) {
+                let (forward, backward) = kept(i, j as usize);
+                if forward {
+                    targets[offsets[i] as usize] = j;
+                    offsets[i] += 1;
+                }
+                if backward {
+                    targets[offsets[j as usize] as usize] = i as u32;
+                    offsets[j as usize] += 1;
+                }
+            }
+        }
+        offsets.copy_within(0..n, 1);
+        offsets[0] = 0;
+        NeighbourGraph { offsets, targets }
+    }
+
+    /// [`NeighbourGraph::from_lists`] from lists the caller gives up: they are cut to their
+    /// first [`GRAPH_K`] slots in place and shrunk first, so that the lists and the graph are
+    /// not both whole in memory.
+    pub fn from_owned_lists(n: usize, mut neighbours: Vec<u32>, k: usize) -> NeighbourGraph {
+        let used = GRAPH_K.min(k);
+        if used < k {
+            // Slot c of point i moves from i * k + c to i * used + c, never ahead of a read.
+            for i in 0..n {
+                neighbours.copy_within(i * k..i * k + used, i * used);
+            }
+            neighbours.truncate(n * used);
+            neighbours.shrink_to_fit();
+        }
+        NeighbourGraph::from_lists(n, &neighbours, used)
+    }
+
     fn span(&self, i: usize) -> std::ops::Range<usize> {
         self.offsets[i] as usize..self.offsets[i + 1] as usize
     }
@@ -253,39 +367,11 @@ impl Csr {
     fn row(&self, i: usize) -> &[u32] {
         &self.targets[self.span(i)]
     }
-}
 
-/// The k-nearest graph with every edge in both directions (a point that no one lists among
-/// its nearest must still be reachable from its own neighbours).
-fn symmetric_adjacency(n: usize, neighbours: &[u32], k: usize, used: usize) -> Csr {
-    let mut degree = vec![0u32; n + 1];
-    let edges = |i: usize| {
-        neighbours[i * k..i * k + used]
-            .iter()
-            .copied()
-            .filter(move |&j| j != u32::MAX && j as usize != i)
-    };
-    for i in 0..n {
-        for j in edges(i) {
-            degree[i] += 1;
-            degree[j as usize] += 1;
-        }
+    /// Entries over all rows (each kept edge counted from both ends).
+    pub fn entries(&self) -> usize {
+        self.targets.len()
     }
-    let mut offsets = vec![0u32; n + 1];
-    for i in 0..n {
-        offsets[i + 1] = offsets[i] + degree[i];
-    }
-    let mut fill = offsets.clone();
-    let mut targets = vec![0u32; offsets[n] as usize];
-    for i in 0..n {
-        for j in edges(i) {
-            targets[fill[i] as usize] = j;
-            fill[i] += 1;
-            targets[fill[j as usize] as usize] = i as u32;
-            fill[j as usize] += 1;
-        }
-    }
-    Csr { offsets, targets }
 }
 
 #[cfg(test)]
@@ -348,6 +434,68 @@ mod tests {
         for (p, n) in grid.sorted_positions().iter().zip(&pca.normals) {
             let ring = Vec3::new(p.x, p.y, 0.0).normalize() * big;
             assert!(n.dot(*p - ring) > 0.0, "{p} {n}");
+        }
+    }
+
+    /// The graph with every listed edge in both directions, mutual pairs twice: how the rows
+    /// were built before the later copy alone was kept, the oracle of the test below.
+    fn graph_with_duplicates(n: usize, neighbours: &[u32], k: usize) -> NeighbourGraph {
+        let used = GRAPH_K.min(k);
+        let mut rows = vec![Vec::new(); n];
+        for i in 0..n {
+            for &j in &neighbours[i * k..i * k + used] {
+                if j != u32::MAX && j as usize != i {
+                    rows[i].push(j);
+                    rows[j as usize].push(i as u32);
+                }
+            }
+        }
+        let mut offsets = vec![0u32];
+        for row in &rows {
+            offsets.push(offsets.last().unwrap() + row.len() as u32);
+        }
+        NeighbourGraph {
+            offsets,
+            targets: rows.concat(),
+        }
+    }
+
+    /// Dropping the earlier copy of each mutual pair changes no normal, bit for bit, on a
+    /// noisy surface with creases (where the queue's order decides), with fixed normals and
+    /// with an up prior; and it drops entries.
+    #[test]
+    fn the_deduplicated_graph_orients_as_the_full_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut pts = fibonacci_sphere(4000, 2.0);
+        for i in 0..60 {
+            for j in 0..60 {
+                pts.push(Vec3::new(i as f32 * 0.1 - 3.0, -2.5, j as f32 * 0.1 - 3.0));
+            }
+        }
+        for p in &mut pts {
+            *p += Vec3::new(rng.random(), rng.random(), rng.random()) * 0.02;
+        }
+        let grid = Grid::build(&pts, 0.25).unwrap();
+        let pca = pca_normals(&grid, 12);
+        let n = pts.len();
+        let full = graph_with_duplicates(n, &pca.neighbours, pca.k);
+        let dedup = NeighbourGraph::from_owned_lists(n, pca.neighbours.clone(), pca.k);
+        assert!(dedup.entries() < full.entries() * 3 / 4);
+        let mut fixed = vec![false; n];
+        fixed[17] = true;
+        for (fixed, up) in [(None, None), (Some(&fixed[..]), Some(Vec3::Y))] {
+            let (mut a, mut b) = (pca.normals.clone(), pca.normals.clone());
+            let positions = grid.sorted_positions();
+            let ta = orient_on_graph(&full, positions, &mut a, fixed, up);
+            let tb = orient_on_graph(&dedup, positions, &mut b, fixed, up);
+            assert_eq!(ta, tb);
+            let bits = |v: &[Vec3]| {
+                v.iter()
+                    .map(|n| n.to_array().map(f32::to_bits))
+                    .collect::<Vec<_>>()
+            };
+            assert!(bits(&a) == bits(&b));
         }
     }
 

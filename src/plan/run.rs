@@ -90,6 +90,14 @@ pub fn bake_file(
         io::OutputTarget::File(io::OutputFormat::Gltf) => {
             bake_gltf(&job, decoder, opts, output, observer)?
         }
+        // Streamed into the file: the GLB is never whole in memory beside the baked points.
+        io::OutputTarget::File(io::OutputFormat::Glb) => {
+            bake_and_encode(&job, decoder, opts, observer, |asset, _| {
+                let glb = io::gltf_out::Glb::new(asset)?;
+                io::write_atomic_with(output, |w| glb.write_to(w))?;
+                Ok(((), glb.len()))
+            })?
+        }
         io::OutputTarget::File(out_format) => {
             bake_and_encode(&job, decoder, opts, observer, |asset, input| {
                 let out = io::write_bytes_with(asset, input, out_format)?;
@@ -140,7 +148,12 @@ fn decode(
     } else {
         s.len()
     };
-    let limit = job.limits.max_points;
+    // A point input beyond what a bake can index is refused here; a mesh's sample count is
+    // refused by the sampler, which names --points.
+    let limit = match s.is_mesh() {
+        true => job.limits.max_points,
+        false => job.limits.max_points.min(crate::geometry::MAX_POINTS),
+    };
     if points > limit {
         return Err(BakeError::TooManyPoints { points, limit });
     }

@@ -16,7 +16,10 @@ use crate::geometry::sampling;
 use crate::index::spacing;
 use crate::index::{Grid, Pyramid};
 use crate::io::{InputData, PointAsset, WriteOptions};
-use crate::normals::{self, orient::orient_normals_with_up};
+use crate::normals::{
+    self,
+    orient::{orient_on_graph, NeighbourGraph},
+};
 use crate::options::{BakeOptions, Effect, RadiusSpec, DEFAULT_MESH_POINTS};
 use crate::options::{
     DEFAULT_PAPER_RADIUS_SCALE, DEFAULT_SCAN_RADIUS_METRES, DEFAULT_SCENE_RADIUS,
@@ -83,11 +86,12 @@ struct Mesh {
     triangles: Vec<[u32; 3]>,
 }
 
-/// The k-nearest grid and lists of PCA normals, which the spacing reuses.
-struct Knn {
-    grid: Grid,
-    neighbours: Vec<u32>,
-    k: usize,
+/// The median spacing that the normals stage read off its k-nearest lists before freeing
+/// them, and the seconds it took.
+#[derive(Clone, Copy)]
+struct KnnSpacing {
+    spacing: Option<f32>,
+    seconds: f64,
 }
 
 /// What the index stage builds for each estimator.
@@ -140,7 +144,7 @@ pub(super) struct Bake<'a> {
     /// orientation turns open sheets to.
     up_prior: Option<UpAxis>,
     normals: Vec<Vec3>,
-    knn: Option<Knn>,
+    knn_spacing: Option<KnnSpacing>,
     index: Option<Index>,
     spacing: Option<f32>,
     ao: Vec<f32>,
@@ -172,7 +176,7 @@ impl<'a> Bake<'a> {
             viewpoints: None,
             las: None,
             normals: Vec::new(),
-            knn: None,
+            knn_spacing: None,
             index: None,
             spacing: None,
             ao: Vec::new(),
@@ -198,12 +202,12 @@ impl<'a> Bake<'a> {
         normals: Option<Vec<Vec3>>,
         colors: Option<Vec<Vec4>>,
     ) {
-        let n = positions.len();
         self.normals = match (self.plan.normal_source, &normals) {
             (NormalSource::Given | NormalSource::FillMissing, Some(g)) => {
                 g.iter().map(|v| v.normalize_or_zero()).collect()
             }
-            _ => vec![Vec3::ZERO; n],
+            // Made by the normals stage once its own buffers are freed ([`scatter`]).
+            _ => Vec::new(),
         };
         self.positions = positions;
         self.given_normals = normals;
@@ -364,29 +368,40 @@ impl<'a> Bake<'a> {
         let work_positions = grid
             .as_ref()
             .map_or(positions.as_slice(), Grid::sorted_positions);
-        let turned = orient_normals_with_up(
+        // The lists are the largest buffer of the stage (k slots per point): the spacing the
+        // index stage needs is read off them, and the orientation's graph built from them,
+        // before its queue is made.
+        self.knn_spacing = grid.as_ref().map(|grid| {
+            let t0 = Instant::now();
+            let lists = spacing::KnnLists {
+                neighbours: &neighbours,
+                k: slots,
+            };
+            let spacing = spacing::median_spacing_from_lists(positions, grid, lists);
+            KnnSpacing {
+                spacing,
+                seconds: t0.elapsed().as_secs_f64(),
+            }
+        });
+        let graph = NeighbourGraph::from_owned_lists(normals.len(), neighbours, slots);
+        let turned = orient_on_graph(
+            &graph,
             work_positions,
             &mut normals,
-            &neighbours,
-            slots,
             fixed.as_deref(),
             self.up_prior.map(UpAxis::vector),
         );
+        drop(graph);
         report.turned_up = self.up_prior.map(|_| turned);
         report.orient_seconds = Some(t0.elapsed().as_secs_f64());
         match order {
             Some(order) => scatter(order, &normals, &mut self.normals),
-            None => self.normals.copy_from_slice(&normals),
+            None => self.normals = normals,
         }
         report.k = Some(k);
         report.pca_seconds = Some(pca_seconds);
         report.cells = cells;
         report.placement = Some(placement);
-        self.knn = grid.map(|grid| Knn {
-            grid,
-            neighbours,
-            k: slots,
-        });
         Ok(report)
     }
 
@@ -420,14 +435,13 @@ impl<'a> Bake<'a> {
             &self.positions,
             &self.opts,
             method,
-            self.knn.as_ref(),
+            self.knn_spacing,
             self.meters_per_unit,
         )?;
-        // Nothing after the spacing reads the k-nearest grid and lists (k slots per point):
-        // free them before the estimator runs.
-        self.knn = None;
         self.spacing = spacing;
-        let spacing_seconds = t0.elapsed().as_secs_f64();
+        // The spacing read off the normals' lists counts here, where it is used.
+        let spacing_seconds =
+            t0.elapsed().as_secs_f64() + self.knn_spacing.take().map_or(0.0, |k| k.seconds);
         let (index, kind) = match method {
             Method::Paper => {
                 let grid = Grid::build(&self.positions, radius)?;
@@ -617,7 +631,12 @@ impl<'a> Bake<'a> {
 
     /// The output: brightness `1 - value (1 - AO)` (per channel after multibounce) times the
     /// input colour, and every normal of unit length.
-    pub(super) fn finish(self, report: Report) -> Baked {
+    pub(super) fn finish(mut self, report: Report) -> Baked {
+        // Nothing reads the estimator's index or the mesh after the effects: freed before the
+        // colours are made, which would otherwise sit beside them (the pyramid of horizon is
+        // about 30 bytes a point).
+        self.index = None;
+        self.mesh = None;
         let value = self.opts.value;
         let colors = self
             .ao
@@ -672,7 +691,13 @@ impl AoReport {
     }
 }
 
-fn scatter(order: &[u32], sorted: &[Vec3], out: &mut [Vec3]) {
+/// `out[order[j]] = sorted[j]`: cell order back to input order. `out` is made here when it is
+/// not yet the points' length (estimated normals: [`Bake::set_points`] leaves it empty, so
+/// that it is not resident while the estimate's own buffers are).
+fn scatter(order: &[u32], sorted: &[Vec3], out: &mut Vec<Vec3>) {
+    if out.len() != sorted.len() {
+        *out = vec![Vec3::ZERO; sorted.len()];
+    }
     for (j, &i) in order.iter().enumerate() {
         out[i as usize] = sorted[j];
     }
@@ -691,7 +716,7 @@ fn resolve_radius(
     positions: &[Vec3],
     opts: &BakeOptions,
     method: Method,
-    knn: Option<&Knn>,
+    knn_spacing: Option<KnnSpacing>,
     meters_per_unit: Option<f64>,
 ) -> Result<(f32, Option<f32>), BakeError> {
     // Horizon needs the spacing for its finest level whatever the radius; otherwise only a
@@ -701,15 +726,8 @@ fn resolve_radius(
         (_, Method::Horizon) | (Some(RadiusSpec::Scale(_)), _) | (None, Method::Paper)
     );
     let spacing = if needs_spacing {
-        match knn {
-            Some(knn) => spacing::median_spacing_from_lists(
-                positions,
-                &knn.grid,
-                spacing::KnnLists {
-                    neighbours: &knn.neighbours,
-                    k: knn.k,
-                },
-            ),
+        match knn_spacing {
+            Some(known) => known.spacing,
             None => spacing::median_spacing(positions, &spacing::knn_grid(positions, 8)?),
         }
     } else {
