@@ -30,7 +30,10 @@ impl Backend for Cpu {
         _observer: &dyn Observer,
     ) -> Result<Ran<PcaNormals>, BackendError> {
         let grid = spacing::knn_grid(positions, k)?;
-        let pca = crate::normals::pca::pca_normals(&grid, k);
+        // The orientation reads the first GRAPH_K slots, the spacing the first at a positive
+        // distance (or asks the grid again): fewer slots, the same results.
+        let keep = crate::normals::orient::GRAPH_K;
+        let pca = crate::normals::pca::pca_normals_keeping(&grid, k, keep);
         Ok(Ran::cpu(PcaNormals {
             grid: Some(grid),
             normals: pca.normals,

@@ -373,76 +373,110 @@ impl Grid {
     /// a point whose k-th neighbour may lie outside that block (farther than the block's
     /// nearest face) is finished by the ring search of [`Grid::knn`].
     pub fn knn_all(&self, k: usize) -> Vec<u32> {
+        self.knn_each(k, k, |_, _| ()).0
+    }
+
+    /// [`Grid::knn_all`]'s search, handing each point's `k` nearest (`(squared distance,
+    /// index)`, nearest first; fewer where the set is smaller) to `each` with the point's
+    /// cell-order index, and keeping only the first `keep` slots of each list: a caller that
+    /// needs all `k` once (a normal) and fewer after never holds `k` slots per point. Returns
+    /// the kept slots and `each`'s results, in cell order.
+    pub fn knn_each<T: Default + Clone + Send>(
+        &self,
+        k: usize,
+        keep: usize,
+        each: impl Fn(usize, &[(f32, u32)]) -> T + Sync,
+    ) -> (Vec<u32>, Vec<T>) {
         let n = self.len();
-        let mut out = vec![u32::MAX; n * k];
+        let keep = keep.min(k);
+        let mut out = vec![u32::MAX; n * keep];
+        let mut results = vec![T::default(); n];
         if k == 0 {
-            return out;
+            return (out, results);
         }
         let cells = self.cell_count();
         let per_task = 256;
-        // Split the output at task boundaries so each task writes its own points' slots.
+        // Split the outputs at task boundaries so each task writes its own points' slots.
         let mut slices = Vec::with_capacity(cells.div_ceil(per_task));
-        let mut rest = out.as_mut_slice();
+        let (mut rest, mut rest_results) = (out.as_mut_slice(), results.as_mut_slice());
         for c0 in (0..cells).step_by(per_task) {
             let c1 = (c0 + per_task).min(cells);
-            let len = (self.starts[c1] - self.starts[c0]) as usize * k;
-            let (head, tail) = rest.split_at_mut(len);
-            slices.push((c0..c1, head));
+            let points = (self.starts[c1] - self.starts[c0]) as usize;
+            let (head, tail) = rest.split_at_mut(points * keep);
+            let (head_results, tail_results) = rest_results.split_at_mut(points);
+            slices.push((c0..c1, head, head_results));
             rest = tail;
+            rest_results = tail_results;
         }
-        slices.into_par_iter().for_each(|(cell_range, slots)| {
-            let base = self.starts[cell_range.start] as usize;
-            let (mut keys, mut best): (Vec<u64>, Vec<(f32, u32)>) = (Vec::new(), Vec::new());
-            let mut cursor = RunCursor::default();
-            for c in cell_range {
-                let runs = self.neighbour_runs_sweep(c, &mut cursor);
-                let coords = decode_key(self.keys[c], self.dims);
-                let lo = self.min
-                    + Vec3::new(
-                        (coords[0] - 1) as f32,
-                        (coords[1] - 1) as f32,
-                        (coords[2] - 1) as f32,
-                    ) * self.cell;
-                let hi = lo + Vec3::splat(3.0 * self.cell);
-                for j in self.cell_points(c) {
-                    let p = self.sorted[j];
-                    // Every candidate of the block, then the k best by a selection and a sort
-                    // of those k: cheaper than keeping a sorted list through the scan (which
-                    // inserted about half of the block's candidates, shifting the list each
-                    // time). Each candidate is one u64, its squared distance's bits above its
-                    // index: non-negative floats order as their bits, so the integer order is
-                    // (distance, index), and keys are unique, so the result is that of a full
-                    // sort.
-                    keys.clear();
-                    for run in runs.iter() {
-                        keys.extend(run.clone().filter(|&q| q != j).map(|q| {
-                            let d2 = (self.sorted[q] - p).length_squared();
-                            (d2.to_bits() as u64) << 32 | q as u64
-                        }));
-                    }
-                    if keys.len() > k {
-                        keys.select_nth_unstable(k - 1);
-                        keys.truncate(k);
-                    }
-                    keys.sort_unstable();
-                    best.clear();
-                    best.extend(
-                        keys.iter()
-                            .map(|&key| (f32::from_bits((key >> 32) as u32), key as u32)),
-                    );
-                    let bound = self.block_face_distance(p, coords, lo, hi);
-                    if best.len() < k || best[k - 1].0 > bound * bound {
-                        // The block may miss nearer points: go on with the rings around it.
-                        self.knn_rings(p, k, -1.0, j as u32, 2, &mut best);
-                    }
-                    let at = (j - base) * k;
-                    for (slot, &(_, q)) in slots[at..at + k].iter_mut().zip(best.iter()) {
-                        *slot = q;
+        slices
+            .into_par_iter()
+            .for_each(|(cell_range, slots, results)| {
+                let base = self.starts[cell_range.start] as usize;
+                let (mut keys, mut best): (Vec<u64>, Vec<(f32, u32)>) = (Vec::new(), Vec::new());
+                let mut cursor = RunCursor::default();
+                for c in cell_range {
+                    let runs = self.neighbour_runs_sweep(c, &mut cursor);
+                    let coords = decode_key(self.keys[c], self.dims);
+                    let lo = self.min
+                        + Vec3::new(
+                            (coords[0] - 1) as f32,
+                            (coords[1] - 1) as f32,
+                            (coords[2] - 1) as f32,
+                        ) * self.cell;
+                    let hi = lo + Vec3::splat(3.0 * self.cell);
+                    for j in self.cell_points(c) {
+                        self.block_knn(j, k, &runs, &mut keys, &mut best);
+                        let bound = self.block_face_distance(self.sorted[j], coords, lo, hi);
+                        if best.len() < k || best[k - 1].0 > bound * bound {
+                            // The block may miss nearer points: go on with the rings around it.
+                            self.knn_rings(self.sorted[j], k, -1.0, j as u32, 2, &mut best);
+                        }
+                        let at = (j - base) * keep;
+                        for (slot, &(_, q)) in slots[at..at + keep].iter_mut().zip(best.iter()) {
+                            *slot = q;
+                        }
+                        results[j - base] = each(j, &best[..best.len().min(k)]);
                     }
                 }
-            }
-        });
-        out
+            });
+        (out, results)
+    }
+
+    /// The `k` nearest of point `j` within the block `runs` into `best`, nearest first.
+    ///
+    /// Every candidate of the block, then the k best by a selection and a sort of those k:
+    /// cheaper than keeping a sorted list through the scan (which inserted about half of the
+    /// block's candidates, shifting the list each time). Each candidate is one u64, its squared
+    /// distance's bits above its index: non-negative floats order as their bits, so the
+    /// integer order is (distance, index), and keys are unique, so the result is that of a
+    /// full sort.
+    #[inline]
+    fn block_knn(
+        &self,
+        j: usize,
+        k: usize,
+        runs: &NeighbourRuns,
+        keys: &mut Vec<u64>,
+        best: &mut Vec<(f32, u32)>,
+    ) {
+        let p = self.sorted[j];
+        keys.clear();
+        for run in runs.iter() {
+            keys.extend(run.clone().filter(|&q| q != j).map(|q| {
+                let d2 = (self.sorted[q] - p).length_squared();
+                (d2.to_bits() as u64) << 32 | q as u64
+            }));
+        }
+        if keys.len() > k {
+            keys.select_nth_unstable(k - 1);
+            keys.truncate(k);
+        }
+        keys.sort_unstable();
+        best.clear();
+        best.extend(
+            keys.iter()
+                .map(|&key| (f32::from_bits((key >> 32) as u32), key as u32)),
+        );
     }
 
     /// Distance from `p` to the nearest face of the 3x3x3 block `lo..hi` around cell `coords`

@@ -58,26 +58,29 @@ pub struct KnnLists<'a> {
     pub k: usize,
 }
 
-/// [`median_spacing`] over `grid` reading `lists` (computed over that grid) instead of querying
-/// the grid again: the same value. A point's list is sorted by distance, so its first
-/// neighbour at a positive distance is at the distance of the query's answer (a point at the
-/// same distance with a smaller index may come first, at the same distance); a list of
-/// duplicates only falls back to the query.
-pub fn median_spacing_from_lists(points: &[Vec3], grid: &Grid, lists: KnnLists) -> Option<f32> {
+/// [`median_spacing`] over `grid`'s points reading `lists` (computed over that grid) instead
+/// of querying the grid again: the same value. A point's list is sorted by distance, so its
+/// first neighbour at a positive distance is at the distance of the query's answer (a point at
+/// the same distance with a smaller index may come first, at the same distance); a list of
+/// duplicates only falls back to the query. Reads only the grid's copy of the points, so a
+/// caller may have freed its own.
+pub fn median_spacing_from_lists(grid: &Grid, lists: KnnLists) -> Option<f32> {
     let (sorted, k) = (grid.sorted_positions(), lists.k);
-    let mut slot = vec![0u32; points.len()];
+    let mut slot = vec![0u32; grid.len()];
     for (j, &i) in grid.order().iter().enumerate() {
         slot[i as usize] = j as u32;
     }
-    median_of_queries(points.len(), |i| {
+    // Strided over the input order, as median_spacing's queries.
+    median_of_queries(grid.len(), |i| {
         let j = slot[i] as usize;
+        let p = sorted[j];
         lists.neighbours[j * k..(j + 1) * k]
             .iter()
             .take_while(|&&q| q != u32::MAX)
-            .map(|&q| (sorted[q as usize] - points[i]).length_squared())
+            .map(|&q| (sorted[q as usize] - p).length_squared())
             .find(|&d2| d2 > 0.0)
             .map(f32::sqrt)
-            .or_else(|| nearest_positive(grid, points[i]))
+            .or_else(|| nearest_positive(grid, p))
     })
 }
 
@@ -146,7 +149,7 @@ mod tests {
                 k,
             };
             assert_eq!(
-                median_spacing_from_lists(&pts, &grid, lists),
+                median_spacing_from_lists(&grid, lists),
                 median_spacing(&pts, &grid),
                 "k {k}"
             );
@@ -170,7 +173,7 @@ mod tests {
             neighbours: &neighbours,
             k: 4,
         };
-        assert_eq!(median_spacing_from_lists(&same, &grid, lists), None);
+        assert_eq!(median_spacing_from_lists(&grid, lists), None);
     }
 
     #[test]

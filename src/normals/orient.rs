@@ -65,6 +65,17 @@ pub fn orient_on_graph(
     fixed: Option<&[bool]>,
     up: Option<Vec3>,
 ) -> usize {
+    orient_rows(graph, positions, normals, fixed, up)
+}
+
+/// [`orient_on_graph`] over any rows (the tests hold the graph to rows with every copy).
+fn orient_rows(
+    graph: &impl Rows,
+    positions: &[Vec3],
+    normals: &mut [Vec3],
+    fixed: Option<&[bool]>,
+    up: Option<Vec3>,
+) -> usize {
     if positions.is_empty() {
         return 0;
     }
@@ -76,12 +87,7 @@ pub fn orient_on_graph(
 }
 
 /// The propagation itself, over the symmetric graph.
-fn orient_on(
-    graph: &NeighbourGraph,
-    positions: &[Vec3],
-    normals: &mut [Vec3],
-    fixed: Option<&[bool]>,
-) {
+fn orient_on(graph: &impl Rows, positions: &[Vec3], normals: &mut [Vec3], fixed: Option<&[bool]>) {
     let n = positions.len();
     let mut visited = vec![false; n];
     let mut heap = BucketQueue::new();
@@ -129,12 +135,7 @@ fn orient_on(
 
 /// Flips every connected component (of the orientation graph) that faces down and holds no
 /// fixed normal; returns the points flipped.
-fn face_up(
-    graph: &NeighbourGraph,
-    normals: &mut [Vec3],
-    fixed: Option<&[bool]>,
-    up: Vec3,
-) -> usize {
+fn face_up(graph: &impl Rows, normals: &mut [Vec3], fixed: Option<&[bool]>, up: Vec3) -> usize {
     let n = normals.len();
     let mut component = vec![u32::MAX; n];
     let mut members = Vec::new();
@@ -150,12 +151,12 @@ fn face_up(
         while next < members.len() {
             let i = members[next] as usize;
             next += 1;
-            for &j in graph.row(i) {
+            graph.for_each_in_row(i, |j| {
                 if component[j as usize] == u32::MAX {
                     component[j as usize] = start as u32;
                     members.push(j);
                 }
-            }
+            });
         }
         let pinned = fixed.is_some_and(|f| members.iter().any(|&i| f[i as usize]));
         let (facing_up, facing_down) = members.iter().fold((0usize, 0usize), |(u, d), &i| {
@@ -189,12 +190,7 @@ pub fn canonical(n: Vec3) -> bool {
 }
 
 /// Lazy Prim: pop the lightest edge to an unvisited point, orient it from its parent.
-fn grow(
-    graph: &NeighbourGraph,
-    normals: &mut [Vec3],
-    visited: &mut [bool],
-    heap: &mut BucketQueue,
-) {
+fn grow(graph: &impl Rows, normals: &mut [Vec3], visited: &mut [bool], heap: &mut BucketQueue) {
     while let Some(entry) = heap.pop() {
         let node = (entry & NODE_MASK) as usize;
         if visited[node] {
@@ -216,20 +212,20 @@ fn grow(
 /// The flip is decided here too: `from` is final, and `to`'s normal changes only when `to`
 /// is visited, so the sign of their dot product at the pop is the sign now.
 fn push_edges(
-    adjacency: &NeighbourGraph,
+    adjacency: &impl Rows,
     normals: &[Vec3],
     visited: &[bool],
     from: usize,
     heap: &mut BucketQueue,
 ) {
     let nf = normals[from];
-    for &to in adjacency.row(from) {
+    adjacency.for_each_in_row(from, |to| {
         if !visited[to as usize] {
             let cos = nf.dot(normals[to as usize]);
             let bucket = bucket_of(1.0 - cos.abs().min(1.0));
             heap.push(bucket, to | if cos < 0.0 { FLIP } else { 0 });
         }
-    }
+    });
 }
 
 /// The bucket of an edge weight `1 - |cos|`: linear in the angle (`sqrt(1 - |cos|)`).
@@ -276,19 +272,31 @@ impl BucketQueue {
     }
 }
 
-/// The symmetric k-nearest graph of the orientation, as compressed rows: every edge of the
-/// first [`GRAPH_K`] nearest of each point in both directions (a point that no one lists
-/// among its nearest must still be reachable from its own neighbours).
+/// The symmetric k-nearest graph of the orientation: every edge of the first [`GRAPH_K`]
+/// nearest of each point in both directions (a point that no one lists among its nearest must
+/// still be reachable from its own neighbours).
 ///
-/// A row is, in order: the points before it that list it, its own nearest, the points after
-/// it that list it. A mutual pair (each among the other's nearest) would appear twice in each
-/// of its rows; only the later of the two is kept. Both copies are pushed by one
+/// A point's row is, in order: the points before it that list it, its own nearest, the points
+/// after it that list it. A mutual pair (each among the other's nearest) would appear twice in
+/// each of its rows; only the later of the two copies is kept. Both copies are pushed by one
 /// [`push_edges`] with one weight, and the queue pops the later first (LIFO), which leaves the
-/// earlier stale: dropping it changes no orientation, and halves the rows where most pairs
-/// are mutual (on scanned and sampled surfaces, about nine in ten).
+/// earlier stale: dropping it changes no orientation.
+///
+/// Stored without a second copy of the lists: the lists themselves (the forward edges), a
+/// bit per slot saying whether the pair is mutual, and only the reverse edges that are not
+/// (on sampled and scanned surfaces, about one in six), ascending per point. 33 bytes a point
+/// where rows of both directions took 56 beside the lists.
 pub struct NeighbourGraph {
-    offsets: Vec<u32>,
-    targets: Vec<u32>,
+    /// Slots per point.
+    used: usize,
+    /// `used` slots per point, nearest first; `u32::MAX` where none (or the point itself).
+    forward: Vec<u32>,
+    /// Bit `c` of point x: slot c's point lists x too.
+    mutual: Vec<u8>,
+    /// The points that list x and that x does not list: `reverse[reverse_starts[x]..
+    /// reverse_starts[x + 1]]`, ascending.
+    reverse_starts: Vec<u32>,
+    reverse: Vec<u32>,
 }
 
 impl NeighbourGraph {
@@ -296,81 +304,115 @@ impl NeighbourGraph {
     /// `u32::MAX` unused), of which the first [`GRAPH_K`] make edges. `n` is below 2^31, the
     /// queue's bits of node ([`crate::geometry::MAX_POINTS`]).
     pub fn from_lists(n: usize, neighbours: &[u32], k: usize) -> NeighbourGraph {
-        debug_assert!(n < FLIP as usize);
-        let used = GRAPH_K.min(k);
-        let edges = |i: usize| {
-            neighbours[i * k..i * k + used]
-                .iter()
-                .copied()
-                .filter(move |&j| j != u32::MAX && j as usize != i)
-        };
-        let lists = |j: usize, i: usize| edges(j).any(|q| q as usize == i);
-        // For each listed edge i -> j: whether i's row keeps j (its own nearest) and whether
-        // j's row keeps i (a point that lists it), by the rule of the type's docs.
-        let kept = |i: usize, j: usize| {
-            let mutual = lists(j, i);
-            (!(mutual && j > i), !(mutual && i < j))
-        };
-        // Counts into offsets[i + 1], then a prefix sum: no separate degree array.
-        let mut offsets = vec![0u32; n + 1];
-        for i in 0..n {
-            for j in edges(i) {
-                let (forward, backward) = kept(i, j as usize);
-                offsets[i + 1] += forward as u32;
-                offsets[j as usize + 1] += backward as u32;
-            }
-        }
-        for i in 0..n {
-            offsets[i + 1] += offsets[i];
-        }
-        // Filled with offsets[i] as row i's cursor, which ends at the row's end, the next
-        // row's start: shifted back by one after.
-        let mut targets = vec![0u32; offsets[n] as usize];
-        for i in 0..n {
-            for j in edges(i) {
-                let (forward, backward) = kept(i, j as usize);
-                if forward {
-                    targets[offsets[i] as usize] = j;
-                    offsets[i] += 1;
-                }
-                if backward {
-                    targets[offsets[j as usize] as usize] = i as u32;
-                    offsets[j as usize] += 1;
-                }
-            }
-        }
-        offsets.copy_within(0..n, 1);
-        offsets[0] = 0;
-        NeighbourGraph { offsets, targets }
+        NeighbourGraph::from_owned_lists(n, neighbours.to_vec(), k)
     }
 
     /// [`NeighbourGraph::from_lists`] from lists the caller gives up: they are cut to their
-    /// first [`GRAPH_K`] slots in place and shrunk first, so that the lists and the graph are
-    /// not both whole in memory.
-    pub fn from_owned_lists(n: usize, mut neighbours: Vec<u32>, k: usize) -> NeighbourGraph {
+    /// first [`GRAPH_K`] slots in place, shrunk, and kept as the forward edges.
+    pub fn from_owned_lists(n: usize, mut forward: Vec<u32>, k: usize) -> NeighbourGraph {
+        debug_assert!(n < FLIP as usize);
         let used = GRAPH_K.min(k);
         if used < k {
             // Slot c of point i moves from i * k + c to i * used + c, never ahead of a read.
             for i in 0..n {
-                neighbours.copy_within(i * k..i * k + used, i * used);
+                forward.copy_within(i * k..i * k + used, i * used);
             }
-            neighbours.truncate(n * used);
-            neighbours.shrink_to_fit();
+            forward.truncate(n * used);
+            forward.shrink_to_fit();
         }
-        NeighbourGraph::from_lists(n, &neighbours, used)
-    }
-
-    fn span(&self, i: usize) -> std::ops::Range<usize> {
-        self.offsets[i] as usize..self.offsets[i + 1] as usize
-    }
-
-    fn row(&self, i: usize) -> &[u32] {
-        &self.targets[self.span(i)]
+        for (i, row) in forward.chunks_mut(used.max(1)).enumerate() {
+            for q in row.iter_mut().filter(|q| **q as usize == i) {
+                *q = u32::MAX;
+            }
+        }
+        let row = |i: usize| &forward[i * used..(i + 1) * used];
+        let lists = |j: u32, i: usize| row(j as usize).contains(&(i as u32));
+        let mut mutual = vec![0u8; n];
+        let mut reverse_starts = vec![0u32; n + 1];
+        for i in 0..n {
+            for (c, &j) in row(i).iter().enumerate().filter(|(_, &j)| j != u32::MAX) {
+                if lists(j, i) {
+                    mutual[i] |= 1 << c;
+                } else {
+                    reverse_starts[j as usize + 1] += 1;
+                }
+            }
+        }
+        for i in 0..n {
+            reverse_starts[i + 1] += reverse_starts[i];
+        }
+        // Filled in ascending i, so each point's reverse edges are ascending; reverse_starts[j]
+        // is j's cursor, which ends at the next point's start: shifted back by one after.
+        let mut reverse = vec![0u32; reverse_starts[n] as usize];
+        for i in 0..n {
+            for (c, &j) in row(i).iter().enumerate().filter(|(_, &j)| j != u32::MAX) {
+                if mutual[i] & (1 << c) == 0 {
+                    reverse[reverse_starts[j as usize] as usize] = i as u32;
+                    reverse_starts[j as usize] += 1;
+                }
+            }
+        }
+        reverse_starts.copy_within(0..n, 1);
+        reverse_starts[0] = 0;
+        NeighbourGraph {
+            used,
+            forward,
+            mutual,
+            reverse_starts,
+            reverse,
+        }
     }
 
     /// Entries over all rows (each kept edge counted from both ends).
     pub fn entries(&self) -> usize {
-        self.targets.len()
+        let forward = self.forward.iter().filter(|&&q| q != u32::MAX).count();
+        forward + self.reverse.len()
+    }
+}
+
+/// The rows of a graph, as the propagation visits them.
+trait Rows {
+    /// Calls `f` on each entry of point x's row, in order.
+    fn for_each_in_row(&self, x: usize, f: impl FnMut(u32));
+}
+
+impl Rows for NeighbourGraph {
+    /// In the order of the type's docs: the non-mutual points before x that list it, x's own
+    /// nearest but its mutual ones after x, then the points after x that list it (mutual or
+    /// not), ascending.
+    fn for_each_in_row(&self, x: usize, mut f: impl FnMut(u32)) {
+        let xi = x as u32;
+        let reverse =
+            &self.reverse[self.reverse_starts[x] as usize..self.reverse_starts[x + 1] as usize];
+        let split = reverse.partition_point(|&i| i < xi);
+        reverse[..split].iter().for_each(|&i| f(i));
+        let mut later = [u32::MAX; GRAPH_K];
+        let mut m = 0;
+        for (c, &y) in self.forward[x * self.used..(x + 1) * self.used]
+            .iter()
+            .enumerate()
+        {
+            if y == u32::MAX {
+                continue;
+            }
+            if self.mutual[x] & (1 << c) != 0 && y > xi {
+                later[m] = y;
+                m += 1;
+            } else {
+                f(y);
+            }
+        }
+        let later = &mut later[..m];
+        later.sort_unstable();
+        // Merge of two ascending runs (a point is in at most one of them).
+        let mut tail = reverse[split..].iter().copied().peekable();
+        for &y in later.iter() {
+            while let Some(q) = tail.next_if(|&q| q < y) {
+                f(q);
+            }
+            f(y);
+        }
+        tail.for_each(f);
     }
 }
 
@@ -437,9 +479,17 @@ mod tests {
         }
     }
 
-    /// The graph with every listed edge in both directions, mutual pairs twice: how the rows
-    /// were built before the later copy alone was kept, the oracle of the test below.
-    fn graph_with_duplicates(n: usize, neighbours: &[u32], k: usize) -> NeighbourGraph {
+    /// Rows with every listed edge in both directions, mutual pairs twice: how the rows were
+    /// built before only the later copy was kept, the oracle of the test below.
+    struct FullRows(Vec<Vec<u32>>);
+
+    impl Rows for FullRows {
+        fn for_each_in_row(&self, x: usize, f: impl FnMut(u32)) {
+            self.0[x].iter().copied().for_each(f);
+        }
+    }
+
+    fn rows_with_duplicates(n: usize, neighbours: &[u32], k: usize) -> FullRows {
         let used = GRAPH_K.min(k);
         let mut rows = vec![Vec::new(); n];
         for i in 0..n {
@@ -450,14 +500,7 @@ mod tests {
                 }
             }
         }
-        let mut offsets = vec![0u32];
-        for row in &rows {
-            offsets.push(offsets.last().unwrap() + row.len() as u32);
-        }
-        NeighbourGraph {
-            offsets,
-            targets: rows.concat(),
-        }
+        FullRows(rows)
     }
 
     /// Dropping the earlier copy of each mutual pair changes no normal, bit for bit, on a
@@ -479,16 +522,28 @@ mod tests {
         let grid = Grid::build(&pts, 0.25).unwrap();
         let pca = pca_normals(&grid, 12);
         let n = pts.len();
-        let full = graph_with_duplicates(n, &pca.neighbours, pca.k);
+        let full = rows_with_duplicates(n, &pca.neighbours, pca.k);
         let dedup = NeighbourGraph::from_owned_lists(n, pca.neighbours.clone(), pca.k);
-        assert!(dedup.entries() < full.entries() * 3 / 4);
+        let full_entries: usize = full.0.iter().map(Vec::len).sum();
+        assert!(dedup.entries() < full_entries * 3 / 4);
+        // Each row is the full one less the earlier copy of each pair.
+        for x in 0..n {
+            let mut kept = Vec::new();
+            dedup.for_each_in_row(x, |q| kept.push(q));
+            let row = &full.0[x];
+            let later: Vec<u32> = (0..row.len())
+                .filter(|&c| !row[c + 1..].contains(&row[c]))
+                .map(|c| row[c])
+                .collect();
+            assert_eq!(kept, later, "row {x}");
+        }
         let mut fixed = vec![false; n];
         fixed[17] = true;
         for (fixed, up) in [(None, None), (Some(&fixed[..]), Some(Vec3::Y))] {
             let (mut a, mut b) = (pca.normals.clone(), pca.normals.clone());
             let positions = grid.sorted_positions();
-            let ta = orient_on_graph(&full, positions, &mut a, fixed, up);
-            let tb = orient_on_graph(&dedup, positions, &mut b, fixed, up);
+            let ta = orient_rows(&full, positions, &mut a, fixed, up);
+            let tb = orient_rows(&dedup, positions, &mut b, fixed, up);
             assert_eq!(ta, tb);
             let bits = |v: &[Vec3]| {
                 v.iter()

@@ -2,7 +2,6 @@
 //! neighbours, accumulated in f64 about the neighbourhood mean.
 
 use glam::{DVec3, Vec3};
-use rayon::prelude::*;
 
 use crate::geometry::eigen::{smallest_eigenvector, Sym3};
 use crate::index::Grid;
@@ -24,34 +23,33 @@ pub struct PcaNormals {
 /// set give a unit vector orthogonal to the line; coincident points give +Z (see
 /// [`smallest_eigenvector`]).
 pub fn pca_normals(grid: &Grid, k: usize) -> PcaNormals {
+    pca_normals_keeping(grid, k, usize::MAX)
+}
+
+/// [`pca_normals`] keeping only the first `keep` slots of each list (all of them when `keep`
+/// is larger): each normal is made as the search finds its neighbours, so the `k` slots per
+/// point are never all held (the orientation reads 6 of the 11 the default takes).
+pub fn pca_normals_keeping(grid: &Grid, k: usize, keep: usize) -> PcaNormals {
     let pts = grid.sorted_positions();
     let slots = k.max(2) - 1;
-    let neighbours = grid.knn_all(slots);
-    let normals = neighbours
-        .par_chunks(slots)
-        .enumerate()
-        .map(|(j, list)| {
-            let p = pts[j];
-            let others = list
-                .iter()
-                .filter(|&&q| q != u32::MAX)
-                .map(|&q| pts[q as usize] - p);
-            // Offsets from p (exact in f32 for near points), accumulated in f64 about their
-            // mean; p itself contributes the zero offset.
-            let count = 1 + others.clone().count();
-            let mean = others.clone().map(|d| d.as_dvec3()).sum::<DVec3>() / count as f64;
-            let mut cov = Sym3::default();
-            cov.add_outer(-mean);
-            for d in others {
-                cov.add_outer(d.as_dvec3() - mean);
-            }
-            smallest_eigenvector(&cov).0.as_vec3().normalize_or(Vec3::Z)
-        })
-        .collect();
+    let (neighbours, normals) = grid.knn_each(slots, keep, |j, list| {
+        let p = pts[j];
+        let others = list.iter().map(|&(_, q)| pts[q as usize] - p);
+        // Offsets from p (exact in f32 for near points), accumulated in f64 about their
+        // mean; p itself contributes the zero offset.
+        let count = 1 + list.len();
+        let mean = others.clone().map(|d| d.as_dvec3()).sum::<DVec3>() / count as f64;
+        let mut cov = Sym3::default();
+        cov.add_outer(-mean);
+        for d in others {
+            cov.add_outer(d.as_dvec3() - mean);
+        }
+        smallest_eigenvector(&cov).0.as_vec3().normalize_or(Vec3::Z)
+    });
     PcaNormals {
         normals,
         neighbours,
-        k: slots,
+        k: keep.min(slots),
     }
 }
 

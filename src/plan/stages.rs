@@ -365,9 +365,11 @@ impl<'a> Bake<'a> {
             report.estimated = Some(fixed.iter().filter(|f| !**f).count());
         }
         let t0 = Instant::now();
-        let work_positions = grid
-            .as_ref()
-            .map_or(positions.as_slice(), Grid::sorted_positions);
+        // A CPU grid holds the points in cell order: the input-order copy is freed until the
+        // orientation is over, and made again from the grid (the same values) after.
+        if grid.is_some() {
+            self.positions = Vec::new();
+        }
         // The lists are the largest buffer of the stage (k slots per point): the spacing the
         // index stage needs is read off them, and the orientation's graph built from them,
         // before its queue is made.
@@ -377,13 +379,16 @@ impl<'a> Bake<'a> {
                 neighbours: &neighbours,
                 k: slots,
             };
-            let spacing = spacing::median_spacing_from_lists(positions, grid, lists);
+            let spacing = spacing::median_spacing_from_lists(grid, lists);
             KnnSpacing {
                 spacing,
                 seconds: t0.elapsed().as_secs_f64(),
             }
         });
         let graph = NeighbourGraph::from_owned_lists(normals.len(), neighbours, slots);
+        let work_positions = grid
+            .as_ref()
+            .map_or(self.positions.as_slice(), Grid::sorted_positions);
         let turned = orient_on_graph(
             &graph,
             work_positions,
@@ -394,8 +399,11 @@ impl<'a> Bake<'a> {
         drop(graph);
         report.turned_up = self.up_prior.map(|_| turned);
         report.orient_seconds = Some(t0.elapsed().as_secs_f64());
-        match order {
-            Some(order) => scatter(order, &normals, &mut self.normals),
+        match &grid {
+            Some(grid) => {
+                scatter(grid.order(), grid.sorted_positions(), &mut self.positions);
+                scatter(grid.order(), &normals, &mut self.normals);
+            }
             None => self.normals = normals,
         }
         report.k = Some(k);
