@@ -27,12 +27,7 @@ def main():
     faces = np.stack(ply["face"]["vertex_indices"]).astype(np.int64)
     a, b, c = v[faces[:, 0]], v[faces[:, 1]], v[faces[:, 2]]
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    rng = np.random.default_rng(args.seed)
-    tri = rng.choice(len(faces), size=args.points, p=area / area.sum())
-    u, w = rng.random(args.points), rng.random(args.points)
-    flip = u + w > 1.0
-    u[flip], w[flip] = 1.0 - u[flip], 1.0 - w[flip]
-    pts = a[tri] + u[:, None] * (b[tri] - a[tri]) + w[:, None] * (c[tri] - a[tri])
+    cdf = np.cumsum(area / area.sum())
 
     header = (
         "ply\nformat binary_little_endian 1.0\n"
@@ -41,7 +36,20 @@ def main():
     )
     with open(args.out, "wb") as f:
         f.write(header.encode("ascii"))
-        f.write(pts.astype("<f4").tobytes())
+        # In chunks of CHUNK points, chunk i from its own stream of the seed: 10^8 points
+        # in a few hundred MB of memory, and the same points whatever the machine.
+        for i, start in enumerate(range(0, args.points, CHUNK)):
+            m = min(CHUNK, args.points - start)
+            rng = np.random.default_rng([args.seed, i])
+            tri = np.minimum(np.searchsorted(cdf, rng.random(m)), len(faces) - 1)
+            u, w = rng.random(m), rng.random(m)
+            flip = u + w > 1.0
+            u[flip], w[flip] = 1.0 - u[flip], 1.0 - w[flip]
+            pts = a[tri] + u[:, None] * (b[tri] - a[tri]) + w[:, None] * (c[tri] - a[tri])
+            f.write(pts.astype("<f4").tobytes())
+
+
+CHUNK = 1_000_000
 
 
 if __name__ == "__main__":

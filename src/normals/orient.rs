@@ -329,10 +329,10 @@ impl NeighbourGraph {
         let lists = |j: u32, i: usize| row(j as usize).contains(&(i as u32));
         let mut mutual = vec![0u8; n];
         let mut reverse_starts = vec![0u32; n + 1];
-        for i in 0..n {
+        for (i, bits) in mutual.iter_mut().enumerate() {
             for (c, &j) in row(i).iter().enumerate().filter(|(_, &j)| j != u32::MAX) {
                 if lists(j, i) {
-                    mutual[i] |= 1 << c;
+                    *bits |= 1 << c;
                 } else {
                     reverse_starts[j as usize + 1] += 1;
                 }
@@ -344,9 +344,9 @@ impl NeighbourGraph {
         // Filled in ascending i, so each point's reverse edges are ascending; reverse_starts[j]
         // is j's cursor, which ends at the next point's start: shifted back by one after.
         let mut reverse = vec![0u32; reverse_starts[n] as usize];
-        for i in 0..n {
+        for (i, &bits) in mutual.iter().enumerate() {
             for (c, &j) in row(i).iter().enumerate().filter(|(_, &j)| j != u32::MAX) {
-                if mutual[i] & (1 << c) == 0 {
+                if bits & (1 << c) == 0 {
                     reverse[reverse_starts[j as usize] as usize] = i as u32;
                     reverse_starts[j as usize] += 1;
                 }
