@@ -8,7 +8,8 @@ samples up with the stages of the report (their seconds, in order, ending when t
 does). Prints the peak (the kernel's own high-water mark, VmHWM, of the bake process) in MB and
 bytes per point, and each stage's sampled peak.
 
-    python3 scripts/rss_by_stage.py target/release/aobake /tmp/bunny-10m.ply [-- --method horizon]
+    python3 scripts/rss_by_stage.py [--output OUT.ply] target/release/aobake /tmp/bunny-10m.ply \
+        [-- --device cpu ...]
 
 Linux only; needs nothing beyond Python's standard library.
 """

@@ -282,17 +282,18 @@ impl BucketQueue {
 /// [`push_edges`] with one weight, and the queue pops the later first (LIFO), which leaves the
 /// earlier stale: dropping it changes no orientation.
 ///
-/// Stored without a second copy of the lists: the lists themselves (the forward edges), a
-/// bit per slot saying whether the pair is mutual, and only the reverse edges that are not
-/// (on sampled and scanned surfaces, about one in six), ascending per point. 33 bytes a point
+/// Stored without a second copy of the lists: the lists themselves (the forward edges, each
+/// row's put in the order it is visited), and only the reverse edges that are not mutual (on
+/// sampled and scanned surfaces, about one in six), ascending per point. 33 bytes a point
 /// where rows of both directions took 56 beside the lists.
 pub struct NeighbourGraph {
     /// Slots per point.
     used: usize,
-    /// `used` slots per point, nearest first; `u32::MAX` where none (or the point itself).
+    /// `used` slots per point: the point's own nearest that its row keeps in place (nearest
+    /// first), then its mutual ones after it (ascending), then `u32::MAX`.
     forward: Vec<u32>,
-    /// Bit `c` of point x: slot c's point lists x too.
-    mutual: Vec<u8>,
+    /// Point x's count of the first run of its slots.
+    early: Vec<u8>,
     /// The points that list x and that x does not list: `reverse[reverse_starts[x]..
     /// reverse_starts[x + 1]]`, ascending.
     reverse_starts: Vec<u32>,
@@ -354,10 +355,37 @@ impl NeighbourGraph {
         }
         reverse_starts.copy_within(0..n, 1);
         reverse_starts[0] = 0;
+        // Each row's forward part in the order it is visited: the slots kept where they are,
+        // then the mutual ones after the point, ascending (merged with the later reverse
+        // edges); the count of the first run replaces the bits.
+        let mut early = mutual;
+        for (i, bits) in early.iter_mut().enumerate() {
+            let row = &mut forward[i * used..(i + 1) * used];
+            let (mut kept, mut later) = ([u32::MAX; GRAPH_K], [u32::MAX; GRAPH_K]);
+            let (mut nk, mut nl) = (0, 0);
+            for (c, &y) in row.iter().enumerate().filter(|(_, &y)| y != u32::MAX) {
+                if *bits & (1 << c) != 0 && y as usize > i {
+                    later[nl] = y;
+                    nl += 1;
+                } else {
+                    kept[nk] = y;
+                    nk += 1;
+                }
+            }
+            later[..nl].sort_unstable();
+            let ordered = kept[..nk].iter().chain(&later[..nl]);
+            for (slot, &y) in row
+                .iter_mut()
+                .zip(ordered.chain(std::iter::repeat(&u32::MAX)))
+            {
+                *slot = y;
+            }
+            *bits = nk as u8;
+        }
         NeighbourGraph {
             used,
             forward,
-            mutual,
+            early,
             reverse_starts,
             reverse,
         }
@@ -386,27 +414,12 @@ impl Rows for NeighbourGraph {
             &self.reverse[self.reverse_starts[x] as usize..self.reverse_starts[x + 1] as usize];
         let split = reverse.partition_point(|&i| i < xi);
         reverse[..split].iter().for_each(|&i| f(i));
-        let mut later = [u32::MAX; GRAPH_K];
-        let mut m = 0;
-        for (c, &y) in self.forward[x * self.used..(x + 1) * self.used]
-            .iter()
-            .enumerate()
-        {
-            if y == u32::MAX {
-                continue;
-            }
-            if self.mutual[x] & (1 << c) != 0 && y > xi {
-                later[m] = y;
-                m += 1;
-            } else {
-                f(y);
-            }
-        }
-        let later = &mut later[..m];
-        later.sort_unstable();
+        let row = &self.forward[x * self.used..(x + 1) * self.used];
+        let early = self.early[x] as usize;
+        row[..early].iter().for_each(|&y| f(y));
         // Merge of two ascending runs (a point is in at most one of them).
         let mut tail = reverse[split..].iter().copied().peekable();
-        for &y in later.iter() {
+        for &y in row[early..].iter().take_while(|&&y| y != u32::MAX) {
             while let Some(q) = tail.next_if(|&q| q < y) {
                 f(q);
             }

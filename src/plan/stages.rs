@@ -364,7 +364,6 @@ impl<'a> Bake<'a> {
             }
             report.estimated = Some(fixed.iter().filter(|f| !**f).count());
         }
-        let t0 = Instant::now();
         // A CPU grid holds the points in cell order: the input-order copy is freed until the
         // orientation is over, and made again from the grid (the same values) after.
         if grid.is_some() {
@@ -385,6 +384,7 @@ impl<'a> Bake<'a> {
                 seconds: t0.elapsed().as_secs_f64(),
             }
         });
+        let t0 = Instant::now();
         let graph = NeighbourGraph::from_owned_lists(normals.len(), neighbours, slots);
         let work_positions = grid
             .as_ref()
