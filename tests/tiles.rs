@@ -326,13 +326,22 @@ fn tile_points(glb: &Glb, transform: &DMat4) -> Points {
         tolerance: vec![step; world.len()],
         world,
         normals,
-        ao: glb.attribute("_AO").iter().map(|a| a[0]).collect(),
-        colors: glb
-            .attribute("COLOR_0")
-            .iter()
-            .map(|c| [c[0], c[1], c[2], c[3]])
-            .collect(),
+        ao: ao_of(glb),
+        colors: colors_of(glb),
     }
+}
+
+/// The `_AO` of a GLB's points.
+fn ao_of(glb: &Glb) -> Vec<f64> {
+    glb.attribute("_AO").iter().map(|a| a[0]).collect()
+}
+
+/// The `COLOR_0` of a GLB's points, RGBA.
+fn colors_of(glb: &Glb) -> Vec<[f64; 4]> {
+    glb.attribute("COLOR_0")
+        .iter()
+        .map(|c| [c[0], c[1], c[2], c[3]])
+        .collect()
 }
 
 /// Checks the 3D Tiles 1.1 rules on the tileset at `path` and returns the union of its tiles'
@@ -490,12 +499,8 @@ fn glb_points(path: &Path) -> Points {
             .iter()
             .map(|n| y_up_to_z_up(dvec(n)))
             .collect(),
-        ao: glb.attribute("_AO").iter().map(|a| a[0]).collect(),
-        colors: glb
-            .attribute("COLOR_0")
-            .iter()
-            .map(|c| [c[0], c[1], c[2], c[3]])
-            .collect(),
+        ao: ao_of(&glb),
+        colors: colors_of(&glb),
     }
 }
 
