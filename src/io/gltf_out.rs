@@ -39,7 +39,7 @@ fn bad(msg: impl Into<String>) -> IoError {
 /// Encodes the asset as binary glTF (`.glb`), in memory: one buffer the size of the file.
 pub fn write_glb(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
     let glb = Glb::new(asset)?;
-    let mut out = Vec::with_capacity(glb.len());
+    let mut out = Vec::with_capacity(glb.file_len());
     glb.write_to(&mut out).map_err(|e| bad(e.to_string()))?;
     Ok(out)
 }
@@ -66,30 +66,25 @@ impl<'a> Glb<'a> {
             json,
             bin_len,
         };
-        u32::try_from(glb.len()).map_err(|_| {
+        u32::try_from(glb.file_len()).map_err(|_| {
             bad(format!(
                 "{} bytes is too large for a GLB (limit 4 GiB)",
-                glb.len()
+                glb.file_len()
             ))
         })?;
         Ok(glb)
     }
 
     /// Bytes of the whole file.
-    pub fn len(&self) -> usize {
+    pub fn file_len(&self) -> usize {
         12 + 8 + self.json.len() + 8 + self.bin_len
-    }
-
-    /// Never empty: a GLB has its header and two chunks.
-    pub fn is_empty(&self) -> bool {
-        false
     }
 
     /// Writes the file: the 12-byte header, the JSON chunk, then the BIN chunk attribute by
     /// attribute through a small buffer (the attributes are all f32, so the chunk needs no
     /// padding).
     pub fn write_to(&self, w: &mut impl Write) -> std::io::Result<()> {
-        w.write_all(&glb_header(self.len(), self.json.len()))?;
+        w.write_all(&glb_header(self.file_len(), self.json.len()))?;
         w.write_all(&self.json)?;
         w.write_all(&(self.bin_len as u32).to_le_bytes())?;
         w.write_all(b"BIN\0")?;
@@ -426,13 +421,7 @@ mod tests {
     use super::*;
     use glam::DVec3;
 
-    struct Data {
-        positions: Vec<Vec3>,
-        normals: Vec<Vec3>,
-        colors: Vec<Vec4>,
-        ao: Vec<f32>,
-        extras: Value,
-    }
+    use crate::io::test_asset::Data;
 
     fn data() -> Data {
         Data {
@@ -457,17 +446,7 @@ mod tests {
     }
 
     fn asset(d: &Data, origin: DVec3) -> PointAsset<'_> {
-        PointAsset {
-            origin,
-            positions: &d.positions,
-            normals: &d.normals,
-            colors: &d.colors,
-            ao: &d.ao,
-            bent_normals: None,
-            extras: &d.extras,
-            up: crate::scene::UpAxis::Y,
-            write: crate::io::WriteOptions::default(),
-        }
+        d.asset(origin, crate::scene::UpAxis::Y)
     }
 
     /// The streamed GLB (its attributes encoded chunk by chunk as they are written) is, byte
@@ -501,7 +480,7 @@ mod tests {
             let glb = Glb::new(&a).unwrap();
             let mut streamed = Vec::new();
             glb.write_to(&mut streamed).unwrap();
-            assert_eq!(glb.len(), reference.len());
+            assert_eq!(glb.file_len(), reference.len());
             assert!(streamed == reference);
             assert!(write_glb(&a).unwrap() == reference);
         }

@@ -13,6 +13,8 @@ mod limits;
 pub mod obj;
 pub mod ply;
 pub mod ply_out;
+#[cfg(test)]
+mod test_asset;
 pub mod tiles_out;
 pub mod usd_in;
 pub mod usd_out;

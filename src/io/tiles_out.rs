@@ -708,13 +708,7 @@ fn previous_folder(path: &Path) -> Option<PathBuf> {
 mod tests {
     use super::*;
 
-    struct Data {
-        positions: Vec<Vec3>,
-        normals: Vec<Vec3>,
-        colors: Vec<Vec4>,
-        ao: Vec<f32>,
-        extras: Value,
-    }
+    use crate::io::test_asset::Data;
 
     /// `n` points on a wavy strip ten points wide, deterministic: long against its 1 cm
     /// spacing, so that a root cell holds many points and the tree goes deep.
@@ -735,17 +729,7 @@ mod tests {
     }
 
     fn asset(d: &Data, up: UpAxis) -> PointAsset<'_> {
-        PointAsset {
-            origin: DVec3::new(1000.0, 2000.0, 3000.0),
-            positions: &d.positions,
-            normals: &d.normals,
-            colors: &d.colors,
-            ao: &d.ao,
-            bent_normals: None,
-            up,
-            extras: &d.extras,
-            write: crate::io::WriteOptions::default(),
-        }
+        d.asset(DVec3::new(1000.0, 2000.0, 3000.0), up)
     }
 
     #[test]

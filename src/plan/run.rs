@@ -95,7 +95,7 @@ pub fn bake_file(
             bake_and_encode(&job, decoder, opts, observer, |asset, _| {
                 let glb = io::gltf_out::Glb::new(asset)?;
                 io::write_atomic_with(output, |w| glb.write_to(w))?;
-                Ok(((), glb.len()))
+                Ok(((), glb.file_len()))
             })?
         }
         io::OutputTarget::File(out_format) => {
