@@ -372,7 +372,10 @@ impl<'a> Bake<'a> {
         // The lists are the largest buffer of the stage (k slots per point): the spacing the
         // index stage needs is read off them, and the orientation's graph built from them,
         // before its queue is made.
-        self.knn_spacing = grid.as_ref().map(|grid| {
+        let wanted = grid
+            .as_ref()
+            .filter(|_| needs_spacing(&self.opts, self.opts.method));
+        self.knn_spacing = wanted.map(|grid| {
             let t0 = Instant::now();
             let lists = spacing::KnnLists {
                 neighbours: &neighbours,
@@ -727,13 +730,7 @@ fn resolve_radius(
     knn_spacing: Option<KnnSpacing>,
     meters_per_unit: Option<f64>,
 ) -> Result<(f32, Option<f32>), BakeError> {
-    // Horizon needs the spacing for its finest level whatever the radius; otherwise only a
-    // radius given in spacings (or the paper's default) does.
-    let needs_spacing = matches!(
-        (opts.radius, method),
-        (_, Method::Horizon) | (Some(RadiusSpec::Scale(_)), _) | (None, Method::Paper)
-    );
-    let spacing = if needs_spacing {
+    let spacing = if needs_spacing(opts, method) {
         match knn_spacing {
             Some(known) => known.spacing,
             None => spacing::median_spacing(positions, &spacing::knn_grid(positions, 8)?),
@@ -759,6 +756,15 @@ fn resolve_radius(
         (None, _) => unit,
     };
     Ok((radius, spacing))
+}
+
+/// Whether the index stage needs the median spacing: horizon for its finest level whatever
+/// the radius; otherwise only a radius given in spacings (or the paper's default).
+fn needs_spacing(opts: &BakeOptions, method: Method) -> bool {
+    matches!(
+        (opts.radius, method),
+        (_, Method::Horizon) | (Some(RadiusSpec::Scale(_)), _) | (None, Method::Paper)
+    )
 }
 
 /// The default radius of horizon and raycast for a scene of diagonal `diag`.
