@@ -35,6 +35,8 @@ pub enum GridError {
     BadCell(f32),
     #[error("point {0} has a non-finite coordinate")]
     NonFinite(usize),
+    #[error("a grid's anchor {0} must be finite and at or below every point")]
+    BadAnchor(String),
 }
 
 /// Points in cell order, with the occupied cells' keys and ranges.
@@ -61,12 +63,18 @@ pub struct Grid {
 impl Grid {
     /// Builds a grid of cell size at least `cell` over `points`.
     pub fn build(points: &[Vec3], cell: f32) -> Result<Grid, GridError> {
+        Grid::build_in(points, GridFrame::new(points, cell)?)
+    }
+
+    /// Builds a grid over `points` in `frame` (every point inside it, as
+    /// [`GridFrame::anchored`] makes it).
+    pub fn build_in(points: &[Vec3], frame: GridFrame) -> Result<Grid, GridError> {
         let GridFrame {
             min,
             cell,
             inv_cell,
             dims,
-        } = GridFrame::new(points, cell)?;
+        } = frame;
         // Sorted by cell key, ties by input index, so the layout (and every result) is the same
         // whatever the number of threads. Where the key and the index fit one u64 together
         // (any grid of fewer than 2^(64 - index bits) cells), they are sorted packed: half the
@@ -591,6 +599,27 @@ impl GridFrame {
     /// The cell holding `p` (clamped into the grid).
     pub fn cell_of(&self, p: Vec3) -> [i64; 3] {
         cell_coords(p, self.min, self.inv_cell, self.dims)
+    }
+
+    /// The frame of cells of size at least `cell` counted from `anchor`, which lies at or
+    /// below every point's coordinates (a lattice that does not depend on where the points'
+    /// minimum falls); the cell grows as in [`GridFrame::new`].
+    pub fn anchored(points: &[Vec3], anchor: Vec3, cell: f32) -> Result<GridFrame, GridError> {
+        let frame = GridFrame::new(points, cell)?;
+        if !anchor.is_finite() || anchor.cmpgt(frame.min).any() {
+            return Err(GridError::BadAnchor(anchor.to_string()));
+        }
+        let hi = points.iter().fold(frame.min, |hi, p| hi.max(*p));
+        let extent = (hi - anchor).max_element() as f64;
+        let cell = (frame.cell as f64).max(extent / MAX_CELLS_PER_AXIS) as f32;
+        let inv_cell = 1.0 / cell;
+        let dims_f = ((hi - anchor) * inv_cell).floor() + Vec3::ONE;
+        Ok(GridFrame {
+            min: anchor,
+            cell,
+            inv_cell,
+            dims: [dims_f.x as i64, dims_f.y as i64, dims_f.z as i64],
+        })
     }
 }
 
