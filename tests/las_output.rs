@@ -137,9 +137,15 @@ fn las_and_laz_output_keep_every_input_dimension_and_add_ao() {
         );
     }
 
-    // With the shade: RGB is the glTF bake's colour as 16-bit sRGB, the rest unchanged.
+    // With the shade: RGB is the glTF bake's colour as 16-bit sRGB, the rest unchanged. The
+    // column is convex, so its AO is 1 all over; the ground's occlusion (it stands on its
+    // base) darkens its foot, so that the shade differs from the input's RGB.
+    let effects = ["--effects", "ao,ground"];
+    let glb = dir.path().join("col-ground.glb");
+    bake(&las, &glb, &effects);
+    let g = common::glb::read(&glb);
     let shaded = dir.path().join("shaded.las");
-    bake(&las, &shaded, &["--rgb-shade"]);
+    bake(&las, &shaded, &["--rgb-shade", effects[0], effects[1]]);
     let r = py(&["compare", p(&las), p(&shaded)]);
     assert_kept(&r, &["red", "green", "blue"], "shaded");
     let rgb = triples(&r["rgb"]);
