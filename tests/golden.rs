@@ -7,7 +7,7 @@
 //! list with each stage's report keys. The stage lists and keys must match exactly. Arrays must
 //! match bit for bit on the machine that recorded them (`AOBAKE_GOLDEN_EXACT=1`, how the
 //! refactoring was checked); elsewhere a CPU with other vector units or another libm may round
-//! an ulp differently, and the horizon estimator can turn an ulp into a jump (issue 22), so
+//! an ulp differently, and an estimated normal near a tie can turn an ulp into a flip, so
 //! there the probes must agree within 0.1 at worst and 0.01 on average, and the means within
 //! 1e-3: loose for rounding, tight for a refactoring mistake, which moves whole arrays.
 //!

@@ -540,24 +540,21 @@ fn raycast_on_the_gpu_matches_the_cpu_on_the_hard_cases_through_the_plan() {
     }
 }
 
-/// Horizon's tolerance (docs/gpu.md): the same candidates and tests in f32, so AO per
-/// point within 1e-5, except where a candidate lies on a sector border within rounding (the
-/// atan2 polynomial may be fused differently) and lands in the neighbouring sector: at most
-/// 0.5% of the points, and the mean difference under 1e-4.
+/// Horizon's tolerance (docs/gpu.md): the same candidates and weights in f32, and an estimate
+/// that is continuous in its inputs (issue 22: no sector border, shell edge or radius cuts a
+/// contribution off), so a device that fuses or rounds the arithmetic differently moves the AO
+/// by about its rounding: every point within 1e-4, the mean under 1e-5.
 fn assert_horizon_parity(label: &str, cpu: &[f32], gpu: &[f32]) {
     assert_eq!(cpu.len(), gpu.len());
     let diffs: Vec<f32> = cpu.iter().zip(gpu).map(|(a, b)| (a - b).abs()).collect();
-    let off = diffs.iter().filter(|d| **d > 1e-5).count();
+    let worst = diffs.iter().copied().fold(0.0f32, f32::max);
     let mean = diffs.iter().sum::<f32>() / diffs.len().max(1) as f32;
     eprintln!(
-        "{label}: {} points, {off} differ by more than 1e-5, mean |d ao| {mean:e}",
+        "{label}: {} points, largest |d ao| {worst:e}, mean {mean:e}",
         cpu.len()
     );
-    assert!(
-        off as f64 <= 0.005 * cpu.len() as f64,
-        "{label}: {off} differ"
-    );
-    assert!(mean <= 1e-4, "{label}: mean {mean}");
+    assert!(worst <= 1e-4, "{label}: a point differs by {worst}");
+    assert!(mean <= 1e-5, "{label}: mean {mean}");
 }
 
 #[test]

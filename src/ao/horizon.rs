@@ -17,7 +17,9 @@ use rayon::prelude::*;
 
 use crate::ao::AoError;
 use crate::geometry::tangent_basis;
-use crate::index::pyramid::{first_lanes, splat, splat3, Candidates, Columns, LANES};
+use crate::index::pyramid::{
+    first_lanes, splat, splat3, Candidates, Columns, Lanes4, RadiusFade, LANES,
+};
 use crate::index::Pyramid;
 use crate::progress::Observer;
 use fearless_simd::prelude::*;
@@ -37,9 +39,10 @@ pub struct HorizonAo {
     pub bent_normals: Option<Vec<Vec3>>,
 }
 
-/// atan2 to about 1e-4 radians, a fraction of what one of 256 sectors spans: the scalar form
-/// of [`fast_atan2_lanes`], which the tests hold the lanes to. shaders/horizon.wgsl has the
-/// same polynomial, term for term, so the CPU and the GPU land in the same sector.
+/// atan2 to 2e-4 radians, a fraction of what one of 256 sectors spans: the scalar form of
+/// [`fast_atan2_lanes`], which the tests hold the lanes to. shaders/horizon.wgsl has the same
+/// polynomial, term for term. Its coefficients sum to pi/4 - 1 (a least-squares fit under that
+/// constraint), so the two octants meet at |x| = |y| without a step: the azimuth is continuous.
 #[cfg(test)]
 fn fast_atan2(y: f32, x: f32) -> f32 {
     use std::f32::consts::{FRAC_PI_2, PI};
@@ -48,7 +51,7 @@ fn fast_atan2(y: f32, x: f32) -> f32 {
     let mx = ax.max(ay);
     let a = if mx == 0.0 { 0.0 } else { ax.min(ay) / mx };
     let s = a * a;
-    let r = ((-0.046_496_474 * s + 0.159_314_22) * s - 0.327_622_77) * s * a + a;
+    let r = ((-0.043_052_727 * s + 0.154_451_88) * s - 0.326_001) * s * a + a;
     let r = if ay > ax { FRAC_PI_2 - r } else { r };
     let r = if x < 0.0 { PI - r } else { r };
     let r = if y < 0.0 { -r } else { r };
@@ -57,12 +60,6 @@ fn fast_atan2(y: f32, x: f32) -> f32 {
     } else {
         r
     }
-}
-
-/// The sector (of `last + 1`, `scale` of them per radian) of azimuth `atan2(y, x)`.
-#[cfg(test)]
-fn sector_of(y: f32, x: f32, scale: f32, last: i32) -> u32 {
-    (((fast_atan2(y, x) + std::f32::consts::PI) * scale) as i32).clamp(0, last) as u32
 }
 
 /// [`fast_atan2`] on [`LANES`] lanes: the same operations in the same order, so every lane
@@ -76,8 +73,8 @@ fn fast_atan2_lanes<S: Simd>(simd: S, y: f32x8<S>, x: f32x8<S>) -> f32x8<S> {
     let flat = mx.simd_eq(zero);
     let a = flat.select(zero, ax.min(ay) / mx);
     let s = a * a;
-    let r = ((splat(simd, -0.046_496_474) * s + splat(simd, 0.159_314_22)) * s
-        - splat(simd, 0.327_622_77))
+    let r = ((splat(simd, -0.043_052_727) * s + splat(simd, 0.154_451_88)) * s
+        - splat(simd, 0.326_001))
         * s
         * a
         + a;
@@ -87,96 +84,220 @@ fn fast_atan2_lanes<S: Simd>(simd: S, y: f32x8<S>, x: f32x8<S>) -> f32x8<S> {
     flat.select(zero, r)
 }
 
-/// [`sector_of`] on [`LANES`] lanes (azimuths are finite, so truncation is `as i32`'s).
+/// An occluder shares its sector with the neighbour across the nearer border over this
+/// fraction of a sector on each side of the border (a trapezoid partition of unity: at the
+/// border each of the two takes half), so an occluder crossing a border moves its weight
+/// instead of jumping.
+pub const SECTOR_RAMP: f32 = 0.5;
+/// Occluders within this cosine of the zenith (elevation above about 78 degrees) spread over
+/// every sector, fully at the zenith: there the azimuth turns fast with any rounding, and a
+/// point straight above belongs to no sector more than another.
+pub const ZENITH: f32 = 0.2;
+
+/// The per-point constants of the soft sectors and the elevation weights.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct SectorParams {
+    /// Sectors per radian.
+    pub scale: f32,
+    pub count: f32,
+    pub last: f32,
+    /// The neighbour's share at the border: 1/2, or 0 for a single sector.
+    pub half: f32,
+    pub inv_beta: f32,
+    pub inv_gamma2: f32,
+    pub inv_count: f32,
+    pub eps2: f32,
+}
+
+impl SectorParams {
+    pub(crate) fn new(sectors: usize) -> SectorParams {
+        SectorParams {
+            scale: sectors as f32 / std::f32::consts::TAU,
+            count: sectors as f32,
+            last: (sectors - 1) as f32,
+            half: if sectors > 1 { 0.5 } else { 0.0 },
+            inv_beta: 1.0 / SECTOR_RAMP,
+            inv_gamma2: 1.0 / (ZENITH * ZENITH),
+            inv_count: 1.0 / sectors as f32,
+            eps2: PLANE_EPS * PLANE_EPS,
+        }
+    }
+}
+
+/// What one occluder gives the sectors: `own` to sector `k`, `other` to its neighbour `nb`
+/// across the nearer border, and `all` to every sector (its share by the zenith blend).
+#[cfg(test)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Contribution {
+    pub k: usize,
+    pub nb: usize,
+    pub own: f32,
+    pub other: f32,
+    pub all: f32,
+}
+
+/// The scalar form of the kernel's second loop for one taken occluder at offset `v` of weight
+/// `f` (the lanes compute the same operations in the same order).
+#[cfg(test)]
+pub(crate) fn contribution(
+    v: Vec3,
+    f: f32,
+    (n, t1, t2): (Vec3, Vec3, Vec3),
+    p: &SectorParams,
+) -> Contribution {
+    let along1 = v.x * t1.x + v.y * t1.y + v.z * t1.z;
+    let along2 = v.x * t2.x + v.y * t2.y + v.z * t2.z;
+    let d2 = v.x * v.x + v.y * v.y + v.z * v.z;
+    let e = v.x * n.x + v.y * n.y + v.z * n.z;
+    let s2raw = e * e / d2;
+    let s2 = (s2raw - p.eps2).max(0.0) * f;
+    let zeta = (1.0 - (1.0 - s2raw) * p.inv_gamma2).clamp(0.0, 1.0);
+    let u = (fast_atan2(along2, along1) + std::f32::consts::PI) * p.scale;
+    let k = ((u as i32).max(0) as f32).min(p.last);
+    let t = (u - k).clamp(0.0, 1.0);
+    let w = (p.half - t.min(1.0 - t) * p.inv_beta).max(0.0);
+    let nb = if t < 0.5 { k - 1.0 } else { k + 1.0 };
+    let nb = if nb < 0.0 { nb + p.count } else { nb };
+    let nb = if nb > p.last { nb - p.count } else { nb };
+    let (keep, spread) = (1.0 - zeta, zeta * p.inv_count);
+    Contribution {
+        k: k as usize,
+        nb: nb as usize,
+        own: s2 * (keep * (1.0 - w) + spread),
+        other: s2 * (keep * w + spread),
+        all: s2 * spread,
+    }
+}
+
+/// [`Contribution`]s of [`LANES`] taken occluders, lane by lane.
+#[derive(Debug, Clone, Copy, Default)]
+struct ContributionLanes {
+    k: [i32; LANES],
+    nb: [i32; LANES],
+    own: [f32; LANES],
+    other: [f32; LANES],
+    all: [f32; LANES],
+}
+
+/// [`contribution`] on [`LANES`] taken occluders: sector, neighbour and the three weights.
 #[inline(always)]
-fn sector_of_lanes<S: Simd>(
+fn contribution_lanes<S: Simd>(
     simd: S,
-    y: f32x8<S>,
-    x: f32x8<S>,
-    scale: f32,
-    last: i32,
-) -> [i32; LANES] {
-    let t = (fast_atan2_lanes(simd, y, x) + std::f32::consts::PI) * scale;
-    t.to_int::<i32x8<S>>()
+    (x, y, z, f): Lanes4<S>,
+    (n, t1, t2): (Vec3, Vec3, Vec3),
+    p: &SectorParams,
+) -> ContributionLanes {
+    let (zero, one) = (splat(simd, 0.0), splat(simd, 1.0));
+    let (nx, ny, nz) = splat3(simd, n);
+    let (t1x, t1y, t1z) = splat3(simd, t1);
+    let (t2x, t2y, t2z) = splat3(simd, t2);
+    let (last, count) = (splat(simd, p.last), splat(simd, p.count));
+    let along1 = x * t1x + y * t1y + z * t1z;
+    let along2 = x * t2x + y * t2y + z * t2z;
+    let d2 = x * x + y * y + z * z;
+    let e = x * nx + y * ny + z * nz;
+    let s2raw = e * e / d2;
+    let s2 = (s2raw - splat(simd, p.eps2)).max(zero) * f;
+    let zeta = (one - (one - s2raw) * splat(simd, p.inv_gamma2))
+        .max(zero)
+        .min(one);
+    let u = (fast_atan2_lanes(simd, along2, along1) + splat(simd, std::f32::consts::PI))
+        * splat(simd, p.scale);
+    let k = u
+        .to_int::<i32x8<S>>()
         .max(i32x8::splat(simd, 0))
-        .min(i32x8::splat(simd, last))
-        .to_array()
+        .to_float::<f32x8<S>>()
+        .min(last);
+    let t = (u - k).max(zero).min(one);
+    let w = (splat(simd, p.half) - t.min(one - t) * splat(simd, p.inv_beta)).max(zero);
+    let nb = t.simd_lt(splat(simd, 0.5)).select(k - one, k + one);
+    let nb = nb.simd_lt(zero).select(nb + count, nb);
+    let nb = nb.simd_gt(last).select(nb - count, nb);
+    let (keep, spread) = (one - zeta, zeta * splat(simd, p.inv_count));
+    ContributionLanes {
+        k: k.to_int::<i32x8<S>>().to_array(),
+        nb: nb.to_int::<i32x8<S>>().to_array(),
+        own: (s2 * (keep * (one - w) + spread)).to_array(),
+        other: (s2 * (keep * w + spread)).to_array(),
+        all: (s2 * spread).to_array(),
+    }
 }
 
 /// Per-task buffers of [`sector_maxima`].
 #[derive(Default)]
 struct Scratch {
-    /// The offsets of the candidates a point takes.
+    /// The offsets of the candidates a point takes, and their weights.
     taken: Columns,
-    sector: Vec<[i32; LANES]>,
-    s2: Vec<[f32; LANES]>,
+    contributions: Vec<ContributionLanes>,
 }
 
-/// The largest `sin^2` of the elevation per sector over the candidates (0 where none), into
-/// `best`. Explicit SIMD, [`LANES`] at a time: the tests of every candidate, shell by shell,
-/// into a bit mask; the offsets of those that pass, packed (most do not: a point sees a few
-/// dozen occluders among a few hundred candidates); the elevation and sector of those (the
-/// polynomial atan2 with selects); then the maxima.
+/// The largest weighted `sin^2` of the elevation per sector over the candidates (0 where
+/// none), into `best`. Explicit SIMD, [`LANES`] at a time: the weight of every candidate
+/// (its tier's ramps, the radius's, its strength) and the plane test, shell by shell, into a
+/// bit mask; the offsets of those that pass, packed with their weights (most do not: a point
+/// sees a few dozen occluders among a few hundred candidates); the elevation and soft sector
+/// of those (the polynomial atan2 with selects); then the maxima.
+///
+/// Every step is continuous in the offsets: a candidate enters where its weight is zero, a
+/// sector border splits an occluder between two sectors, the zenith spreads it over all.
 #[inline(always)]
 fn sector_maxima<S: Simd>(
     simd: S,
     cands: &Candidates,
     (p, n): (Vec3, Vec3),
     (t1, t2): (Vec3, Vec3),
-    scale: f32,
+    (fade, params): (&RadiusFade, &SectorParams),
     scratch: &mut Scratch,
     best: &mut [f32],
 ) {
     let cols = cands.columns();
-    let eps2 = PLANE_EPS * PLANE_EPS;
     let taken = &mut scratch.taken;
     taken.clear();
     let (px, py, pz) = splat3(simd, p);
     let (nx, ny, nz) = splat3(simd, n);
-    let (zero, eps2) = (splat(simd, 0.0), splat(simd, eps2));
+    let (zero, one, eps2) = (splat(simd, 0.0), splat(simd, 1.0), splat(simd, params.eps2));
+    let (r2, kr) = (splat(simd, fade.hi2), splat(simd, fade.k));
     for shell in cands.shells() {
-        // In the shell, above the plane beyond the tolerance relative to the distance
-        // (which also drops the point itself).
-        let (lo2, hi2) = (splat(simd, shell.lo2), splat(simd, shell.hi2));
+        let band = shell.band;
+        let (lo2, k_in) = (splat(simd, band.lo2), splat(simd, band.k_in));
+        let (hi2, k_out) = (splat(simd, band.hi2), splat(simd, band.k_out));
         for i in (shell.start..shell.end).step_by(LANES) {
-            let (x, y, z) = cols.lanes(simd, i);
+            let (x, y, z, a) = cols.lanes4(simd, i);
             let (x, y, z) = (x - px, y - py, z - pz);
             let d2 = x * x + y * y + z * z;
             let e = x * nx + y * ny + z * nz;
-            let above =
-                d2.simd_ge(lo2) & d2.simd_lt(hi2) & e.simd_gt(zero) & (e * e).simd_gt(eps2 * d2);
-            let mask = above.to_bitmask() as u32 & first_lanes(shell.end - i);
-            taken.push_masked(simd, (x, y, z), mask);
+            // As tier_weight, operation for operation.
+            let f = ((d2 - lo2) * k_in)
+                .min((hi2 - d2) * k_out)
+                .min((r2 - d2) * kr)
+                .min(one)
+                * a;
+            let take = f.simd_gt(zero) & e.simd_gt(zero) & (e * e).simd_gt(eps2 * d2);
+            let mask = take.to_bitmask() as u32 & first_lanes(shell.end - i);
+            taken.push_masked(simd, (x, y, z, f), mask);
         }
     }
-    // The elevation and sector of the taken offsets, LANES at a time (the lanes past the
+    // The soft sector and weights of the taken offsets, LANES at a time (the lanes past the
     // last one are computed and never read).
     let m = taken.len();
     let chunks = m.div_ceil(LANES);
-    scratch.sector.resize(chunks, [0; LANES]);
-    scratch.s2.resize(chunks, [0.0; LANES]);
-    let last = best.len() as i32 - 1;
-    let (t1x, t1y, t1z) = splat3(simd, t1);
-    let (t2x, t2y, t2z) = splat3(simd, t2);
-    for (c, (sector, s2)) in scratch.sector[..chunks]
-        .iter_mut()
-        .zip(&mut scratch.s2[..chunks])
-        .enumerate()
-    {
-        let (x, y, z) = taken.lanes(simd, c * LANES);
-        let along1 = x * t1x + y * t1y + z * t1z;
-        let along2 = x * t2x + y * t2y + z * t2z;
-        *sector = sector_of_lanes(simd, along2, along1, scale, last);
-        let e = x * nx + y * ny + z * nz;
-        *s2 = (e * e / (x * x + y * y + z * z)).to_array();
+    scratch
+        .contributions
+        .resize(chunks, ContributionLanes::default());
+    for (c, out) in scratch.contributions[..chunks].iter_mut().enumerate() {
+        *out = contribution_lanes(simd, taken.lanes4(simd, c * LANES), (n, t1, t2), params);
     }
     best.iter_mut().for_each(|b| *b = 0.0);
-    let sectors = scratch.sector.as_flattened();
-    let s2s = scratch.s2.as_flattened();
-    for (&k, &s2) in sectors[..m].iter().zip(&s2s[..m]) {
-        let b = &mut best[k as usize];
-        *b = b.max(s2);
+    let mut everywhere = 0.0f32;
+    for (c, lanes) in scratch.contributions[..chunks].iter().enumerate() {
+        for i in 0..(m - c * LANES).min(LANES) {
+            let (k, nb) = (lanes.k[i] as usize, lanes.nb[i] as usize);
+            best[k] = best[k].max(lanes.own[i]);
+            best[nb] = best[nb].max(lanes.other[i]);
+            everywhere = everywhere.max(lanes.all[i]);
+        }
     }
+    best.iter_mut().for_each(|b| *b = b.max(everywhere));
 }
 
 /// The parameter checks of horizon, shared by the CPU and GPU paths.
@@ -310,15 +431,16 @@ impl CellJob<'_> {
         let grid = &self.pyramid.near;
         let (pts, order) = (grid.sorted_positions(), grid.order());
         let sectors = self.sectors;
-        let scale = sectors as f32 / std::f32::consts::TAU;
+        let params = SectorParams::new(sectors);
+        let fade = RadiusFade::of(self.radius);
         let mut best = vec![0.0f32; sectors];
         let mut cands = Candidates::new(self.pyramid, self.normals);
         let mut scratch = Scratch::default();
         for g in range {
             let cells = groups.group(g);
-            cands.gather_group(simd, cells, self.radius);
+            cands.gather_group(simd, cells, fade.reach);
             for (slot, &c) in cells.iter().enumerate() {
-                cands.gather(simd, slot, self.radius);
+                cands.gather(simd, slot, fade.reach);
                 for j in grid.cell_points(c) {
                     let p = pts[j];
                     let i = order[j];
@@ -329,7 +451,7 @@ impl CellJob<'_> {
                         &cands,
                         (p, n),
                         (t1, t2),
-                        scale,
+                        (&fade, &params),
                         &mut scratch,
                         &mut best,
                     );
@@ -444,22 +566,48 @@ mod tests {
         }
         #[inline(always)]
         fn check<S: Simd>(simd: S, pairs: &[(f32, f32)]) {
+            // Offsets whose tangent coordinates are the pairs (the basis is the axes), at an
+            // elevation of its own; the zenith (no tangent part) and steep ones included.
+            let basis = (Vec3::Z, Vec3::X, Vec3::Y);
+            let offset = |&(y, x): &(f32, f32), k: usize| {
+                Vec3::new(
+                    x,
+                    y,
+                    [0.3, 1e-3, 5.0, 1e-6][k % 4] * (x.abs() + y.abs() + 1e-3),
+                )
+            };
             for sectors in [1usize, 8, 256] {
-                let scale = sectors as f32 / std::f32::consts::TAU;
-                let last = sectors as i32 - 1;
+                let params = SectorParams::new(sectors);
                 for chunk in pairs.chunks_exact(LANES) {
                     let ys = f32x8::from_fn(simd, |k| chunk[k].0);
                     let xs = f32x8::from_fn(simd, |k| chunk[k].1);
                     let got = fast_atan2_lanes(simd, ys, xs).to_array();
-                    let got_sectors = sector_of_lanes(simd, ys, xs, scale, last);
+                    let v: Vec<Vec3> = chunk
+                        .iter()
+                        .enumerate()
+                        .map(|(k, p)| offset(p, k))
+                        .collect();
+                    let f = |k: usize| 0.25 + k as f32 * 0.1;
+                    let lanes = (
+                        f32x8::from_fn(simd, |k| v[k].x),
+                        f32x8::from_fn(simd, |k| v[k].y),
+                        f32x8::from_fn(simd, |k| v[k].z),
+                        f32x8::from_fn(simd, f),
+                    );
+                    let got_lanes = contribution_lanes(simd, lanes, basis, &params);
                     for (k, &(y, x)) in chunk.iter().enumerate() {
                         let want = fast_atan2(y, x);
                         assert_eq!(got[k].to_bits(), want.to_bits(), "atan2({y}, {x})");
-                        assert_eq!(
-                            got_sectors[k] as u32,
-                            sector_of(y, x, scale, last),
-                            "({y}, {x})"
-                        );
+                        let c = contribution(v[k], f(k), basis, &params);
+                        let lane = Contribution {
+                            k: got_lanes.k[k] as usize,
+                            nb: got_lanes.nb[k] as usize,
+                            own: got_lanes.own[k],
+                            other: got_lanes.other[k],
+                            all: got_lanes.all[k],
+                        };
+                        assert_eq!(lane, c, "{sectors} sectors, offset {}", v[k]);
+                        assert!(c.k < sectors && c.nb < sectors, "{c:?}");
                     }
                 }
             }
@@ -526,7 +674,8 @@ mod tests {
             );
         }
         let want = job.run(levels[0], &crate::progress::Silent).unwrap();
-        assert!(want.ao.iter().any(|a| *a < 0.7), "the surface shades");
+        let lowest = want.ao.iter().copied().fold(1.0f32, f32::min);
+        assert!(lowest < 0.75, "the surface shades: lowest AO {lowest}");
         for &level in &levels[1..] {
             let got = job.run(level, &crate::progress::Silent).unwrap();
             let differ: Vec<usize> = (0..want.ao.len())
@@ -542,26 +691,36 @@ mod tests {
         }
     }
 
-    /// Brute force: every point within r, no pyramid, exact atan2.
-    fn brute(points: &[Vec3], normals: &[Vec3], r: f32, s: usize) -> Vec<f32> {
+    /// Brute force: the estimator's formula over every point, no pyramid: the near field's
+    /// fade-in by `spacing`, the radius's fade, the plane's, the soft sectors and the zenith.
+    fn brute(points: &[Vec3], normals: &[Vec3], (r, spacing): (f32, f32), s: usize) -> Vec<f32> {
+        let params = SectorParams::new(s);
+        let fade = RadiusFade::of(r);
+        let (lo, full) = (0.5 * spacing, 0.75 * spacing);
         points
             .iter()
             .zip(normals)
             .map(|(&p, &n)| {
                 let (t1, t2) = tangent_basis(n);
                 let mut best = vec![0.0f32; s];
+                let mut everywhere = 0.0f32;
                 for &q in points {
                     let v = q - p;
                     let d2 = v.length_squared();
                     let e = v.dot(n);
-                    if d2 >= r * r || e <= 0.0 || e * e <= PLANE_EPS * PLANE_EPS * d2 {
+                    let f = ((d2 - lo * lo) / (full * full - lo * lo))
+                        .min((fade.hi2 - d2) * fade.k)
+                        .min(1.0);
+                    if f <= 0.0 || e <= 0.0 || e * e <= params.eps2 * d2 {
                         continue;
                     }
-                    let az = v.dot(t2).atan2(v.dot(t1)) + std::f32::consts::PI;
-                    let k = ((az / std::f32::consts::TAU * s as f32) as usize).min(s - 1);
-                    best[k] = best[k].max(e * e / d2);
+                    let c = contribution(v, f, (n, t1, t2), &params);
+                    best[c.k] = best[c.k].max(c.own);
+                    best[c.nb] = best[c.nb].max(c.other);
+                    everywhere = everywhere.max(c.all);
                 }
-                1.0 - best.iter().sum::<f32>() / s as f32
+                let sum: f32 = best.iter().map(|b| b.max(everywhere).min(1.0)).sum();
+                (1.0 - sum / s as f32).clamp(0.0, 1.0)
             })
             .collect()
     }
@@ -634,19 +793,22 @@ mod tests {
             )
             .unwrap()
             .ao;
-            let scale = sectors as f32 / std::f32::consts::TAU;
+            let params = SectorParams::new(sectors);
             for (i, (&p, &n)) in pts.iter().zip(normals).enumerate() {
                 let (t1, t2) = tangent_basis(n);
                 let mut best = [0.0f32; 8];
-                pyr.for_each_candidate(p, radius, |v, d2| {
+                let mut everywhere = 0.0f32;
+                pyr.for_each_candidate(p, radius, |v, d2, w| {
                     let e = v.dot(n);
-                    if e > 0.0 && e * e > PLANE_EPS * PLANE_EPS * d2 {
-                        let k = sector_of(v.dot(t2), v.dot(t1), scale, 7) as usize;
-                        best[k] = best[k].max(e * e / d2);
+                    if e > 0.0 && e * e > params.eps2 * d2 {
+                        let c = contribution(v, w, (n, t1, t2), &params);
+                        best[c.k] = best[c.k].max(c.own);
+                        best[c.nb] = best[c.nb].max(c.other);
+                        everywhere = everywhere.max(c.all);
                     }
                 });
-                let want =
-                    (1.0 - best.iter().map(|s| s.min(1.0)).sum::<f32>() / 8.0).clamp(0.0, 1.0);
+                let sum: f32 = best.iter().map(|b| b.max(everywhere).min(1.0)).sum();
+                let want = (1.0 - sum / 8.0).clamp(0.0, 1.0);
                 assert!(
                     (got[i] - want).abs() < 1e-6,
                     "r {radius}, point {i}: {} != {want}",
@@ -675,19 +837,19 @@ mod tests {
                 Vec3::new(rng.random::<f32>() - 0.5, 1.0, rng.random::<f32>() - 0.5).normalize()
             })
             .collect();
-        let r = 0.05;
-        let pyr = Pyramid::build(&pts, r, r).unwrap();
+        let (r, spacing) = (0.05, 0.01);
+        let pyr = Pyramid::build(&pts, spacing, r).unwrap();
         assert!(pyr.levels.is_empty());
         let got = horizon_ao(&pyr, &normals, r, 8, false, &crate::progress::Silent)
             .unwrap()
             .ao;
-        let want = brute(&pts, &normals, r, 8);
-        let mismatches = got
+        let want = brute(&pts, &normals, (r, spacing), 8);
+        let worst = got
             .iter()
             .zip(&want)
-            .filter(|(a, b)| (**a - **b).abs() > 1e-4)
-            .count();
-        // fast_atan2 may put a neighbour lying exactly on a sector border in the next sector.
-        assert!(mismatches <= 3, "{mismatches} points differ");
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "largest difference {worst}");
+        assert!(want.iter().any(|a| *a < 0.9), "the cloud shades");
     }
 }

@@ -19,17 +19,19 @@ use rayon::prelude::*;
 use super::dispatch::{self, Binding, ChunkedKernel, Dispatcher};
 use super::gpu_data::{CellRuns, HorizonParams, HorizonPoint};
 use super::{GpuContext, GpuError, GpuStats, Kernel};
-use crate::ao::horizon::{HorizonAo, PLANE_EPS};
+use crate::ao::horizon::{HorizonAo, SectorParams};
 use crate::geometry::tangent_basis;
+use crate::index::pyramid::{Band, Columns, RadiusFade};
 use crate::index::{Grid, Pyramid};
 use crate::progress::Observer;
 
-/// One tier of candidates: a grid, where its points start in the window, and its shell.
+/// One tier of candidates: a grid, its points' strengths (the grid's order), where its points
+/// start in the window, and its shell.
 struct Tier<'a> {
     grid: &'a Grid,
+    strengths: &'a Columns,
     offset: u32,
-    inner: f32,
-    outer: f32,
+    band: Band,
 }
 
 /// [`crate::ao::horizon::horizon_ao`] on the GPU, without bent normals.
@@ -83,6 +85,7 @@ struct HorizonJob<'a> {
     grid: &'a Grid,
     normals: &'a [Vec3],
     sectors: usize,
+    fade: RadiusFade,
     tiers: usize,
     window: Vec<[f32; 4]>,
     shells: Vec<[f32; 4]>,
@@ -100,24 +103,25 @@ impl<'a> HorizonJob<'a> {
         radius: f32,
         sectors: usize,
     ) -> Result<HorizonJob<'a>, GpuError> {
-        // The tiers in the CPU's order: near field (no inner bound), then the levels until one
-        // starts at or beyond the radius.
+        // The tiers in the CPU's order: near field, then the levels until one starts at or
+        // beyond the radius's reach.
+        let reach = RadiusFade::of(radius).reach;
         let mut tiers = vec![Tier {
             grid: &pyramid.near,
+            strengths: &pyramid.near_columns,
             offset: 0,
-            inner: 0.0,
-            outer: pyramid.near_radius.min(radius),
+            band: pyramid.near_band,
         }];
         let mut offset = pyramid.near.len() as u32;
         for level in &pyramid.levels {
-            if level.inner >= radius {
+            if level.inner >= reach {
                 break;
             }
             tiers.push(Tier {
                 grid: &level.reps,
+                strengths: &level.columns,
                 offset,
-                inner: level.inner,
-                outer: level.outer.min(radius),
+                band: level.band,
             });
             offset += level.reps.len() as u32;
         }
@@ -127,12 +131,13 @@ impl<'a> HorizonJob<'a> {
                 t.grid
                     .sorted_positions()
                     .iter()
-                    .map(|p| p.extend(0.0).to_array())
+                    .enumerate()
+                    .map(|(j, p)| p.extend(t.strengths.weight(j)).to_array())
             })
             .collect();
         let shells: Vec<[f32; 4]> = tiers
             .iter()
-            .map(|t| [t.inner * t.inner, t.outer * t.outer, 0.0, 0.0])
+            .map(|t| [t.band.lo2, t.band.k_in, t.band.hi2, t.band.k_out])
             .collect();
         // The window is bound whole, within the device's own limit.
         let limit = ctx.max_binding_bytes();
@@ -176,6 +181,7 @@ impl<'a> HorizonJob<'a> {
             grid,
             normals,
             sectors,
+            fade: RadiusFade::of(radius),
             tiers: tiers.len(),
             window,
             shells,
@@ -231,13 +237,22 @@ impl ChunkedKernel for HorizonJob<'_> {
             })
             .collect();
         let chunk_runs = &self.runs[first_cell * self.tiers..(last_cell + 1) * self.tiers];
+        let sector = SectorParams::new(self.sectors);
         let params = HorizonParams {
             points: range.len() as u32,
             tiers: self.tiers as u32,
             sectors: self.sectors as u32,
             groups_x: 0,
-            scale: self.sectors as f32 / std::f32::consts::TAU,
-            eps2: PLANE_EPS * PLANE_EPS,
+            scale: sector.scale,
+            eps2: sector.eps2,
+            r_hi2: self.fade.hi2.min(f32::MAX),
+            k_r: self.fade.k,
+            count: sector.count,
+            last: sector.last,
+            half: sector.half,
+            inv_beta: sector.inv_beta,
+            inv_gamma2: sector.inv_gamma2,
+            inv_count: sector.inv_count,
             _pad: [0; 2],
         };
         gpu.dispatch(

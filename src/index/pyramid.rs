@@ -5,8 +5,9 @@
 //! with a bounded number of candidates per query:
 //!
 //! - the **near field**, distances below `near_radius`, is the points themselves (exact);
-//! - **level l >= 1** holds one representative per occupied cell of size `c_l = c_0 2^l`: the
-//!   centroid of the points in it. It answers the shell `inner_l <= d < outer_l` with
+//! - **level l** holds one representative per occupied cell of size `c_l = c_0 2^-l`, where
+//!   `c_0` is the cell whose shell just covers the radius (or the whole scene, from the
+//!   bounding-box diagonal): a point near the cell's weighted centroid, with a strength. It answers the shell `inner_l <= d < outer_l` with
 //!   `outer_l = RATIO c_l`, so a representative never subtends more than about `1 / RATIO`
 //!   radians beyond the shell's inner edge; shells overlap by the half-diagonal of a cell so
 //!   that no surface falls between them (a maximum, as the horizon takes, does not mind that a
@@ -14,15 +15,29 @@
 //!
 //! Each level costs about the same per query (on a surface, `pi RATIO^2` representatives), and
 //! the number of levels grows with `log2(r / near_radius)`.
+//!
+//! **Continuity.** The estimate must not jump when the points move by a rounding error (a
+//! change of frame, a jitter far below the spacing), so nothing here is decided by a hard
+//! threshold where a contribution is not already zero:
+//!
+//! - the lattice comes from the radius, the diagonal and the bounding box, which move with the points by
+//!   their own rounding, not from the measured spacing (which moves by a relative 1e-5 and,
+//!   times the scene's extent, slid a lattice anchored far away by a good part of a spacing);
+//! - a point's membership of a cell is weighted, falling to zero on the cell's faces
+//!   ([`CELL_FADE`]), and the representative is a soft nearest member of the weighted
+//!   centroid, so a point crossing a face changes nothing;
+//! - a level enters with a presence weight ([`LevelPlan::lambda`]) that is zero where the
+//!   level count changes, and each tier's shell has ramps at both edges ([`Band`]), as has
+//!   the radius ([`RadiusFade`]).
 
 use std::ops::Range;
 
 use fearless_simd::prelude::*;
 use fearless_simd::{f32x8, mask32x8, Simd};
-use glam::Vec3;
+use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 
-use crate::index::{Grid, GridError};
+use crate::index::{Grid, GridError, GridFrame};
 
 /// Shell radius in cells of its level (see the module documentation).
 pub const RATIO: f32 = 3.0;
@@ -30,16 +45,105 @@ pub const RATIO: f32 = 3.0;
 const NEAR_CELL_REACH: f32 = 0.87 * 2.0 + 0.01;
 /// Most levels; a radius beyond `near_radius 2^MAX_LEVELS` is capped by the scene's extent.
 const MAX_LEVELS: usize = 24;
+/// The radius fades out over `r (1 -+ RADIUS_FADE / 2)`: an occluder crossing the radius
+/// fades instead of vanishing.
+pub const RADIUS_FADE: f32 = 0.02;
+/// Near neighbours fade in between these multiples of the spacing: duplicates and near
+/// duplicates, whose direction a rounding error turns anywhere, never count.
+const NEAR_IN: (f32, f32) = (0.5, 0.75);
+/// Every tier fades out over the last tenth of its outer radius, where the next tier counts
+/// fully.
+const OUT_FROM: f32 = 0.9;
+/// A level fades in over this fraction of its cell beyond its inner edge.
+const LEVEL_IN: f32 = 0.25;
+/// A level's presence fades in over this fraction of the distance that decides it.
+const LEVEL_FADE: f32 = 0.05;
+/// A point's weight in its cell falls to zero over this fraction of the cell at each face.
+pub const CELL_FADE: f32 = 0.1;
+/// The lattice's anchor lies this many coarsest cells below the points' minimum: a third, so
+/// that no level's faces fall on the bounding box's faces (where a flat floor would lie on
+/// them, with no weight).
+const ANCHOR_OFFSET: f32 = 1.0 / 3.0;
+/// Levels finer than the diagonal over this count are not built (a lattice of more cells per
+/// axis than a grid's key holds; only a scene of outliers millions of spacings apart needs it).
+const FINEST_PER_DIAGONAL: f32 = (1u32 << 20) as f32;
+
+/// Where a tier counts: its weight ramps up linearly in `d^2` from `lo2` (0) over `1 / k_in`
+/// and down to `hi2` (0) over `1 / k_out`; [`Band::weight`] is the smaller ramp (above 1 in
+/// the middle, the callers clamp).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Band {
+    pub lo2: f32,
+    pub k_in: f32,
+    pub hi2: f32,
+    pub k_out: f32,
+}
+
+impl Band {
+    /// Zero below `inner`, full from `full_from` to `full_to`, zero from `outer`.
+    fn new(inner: f32, full_from: f32, full_to: f32, outer: f32) -> Band {
+        let (lo2, hi2) = (inner * inner, outer * outer);
+        Band {
+            lo2,
+            k_in: 1.0 / (full_from * full_from - lo2).max(f32::MIN_POSITIVE),
+            hi2,
+            k_out: 1.0 / (hi2 - full_to * full_to).max(f32::MIN_POSITIVE),
+        }
+    }
+}
+
+/// The radius's fade: weight `(hi2 - d^2) k`, clamped, and the distance beyond which nothing
+/// counts (`reach`, what the tiers are cut at). For an infinite radius, `hi2` is infinite and
+/// `k` is 1, so the weight is infinite (clamped to 1), never NaN.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RadiusFade {
+    pub reach: f32,
+    pub hi2: f32,
+    pub k: f32,
+}
+
+impl RadiusFade {
+    pub fn of(radius: f32) -> RadiusFade {
+        if radius.is_infinite() {
+            return RadiusFade {
+                reach: f32::INFINITY,
+                hi2: f32::INFINITY,
+                k: 1.0,
+            };
+        }
+        let (lo, hi) = (
+            radius * (1.0 - RADIUS_FADE / 2.0),
+            radius * (1.0 + RADIUS_FADE / 2.0),
+        );
+        RadiusFade {
+            reach: hi,
+            hi2: hi * hi,
+            k: 1.0 / (hi * hi - lo * lo).max(f32::MIN_POSITIVE),
+        }
+    }
+}
+
+/// The weight of a candidate at squared distance `d2` in `band`, with strength `a`, within the
+/// radius: the scalar form the kernels compute lane by lane, in the same order.
+#[inline(always)]
+pub fn tier_weight(band: &Band, fade: &RadiusFade, d2: f32, a: f32) -> f32 {
+    ((d2 - band.lo2) * band.k_in)
+        .min((band.hi2 - d2) * band.k_out)
+        .min((fade.hi2 - d2) * fade.k)
+        .min(1.0)
+        * a
+}
 
 /// One level of representatives.
 #[derive(Debug, Clone)]
 pub struct Level {
     /// The representatives, in a grid whose cell is `outer` so a 3x3x3 query covers the shell.
     pub reps: Grid,
-    /// Their coordinates in the grid's order.
+    /// Their coordinates and strengths in the grid's order.
     pub columns: Columns,
     pub inner: f32,
     pub outer: f32,
+    pub band: Band,
 }
 
 /// The points (near field) and the levels of representatives above them.
@@ -47,86 +151,272 @@ pub struct Level {
 pub struct Pyramid {
     /// The input points, in a grid whose cell is `near_radius`.
     pub near: Grid,
-    /// Their coordinates in the grid's order.
+    /// Their coordinates in the grid's order (strength 1).
     pub near_columns: Columns,
     pub near_radius: f32,
+    pub near_band: Band,
     pub levels: Vec<Level>,
 }
 
-impl Pyramid {
-    /// Builds levels until they cover `radius` (or the whole extent, for `radius = inf`).
-    /// `base_cell` is the finest cell (about the point spacing).
-    pub fn build(points: &[Vec3], base_cell: f32, radius: f32) -> Result<Pyramid, GridError> {
-        if !(base_cell > 0.0 && base_cell.is_finite()) {
-            return Err(GridError::BadCell(base_cell));
+/// What one level is to be: its cell, shell and presence.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LevelPlan {
+    pub cell: f32,
+    pub inner: f32,
+    pub outer: f32,
+    /// In [0, 1]: how much the level is needed (it multiplies every representative's strength).
+    /// It is 0 where the level would appear or vanish (where its shell stops reaching past
+    /// the near field), so the level count never jumps.
+    pub lambda: f32,
+}
+
+/// The coarsest level's cell: the level whose shell just covers `reach` with its fade-out
+/// beyond it (the densest representatives that still reach the radius), or the whole scene
+/// (`1.01 diag`) when that is nearer. Both move with the points by their rounding only.
+fn top_cell(diag: f32, reach: f32) -> f32 {
+    (reach / OUT_FROM).min(1.01 * diag) / RATIO
+}
+
+/// The levels for a scene of diagonal `diag`, a near field of `near` and tiers cut at `reach`,
+/// finest first: cells halving from [`top_cell`] while a level's shell reaches past the near
+/// field.
+pub fn level_plans(diag: f32, near: f32, reach: f32) -> Vec<LevelPlan> {
+    let finest = diag / FINEST_PER_DIAGONAL;
+    // Coarsest first: (cell, outer, presence).
+    let mut all: Vec<(f32, f32, f32)> = Vec::new();
+    let mut cell = top_cell(diag, reach);
+    while RATIO * cell > near && cell >= finest && all.len() < 128 {
+        let outer = RATIO * cell;
+        all.push((
+            cell,
+            outer,
+            ((outer - near) / (LEVEL_FADE * near)).clamp(0.0, 1.0),
+        ));
+        cell *= 0.5;
+    }
+    all.reverse();
+    let mut plans = Vec::new();
+    for (i, &(cell, outer, lambda)) in all.iter().enumerate() {
+        // Covered below: the near field, and as much of the finer level's shell as is present.
+        let covered = match i.checked_sub(1).map(|f| all[f]) {
+            Some((_, finer_outer, finer_lambda)) => {
+                near + finer_lambda * (finer_outer - near).max(0.0)
+            }
+            None => near,
+        };
+        if plans.len() < MAX_LEVELS {
+            plans.push(LevelPlan {
+                cell,
+                inner: (covered - 0.87 * cell).max(0.0),
+                outer,
+                lambda,
+            });
         }
-        let diag = crate::geometry::diagonal(points).max(base_cell);
-        let reach = radius.min(diag * 1.01);
-        let near_radius = (RATIO * 2.0 * base_cell).min(reach.max(base_cell));
+    }
+    plans
+}
+
+impl Pyramid {
+    /// Builds the levels that cover `radius` (or the whole extent, for `radius = inf`).
+    /// `spacing` is the points' spacing (the median nearest-neighbour distance): the near field
+    /// is `2 RATIO` spacings, and neighbours closer than half a spacing are duplicates.
+    pub fn build(points: &[Vec3], spacing: f32, radius: f32) -> Result<Pyramid, GridError> {
+        if !(spacing > 0.0 && spacing.is_finite()) {
+            return Err(GridError::BadCell(spacing));
+        }
+        let reach = RadiusFade::of(radius).reach;
+        let diag = crate::geometry::diagonal(points).max(spacing);
+        let near_radius = (RATIO * 2.0 * spacing).min(reach / OUT_FROM);
         let near = Grid::build(points, near_radius)?;
-        let mut levels = Vec::new();
-        // The first level's shell starts where the near field ends.
-        let mut cell = near_radius * 2.0 / RATIO;
-        let mut covered = near_radius;
-        // Representatives of the level below (positions, weights): the points themselves,
-        // of weight 1, below the first level.
-        let ones = vec![1.0f32; points.len()];
-        let mut reps: (Vec<Vec3>, Vec<f32>) = (Vec::new(), Vec::new());
-        while covered < reach && levels.len() < MAX_LEVELS {
-            let below = if levels.is_empty() {
-                (points, ones.as_slice())
-            } else {
-                (reps.0.as_slice(), reps.1.as_slice())
-            };
-            reps = coarsen(below, cell)?;
-            let outer = RATIO * cell;
-            let inner = (covered - 0.87 * cell).max(0.0);
+        let near_band = Band::new(
+            NEAR_IN.0 * spacing,
+            NEAR_IN.1 * spacing,
+            OUT_FROM * near_radius,
+            near_radius,
+        );
+        let plans = level_plans(diag, near_radius, reach);
+        let min = crate::geometry::bounds(points).map_or(Vec3::ZERO, |b| b.0);
+        let anchor = min - Vec3::splat(ANCHOR_OFFSET * top_cell(diag, reach));
+        let built = represent(points, anchor, &plans, spacing)?;
+        let mut levels = Vec::with_capacity(built.len());
+        for (plan, (reps, strengths)) in plans.iter().zip(built) {
+            if reps.is_empty() {
+                // A level finer than the lattice allows, or whose cells all weigh nothing.
+                continue;
+            }
             // The cell also covers a near cell's extent, so that one 3x3x3 block around a
             // near cell's centre holds the shell of every point in that near cell.
-            let grid = Grid::build(&reps.0, outer + NEAR_CELL_REACH * near_radius)?;
+            let grid = Grid::build(&reps, plan.outer + NEAR_CELL_REACH * near_radius)?;
+            let w: Vec<f32> = grid
+                .order()
+                .iter()
+                .map(|&i| strengths[i as usize])
+                .collect();
+            let in_to = plan.inner + LEVEL_IN * plan.cell;
             levels.push(Level {
-                columns: Columns::of(grid.sorted_positions()),
+                columns: Columns::of_weighted(grid.sorted_positions(), &w),
                 reps: grid,
-                inner,
-                outer,
+                inner: plan.inner,
+                outer: plan.outer,
+                band: Band::new(plan.inner, in_to, OUT_FROM * plan.outer, plan.outer),
             });
-            covered = outer;
-            cell *= 2.0;
         }
         Ok(Pyramid {
             near_columns: Columns::of(near.sorted_positions()),
             near,
             near_radius,
+            near_band,
             levels,
         })
     }
 
-    /// Calls `f(offset, d2)` for every occluder candidate of `p` within `radius`: near points
-    /// (the point itself and coincident points included, with `d2 = 0`) and the
-    /// representatives of each level's shell.
+    /// Calls `f(offset, d2, weight)` for every occluder candidate of `p` within `radius` with a
+    /// positive weight ([`tier_weight`]): near points and the representatives of each level's
+    /// shell. The per-point reference of what the gathering hands the kernel.
     #[inline]
-    pub fn for_each_candidate(&self, p: Vec3, radius: f32, mut f: impl FnMut(Vec3, f32)) {
-        let near = self.near_radius.min(radius);
+    pub fn for_each_candidate(&self, p: Vec3, radius: f32, mut f: impl FnMut(Vec3, f32, f32)) {
+        let fade = RadiusFade::of(radius);
+        let near = self.near_radius.min(fade.reach);
         let pts = self.near.sorted_positions();
-        self.near
-            .for_each_within(p, near, |j, d2| f(pts[j] - p, d2));
+        self.near.for_each_within(p, near, |j, d2| {
+            let w = tier_weight(&self.near_band, &fade, d2, 1.0);
+            if w > 0.0 {
+                f(pts[j] - p, d2, w)
+            }
+        });
         for level in &self.levels {
-            if level.inner >= radius {
+            if level.inner >= fade.reach {
                 break;
             }
-            let outer = level.outer.min(radius);
-            let inner2 = level.inner * level.inner;
+            let outer = level.outer.min(fade.reach);
             let reps = level.reps.sorted_positions();
             level.reps.for_each_within(p, outer, |j, d2| {
-                if d2 >= inner2 {
-                    f(reps[j] - p, d2)
+                let w = tier_weight(&level.band, &fade, d2, level.columns.weight(j));
+                if w > 0.0 {
+                    f(reps[j] - p, d2, w)
                 }
             });
         }
     }
 }
 
-/// Coordinates of points, one array per axis (what the 8-lane tests load), with
+/// A level's representatives and their strengths.
+type Reps = (Vec<Vec3>, Vec<f32>);
+
+/// Each level's representatives and strengths, from the points: one grid over the points at
+/// the finest level's cell, whose cells nest in every coarser level's (the same anchor, cells
+/// halving), so each level's cell is a group of the finest grid's cells.
+fn represent(
+    points: &[Vec3],
+    anchor: Vec3,
+    plans: &[LevelPlan],
+    spacing: f32,
+) -> Result<Vec<Reps>, GridError> {
+    let Some(finest) = plans.first() else {
+        return Ok(Vec::new());
+    };
+    let frame = GridFrame::anchored(points, anchor, finest.cell)?;
+    let grid = Grid::build_in(points, frame)?;
+    plans
+        .iter()
+        .map(|plan| {
+            // Cells halve exactly (powers of two of c_0), so a level's cell coordinates are the
+            // finest's shifted; a frame that had to grow its cell only drops the finest levels.
+            let ratio = plan.cell / frame.cell;
+            if ratio < 1.0 {
+                return Ok((Vec::new(), Vec::new()));
+            }
+            let shift = ratio.log2().round() as u32;
+            Ok(coarsen_soft(&grid, shift, plan, spacing))
+        })
+        .collect()
+}
+
+/// One representative per occupied cell of `plan`'s level (the finest grid's cells grouped by
+/// their coordinates shifted by `shift`): the soft nearest member of the cell's face-weighted
+/// centroid, and its strength. A real surface point (nearly), not the centroid itself: the
+/// centroid of a curved patch lies off the surface, on the concave side, where it would stand
+/// in front of a viewer inside the curve and add occlusion that is not there.
+///
+/// Continuous in the points: a member's weight `b` is the product over the axes of a ramp
+/// that is zero on the cell's faces ([`CELL_FADE`]); the representative is
+/// `sum k_j q_j / sum k_j` with `k_j = b_j exp(-|q_j - m|^2 / tau^2)` (m the weighted centroid,
+/// tau about a twelfth of the cell); the strength is `min(1, sum b_j)` times the level's
+/// presence. A cell whose members all lie on its faces has no weight and no representative.
+fn coarsen_soft(grid: &Grid, shift: u32, plan: &LevelPlan, spacing: f32) -> Reps {
+    let frame = grid.frame();
+    let inv_cell = frame.inv_cell / (1u64 << shift) as f32;
+    let coarse = |c: usize| grid.cell_coords(c).map(|x| x >> shift);
+    let mut cells: Vec<(u64, u32)> = (0..grid.cell_count())
+        .into_par_iter()
+        .map(|c| {
+            let [x, y, z] = coarse(c);
+            ((z as u64) << 42 | (y as u64) << 21 | x as u64, c as u32)
+        })
+        .collect();
+    cells.par_sort_unstable();
+    let starts: Vec<usize> = (0..cells.len())
+        .filter(|&i| i == 0 || cells[i].0 != cells[i - 1].0)
+        .chain([cells.len()])
+        .collect();
+    let tau = spacing.max(plan.cell / 12.0) as f64;
+    let inv_tau2 = 1.0 / (tau * tau);
+    let sorted = grid.sorted_positions();
+    let reps: Vec<Option<(Vec3, f32)>> = starts
+        .par_windows(2)
+        .map(|w| {
+            let group = &cells[w[0]..w[1]];
+            let corner = coarse(group[0].1 as usize).map(|x| x as f32);
+            let members = || {
+                group
+                    .iter()
+                    .flat_map(|&(_, c)| sorted[grid.cell_points(c as usize)].iter().copied())
+            };
+            let face = |q: Vec3| {
+                let u = (q - frame.min) * inv_cell;
+                let ramp = |u: f32, lo: f32| {
+                    let t = (u - lo).clamp(0.0, 1.0);
+                    (t.min(1.0 - t) * (1.0 / CELL_FADE)).clamp(0.0, 1.0) as f64
+                };
+                ramp(u.x, corner[0]) * ramp(u.y, corner[1]) * ramp(u.z, corner[2])
+            };
+            let (mut weight, mut sum) = (0.0f64, DVec3::ZERO);
+            for q in members() {
+                let b = face(q);
+                weight += b;
+                sum += q.as_dvec3() * b;
+            }
+            if weight <= 0.0 {
+                return None;
+            }
+            let m = sum / weight;
+            let d2 = |q: Vec3| (q.as_dvec3() - m).length_squared();
+            // The nearest weighted member's distance: the kernel's reference, for range only
+            // (it cancels in the ratio).
+            let nearest = members()
+                .filter(|q| face(*q) > 0.0)
+                .map(d2)
+                .fold(f64::INFINITY, f64::min);
+            let (mut total, mut pos) = (0.0f64, DVec3::ZERO);
+            for q in members() {
+                let b = face(q);
+                if b > 0.0 {
+                    let k = b * (-(d2(q) - nearest) * inv_tau2).exp();
+                    total += k;
+                    pos += q.as_dvec3() * k;
+                }
+            }
+            (total > 0.0).then(|| {
+                let strength = (weight as f32).min(1.0) * plan.lambda;
+                ((pos / total).as_vec3(), strength)
+            })
+        })
+        .collect();
+    reps.into_iter().flatten().unzip()
+}
+
+/// Coordinates of points, one array per axis (what the 8-lane tests load), and a weight per
+/// point (a representative's strength; absent for the near field, whose points weigh 1), with
 /// [`LANES`] slots of slack beyond the length: a run's last chunk is loaded whole (and
 /// masked), and a chunk's kept lanes are appended by writing all of its lanes (branch-free)
 /// and advancing the length over the kept ones only.
@@ -135,6 +425,8 @@ pub struct Columns {
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
+    /// Empty when every weight is 1.
+    w: Vec<f32>,
     len: usize,
 }
 
@@ -144,12 +436,14 @@ impl Default for Columns {
             x: vec![0.0; LANES],
             y: vec![0.0; LANES],
             z: vec![0.0; LANES],
+            w: vec![0.0; LANES],
             len: 0,
         }
     }
 }
 
 impl Columns {
+    /// Points of weight 1 (no weight column).
     fn of(points: &[Vec3]) -> Columns {
         let padded = |axis: fn(&Vec3) -> f32| {
             let mut v: Vec<f32> = points.iter().map(axis).collect();
@@ -160,8 +454,17 @@ impl Columns {
             x: padded(|p| p.x),
             y: padded(|p| p.y),
             z: padded(|p| p.z),
+            w: Vec::new(),
             len: points.len(),
         }
+    }
+
+    /// Points with a weight each.
+    fn of_weighted(points: &[Vec3], weights: &[f32]) -> Columns {
+        let mut columns = Columns::of(points);
+        columns.w = weights.to_vec();
+        columns.w.resize(points.len() + LANES, 0.0);
+        columns
     }
 
     pub fn len(&self) -> usize {
@@ -176,6 +479,11 @@ impl Columns {
         self.len = 0;
     }
 
+    /// The weight of point `i` (1 without a weight column).
+    pub fn weight(&self, i: usize) -> f32 {
+        self.w.get(i).copied().unwrap_or(1.0)
+    }
+
     /// Lanes `i..i + LANES` of each axis (`i <= len`; lanes past the length hold anything).
     #[inline(always)]
     pub fn lanes<S: Simd>(&self, simd: S, i: usize) -> (f32x8<S>, f32x8<S>, f32x8<S>) {
@@ -186,21 +494,28 @@ impl Columns {
         )
     }
 
-    /// Appends the lanes of `(x, y, z)` whose bit is set in `mask`, in lane order.
+    /// [`Columns::lanes`] and the weights' lanes.
     #[inline(always)]
-    pub fn push_masked<S: Simd>(
-        &mut self,
-        simd: S,
-        (x, y, z): (f32x8<S>, f32x8<S>, f32x8<S>),
-        mask: u32,
-    ) {
+    pub fn lanes4<S: Simd>(&self, simd: S, i: usize) -> Lanes4<S> {
+        let (x, y, z) = self.lanes(simd, i);
+        let w = if self.w.is_empty() {
+            f32x8::splat(simd, 1.0)
+        } else {
+            f32x8::from_slice(simd, &self.w[i..i + LANES])
+        };
+        (x, y, z, w)
+    }
+
+    /// Appends the lanes of `(x, y, z, w)` whose bit is set in `mask`, in lane order.
+    #[inline(always)]
+    pub fn push_masked<S: Simd>(&mut self, simd: S, (x, y, z, w): Lanes4<S>, mask: u32) {
         if mask == 0 {
             return;
         }
         let need = self.len + 2 * LANES;
-        if self.x.len() < need {
+        if self.x.len() < need || self.w.len() < need {
             let grown = need.max(2 * self.x.len());
-            for v in [&mut self.x, &mut self.y, &mut self.z] {
+            for v in [&mut self.x, &mut self.y, &mut self.z, &mut self.w] {
                 v.resize(grown, 0.0);
             }
         }
@@ -212,17 +527,19 @@ impl Columns {
             x.compress(keep).store_slice(&mut self.x[at..at + LANES]);
             y.compress(keep).store_slice(&mut self.y[at..at + LANES]);
             z.compress(keep).store_slice(&mut self.z[at..at + LANES]);
+            w.compress(keep).store_slice(&mut self.w[at..at + LANES]);
             self.len += mask.count_ones() as usize;
             return;
         }
         // Each lane is written to the next free slot, in lane order, and the length advances
         // over the set lanes only: an unset lane is overwritten by the next lane (or lies past
         // the length).
-        let (x, y, z) = (x.to_array(), y.to_array(), z.to_array());
-        let (dx, dy, dz) = (
+        let (x, y, z, w) = (x.to_array(), y.to_array(), z.to_array(), w.to_array());
+        let (dx, dy, dz, dw) = (
             &mut self.x[at..at + LANES],
             &mut self.y[at..at + LANES],
             &mut self.z[at..at + LANES],
+            &mut self.w[at..at + LANES],
         );
         let mut n = 0usize;
         for k in 0..LANES {
@@ -230,11 +547,15 @@ impl Columns {
             dx[n & (LANES - 1)] = x[k];
             dy[n & (LANES - 1)] = y[k];
             dz[n & (LANES - 1)] = z[k];
+            dw[n & (LANES - 1)] = w[k];
             n += ((mask >> k) & 1) as usize;
         }
         self.len += n;
     }
 }
+
+/// Four columns' lanes: x, y, z and the weight.
+pub type Lanes4<S> = (f32x8<S>, f32x8<S>, f32x8<S>, f32x8<S>);
 
 /// `v` in every lane (a function, not a closure, so that it always inlines into the kernel
 /// that holds the target features).
@@ -287,14 +608,13 @@ pub fn first_lanes(n: usize) -> u32 {
 /// loops have no branch per candidate.
 pub const LANES: usize = 8;
 
-/// A run of [`Candidates`] that count for a point only at squared distances in `[lo2, hi2)`:
-/// the near field, or one level's shell.
+/// A run of [`Candidates`] of one tier (the near field, or one level's shell), which count
+/// for a point with the weight of the tier's [`Band`] at their distance.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Shell {
     pub start: usize,
     pub end: usize,
-    pub lo2: f32,
-    pub hi2: f32,
+    pub band: Band,
 }
 
 /// Where the tangent planes of one near cell's points face: every point's unit normal lies
@@ -411,7 +731,7 @@ impl<'p> Candidates<'p> {
         // relative 1e-5 of the plane, relative to the farthest a kept candidate can be.
         let slack = splat(simd, 1e-5 * (keep_hi2.max(0.0).sqrt() + rho) + 1e-30);
         for i in run.clone().step_by(LANES) {
-            let (x, y, z) = from.lanes(simd, i);
+            let (x, y, z, w) = from.lanes4(simd, i);
             let (dx, dy, dz) = (x - cx, y - cy, z - cz);
             // As Vec3::length_squared, term for term.
             let d2 = dx * dx + dy * dy + dz * dz;
@@ -424,21 +744,16 @@ impl<'p> Candidates<'p> {
                 a.simd_gt(zero) | r.simd_lt(zero) | ((d2 - a * a).max(zero) * sin2).simd_gt(r * r);
             let mask = (d2.simd_ge(lo2) & d2.simd_lt(hi2) & above).to_bitmask() as u32
                 & first_lanes(run.end - i);
-            out.push_masked(simd, (x, y, z), mask);
+            out.push_masked(simd, (x, y, z, w), mask);
         }
     }
 
-    /// Closes the run of candidates appended since the last shell as one shell.
-    fn close_shell(&mut self, lo2: f32, hi2: f32) {
+    /// Closes the run of candidates appended since the last shell as one shell of `band`.
+    fn close_shell(&mut self, band: Band) {
         let start = self.shells.last().map_or(0, |s| s.end);
         let end = self.columns.len();
         if end > start {
-            self.shells.push(Shell {
-                start,
-                end,
-                lo2,
-                hi2,
-            });
+            self.shells.push(Shell { start, end, band });
         }
     }
 
@@ -462,7 +777,8 @@ impl<'p> Candidates<'p> {
     }
 
     /// Fills this with the candidates of every point of the near cell at `slot` of the cells
-    /// last given to [`Candidates::gather_group`] (within `radius`): the grid lookups are done
+    /// last given to [`Candidates::gather_group`] (within `reach`, [`RadiusFade::reach`]): the
+    /// grid lookups are done
     /// once per cell instead of once per point. The group's lists hold the levels'
     /// representatives this filters (the near field is looked up here), and the group has the
     /// cell's centroid and radius.
@@ -478,7 +794,7 @@ impl<'p> Candidates<'p> {
     /// from the cone of the cell's normals, [`NormalCone`]): about half of the rest on a
     /// smooth surface.
     #[inline(always)]
-    pub fn gather<S: Simd>(&mut self, simd: S, slot: usize, radius: f32) {
+    pub fn gather<S: Simd>(&mut self, simd: S, slot: usize, reach: f32) {
         self.clear();
         let GroupCell {
             cell: c,
@@ -486,7 +802,7 @@ impl<'p> Candidates<'p> {
             rho,
         } = self.group[slot];
         let pyr = self.pyramid;
-        let near = pyr.near_radius.min(radius);
+        let near = pyr.near_radius.min(reach);
         let pts = pyr.near.sorted_positions();
         let cell = &pts[pyr.near.cell_points(c)];
         // Rounding slack of the filter, relative to the distances compared.
@@ -521,12 +837,12 @@ impl<'p> Candidates<'p> {
                 &cone,
             );
         }
-        self.close_shell(-1.0, near * near);
+        self.close_shell(pyr.near_band);
         for (l, level) in pyr.levels.iter().enumerate() {
-            if level.inner >= radius {
+            if level.inner >= reach {
                 break;
             }
-            let outer = level.outer.min(radius);
+            let outer = level.outer.min(reach);
             let (keep_lo, keep_hi) = level_keep(level, outer, rho);
             // From the group's list: every representative some point of the group can take by
             // distance, so scanning it here keeps what scanning the level's grid would.
@@ -540,7 +856,7 @@ impl<'p> Candidates<'p> {
                 (keep_lo * keep_lo, keep_hi * keep_hi),
                 &cone,
             );
-            self.close_shell(level.inner * level.inner, outer * outer);
+            self.close_shell(level.band);
         }
     }
 }
@@ -568,7 +884,7 @@ impl Candidates<'_> {
     /// the union of those ranges (widened for rounding), in the level's grid order, which is
     /// the order a cell's own scan of the grid would give.
     #[inline(always)]
-    pub fn gather_group<S: Simd>(&mut self, simd: S, cells: &[usize], radius: f32) {
+    pub fn gather_group<S: Simd>(&mut self, simd: S, cells: &[usize], reach: f32) {
         let pyr = self.pyramid;
         let pts = pyr.near.sorted_positions();
         // Per cell: centroid and the farthest its points lie from it.
@@ -590,10 +906,10 @@ impl Candidates<'_> {
         for (l, level) in pyr.levels.iter().enumerate() {
             let list = &mut self.group_levels[l];
             list.clear();
-            if level.inner >= radius {
+            if level.inner >= reach {
                 continue;
             }
-            let outer = level.outer.min(radius);
+            let outer = level.outer.min(reach);
             let (mut lo, mut hi) = (f32::INFINITY, 0.0f32);
             for span in spans {
                 let d = (span.centre - g).length();
@@ -618,12 +934,12 @@ impl Candidates<'_> {
                 #[inline(always)]
                 |run| {
                     for i in run.clone().step_by(LANES) {
-                        let (x, y, z) = level.columns.lanes(simd, i);
+                        let (x, y, z, w) = level.columns.lanes4(simd, i);
                         let (dx, dy, dz) = (x - gx, y - gy, z - gz);
                         let d2 = dx * dx + dy * dy + dz * dz;
                         let mask = (d2.simd_ge(lo2) & d2.simd_lt(hi2)).to_bitmask() as u32
                             & first_lanes(run.end - i);
-                        list.push_masked(simd, (x, y, z), mask);
+                        list.push_masked(simd, (x, y, z, w), mask);
                     }
                 },
             );
@@ -640,70 +956,34 @@ impl Pyramid {
     }
 }
 
-/// One representative per occupied cell of size `cell`: the member nearest the cell's weighted
-/// centroid, carrying the cell's weight. A real surface point, not the centroid itself: the
-/// centroid of a curved patch lies off the surface, on the concave side, where it would stand
-/// in front of a viewer inside the curve and add occlusion that is not there.
-///
-/// Reads the positions in the grid's cell order (contiguous per cell) and the weights through
-/// the grid's order: the same sums in the same order as reading both by input index, at a
-/// fraction of the random reads.
-fn coarsen(
-    (positions, weights): (&[Vec3], &[f32]),
-    cell: f32,
-) -> Result<(Vec<Vec3>, Vec<f32>), GridError> {
-    let grid = Grid::build(positions, cell)?;
-    let (sorted, order) = (grid.sorted_positions(), grid.order());
-    let reps: Vec<(Vec3, f32)> = (0..grid.cell_count())
-        .into_par_iter()
-        .map(|c| {
-            let members = grid.cell_points(c);
-            let mut sum = glam::DVec3::ZERO;
-            let mut w = 0.0f64;
-            for j in members.clone() {
-                let wj = weights[order[j] as usize];
-                sum += sorted[j].as_dvec3() * wj as f64;
-                w += wj as f64;
-            }
-            let centroid = (sum / w).as_vec3();
-            let nearest = sorted[members]
-                .iter()
-                .copied()
-                .min_by(|a, b| {
-                    (*a - centroid)
-                        .length_squared()
-                        .total_cmp(&(*b - centroid).length_squared())
-                })
-                .unwrap_or(centroid);
-            (nearest, w as f32)
-        })
-        .collect();
-    Ok(reps.into_iter().unzip())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// Every point within the radius is near some candidate: no surface is lost between
-    /// shells, whatever the radius.
+    /// Every point within the radius is near some candidate of at least half weight: no
+    /// surface is lost between shells (or in their ramps), whatever the radius.
     #[test]
     fn candidates_cover_every_point_within_the_radius() {
+        let spacing = 0.01;
         let pts: Vec<Vec3> = (0..120 * 120)
-            .map(|i| Vec3::new((i % 120) as f32, 0.0, (i / 120) as f32) * 0.01)
+            .map(|i| Vec3::new((i % 120) as f32, 0.0, (i / 120) as f32) * spacing)
             .collect();
         for radius in [0.03f32, 0.2, 0.7, f32::INFINITY] {
-            let pyr = Pyramid::build(&pts, 0.01, radius).unwrap();
+            let pyr = Pyramid::build(&pts, spacing, radius).unwrap();
             let p = Vec3::new(0.3, 0.0, 0.41);
             let mut cands = Vec::new();
-            pyr.for_each_candidate(p, radius, |v, _| cands.push(p + v));
+            pyr.for_each_candidate(p, radius, |v, _, w| {
+                if w >= 0.45 {
+                    cands.push(p + v)
+                }
+            });
             for q in &pts {
                 let d = (*q - p).length();
-                if d >= radius {
+                if d >= radius || d < spacing {
                     continue;
                 }
                 // A candidate within a cell of the level that answers distance d.
-                let tol = (d / RATIO * 1.8).max(1e-6);
+                let tol = (d / RATIO * 1.8).max(spacing);
                 let best = cands
                     .iter()
                     .map(|c| (*c - *q).length())
@@ -717,6 +997,40 @@ mod tests {
             let in_range = pts.iter().filter(|q| (**q - p).length() < radius).count();
             if in_range > 5000 {
                 assert!(cands.len() * 5 < in_range, "{} of {in_range}", cands.len());
+            }
+        }
+    }
+
+    /// The levels' presences and shells are continuous in the diagonal, the near field and
+    /// the radius: where the level count changes, the level that appears has no weight.
+    #[test]
+    fn level_plans_change_continuously() {
+        let near = 0.06;
+        for reach in [0.2f32, 0.5, 1.3, f32::INFINITY] {
+            let mut diag = 0.5f32;
+            while diag < 50.0 {
+                let a = level_plans(diag, near, reach);
+                let b = level_plans(diag * (1.0 + 1e-6), near, reach);
+                let weight = |plans: &[LevelPlan], cell: f32| {
+                    plans
+                        .iter()
+                        .find(|p| (p.cell / cell - 1.0).abs() < 1e-3)
+                        .map_or(0.0, |p| p.lambda)
+                };
+                for p in a.iter().chain(&b) {
+                    let (wa, wb) = (weight(&a, p.cell), weight(&b, p.cell));
+                    assert!(
+                        (wa - wb).abs() < 1e-3,
+                        "diag {diag}, reach {reach}: a level of cell {} weighs {wa} then {wb}",
+                        p.cell
+                    );
+                }
+                // Some level always covers what lies past the near field, up to the reach.
+                if reach > near {
+                    let top = a.iter().map(|p| p.outer).fold(near, f32::max);
+                    assert!(top >= reach.min(diag), "diag {diag}, reach {reach}: {a:?}");
+                }
+                diag *= 1.07;
             }
         }
     }
