@@ -6,8 +6,13 @@
 //! for the open sector. That is exact for a height field seen through S sectors, and cheap:
 //! the loop keeps, per sector, the largest `sin^2 e = e_n^2 / d^2` (no square root, no trig).
 //!
-//! Occluders come from a [`Pyramid`]: the points themselves near P, cell centroids farther out,
-//! so a scene-scale radius costs a few hundred candidates per point instead of thousands.
+//! Occluders come from a [`Pyramid`]: the points themselves near P, cells' representatives
+//! farther out, so a scene-scale radius costs a few hundred candidates per point instead of
+//! thousands. Each occluder's `sin^2 e` is weighted (its tier's and the radius's fades, its
+//! strength) and shared between the two sectors nearest a border ([`SECTOR_RAMP`]) or spread
+//! near the zenith ([`ZENITH`]), so the estimate is a continuous function of the points: a
+//! change of frame or a jitter far below the spacing moves it by about its own size
+//! (docs/estimators.md, "Continuity").
 
 use std::ops::Range;
 use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering};

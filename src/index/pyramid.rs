@@ -303,9 +303,12 @@ impl Pyramid {
 /// A level's representatives and their strengths.
 type Reps = (Vec<Vec3>, Vec<f32>);
 
-/// Each level's representatives and strengths, from the points: one grid over the points at
-/// the finest level's cell, whose cells nest in every coarser level's (the same anchor, cells
-/// halving), so each level's cell is a group of the finest grid's cells.
+/// Each level's representatives and strengths: one grid over the points at the finest level's
+/// cell, whose cells nest in every coarser level's (the same anchor, cells halving), so each
+/// level's cell is a group of the finest grid's cells. The finest level represents the points;
+/// each coarser level represents the finest level's representatives, weighted by the points'
+/// weight they carry: one pass over the points in all, not one per level, and still one step
+/// from the points at every level (so the representatives' sensitivity does not compound).
 fn represent(
     points: &[Vec3],
     anchor: Vec3,
@@ -317,6 +320,13 @@ fn represent(
     };
     let frame = GridFrame::anchored(points, anchor, finest.cell)?;
     let grid = Grid::build_in(points, frame)?;
+    let sorted = grid.sorted_positions();
+    // Per finest cell: its soft representative and the points' weight in it.
+    let fine = soft_representatives(&grid, 0, spacing.max(finest.cell / 12.0), |c, out| {
+        for &q in &sorted[grid.cell_points(c)] {
+            out(q, 1.0);
+        }
+    });
     plans
         .iter()
         .map(|plan| {
@@ -327,23 +337,46 @@ fn represent(
                 return Ok((Vec::new(), Vec::new()));
             }
             let shift = ratio.log2().round() as u32;
-            Ok(coarsen_soft(&grid, shift, plan, spacing))
+            let reps = if shift == 0 {
+                fine.clone()
+            } else {
+                let tau = spacing.max(plan.cell / 12.0);
+                soft_representatives(&grid, shift, tau, |c, out| {
+                    if let Some((q, w)) = fine[c] {
+                        out(q, w);
+                    }
+                })
+            };
+            Ok(reps
+                .into_iter()
+                .flatten()
+                .map(|(q, w)| (q, (w as f32).min(1.0) * plan.lambda))
+                .unzip())
         })
         .collect()
 }
 
-/// One representative per occupied cell of `plan`'s level (the finest grid's cells grouped by
-/// their coordinates shifted by `shift`): the soft nearest member of the cell's face-weighted
-/// centroid, and its strength. A real surface point (nearly), not the centroid itself: the
-/// centroid of a curved patch lies off the surface, on the concave side, where it would stand
-/// in front of a viewer inside the curve and add occlusion that is not there.
+/// One soft representative per occupied cell of a level (the finest grid's cells grouped by
+/// their coordinates shifted by `shift`), from the weighted members that `members(c, out)`
+/// hands for each finest cell `c`: the soft nearest member of the cell's face-weighted
+/// centroid, and the weight its members carry. Indexed by the group's first finest cell (the
+/// others `None`), so that the finest level's result is indexed by finest cell.
 ///
-/// Continuous in the points: a member's weight `b` is the product over the axes of a ramp
-/// that is zero on the cell's faces ([`CELL_FADE`]); the representative is
-/// `sum k_j q_j / sum k_j` with `k_j = b_j exp(-|q_j - m|^2 / tau^2)` (m the weighted centroid,
-/// tau about a twelfth of the cell); the strength is `min(1, sum b_j)` times the level's
-/// presence. A cell whose members all lie on its faces has no weight and no representative.
-fn coarsen_soft(grid: &Grid, shift: u32, plan: &LevelPlan, spacing: f32) -> Reps {
+/// A real surface point (nearly), not the centroid itself: the centroid of a curved patch lies
+/// off the surface, on the concave side, where it would stand in front of a viewer inside the
+/// curve and add occlusion that is not there.
+///
+/// Continuous in the members: a member's weight `b` is its own times the product over the axes
+/// of a ramp that is zero on the cell's faces ([`CELL_FADE`]); the representative is
+/// `sum k_j q_j / sum k_j` with `k_j = b_j exp(-|q_j - m|^2 / tau^2)` (m the weighted
+/// centroid); the carried weight is `sum b_j`. A cell whose members all lie on its faces has
+/// no weight and no representative.
+fn soft_representatives(
+    grid: &Grid,
+    shift: u32,
+    tau: f32,
+    members: impl Fn(usize, &mut dyn FnMut(Vec3, f64)) + Sync,
+) -> Vec<Option<(Vec3, f64)>> {
     let frame = grid.frame();
     let inv_cell = frame.inv_cell / (1u64 << shift) as f32;
     let coarse = |c: usize| grid.cell_coords(c).map(|x| x >> shift);
@@ -354,24 +387,19 @@ fn coarsen_soft(grid: &Grid, shift: u32, plan: &LevelPlan, spacing: f32) -> Reps
             ((z as u64) << 42 | (y as u64) << 21 | x as u64, c as u32)
         })
         .collect();
-    cells.par_sort_unstable();
+    if shift > 0 {
+        cells.par_sort_unstable();
+    }
     let starts: Vec<usize> = (0..cells.len())
         .filter(|&i| i == 0 || cells[i].0 != cells[i - 1].0)
         .chain([cells.len()])
         .collect();
-    let tau = spacing.max(plan.cell / 12.0) as f64;
-    let inv_tau2 = 1.0 / (tau * tau);
-    let sorted = grid.sorted_positions();
-    let reps: Vec<Option<(Vec3, f32)>> = starts
+    let inv_tau2 = 1.0 / (tau as f64 * tau as f64);
+    let reps: Vec<(u32, Option<(Vec3, f64)>)> = starts
         .par_windows(2)
-        .map(|w| {
+        .map_init(Vec::new, |weighted: &mut Vec<(Vec3, f64)>, w| {
             let group = &cells[w[0]..w[1]];
             let corner = coarse(group[0].1 as usize).map(|x| x as f32);
-            let members = || {
-                group
-                    .iter()
-                    .flat_map(|&(_, c)| sorted[grid.cell_points(c as usize)].iter().copied())
-            };
             let face = |q: Vec3| {
                 let u = (q - frame.min) * inv_cell;
                 let ramp = |u: f32, lo: f32| {
@@ -380,39 +408,50 @@ fn coarsen_soft(grid: &Grid, shift: u32, plan: &LevelPlan, spacing: f32) -> Reps
                 };
                 ramp(u.x, corner[0]) * ramp(u.y, corner[1]) * ramp(u.z, corner[2])
             };
-            let (mut weight, mut sum) = (0.0f64, DVec3::ZERO);
-            for q in members() {
-                let b = face(q);
-                weight += b;
-                sum += q.as_dvec3() * b;
+            weighted.clear();
+            for &(_, c) in group {
+                members(c as usize, &mut |q, w| {
+                    let b = w * face(q);
+                    if b > 0.0 {
+                        weighted.push((q, b));
+                    }
+                });
             }
-            if weight <= 0.0 {
-                return None;
-            }
-            let m = sum / weight;
-            let d2 = |q: Vec3| (q.as_dvec3() - m).length_squared();
-            // The nearest weighted member's distance: the kernel's reference, for range only
-            // (it cancels in the ratio).
-            let nearest = members()
-                .filter(|q| face(*q) > 0.0)
-                .map(d2)
-                .fold(f64::INFINITY, f64::min);
-            let (mut total, mut pos) = (0.0f64, DVec3::ZERO);
-            for q in members() {
-                let b = face(q);
-                if b > 0.0 {
-                    let k = b * (-(d2(q) - nearest) * inv_tau2).exp();
-                    total += k;
-                    pos += q.as_dvec3() * k;
-                }
-            }
-            (total > 0.0).then(|| {
-                let strength = (weight as f32).min(1.0) * plan.lambda;
-                ((pos / total).as_vec3(), strength)
-            })
+            (group[0].1, soft_nearest(weighted, inv_tau2))
         })
         .collect();
-    reps.into_iter().flatten().unzip()
+    let mut out = vec![None; grid.cell_count()];
+    for (c, rep) in reps {
+        out[c as usize] = rep;
+    }
+    out
+}
+
+/// The soft nearest of `weighted` members to their weighted centroid (see
+/// [`soft_representatives`]), and their total weight; `None` without weight.
+fn soft_nearest(weighted: &[(Vec3, f64)], inv_tau2: f64) -> Option<(Vec3, f64)> {
+    let (weight, sum) = weighted
+        .iter()
+        .fold((0.0f64, DVec3::ZERO), |(w, s), &(q, b)| {
+            (w + b, s + q.as_dvec3() * b)
+        });
+    if weight <= 0.0 {
+        return None;
+    }
+    let m = sum / weight;
+    let d2 = |q: Vec3| (q.as_dvec3() - m).length_squared();
+    // The nearest member's distance, for range only (it cancels in the ratio).
+    let nearest = weighted
+        .iter()
+        .map(|&(q, _)| d2(q))
+        .fold(f64::INFINITY, f64::min);
+    let (total, pos) = weighted
+        .iter()
+        .fold((0.0f64, DVec3::ZERO), |(t, p), &(q, b)| {
+            let k = b * (-(d2(q) - nearest) * inv_tau2).exp();
+            (t + k, p + q.as_dvec3() * k)
+        });
+    (total > 0.0).then(|| ((pos / total).as_vec3(), weight))
 }
 
 /// Coordinates of points, one array per axis (what the 8-lane tests load), and a weight per
