@@ -16,8 +16,9 @@ use aobake::scene::Scene;
 use glam::{DMat3, DVec3, Vec3};
 use rand::{Rng, SeedableRng};
 
-/// What a frame may change at any point.
-const BOUND: f32 = 0.005;
+/// What a frame may change at any point: issue 22 asks for 0.005; the estimate holds 1e-3
+/// with a wide margin (2e-5 measured), so that a regression shows here long before that.
+const BOUND: f32 = 1e-3;
 
 /// A change of frame of world coordinates.
 type Frame = fn(DVec3) -> DVec3;

@@ -89,10 +89,10 @@ fn fast_atan2_lanes<S: Simd>(simd: S, y: f32x8<S>, x: f32x8<S>) -> f32x8<S> {
     flat.select(zero, r)
 }
 
-/// An occluder shares its sector with the neighbour across the nearer border over this
-/// fraction of a sector on each side of the border (a trapezoid partition of unity: at the
-/// border each of the two takes half), so an occluder crossing a border moves its weight
-/// instead of jumping.
+/// An occluder within `SECTOR_RAMP / 2` of a sector of a border shares its weight with the
+/// sector across it (a trapezoid partition of unity: the neighbour's share grows linearly to
+/// one half at the border), so an occluder crossing a border moves its weight instead of
+/// jumping.
 pub const SECTOR_RAMP: f32 = 0.5;
 /// Occluders within this cosine of the zenith (elevation above about 78 degrees) spread over
 /// every sector, fully at the zenith: there the azimuth turns fast with any rounding, and a

@@ -66,9 +66,13 @@ impl Grid {
         Grid::build_in(points, GridFrame::new(points, cell)?)
     }
 
-    /// Builds a grid over `points` in `frame` (every point inside it, as
-    /// [`GridFrame::anchored`] makes it).
+    /// Builds a grid over `points` in `frame` (every point inside it, as [`GridFrame::new`]
+    /// and [`GridFrame::anchored`] make it; a point outside would be counted in the nearest
+    /// cell).
     pub fn build_in(points: &[Vec3], frame: GridFrame) -> Result<Grid, GridError> {
+        if points.is_empty() {
+            return Err(GridError::Empty);
+        }
         let GridFrame {
             min,
             cell,

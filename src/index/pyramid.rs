@@ -43,8 +43,6 @@ use crate::index::{Grid, GridError, GridFrame};
 pub const RATIO: f32 = 3.0;
 /// A near cell's centre to its farthest corner, in near cells (sqrt 3, with a margin).
 const NEAR_CELL_REACH: f32 = 0.87 * 2.0 + 0.01;
-/// Most levels; a radius beyond `near_radius 2^MAX_LEVELS` is capped by the scene's extent.
-const MAX_LEVELS: usize = 24;
 /// The radius fades out over `r (1 -+ RADIUS_FADE / 2)`: an occluder crossing the radius
 /// fades instead of vanishing.
 pub const RADIUS_FADE: f32 = 0.02;
@@ -58,6 +56,8 @@ const OUT_FROM: f32 = 0.9;
 const LEVEL_IN: f32 = 0.25;
 /// A level's presence fades in over this fraction of the distance that decides it.
 const LEVEL_FADE: f32 = 0.05;
+/// The finest level is the last whose shell reaches this many near radii.
+const FINEST_OUTER: f32 = 1.5;
 /// A point's weight in its cell falls to zero over this fraction of the cell at each face.
 pub const CELL_FADE: f32 = 0.1;
 /// The lattice's anchor lies this many coarsest cells below the points' minimum: a third, so
@@ -80,16 +80,26 @@ pub struct Band {
 }
 
 impl Band {
-    /// Zero below `inner`, full from `full_from` to `full_to`, zero from `outer`.
+    /// Zero below `inner`, full from `full_from` to `full_to`, zero from `outer` (distances of
+    /// a scene, whose extent keeps their squares in f32's range).
     fn new(inner: f32, full_from: f32, full_to: f32, outer: f32) -> Band {
         let (lo2, hi2) = (inner * inner, outer * outer);
         Band {
             lo2,
-            k_in: 1.0 / (full_from * full_from - lo2).max(f32::MIN_POSITIVE),
+            k_in: ramp_slope(full_from * full_from - lo2),
             hi2,
-            k_out: 1.0 / (hi2 - full_to * full_to).max(f32::MIN_POSITIVE),
+            k_out: ramp_slope(hi2 - full_to * full_to),
         }
     }
+}
+
+/// The slope of a ramp over `width` (in squared distance): 1 / width, never infinite or NaN
+/// (a zero width is the narrowest ramp f32 can hold; an infinite one has slope 0).
+fn ramp_slope(width: f32) -> f32 {
+    if width.is_nan() {
+        return 0.0;
+    }
+    1.0 / width.max(f32::MIN_POSITIVE)
 }
 
 /// The radius's fade: weight `(hi2 - d^2) k`, clamped, and the distance beyond which nothing
@@ -104,21 +114,23 @@ pub struct RadiusFade {
 
 impl RadiusFade {
     pub fn of(radius: f32) -> RadiusFade {
-        if radius.is_infinite() {
-            return RadiusFade {
-                reach: f32::INFINITY,
-                hi2: f32::INFINITY,
-                k: 1.0,
-            };
-        }
         let (lo, hi) = (
             radius * (1.0 - RADIUS_FADE / 2.0),
             radius * (1.0 + RADIUS_FADE / 2.0),
         );
+        if !(hi * hi).is_finite() {
+            // An infinite radius, or one whose square f32 cannot hold: no fade (weight
+            // (inf - d2) * 1 = inf, clamped to 1), cut at the radius itself.
+            return RadiusFade {
+                reach: hi,
+                hi2: f32::INFINITY,
+                k: 1.0,
+            };
+        }
         RadiusFade {
             reach: hi,
             hi2: hi * hi,
-            k: 1.0 / (hi * hi - lo * lo).max(f32::MIN_POSITIVE),
+            k: ramp_slope(hi * hi - lo * lo),
         }
     }
 }
@@ -185,12 +197,15 @@ pub fn level_plans(diag: f32, near: f32, reach: f32) -> Vec<LevelPlan> {
     // Coarsest first: (cell, outer, presence).
     let mut all: Vec<(f32, f32, f32)> = Vec::new();
     let mut cell = top_cell(diag, reach);
-    while RATIO * cell > near && cell >= finest && all.len() < 128 {
+    // Ends: the cell halves each time, and `finest` is positive (the diagonal is at least the
+    // spacing).
+    let first = near * FINEST_OUTER;
+    while RATIO * cell > first && cell >= finest {
         let outer = RATIO * cell;
         all.push((
             cell,
             outer,
-            ((outer - near) / (LEVEL_FADE * near)).clamp(0.0, 1.0),
+            ((outer - first) / (LEVEL_FADE * first)).clamp(0.0, 1.0),
         ));
         cell *= 0.5;
     }
@@ -204,14 +219,12 @@ pub fn level_plans(diag: f32, near: f32, reach: f32) -> Vec<LevelPlan> {
             }
             None => near,
         };
-        if plans.len() < MAX_LEVELS {
-            plans.push(LevelPlan {
-                cell,
-                inner: (covered - 0.87 * cell).max(0.0),
-                outer,
-                lambda,
-            });
-        }
+        plans.push(LevelPlan {
+            cell,
+            inner: (covered - 0.87 * cell).max(0.0),
+            outer,
+            lambda,
+        });
     }
     plans
 }
@@ -303,12 +316,11 @@ impl Pyramid {
 /// A level's representatives and their strengths.
 type Reps = (Vec<Vec3>, Vec<f32>);
 
-/// Each level's representatives and strengths: one grid over the points at the finest level's
-/// cell, whose cells nest in every coarser level's (the same anchor, cells halving), so each
-/// level's cell is a group of the finest grid's cells. The finest level represents the points;
-/// each coarser level represents the finest level's representatives, weighted by the points'
-/// weight they carry: one pass over the points in all, not one per level, and still one step
-/// from the points at every level (so the representatives' sensitivity does not compound).
+/// Each level's representatives and strengths, from the points: one grid over the points at
+/// the finest level's cell, whose cells nest in every coarser level's (the same anchor, cells
+/// halving), so each level's cell is a group of the finest grid's cells. Every level is made
+/// from the points themselves, so a level depends on nothing but the points and its own cell:
+/// no level changes when a finer one appears or fades.
 fn represent(
     points: &[Vec3],
     anchor: Vec3,
@@ -321,53 +333,44 @@ fn represent(
     let frame = GridFrame::anchored(points, anchor, finest.cell)?;
     let grid = Grid::build_in(points, frame)?;
     let sorted = grid.sorted_positions();
-    // Per finest cell: its soft representative and the points' weight in it.
-    let fine = soft_representatives(&grid, 0, spacing.max(finest.cell / 12.0), |c, out| {
+    let points_of = |c: usize, out: &mut dyn FnMut(Vec3)| {
         for &q in &sorted[grid.cell_points(c)] {
-            out(q, 1.0);
+            out(q);
         }
-    });
-    plans
+    };
+    Ok(plans
         .iter()
         .map(|plan| {
-            // Cells halve exactly (powers of two of c_0), so a level's cell coordinates are the
-            // finest's shifted; a frame that had to grow its cell only drops the finest levels.
+            // Cells halve exactly (powers of two of the top cell), so a level's cell
+            // coordinates are the finest's shifted. (Only a frame whose cell had to grow past
+            // the finest level's, for a scene of outliers millions of spacings apart, makes the
+            // ratio less than 1 or not a power of two: those levels are left out.)
             let ratio = plan.cell / frame.cell;
-            if ratio < 1.0 {
-                return Ok((Vec::new(), Vec::new()));
-            }
             let shift = ratio.log2().round() as u32;
-            let reps = if shift == 0 {
-                fine.clone()
-            } else {
-                let tau = spacing.max(plan.cell / 12.0);
-                soft_representatives(&grid, shift, tau, |c, out| {
-                    if let Some((q, w)) = fine[c] {
-                        out(q, w);
-                    }
-                })
-            };
-            Ok(reps
+            if ratio < 1.0 || (1u64 << shift) as f32 != ratio {
+                return (Vec::new(), Vec::new());
+            }
+            let tau = spacing.max(plan.cell / 12.0);
+            soft_representatives(&grid, shift, tau, points_of)
                 .into_iter()
-                .flatten()
-                .map(|(q, w)| (q, (w as f32).min(1.0) * plan.lambda))
-                .unzip())
+                .filter(|(_, w)| *w > 0.0)
+                .map(|(q, w)| (q, w.min(1.0) * plan.lambda))
+                .unzip()
         })
-        .collect()
+        .collect())
 }
 
 /// One soft representative per occupied cell of a level (the finest grid's cells grouped by
-/// their coordinates shifted by `shift`), from the weighted members that `members(c, out)`
-/// hands for each finest cell `c`: the soft nearest member of the cell's face-weighted
-/// centroid, and the weight its members carry. Indexed by the group's first finest cell (the
-/// others `None`), so that the finest level's result is indexed by finest cell.
+/// their coordinates shifted by `shift`), from the points that `members(c, out)` hands for
+/// each finest cell `c`: the soft nearest point to the cell's face-weighted centroid, and the
+/// weight the points carry (0 for a cell without weight), in the order of the level's cells.
 ///
 /// A real surface point (nearly), not the centroid itself: the centroid of a curved patch lies
 /// off the surface, on the concave side, where it would stand in front of a viewer inside the
 /// curve and add occlusion that is not there.
 ///
-/// Continuous in the members: a member's weight `b` is its own times the product over the axes
-/// of a ramp that is zero on the cell's faces ([`CELL_FADE`]); the representative is
+/// Continuous in the points: a point's weight `b` is the product over the axes of a ramp that
+/// is zero on the cell's faces ([`CELL_FADE`]); the representative is
 /// `sum k_j q_j / sum k_j` with `k_j = b_j exp(-|q_j - m|^2 / tau^2)` (m the weighted
 /// centroid); the carried weight is `sum b_j`. A cell whose members all lie on its faces has
 /// no weight and no representative.
@@ -375,11 +378,13 @@ fn soft_representatives(
     grid: &Grid,
     shift: u32,
     tau: f32,
-    members: impl Fn(usize, &mut dyn FnMut(Vec3, f64)) + Sync,
-) -> Vec<Option<(Vec3, f64)>> {
+    members: impl Fn(usize, &mut dyn FnMut(Vec3)) + Sync,
+) -> Vec<(Vec3, f32)> {
     let frame = grid.frame();
     let inv_cell = frame.inv_cell / (1u64 << shift) as f32;
     let coarse = |c: usize| grid.cell_coords(c).map(|x| x >> shift);
+    // The finest cells by the level's cell key (for shift 0, each cell its own group, in the
+    // grid's order already).
     let mut cells: Vec<(u64, u32)> = (0..grid.cell_count())
         .into_par_iter()
         .map(|c| {
@@ -395,7 +400,7 @@ fn soft_representatives(
         .chain([cells.len()])
         .collect();
     let inv_tau2 = 1.0 / (tau as f64 * tau as f64);
-    let reps: Vec<(u32, Option<(Vec3, f64)>)> = starts
+    starts
         .par_windows(2)
         .map_init(Vec::new, |weighted: &mut Vec<(Vec3, f64)>, w| {
             let group = &cells[w[0]..w[1]];
@@ -410,21 +415,16 @@ fn soft_representatives(
             };
             weighted.clear();
             for &(_, c) in group {
-                members(c as usize, &mut |q, w| {
-                    let b = w * face(q);
+                members(c as usize, &mut |q| {
+                    let b = face(q);
                     if b > 0.0 {
                         weighted.push((q, b));
                     }
                 });
             }
-            (group[0].1, soft_nearest(weighted, inv_tau2))
+            soft_nearest(weighted, inv_tau2).map_or((Vec3::ZERO, 0.0), |(q, w)| (q, w as f32))
         })
-        .collect();
-    let mut out = vec![None; grid.cell_count()];
-    for (c, rep) in reps {
-        out[c as usize] = rep;
-    }
-    out
+        .collect()
 }
 
 /// The soft nearest of `weighted` members to their weighted centroid (see
@@ -1036,6 +1036,28 @@ mod tests {
             let in_range = pts.iter().filter(|q| (**q - p).length() < radius).count();
             if in_range > 5000 {
                 assert!(cands.len() * 5 < in_range, "{} of {in_range}", cands.len());
+            }
+        }
+    }
+
+    /// The radius's fade is a number in [0, 1] at any distance, for any radius f32 holds
+    /// (its square may not fit), and for an infinite one.
+    #[test]
+    fn the_radius_fade_never_gives_nan() {
+        let band = Band::new(0.0, 1e-3, 1e30, 3e30);
+        for radius in [
+            1e-30f32,
+            1.0,
+            1.84e19,
+            1.9e19,
+            1e30,
+            f32::MAX,
+            f32::INFINITY,
+        ] {
+            let fade = RadiusFade::of(radius);
+            for d2 in [0.0f32, 1e-6, 1.0, 3.3e38, f32::MAX] {
+                let w = tier_weight(&band, &fade, d2, 1.0);
+                assert!(!w.is_nan() && w <= 1.0, "r {radius}, d2 {d2}: {w}");
             }
         }
     }

@@ -573,7 +573,10 @@ impl<'a> Bake<'a> {
         let bent = match self.index()? {
             Index::Paper { grid, radius } => {
                 report.from = Some(Method::Horizon);
-                let pyramid = Pyramid::build(&self.positions, grid.cell_size() / 4.0, *radius)?;
+                // The points' spacing when the index stage measured it (the paper's radius is a
+                // multiple of it), else a quarter of the grid's cell, about the same.
+                let spacing = self.spacing.unwrap_or(grid.cell_size() / 4.0);
+                let pyramid = Pyramid::build(&self.positions, spacing, *radius)?;
                 Cpu.horizon_ao(&self.bent_horizon_job(&pyramid, *radius), self.observer)?
                     .output
                     .bent_normals
