@@ -1,6 +1,6 @@
 //! The horizon estimator is a continuous function of the points (issue 22): the same cloud
 //! in another frame (scaled, moved) or under a jitter far below its spacing gives the same AO
-//! within 0.005 at every point.
+//! within [`BOUND`] at every point.
 //!
 //! The cloud is the bunny sampled once, in its own frame, to 20 000 points; each frame is made
 //! from those points' world coordinates in f64, as a reader would give them, so the only
