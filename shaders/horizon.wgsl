@@ -15,23 +15,22 @@ struct HorizonParams {
     tiers: u32,
     sectors: u32,
     groups_x: u32,
-    // sectors / (2 pi)
-    scale: f32,
-    eps2: f32,
     // The radius's fade: (r_hi2 - d2) * k_r.
     r_hi2: f32,
     k_r: f32,
-    // Sectors and the last one's index, as floats.
+    _pad0: u32,
+    _pad1: u32,
+    // src/ao/horizon.rs SectorParams, field for field: sectors / (2 pi), PLANE_EPS^2, the
+    // sectors and the last one's index as floats, the neighbour's share at a border (0 for one
+    // sector), 1 / SECTOR_RAMP, 1 / ZENITH^2, 1 / sectors.
+    scale: f32,
+    eps2: f32,
     count: f32,
     last: f32,
-    // The neighbour's share at a border (0 for one sector), 1 / SECTOR_RAMP, 1 / ZENITH^2,
-    // 1 / sectors.
     half: f32,
     inv_beta: f32,
     inv_gamma2: f32,
     inv_count: f32,
-    _pad0: u32,
-    _pad1: u32,
 }
 
 struct HorizonPoint {

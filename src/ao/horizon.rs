@@ -99,32 +99,39 @@ pub const SECTOR_RAMP: f32 = 0.5;
 /// point straight above belongs to no sector more than another.
 pub const ZENITH: f32 = 0.2;
 
-/// The per-point constants of the soft sectors and the elevation weights.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct SectorParams {
+/// The per-point constants of the soft sectors and the elevation weights: the CPU kernel's,
+/// and the tail of the GPU's uniform (`HorizonParams` in src/gpu/gpu_data.rs and
+/// shaders/horizon.wgsl, field for field).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct SectorParams {
     /// Sectors per radian.
     pub scale: f32,
+    /// `PLANE_EPS^2`.
+    pub eps2: f32,
+    /// Sectors, as a float, and the last one's index.
     pub count: f32,
     pub last: f32,
     /// The neighbour's share at the border: 1/2, or 0 for a single sector.
     pub half: f32,
+    /// `1 / SECTOR_RAMP`, `1 / ZENITH^2`, `1 / sectors`.
     pub inv_beta: f32,
     pub inv_gamma2: f32,
     pub inv_count: f32,
-    pub eps2: f32,
 }
+const _: () = assert!(std::mem::size_of::<SectorParams>() == 32);
 
 impl SectorParams {
-    pub(crate) fn new(sectors: usize) -> SectorParams {
+    pub fn new(sectors: usize) -> SectorParams {
         SectorParams {
             scale: sectors as f32 / std::f32::consts::TAU,
+            eps2: PLANE_EPS * PLANE_EPS,
             count: sectors as f32,
             last: (sectors - 1) as f32,
             half: if sectors > 1 { 0.5 } else { 0.0 },
             inv_beta: 1.0 / SECTOR_RAMP,
             inv_gamma2: 1.0 / (ZENITH * ZENITH),
             inv_count: 1.0 / sectors as f32,
-            eps2: PLANE_EPS * PLANE_EPS,
         }
     }
 }

@@ -7,6 +7,8 @@
 
 use bytemuck::{Pod, Zeroable};
 
+use crate::ao::horizon::SectorParams;
+
 /// `PaperParams` of shaders/paper.wgsl (a uniform).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
@@ -105,7 +107,7 @@ pub struct Prim {
 const _: () = assert!(std::mem::size_of::<Prim>() == 48);
 
 /// `HorizonParams` of shaders/horizon.wgsl (a uniform): the dispatch, the radius's fade and
-/// the soft sectors' constants (src/ao/horizon.rs `SectorParams`).
+/// the CPU kernel's sector constants.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 pub struct HorizonParams {
@@ -116,23 +118,12 @@ pub struct HorizonParams {
     pub sectors: u32,
     /// Workgroups along x of the 2-D dispatch.
     pub groups_x: u32,
-    /// `sectors / (2 pi)`.
-    pub scale: f32,
-    /// `PLANE_EPS^2`.
-    pub eps2: f32,
     /// The radius's fade: weight `(r_hi2 - d^2) k_r` (`f32::MAX` and 1 for an infinite
     /// radius, so that no infinity reaches the shader).
     pub r_hi2: f32,
     pub k_r: f32,
-    /// Sectors, as a float, and the last one's index.
-    pub count: f32,
-    pub last: f32,
-    /// The neighbour sector's share at a border (1/2, or 0 for one sector).
-    pub half: f32,
-    pub inv_beta: f32,
-    pub inv_gamma2: f32,
-    pub inv_count: f32,
     pub _pad: [u32; 2],
+    pub sector: SectorParams,
 }
 const _: () = assert!(std::mem::size_of::<HorizonParams>() == 64);
 

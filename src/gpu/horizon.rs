@@ -237,23 +237,15 @@ impl ChunkedKernel for HorizonJob<'_> {
             })
             .collect();
         let chunk_runs = &self.runs[first_cell * self.tiers..(last_cell + 1) * self.tiers];
-        let sector = SectorParams::new(self.sectors);
         let params = HorizonParams {
             points: range.len() as u32,
             tiers: self.tiers as u32,
             sectors: self.sectors as u32,
             groups_x: 0,
-            scale: sector.scale,
-            eps2: sector.eps2,
             r_hi2: self.fade.hi2.min(f32::MAX),
             k_r: self.fade.k,
-            count: sector.count,
-            last: sector.last,
-            half: sector.half,
-            inv_beta: sector.inv_beta,
-            inv_gamma2: sector.inv_gamma2,
-            inv_count: sector.inv_count,
             _pad: [0; 2],
+            sector: SectorParams::new(self.sectors),
         };
         gpu.dispatch(
             "horizon",
