@@ -562,42 +562,28 @@ pub struct GridFrame {
 impl GridFrame {
     /// The frame of a grid of cell size at least `cell` over `points`.
     pub fn new(points: &[Vec3], cell: f32) -> Result<GridFrame, GridError> {
-        if points.is_empty() {
-            return Err(GridError::Empty);
-        }
-        if !(cell.is_finite() && cell > 0.0) {
-            return Err(GridError::BadCell(cell));
-        }
-        if let Some(i) = points.iter().position(|p| !p.is_finite()) {
-            return Err(GridError::NonFinite(i));
-        }
-        let (min, max) = points
-            .par_iter()
-            .fold(
-                || (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
-                |(lo, hi), p| (lo.min(*p), hi.max(*p)),
-            )
-            .reduce(
-                || (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
-                |a, b| (a.0.min(b.0), a.1.max(b.1)),
-            );
-        let extent = (max - min).max_element() as f64;
-        // Grow the cell when the extent would need more cells than the key holds; a cell is
-        // also kept above f32 resolution of the coordinates so that keys are stable.
+        let (min, max) = checked_bounds(points, cell)?;
+        Ok(GridFrame::spanning(min, min, max, cell))
+    }
+
+    /// The frame of cells from `anchor` over the box `[min, max]` (`anchor <= min`): the cell
+    /// grows when the extent would need more cells than the key holds, and is kept above the
+    /// f32 resolution of the coordinates so that keys are stable.
+    fn spanning(anchor: Vec3, min: Vec3, max: Vec3, cell: f32) -> GridFrame {
+        let extent = (max - anchor).max_element() as f64;
         let resolution =
             (min.abs().max(max.abs()).max_element() as f64 * 1e-6).max(f64::MIN_POSITIVE);
         let cell = (cell as f64)
             .max(extent / MAX_CELLS_PER_AXIS)
             .max(resolution) as f32;
         let inv_cell = 1.0 / cell;
-        let dims_f = ((max - min) * inv_cell).floor() + Vec3::ONE;
-        let dims = [dims_f.x as i64, dims_f.y as i64, dims_f.z as i64];
-        Ok(GridFrame {
-            min,
+        let dims_f = ((max - anchor) * inv_cell).floor() + Vec3::ONE;
+        GridFrame {
+            min: anchor,
             cell,
             inv_cell,
-            dims,
-        })
+            dims: [dims_f.x as i64, dims_f.y as i64, dims_f.z as i64],
+        }
     }
 
     /// The cell holding `p` (clamped into the grid).
@@ -609,22 +595,36 @@ impl GridFrame {
     /// below every point's coordinates (a lattice that does not depend on where the points'
     /// minimum falls); the cell grows as in [`GridFrame::new`].
     pub fn anchored(points: &[Vec3], anchor: Vec3, cell: f32) -> Result<GridFrame, GridError> {
-        let frame = GridFrame::new(points, cell)?;
-        if !anchor.is_finite() || anchor.cmpgt(frame.min).any() {
+        let (min, max) = checked_bounds(points, cell)?;
+        if !anchor.is_finite() || anchor.cmpgt(min).any() {
             return Err(GridError::BadAnchor(anchor.to_string()));
         }
-        let hi = points.iter().fold(frame.min, |hi, p| hi.max(*p));
-        let extent = (hi - anchor).max_element() as f64;
-        let cell = (frame.cell as f64).max(extent / MAX_CELLS_PER_AXIS) as f32;
-        let inv_cell = 1.0 / cell;
-        let dims_f = ((hi - anchor) * inv_cell).floor() + Vec3::ONE;
-        Ok(GridFrame {
-            min: anchor,
-            cell,
-            inv_cell,
-            dims: [dims_f.x as i64, dims_f.y as i64, dims_f.z as i64],
-        })
+        Ok(GridFrame::spanning(anchor, min, max, cell))
     }
+}
+
+/// The bounds of `points`, after checking that there are some, that they are finite and that
+/// `cell` is a positive finite size.
+fn checked_bounds(points: &[Vec3], cell: f32) -> Result<(Vec3, Vec3), GridError> {
+    if points.is_empty() {
+        return Err(GridError::Empty);
+    }
+    if !(cell.is_finite() && cell > 0.0) {
+        return Err(GridError::BadCell(cell));
+    }
+    if let Some(i) = points.iter().position(|p| !p.is_finite()) {
+        return Err(GridError::NonFinite(i));
+    }
+    Ok(points
+        .par_iter()
+        .fold(
+            || (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
+            |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+        )
+        .reduce(
+            || (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
+            |a, b| (a.0.min(b.0), a.1.max(b.1)),
+        ))
 }
 
 /// Insert into a list kept sorted by (distance, index), truncated to `k` entries. Linear from

@@ -172,14 +172,14 @@ pub struct Pyramid {
 
 /// What one level is to be: its cell, shell and presence.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct LevelPlan {
-    pub cell: f32,
-    pub inner: f32,
-    pub outer: f32,
+struct LevelPlan {
+    cell: f32,
+    inner: f32,
+    outer: f32,
     /// In [0, 1]: how much the level is needed (it multiplies every representative's strength).
     /// It is 0 where the level would appear or vanish (where its shell stops reaching past
     /// the near field), so the level count never jumps.
-    pub lambda: f32,
+    lambda: f32,
 }
 
 /// The coarsest level's cell: the level whose shell just covers `reach` with its fade-out
@@ -192,7 +192,7 @@ fn top_cell(diag: f32, reach: f32) -> f32 {
 /// The levels for a scene of diagonal `diag`, a near field of `near` and tiers cut at `reach`,
 /// finest first: cells halving from [`top_cell`] while a level's shell reaches past the near
 /// field.
-pub fn level_plans(diag: f32, near: f32, reach: f32) -> Vec<LevelPlan> {
+fn level_plans(diag: f32, near: f32, reach: f32) -> Vec<LevelPlan> {
     let finest = diag / FINEST_PER_DIAGONAL;
     // Coarsest first: (cell, outer, presence).
     let mut all: Vec<(f32, f32, f32)> = Vec::new();
@@ -238,7 +238,8 @@ impl Pyramid {
             return Err(GridError::BadCell(spacing));
         }
         let reach = RadiusFade::of(radius).reach;
-        let diag = crate::geometry::diagonal(points).max(spacing);
+        let (min, max) = crate::geometry::bounds(points).ok_or(GridError::Empty)?;
+        let diag = (max - min).length().max(spacing);
         let near_radius = (RATIO * 2.0 * spacing).min(reach / OUT_FROM);
         let near = Grid::build(points, near_radius)?;
         let near_band = Band::new(
@@ -248,7 +249,6 @@ impl Pyramid {
             near_radius,
         );
         let plans = level_plans(diag, near_radius, reach);
-        let min = crate::geometry::bounds(points).map_or(Vec3::ZERO, |b| b.0);
         let anchor = min - Vec3::splat(ANCHOR_OFFSET * top_cell(diag, reach));
         let built = represent(points, anchor, &plans, spacing)?;
         let mut levels = Vec::with_capacity(built.len());
