@@ -48,8 +48,7 @@ fn bunny(points: usize) -> Cloud {
 fn horizon(world: Vec<DVec3>, normals: &[Vec3]) -> Vec<f32> {
     let scene = Scene::from_world(world, None, None, Vec::new()).unwrap();
     let points = &scene.positions;
-    let grid = Grid::build(points, diagonal(points) / 64.0).unwrap();
-    let spacing = median_spacing(points, &grid).unwrap();
+    let spacing = spacing_of(points);
     let radius = 0.25 * diagonal(points);
     let pyramid = Pyramid::build(points, spacing, radius).unwrap();
     horizon_ao(&pyramid, normals, radius, 8, false, &Silent)
@@ -57,8 +56,22 @@ fn horizon(world: Vec<DVec3>, normals: &[Vec3]) -> Vec<f32> {
         .ao
 }
 
-/// The largest difference, how many points differ by more than 0.01 and 0.02.
-fn compare(name: &str, base: &[f32], got: &[f32]) -> f32 {
+/// The median nearest-neighbour spacing, as the bake measures it.
+fn spacing_of(points: &[Vec3]) -> f32 {
+    let grid = Grid::build(points, diagonal(points) / 64.0).unwrap();
+    median_spacing(points, &grid).unwrap()
+}
+
+/// Every named largest difference within [`BOUND`] (checked after all are printed).
+fn assert_within_bound(worst: &[(&str, f32)]) {
+    for (name, max) in worst {
+        assert!(*max <= BOUND, "{name}: max |dAO| {max} over {BOUND}");
+    }
+}
+
+/// Prints the largest and mean difference and how many points differ by more than 0.01 and
+/// 0.02; returns the largest and the mean.
+fn compare(name: &str, base: &[f32], got: &[f32]) -> (f32, f32) {
     let diffs: Vec<f32> = base.iter().zip(got).map(|(a, b)| (a - b).abs()).collect();
     let max = diffs.iter().copied().fold(0.0f32, f32::max);
     let over = |t: f32| diffs.iter().filter(|d| **d > t).count();
@@ -69,7 +82,7 @@ fn compare(name: &str, base: &[f32], got: &[f32]) -> f32 {
         over(0.02)
     );
     assert!(got.iter().all(|a| a.is_finite()), "{name}: a NaN");
-    max
+    (max, mean)
 }
 
 fn transformed(cloud: &Cloud, mut f: impl FnMut(DVec3) -> DVec3) -> Vec<DVec3> {
@@ -91,11 +104,9 @@ fn horizon_is_the_same_in_every_frame() {
     let mut worst = Vec::new();
     for (name, f) in &frames {
         let got = horizon(transformed(&cloud, f), &cloud.normals);
-        worst.push((*name, compare(name, &base, &got)));
+        worst.push((*name, compare(name, &base, &got).0));
     }
-    for (name, max) in worst {
-        assert!(max <= BOUND, "{name}: max |dAO| {max} over {BOUND}");
-    }
+    assert_within_bound(&worst);
 }
 
 #[test]
@@ -103,8 +114,7 @@ fn horizon_is_the_same_under_a_jitter_below_the_spacing() {
     let cloud = bunny(20_000);
     let base = horizon(cloud.world.clone(), &cloud.normals);
     let scene = Scene::from_world(cloud.world.clone(), None, None, Vec::new()).unwrap();
-    let grid = Grid::build(&scene.positions, diagonal(&scene.positions) / 64.0).unwrap();
-    let spacing = median_spacing(&scene.positions, &grid).unwrap() as f64;
+    let spacing = spacing_of(&scene.positions) as f64;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
     let mut worst = Vec::new();
     // (a) Uniform in +-1e-6 of the spacing per coordinate, added in f64.
@@ -116,7 +126,7 @@ fn horizon_is_the_same_under_a_jitter_below_the_spacing() {
         ) * (1e-6 * spacing)
     });
     let got = horizon(jittered, &cloud.normals);
-    worst.push(("jitter 1e-6 s", compare("jitter 1e-6 s", &base, &got)));
+    worst.push(("jitter 1e-6 s", compare("jitter 1e-6 s", &base, &got).0));
     // (b) Every local f32 coordinate one ulp up or down, at random: what a frame's rounding
     // does, without the frame.
     let origin = scene.origin;
@@ -133,10 +143,8 @@ fn horizon_is_the_same_under_a_jitter_below_the_spacing() {
         })
         .collect();
     let got = horizon(nudged, &cloud.normals);
-    worst.push(("one ulp", compare("one ulp", &base, &got)));
-    for (name, max) in worst {
-        assert!(max <= BOUND, "{name}: max |dAO| {max} over {BOUND}");
-    }
+    worst.push(("one ulp", compare("one ulp", &base, &got).0));
+    assert_within_bound(&worst);
 }
 
 /// Rotations by 90 degrees turn the tangent bases (a fixed formula of the normal, not
@@ -147,19 +155,11 @@ fn horizon_under_quarter_turns_is_reported() {
     let cloud = bunny(20_000);
     let base = horizon(cloud.world.clone(), &cloud.normals);
     let centre = cloud.world.iter().fold(DVec3::ZERO, |a, p| a + *p) / cloud.world.len() as f64;
+    let quarter = std::f64::consts::FRAC_PI_2;
     let turns = [
-        (
-            "quarter turn about x",
-            DMat3::from_rotation_x(std::f64::consts::FRAC_PI_2),
-        ),
-        (
-            "quarter turn about y",
-            DMat3::from_rotation_y(std::f64::consts::FRAC_PI_2),
-        ),
-        (
-            "quarter turn about z",
-            DMat3::from_rotation_z(std::f64::consts::FRAC_PI_2),
-        ),
+        ("quarter turn about x", DMat3::from_rotation_x(quarter)),
+        ("quarter turn about y", DMat3::from_rotation_y(quarter)),
+        ("quarter turn about z", DMat3::from_rotation_z(quarter)),
     ];
     for (name, m) in turns {
         let world = transformed(&cloud, |p| centre + m * (p - centre));
@@ -168,14 +168,7 @@ fn horizon_under_quarter_turns_is_reported() {
             .iter()
             .map(|n| (m * n.as_dvec3()).as_vec3())
             .collect();
-        let got = horizon(world, &normals);
-        let max = compare(name, &base, &got);
-        let mean = base
-            .iter()
-            .zip(&got)
-            .map(|(a, b)| (a - b).abs())
-            .sum::<f32>()
-            / base.len() as f32;
+        let (max, mean) = compare(name, &base, &horizon(world, &normals));
         // The sectors turn by up to half a sector against the scene: a different sampling of
         // the same horizon, not a different one.
         assert!(mean <= 0.02, "{name}: mean |dAO| {mean}, max {max}");
@@ -203,10 +196,9 @@ fn a_bake_through_the_plan_is_the_same_in_a_scaled_frame() {
     let scaled = transformed(&cloud, |p| p * 7.3);
     let base = bake(cloud.world.clone(), Some(cloud.normals.clone()), "auto");
     let got = bake(scaled.clone(), Some(cloud.normals.clone()), "auto");
-    let max = compare("plan, given normals, scale 7.3", &base, &got);
-    assert!(max <= BOUND, "max |dAO| {max} over {BOUND}");
+    let given = compare("plan, given normals, scale 7.3", &base, &got).0;
     let base = bake(cloud.world.clone(), None, "pca");
     let got = bake(scaled, None, "pca");
-    let max = compare("plan, PCA normals, scale 7.3", &base, &got);
-    assert!(max <= BOUND, "PCA normals: max |dAO| {max} over {BOUND}");
+    let pca = compare("plan, PCA normals, scale 7.3", &base, &got).0;
+    assert_within_bound(&[("given normals", given), ("PCA normals", pca)]);
 }
