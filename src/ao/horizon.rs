@@ -556,6 +556,20 @@ mod tests {
         assert_eq!(fast_atan2(0.0, 0.0), 0.0);
     }
 
+    /// The two octants of the polynomial meet at the diagonals: crossing |x| = |y| moves the
+    /// azimuth by its rounding, not by a step (the old coefficients stepped by 4e-4 rad).
+    #[test]
+    fn fast_atan2_is_continuous_across_the_diagonals() {
+        for (sy, sx) in [(1.0f32, 1.0f32), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)] {
+            let (below, above) = (1.0f32.next_down(), 1.0f32.next_up());
+            let a = fast_atan2(sy * below, sx);
+            let b = fast_atan2(sy * above, sx);
+            assert!((a - b).abs() < 1e-6, "({sy}, {sx}): {a} against {b}");
+            let on = fast_atan2(sy, sx);
+            assert!((on - sy.atan2(sx)).abs() < 1e-6, "({sy}, {sx}): {on}");
+        }
+    }
+
     /// The lanes compute exactly what the scalar form does (the GPU kernel has the scalar
     /// polynomial term for term), on every quadrant, the axes, zero and tiny values.
     #[test]
