@@ -2,6 +2,8 @@
 //! benches hand a sampled cloud to `aobake bake` as a file; [`write_baked`] is the `.ply`
 //! output of a bake, laid out for the point-cloud tools (CloudCompare, Open3D) that read it.
 
+use std::io::Write;
+
 use glam::{DVec3, Vec3};
 
 use crate::io::{ColorDepth, IoError, PointAsset};
@@ -53,88 +55,130 @@ pub fn write_points(origin: DVec3, positions: &[Vec3], normals: Option<&[Vec3]>)
 /// - `float bent_nx bent_ny bent_nz` when the `bent_normals` effect ran (glTF's `_BENT_NORMAL`,
 ///   unit).
 pub fn write_baked(asset: &PointAsset<'_>) -> Result<Vec<u8>, IoError> {
-    let n = asset.positions.len();
-    if n == 0 {
-        return Err(IoError::malformed(FORMAT, "no points to write"));
-    }
-    for (name, len) in [
-        ("normals", asset.normals.len()),
-        ("colors", asset.colors.len()),
-        ("ao", asset.ao.len()),
-        ("bent normals", asset.bent_normals.map_or(n, |b| b.len())),
-    ] {
-        if len != n {
-            return Err(IoError::malformed(
-                FORMAT,
-                format!("{name} has {len} entries for {n} points"),
-            ));
+    let ply = BakedPly::new(asset)?;
+    let mut out = Vec::with_capacity(ply.file_len());
+    ply.write_to(&mut out)
+        .map_err(|e| IoError::malformed(FORMAT, e.to_string()))?;
+    Ok(out)
+}
+
+/// A baked point set checked for [`write_baked`]'s layout, written by [`BakedPly::write_to`]
+/// as it goes: a large cloud's file is never whole in memory beside the points.
+pub struct BakedPly<'a> {
+    asset: &'a PointAsset<'a>,
+    header: String,
+    sixteen: bool,
+    bytes: usize,
+}
+
+impl<'a> BakedPly<'a> {
+    /// Every check of the output before a byte is written: the lengths agree, the origin and
+    /// every world position are finite.
+    pub fn new(asset: &'a PointAsset<'a>) -> Result<BakedPly<'a>, IoError> {
+        let n = asset.positions.len();
+        if n == 0 {
+            return Err(IoError::malformed(FORMAT, "no points to write"));
         }
-    }
-    if !asset.origin.is_finite() {
-        return Err(IoError::malformed(FORMAT, "the origin is not finite"));
-    }
-    let sixteen = asset.write.color_depth == ColorDepth::Sixteen;
-    let (color_type, color_bytes) = if sixteen { ("ushort", 6) } else { ("uchar", 3) };
-    let mut header = format!(
-        "ply\nformat binary_little_endian 1.0\ncomment written by aobake {}\n\
-         element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n\
-         property float nx\nproperty float ny\nproperty float nz\n\
-         property {color_type} red\nproperty {color_type} green\nproperty {color_type} blue\n\
-         property float scalar_ao\n",
-        env!("CARGO_PKG_VERSION"),
-    );
-    if asset.bent_normals.is_some() {
-        header.push_str("property float bent_nx\nproperty float bent_ny\nproperty float bent_nz\n");
-    }
-    header.push_str("end_header\n");
-    let per = 24 + 12 + color_bytes + 4 + if asset.bent_normals.is_some() { 12 } else { 0 };
-    let bytes = n
-        .checked_mul(per)
-        .and_then(|b| b.checked_add(header.len()))
-        .ok_or_else(|| IoError::malformed(FORMAT, format!("{n} points is too many")))?;
-    let mut out = Vec::with_capacity(bytes);
-    out.extend_from_slice(header.as_bytes());
-    for i in 0..n {
-        let w = asset.origin + asset.positions[i].as_dvec3();
-        if !w.is_finite() {
+        for (name, len) in [
+            ("normals", asset.normals.len()),
+            ("colors", asset.colors.len()),
+            ("ao", asset.ao.len()),
+            ("bent normals", asset.bent_normals.map_or(n, |b| b.len())),
+        ] {
+            if len != n {
+                return Err(IoError::malformed(
+                    FORMAT,
+                    format!("{name} has {len} entries for {n} points"),
+                ));
+            }
+        }
+        if !asset.origin.is_finite() {
+            return Err(IoError::malformed(FORMAT, "the origin is not finite"));
+        }
+        if let Some(i) = (0..n).find(|&i| !world(asset, i).is_finite()) {
             return Err(IoError::malformed(
                 FORMAT,
                 format!("point {i} has a non-finite position"),
             ));
         }
-        for v in w.to_array() {
-            out.extend_from_slice(&v.to_le_bytes());
+        let sixteen = asset.write.color_depth == ColorDepth::Sixteen;
+        let (color_type, color_bytes) = if sixteen { ("ushort", 6) } else { ("uchar", 3) };
+        let mut header = format!(
+            "ply\nformat binary_little_endian 1.0\ncomment written by aobake {}\n\
+             element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n\
+             property float nx\nproperty float ny\nproperty float nz\n\
+             property {color_type} red\nproperty {color_type} green\nproperty {color_type} blue\n\
+             property float scalar_ao\n",
+            env!("CARGO_PKG_VERSION"),
+        );
+        if asset.bent_normals.is_some() {
+            header.push_str(
+                "property float bent_nx\nproperty float bent_ny\nproperty float bent_nz\n",
+            );
         }
-        for v in super::unit_normal(asset.normals[i]).to_array() {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
-        let c = asset.colors[i];
-        for v in [c.x, c.y, c.z] {
-            let s = if v.is_finite() {
-                linear_to_srgb(v.clamp(0.0, 1.0))
+        header.push_str("end_header\n");
+        let per = 24 + 12 + color_bytes + 4 + if asset.bent_normals.is_some() { 12 } else { 0 };
+        let bytes = n
+            .checked_mul(per)
+            .and_then(|b| b.checked_add(header.len()))
+            .ok_or_else(|| IoError::malformed(FORMAT, format!("{n} points is too many")))?;
+        Ok(BakedPly {
+            asset,
+            header,
+            sixteen,
+            bytes,
+        })
+    }
+
+    /// The file's length in bytes.
+    pub fn file_len(&self) -> usize {
+        self.bytes
+    }
+
+    /// Writes the file, a point at a time (give it a buffered writer).
+    pub fn write_to(&self, w: &mut impl Write) -> std::io::Result<()> {
+        let asset = self.asset;
+        w.write_all(self.header.as_bytes())?;
+        for i in 0..asset.positions.len() {
+            for v in world(asset, i).to_array() {
+                w.write_all(&v.to_le_bytes())?;
+            }
+            for v in super::unit_normal(asset.normals[i]).to_array() {
+                w.write_all(&v.to_le_bytes())?;
+            }
+            let c = asset.colors[i];
+            for v in [c.x, c.y, c.z] {
+                let s = if v.is_finite() {
+                    linear_to_srgb(v.clamp(0.0, 1.0))
+                } else {
+                    1.0
+                };
+                if self.sixteen {
+                    w.write_all(&((s * 65535.0).round() as u16).to_le_bytes())?;
+                } else {
+                    w.write_all(&[(s * 255.0).round() as u8])?;
+                }
+            }
+            let a = asset.ao[i];
+            let a = if a.is_finite() {
+                a.clamp(0.0, 1.0)
             } else {
                 1.0
             };
-            if sixteen {
-                out.extend_from_slice(&((s * 65535.0).round() as u16).to_le_bytes());
-            } else {
-                out.push((s * 255.0).round() as u8);
+            w.write_all(&a.to_le_bytes())?;
+            if let Some(bent) = asset.bent_normals {
+                for v in super::unit_normal(bent[i]).to_array() {
+                    w.write_all(&v.to_le_bytes())?;
+                }
             }
         }
-        let a = asset.ao[i];
-        let a = if a.is_finite() {
-            a.clamp(0.0, 1.0)
-        } else {
-            1.0
-        };
-        out.extend_from_slice(&a.to_le_bytes());
-        if let Some(bent) = asset.bent_normals {
-            for v in super::unit_normal(bent[i]).to_array() {
-                out.extend_from_slice(&v.to_le_bytes());
-            }
-        }
+        Ok(())
     }
-    Ok(out)
+}
+
+/// Point `i`'s world coordinates.
+fn world(asset: &PointAsset<'_>, i: usize) -> DVec3 {
+    asset.origin + asset.positions[i].as_dvec3()
 }
 
 const FORMAT: &str = "PLY output";

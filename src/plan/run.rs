@@ -90,12 +90,20 @@ pub fn bake_file(
         io::OutputTarget::File(io::OutputFormat::Gltf) => {
             bake_gltf(&job, decoder, opts, output, observer)?
         }
-        // Streamed into the file: the GLB is never whole in memory beside the baked points.
+        // Streamed into the file: the GLB (or PLY) is never whole in memory beside the baked
+        // points.
         io::OutputTarget::File(io::OutputFormat::Glb) => {
             bake_and_encode(&job, decoder, opts, observer, |asset, _| {
                 let glb = io::gltf_out::Glb::new(asset)?;
                 io::write_atomic_with(output, |w| glb.write_to(w))?;
                 Ok(((), glb.file_len()))
+            })?
+        }
+        io::OutputTarget::File(io::OutputFormat::Ply) => {
+            bake_and_encode(&job, decoder, opts, observer, |asset, _| {
+                let ply = io::ply_out::BakedPly::new(asset)?;
+                io::write_atomic_with(output, |w| ply.write_to(w))?;
+                Ok(((), ply.file_len()))
             })?
         }
         io::OutputTarget::File(out_format) => {
