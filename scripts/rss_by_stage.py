@@ -47,6 +47,7 @@ def main():
     ap.add_argument("input")
     ap.add_argument("--output", help="default: a temporary .glb")
     ap.add_argument("--interval", type=float, default=0.005)
+    ap.add_argument("--trace", help="also write every sample (seconds, MB) to this file")
     ap.add_argument("rest", nargs="*", help="more options for aobake bake (after --)")
     args = ap.parse_args()
 
@@ -69,6 +70,10 @@ def main():
             raise SystemExit(f"aobake exited with {proc.returncode}")
         rep = json.load(open(report))
 
+    if args.trace:
+        with open(args.trace, "w") as f:
+            for ts, kib in samples:
+                f.write(f"{ts:.3f} {kib * 1024 / 1e6:.1f}\n")
     points = rep["points"]
     mb = lambda kib: kib * 1024 / 1e6
     per_point = lambda kib: kib * 1024 / points

@@ -358,7 +358,7 @@ impl Backend for Failing {
     }
     fn pca_normals(
         &self,
-        _: &[glam::Vec3],
+        _: &mut Vec<glam::Vec3>,
         _: usize,
         _: &dyn Observer,
     ) -> Result<Ran<PcaNormals>, BackendError> {

@@ -386,17 +386,25 @@ const GROUPS_PER_TASK: usize = 32;
 
 impl CellGroups {
     fn of(grid: &crate::index::Grid) -> CellGroups {
+        // A block's key, z major: blocks per axis are at most the grid's cells per axis, so
+        // the key is at most the grid's largest cell key.
+        let [bx, by, _] = grid.frame().dims.map(|d| ((d >> GROUP_SHIFT) + 1) as u64);
         let block = |c: usize| {
-            let [x, y, z] = grid.cell_coords(c);
-            [z >> GROUP_SHIFT, y >> GROUP_SHIFT, x >> GROUP_SHIFT]
+            let [x, y, z] = grid.cell_coords(c).map(|v| (v >> GROUP_SHIFT) as u64);
+            (z * by + y) * bx + x
         };
-        let mut cells: Vec<usize> = (0..grid.cell_count()).collect();
-        // Stable: each group's cells stay in ascending order.
-        cells.sort_by_cached_key(|&c| block(c));
-        let mut starts: Vec<usize> = (0..cells.len())
-            .filter(|&i| i == 0 || block(cells[i]) != block(cells[i - 1]))
+        // Sorted by block, then cell: each group's cells stay in ascending order. A key and a
+        // cell take 16 bytes a cell (the near grid has a cell for every few points).
+        let mut keyed: Vec<(u64, u32)> = (0..grid.cell_count())
+            .into_par_iter()
+            .map(|c| (block(c), c as u32))
             .collect();
-        starts.push(cells.len());
+        keyed.par_sort_unstable();
+        let mut starts: Vec<usize> = (0..keyed.len())
+            .filter(|&i| i == 0 || keyed[i].0 != keyed[i - 1].0)
+            .collect();
+        starts.push(keyed.len());
+        let cells = keyed.iter().map(|&(_, c)| c as usize).collect();
         CellGroups { cells, starts }
     }
 

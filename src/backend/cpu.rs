@@ -22,14 +22,16 @@ impl Backend for Cpu {
         None
     }
 
-    /// In the k-nearest grid's order, which the orientation and the spacing then reuse.
+    /// In the k-nearest grid's order, which the orientation and the spacing then reuse; the
+    /// grid takes the points.
     fn pca_normals(
         &self,
-        positions: &[Vec3],
+        positions: &mut Vec<Vec3>,
         k: usize,
         _observer: &dyn Observer,
     ) -> Result<Ran<PcaNormals>, BackendError> {
         let grid = spacing::knn_grid(positions, k)?;
+        *positions = Vec::new();
         // The orientation reads the first GRAPH_K slots, the spacing the first at a positive
         // distance (or asks the grid again): fewer slots, the same results.
         let keep = crate::normals::orient::GRAPH_K;

@@ -39,10 +39,10 @@ impl Backend for Gpu {
         Some(self.ctx.adapter_name().to_string())
     }
 
-    /// In input order.
+    /// In input order; the points stay with the caller.
     fn pca_normals(
         &self,
-        positions: &[Vec3],
+        positions: &mut Vec<Vec3>,
         k: usize,
         observer: &dyn Observer,
     ) -> Result<Ran<PcaNormals>, BackendError> {

@@ -87,7 +87,6 @@ pub struct PaperJob<'a> {
 #[derive(Debug, Clone, Copy)]
 pub struct HorizonJob<'a> {
     pub pyramid: &'a Pyramid,
-    pub positions: &'a [Vec3],
     pub normals: &'a [Vec3],
     pub radius: f32,
     pub sectors: usize,
@@ -123,10 +122,12 @@ pub trait Backend: Send + Sync {
     fn describe(&self) -> String;
     /// The adapter's name, for a GPU.
     fn adapter(&self) -> Option<String>;
-    /// PCA normals of every point from its `k` nearest neighbours (itself included).
+    /// PCA normals of every point from its `k` nearest neighbours (itself included). A
+    /// backend that holds the points in a grid of its own ([`PcaNormals::grid`]) takes them,
+    /// leaving `positions` empty, so that they are not resident twice through the stage.
     fn pca_normals(
         &self,
-        positions: &[Vec3],
+        positions: &mut Vec<Vec3>,
         k: usize,
         observer: &dyn Observer,
     ) -> Result<Ran<PcaNormals>, BackendError>;
@@ -241,7 +242,7 @@ impl Backends {
     pub fn run<T>(
         &self,
         what: &str,
-        work: impl Fn(&dyn Backend) -> Result<Ran<T>, BackendError>,
+        mut work: impl FnMut(&dyn Backend) -> Result<Ran<T>, BackendError>,
     ) -> Result<(T, Placement), BackendError> {
         let primary = self.primary.as_ref();
         let fallback = match work(primary) {
@@ -286,7 +287,7 @@ mod tests {
         }
         fn pca_normals(
             &self,
-            _: &[Vec3],
+            _: &mut Vec<Vec3>,
             _: usize,
             _: &dyn Observer,
         ) -> Result<Ran<PcaNormals>, BackendError> {
@@ -331,11 +332,12 @@ mod tests {
     fn a_device_failure_runs_on_the_cpu_with_a_note() {
         let lost = BackendError::from(GpuError::Lost("test".into()));
         let b = Backends::new(Arc::new(Failing(lost)));
-        let points = cloud();
+        let mut points = cloud();
+        let n = points.len();
         let (pca, placed) = b
-            .run("normals", |be| be.pca_normals(&points, 8, &Silent))
+            .run("normals", |be| be.pca_normals(&mut points, 8, &Silent))
             .unwrap();
-        assert_eq!(pca.normals.len(), points.len());
+        assert_eq!(pca.normals.len(), n);
         assert_eq!(placed.device, "cpu");
         assert!(placed.fallback.unwrap().contains("lost"));
         assert_eq!(placed.describe, "cpu");
@@ -348,8 +350,8 @@ mod tests {
             BackendError::from(GpuError::Ao(AoError::BadParameter("k".into()))),
         ] {
             let b = Backends::new(Arc::new(Failing(e.clone())));
-            let points = cloud();
-            let got = b.run("normals", |be| be.pca_normals(&points, 8, &Silent));
+            let mut points = cloud();
+            let got = b.run("normals", |be| be.pca_normals(&mut points, 8, &Silent));
             let got = got.unwrap_err();
             assert!(matches!(got, BackendError::Ao(_)), "{got}");
             assert_eq!(got.to_string(), e.to_string());
@@ -359,9 +361,9 @@ mod tests {
     #[test]
     fn the_cpu_alone_keeps_its_note() {
         let b = Backends::cpu_only(Some("no adapter: ran on the CPU".into()));
-        let points = cloud();
+        let mut points = cloud();
         let (_, placed) = b
-            .run("normals", |be| be.pca_normals(&points, 8, &Silent))
+            .run("normals", |be| be.pca_normals(&mut points, 8, &Silent))
             .unwrap();
         assert_eq!(placed.device, "cpu");
         assert_eq!(

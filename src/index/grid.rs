@@ -60,6 +60,35 @@ pub struct Grid {
     rows: Vec<u32>,
 }
 
+/// What is left of a [`Grid`] once nothing asks for its cells: the points in its cell order,
+/// and each one's input index.
+#[derive(Debug, Clone)]
+pub struct CellOrder {
+    order: Vec<u32>,
+    sorted: Vec<Vec3>,
+}
+
+impl CellOrder {
+    /// Positions in cell order.
+    pub fn positions(&self) -> &[Vec3] {
+        &self.sorted
+    }
+
+    /// Input index of each point in cell order.
+    pub fn order(&self) -> &[u32] {
+        &self.order
+    }
+
+    /// The points in the order they were given (the same values, bit for bit).
+    pub fn into_points(self) -> Vec<Vec3> {
+        let mut points = vec![Vec3::ZERO; self.sorted.len()];
+        for (&i, &p) in self.order.iter().zip(&self.sorted) {
+            points[i as usize] = p;
+        }
+        points
+    }
+}
+
 impl Grid {
     /// Builds a grid of cell size at least `cell` over `points`.
     pub fn build(points: &[Vec3], cell: f32) -> Result<Grid, GridError> {
@@ -173,6 +202,21 @@ impl Grid {
     /// Input index of each point in cell order.
     pub fn order(&self) -> &[u32] {
         &self.order
+    }
+
+    /// The points in the order they were given (the same values, bit for bit), the grid given
+    /// up.
+    pub fn into_points(self) -> Vec<Vec3> {
+        self.into_cell_order().into_points()
+    }
+
+    /// The points in cell order and the way back, without the cells (a few bytes a point
+    /// that nothing reads once the last query is done).
+    pub fn into_cell_order(self) -> CellOrder {
+        CellOrder {
+            order: self.order,
+            sorted: self.sorted,
+        }
     }
 
     /// Range (in cell order) of the points of occupied cell `c`.

@@ -10,5 +10,5 @@ pub mod spacing;
 
 pub use bvh::Bvh;
 pub use bvh4::Bvh4;
-pub use grid::{Grid, GridError, GridFrame};
+pub use grid::{CellOrder, Grid, GridError, GridFrame};
 pub use pyramid::Pyramid;

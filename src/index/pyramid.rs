@@ -229,19 +229,59 @@ fn level_plans(diag: f32, near: f32, reach: f32) -> Vec<LevelPlan> {
     plans
 }
 
+/// The near field's radius (and its grid's cell): `2 RATIO` spacings, or less where the
+/// radius is shorter.
+fn near_radius(spacing: f32, radius: f32) -> Result<f32, GridError> {
+    if !(spacing > 0.0 && spacing.is_finite()) {
+        return Err(GridError::BadCell(spacing));
+    }
+    Ok((RATIO * 2.0 * spacing).min(RadiusFade::of(radius).reach / OUT_FROM))
+}
+
 impl Pyramid {
     /// Builds the levels that cover `radius` (or the whole extent, for `radius = inf`).
     /// `spacing` is the points' spacing (the median nearest-neighbour distance): the near field
     /// is `2 RATIO` spacings, and neighbours closer than half a spacing are duplicates.
     pub fn build(points: &[Vec3], spacing: f32, radius: f32) -> Result<Pyramid, GridError> {
-        if !(spacing > 0.0 && spacing.is_finite()) {
-            return Err(GridError::BadCell(spacing));
-        }
+        let near_radius = near_radius(spacing, radius)?;
+        let near = Grid::build(points, near_radius)?;
+        Pyramid::over_near(near, near_radius, spacing, radius)
+    }
+
+    /// [`Pyramid::build`] from points the caller gives up: they are freed as soon as the near
+    /// grid holds them (in cell order), so that a bake does not hold them twice while the
+    /// levels are built and the estimate runs; [`Pyramid::into_points`] gives them back.
+    pub fn build_owned(points: Vec<Vec3>, spacing: f32, radius: f32) -> Result<Pyramid, GridError> {
+        let near_radius = near_radius(spacing, radius)?;
+        let near = Grid::build(&points, near_radius)?;
+        drop(points);
+        Pyramid::over_near(near, near_radius, spacing, radius)
+    }
+
+    /// The points, in the order they were given (the same values, bit for bit). The levels
+    /// are freed first.
+    pub fn into_points(self) -> Vec<Vec3> {
+        let Pyramid {
+            near,
+            near_columns,
+            levels,
+            ..
+        } = self;
+        drop((near_columns, levels));
+        near.into_points()
+    }
+
+    /// The levels over the near field's grid (of cell `near_radius`, [`near_radius`]).
+    fn over_near(
+        near: Grid,
+        near_radius: f32,
+        spacing: f32,
+        radius: f32,
+    ) -> Result<Pyramid, GridError> {
         let reach = RadiusFade::of(radius).reach;
+        let points = near.sorted_positions();
         let (min, max) = crate::geometry::bounds(points).ok_or(GridError::Empty)?;
         let diag = (max - min).length().max(spacing);
-        let near_radius = (RATIO * 2.0 * spacing).min(reach / OUT_FROM);
-        let near = Grid::build(points, near_radius)?;
         let near_band = Band::new(
             NEAR_IN.0 * spacing,
             NEAR_IN.1 * spacing,
@@ -485,7 +525,8 @@ impl Columns {
     /// Points of weight 1 (no weight column).
     fn of(points: &[Vec3]) -> Columns {
         let padded = |axis: fn(&Vec3) -> f32| {
-            let mut v: Vec<f32> = points.iter().map(axis).collect();
+            let mut v = Vec::with_capacity(points.len() + LANES);
+            v.extend(points.iter().map(axis));
             v.resize(points.len() + LANES, 0.0);
             v
         };
@@ -501,7 +542,8 @@ impl Columns {
     /// Points with a weight each.
     fn of_weighted(points: &[Vec3], weights: &[f32]) -> Columns {
         let mut columns = Columns::of(points);
-        columns.w = weights.to_vec();
+        columns.w = Vec::with_capacity(points.len() + LANES);
+        columns.w.extend_from_slice(weights);
         columns.w.resize(points.len() + LANES, 0.0);
         columns
     }
@@ -1037,6 +1079,42 @@ mod tests {
             if in_range > 5000 {
                 assert!(cands.len() * 5 < in_range, "{} of {in_range}", cands.len());
             }
+        }
+    }
+
+    /// A pyramid built from points it is given (and frees) is the one built from borrowed
+    /// points, level for level and bit for bit, and gives the points back in their order.
+    #[test]
+    fn a_pyramid_of_owned_points_is_the_same_and_gives_them_back() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let pts: Vec<Vec3> = (0..20_000)
+            .map(|_| {
+                let (u, v): (f32, f32) = (rng.random(), rng.random());
+                Vec3::new(u * 4.0, (u * 9.0).sin() * 0.3 + v * 0.01, v * 4.0)
+            })
+            .collect();
+        let bits = |v: &[Vec3]| {
+            v.iter()
+                .map(|p| p.to_array().map(f32::to_bits))
+                .collect::<Vec<_>>()
+        };
+        for radius in [0.5, f32::INFINITY] {
+            let borrowed = Pyramid::build(&pts, 0.02, radius).unwrap();
+            let owned = Pyramid::build_owned(pts.clone(), 0.02, radius).unwrap();
+            assert!(!owned.levels.is_empty());
+            assert_eq!(owned.levels.len(), borrowed.levels.len());
+            for (a, b) in owned.levels.iter().zip(&borrowed.levels) {
+                assert!(bits(a.reps.sorted_positions()) == bits(b.reps.sorted_positions()));
+                let weights = |l: &Level| {
+                    (0..l.columns.len())
+                        .map(|i| l.columns.weight(i).to_bits())
+                        .collect::<Vec<_>>()
+                };
+                assert_eq!(weights(a), weights(b));
+                assert_eq!((a.inner, a.outer), (b.inner, b.outer));
+            }
+            assert!(bits(&owned.into_points()) == bits(&pts));
         }
     }
 

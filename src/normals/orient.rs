@@ -88,14 +88,30 @@ fn orient_rows(
 
 /// The propagation itself, over the symmetric graph.
 fn orient_on(graph: &impl Rows, positions: &[Vec3], normals: &mut [Vec3], fixed: Option<&[bool]>) {
+    orient_marked(
+        graph,
+        positions,
+        normals,
+        fixed,
+        Marks::new(positions.len()),
+    );
+}
+
+/// [`orient_on`] with the marks given (the tests give marks that queue every entry).
+fn orient_marked(
+    graph: &impl Rows,
+    positions: &[Vec3],
+    normals: &mut [Vec3],
+    fixed: Option<&[bool]>,
+    mut visited: Marks,
+) {
     let n = positions.len();
-    let mut visited = vec![false; n];
     let mut heap = BucketQueue::new();
 
     if let Some(fixed) = fixed {
         for i in (0..n).filter(|&i| fixed[i]) {
-            visited[i] = true;
-            push_edges(graph, normals, &visited, i, &mut heap);
+            visited.visit(i);
+            push_edges(graph, normals, &mut visited, i, &mut heap);
         }
         grow(graph, normals, &mut visited, &mut heap);
     }
@@ -106,7 +122,7 @@ fn orient_on(graph: &impl Rows, positions: &[Vec3], normals: &mut [Vec3], fixed:
         let d2 = (positions[i] - centroid).length_squared();
         (std::cmp::Reverse(d2.to_bits()), i as u32)
     };
-    let mut seed_from = |seed: usize, visited: &mut Vec<bool>, heap: &mut BucketQueue| {
+    let mut seed_from = |seed: usize, visited: &mut Marks, heap: &mut BucketQueue| {
         let outward = positions[seed] - centroid;
         let along = normals[seed].dot(outward);
         if along < -1e-4 * outward.length()
@@ -114,20 +130,26 @@ fn orient_on(graph: &impl Rows, positions: &[Vec3], normals: &mut [Vec3], fixed:
         {
             normals[seed] = -normals[seed];
         }
-        visited[seed] = true;
+        visited.visit(seed);
         push_edges(graph, normals, visited, seed, heap);
         grow(graph, normals, visited, heap);
     };
     // The farthest point usually reaches every other: only the points it leaves unvisited (a
     // cloud in pieces) are sorted for the next seeds, which is the order a sort of all points
     // would give them (measured: the sort of all 300 000 was a tenth of this stage).
-    if let Some(first) = (0..n).filter(|&i| !visited[i]).min_by_key(|&i| seed_key(i)) {
+    if let Some(first) = (0..n)
+        .filter(|&i| !visited.visited(i))
+        .min_by_key(|&i| seed_key(i))
+    {
         seed_from(first, &mut visited, &mut heap);
     }
-    let mut rest: Vec<_> = (0..n).filter(|&i| !visited[i]).map(seed_key).collect();
+    let mut rest: Vec<_> = (0..n)
+        .filter(|&i| !visited.visited(i))
+        .map(seed_key)
+        .collect();
     rest.sort_unstable();
     for (_, seed) in rest {
-        if !visited[seed as usize] {
+        if !visited.visited(seed as usize) {
             seed_from(seed as usize, &mut visited, &mut heap);
         }
     }
@@ -190,13 +212,13 @@ pub fn canonical(n: Vec3) -> bool {
 }
 
 /// Lazy Prim: pop the lightest edge to an unvisited point, orient it from its parent.
-fn grow(graph: &impl Rows, normals: &mut [Vec3], visited: &mut [bool], heap: &mut BucketQueue) {
+fn grow(graph: &impl Rows, normals: &mut [Vec3], visited: &mut Marks, heap: &mut BucketQueue) {
     while let Some(entry) = heap.pop() {
         let node = (entry & NODE_MASK) as usize;
-        if visited[node] {
+        if visited.visited(node) {
             continue;
         }
-        visited[node] = true;
+        visited.visit(node);
         if entry & FLIP != 0 {
             normals[node] = -normals[node];
         }
@@ -214,24 +236,83 @@ fn grow(graph: &impl Rows, normals: &mut [Vec3], visited: &mut [bool], heap: &mu
 fn push_edges(
     adjacency: &impl Rows,
     normals: &[Vec3],
-    visited: &[bool],
+    visited: &mut Marks,
     from: usize,
     heap: &mut BucketQueue,
 ) {
     let nf = normals[from];
     adjacency.for_each_in_row(from, |to| {
-        if !visited[to as usize] {
+        if !visited.visited(to as usize) {
             let cos = nf.dot(normals[to as usize]);
             let bucket = bucket_of(1.0 - cos.abs().min(1.0));
-            heap.push(bucket, to | if cos < 0.0 { FLIP } else { 0 });
+            if visited.offer(to as usize, bucket) {
+                heap.push(bucket, to | if cos < 0.0 { FLIP } else { 0 });
+            }
         }
     });
+}
+
+/// Per point, one byte: visited, or the lowest bucket (coarsened by [`MARK_SHIFT`]) of the
+/// entries queued for it.
+///
+/// The queue pops the lowest bucket first, so an entry in a higher bucket than one already
+/// queued for the same point can never be the one that reaches it (it would be popped stale):
+/// it is not queued. The growth is the same, entry for entry that reaches a point (within a
+/// bucket the later of two entries still pops first, and an entry of an equal coarse bucket is
+/// queued); the queue holds fewer stale entries.
+struct Marks {
+    marks: Vec<u8>,
+    /// Whether entries that cannot win are left out (always, but in the tests' reference).
+    filter: bool,
+}
+
+/// Buckets per mark: `2^MARK_SHIFT`, so that a mark fits a byte.
+const MARK_SHIFT: u32 = 3;
+/// A visited point's mark.
+const VISITED: u8 = u8::MAX;
+/// The mark of a point with no entry queued: above every coarse bucket.
+const UNQUEUED: u8 = (BUCKETS >> MARK_SHIFT) as u8;
+const _: () = assert!(BUCKETS >> MARK_SHIFT < VISITED as usize);
+
+impl Marks {
+    fn new(n: usize) -> Marks {
+        Marks {
+            marks: vec![UNQUEUED; n],
+            filter: true,
+        }
+    }
+
+    fn visited(&self, i: usize) -> bool {
+        self.marks[i] == VISITED
+    }
+
+    fn visit(&mut self, i: usize) {
+        self.marks[i] = VISITED;
+    }
+
+    /// Whether an entry in `bucket` for unvisited point `i` may reach it: no lower one is
+    /// queued. Records it.
+    fn offer(&mut self, i: usize, bucket: u16) -> bool {
+        let coarse = (bucket >> MARK_SHIFT) as u8;
+        let lowest = &mut self.marks[i];
+        if self.filter && coarse > *lowest {
+            return false;
+        }
+        *lowest = coarse;
+        true
+    }
 }
 
 /// The bucket of an edge weight `1 - |cos|`: linear in the angle (`sqrt(1 - |cos|)`).
 fn bucket_of(weight: f32) -> u16 {
     ((weight.max(0.0).sqrt() * (BUCKETS - 1) as f32) as usize).min(BUCKETS - 1) as u16
 }
+
+/// A graph slot's flag: the slot is of its row's second run (points are fewer than 2^31).
+const LATER: u32 = 1 << 31;
+
+/// Entries a drained bucket may keep room for (16 KiB).
+const RELEASE_ABOVE: usize = 4096;
 
 /// A queue entry's flag: the node's normal is flipped when it is reached (a bake has fewer
 /// than 2^31 points).
@@ -240,8 +321,8 @@ const FLIP: u32 = 1 << 31;
 const NODE_MASK: u32 = FLIP - 1;
 
 /// A monotone priority queue of entries (a node and its [`FLIP`] flag) by quantised weight;
-/// LIFO within a bucket. Four bytes an entry: at its high water it holds two to three
-/// entries per point, at the peak of a bake's memory.
+/// LIFO within a bucket. Four bytes an entry; at its high water, a quarter of an entry per
+/// point ([`Marks`] keeps the entries that cannot win out).
 struct BucketQueue {
     buckets: Vec<Vec<u32>>,
     cursor: usize,
@@ -263,8 +344,15 @@ impl BucketQueue {
 
     fn pop(&mut self) -> Option<u32> {
         while self.cursor < BUCKETS {
-            if let Some(item) = self.buckets[self.cursor].pop() {
+            let bucket = &mut self.buckets[self.cursor];
+            if let Some(item) = bucket.pop() {
                 return Some(item);
+            }
+            // A drained bucket gives its memory back: the buckets fill at different times, and
+            // kept, their high waters add up to three times the queue's (measured at 10^6
+            // points: 0.8 entries a point against 0.25 at once).
+            if bucket.capacity() > RELEASE_ABOVE {
+                *bucket = Vec::new();
             }
             self.cursor += 1;
         }
@@ -284,16 +372,14 @@ impl BucketQueue {
 ///
 /// Stored without a second copy of the lists: the lists themselves (the forward edges, each
 /// row's put in the order it is visited), and only the reverse edges that are not mutual (on
-/// sampled and scanned surfaces, about one in six), ascending per point. 33 bytes a point
+/// sampled and scanned surfaces, about one in six), ascending per point. 32 bytes a point
 /// where rows of both directions took 56 beside the lists.
 pub struct NeighbourGraph {
     /// Slots per point.
     used: usize,
     /// `used` slots per point: the point's own nearest that its row keeps in place (nearest
-    /// first), then its mutual ones after it (ascending), then `u32::MAX`.
+    /// first), then its mutual ones after it (ascending, flagged [`LATER`]), then `u32::MAX`.
     forward: Vec<u32>,
-    /// Point x's count of the first run of its slots.
-    early: Vec<u8>,
     /// The points that list x and that x does not list: `reverse[reverse_starts[x]..
     /// reverse_starts[x + 1]]`, ascending.
     reverse_starts: Vec<u32>,
@@ -357,9 +443,8 @@ impl NeighbourGraph {
         reverse_starts[0] = 0;
         // Each row's forward part in the order it is visited: the slots kept where they are,
         // then the mutual ones after the point, ascending (merged with the later reverse
-        // edges); the count of the first run replaces the bits.
-        let mut early = mutual;
-        for (i, bits) in early.iter_mut().enumerate() {
+        // edges), flagged [`LATER`].
+        for (i, bits) in mutual.iter().enumerate() {
             let row = &mut forward[i * used..(i + 1) * used];
             let (mut kept, mut later) = ([u32::MAX; GRAPH_K], [u32::MAX; GRAPH_K]);
             let (mut nk, mut nl) = (0, 0);
@@ -373,19 +458,20 @@ impl NeighbourGraph {
                 }
             }
             later[..nl].sort_unstable();
-            let ordered = kept[..nk].iter().chain(&later[..nl]);
-            for (slot, &y) in row
+            let ordered = kept[..nk]
+                .iter()
+                .copied()
+                .chain(later[..nl].iter().map(|&y| y | LATER));
+            for (slot, y) in row
                 .iter_mut()
-                .zip(ordered.chain(std::iter::repeat(&u32::MAX)))
+                .zip(ordered.chain(std::iter::repeat(u32::MAX)))
             {
                 *slot = y;
             }
-            *bits = nk as u8;
         }
         NeighbourGraph {
             used,
             forward,
-            early,
             reverse_starts,
             reverse,
         }
@@ -415,11 +501,16 @@ impl Rows for NeighbourGraph {
         let split = reverse.partition_point(|&i| i < xi);
         reverse[..split].iter().for_each(|&i| f(i));
         let row = &self.forward[x * self.used..(x + 1) * self.used];
-        let early = self.early[x] as usize;
+        // The first run ends at the first flagged slot (`u32::MAX` is flagged too).
+        let early = row.iter().take_while(|&&y| y & LATER == 0).count();
         row[..early].iter().for_each(|&y| f(y));
         // Merge of two ascending runs (a point is in at most one of them).
         let mut tail = reverse[split..].iter().copied().peekable();
-        for &y in row[early..].iter().take_while(|&&y| y != u32::MAX) {
+        for y in row[early..]
+            .iter()
+            .take_while(|&&y| y != u32::MAX)
+            .map(|&y| y & !LATER)
+        {
             while let Some(q) = tail.next_if(|&q| q < y) {
                 f(q);
             }
@@ -564,6 +655,63 @@ mod tests {
                     .collect::<Vec<_>>()
             };
             assert!(bits(&a) == bits(&b));
+        }
+    }
+
+    /// Leaving out the entries that cannot win changes no normal, bit for bit, against the
+    /// plain lazy growth that queues every edge: on a noisy creased surface, with fixed
+    /// normals, and from random normals (where the growth's order decides most flips; leaving
+    /// out an entry of an equal coarse bucket fails there).
+    #[test]
+    fn leaving_out_entries_that_cannot_win_changes_no_normal() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut pts = fibonacci_sphere(3000, 2.0);
+        for i in 0..50 {
+            for j in 0..50 {
+                let (x, z) = (i as f32 * 0.12 - 3.0, j as f32 * 0.12 - 3.0);
+                pts.push(Vec3::new(x, -2.5 + 0.3 * (x * 2.0).sin().abs(), z));
+            }
+        }
+        for p in &mut pts {
+            *p += Vec3::new(rng.random(), rng.random(), rng.random()) * 0.03;
+        }
+        let grid = Grid::build(&pts, 0.25).unwrap();
+        let pca = pca_normals(&grid, 12);
+        let n = pts.len();
+        let graph = NeighbourGraph::from_lists(n, &pca.neighbours, pca.k);
+        let mut fixed = vec![false; n];
+        fixed[5] = true;
+        fixed[n - 7] = true;
+        // Besides the estimate, normals in random directions: neighbours disagree everywhere,
+        // so the order of the growth decides most flips.
+        let random: Vec<Vec3> = (0..n)
+            .map(|_| {
+                let v = Vec3::new(rng.random(), rng.random(), rng.random()) - 0.5;
+                v.normalize_or(Vec3::Z)
+            })
+            .collect();
+        for (start, fixed) in [
+            (&pca.normals, None),
+            (&pca.normals, Some(&fixed[..])),
+            (&random, None),
+        ] {
+            let (mut a, mut b) = (start.clone(), start.clone());
+            let positions = grid.sorted_positions();
+            orient_on(&graph, positions, &mut a, fixed);
+            let every = Marks {
+                filter: false,
+                ..Marks::new(n)
+            };
+            orient_marked(&graph, positions, &mut b, fixed, every);
+            let bits = |v: &[Vec3]| {
+                v.iter()
+                    .map(|n| n.to_array().map(f32::to_bits))
+                    .collect::<Vec<_>>()
+            };
+            assert!(bits(&a) == bits(&b));
+            // Not a vacuous check: the growth flipped some normals.
+            assert!(a.iter().zip(start).any(|(x, y)| x != y));
         }
     }
 

@@ -14,7 +14,7 @@ use crate::backend::{Backend, Backends, Cpu, HorizonJob, PaperJob, PcaNormals, R
 use crate::effects::{self, GroundJob, GroundReport};
 use crate::geometry::sampling;
 use crate::index::spacing;
-use crate::index::{Grid, Pyramid};
+use crate::index::{CellOrder, Grid, Pyramid};
 use crate::io::{InputData, PointAsset, WriteOptions};
 use crate::normals::{
     self,
@@ -98,20 +98,11 @@ struct KnnSpacing {
 enum Index {
     /// A grid of cell r for the paper's 3x3x3 neighbourhoods.
     Paper { grid: Grid, radius: f32 },
-    /// The level-of-detail pyramid for scene-scale horizons.
+    /// The level-of-detail pyramid for scene-scale horizons. It holds the points (the bake's
+    /// own positions are empty) until [`Bake::reclaim_positions`].
     Horizon { pyramid: Pyramid, radius: f32 },
     /// Triangles (mesh input) or splats, in a BVH.
     Raycast { scene: RayScene, radius: f32 },
-}
-
-impl Index {
-    fn radius(&self) -> f32 {
-        match self {
-            Index::Paper { radius, .. }
-            | Index::Horizon { radius, .. }
-            | Index::Raycast { radius, .. } => *radius,
-        }
-    }
 }
 
 /// Where device work runs: given by the caller, or chosen once the point count is known.
@@ -130,7 +121,10 @@ pub(super) struct Bake<'a> {
     /// A mesh input until the sample stage turns it into points.
     unsampled: Option<Scene>,
     origin: DVec3,
+    /// In input order; empty while the horizon index holds them ([`Index::Horizon`]).
     positions: Vec<Vec3>,
+    /// How many points the stages after `sample` work on.
+    points: usize,
     given_normals: Option<Vec<Vec3>>,
     colors: Option<Vec<Vec4>>,
     mesh: Option<Mesh>,
@@ -146,6 +140,8 @@ pub(super) struct Bake<'a> {
     normals: Vec<Vec3>,
     knn_spacing: Option<KnnSpacing>,
     index: Option<Index>,
+    /// The radius the index stage resolved.
+    radius: Option<f32>,
     spacing: Option<f32>,
     ao: Vec<f32>,
     bent_normals: Option<Vec<Vec3>>,
@@ -170,6 +166,7 @@ impl<'a> Bake<'a> {
             unsampled: None,
             origin: scene.origin,
             positions: Vec::new(),
+            points: 0,
             given_normals: None,
             colors: None,
             mesh: None,
@@ -178,6 +175,7 @@ impl<'a> Bake<'a> {
             normals: Vec::new(),
             knn_spacing: None,
             index: None,
+            radius: None,
             spacing: None,
             ao: Vec::new(),
             bent_normals: None,
@@ -209,6 +207,7 @@ impl<'a> Bake<'a> {
             // Made by the normals stage once its own buffers are freed ([`scatter`]).
             _ => Vec::new(),
         };
+        self.points = positions.len();
         self.positions = positions;
         self.given_normals = normals;
         self.colors = colors;
@@ -231,7 +230,18 @@ impl<'a> Bake<'a> {
 
     /// Points the stages after `sample` work on.
     pub(super) fn points(&self) -> usize {
-        self.positions.len()
+        self.points
+    }
+
+    /// The positions back from the horizon index, which holds them from the index stage on
+    /// (so that they are not resident twice while the levels and the estimate are); the
+    /// index is freed. Nothing when the bake holds them.
+    fn reclaim_positions(&mut self) {
+        if self.positions.is_empty() && matches!(self.index, Some(Index::Horizon { .. })) {
+            if let Some(Index::Horizon { pyramid, .. }) = self.index.take() {
+                self.positions = pyramid.into_points();
+            }
+        }
     }
 
     /// The backends, chosen once before the first stage that may use a device, so that
@@ -336,10 +346,15 @@ impl<'a> Bake<'a> {
     fn pca_normals(&mut self, fill: bool) -> Result<NormalsReport, BakeError> {
         let k = self.opts.normals_k;
         let t0 = Instant::now();
-        let (positions, observer) = (&self.positions, self.observer);
-        let (pca, placement) = self
-            .backends()?
-            .run("PCA normals", |b| b.pca_normals(positions, k, observer))?;
+        let observer = self.observer;
+        // The CPU's grid takes the points (and they are made again from it after the
+        // orientation); a device leaves them.
+        let mut positions = std::mem::take(&mut self.positions);
+        let ran = self.backends()?.run("PCA normals", |b| {
+            b.pca_normals(&mut positions, k, observer)
+        });
+        self.positions = positions;
+        let (pca, placement) = ran?;
         let pca_seconds = t0.elapsed().as_secs_f64();
         let PcaNormals {
             grid,
@@ -364,11 +379,6 @@ impl<'a> Bake<'a> {
             }
             report.estimated = Some(fixed.iter().filter(|f| !**f).count());
         }
-        // A CPU grid holds the points in cell order: the input-order copy is freed until the
-        // orientation is over, and made again from the grid (the same values) after.
-        if grid.is_some() {
-            self.positions = Vec::new();
-        }
         // The lists are the largest buffer of the stage (k slots per point): the spacing the
         // index stage needs is read off them, and the orientation's graph built from them,
         // before its queue is made.
@@ -387,11 +397,13 @@ impl<'a> Bake<'a> {
                 seconds: t0.elapsed().as_secs_f64(),
             }
         });
+        // The spacing was the cells' last reader: only the points' cell order stays.
+        let cell_order = grid.map(Grid::into_cell_order);
         let t0 = Instant::now();
         let graph = NeighbourGraph::from_owned_lists(normals.len(), neighbours, slots);
-        let work_positions = grid
+        let work_positions = cell_order
             .as_ref()
-            .map_or(self.positions.as_slice(), Grid::sorted_positions);
+            .map_or(self.positions.as_slice(), CellOrder::positions);
         let turned = orient_on_graph(
             &graph,
             work_positions,
@@ -402,10 +414,11 @@ impl<'a> Bake<'a> {
         drop(graph);
         report.turned_up = self.up_prior.map(|_| turned);
         report.orient_seconds = Some(t0.elapsed().as_secs_f64());
-        match &grid {
-            Some(grid) => {
-                scatter(grid.order(), grid.sorted_positions(), &mut self.positions);
-                scatter(grid.order(), &normals, &mut self.normals);
+        match cell_order {
+            Some(cells) => {
+                scatter(cells.order(), &normals, &mut self.normals);
+                drop(normals);
+                self.positions = cells.into_points();
             }
             None => self.normals = normals,
         }
@@ -461,7 +474,10 @@ impl<'a> Bake<'a> {
             }
             Method::Horizon => {
                 let base = spacing.unwrap_or(radius.min(1.0));
-                let pyramid = Pyramid::build(&self.positions, base, radius)?;
+                // Nothing but the estimator and the bent normals reads the points until
+                // `reclaim_positions`: the pyramid's near grid holds them meanwhile.
+                let positions = std::mem::take(&mut self.positions);
+                let pyramid = Pyramid::build_owned(positions, base, radius)?;
                 let levels = pyramid.levels.len();
                 (
                     Index::Horizon { pyramid, radius },
@@ -486,6 +502,7 @@ impl<'a> Bake<'a> {
             }
         };
         self.index = Some(index);
+        self.radius = Some(radius);
         Ok(IndexReport {
             radius,
             spacing,
@@ -497,7 +514,7 @@ impl<'a> Bake<'a> {
     /// `ao`: the estimator, on the job's device.
     fn estimate(&mut self) -> Result<AoReport, BakeError> {
         let (opts, observer) = (&self.opts, self.observer);
-        let (positions, normals) = (&self.positions, &self.normals);
+        let (points, normals) = (self.points, &self.normals);
         let backends = self.backends()?;
         let (ao, report) = match self.index()? {
             Index::Paper { grid, radius } => {
@@ -520,7 +537,6 @@ impl<'a> Bake<'a> {
             Index::Horizon { pyramid, radius } => {
                 let job = HorizonJob {
                     pyramid,
-                    positions,
                     normals,
                     radius: *radius,
                     sectors: opts.sectors,
@@ -535,7 +551,7 @@ impl<'a> Bake<'a> {
                 let (r, placement) =
                     backends.run("the raycast estimator", |b| b.raycast_ao(&job, observer))?;
                 let mut report = AoReport::at(placement);
-                report.rays_total = Some(opts.rays * positions.len());
+                report.rays_total = Some(opts.rays * points);
                 (r.ao, report)
             }
         };
@@ -600,7 +616,6 @@ impl<'a> Bake<'a> {
     fn bent_horizon_job<'s>(&'s self, pyramid: &'s Pyramid, radius: f32) -> HorizonJob<'s> {
         HorizonJob {
             pyramid,
-            positions: &self.positions,
             normals: &self.normals,
             radius,
             sectors: self.opts.sectors,
@@ -610,16 +625,20 @@ impl<'a> Bake<'a> {
 
     /// `ground`: a virtual floor at the lowest point occludes like geometry.
     fn ground(&mut self) -> Result<GroundReport, BakeError> {
+        // The last stage that reads the horizon index is before this one.
+        self.reclaim_positions();
         let mut ao = std::mem::take(&mut self.ao);
-        let index = self.index()?;
+        let radius = self
+            .radius
+            .ok_or_else(|| BakeError::Internal("the plan has no index stage before it".into()))?;
         let job = GroundJob {
             positions: &self.positions,
             normals: &self.normals,
             floor_points: self.mesh.as_ref().map_or(&self.positions, |m| &m.vertices),
             up: self.opts.up.unwrap_or_default(),
-            radius: index.radius(),
-            rays: match index {
-                Index::Raycast { scene, .. } => Some(scene),
+            radius,
+            rays: match &self.index {
+                Some(Index::Raycast { scene, .. }) => Some(scene),
                 _ => None,
             },
             rays_per_point: self.opts.rays,
@@ -640,7 +659,7 @@ impl<'a> Bake<'a> {
 
     /// The radius the bake ran with and the spacing it measured, for the report's params.
     pub(super) fn resolved(&self) -> Option<(f32, Option<f32>)> {
-        self.index.as_ref().map(|i| (i.radius(), self.spacing))
+        self.radius.map(|r| (r, self.spacing))
     }
 
     /// The output: brightness `1 - value (1 - AO)` (per channel after multibounce) times the
@@ -649,6 +668,7 @@ impl<'a> Bake<'a> {
         // Nothing reads the estimator's index or the mesh after the effects: freed before the
         // colours are made, which would otherwise sit beside them (the pyramid of horizon is
         // about 30 bytes a point).
+        self.reclaim_positions();
         self.index = None;
         self.mesh = None;
         let value = self.opts.value;
