@@ -20,6 +20,8 @@
 //! then minimal up to the quantum (0.1 degree), which no orientation decision depends on, and
 //! each push and pop is O(1) (a heap made this stage 20 times slower than the AO scan).
 
+use std::ops::Range;
+
 use glam::Vec3;
 
 /// Nearest neighbours per point that make edges of the graph (before symmetrisation).
@@ -372,7 +374,7 @@ impl BucketQueue {
 ///
 /// Stored without a second copy of the lists: the lists themselves (the forward edges, each
 /// row's put in the order it is visited), and only the reverse edges that are not mutual (on
-/// sampled and scanned surfaces, about one in six), ascending per point. 32 bytes a point
+/// sampled and scanned surfaces, about one in six), ascending per point. 30 bytes a point
 /// where rows of both directions took 56 beside the lists.
 pub struct NeighbourGraph {
     /// Slots per point.
@@ -380,9 +382,9 @@ pub struct NeighbourGraph {
     /// `used` slots per point: the point's own nearest that its row keeps in place (nearest
     /// first), then its mutual ones after it (ascending, flagged [`LATER`]), then `u32::MAX`.
     forward: Vec<u32>,
-    /// The points that list x and that x does not list: `reverse[reverse_starts[x]..
-    /// reverse_starts[x + 1]]`, ascending.
-    reverse_starts: Vec<u32>,
+    /// The points that list x and that x does not list: `reverse[reverse_starts.range(x)]`,
+    /// ascending.
+    reverse_starts: ReverseStarts,
     reverse: Vec<u32>,
 }
 
@@ -415,32 +417,24 @@ impl NeighbourGraph {
         let row = |i: usize| &forward[i * used..(i + 1) * used];
         let lists = |j: u32, i: usize| row(j as usize).contains(&(i as u32));
         let mut mutual = vec![0u8; n];
-        let mut reverse_starts = vec![0u32; n + 1];
         for (i, bits) in mutual.iter_mut().enumerate() {
             for (c, &j) in row(i).iter().enumerate().filter(|(_, &j)| j != u32::MAX) {
                 if lists(j, i) {
                     *bits |= 1 << c;
-                } else {
-                    reverse_starts[j as usize + 1] += 1;
                 }
             }
         }
-        for i in 0..n {
-            reverse_starts[i + 1] += reverse_starts[i];
-        }
-        // Filled in ascending i, so each point's reverse edges are ascending; reverse_starts[j]
-        // is j's cursor, which ends at the next point's start: shifted back by one after.
-        let mut reverse = vec![0u32; reverse_starts[n] as usize];
-        for (i, &bits) in mutual.iter().enumerate() {
-            for (c, &j) in row(i).iter().enumerate().filter(|(_, &j)| j != u32::MAX) {
-                if bits & (1 << c) == 0 {
-                    reverse[reverse_starts[j as usize] as usize] = i as u32;
-                    reverse_starts[j as usize] += 1;
+        // Every non-mutual edge (i lists j, j does not list i), in ascending i.
+        let non_mutual = |f: &mut dyn FnMut(usize, u32)| {
+            for (i, &bits) in mutual.iter().enumerate() {
+                for (c, &j) in row(i).iter().enumerate().filter(|(_, &j)| j != u32::MAX) {
+                    if bits & (1 << c) == 0 {
+                        f(j as usize, i as u32);
+                    }
                 }
             }
-        }
-        reverse_starts.copy_within(0..n, 1);
-        reverse_starts[0] = 0;
+        };
+        let (reverse_starts, reverse) = ReverseStarts::fill(n, non_mutual);
         // Each row's forward part in the order it is visited: the slots kept where they are,
         // then the mutual ones after the point, ascending (merged with the later reverse
         // edges), flagged [`LATER`].
@@ -484,6 +478,93 @@ impl NeighbourGraph {
     }
 }
 
+/// Points per block of [`ReverseStarts::Blocked`].
+const REVERSE_BLOCK: usize = 16;
+
+/// Where each point's run of reverse edges starts.
+enum ReverseStarts {
+    /// Every [`REVERSE_BLOCK`]th point's start, then each point's offset from its block's:
+    /// 1.25 bytes a point where a start a point took 4. The blocks end with the total.
+    Blocked { blocks: Vec<u32>, offsets: Vec<u8> },
+    /// A start a point and the total, where a block's offsets do not fit a byte (points that
+    /// hundreds of others list: many duplicates of one position).
+    Plain(Vec<u32>),
+}
+
+impl ReverseStarts {
+    /// The starts of the runs that `each(f)` hands edge by edge, `f(j, i)` for i in j's run,
+    /// and the runs filled in the order handed (`each` is called twice).
+    fn fill(n: usize, each: impl Fn(&mut dyn FnMut(usize, u32))) -> (ReverseStarts, Vec<u32>) {
+        let starts = ReverseStarts::blocked(n, &each).unwrap_or_else(|| {
+            let mut starts = vec![0u32; n + 1];
+            each(&mut |j, _| starts[j + 1] += 1);
+            for x in 0..n {
+                starts[x + 1] += starts[x];
+            }
+            ReverseStarts::Plain(starts)
+        });
+        let mut reverse = vec![0u32; starts.start(n)];
+        match &starts {
+            ReverseStarts::Blocked { .. } => {
+                // A run is at most 255 long here: a byte a point counts its filling.
+                let mut filled = vec![0u8; n];
+                each(&mut |j, i| {
+                    reverse[starts.start(j) + filled[j] as usize] = i;
+                    filled[j] += 1;
+                });
+            }
+            ReverseStarts::Plain(_) => {
+                let mut filled = vec![0u32; n];
+                each(&mut |j, i| {
+                    reverse[starts.start(j) + filled[j] as usize] = i;
+                    filled[j] += 1;
+                });
+            }
+        }
+        (starts, reverse)
+    }
+
+    /// The blocked starts, or `None` where a run or a block's offsets do not fit a byte.
+    fn blocked(n: usize, each: &impl Fn(&mut dyn FnMut(usize, u32))) -> Option<ReverseStarts> {
+        let mut offsets = vec![0u8; n];
+        let mut fits = true;
+        each(&mut |j, _| match offsets[j].checked_add(1) {
+            Some(c) => offsets[j] = c,
+            None => fits = false,
+        });
+        if !fits {
+            return None;
+        }
+        let mut blocks = Vec::with_capacity(n.div_ceil(REVERSE_BLOCK) + 1);
+        let mut total = 0u32;
+        for (x, slot) in offsets.iter_mut().enumerate() {
+            if x % REVERSE_BLOCK == 0 {
+                blocks.push(total);
+            }
+            let count = *slot;
+            *slot = u8::try_from(total - blocks[x / REVERSE_BLOCK]).ok()?;
+            total += count as u32;
+        }
+        blocks.push(total);
+        Some(ReverseStarts::Blocked { blocks, offsets })
+    }
+
+    /// Where point x's run starts (x = n: the end of the last).
+    fn start(&self, x: usize) -> usize {
+        match self {
+            ReverseStarts::Blocked { blocks, offsets } => match offsets.get(x) {
+                Some(&o) => blocks[x / REVERSE_BLOCK] as usize + o as usize,
+                None => blocks[blocks.len() - 1] as usize,
+            },
+            ReverseStarts::Plain(starts) => starts[x] as usize,
+        }
+    }
+
+    fn range(&self, x: usize) -> Range<usize> {
+        self.start(x)..self.start(x + 1)
+    }
+}
+
 /// The rows of a graph, as the propagation visits them.
 trait Rows {
     /// Calls `f` on each entry of point x's row, in order.
@@ -496,8 +577,7 @@ impl Rows for NeighbourGraph {
     /// not), ascending.
     fn for_each_in_row(&self, x: usize, mut f: impl FnMut(u32)) {
         let xi = x as u32;
-        let reverse =
-            &self.reverse[self.reverse_starts[x] as usize..self.reverse_starts[x + 1] as usize];
+        let reverse = &self.reverse[self.reverse_starts.range(x)];
         let split = reverse.partition_point(|&i| i < xi);
         reverse[..split].iter().for_each(|&i| f(i));
         let row = &self.forward[x * self.used..(x + 1) * self.used];
@@ -593,6 +673,37 @@ mod tests {
         }
     }
 
+    /// The rows with every copy and the graph, after checking that each row of the graph is
+    /// the full one less the earlier copy of each pair.
+    fn graphs_of(n: usize, neighbours: &[u32], k: usize) -> (FullRows, NeighbourGraph) {
+        let full = rows_with_duplicates(n, neighbours, k);
+        let dedup = NeighbourGraph::from_lists(n, neighbours, k);
+        for x in 0..n {
+            let mut kept = Vec::new();
+            dedup.for_each_in_row(x, |q| kept.push(q));
+            let row = &full.0[x];
+            let later: Vec<u32> = (0..row.len())
+                .filter(|&c| !row[c + 1..].contains(&row[c]))
+                .map(|c| row[c])
+                .collect();
+            assert_eq!(kept, later, "row {x}");
+        }
+        (full, dedup)
+    }
+
+    /// Points that hundreds of others list (400 copies of one position beside a sphere) have
+    /// runs of reverse edges too long for the blocked starts: the plain ones hold them, and
+    /// every row is still the full one deduplicated.
+    #[test]
+    fn points_listed_by_hundreds_keep_their_reverse_edges() {
+        let mut pts = fibonacci_sphere(2000, 2.0);
+        pts.extend(std::iter::repeat_n(Vec3::new(0.0, 2.0, 0.0), 400));
+        let grid = Grid::build(&pts, 0.25).unwrap();
+        let pca = pca_normals(&grid, 12);
+        let (_, graph) = graphs_of(pts.len(), &pca.neighbours, pca.k);
+        assert!(matches!(graph.reverse_starts, ReverseStarts::Plain(_)));
+    }
+
     fn rows_with_duplicates(n: usize, neighbours: &[u32], k: usize) -> FullRows {
         let used = GRAPH_K.min(k);
         let mut rows = vec![Vec::new(); n];
@@ -626,21 +737,13 @@ mod tests {
         let grid = Grid::build(&pts, 0.25).unwrap();
         let pca = pca_normals(&grid, 12);
         let n = pts.len();
-        let full = rows_with_duplicates(n, &pca.neighbours, pca.k);
-        let dedup = NeighbourGraph::from_owned_lists(n, pca.neighbours.clone(), pca.k);
+        let (full, dedup) = graphs_of(n, &pca.neighbours, pca.k);
+        assert!(matches!(
+            dedup.reverse_starts,
+            ReverseStarts::Blocked { .. }
+        ));
         let full_entries: usize = full.0.iter().map(Vec::len).sum();
         assert!(dedup.entries() < full_entries * 3 / 4);
-        // Each row is the full one less the earlier copy of each pair.
-        for x in 0..n {
-            let mut kept = Vec::new();
-            dedup.for_each_in_row(x, |q| kept.push(q));
-            let row = &full.0[x];
-            let later: Vec<u32> = (0..row.len())
-                .filter(|&c| !row[c + 1..].contains(&row[c]))
-                .map(|c| row[c])
-                .collect();
-            assert_eq!(kept, later, "row {x}");
-        }
         let mut fixed = vec![false; n];
         fixed[17] = true;
         for (fixed, up) in [(None, None), (Some(&fixed[..]), Some(Vec3::Y))] {
