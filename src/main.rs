@@ -409,7 +409,6 @@ enum BenchCommand {
 }
 
 fn main() -> ExitCode {
-    return_freed_memory();
     quiet_mesa();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
@@ -470,19 +469,6 @@ fn quiet_mesa() {
         .create(&dir);
     if made.is_ok() {
         std::env::set_var("XDG_RUNTIME_DIR", &dir);
-    }
-}
-
-/// Makes glibc's allocator give every freed block of 1 MiB or more back to the system at
-/// once (each such block is mapped on its own). By default that threshold rises with every
-/// large block freed, up to 32 MiB, and blocks below it then come from the heap, whose freed
-/// parts the process keeps: at 10^7 points that kept 8 bytes a point of the index stage's
-/// buffers resident through the estimate (docs/benchmarks.md, "Memory per point").
-fn return_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt sets a tunable of the allocator; it is called before any thread starts.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20);
     }
 }
 

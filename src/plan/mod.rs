@@ -144,10 +144,25 @@ fn run_stage<T>(
     }
     let start = Instant::now();
     let (out, stage) = stage()?;
+    release_freed_memory();
     let seconds = start.elapsed().as_secs_f64();
     tracing::info!(seconds, "stage done");
     report.stages.push(StageReport { stage, seconds });
     Ok(out)
+}
+
+/// Gives the memory that a stage freed back to the system. glibc's allocator keeps freed
+/// blocks below its mmap threshold, which rises with every large block freed (up to 32 MiB),
+/// for reuse: at 10^7 points, 8 bytes a point of the index stage's buffers stayed resident
+/// through the estimate (docs/benchmarks.md, "Memory per point"). Trimming once a stage is
+/// over keeps the allocator's reuse inside a stage (a fixed threshold, which maps every large
+/// block afresh, made a 300 000-point bake 5% slower).
+fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns free memory of the allocator's heaps to the system.
+    unsafe {
+        libc::malloc_trim(0);
+    }
 }
 
 /// Bakes AO into a decoded scene, following its [`Plan`], on the devices the options ask for.
