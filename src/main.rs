@@ -51,6 +51,9 @@ enum Command {
     /// Internal: decodes one model under limits for an isolated decoder (src/sandbox).
     #[command(name = aobake::sandbox::child::COMMAND, hide = true)]
     DecodeChild(aobake::sandbox::child::ChildArgs),
+    /// Internal: prints whether the preferred GPU adapter is hardware (src/gpu/probe.rs).
+    #[command(name = aobake::gpu::probe::COMMAND, hide = true)]
+    GpuProbe,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -430,12 +433,26 @@ fn main() -> ExitCode {
         _ => None,
     };
     init_logging(cli.verbose, log_format);
+    // The commands that bake on the process's preferred adapter ask a child of this binary
+    // whether it is hardware before `--device auto` loads its driver (src/gpu/probe.rs).
+    if matches!(
+        cli.command,
+        Command::Bake(_) | Command::Render(_) | Command::Bench(_)
+    ) {
+        if let Ok(program) = std::env::current_exe() {
+            aobake::gpu::probe::set_program(program);
+        }
+    }
     let result = match cli.command {
         Command::Serve(args) => run_serve(args, Role::Api).map(|()| ExitCode::SUCCESS),
         Command::Worker(args) => run_serve(args, Role::Worker).map(|()| ExitCode::SUCCESS),
         Command::Render(args) => run_render(*args).map(|()| ExitCode::SUCCESS),
         Command::Bake(args) => run_bake(*args),
         Command::DecodeChild(args) => return aobake::sandbox::child::run(args),
+        Command::GpuProbe => {
+            println!("{}", aobake::gpu::probe::answer().word());
+            return ExitCode::SUCCESS;
+        }
         Command::Bench(command) => run_bench(command).map(|()| ExitCode::SUCCESS),
     };
     match result {

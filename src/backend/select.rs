@@ -5,6 +5,7 @@ use std::sync::{Arc, OnceLock};
 
 use super::{Backends, Gpu};
 use crate::ao::Method;
+use crate::gpu::probe::Found;
 use crate::gpu::GpuAccess;
 use crate::options::DeviceChoice;
 
@@ -64,6 +65,17 @@ pub fn select(choice: DeviceChoice, method: Method, points: usize, access: GpuAc
         },
         DeviceChoice::Auto
             if !has_kernel(method) || points < auto_min_points() || access == GpuAccess::None =>
+        {
+            Backends::cpu_only(None)
+        }
+        // A child process tells the CLI beforehand whether the adapter is hardware, so that a
+        // software one is never loaded here (crate::gpu::probe).
+        DeviceChoice::Auto
+            if access == GpuAccess::Preferred
+                && matches!(
+                    crate::gpu::probe::preferred(),
+                    Some(Found::Software | Found::None)
+                ) =>
         {
             Backends::cpu_only(None)
         }

@@ -13,6 +13,7 @@ pub mod grid;
 pub mod horizon;
 pub mod normals;
 pub mod paper;
+pub mod probe;
 pub mod raycast;
 mod shader;
 
@@ -192,19 +193,27 @@ fn is_hardware(t: wgpu::DeviceType) -> bool {
     )
 }
 
+/// The preferred adapter: a high-performance one where there is a choice.
+fn request_preferred() -> Result<wgpu::Adapter, GpuError> {
+    pollster::block_on(instance().request_adapter(&wgpu::RequestAdapterOptions {
+        power_preference: wgpu::PowerPreference::HighPerformance,
+        force_fallback_adapter: false,
+        compatible_surface: None,
+        apply_limit_buckets: false,
+    }))
+    .map_err(|e| GpuError::NoAdapter(e.into()))
+}
+
+/// What the preferred adapter is, without a device opened on it ([`probe::answer`]).
+fn preferred_adapter() -> Option<wgpu::AdapterInfo> {
+    request_preferred().ok().map(|a| a.get_info())
+}
+
 impl GpuContext {
     /// Opens the preferred adapter (a high-performance one where there is a choice; Vulkan, or
     /// what `WGPU_BACKEND` names) and a device with the adapter's buffer-size limits.
     pub fn new() -> Result<GpuContext, GpuError> {
-        let adapter =
-            pollster::block_on(instance().request_adapter(&wgpu::RequestAdapterOptions {
-                power_preference: wgpu::PowerPreference::HighPerformance,
-                force_fallback_adapter: false,
-                compatible_surface: None,
-                apply_limit_buckets: false,
-            }))
-            .map_err(|e| GpuError::NoAdapter(e.into()))?;
-        GpuContext::open(adapter)
+        GpuContext::open(request_preferred()?)
     }
 
     /// Opens a device on `adapter`, with the adapter's buffer-size limits.
