@@ -3,7 +3,7 @@
 //!
 //! Loading the Vulkan loader and its drivers costs a process about 60 MB (lavapipe brings
 //! LLVM), whether or not a device is then opened, and `auto` keeps the CPU on a software
-//! adapter ([`crate::backend::select`]): on a machine without a GPU that was 6 bytes a point of
+//! adapter (`backend::select`, a layer above): on a machine without a GPU that was 6 bytes a point of
 //! a 10^7-point bake (docs/benchmarks.md, "Memory per point"). A binary that answers
 //! [`COMMAND`] (aobake does) names itself with [`set_program`]; then the first `auto` job of
 //! the process runs `PROGRAM COMMAND`, which prints one [`Found`] word, and only a hardware
