@@ -125,6 +125,7 @@ pub(super) struct Bake<'a> {
     positions: Vec<Vec3>,
     /// How many points the stages after `sample` work on.
     points: usize,
+    /// The input's own normals, kept only where the normals stage fills the missing ones.
     given_normals: Option<Vec<Vec3>>,
     colors: Option<Vec<Vec4>>,
     mesh: Option<Mesh>,
@@ -200,16 +201,22 @@ impl<'a> Bake<'a> {
         normals: Option<Vec<Vec3>>,
         colors: Option<Vec<Vec4>>,
     ) {
-        self.normals = match (self.plan.normal_source, &normals) {
-            (NormalSource::Given | NormalSource::FillMissing, Some(g)) => {
-                g.iter().map(|v| v.normalize_or_zero()).collect()
+        // The given normals are kept beside the working ones only where the normals stage
+        // fills the missing ones (which ones were given is read after): 12 bytes a point.
+        (self.normals, self.given_normals) = match (self.plan.normal_source, normals) {
+            (NormalSource::Given, Some(mut given)) => {
+                given.iter_mut().for_each(|v| *v = v.normalize_or_zero());
+                (given, None)
             }
+            (NormalSource::FillMissing, Some(given)) => (
+                given.iter().map(|v| v.normalize_or_zero()).collect(),
+                Some(given),
+            ),
             // Made by the normals stage once its own buffers are freed ([`scatter`]).
-            _ => Vec::new(),
+            _ => (Vec::new(), None),
         };
         self.points = positions.len();
         self.positions = positions;
-        self.given_normals = normals;
         self.colors = colors;
     }
 
