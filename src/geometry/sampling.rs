@@ -65,39 +65,42 @@ pub fn sample_mesh(scene: &Scene, count: usize, seed: u64) -> Result<Samples, Sa
     if !(total > 0.0 && total.is_finite()) {
         return Err(SamplingError::ZeroArea);
     }
-    let chunks = count.div_ceil(CHUNK);
-    let per_chunk: Vec<Vec<(Vec3, Vec3, Vec4, u32)>> = (0..chunks)
+    // Each chunk of CHUNK samples (its own random stream, so the result does not depend on
+    // the threads) is written straight into its place in the output: no per-chunk lists of
+    // 44 bytes a sample beside it.
+    let mut out = Samples {
+        positions: vec![Vec3::ZERO; count],
+        normals: vec![Vec3::ZERO; count],
+        colors: scene.colors.as_ref().map(|_| vec![Vec4::ZERO; count]),
+        triangle: vec![0; count],
+    };
+    let mut colors = out.colors.as_mut().map(|c| c.chunks_mut(CHUNK));
+    let chunks: Vec<_> = out
+        .positions
+        .chunks_mut(CHUNK)
+        .zip(out.normals.chunks_mut(CHUNK))
+        .zip(out.triangle.chunks_mut(CHUNK))
+        .map(|((pos, nrm), tri)| (pos, nrm, colors.as_mut().and_then(Iterator::next), tri))
+        .collect();
+    chunks
         .into_par_iter()
-        .map(|chunk| {
+        .enumerate()
+        .for_each(|(chunk, (pos, nrm, mut col, tri))| {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             rng.set_stream(chunk as u64);
-            let n = CHUNK.min(count - chunk * CHUNK);
-            (0..n)
-                .map(|_| {
-                    let target = rng.random::<f64>() * total;
-                    // First triangle whose cumulative area exceeds the target: zero-area
-                    // triangles are never chosen.
-                    let t = cdf.partition_point(|&c| c <= target).min(cdf.len() - 1);
-                    let (u, v): (f64, f64) = (rng.random(), rng.random());
-                    sample_triangle(scene, t, u, v)
-                })
-                .collect()
-        })
-        .collect();
-    let mut out = Samples {
-        positions: Vec::with_capacity(count),
-        normals: Vec::with_capacity(count),
-        colors: scene.colors.as_ref().map(|_| Vec::with_capacity(count)),
-        triangle: Vec::with_capacity(count),
-    };
-    for (pos, n, col, t) in per_chunk.into_iter().flatten() {
-        out.positions.push(pos);
-        out.normals.push(n);
-        if let Some(c) = out.colors.as_mut() {
-            c.push(col);
-        }
-        out.triangle.push(t);
-    }
+            for i in 0..pos.len() {
+                let target = rng.random::<f64>() * total;
+                // First triangle whose cumulative area exceeds the target: zero-area
+                // triangles are never chosen.
+                let t = cdf.partition_point(|&c| c <= target).min(cdf.len() - 1);
+                let (u, v): (f64, f64) = (rng.random(), rng.random());
+                let (p, n, c, t) = sample_triangle(scene, t, u, v);
+                (pos[i], nrm[i], tri[i]) = (p, n, t);
+                if let Some(col) = col.as_deref_mut() {
+                    col[i] = c;
+                }
+            }
+        });
     Ok(out)
 }
 
