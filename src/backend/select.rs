@@ -74,7 +74,7 @@ pub fn select(choice: DeviceChoice, method: Method, points: usize, access: GpuAc
             if access == GpuAccess::Preferred
                 && matches!(
                     crate::gpu::probe::preferred(),
-                    Some(Found::Software | Found::None)
+                    Some(Found::Software | Found::NoAdapter)
                 ) =>
         {
             Backends::cpu_only(None)

@@ -3,15 +3,16 @@
 //!
 //! Loading the Vulkan loader and its drivers costs a process about 60 MB (lavapipe brings
 //! LLVM), whether or not a device is then opened, and `auto` keeps the CPU on a software
-//! adapter (`backend::select`, a layer above): on a machine without a GPU that was 6 bytes a point of
-//! a 10^7-point bake (docs/benchmarks.md, "Memory per point"). A binary that answers
+//! adapter (`backend::select`, a layer above): on a machine without a GPU that was 6 bytes a
+//! point of a 10^7-point bake (docs/benchmarks.md, "Memory per point"). A binary that answers
 //! [`COMMAND`] (aobake does) names itself with [`set_program`]; then the first `auto` job of
 //! the process runs `PROGRAM COMMAND`, which prints one [`Found`] word, and only a hardware
-//! answer opens the adapter here. Without a program, or when the child gives no answer, the
-//! adapter is opened here as before.
+//! answer opens the adapter here. Without a program, or where the program cannot be started,
+//! the adapter is opened here as before; a child that crashes, hangs or answers nonsense is
+//! taken as no adapter (the driver it loaded would do the same here).
 
 use std::io::Read;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
@@ -30,7 +31,7 @@ pub enum Found {
     /// A software rasteriser on the CPU (lavapipe, SwiftShader, WARP).
     Software,
     /// No adapter.
-    None,
+    NoAdapter,
 }
 
 impl Found {
@@ -38,12 +39,12 @@ impl Found {
         match self {
             Found::Hardware => "hardware",
             Found::Software => "software",
-            Found::None => "none",
+            Found::NoAdapter => "none",
         }
     }
 
     pub fn parse(word: &str) -> Option<Found> {
-        [Found::Hardware, Found::Software, Found::None]
+        [Found::Hardware, Found::Software, Found::NoAdapter]
             .into_iter()
             .find(|f| f.word() == word.trim())
     }
@@ -58,14 +59,14 @@ pub fn set_program(program: PathBuf) {
     let _ = PROGRAM.set(program);
 }
 
-/// The preferred adapter as the child found it, asked once per process; `None` without a
-/// program or an answer.
+/// The preferred adapter as the child found it, asked once per process (so a program must be
+/// set before the first `auto` job); `None` without a program or where it cannot be started.
 pub fn preferred() -> Option<Found> {
     *ANSWER.get_or_init(|| {
         let program = PROGRAM.get()?;
         let found = ask(program);
         if found.is_none() {
-            tracing::warn!(program = %program.display(), "the GPU probe gave no answer; opening the adapter here");
+            tracing::warn!(program = %program.display(), "the GPU probe could not start; opening the adapter here");
         }
         found
     })
@@ -76,12 +77,13 @@ pub fn answer() -> Found {
     match super::preferred_adapter() {
         Some(info) if super::is_hardware(info.device_type) => Found::Hardware,
         Some(_) => Found::Software,
-        None => Found::None,
+        None => Found::NoAdapter,
     }
 }
 
-/// Runs `program COMMAND` and reads its word, within [`TIMEOUT`].
-fn ask(program: &PathBuf) -> Option<Found> {
+/// Runs `program COMMAND` and reads its word, within [`TIMEOUT`]: `None` when it cannot be
+/// started; no adapter when it fails, hangs or answers something else.
+fn ask(program: &Path) -> Option<Found> {
     let mut child = Command::new(program)
         .arg(COMMAND)
         .stdin(Stdio::null())
@@ -89,21 +91,33 @@ fn ask(program: &PathBuf) -> Option<Found> {
         .stderr(Stdio::null())
         .spawn()
         .ok()?;
+    // Read as it comes, so that a chatty child never blocks on a full pipe.
+    let mut stdout = child.stdout.take()?;
+    let reader = std::thread::spawn(move || {
+        let mut out = String::new();
+        let _ = stdout.read_to_string(&mut out);
+        out
+    });
     let start = Instant::now();
-    let status = loop {
+    let ok = loop {
         match child.try_wait() {
-            Ok(Some(status)) => break status,
+            Ok(Some(status)) => break status.success(),
             Ok(None) if start.elapsed() < TIMEOUT => std::thread::sleep(Duration::from_millis(5)),
             _ => {
                 let _ = child.kill();
                 let _ = child.wait();
-                return None;
+                break false;
             }
         }
     };
-    let mut out = String::new();
-    child.stdout.take()?.read_to_string(&mut out).ok()?;
-    status.success().then(|| Found::parse(&out)).flatten()
+    let out = reader.join().unwrap_or_default();
+    let found = ok
+        .then(|| out.lines().last().and_then(Found::parse))
+        .flatten();
+    if found.is_none() {
+        tracing::warn!(program = %program.display(), "the GPU probe failed; keeping the CPU");
+    }
+    Some(found.unwrap_or(Found::NoAdapter))
 }
 
 #[cfg(test)]
@@ -112,7 +126,7 @@ mod tests {
 
     #[test]
     fn words_read_back_and_nothing_else_does() {
-        for f in [Found::Hardware, Found::Software, Found::None] {
+        for f in [Found::Hardware, Found::Software, Found::NoAdapter] {
             assert_eq!(Found::parse(&format!("{}\n", f.word())), Some(f));
         }
         assert_eq!(Found::parse("gpu"), None);
@@ -120,8 +134,9 @@ mod tests {
     }
 
     #[test]
-    fn a_program_that_does_not_answer_gives_none() {
-        assert_eq!(ask(&PathBuf::from("/bin/false")), None);
-        assert_eq!(ask(&PathBuf::from("/nonexistent/aobake")), None);
+    fn a_program_that_fails_means_no_adapter_and_one_that_cannot_start_none() {
+        assert_eq!(ask(Path::new("/bin/false")), Some(Found::NoAdapter));
+        assert_eq!(ask(Path::new("/bin/true")), Some(Found::NoAdapter));
+        assert_eq!(ask(Path::new("/nonexistent/aobake")), None);
     }
 }

@@ -204,6 +204,44 @@ impl Grid {
         &self.order
     }
 
+    /// Reorders each cell's points (positions and order together) by `key` of their index
+    /// in the slice the grid was built from.
+    pub fn sort_within_cells(&mut self, key: impl Fn(u32) -> u32 + Sync) {
+        // Tasks of CELLS_PER_TASK cells, each its own stretch of both arrays.
+        const CELLS_PER_TASK: usize = 256;
+        let starts = &self.starts;
+        let mut tasks = Vec::with_capacity(self.keys.len().div_ceil(CELLS_PER_TASK));
+        let (mut order, mut sorted) = (&mut self.order[..], &mut self.sorted[..]);
+        for first in (0..self.keys.len()).step_by(CELLS_PER_TASK) {
+            let cells = first..(first + CELLS_PER_TASK).min(self.keys.len());
+            let len = (starts[cells.end] - starts[cells.start]) as usize;
+            let (o, rest_o) = order.split_at_mut(len);
+            let (p, rest_p) = sorted.split_at_mut(len);
+            (order, sorted) = (rest_o, rest_p);
+            tasks.push((cells, o, p));
+        }
+        tasks.into_par_iter().for_each_init(
+            Vec::new,
+            |run: &mut Vec<(u32, Vec3)>, (cells, o, p)| {
+                let base = starts[cells.start] as usize;
+                for c in cells {
+                    let r = starts[c] as usize - base..starts[c + 1] as usize - base;
+                    run.clear();
+                    run.extend(
+                        o[r.clone()]
+                            .iter()
+                            .copied()
+                            .zip(p[r.clone()].iter().copied()),
+                    );
+                    run.sort_by_key(|&(j, _)| key(j));
+                    for (k, &(j, q)) in r.zip(run.iter()) {
+                        (o[k], p[k]) = (j, q);
+                    }
+                }
+            },
+        );
+    }
+
     /// The points in the order they were given (the same values, bit for bit), the grid given
     /// up.
     pub fn into_points(self) -> Vec<Vec3> {
@@ -838,6 +876,34 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    /// Sorting within cells reorders each cell's points by the key, moves no point to
+    /// another cell, and keeps positions and order together.
+    #[test]
+    fn sorting_within_cells_keeps_the_cells() {
+        let pts = random_points(5000, 9, 1.0, 0.0);
+        let mut grid = Grid::build(&pts, 0.05).unwrap();
+        let before: Vec<Vec<u32>> = (0..grid.cell_count())
+            .map(|c| {
+                let mut o = grid.order()[grid.cell_points(c)].to_vec();
+                o.sort_unstable();
+                o
+            })
+            .collect();
+        let key = |i: u32| i.wrapping_mul(2_654_435_761);
+        grid.sort_within_cells(key);
+        assert!(before.iter().any(|o| o.len() > 2));
+        for (c, members) in before.iter().enumerate() {
+            let now = &grid.order()[grid.cell_points(c)];
+            assert!(now.windows(2).all(|w| key(w[0]) <= key(w[1])), "cell {c}");
+            let mut sorted = now.to_vec();
+            sorted.sort_unstable();
+            assert_eq!(&sorted, members);
+        }
+        for (&i, p) in grid.order().iter().zip(grid.sorted_positions()) {
+            assert_eq!(pts[i as usize], *p);
+        }
+    }
 
     fn random_points(n: usize, seed: u64, scale: f32, offset: f32) -> Vec<Vec3> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);

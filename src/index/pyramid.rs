@@ -290,7 +290,7 @@ impl Pyramid {
         );
         let plans = level_plans(diag, near_radius, reach);
         let anchor = min - Vec3::splat(ANCHOR_OFFSET * top_cell(diag, reach));
-        let built = represent(points, anchor, &plans, spacing)?;
+        let built = represent(points, near.order(), anchor, &plans, spacing)?;
         let mut levels = Vec::with_capacity(built.len());
         for (plan, (reps, strengths)) in plans.iter().zip(built) {
             if reps.is_empty() {
@@ -361,8 +361,13 @@ type Reps = (Vec<Vec3>, Vec<f32>);
 /// halving), so each level's cell is a group of the finest grid's cells. Every level is made
 /// from the points themselves, so a level depends on nothing but the points and its own cell:
 /// no level changes when a finer one appears or fades.
+///
+/// `input[j]` is the input index of `points[j]`: each cell's members are summed in input
+/// order, so that the representatives do not depend on the order the points come in (the
+/// near grid's, here) down to the last bit of the f64 sums.
 fn represent(
     points: &[Vec3],
+    input: &[u32],
     anchor: Vec3,
     plans: &[LevelPlan],
     spacing: f32,
@@ -371,7 +376,8 @@ fn represent(
         return Ok(Vec::new());
     };
     let frame = GridFrame::anchored(points, anchor, finest.cell)?;
-    let grid = Grid::build_in(points, frame)?;
+    let mut grid = Grid::build_in(points, frame)?;
+    grid.sort_within_cells(|j| input[j as usize]);
     let sorted = grid.sorted_positions();
     let points_of = |c: usize, out: &mut dyn FnMut(Vec3)| {
         for &q in &sorted[grid.cell_points(c)] {
@@ -1080,6 +1086,52 @@ mod tests {
                 assert!(cands.len() * 5 < in_range, "{} of {in_range}", cands.len());
             }
         }
+    }
+
+    /// The levels made over the near grid's order of the points are those made over the
+    /// input order, bit for bit: each cell's members are summed in input order either way.
+    /// (Another order changes the f64 sums' last bits, and so an f32 representative only
+    /// rarely: `sorting_within_cells_keeps_the_cells` checks the order itself.)
+    #[test]
+    fn levels_do_not_depend_on_the_order_the_points_come_in() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // Around the origin, where sums of coordinates cancel and their rounding shows most.
+        let pts: Vec<Vec3> = (0..30_000)
+            .map(|_| {
+                let (u, v): (f32, f32) = (rng.random(), rng.random());
+                Vec3::new(u * 2.0 - 1.0, (u * 7.0).sin() * 0.2, v * 2.0 - 1.0)
+            })
+            .collect();
+        let (spacing, radius) = (0.01, 0.6);
+        let near = Grid::build(&pts, near_radius(spacing, radius).unwrap()).unwrap();
+        let (min, max) = crate::geometry::bounds(&pts).unwrap();
+        let diag = (max - min).length();
+        let reach = RadiusFade::of(radius).reach;
+        let plans = level_plans(diag, near.cell_size(), reach);
+        let anchor = min - Vec3::splat(ANCHOR_OFFSET * top_cell(diag, reach));
+        let identity: Vec<u32> = (0..pts.len() as u32).collect();
+        let by_input = represent(&pts, &identity, anchor, &plans, spacing).unwrap();
+        let by_near = represent(
+            near.sorted_positions(),
+            near.order(),
+            anchor,
+            &plans,
+            spacing,
+        )
+        .unwrap();
+        assert!(by_input.iter().any(|(reps, _)| !reps.is_empty()));
+        let bits = |levels: &[Reps]| {
+            levels
+                .iter()
+                .map(|(q, w)| {
+                    let q: Vec<_> = q.iter().map(|p| p.to_array().map(f32::to_bits)).collect();
+                    let w: Vec<_> = w.iter().map(|x| x.to_bits()).collect();
+                    (q, w)
+                })
+                .collect::<Vec<_>>()
+        };
+        assert!(bits(&by_input) == bits(&by_near));
     }
 
     /// A pyramid built from points it is given (and frees) is the one built from borrowed

@@ -493,7 +493,8 @@ enum ReverseStarts {
 
 impl ReverseStarts {
     /// The starts of the runs that `each(f)` hands edge by edge, `f(j, i)` for i in j's run,
-    /// and the runs filled in the order handed (`each` is called twice).
+    /// and the runs filled in the order handed (`each` is called twice, or three times where
+    /// the blocked starts do not fit).
     fn fill(n: usize, each: impl Fn(&mut dyn FnMut(usize, u32))) -> (ReverseStarts, Vec<u32>) {
         let starts = ReverseStarts::blocked(n, &each).unwrap_or_else(|| {
             let mut starts = vec![0u32; n + 1];

@@ -356,8 +356,9 @@ impl<'a> Bake<'a> {
         let observer = self.observer;
         // The CPU's grid takes the points (and they are made again from it after the
         // orientation); a device leaves them.
+        let backends = self.backends()?.clone();
         let mut positions = std::mem::take(&mut self.positions);
-        let ran = self.backends()?.run("PCA normals", |b| {
+        let ran = backends.run("PCA normals", |b| {
             b.pca_normals(&mut positions, k, observer)
         });
         self.positions = positions;
@@ -370,6 +371,14 @@ impl<'a> Bake<'a> {
             k: slots,
             cells,
         } = pca;
+        // The points are with the grid, or still here: never neither.
+        let held = grid.as_ref().map_or(self.positions.len(), Grid::len);
+        if held != self.points {
+            return Err(BakeError::Internal(format!(
+                "the normals backend holds {held} of {} points",
+                self.points
+            )));
+        }
         let order = grid.as_ref().map(Grid::order);
         let input_index = |j: usize| order.map_or(j, |o| o[j] as usize);
         let fixed: Option<Vec<bool>> = fill.then(|| {
@@ -632,7 +641,9 @@ impl<'a> Bake<'a> {
 
     /// `ground`: a virtual floor at the lowest point occludes like geometry.
     fn ground(&mut self) -> Result<GroundReport, BakeError> {
-        // The last stage that reads the horizon index is before this one.
+        // The horizon index is freed here: the only later stage, multibounce, reads the AO
+        // alone (`Effect::ALL`'s order), and a stage that asked for the index after this one
+        // would get an internal error, not a wrong answer.
         self.reclaim_positions();
         let mut ao = std::mem::take(&mut self.ao);
         let radius = self
