@@ -187,19 +187,8 @@ struct ViewInfo {
 /// different lengths, and a non-finite origin, position, colour or AO (a bug upstream, which
 /// glTF cannot hold).
 pub(crate) fn check_asset(asset: &PointAsset<'_>) -> Result<(), IoError> {
-    let n = asset.positions.len();
-    if n == 0 {
-        return Err(bad("no points to write"));
-    }
-    for (name, len) in [
-        ("normals", asset.normals.len()),
-        ("colors", asset.colors.len()),
-        ("ao", asset.ao.len()),
-        ("bent normals", asset.bent_normals.map_or(n, |b| b.len())),
-    ] {
-        if len != n {
-            return Err(bad(format!("{name} has {len} entries for {n} points")));
-        }
+    if let Some(why) = asset.shape_error() {
+        return Err(bad(why));
     }
     if !asset.origin.is_finite() {
         return Err(bad(format!("the origin {} is not finite", asset.origin)));

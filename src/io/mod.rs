@@ -424,6 +424,27 @@ pub struct PointAsset<'a> {
     pub write: WriteOptions,
 }
 
+impl PointAsset<'_> {
+    /// Why the asset has no shape to write, in words: no points, or an attribute whose length
+    /// is not the point count. The point writers (glTF, PLY, USD) refuse it first, each with
+    /// its own error around these words.
+    pub fn shape_error(&self) -> Option<String> {
+        let n = self.positions.len();
+        if n == 0 {
+            return Some("no points to write".into());
+        }
+        [
+            ("normals", self.normals.len()),
+            ("colors", self.colors.len()),
+            ("ao", self.ao.len()),
+            ("bent normals", self.bent_normals.map_or(n, <[_]>::len)),
+        ]
+        .into_iter()
+        .find(|&(_, len)| len != n)
+        .map(|(name, len)| format!("{name} has {len} entries for {n} points"))
+    }
+}
+
 /// What of the input a writer may keep beside the baked asset: its colours before shading and,
 /// for a LAS/LAZ input, its point records; for a USD input, its unit. The LAS/LAZ writer reads
 /// the records and colours, the USD writer the unit; the others write the [`PointAsset`] alone.

@@ -75,23 +75,10 @@ impl<'a> BakedPly<'a> {
     /// Every check of the output before a byte is written: the lengths agree, the origin and
     /// every world position are finite.
     pub fn new(asset: &'a PointAsset<'a>) -> Result<BakedPly<'a>, IoError> {
+        if let Some(why) = asset.shape_error() {
+            return Err(IoError::malformed(FORMAT, why));
+        }
         let n = asset.positions.len();
-        if n == 0 {
-            return Err(IoError::malformed(FORMAT, "no points to write"));
-        }
-        for (name, len) in [
-            ("normals", asset.normals.len()),
-            ("colors", asset.colors.len()),
-            ("ao", asset.ao.len()),
-            ("bent normals", asset.bent_normals.map_or(n, |b| b.len())),
-        ] {
-            if len != n {
-                return Err(IoError::malformed(
-                    FORMAT,
-                    format!("{name} has {len} entries for {n} points"),
-                ));
-            }
-        }
         if !asset.origin.is_finite() {
             return Err(IoError::malformed(FORMAT, "the origin is not finite"));
         }

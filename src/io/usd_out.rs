@@ -145,21 +145,8 @@ fn vec3f(v: Vec3) -> gf::Vec3f {
 }
 
 fn layer(asset: &PointAsset<'_>, meters_per_unit: f64) -> Result<sdf::Data, UsdWriteError> {
-    let n = asset.positions.len();
-    if n == 0 {
-        return Err(UsdWriteError::Invalid("no points to write".into()));
-    }
-    for (name, len) in [
-        ("normals", asset.normals.len()),
-        ("colors", asset.colors.len()),
-        ("ao", asset.ao.len()),
-        ("bent normals", asset.bent_normals.map_or(n, |b| b.len())),
-    ] {
-        if len != n {
-            return Err(UsdWriteError::Invalid(format!(
-                "{name} has {len} entries for {n} points"
-            )));
-        }
+    if let Some(why) = asset.shape_error() {
+        return Err(UsdWriteError::Invalid(why));
     }
     if !asset.origin.is_finite() || asset.positions.iter().any(|p| !p.is_finite()) {
         return Err(UsdWriteError::Invalid(
