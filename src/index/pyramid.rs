@@ -1088,6 +1088,11 @@ mod tests {
         }
     }
 
+    /// Each point's bits, to compare points bit for bit.
+    fn bits(v: &[Vec3]) -> Vec<[u32; 3]> {
+        v.iter().map(|p| p.to_array().map(f32::to_bits)).collect()
+    }
+
     /// The levels made over the near grid's order of the points are those made over the
     /// input order, bit for bit: each cell's members are summed in input order either way.
     /// (Another order changes the f64 sums' last bits, and so an f32 representative only
@@ -1121,17 +1126,13 @@ mod tests {
         )
         .unwrap();
         assert!(by_input.iter().any(|(reps, _)| !reps.is_empty()));
-        let bits = |levels: &[Reps]| {
+        let level_bits = |levels: &[Reps]| {
             levels
                 .iter()
-                .map(|(q, w)| {
-                    let q: Vec<_> = q.iter().map(|p| p.to_array().map(f32::to_bits)).collect();
-                    let w: Vec<_> = w.iter().map(|x| x.to_bits()).collect();
-                    (q, w)
-                })
+                .map(|(q, w)| (bits(q), w.iter().map(|x| x.to_bits()).collect::<Vec<_>>()))
                 .collect::<Vec<_>>()
         };
-        assert!(bits(&by_input) == bits(&by_near));
+        assert!(level_bits(&by_input) == level_bits(&by_near));
     }
 
     /// A pyramid built from points it is given (and frees) is the one built from borrowed
@@ -1146,11 +1147,6 @@ mod tests {
                 Vec3::new(u * 4.0, (u * 9.0).sin() * 0.3 + v * 0.01, v * 4.0)
             })
             .collect();
-        let bits = |v: &[Vec3]| {
-            v.iter()
-                .map(|p| p.to_array().map(f32::to_bits))
-                .collect::<Vec<_>>()
-        };
         for radius in [0.5, f32::INFINITY] {
             let borrowed = Pyramid::build(&pts, 0.02, radius).unwrap();
             let owned = Pyramid::build_owned(pts.clone(), 0.02, radius).unwrap();

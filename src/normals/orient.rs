@@ -705,6 +705,11 @@ mod tests {
         assert!(matches!(graph.reverse_starts, ReverseStarts::Plain(_)));
     }
 
+    /// Each vector's bits, to compare vectors bit for bit.
+    fn bits(v: &[Vec3]) -> Vec<[u32; 3]> {
+        v.iter().map(|n| n.to_array().map(f32::to_bits)).collect()
+    }
+
     fn rows_with_duplicates(n: usize, neighbours: &[u32], k: usize) -> FullRows {
         let used = GRAPH_K.min(k);
         let mut rows = vec![Vec::new(); n];
@@ -753,11 +758,6 @@ mod tests {
             let ta = orient_rows(&full, positions, &mut a, fixed, up);
             let tb = orient_rows(&dedup, positions, &mut b, fixed, up);
             assert_eq!(ta, tb);
-            let bits = |v: &[Vec3]| {
-                v.iter()
-                    .map(|n| n.to_array().map(f32::to_bits))
-                    .collect::<Vec<_>>()
-            };
             assert!(bits(&a) == bits(&b));
         }
     }
@@ -808,11 +808,6 @@ mod tests {
                 ..Marks::new(n)
             };
             orient_marked(&graph, positions, &mut b, fixed, every);
-            let bits = |v: &[Vec3]| {
-                v.iter()
-                    .map(|n| n.to_array().map(f32::to_bits))
-                    .collect::<Vec<_>>()
-            };
             assert!(bits(&a) == bits(&b));
             // Not a vacuous check: the growth flipped some normals.
             assert!(a.iter().zip(start).any(|(x, y)| x != y));
