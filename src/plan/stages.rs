@@ -97,12 +97,12 @@ struct KnnSpacing {
 /// What the index stage builds for each estimator.
 enum Index {
     /// A grid of cell r for the paper's 3x3x3 neighbourhoods.
-    Paper { grid: Grid, radius: f32 },
+    Paper { grid: Grid },
     /// The level-of-detail pyramid for scene-scale horizons. It holds the points (the bake's
     /// own positions are empty) until [`Bake::reclaim_positions`].
-    Horizon { pyramid: Pyramid, radius: f32 },
+    Horizon { pyramid: Pyramid },
     /// Triangles (mesh input) or splats, in a BVH.
-    Raycast { scene: RayScene, radius: f32 },
+    Raycast { scene: RayScene },
 }
 
 /// Where device work runs: given by the caller, or chosen once the point count is known.
@@ -141,7 +141,7 @@ pub(super) struct Bake<'a> {
     normals: Vec<Vec3>,
     knn_spacing: Option<KnnSpacing>,
     index: Option<Index>,
-    /// The radius the index stage resolved.
+    /// The radius the index stage resolved (the index's, and the effects' after it).
     radius: Option<f32>,
     spacing: Option<f32>,
     ao: Vec<f32>,
@@ -270,6 +270,11 @@ impl<'a> Bake<'a> {
             .ok_or_else(|| BakeError::Internal("no backends chosen before a device stage".into()))
     }
 
+    fn radius(&self) -> Result<f32, BakeError> {
+        self.radius
+            .ok_or_else(|| BakeError::Internal("the plan has no index stage before it".into()))
+    }
+
     fn index(&self) -> Result<&Index, BakeError> {
         self.index
             .as_ref()
@@ -331,8 +336,8 @@ impl<'a> Bake<'a> {
 
     fn paper_normals(&mut self) -> Result<NormalsReport, BakeError> {
         let own;
-        let (grid, radius) = match &self.index {
-            Some(Index::Paper { grid, radius }) => (grid, *radius),
+        let (grid, radius) = match (&self.index, self.radius) {
+            (Some(Index::Paper { grid }), Some(radius)) => (grid, radius),
             _ => {
                 // Another estimator: the paper's neighbourhood at its default.
                 let (r, _) =
@@ -486,7 +491,7 @@ impl<'a> Bake<'a> {
             Method::Paper => {
                 let grid = Grid::build(&self.positions, radius)?;
                 let cells = grid.cell_count();
-                (Index::Paper { grid, radius }, IndexKind::Grid { cells })
+                (Index::Paper { grid }, IndexKind::Grid { cells })
             }
             Method::Horizon => {
                 let base = spacing.unwrap_or(radius.min(1.0));
@@ -496,7 +501,7 @@ impl<'a> Bake<'a> {
                 let pyramid = Pyramid::build_owned(positions, base, radius)?;
                 let levels = pyramid.levels.len();
                 (
-                    Index::Horizon { pyramid, radius },
+                    Index::Horizon { pyramid },
                     IndexKind::Pyramid { levels },
                 )
             }
@@ -514,7 +519,7 @@ impl<'a> Bake<'a> {
                     primitives: scene.len(),
                     bvh_nodes: scene.nodes(),
                 };
-                (Index::Raycast { scene, radius }, kind)
+                (Index::Raycast { scene }, kind)
             }
         };
         self.index = Some(index);
@@ -532,12 +537,13 @@ impl<'a> Bake<'a> {
         let (opts, observer) = (&self.opts, self.observer);
         let (points, normals) = (self.points, &self.normals);
         let backends = self.backends()?;
+        let radius = self.radius()?;
         let (ao, report) = match self.index()? {
-            Index::Paper { grid, radius } => {
+            Index::Paper { grid } => {
                 let job = PaperJob {
                     grid,
                     normals,
-                    radius: *radius,
+                    radius,
                     params: &opts.paper,
                 };
                 let (r, placement) =
@@ -550,11 +556,11 @@ impl<'a> Bake<'a> {
                 }
                 (r.t, report)
             }
-            Index::Horizon { pyramid, radius } => {
+            Index::Horizon { pyramid } => {
                 let job = HorizonJob {
                     pyramid,
                     normals,
-                    radius: *radius,
+                    radius,
                     sectors: opts.sectors,
                     bent_normals: false,
                 };
@@ -562,8 +568,8 @@ impl<'a> Bake<'a> {
                     backends.run("the horizon estimator", |b| b.horizon_ao(&job, observer))?;
                 (r.ao, AoReport::at(placement))
             }
-            Index::Raycast { scene, radius } => {
-                let job = self.ray_job(scene, *radius, false);
+            Index::Raycast { scene } => {
+                let job = self.ray_job(scene, radius, false);
                 let (r, placement) =
                     backends.run("the raycast estimator", |b| b.raycast_ao(&job, observer))?;
                 let mut report = AoReport::at(placement);
@@ -602,25 +608,26 @@ impl<'a> Bake<'a> {
             from: None,
             rays_total: None,
         };
+        let radius = self.radius()?;
         let bent = match self.index()? {
-            Index::Paper { grid, radius } => {
+            Index::Paper { grid } => {
                 report.from = Some(Method::Horizon);
                 // The points' spacing when the index stage measured it (the paper's radius is a
                 // multiple of it), else a quarter of the grid's cell, about the same.
                 let spacing = self.spacing.unwrap_or(grid.cell_size() / 4.0);
-                let pyramid = Pyramid::build(&self.positions, spacing, *radius)?;
-                Cpu.horizon_ao(&self.bent_horizon_job(&pyramid, *radius), self.observer)?
+                let pyramid = Pyramid::build(&self.positions, spacing, radius)?;
+                Cpu.horizon_ao(&self.bent_horizon_job(&pyramid, radius), self.observer)?
                     .output
                     .bent_normals
             }
-            Index::Horizon { pyramid, radius } => {
-                Cpu.horizon_ao(&self.bent_horizon_job(pyramid, *radius), self.observer)?
+            Index::Horizon { pyramid } => {
+                Cpu.horizon_ao(&self.bent_horizon_job(pyramid, radius), self.observer)?
                     .output
                     .bent_normals
             }
-            Index::Raycast { scene, radius } => {
-                report.rays_total = Some(self.opts.rays * self.positions.len());
-                let job = self.ray_job(scene, *radius, true);
+            Index::Raycast { scene } => {
+                report.rays_total = Some(self.opts.rays * self.points);
+                let job = self.ray_job(scene, radius, true);
                 Cpu.raycast_ao(&job, self.observer)?.output.bent_normals
             }
         };
@@ -645,10 +652,8 @@ impl<'a> Bake<'a> {
         // alone (`Effect::ALL`'s order), and a stage that asked for the index after this one
         // would get an internal error, not a wrong answer.
         self.reclaim_positions();
+        let radius = self.radius()?;
         let mut ao = std::mem::take(&mut self.ao);
-        let radius = self
-            .radius
-            .ok_or_else(|| BakeError::Internal("the plan has no index stage before it".into()))?;
         let job = GroundJob {
             positions: &self.positions,
             normals: &self.normals,
