@@ -81,11 +81,21 @@ impl CellOrder {
 
     /// The points in the order they were given (the same values, bit for bit).
     pub fn into_points(self) -> Vec<Vec3> {
-        let mut points = vec![Vec3::ZERO; self.sorted.len()];
-        for (&i, &p) in self.order.iter().zip(&self.sorted) {
-            points[i as usize] = p;
-        }
+        let mut points = Vec::new();
+        to_input_order(&self.order, &self.sorted, &mut points);
         points
+    }
+}
+
+/// `out[order[j]] = sorted[j]`: values in a grid's cell order back to input order. `out` is
+/// made here when it is not yet their length (a caller that leaves it empty until then keeps
+/// it from being resident beside buffers freed before).
+pub fn to_input_order<T: Copy + Default>(order: &[u32], sorted: &[T], out: &mut Vec<T>) {
+    if out.len() != sorted.len() {
+        *out = vec![T::default(); sorted.len()];
+    }
+    for (&i, &v) in order.iter().zip(sorted) {
+        out[i as usize] = v;
     }
 }
 

@@ -13,6 +13,7 @@ use crate::ao::{self, Method};
 use crate::backend::{Backend, Backends, Cpu, HorizonJob, PaperJob, PcaNormals, RaycastJob};
 use crate::effects::{self, GroundJob, GroundReport};
 use crate::geometry::sampling;
+use crate::index::grid::to_input_order;
 use crate::index::spacing;
 use crate::index::{CellOrder, Grid, Pyramid};
 use crate::io::{InputData, PointAsset, WriteOptions};
@@ -212,7 +213,7 @@ impl<'a> Bake<'a> {
                 given.iter().map(|v| v.normalize_or_zero()).collect(),
                 Some(given),
             ),
-            // Made by the normals stage once its own buffers are freed ([`scatter`]).
+            // Made by the normals stage once its own buffers are freed ([`to_input_order`]).
             _ => (Vec::new(), None),
         };
         self.points = positions.len();
@@ -347,7 +348,7 @@ impl<'a> Bake<'a> {
             }
         };
         let (sorted, fallbacks) = normals::paper::paper_normals(grid, radius);
-        scatter(grid.order(), &sorted, &mut self.normals);
+        to_input_order(grid.order(), &sorted, &mut self.normals);
         let mut report = NormalsReport::new(NormalEstimator::Paper);
         report.fallbacks = Some(fallbacks);
         Ok(report)
@@ -437,7 +438,7 @@ impl<'a> Bake<'a> {
         report.orient_seconds = Some(t0.elapsed().as_secs_f64());
         match cell_order {
             Some(cells) => {
-                scatter(cells.order(), &normals, &mut self.normals);
+                to_input_order(cells.order(), &normals, &mut self.normals);
                 drop(normals);
                 self.positions = cells.into_points();
             }
@@ -500,10 +501,7 @@ impl<'a> Bake<'a> {
                 let positions = std::mem::take(&mut self.positions);
                 let pyramid = Pyramid::build_owned(positions, base, radius)?;
                 let levels = pyramid.levels.len();
-                (
-                    Index::Horizon { pyramid },
-                    IndexKind::Pyramid { levels },
-                )
+                (Index::Horizon { pyramid }, IndexKind::Pyramid { levels })
             }
             Method::Raycast => {
                 let scene = match &self.mesh {
@@ -745,18 +743,6 @@ impl AoReport {
             angle_max: None,
             rays_total: None,
         }
-    }
-}
-
-/// `out[order[j]] = sorted[j]`: cell order back to input order. `out` is made here when it is
-/// not yet the points' length (estimated normals: [`Bake::set_points`] leaves it empty, so
-/// that it is not resident while the estimate's own buffers are).
-fn scatter(order: &[u32], sorted: &[Vec3], out: &mut Vec<Vec3>) {
-    if out.len() != sorted.len() {
-        *out = vec![Vec3::ZERO; sorted.len()];
-    }
-    for (j, &i) in order.iter().enumerate() {
-        out[i as usize] = sorted[j];
     }
 }
 
