@@ -323,8 +323,8 @@ const FLIP: u32 = 1 << 31;
 const NODE_MASK: u32 = FLIP - 1;
 
 /// A monotone priority queue of entries (a node and its [`FLIP`] flag) by quantised weight;
-/// LIFO within a bucket. Four bytes an entry; at its high water, a quarter of an entry per
-/// point ([`Marks`] keeps the entries that cannot win out).
+/// LIFO within a bucket. Four bytes an entry; at its high water, about a quarter of an entry
+/// per point ([`Marks`] keeps the entries that cannot win out; docs/benchmarks.md).
 struct BucketQueue {
     buckets: Vec<Vec<u32>>,
     cursor: usize,
@@ -351,8 +351,8 @@ impl BucketQueue {
                 return Some(item);
             }
             // A drained bucket gives its memory back: the buckets fill at different times, and
-            // kept, their high waters add up to three times the queue's (measured at 10^6
-            // points: 0.8 entries a point against 0.25 at once).
+            // kept, their high waters add up to three times the queue's (counted at 10^6
+            // points: room for 0.87 entries a point against 0.27 at once; freed, 0.45).
             if bucket.capacity() > RELEASE_ABOVE {
                 *bucket = Vec::new();
             }
