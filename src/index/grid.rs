@@ -232,20 +232,17 @@ impl Grid {
         }
         tasks.into_par_iter().for_each_init(
             Vec::new,
-            |run: &mut Vec<(u32, Vec3)>, (cells, o, p)| {
+            |run: &mut Vec<(u32, u32, Vec3)>, (cells, o, p)| {
                 let base = starts[cells.start] as usize;
                 for c in cells {
                     let r = starts[c] as usize - base..starts[c + 1] as usize - base;
                     run.clear();
-                    run.extend(
-                        o[r.clone()]
-                            .iter()
-                            .copied()
-                            .zip(p[r.clone()].iter().copied()),
-                    );
-                    run.sort_by_key(|&(j, _)| key(j));
-                    for (k, &(j, q)) in r.zip(run.iter()) {
-                        (o[k], p[k]) = (j, q);
+                    // Each key once (the caller's may be a random access), stable on ties.
+                    let members = o[r.clone()].iter().zip(&p[r.clone()]);
+                    run.extend(members.map(|(&j, &q)| (key(j), j, q)));
+                    run.sort_by_key(|&(k, _, _)| k);
+                    for (slot, &(_, j, q)) in r.zip(run.iter()) {
+                        (o[slot], p[slot]) = (j, q);
                     }
                 }
             },
