@@ -11,7 +11,7 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use aobake::io::DecodeLimits;
 use aobake::options::{BakeParams, DeviceChoice};
-use aobake::plan::Decoding;
+use aobake::plan::{Decoding, MemoryBudget};
 use aobake::sandbox::{Decoder, Isolation};
 use aobake::service::Role;
 
@@ -255,6 +255,30 @@ impl DecodeArgs {
     }
 }
 
+/// A byte count: digits with an optional binary suffix (K, M, G, T; `8G` is 8 GiB).
+fn parse_bytes(text: &str) -> Result<u64, String> {
+    let t = text.trim();
+    let (digits, shift) = match t.char_indices().last() {
+        Some((i, c)) if c.is_ascii_alphabetic() => {
+            let shift = match c.to_ascii_uppercase() {
+                'K' => 10,
+                'M' => 20,
+                'G' => 30,
+                'T' => 40,
+                _ => return Err(format!("{text:?}: the suffix must be K, M, G or T")),
+            };
+            (&t[..i], shift)
+        }
+        _ => (t, 0),
+    };
+    let n: u64 = digits
+        .trim()
+        .parse()
+        .map_err(|_| format!("{text:?} is not a byte count (e.g. 8G or 500000000)"))?;
+    n.checked_mul(1u64 << shift)
+        .ok_or_else(|| format!("{text:?} is too large"))
+}
+
 /// Three quarters of the machine's memory: the CLI's decode budget, so that a model that
 /// cannot fit fails with a message instead of pushing the machine into swap or the OOM killer.
 fn cli_decode_memory() -> u64 {
@@ -279,6 +303,15 @@ struct BakeArgs {
     /// .usda .usdc .usdz .las .laz .e57
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
+    /// Memory the bake may use (bytes, or with a K, M, G or T suffix: 8G). A binary PLY of
+    /// points or an XYZ list whose bake in memory would need more is baked out of core, in
+    /// tiles, through work files beside the output (docs/out-of-core.md) [default: three
+    /// quarters of the machine's memory]
+    #[arg(long, value_parser = parse_bytes)]
+    memory_budget: Option<u64>,
+    /// Folder for an out-of-core bake's work files [default: the output's folder]
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
     /// Output asset of one input: .glb, .gltf (+ .bin), .ply, .usda, .usdz, .las or .laz
     #[arg(
         short,
@@ -688,7 +721,12 @@ fn run_bake(args: BakeArgs) -> anyhow::Result<ExitCode> {
             ..DecodeLimits::UNLIMITED
         },
     };
+    let budget = MemoryBudget {
+        bytes: args.memory_budget.unwrap_or_else(cli_decode_memory),
+        work_dir: args.work_dir,
+    };
     cli::bake::run(BakeJob {
+        budget,
         inputs: args.inputs,
         target,
         options,

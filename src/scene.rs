@@ -228,30 +228,12 @@ impl Scene {
             (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY)),
             |(lo, hi), p| (lo.min(*p), hi.max(*p)),
         );
-        let extent = (hi - lo).max_element();
-        if extent > MAX_EXTENT {
-            return Err(SceneError::TooLarge { extent });
-        }
-        let origin = (lo + hi) * 0.5;
+        let origin = Scene::origin_of(lo, hi)?;
         let positions = world.iter().map(|p| (*p - origin).as_vec3()).collect();
         // Normals and colours from files may hold NaN; a NaN normal is as good as none (it is
         // re-estimated), a NaN colour becomes white, so neither can reach the output.
-        let normals = normals.map(|ns| {
-            ns.into_iter()
-                .map(|n| if n.is_finite() { n } else { Vec3::ZERO })
-                .collect()
-        });
-        let colors = colors.map(|cs| {
-            cs.into_iter()
-                .map(|c| {
-                    if c.is_finite() {
-                        c.clamp(Vec4::ZERO, Vec4::ONE)
-                    } else {
-                        Vec4::ONE
-                    }
-                })
-                .collect()
-        });
+        let normals = normals.map(|ns| ns.into_iter().map(clean_normal).collect());
+        let colors = colors.map(|cs| cs.into_iter().map(clean_color).collect());
         Ok(Scene {
             origin,
             positions,
@@ -263,6 +245,16 @@ impl Scene {
             meters_per_unit: None,
             las: None,
         })
+    }
+
+    /// The origin [`Scene::from_world`] recentres points of bounds `[lo, hi]` about (the box's
+    /// centre), or why it refuses them.
+    pub fn origin_of(lo: DVec3, hi: DVec3) -> Result<DVec3, SceneError> {
+        let extent = (hi - lo).max_element();
+        if extent > MAX_EXTENT {
+            return Err(SceneError::TooLarge { extent });
+        }
+        Ok((lo + hi) * 0.5)
     }
 
     /// True when the scene is a triangle mesh (it will be sampled into points).
@@ -288,6 +280,25 @@ pub fn srgb_to_linear(c: f32) -> f32 {
         c / 12.92
     } else {
         ((c + 0.055) / 1.055).powf(2.4)
+    }
+}
+
+/// A normal from a file as a scene keeps it: a NaN or infinite one is as good as none (zero,
+/// re-estimated), so it cannot reach the output.
+pub fn clean_normal(n: Vec3) -> Vec3 {
+    if n.is_finite() {
+        n
+    } else {
+        Vec3::ZERO
+    }
+}
+
+/// A colour from a file as a scene keeps it: clamped to [0, 1], white where not finite.
+pub fn clean_color(c: Vec4) -> Vec4 {
+    if c.is_finite() {
+        c.clamp(Vec4::ZERO, Vec4::ONE)
+    } else {
+        Vec4::ONE
     }
 }
 

@@ -357,6 +357,35 @@ pub fn horizon_ao(
         radius,
         sectors,
         want_bent,
+        wanted: None,
+    };
+    job.run(Level::new(), observer)
+}
+
+/// [`horizon_ao`] of only the points `wanted` marks (by input index; the others keep AO 1 and
+/// no bent normal): a tile of an out-of-core bake holds its neighbours' points as occluders
+/// and estimates its own.
+pub fn horizon_ao_of(
+    pyramid: &Pyramid,
+    normals: &[Vec3],
+    (radius, sectors, want_bent): (f32, usize, bool),
+    wanted: &[bool],
+    observer: &dyn Observer,
+) -> Result<HorizonAo, AoError> {
+    if wanted.len() != pyramid.near.len() {
+        return Err(AoError::BadParameter(format!(
+            "{} points marked of {}",
+            wanted.len(),
+            pyramid.near.len()
+        )));
+    }
+    let job = CellJob {
+        pyramid,
+        normals,
+        radius,
+        sectors,
+        want_bent,
+        wanted: Some(wanted),
     };
     job.run(Level::new(), observer)
 }
@@ -368,6 +397,8 @@ struct CellJob<'a> {
     radius: f32,
     sectors: usize,
     want_bent: bool,
+    /// The points to estimate, by input index (all when `None`).
+    wanted: Option<&'a [bool]>,
 }
 
 /// The near cells in groups of neighbours (the cells of one block of `2^GROUP_SHIFT` near
@@ -385,7 +416,8 @@ const GROUP_SHIFT: u32 = 2;
 const GROUPS_PER_TASK: usize = 32;
 
 impl CellGroups {
-    fn of(grid: &crate::index::Grid) -> CellGroups {
+    /// The groups of the cells that hold a point `wanted` marks (every cell without it).
+    fn of(grid: &crate::index::Grid, wanted: Option<&[bool]>) -> CellGroups {
         // A block's key, z major: blocks per axis are at most the grid's cells per axis, so
         // the key is at most the grid's largest cell key.
         let [bx, by, _] = grid.frame().dims.map(|d| ((d >> GROUP_SHIFT) + 1) as u64);
@@ -395,8 +427,13 @@ impl CellGroups {
         };
         // Sorted by block, then cell: each group's cells stay in ascending order. A key and a
         // cell take 16 bytes a cell (the near grid has a cell for every few points).
+        let order = grid.order();
+        let holds_wanted = |c: usize| {
+            wanted.is_none_or(|w| order[grid.cell_points(c)].iter().any(|&i| w[i as usize]))
+        };
         let mut keyed: Vec<(u64, u32)> = (0..grid.cell_count())
             .into_par_iter()
+            .filter(|&c| holds_wanted(c))
             .map(|c| (block(c), c as u32))
             .collect();
         keyed.par_sort_unstable();
@@ -423,7 +460,7 @@ impl CellJob<'_> {
     fn run(&self, level: Level, observer: &dyn Observer) -> Result<HorizonAo, AoError> {
         let grid = &self.pyramid.near;
         check_params(self.sectors, self.radius, grid.len(), self.normals.len())?;
-        let groups = CellGroups::of(grid);
+        let groups = CellGroups::of(grid, self.wanted);
         let tasks = groups.len().div_ceil(GROUPS_PER_TASK);
         let done = AtomicUsize::new(0);
         // Each point's results go straight to its input index (every index is written once,
@@ -464,6 +501,9 @@ impl CellJob<'_> {
                 for j in grid.cell_points(c) {
                     let p = pts[j];
                     let i = order[j];
+                    if self.wanted.is_some_and(|w| !w[i as usize]) {
+                        continue;
+                    }
                     let n = self.normals[i as usize];
                     let (t1, t2) = tangent_basis(n);
                     sector_maxima(
@@ -696,6 +736,7 @@ mod tests {
             radius,
             sectors: 8,
             want_bent: true,
+            wanted: None,
         };
         let levels = simd_levels();
         // On an x86-64 CPU with AVX2 and a build without it in the baseline, the AVX2 kernel

@@ -13,7 +13,7 @@ use super::bar::{files_bar, StageBar};
 use super::UsageError;
 use aobake::batch::{self, Item, Outcome, Status};
 use aobake::options::BakeOptions;
-use aobake::plan::{self, Decoding};
+use aobake::plan::{self, Decoding, MemoryBudget};
 use aobake::progress::{Observer, Silent};
 
 /// Where results go.
@@ -30,6 +30,8 @@ pub struct BakeJob {
     pub target: Target,
     pub options: BakeOptions,
     pub decoding: Decoding,
+    /// Memory the bake may use: a larger streamable input is baked out of core.
+    pub budget: MemoryBudget,
     pub report: Option<PathBuf>,
     pub jobs: usize,
     pub json: bool,
@@ -78,7 +80,11 @@ fn one(job: &BakeJob, output: &Path) -> anyhow::Result<ExitCode> {
         None => &Silent,
     };
     let start = Instant::now();
-    let result = plan::bake_file(input, output, &job.options, &job.decoding, observer);
+    let result = if plan::needs_tiles(input, &job.budget) {
+        plan::bake_file_tiled(input, output, &job.options, &job.budget, observer)
+    } else {
+        plan::bake_file(input, output, &job.options, &job.decoding, observer)
+    };
     if let Some(b) = &bar {
         b.finish();
     }

@@ -37,6 +37,9 @@ pub enum GridError {
     NonFinite(usize),
     #[error("a grid's anchor {0} must be finite and at or below every point")]
     BadAnchor(String),
+    /// A part of a scene holds its neighbours within `halo`, less than its near field needs.
+    #[error("a tile's halo of {halo} is narrower than the near field of {needed}")]
+    HaloTooSmall { halo: f32, needed: f32 },
 }
 
 /// Points in cell order, with the occupied cells' keys and ranges.

@@ -39,6 +39,9 @@ use rayon::prelude::*;
 
 use crate::index::{Grid, GridError, GridFrame};
 
+mod part;
+pub use part::{SceneLattice, SceneReps};
+
 /// Shell radius in cells of its level (see the module documentation).
 pub const RATIO: f32 = 3.0;
 /// A near cell's centre to its farthest corner, in near cells (sqrt 3, with a margin).
@@ -238,6 +241,16 @@ fn near_radius(spacing: f32, radius: f32) -> Result<f32, GridError> {
     Ok((RATIO * 2.0 * spacing).min(RadiusFade::of(radius).reach / OUT_FROM))
 }
 
+/// The near field's tier: duplicates (below half a spacing) fade in, the outer tenth fades out.
+fn near_band(spacing: f32, near_radius: f32) -> Band {
+    Band::new(
+        NEAR_IN.0 * spacing,
+        NEAR_IN.1 * spacing,
+        OUT_FROM * near_radius,
+        near_radius,
+    )
+}
+
 impl Pyramid {
     /// Builds the levels that cover `radius` (or the whole extent, for `radius = inf`).
     /// `spacing` is the points' spacing (the median nearest-neighbour distance): the near field
@@ -282,38 +295,17 @@ impl Pyramid {
         let points = near.sorted_positions();
         let (min, max) = crate::geometry::bounds(points).ok_or(GridError::Empty)?;
         let diag = (max - min).length().max(spacing);
-        let near_band = Band::new(
-            NEAR_IN.0 * spacing,
-            NEAR_IN.1 * spacing,
-            OUT_FROM * near_radius,
-            near_radius,
-        );
+        let near_band = near_band(spacing, near_radius);
         let plans = level_plans(diag, near_radius, reach);
         let anchor = min - Vec3::splat(ANCHOR_OFFSET * top_cell(diag, reach));
-        let built = represent(points, near.order(), anchor, &plans, spacing)?;
-        let mut levels = Vec::with_capacity(built.len());
-        for (plan, (reps, strengths)) in plans.iter().zip(built) {
-            if reps.is_empty() {
-                // A level finer than the lattice allows, or whose cells all weigh nothing.
-                continue;
+        let built = match plans.first() {
+            Some(finest) => {
+                let frame = GridFrame::anchored(points, anchor, finest.cell)?;
+                represent(points, near.order(), frame, &plans, spacing, |_, _| true)?
             }
-            // The cell also covers a near cell's extent, so that one 3x3x3 block around a
-            // near cell's centre holds the shell of every point in that near cell.
-            let grid = Grid::build(&reps, plan.outer + NEAR_CELL_REACH * near_radius)?;
-            let w: Vec<f32> = grid
-                .order()
-                .iter()
-                .map(|&i| strengths[i as usize])
-                .collect();
-            let in_to = plan.inner + LEVEL_IN * plan.cell;
-            levels.push(Level {
-                columns: Columns::of_weighted(grid.sorted_positions(), &w),
-                reps: grid,
-                inner: plan.inner,
-                outer: plan.outer,
-                band: Band::new(plan.inner, in_to, OUT_FROM * plan.outer, plan.outer),
-            });
-        }
+            None => Vec::new(),
+        };
+        let levels = levels_of(&plans, built, near_radius)?;
         Ok(Pyramid {
             near_columns: Columns::of(near.sorted_positions()),
             near,
@@ -353,8 +345,40 @@ impl Pyramid {
     }
 }
 
+/// The levels of `plans` from their representatives (`built`, one entry per plan), each in a
+/// grid whose cell also covers a near cell's extent, so that one 3x3x3 block around a near
+/// cell's centre holds the shell of every point in that near cell. A level without a
+/// representative (finer than the lattice allows, or whose cells all weigh nothing) is left out.
+fn levels_of(
+    plans: &[LevelPlan],
+    built: Vec<Reps>,
+    near_radius: f32,
+) -> Result<Vec<Level>, GridError> {
+    let mut levels = Vec::with_capacity(built.len());
+    for (plan, (reps, strengths)) in plans.iter().zip(built) {
+        if reps.is_empty() {
+            continue;
+        }
+        let grid = Grid::build(&reps, plan.outer + NEAR_CELL_REACH * near_radius)?;
+        let w: Vec<f32> = grid
+            .order()
+            .iter()
+            .map(|&i| strengths[i as usize])
+            .collect();
+        let in_to = plan.inner + LEVEL_IN * plan.cell;
+        levels.push(Level {
+            columns: Columns::of_weighted(grid.sorted_positions(), &w),
+            reps: grid,
+            inner: plan.inner,
+            outer: plan.outer,
+            band: Band::new(plan.inner, in_to, OUT_FROM * plan.outer, plan.outer),
+        });
+    }
+    Ok(levels)
+}
+
 /// A level's representatives and their strengths.
-type Reps = (Vec<Vec3>, Vec<f32>);
+pub type Reps = (Vec<Vec3>, Vec<f32>);
 
 /// Each level's representatives and strengths, from the points: one grid over the points at
 /// the finest level's cell, whose cells nest in every coarser level's (the same anchor, cells
@@ -368,14 +392,11 @@ type Reps = (Vec<Vec3>, Vec<f32>);
 fn represent(
     points: &[Vec3],
     input: &[u32],
-    anchor: Vec3,
+    frame: GridFrame,
     plans: &[LevelPlan],
     spacing: f32,
+    keep: impl Fn(u32, [i64; 3]) -> bool + Sync,
 ) -> Result<Vec<Reps>, GridError> {
-    let Some(finest) = plans.first() else {
-        return Ok(Vec::new());
-    };
-    let frame = GridFrame::anchored(points, anchor, finest.cell)?;
     let mut grid = Grid::build_in(points, frame)?;
     grid.sort_within_cells(|j| input[j as usize]);
     let sorted = grid.sorted_positions();
@@ -391,13 +412,11 @@ fn represent(
             // coordinates are the finest's shifted. (Only a frame whose cell had to grow past
             // the finest level's, for a scene of outliers millions of spacings apart, makes the
             // ratio less than 1 or not a power of two: those levels are left out.)
-            let ratio = plan.cell / frame.cell;
-            let shift = ratio.log2().round() as u32;
-            if ratio < 1.0 || (1u64 << shift) as f32 != ratio {
+            let Some(shift) = level_shift(plan, &frame) else {
                 return (Vec::new(), Vec::new());
-            }
+            };
             let tau = spacing.max(plan.cell / 12.0);
-            soft_representatives(&grid, shift, tau, points_of)
+            soft_representatives(&grid, shift, tau, |c| keep(shift, c), points_of)
                 .into_iter()
                 .filter(|(_, w)| *w > 0.0)
                 .map(|(q, w)| (q, w.min(1.0) * plan.lambda))
@@ -424,6 +443,7 @@ fn soft_representatives(
     grid: &Grid,
     shift: u32,
     tau: f32,
+    keep: impl Fn([i64; 3]) -> bool + Sync,
     members: impl Fn(usize, &mut dyn FnMut(Vec3)) + Sync,
 ) -> Vec<(Vec3, f32)> {
     let frame = grid.frame();
@@ -450,15 +470,11 @@ fn soft_representatives(
         .par_windows(2)
         .map_init(Vec::new, |weighted: &mut Vec<(Vec3, f64)>, w| {
             let group = &cells[w[0]..w[1]];
-            let corner = coarse(group[0].1 as usize).map(|x| x as f32);
-            let face = |q: Vec3| {
-                let u = (q - frame.min) * inv_cell;
-                let ramp = |u: f32, lo: f32| {
-                    let t = (u - lo).clamp(0.0, 1.0);
-                    (t.min(1.0 - t) * (1.0 / CELL_FADE)).clamp(0.0, 1.0) as f64
-                };
-                ramp(u.x, corner[0]) * ramp(u.y, corner[1]) * ramp(u.z, corner[2])
-            };
+            let coords = coarse(group[0].1 as usize);
+            if !keep(coords) {
+                return (Vec3::ZERO, 0.0);
+            }
+            let face = |q: Vec3| face_weight(q, frame.min, inv_cell, coords);
             weighted.clear();
             for &(_, c) in group {
                 members(c as usize, &mut |q| {
@@ -471,6 +487,31 @@ fn soft_representatives(
             soft_nearest(weighted, inv_tau2).map_or((Vec3::ZERO, 0.0), |(q, w)| (q, w as f32))
         })
         .collect()
+}
+
+/// A point's weight in the level cell at `coords` (of size `1 / inv_cell`, counted from
+/// `min`): the product over the axes of a ramp that is zero on the cell's faces
+/// ([`CELL_FADE`]).
+#[inline]
+fn face_weight(q: Vec3, min: Vec3, inv_cell: f32, coords: [i64; 3]) -> f64 {
+    let corner = coords.map(|x| x as f32);
+    let u = (q - min) * inv_cell;
+    let ramp = |u: f32, lo: f32| {
+        let t = (u - lo).clamp(0.0, 1.0);
+        (t.min(1.0 - t) * (1.0 / CELL_FADE)).clamp(0.0, 1.0) as f64
+    };
+    ramp(u.x, corner[0]) * ramp(u.y, corner[1]) * ramp(u.z, corner[2])
+}
+
+/// How many halvings the finest lattice's cell is below `plan`'s: cells halve exactly
+/// (powers of two of the top cell), so a level's cell coordinates are the finest's shifted.
+/// `None` where the frame's cell had to grow past the finest level's (a scene of outliers
+/// millions of spacings apart): the ratio is then below 1 or not a power of two, and the
+/// level is left out.
+fn level_shift(plan: &LevelPlan, frame: &GridFrame) -> Option<u32> {
+    let ratio = plan.cell / frame.cell;
+    let shift = ratio.log2().round() as u32;
+    (ratio >= 1.0 && (1u64 << shift) as f32 == ratio).then_some(shift)
 }
 
 /// The soft nearest of `weighted` members to their weighted centroid (see
@@ -1116,13 +1157,16 @@ mod tests {
         let plans = level_plans(diag, near.cell_size(), reach);
         let anchor = min - Vec3::splat(ANCHOR_OFFSET * top_cell(diag, reach));
         let identity: Vec<u32> = (0..pts.len() as u32).collect();
-        let by_input = represent(&pts, &identity, anchor, &plans, spacing).unwrap();
+        let frame = GridFrame::anchored(&pts, anchor, plans[0].cell).unwrap();
+        let all = |_, _| true;
+        let by_input = represent(&pts, &identity, frame, &plans, spacing, all).unwrap();
         let by_near = represent(
             near.sorted_positions(),
             near.order(),
-            anchor,
+            frame,
             &plans,
             spacing,
+            all,
         )
         .unwrap();
         assert!(by_input.iter().any(|(reps, _)| !reps.is_empty()));

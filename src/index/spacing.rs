@@ -85,7 +85,7 @@ pub fn median_spacing_from_lists(grid: &Grid, lists: KnnLists) -> Option<f32> {
 }
 
 /// The distance from `p` to the nearest point of `grid` at a positive distance.
-fn nearest_positive(grid: &Grid, p: Vec3) -> Option<f32> {
+pub fn nearest_positive(grid: &Grid, p: Vec3) -> Option<f32> {
     let mut out = Vec::with_capacity(1);
     grid.knn(p, 1, 0.0, &mut out);
     out.first().map(|(d2, _)| d2.sqrt())
@@ -96,12 +96,23 @@ fn median_of_queries(
     n: usize,
     distance: impl Fn(usize) -> Option<f32> + Sync + Send,
 ) -> Option<f32> {
-    let stride = n.div_ceil(MAX_QUERIES).max(1);
-    let mut d: Vec<f32> = (0..n)
+    let d: Vec<f32> = (0..n)
         .into_par_iter()
-        .step_by(stride)
+        .step_by(query_stride(n))
         .filter_map(distance)
         .collect();
+    median_of(d)
+}
+
+/// The stride over the input order of `n` points at which the median spacing is measured
+/// (points 0, stride, 2 stride, ...): the same points whoever measures it (an out-of-core
+/// bake measures each tile's share).
+pub fn query_stride(n: usize) -> usize {
+    n.div_ceil(MAX_QUERIES).max(1)
+}
+
+/// The median of the query points' distances, as [`median_spacing`] takes it.
+pub fn median_of(mut d: Vec<f32>) -> Option<f32> {
     if d.is_empty() {
         return None;
     }

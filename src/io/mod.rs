@@ -13,6 +13,7 @@ mod limits;
 pub mod obj;
 pub mod ply;
 pub mod ply_out;
+pub mod stream;
 #[cfg(test)]
 mod test_asset;
 pub mod tiles_out;
@@ -622,7 +623,7 @@ pub fn write_atomic_with(
 
 /// A new temporary file `.NAME.XXXXXX.tmp` in `path`'s folder ([`write_atomic_all`] says why
 /// so), with the mode `File::create` would give.
-fn temp_file_beside(path: &Path) -> std::io::Result<tempfile::NamedTempFile> {
+pub fn temp_file_beside(path: &Path) -> std::io::Result<tempfile::NamedTempFile> {
     let name = path
         .file_name()
         .and_then(|n| n.to_str())

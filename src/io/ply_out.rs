@@ -89,21 +89,8 @@ impl<'a> BakedPly<'a> {
             ));
         }
         let sixteen = asset.write.color_depth == ColorDepth::Sixteen;
-        let (color_type, color_bytes) = if sixteen { ("ushort", 6) } else { ("uchar", 3) };
-        let mut header = format!(
-            "ply\nformat binary_little_endian 1.0\ncomment written by aobake {}\n\
-             element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n\
-             property float nx\nproperty float ny\nproperty float nz\n\
-             property {color_type} red\nproperty {color_type} green\nproperty {color_type} blue\n\
-             property float scalar_ao\n",
-            env!("CARGO_PKG_VERSION"),
-        );
-        if asset.bent_normals.is_some() {
-            header.push_str(
-                "property float bent_nx\nproperty float bent_ny\nproperty float bent_nz\n",
-            );
-        }
-        header.push_str("end_header\n");
+        let color_bytes = if sixteen { 6 } else { 3 };
+        let header = baked_header(n as u64, sixteen, asset.bent_normals.is_some());
         let per = 24 + 12 + color_bytes + 4 + if asset.bent_normals.is_some() { 12 } else { 0 };
         let bytes = n
             .checked_mul(per)
@@ -124,40 +111,130 @@ impl<'a> BakedPly<'a> {
 
     /// Writes the file, a point at a time (give it a buffered writer).
     pub fn write_to(&self, w: &mut impl Write) -> std::io::Result<()> {
-        let asset = self.asset;
         w.write_all(self.header.as_bytes())?;
-        for i in 0..asset.positions.len() {
-            for v in world(asset, i).to_array() {
-                w.write_all(&v.to_le_bytes())?;
-            }
-            for v in super::unit_normal(asset.normals[i]).to_array() {
-                w.write_all(&v.to_le_bytes())?;
-            }
-            let c = asset.colors[i];
-            for v in [c.x, c.y, c.z] {
-                let s = if v.is_finite() {
-                    linear_to_srgb(v.clamp(0.0, 1.0))
-                } else {
-                    1.0
-                };
-                if self.sixteen {
-                    w.write_all(&((s * 65535.0).round() as u16).to_le_bytes())?;
-                } else {
-                    w.write_all(&[(s * 255.0).round() as u8])?;
-                }
-            }
-            let a = asset.ao[i];
-            let a = if a.is_finite() {
-                a.clamp(0.0, 1.0)
+        write_rows(self.asset, self.sixteen, w)
+    }
+}
+
+/// [`write_baked`]'s header for `n` points.
+fn baked_header(n: u64, sixteen: bool, bent: bool) -> String {
+    let color_type = if sixteen { "ushort" } else { "uchar" };
+    let mut header = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment written by aobake {}\n\
+         element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n\
+         property float nx\nproperty float ny\nproperty float nz\n\
+         property {color_type} red\nproperty {color_type} green\nproperty {color_type} blue\n\
+         property float scalar_ao\n",
+        env!("CARGO_PKG_VERSION"),
+    );
+    if bent {
+        header.push_str("property float bent_nx\nproperty float bent_ny\nproperty float bent_nz\n");
+    }
+    header.push_str("end_header\n");
+    header
+}
+
+/// [`write_baked`]'s rows of the points of `asset`, in order.
+fn write_rows(asset: &PointAsset<'_>, sixteen: bool, w: &mut impl Write) -> std::io::Result<()> {
+    for i in 0..asset.positions.len() {
+        for v in world(asset, i).to_array() {
+            w.write_all(&v.to_le_bytes())?;
+        }
+        for v in super::unit_normal(asset.normals[i]).to_array() {
+            w.write_all(&v.to_le_bytes())?;
+        }
+        let c = asset.colors[i];
+        for v in [c.x, c.y, c.z] {
+            let s = if v.is_finite() {
+                linear_to_srgb(v.clamp(0.0, 1.0))
             } else {
                 1.0
             };
-            w.write_all(&a.to_le_bytes())?;
-            if let Some(bent) = asset.bent_normals {
-                for v in super::unit_normal(bent[i]).to_array() {
-                    w.write_all(&v.to_le_bytes())?;
-                }
+            if sixteen {
+                w.write_all(&((s * 65535.0).round() as u16).to_le_bytes())?;
+            } else {
+                w.write_all(&[(s * 255.0).round() as u8])?;
             }
+        }
+        let a = asset.ao[i];
+        let a = if a.is_finite() {
+            a.clamp(0.0, 1.0)
+        } else {
+            1.0
+        };
+        w.write_all(&a.to_le_bytes())?;
+        if let Some(bent) = asset.bent_normals {
+            for v in super::unit_normal(bent[i]).to_array() {
+                w.write_all(&v.to_le_bytes())?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A baked `.ply` written a chunk of points at a time, in [`write_baked`]'s layout: what an
+/// out-of-core bake writes as its tiles' results come back in input order.
+#[derive(Debug, Clone, Copy)]
+pub struct PlyChunks {
+    total: u64,
+    written: u64,
+    sixteen: bool,
+    bent: bool,
+}
+
+impl PlyChunks {
+    /// Writes the header of a file of `total` points, with the `_BENT_NORMAL` columns when
+    /// `bent`.
+    pub fn start(
+        total: u64,
+        depth: ColorDepth,
+        bent: bool,
+        w: &mut impl Write,
+    ) -> std::io::Result<PlyChunks> {
+        let sixteen = depth == ColorDepth::Sixteen;
+        w.write_all(baked_header(total, sixteen, bent).as_bytes())?;
+        Ok(PlyChunks {
+            total,
+            written: 0,
+            sixteen,
+            bent,
+        })
+    }
+
+    /// Writes the rows of the next points, after checking them as [`BakedPly::new`] does.
+    pub fn write(&mut self, asset: &PointAsset<'_>, w: &mut impl Write) -> Result<(), IoError> {
+        if let Some(why) = asset.shape_error() {
+            return Err(IoError::malformed(FORMAT, why));
+        }
+        let n = asset.positions.len() as u64;
+        if asset.bent_normals.is_some() != self.bent || self.written + n > self.total {
+            return Err(IoError::malformed(
+                FORMAT,
+                "a chunk does not fit the header",
+            ));
+        }
+        if let Some(i) = (0..asset.positions.len()).find(|&i| !world(asset, i).is_finite()) {
+            return Err(IoError::malformed(
+                FORMAT,
+                format!(
+                    "point {} has a non-finite position",
+                    self.written + i as u64
+                ),
+            ));
+        }
+        write_rows(asset, self.sixteen, w)
+            .map_err(|e| IoError::malformed(FORMAT, e.to_string()))?;
+        self.written += n;
+        Ok(())
+    }
+
+    /// Checks that every point the header declares was written.
+    pub fn finish(self) -> Result<(), IoError> {
+        if self.written != self.total {
+            return Err(IoError::malformed(
+                FORMAT,
+                format!("{} of {} points written", self.written, self.total),
+            ));
         }
         Ok(())
     }

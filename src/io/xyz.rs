@@ -18,57 +18,68 @@ pub fn read(bytes: &[u8]) -> Result<Scene, IoError> {
     // Fixed by the first data row.
     let mut columns: Option<usize> = None;
     for (i, line) in bytes.split(|&b| b == b'\n').enumerate() {
-        let number = i + 1;
-        let error =
-            |message: String| IoError::malformed(FORMAT, format!("line {number}: {message}"));
-        let line = match line.iter().position(|&b| b == b'#') {
-            Some(hash) => &line[..hash],
-            None => line,
-        };
-        let line = line.trim_ascii();
-        if line.is_empty() || line.starts_with(b"//") {
+        let Some(values) = parse_line(line, i + 1, &mut columns)? else {
             continue;
-        }
-        let mut values = [0.0f64; 6];
-        let mut count = 0;
-        for token in line
-            .split(|&b| b == b',' || b.is_ascii_whitespace())
-            .filter(|t| !t.is_empty())
-        {
-            if let Some(slot) = values.get_mut(count) {
-                *slot = std::str::from_utf8(token)
-                    .ok()
-                    .and_then(|t| t.parse::<f64>().ok())
-                    .ok_or_else(|| {
-                        error(format!(
-                            "{:?} is not a number",
-                            String::from_utf8_lossy(token)
-                        ))
-                    })?;
-            }
-            count += 1;
-        }
-        match columns {
-            None if count == 3 || count == 6 => columns = Some(count),
-            None => {
-                return Err(error(format!(
-                    "expected 3 columns (x y z) or 6 (x y z nx ny nz), found {count}"
-                )))
-            }
-            Some(expected) if expected != count => {
-                return Err(error(format!(
-                    "{count} columns, but the rows before have {expected}"
-                )))
-            }
-            Some(_) => {}
-        }
+        };
         positions.push(dvec3(values[0], values[1], values[2]));
-        if count == 6 {
+        if columns == Some(6) {
             normals.push(DVec3::new(values[3], values[4], values[5]).as_vec3());
         }
     }
     let normals = (columns == Some(6)).then_some(normals);
     Ok(Scene::from_world(positions, normals, None, Vec::new())?)
+}
+
+/// One line (number `number`, from 1) of an XYZ list: its values, or `None` for a blank or
+/// comment line. The first data row fixes `columns` (3 or 6); every later row must match it.
+pub(crate) fn parse_line(
+    line: &[u8],
+    number: usize,
+    columns: &mut Option<usize>,
+) -> Result<Option<[f64; 6]>, IoError> {
+    let error = |message: String| IoError::malformed(FORMAT, format!("line {number}: {message}"));
+    let line = match line.iter().position(|&b| b == b'#') {
+        Some(hash) => &line[..hash],
+        None => line,
+    };
+    let line = line.trim_ascii();
+    if line.is_empty() || line.starts_with(b"//") {
+        return Ok(None);
+    }
+    let mut values = [0.0f64; 6];
+    let mut count = 0;
+    for token in line
+        .split(|&b| b == b',' || b.is_ascii_whitespace())
+        .filter(|t| !t.is_empty())
+    {
+        if let Some(slot) = values.get_mut(count) {
+            *slot = std::str::from_utf8(token)
+                .ok()
+                .and_then(|t| t.parse::<f64>().ok())
+                .ok_or_else(|| {
+                    error(format!(
+                        "{:?} is not a number",
+                        String::from_utf8_lossy(token)
+                    ))
+                })?;
+        }
+        count += 1;
+    }
+    match *columns {
+        None if count == 3 || count == 6 => *columns = Some(count),
+        None => {
+            return Err(error(format!(
+                "expected 3 columns (x y z) or 6 (x y z nx ny nz), found {count}"
+            )))
+        }
+        Some(expected) if expected != count => {
+            return Err(error(format!(
+                "{count} columns, but the rows before have {expected}"
+            )))
+        }
+        Some(_) => {}
+    }
+    Ok(Some(values))
 }
 
 #[cfg(test)]

@@ -13,6 +13,7 @@
 mod report;
 mod run;
 mod stages;
+mod tiled;
 
 use std::time::Instant;
 
@@ -35,6 +36,10 @@ pub use report::{
 };
 pub use run::{bake_bytes, bake_file, Decoding};
 pub use stages::Baked;
+pub use tiled::{
+    bake_file_tiled, needs_tiles, MemoryBudget, OutOfCoreError, IN_CORE_BYTES_PER_POINT,
+    RESERVED_BYTES, TILE_BYTES_PER_POINT,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum BakeError {
@@ -57,6 +62,10 @@ pub enum BakeError {
     /// The CPU, which every device falls back on, reported a device failure.
     #[error("the device failed: {0}")]
     Device(#[source] GpuError),
+    /// An out-of-core bake could not run (an input or option it does not take, a budget too
+    /// small, a work file that could not be written).
+    #[error(transparent)]
+    OutOfCore(#[from] OutOfCoreError),
     /// A bug: an invariant of the plan broke (HTTP 500, never the client's fault).
     #[error("internal error: {0}")]
     Internal(String),

@@ -800,7 +800,7 @@ fn needs_spacing(opts: &BakeOptions, method: Method) -> bool {
 }
 
 /// The default radius of horizon and raycast for a scene of diagonal `diag`.
-fn scene_radius(diag: f32, meters_per_unit: Option<f64>) -> f32 {
+pub(super) fn scene_radius(diag: f32, meters_per_unit: Option<f64>) -> f32 {
     let scene = DEFAULT_SCENE_RADIUS * diag;
     match meters_per_unit {
         Some(m) if m.is_finite() && m > 0.0 => {

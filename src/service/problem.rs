@@ -171,7 +171,9 @@ impl From<BakeError> for ApiError {
                 RefusalClass::TooLarge => ApiError::TooLarge(detail),
                 RefusalClass::Invalid => ApiError::Unprocessable(detail),
             },
-            BakeError::Sampling(_) | BakeError::Grid(_) => ApiError::Unprocessable(detail),
+            BakeError::Sampling(_) | BakeError::Grid(_) | BakeError::OutOfCore(_) => {
+                ApiError::Unprocessable(detail)
+            }
             // Ours, never the client's: an invariant broke, or the CPU reported a device error.
             BakeError::Internal(_) | BakeError::Device(_) => ApiError::Internal(detail),
             BakeError::Decode(ref d) => match d {

@@ -32,8 +32,8 @@ pub(super) fn slot(name: &str) -> Option<usize> {
 pub(super) struct VertexLayout {
     /// For each property of the vertex element, the slot its value goes to (None: skipped).
     pub(super) slots: Vec<Option<usize>>,
-    normals: bool,
-    colors: bool,
+    pub(super) normals: bool,
+    pub(super) colors: bool,
     alpha: bool,
     /// Divisor bringing each colour channel (r, g, b, a) to [0, 1]: 1 for floats, the type's
     /// maximum for integers.
@@ -101,7 +101,7 @@ pub(super) struct Decoded {
 }
 
 impl Decoded {
-    fn with_vertices(layout: &VertexLayout, count: usize) -> Decoded {
+    pub(super) fn with_vertices(layout: &VertexLayout, count: usize) -> Decoded {
         Decoded {
             positions: Vec::with_capacity(count),
             normals: layout.normals.then(|| Vec::with_capacity(count)),

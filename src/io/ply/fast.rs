@@ -63,6 +63,16 @@ pub(super) fn vertices(
         .and_then(|n| n.checked_mul(stride))
         .ok_or(TRUNCATED)?;
     let block = bytes.get(..len).ok_or(TRUNCATED)?;
+    let fields = vertex_fields(element, layout);
+    records(block, stride, &fields, (layout, big_endian), out)?;
+    Ok(len)
+}
+
+/// Where each kept property of a fixed-stride vertex record lies: (byte offset, type, slot).
+pub(super) fn vertex_fields(
+    element: &Element,
+    layout: &VertexLayout,
+) -> Vec<(usize, Scalar, usize)> {
     let mut fields = Vec::new();
     let mut offset = 0;
     for (property, slot) in element.properties.iter().zip(&layout.slots) {
@@ -73,15 +83,27 @@ pub(super) fn vertices(
             offset += ty.size();
         }
     }
+    fields
+}
+
+/// Decodes whole records of `stride` bytes from `block` (its length a multiple of it) into
+/// `out`.
+pub(super) fn records(
+    block: &[u8],
+    stride: usize,
+    fields: &[(usize, Scalar, usize)],
+    (layout, big_endian): (&VertexLayout, bool),
+    out: &mut Decoded,
+) -> Result<(), String> {
     let mut values = [0.0f64; SLOTS];
     for record in block.chunks_exact(stride) {
-        for &(offset, ty, slot) in &fields {
+        for &(offset, ty, slot) in fields {
             let field = record.get(offset..).unwrap_or_default();
             values[slot] = decode(ty, field, big_endian).ok_or(TRUNCATED)?;
         }
         out.push_vertex(layout, &values);
     }
-    Ok(len)
+    Ok(())
 }
 
 /// The fast path for binary faces whose only list is the index list (with an integer item type):

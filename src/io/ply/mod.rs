@@ -37,6 +37,9 @@ mod decode;
 mod fast;
 mod generic;
 mod header;
+mod stream;
+
+pub use stream::PlyPoints;
 
 use ply_rs_bw::ply::Encoding as PlyEncoding;
 

@@ -1,0 +1,184 @@
+//! Point files read a chunk at a time, from the start again as often as needed: what an
+//! out-of-core bake streams instead of holding the file and its points. Each reader gives, for
+//! each point, exactly what its in-memory reader gives before
+//! [`crate::scene::Scene::from_world`].
+
+use std::fs::File;
+use std::io::{BufRead, BufReader, Seek, SeekFrom};
+use std::path::Path;
+
+use glam::{DVec3, Vec3, Vec4};
+
+use super::{dvec3, InputFormat, IoError};
+use crate::scene::UpAxis;
+
+/// Points of one chunk, in file order.
+#[derive(Debug, Clone, Default)]
+pub struct PointChunk {
+    pub positions: Vec<DVec3>,
+    pub normals: Option<Vec<Vec3>>,
+    pub colors: Option<Vec<Vec4>>,
+}
+
+/// A point file read in chunks.
+pub trait PointStream: Send {
+    /// The points the file holds, or an upper estimate where the format does not say (XYZ).
+    fn count_hint(&self) -> u64;
+    fn has_normals(&self) -> bool;
+    /// Back to the first point.
+    fn rewind(&mut self) -> Result<(), IoError>;
+    /// The next `max` points at most; `None` after the last.
+    fn next_chunk(&mut self, max: usize) -> Result<Option<PointChunk>, IoError>;
+    /// The up axis the format declares (Z for the geospatial formats).
+    fn up(&self) -> Option<UpAxis> {
+        None
+    }
+    /// Metres per unit the format declares.
+    fn meters_per_unit(&self) -> Option<f64> {
+        None
+    }
+}
+
+/// The stream of `path` when its format can be streamed (binary PLY of points, XYZ); `None`
+/// for every other input, which is read whole.
+pub fn open_stream(path: &Path) -> Result<Option<Box<dyn PointStream>>, IoError> {
+    Ok(match InputFormat::from_path(path)? {
+        InputFormat::Ply => Some(Box::new(super::ply::PlyPoints::open(path)?)),
+        InputFormat::Xyz => Some(Box::new(XyzPoints::open(path)?)),
+        _ => None,
+    })
+}
+
+fn read_error(path: &Path, source: std::io::Error) -> IoError {
+    IoError::File {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// Bytes of the shortest XYZ line a point can take ("0 0 0\n"): the upper estimate of the
+/// points of a file of a given length.
+const SHORTEST_XYZ_LINE: u64 = 6;
+
+/// An XYZ list read a line at a time ([`super::xyz`]'s rules).
+pub struct XyzPoints {
+    path: std::path::PathBuf,
+    file: BufReader<File>,
+    len: u64,
+    columns: Option<usize>,
+    line: usize,
+    buffer: Vec<u8>,
+}
+
+impl XyzPoints {
+    /// Opens `path`; the first data row fixes whether the list has normals.
+    pub fn open(path: &Path) -> Result<XyzPoints, IoError> {
+        let file = File::open(path).map_err(|e| read_error(path, e))?;
+        let len = file.metadata().map_err(|e| read_error(path, e))?.len();
+        let mut points = XyzPoints {
+            path: path.to_path_buf(),
+            file: BufReader::with_capacity(1 << 20, file),
+            len,
+            columns: None,
+            line: 0,
+            buffer: Vec::new(),
+        };
+        // The first data row, for its columns.
+        points.next_values()?;
+        points.rewind()?;
+        Ok(points)
+    }
+
+    /// Reads the next line; `false` at the end of the file.
+    fn line_read(&mut self) -> Result<bool, IoError> {
+        self.buffer.clear();
+        let n = self
+            .file
+            .read_until(b'\n', &mut self.buffer)
+            .map_err(|e| read_error(&self.path, e))?;
+        self.line += 1;
+        Ok(n > 0)
+    }
+
+    /// The next data row's values (`None` at the end).
+    fn next_values(&mut self) -> Result<Option<[f64; 6]>, IoError> {
+        loop {
+            if !self.line_read()? {
+                return Ok(None);
+            }
+            let line = std::mem::take(&mut self.buffer);
+            let parsed = super::xyz::parse_line(&line, self.line, &mut self.columns);
+            self.buffer = line;
+            if let Some(values) = parsed? {
+                return Ok(Some(values));
+            }
+        }
+    }
+}
+
+impl PointStream for XyzPoints {
+    fn count_hint(&self) -> u64 {
+        self.len / SHORTEST_XYZ_LINE
+    }
+
+    fn has_normals(&self) -> bool {
+        self.columns == Some(6)
+    }
+
+    fn rewind(&mut self) -> Result<(), IoError> {
+        self.file
+            .seek(SeekFrom::Start(0))
+            .map_err(|e| read_error(&self.path, e))?;
+        self.line = 0;
+        Ok(())
+    }
+
+    fn next_chunk(&mut self, max: usize) -> Result<Option<PointChunk>, IoError> {
+        let mut chunk = PointChunk {
+            normals: self.has_normals().then(Vec::new),
+            ..PointChunk::default()
+        };
+        while chunk.positions.len() < max {
+            let Some(v) = self.next_values()? else {
+                break;
+            };
+            chunk.positions.push(dvec3(v[0], v[1], v[2]));
+            if let Some(normals) = &mut chunk.normals {
+                normals.push(DVec3::new(v[3], v[4], v[5]).as_vec3());
+            }
+        }
+        Ok((!chunk.positions.is_empty()).then_some(chunk))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Chunks of any size give the points the whole read gives, comments and all.
+    #[test]
+    fn xyz_chunks_are_the_whole_reads_points() {
+        let text = b"# scan\n//X Y Z NX NY NZ\n1 2 3 0 0 1\n\n4,5,6, 1,0,0\n7 8 9 0 1 0 # c\n";
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.xyz");
+        std::fs::write(&path, text).unwrap();
+        let whole = super::super::xyz::read(text).unwrap();
+        let mut stream = XyzPoints::open(&path).unwrap();
+        assert!(stream.has_normals());
+        for size in [1usize, 2, 10] {
+            stream.rewind().unwrap();
+            let (mut got, mut normals) = (Vec::new(), Vec::new());
+            while let Some(c) = stream.next_chunk(size).unwrap() {
+                got.extend(c.positions);
+                normals.extend(c.normals.unwrap());
+            }
+            let recentred: Vec<Vec3> = got.iter().map(|p| (*p - whole.origin).as_vec3()).collect();
+            assert_eq!(recentred, whole.positions);
+            assert_eq!(Some(normals), whole.normals);
+        }
+        std::fs::write(&path, b"1 2 3\n4 5\n").unwrap();
+        let mut bad = XyzPoints::open(&path).unwrap();
+        let err = bad.next_chunk(10).unwrap_err().to_string();
+        assert!(err.contains("line 2"), "{err}");
+    }
+}

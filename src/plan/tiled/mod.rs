@@ -1,0 +1,764 @@
+//! Out-of-core bakes: an input larger than the memory budget is streamed, binned into tiles on
+//! disk and baked tile by tile, each tile holding its neighbours' points within a halo, and
+//! the scene's coarse levels made once for all ([`crate::index::pyramid::SceneLattice`]).
+//!
+//! The passes, each over a file read in order:
+//!
+//! 1. **decode**: the input, twice (its bounds, then every point recentred to f32 about the
+//!    same origin an in-core bake takes, into the spill); the spill once to count points by
+//!    brick and plan the tiles ([`layout`]), once more to write each tile's file.
+//! 2. **normals**: each tile's PCA normals over the points it loads, oriented over its own
+//!    graph and turned to agree with the tiles before it on their shared halo; each tile's
+//!    share of the spacing's queries. The whole set is turned outward at the end if the point
+//!    farthest from the centroid faces in (the in-core orientation's rule for its seed).
+//! 3. **index**: the spacing, the radius, the lattice, and the scene's coarse levels (three
+//!    passes over the spill); each tile's pyramid is made in the next pass.
+//! 4. **ao**: each tile's pyramid and the AO of its own points, into its results file.
+//! 5. **encode**: the input a last time (for its colours), merged with the results back into
+//!    input order and written as it goes.
+//!
+//! With the input's normals, the AO equals an in-core bake's at every point, up to the
+//! rounding of the coarse levels' sums (module documentation of the lattice; the tests hold it
+//! to 1e-4 and count the exact points). Estimated normals are oriented per tile: they equal the
+//! in-core ones wherever both orientations agree on a side (the tests count the points that
+//! differ).
+
+mod files;
+mod layout;
+mod tile;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use glam::{DVec3, Vec3, Vec4};
+use rustc_hash::FxHashMap;
+
+use super::report::*;
+use super::{BakeError, NormalSource};
+use crate::ao::{self, Method};
+use crate::backend::Placement;
+use crate::index::pyramid::{SceneLattice, SceneReps};
+use crate::index::spacing;
+use crate::io::ply_out::PlyChunks;
+use crate::io::stream::{open_stream, PointChunk, PointStream};
+use crate::io::{self, OutputFormat, PointAsset};
+use crate::normals::NormalsMode;
+use crate::options::{BakeOptions, RadiusSpec};
+use crate::progress::Observer;
+use crate::scene::{clean_color, clean_normal, Scene};
+use files::{Merged, Spill, TileWriter};
+use layout::{Bricks, Layout};
+use tile::{Agreement, AoJob, NormalsJob, SpacingQueries};
+
+/// Bytes a point a tile loads costs at the tile's peak (its normals pass: the k-nearest grid,
+/// lists and orientation: 101 measured at 1.6 x 10^7 points a tile, docs/benchmarks.md, "Out
+/// of core").
+pub const TILE_BYTES_PER_POINT: u64 = 112;
+/// Bytes an out-of-core bake holds beside its largest tile: the program itself, the streamed
+/// chunks of the input (2^20 points), the tile files' buffers, the scene's coarse levels, the
+/// orientation's samples (about 85 MB measured at 10^7 points, docs/benchmarks.md).
+pub const RESERVED_BYTES: u64 = 160 << 20;
+/// Bytes a point of an in-core bake costs at its peak, the decode included (docs/benchmarks.md,
+/// "Memory per point"): an input whose points cost more than the budget is baked in tiles.
+pub const IN_CORE_BYTES_PER_POINT: u64 = 80;
+/// Points read or handled at once in every streamed pass.
+const CHUNK: usize = 1 << 20;
+/// Oriented normals kept for the tiles' agreement, at most (about 20 bytes each).
+const AGREEMENT_SAMPLES: u64 = 1 << 20;
+/// The first brick's side, as a fraction of the scene's diagonal (halved while a brick and its
+/// ring hold more points than a tile may).
+const FIRST_BRICK: f32 = 1.0 / 64.0;
+/// Halvings of the brick tried before the budget is called too small.
+const MAX_HALVINGS: u32 = 6;
+
+#[derive(Debug, thiserror::Error)]
+pub enum OutOfCoreError {
+    /// An input, output or option the tiled bake does not take (yet).
+    #[error("an out-of-core bake {0}")]
+    Unsupported(String),
+    #[error("the memory budget of {budget} bytes cannot hold this bake: {why}")]
+    Budget { budget: u64, why: String },
+    #[error("work file {path}: {source}")]
+    Work {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Io(#[from] io::IoError),
+    #[error(transparent)]
+    Scene(#[from] crate::scene::SceneError),
+    #[error("spatial index: {0}")]
+    Grid(#[from] crate::index::GridError),
+    #[error("{0}")]
+    Ao(#[from] ao::AoError),
+    #[error(transparent)]
+    Backend(#[from] crate::backend::BackendError),
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl OutOfCoreError {
+    fn work(path: &Path, source: std::io::Error) -> OutOfCoreError {
+        OutOfCoreError::Work {
+            path: path.display().to_string(),
+            source,
+        }
+    }
+}
+
+/// How much memory a bake may use, and where its work files go.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MemoryBudget {
+    pub bytes: u64,
+    /// The work files' folder (default: the output's).
+    pub work_dir: Option<PathBuf>,
+}
+
+/// Whether `input` should be baked out of core under `budget`: a file that can be streamed
+/// (binary PLY of points, XYZ) whose in-core bake would need more. Anything else (or a file
+/// that cannot be opened) is the in-core bake's, which reports its own errors.
+pub fn needs_tiles(input: &Path, budget: &MemoryBudget) -> bool {
+    matches!(open_stream(input), Ok(Some(s))
+        if s.count_hint().saturating_mul(IN_CORE_BYTES_PER_POINT) > budget.bytes)
+}
+
+/// The bake of `input` into `output` in tiles, within `budget` (module documentation).
+pub fn bake_file_tiled(
+    input: &Path,
+    output: &Path,
+    opts: &BakeOptions,
+    budget: &MemoryBudget,
+    observer: &dyn Observer,
+) -> Result<Report, BakeError> {
+    opts.validate()?;
+    io::check_output_path(output)?;
+    check_supported(output, opts)?;
+    let dir = match &budget.work_dir {
+        Some(d) => d.clone(),
+        None => output
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .map_or_else(|| PathBuf::from("."), Path::to_path_buf),
+    };
+    let work = tempfile::Builder::new()
+        .prefix(".aobake-tiles-")
+        .tempdir_in(&dir)
+        .map_err(|e| OutOfCoreError::work(&dir, e))?;
+    let mut run = Tiled {
+        opts,
+        budget: budget.bytes,
+        work: work.path().to_path_buf(),
+        observer,
+        report: Report::new(opts),
+    };
+    run.bake(input, output)?;
+    Ok(run.report)
+}
+
+/// What an out-of-core bake takes: horizon, `.ply` output, AO alone, normals given or PCA.
+fn check_supported(output: &Path, opts: &BakeOptions) -> Result<(), OutOfCoreError> {
+    let format = io::OutputFormat::from_path(output)?;
+    let why = if format != OutputFormat::Ply {
+        Some(format!("writes .ply (not .{})", format.name()))
+    } else if opts.method != Method::Horizon {
+        Some(format!(
+            "runs --method horizon (not {})",
+            opts.method.name()
+        ))
+    } else if opts.effects.ground || opts.effects.multibounce || opts.effects.bent_normals {
+        Some("bakes the ao effect alone".into())
+    } else if opts.normals == NormalsMode::Paper {
+        Some("estimates PCA normals (not the paper's)".into())
+    } else {
+        None
+    };
+    match why {
+        Some(w) => Err(OutOfCoreError::Unsupported(format!(
+            "{w}; raise --memory-budget to bake in memory"
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// What the first pass learns of the input.
+struct Scan {
+    count: u64,
+    origin: DVec3,
+    /// Normals in the file, and whether every one is usable.
+    normals: Option<bool>,
+    /// The up axis the user or the format names (estimated normals face it).
+    up: Option<crate::scene::UpAxis>,
+    meters_per_unit: Option<f64>,
+}
+
+/// What the spill pass learns: the f32 bounds and the centroid of the recentred points.
+struct Spilled {
+    spill: Spill,
+    bounds: (Vec3, Vec3),
+    centroid: Vec3,
+}
+
+/// The farthest point from the centroid (whose normal decides the whole set's side).
+#[derive(Clone, Copy)]
+struct Farthest {
+    index: u64,
+    position: Vec3,
+    d2: f32,
+}
+
+/// One out-of-core bake's state.
+struct Tiled<'a> {
+    opts: &'a BakeOptions,
+    budget: u64,
+    work: PathBuf,
+    observer: &'a dyn Observer,
+    report: Report,
+}
+
+/// The per-stage seconds, summed over the tiles.
+#[derive(Default)]
+struct Seconds {
+    index: f64,
+    ao: f64,
+}
+
+impl Tiled<'_> {
+    fn bake(&mut self, input: &Path, output: &Path) -> Result<(), BakeError> {
+        let t0 = Instant::now();
+        self.observer.stage(StageName::Decode);
+        let mut points = open_stream(input)?.ok_or_else(|| {
+            OutOfCoreError::Unsupported(
+                "streams binary PLY or XYZ; raise --memory-budget to bake in memory".into(),
+            )
+        })?;
+        let points = points.as_mut();
+        let scan = scan(points)?;
+        let source = match (self.opts.normals, scan.normals) {
+            (NormalsMode::Auto | NormalsMode::Keep, Some(true)) => NormalSource::Given,
+            (NormalsMode::Auto | NormalsMode::Keep, Some(false)) => NormalSource::FillMissing,
+            _ => NormalSource::Pca,
+        };
+        let keep_normals = source != NormalSource::Pca;
+        let spilled = self.spill(points, &scan, keep_normals)?;
+        let layout = self.plan_tiles(&spilled, scan.count)?;
+        let farthest = self.bin(&spilled, &layout)?;
+        self.push(
+            Stage::Decode(DecodeReport {
+                isolated: false,
+                vertices: scan.count as usize,
+                triangles: 0,
+            }),
+            t0,
+        );
+        let t0 = Instant::now();
+        let stride = spacing::query_stride(scan.count as usize) as u64;
+        let mut queries = SpacingQueries::default();
+        let turn_all = if source == NormalSource::Given {
+            for t in 0..layout.tiles.len() {
+                let tile = self.load(&layout, t, keep_normals)?;
+                tile::spacing_only(&tile, stride, layout.halo(), &mut queries)?;
+            }
+            false
+        } else {
+            self.observer.stage(StageName::Normals);
+            let up = self.opts.up.or(scan.up);
+            let turn = self.normals(&layout, source, up, (&farthest, &spilled), &mut queries)?;
+            let mut report = NormalsReport::new(NormalEstimator::Pca);
+            report.k = Some(self.opts.normals_k);
+            report.placement = Some(cpu());
+            self.push(Stage::Normals(report), t0);
+            turn
+        };
+        let t0 = Instant::now();
+        self.observer.stage(StageName::Index);
+        let spacing = self.spacing(queries, &spilled)?;
+        let diag = (spilled.bounds.1 - spilled.bounds.0).length();
+        let radius = match self.opts.radius {
+            Some(RadiusSpec::Absolute(r)) => r,
+            Some(RadiusSpec::Scale(s)) => s * spacing,
+            None => super::stages::scene_radius(diag, scan.meters_per_unit),
+        };
+        let lattice = SceneLattice::new(spilled.bounds, spacing, radius, layout.halo())
+            .map_err(|e| self.too_small(e.to_string()))?;
+        let scene_levels = scene_levels(&lattice, &spilled.spill)?;
+        let spacing_seconds = t0.elapsed().as_secs_f64();
+        let mut seconds = Seconds {
+            index: spacing_seconds,
+            ao: 0.0,
+        };
+        self.observer.stage(StageName::Ao);
+        let results = self.ao(
+            &layout,
+            source,
+            turn_all,
+            AoJob {
+                lattice: &lattice,
+                scene_levels: &scene_levels,
+                loaded_box: (Vec3::ZERO, Vec3::ZERO),
+                radius,
+                sectors: self.opts.sectors,
+            },
+            &mut seconds,
+        )?;
+        let (levels, _) = lattice.levels();
+        self.report.stages.push(StageReport {
+            stage: Stage::Index(IndexReport {
+                radius,
+                spacing: Some(spacing),
+                spacing_seconds,
+                kind: IndexKind::Pyramid { levels },
+            }),
+            seconds: seconds.index,
+        });
+        self.report.stages.push(StageReport {
+            stage: Stage::Ao(AoReport {
+                placement: cpu(),
+                open_points: None,
+                angle_min: None,
+                angle_max: None,
+                rays_total: None,
+            }),
+            seconds: seconds.ao,
+        });
+        let t0 = Instant::now();
+        self.observer.stage(StageName::Encode);
+        let bytes = self.encode(points, &scan, &results, output)?;
+        self.push(Stage::Encode(EncodeReport { bytes }), t0);
+        self.report.points = scan.count as usize;
+        self.report.params = params(self.opts, radius, Some(spacing));
+        if let Some(p) = self.report.params.as_object_mut() {
+            p.insert(
+                "tiles".into(),
+                serde_json::json!({
+                    "count": layout.tiles.len(),
+                    "halo": layout.halo(),
+                    "largest_loaded": layout.tiles.iter().map(|t| t.loaded).max(),
+                    "memory_budget": self.budget,
+                    "local_levels": lattice.levels().1,
+                }),
+            );
+        }
+        Ok(())
+    }
+
+    fn push(&mut self, stage: Stage, t0: Instant) {
+        let seconds = t0.elapsed().as_secs_f64();
+        tracing::info!(name = stage.name().as_str(), seconds, "stage done");
+        self.report.stages.push(StageReport { stage, seconds });
+    }
+
+    fn too_small(&self, why: String) -> OutOfCoreError {
+        OutOfCoreError::Budget {
+            budget: self.budget,
+            why,
+        }
+    }
+
+    fn path(&self, name: &str, t: usize) -> PathBuf {
+        self.work.join(format!("{name}-{t}.bin"))
+    }
+
+    /// Pass two over the input: every point recentred to f32 into the spill, with the bounds
+    /// and centroid of the recentred points.
+    fn spill(
+        &self,
+        points: &mut dyn PointStream,
+        scan: &Scan,
+        keep_normals: bool,
+    ) -> Result<Spilled, OutOfCoreError> {
+        let spill = Spill {
+            path: self.work.join("spill.bin"),
+            normals: keep_normals,
+        };
+        let mut w = files::create(&spill.path)?;
+        points.rewind()?;
+        let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+        let mut sum = DVec3::ZERO;
+        while let Some(chunk) = points.next_chunk(CHUNK)? {
+            let positions: Vec<Vec3> = chunk
+                .positions
+                .iter()
+                .map(|p| (*p - scan.origin).as_vec3())
+                .collect();
+            for p in &positions {
+                (lo, hi) = (lo.min(*p), hi.max(*p));
+                sum += p.as_dvec3();
+            }
+            let normals: Option<Vec<Vec3>> = chunk
+                .normals
+                .filter(|_| keep_normals)
+                .map(|ns| ns.into_iter().map(clean_normal).collect());
+            spill
+                .write(&mut w, &positions, normals.as_deref())
+                .map_err(|e| OutOfCoreError::work(&spill.path, e))?;
+        }
+        std::io::Write::flush(&mut w).map_err(|e| OutOfCoreError::work(&spill.path, e))?;
+        Ok(Spilled {
+            spill,
+            bounds: (lo, hi),
+            centroid: (sum / scan.count.max(1) as f64).as_vec3(),
+        })
+    }
+
+    /// The tiles: bricks of a sixty-fourth of the diagonal, halved while a brick with its
+    /// ring holds more points than a tile may load.
+    fn plan_tiles(&self, spilled: &Spilled, count: u64) -> Result<Layout, OutOfCoreError> {
+        let room = self.budget.checked_sub(RESERVED_BYTES).ok_or_else(|| {
+            self.too_small(format!(
+                "it is below the {RESERVED_BYTES} bytes every tiled bake holds"
+            ))
+        })?;
+        let max_loaded = room / TILE_BYTES_PER_POINT;
+        let diag = (spilled.bounds.1 - spilled.bounds.0).length();
+        let mut brick = (diag * FIRST_BRICK).max(f32::MIN_POSITIVE);
+        for _ in 0..=MAX_HALVINGS {
+            let bricks = Bricks::new(spilled.bounds, brick);
+            let mut counts = FxHashMap::default();
+            spilled.spill.for_each_chunk(CHUNK, |_, positions, _| {
+                bricks.count(positions, &mut counts);
+                Ok(())
+            })?;
+            match Layout::plan(bricks, counts, max_loaded) {
+                Ok(layout) => {
+                    tracing::info!(tiles = layout.tiles.len(), brick, count, "tiles planned");
+                    return Ok(layout);
+                }
+                Err(dense) => {
+                    tracing::info!(points = dense.points, brick, "a brick too dense, halving");
+                    brick *= 0.5;
+                }
+            }
+        }
+        Err(self.too_small(format!(
+            "a tile of {max_loaded} points cannot hold this cloud's densest part"
+        )))
+    }
+
+    /// The spill once more: each point into the file of every tile that loads it. Returns the
+    /// point farthest from the centroid.
+    fn bin(&self, spilled: &Spilled, layout: &Layout) -> Result<Farthest, OutOfCoreError> {
+        let normals = spilled.spill.normals;
+        let mut writers: Vec<TileWriter> = (0..layout.tiles.len())
+            .map(|t| TileWriter::create(&self.path("tile", t), normals))
+            .collect::<Result<_, _>>()?;
+        let mut far = Farthest {
+            index: 0,
+            position: Vec3::ZERO,
+            d2: -1.0,
+        };
+        let work = &self.work;
+        spilled
+            .spill
+            .for_each_chunk(CHUNK, |first, positions, given| {
+                for (i, p) in positions.iter().enumerate() {
+                    let index = first + i as u64;
+                    let d2 = (*p - spilled.centroid).length_squared();
+                    if d2 > far.d2 {
+                        far = Farthest {
+                            index,
+                            position: *p,
+                            d2,
+                        };
+                    }
+                    let core = layout.core_of(*p);
+                    let n = given.get(i).copied().unwrap_or(Vec3::ZERO);
+                    for &t in layout.loaded_by(*p) {
+                        writers[t as usize]
+                            .push(index, core == Some(t), *p, n)
+                            .map_err(|e| OutOfCoreError::work(work, e))?;
+                    }
+                }
+                Ok(())
+            })?;
+        for w in writers {
+            w.finish().map_err(|e| OutOfCoreError::work(work, e))?;
+        }
+        Ok(far)
+    }
+
+    fn load(
+        &self,
+        layout: &Layout,
+        t: usize,
+        normals: bool,
+    ) -> Result<files::TilePoints, OutOfCoreError> {
+        files::read_tile(&self.path("tile", t), normals, layout.tiles[t].loaded)
+    }
+
+    /// Pass one over the tiles: their normals, into each tile's normals file, and whether the
+    /// whole set must be turned over (its farthest point faces in).
+    fn normals(
+        &self,
+        layout: &Layout,
+        source: NormalSource,
+        up: Option<crate::scene::UpAxis>,
+        (far, spilled): (&Farthest, &Spilled),
+        queries: &mut SpacingQueries,
+    ) -> Result<bool, OutOfCoreError> {
+        let count: u64 = layout.tiles.iter().map(|t| t.core).sum();
+        let mut agreement = Agreement {
+            stride: count.div_ceil(AGREEMENT_SAMPLES).max(1),
+            kept: FxHashMap::default(),
+        };
+        let job = NormalsJob {
+            k: self.opts.normals_k,
+            fill: source == NormalSource::FillMissing,
+            up: up.map(crate::scene::UpAxis::vector),
+            spacing_stride: spacing::query_stride(count as usize) as u64,
+            halo: layout.halo(),
+        };
+        let mut far_normal = None;
+        for t in 0..layout.tiles.len() {
+            if self.observer.cancelled() {
+                return Err(ao::AoError::Cancelled.into());
+            }
+            let tile = self.load(layout, t, source == NormalSource::FillMissing)?;
+            let (tile, normals) = tile::estimate_normals(tile, job, &mut agreement, queries)?;
+            if let Some(i) = tile
+                .index
+                .iter()
+                .zip(&tile.core)
+                .position(|(&x, &c)| c && x == far.index)
+            {
+                let own = tile.core[..i].iter().filter(|&&c| c).count();
+                far_normal = normals.normals.get(own).copied();
+            }
+            files::write_normals(&self.path("normals", t), &normals.normals)?;
+            tracing::debug!(tile = t, turned = normals.turned, "tile normals");
+            self.observer
+                .progress((t + 1) as f32 / layout.tiles.len() as f32);
+        }
+        let decides = source == NormalSource::Pca && job.up.is_none();
+        let outward = far.position - spilled.centroid;
+        Ok(decides && far_normal.is_some_and(|n| n.dot(outward) < 0.0))
+    }
+
+    /// The median spacing from the tiles' queries, the ones no tile could answer measured
+    /// against every point.
+    fn spacing(
+        &self,
+        mut queries: SpacingQueries,
+        spilled: &Spilled,
+    ) -> Result<f32, OutOfCoreError> {
+        if !queries.open.is_empty() {
+            let mut best = vec![f32::INFINITY; queries.open.len()];
+            spilled.spill.for_each_chunk(CHUNK, |_, positions, _| {
+                for (b, (_, q)) in best.iter_mut().zip(&queries.open) {
+                    for p in positions {
+                        let d2 = (*p - *q).length_squared();
+                        if d2 > 0.0 && d2 < *b {
+                            *b = d2;
+                        }
+                    }
+                }
+                Ok(())
+            })?;
+            queries
+                .distances
+                .extend(best.into_iter().filter(|d| d.is_finite()).map(f32::sqrt));
+        }
+        spacing::median_of(queries.distances).ok_or_else(|| {
+            OutOfCoreError::Unsupported("needs points at more than one place".into())
+        })
+    }
+
+    /// Pass two over the tiles: each tile's AO, into its results file.
+    fn ao(
+        &self,
+        layout: &Layout,
+        source: NormalSource,
+        turn_all: bool,
+        job: AoJob,
+        seconds: &mut Seconds,
+    ) -> Result<Vec<PathBuf>, OutOfCoreError> {
+        let given = source == NormalSource::Given;
+        let mut results = Vec::with_capacity(layout.tiles.len());
+        for t in 0..layout.tiles.len() {
+            if self.observer.cancelled() {
+                return Err(ao::AoError::Cancelled.into());
+            }
+            let t0 = Instant::now();
+            let tile = self.load(layout, t, given)?;
+            let own: Vec<Vec3> = if given {
+                tile.normals
+                    .iter()
+                    .zip(&tile.core)
+                    .filter(|(_, &c)| c)
+                    .map(|(n, _)| n.normalize_or_zero())
+                    .collect()
+            } else {
+                let n =
+                    files::read_normals(&self.path("normals", t), layout.tiles[t].core as usize)?;
+                if turn_all {
+                    n.into_iter().map(|v| -v).collect()
+                } else {
+                    n
+                }
+            };
+            let (lo, hi) = layout.loaded_box(t);
+            let margin = Vec3::splat(layout.halo() * 1e-4);
+            let job = AoJob {
+                loaded_box: (lo + margin, hi - margin),
+                ..job
+            };
+            seconds.index += t0.elapsed().as_secs_f64();
+            let t0 = Instant::now();
+            let baked = tile::bake_ao(tile, &own, &job)?;
+            let path = self.path("results", t);
+            files::write_results(&path, &baked)?;
+            results.push(path);
+            seconds.ao += t0.elapsed().as_secs_f64();
+            self.observer
+                .progress((t + 1) as f32 / layout.tiles.len() as f32);
+        }
+        Ok(results)
+    }
+
+    /// The input a last time, merged with the results into the `.ply`, written to a temporary
+    /// file renamed into place. Returns the bytes written.
+    fn encode(
+        &self,
+        points: &mut dyn PointStream,
+        scan: &Scan,
+        results: &[PathBuf],
+        output: &Path,
+    ) -> Result<usize, OutOfCoreError> {
+        let tmp = io::temp_file_beside(output).map_err(|e| OutOfCoreError::work(output, e))?;
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, tmp.as_file());
+        let write_err = |e: std::io::Error| OutOfCoreError::work(output, e);
+        let mut ply = PlyChunks::start(scan.count, self.opts.write.color_depth, false, &mut w)
+            .map_err(write_err)?;
+        let mut merged = Merged::open(results)?;
+        points.rewind()?;
+        let mut next = 0u64;
+        while let Some(chunk) = points.next_chunk(CHUNK)? {
+            let shaded = self.shade(&chunk, scan.origin, &mut merged, &mut next)?;
+            let extras = serde_json::Value::Null;
+            let asset = PointAsset {
+                origin: scan.origin,
+                positions: &shaded.positions,
+                normals: &shaded.normals,
+                colors: &shaded.colors,
+                ao: &shaded.ao,
+                bent_normals: None,
+                up: self.opts.up.unwrap_or_default(),
+                extras: &extras,
+                write: self.opts.write,
+            };
+            ply.write(&asset, &mut w)?;
+        }
+        ply.finish()?;
+        std::io::Write::flush(&mut w).map_err(write_err)?;
+        drop(w);
+        let bytes = tmp.as_file().metadata().map_err(write_err)?.len() as usize;
+        tmp.persist(output)
+            .map_err(|e| OutOfCoreError::work(output, e.error))?;
+        Ok(bytes)
+    }
+
+    /// One chunk of the output: positions recentred as the spill's, the results in order,
+    /// the colours shaded.
+    fn shade(
+        &self,
+        chunk: &PointChunk,
+        origin: DVec3,
+        merged: &mut Merged,
+        next: &mut u64,
+    ) -> Result<Shaded, OutOfCoreError> {
+        let n = chunk.positions.len();
+        let mut out = Shaded {
+            positions: Vec::with_capacity(n),
+            normals: Vec::with_capacity(n),
+            colors: Vec::with_capacity(n),
+            ao: Vec::with_capacity(n),
+        };
+        for (i, p) in chunk.positions.iter().enumerate() {
+            let r = merged
+                .next()?
+                .filter(|r| r.index == *next)
+                .ok_or_else(|| OutOfCoreError::Internal(format!("no result for point {next}")))?;
+            *next += 1;
+            let base = chunk
+                .colors
+                .as_ref()
+                .map_or(Vec4::ONE, |c| clean_color(c[i]));
+            let b = ao::brightness(r.ao, self.opts.value);
+            out.positions.push((*p - origin).as_vec3());
+            out.normals.push(r.normal);
+            out.colors
+                .push(Vec4::new(base.x * b, base.y * b, base.z * b, 1.0));
+            out.ao.push(r.ao);
+        }
+        Ok(out)
+    }
+}
+
+struct Shaded {
+    positions: Vec<Vec3>,
+    normals: Vec<Vec3>,
+    colors: Vec<Vec4>,
+    ao: Vec<f32>,
+}
+
+fn cpu() -> Placement {
+    Placement {
+        device: "cpu".into(),
+        adapter: None,
+        gpu: None,
+        fallback: None,
+        describe: "cpu".into(),
+    }
+}
+
+/// Pass one over the input: the count, the origin (the bounds' centre, as
+/// [`Scene::from_world`] takes it) and whether the file's normals are all usable. A
+/// non-finite position is refused as the in-core reader refuses it.
+fn scan(points: &mut dyn PointStream) -> Result<Scan, OutOfCoreError> {
+    let (mut lo, mut hi) = (DVec3::splat(f64::INFINITY), DVec3::splat(f64::NEG_INFINITY));
+    let mut count = 0u64;
+    let mut complete = true;
+    while let Some(chunk) = points.next_chunk(CHUNK)? {
+        for (i, p) in chunk.positions.iter().enumerate() {
+            if !p.is_finite() {
+                return Err(crate::scene::SceneError::NonFinitePosition {
+                    index: count as usize + i,
+                    value: format!("{} {} {}", p.x, p.y, p.z),
+                }
+                .into());
+            }
+            (lo, hi) = (lo.min(*p), hi.max(*p));
+        }
+        if let Some(ns) = &chunk.normals {
+            complete &= ns.iter().all(|n| clean_normal(*n).length_squared() > 0.0);
+        }
+        count += chunk.positions.len() as u64;
+    }
+    if count == 0 {
+        return Err(crate::scene::SceneError::Empty.into());
+    }
+    Ok(Scan {
+        count,
+        origin: Scene::origin_of(lo, hi)?,
+        normals: points.has_normals().then_some(complete),
+        up: points.up(),
+        meters_per_unit: points.meters_per_unit(),
+    })
+}
+
+/// The scene's coarse levels: every point through [`SceneReps`], pass after pass.
+fn scene_levels(
+    lattice: &SceneLattice,
+    spill: &Spill,
+) -> Result<Vec<crate::index::pyramid::Reps>, OutOfCoreError> {
+    let mut reps = lattice.scene_reps();
+    if !reps.is_empty() {
+        for _ in 0..SceneReps::PASSES {
+            spill.for_each_chunk(CHUNK, |_, positions, _| {
+                reps.add(positions);
+                Ok(())
+            })?;
+            reps.next_pass();
+        }
+    }
+    Ok(reps.finish())
+}
