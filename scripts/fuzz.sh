@@ -37,6 +37,7 @@ runs_for() {
     usda) echo 60000 ;;
     usdz) echo 500000 ;;
     xyz) echo 1300000 ;;
+    stream) echo 60000 ;;
     *) echo 100000 ;;
   esac
 }

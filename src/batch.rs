@@ -17,7 +17,7 @@ use serde::Serialize;
 
 use crate::io::{InputFormat, OutputFormat};
 use crate::options::BakeOptions;
-use crate::plan::{self, Decoding};
+use crate::plan::{self, Decoding, MemoryBudget};
 use crate::progress::Silent;
 
 /// Inputs that cannot make a batch: a usage error, reported before any bake.
@@ -182,6 +182,9 @@ pub struct Outcome {
 pub struct Run<'a> {
     pub options: &'a BakeOptions,
     pub decoding: &'a Decoding,
+    /// Each model's memory: a larger streamable input is baked out of core
+    /// ([`plan::needs_tiles`]).
+    pub budget: &'a MemoryBudget,
     /// Models baked at once (each bake uses every core of the pool it runs in).
     pub jobs: usize,
     /// Leave an output that is newer than its input as it is.
@@ -232,13 +235,17 @@ fn bake_one(item: &Item, run: &Run<'_>) -> Outcome {
         }
     }
     let start = Instant::now();
-    let result = plan::bake_file(
-        &item.input,
-        &item.output,
-        run.options,
-        run.decoding,
-        &Silent,
-    );
+    let result = if plan::needs_tiles(&item.input, run.budget) {
+        plan::bake_file_tiled(&item.input, &item.output, run.options, run.budget, &Silent)
+    } else {
+        plan::bake_file(
+            &item.input,
+            &item.output,
+            run.options,
+            run.decoding,
+            &Silent,
+        )
+    };
     outcome.seconds = Some(start.elapsed().as_secs_f64());
     match result {
         Ok(report) => {

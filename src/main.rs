@@ -304,8 +304,8 @@ struct BakeArgs {
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
     /// Memory the bake may use (bytes, or with a K, M, G or T suffix: 8G). A binary PLY of
-    /// points or an XYZ list whose bake in memory would need more is baked out of core, in
-    /// tiles, through work files beside the output (docs/out-of-core.md) [default: three
+    /// points, an XYZ list or a LAS/LAZ file whose bake in memory would need more is baked out
+    /// of core, in tiles, through work files beside the output (docs/out-of-core.md) [default: three
     /// quarters of the machine's memory]
     #[arg(long, value_parser = parse_bytes)]
     memory_budget: Option<u64>,

@@ -4,6 +4,8 @@
 //! The clouds are the bunny (assets/bunny.ply) sampled by area with a fixed seed, written as
 //! binary PLY; the outputs are read back as the `.ply` layout the writer documents.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use aobake::io::ply_out::write_points;
@@ -29,6 +31,7 @@ fn bunny_cloud(dir: &Path, count: usize, normals: bool) -> PathBuf {
 struct Baked {
     positions: Vec<[f64; 3]>,
     normals: Vec<[f32; 3]>,
+    colors: Vec<[u8; 3]>,
     ao: Vec<f32>,
 }
 
@@ -44,6 +47,7 @@ fn read_baked(path: &Path) -> Baked {
     let mut out = Baked {
         positions: Vec::new(),
         normals: Vec::new(),
+        colors: Vec::new(),
         ao: Vec::new(),
     };
     for r in bytes[end..].chunks_exact(24 + 12 + 3 + 4) {
@@ -51,6 +55,7 @@ fn read_baked(path: &Path) -> Baked {
             .push([f64_at(r, 0), f64_at(r, 8), f64_at(r, 16)]);
         out.normals
             .push([f32_at(r, 24), f32_at(r, 28), f32_at(r, 32)]);
+        out.colors.push([r[36], r[37], r[38]]);
         out.ao.push(f32_at(r, 39));
     }
     out
@@ -158,9 +163,9 @@ fn what_tiles_cannot_bake_is_a_clear_error() {
     };
     let err = plan::bake_file_tiled(&input, &out, &raycast, &budget(5_000), &Silent).unwrap_err();
     assert!(err.to_string().contains("--method horizon"), "{err}");
-    let glb = dir.path().join("out.glb");
+    let glb = dir.path().join("out.usda");
     let err = plan::bake_file_tiled(&input, &glb, &opts, &budget(5_000), &Silent).unwrap_err();
-    assert!(err.to_string().contains(".ply"), "{err}");
+    assert!(err.to_string().contains(".ply or .glb"), "{err}");
     // Denser than a tile may hold: one brick and its ring are more than 100 points.
     let err = plan::bake_file_tiled(&input, &out, &opts, &budget(100), &Silent).unwrap_err();
     assert!(err.to_string().contains("memory budget"), "{err}");
@@ -220,4 +225,179 @@ fn an_xyz_list_bakes_in_tiles_as_in_memory() {
         .map(|(a, b)| (a - b).abs())
         .fold(0.0, f32::max);
     assert!(worst <= 1e-4, "largest AO difference {worst}");
+}
+
+/// The bunny as a LAS or LAZ scan: Z up, georeferenced far from the origin, 16-bit colours.
+fn bunny_las(dir: &Path, count: usize, laz: bool) -> PathBuf {
+    let mesh = aobake::io::read_path(&repo("assets/bunny.ply")).unwrap();
+    let s = aobake::geometry::sampling::sample_mesh(&mesh, count, 5).unwrap();
+    let mut builder = las::Builder::from((1, 4));
+    builder.point_format = las::point::Format::new(2).unwrap();
+    builder.point_format.is_compressed = laz;
+    let t = |offset| las::Transform {
+        scale: 1e-6,
+        offset,
+    };
+    builder.transforms = las::Vector {
+        x: t(5.0e5),
+        y: t(4.0e6),
+        z: t(100.0),
+    };
+    let path = dir.join(if laz { "bunny.laz" } else { "bunny.las" });
+    let mut w = las::Writer::from_path(&path, builder.into_header().unwrap()).unwrap();
+    for (i, p) in s.positions.iter().enumerate() {
+        let w64 = mesh.origin + p.as_dvec3();
+        let c = (i % 60_000) as u16;
+        w.write_point(las::Point {
+            // Z up: the bunny's Y becomes the height.
+            x: 5.0e5 + w64.x,
+            y: 4.0e6 - w64.z,
+            z: 100.0 + w64.y,
+            color: Some(las::Color::new(c, 65_535 - c, 30_000)),
+            ..Default::default()
+        })
+        .unwrap();
+    }
+    w.close().unwrap();
+    path
+}
+
+/// LAS and LAZ stream by batches: the normals (oriented with Z, the geospatial up) are the
+/// in-memory ones (measured: every one), and the AO and colours are the in-memory bake's
+/// wherever the normals are.
+#[test]
+fn las_and_laz_bake_in_tiles_as_in_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    for laz in [false, true] {
+        let input = bunny_las(dir.path(), 300_000, laz);
+        let (core, tiled, report) = both(dir.path(), &input, 60_000);
+        assert!(tiles(&report) >= 4, "{} tiles", tiles(&report));
+        assert_eq!(core.positions, tiled.positions);
+        let n = core.ao.len();
+        let same: Vec<bool> = (0..n)
+            .map(|i| core.normals[i] == tiled.normals[i])
+            .collect();
+        let differ = same.iter().filter(|s| !**s).count();
+        eprintln!("laz {laz}: {differ} of {n} normals differ");
+        assert!(differ * 1_000 <= n, "{differ} normals of {n} differ");
+        let worst = (0..n)
+            .filter(|&i| same[i])
+            .map(|i| (core.ao[i] - tiled.ao[i]).abs())
+            .fold(0.0, f32::max);
+        assert!(
+            worst <= 1e-4,
+            "largest AO difference where the normals agree {worst}"
+        );
+        // The colours' scale is known after the first pass: the shades match wherever the AO
+        // does.
+        let shade_differs = (0..n)
+            .filter(|&i| core.ao[i] == tiled.ao[i] && core.colors[i] != tiled.colors[i])
+            .count();
+        assert_eq!(shade_differs, 0);
+    }
+}
+
+/// Hostile files are one clear error each, with no output and no work files left: a header
+/// that claims more points than the file holds, a NaN coordinate, a bad line deep in an XYZ
+/// list, a LAS cut short.
+#[test]
+fn hostile_streamed_inputs_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.ply");
+    let opts = BakeOptions::default();
+    let bake = |input: &Path| {
+        plan::bake_file_tiled(input, &out, &opts, &budget(10_000), &Silent)
+            .unwrap_err()
+            .to_string()
+    };
+    let header = |count: u64| {
+        format!(
+            "ply\nformat binary_little_endian 1.0\nelement vertex {count}\nproperty float x\n\
+             property float y\nproperty float z\nend_header\n"
+        )
+        .into_bytes()
+    };
+    let huge = dir.path().join("huge.ply");
+    let mut bytes = header(1_000_000_000_000);
+    bytes.extend([0u8; 120]);
+    std::fs::write(&huge, bytes).unwrap();
+    assert!(bake(&huge).contains("header declares"), "{}", bake(&huge));
+    let nan = dir.path().join("nan.ply");
+    let mut bytes = header(3);
+    for v in [0.0f32, 0.0, 0.0, 1.0, f32::NAN, 0.0, 2.0, 0.0, 1.0] {
+        bytes.extend(v.to_le_bytes());
+    }
+    std::fs::write(&nan, bytes).unwrap();
+    assert!(bake(&nan).contains("non-finite"), "{}", bake(&nan));
+    let xyz = dir.path().join("bad.xyz");
+    let mut text: String = (0..5000).map(|i| format!("{i} {} 0\n", i % 7)).collect();
+    text.push_str("1 2 three\n");
+    std::fs::write(&xyz, text).unwrap();
+    assert!(bake(&xyz).contains("line 5001"), "{}", bake(&xyz));
+    let las = bunny_las(dir.path(), 20_000, false);
+    let whole = std::fs::read(&las).unwrap();
+    std::fs::write(&las, &whole[..whole.len() / 2]).unwrap();
+    assert!(bake(&las).contains("LAS"), "{}", bake(&las));
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.') || n == "out.ply")
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+/// A `.glb`'s JSON and its buffer's views as (offset, length).
+fn glb_sections(path: &Path) -> (serde_json::Value, Vec<Vec<u8>>) {
+    let b = std::fs::read(path).unwrap();
+    let u32_at = |i: usize| u32::from_le_bytes(b[i..i + 4].try_into().unwrap()) as usize;
+    let json_len = u32_at(12);
+    let doc: serde_json::Value = serde_json::from_slice(&b[20..20 + json_len]).unwrap();
+    let bin = 20 + json_len + 8;
+    let views = doc["bufferViews"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| {
+            let (o, l) = (
+                v["byteOffset"].as_u64().unwrap() as usize,
+                v["byteLength"].as_u64().unwrap() as usize,
+            );
+            b[bin + o..bin + o + l].to_vec()
+        })
+        .collect();
+    (doc, views)
+}
+
+/// A `.glb` out of core: its positions, normals and colours are the in-memory bake's byte for
+/// byte, its `_AO` within 1e-4, its report embedded, and the Khronos validator accepts it.
+#[test]
+fn a_glb_in_tiles_is_the_in_memory_glb() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = bunny_cloud(dir.path(), 400_000, true);
+    let opts = BakeOptions::default();
+    let (a, b) = (dir.path().join("in-core.glb"), dir.path().join("tiled.glb"));
+    plan::bake_file(&input, &a, &opts, &Decoding::in_process(), &Silent).unwrap();
+    let report = plan::bake_file_tiled(&input, &b, &opts, &budget(80_000), &Silent).unwrap();
+    assert!(tiles(&report) >= 4, "{} tiles", tiles(&report));
+    let ((doc_a, core), (doc_b, tiled)) = (glb_sections(&a), glb_sections(&b));
+    assert_eq!(doc_a["accessors"], doc_b["accessors"]);
+    assert_eq!(doc_a["nodes"], doc_b["nodes"]);
+    assert_eq!(&core[..3], &tiled[..3], "positions, normals and colours");
+    let floats = |v: &[u8]| -> Vec<f32> {
+        v.chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    let worst = floats(&core[3])
+        .iter()
+        .zip(floats(&tiled[3]))
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max);
+    assert!(worst <= 1e-4, "largest AO difference {worst}");
+    let embedded = &doc_b["meshes"][0]["extras"]["aobake"];
+    assert_eq!(embedded["params"]["tiles"]["count"], tiles(&report));
+    if let Some(report) = common::validator::assert_valid(&b) {
+        let warnings = common::validator::messages(&report, 1);
+        assert!(warnings.is_empty(), "validator warnings: {warnings:?}");
+    }
 }

@@ -125,9 +125,15 @@ fn many(job: &BakeJob, items: &[Item]) -> anyhow::Result<ExitCode> {
         );
     }
     let bar = files_bar(job.quiet, items.len());
+    // Each model's share of the budget, as each model's decoder has its share of the memory.
+    let budget = MemoryBudget {
+        bytes: job.budget.bytes / job.jobs.max(1) as u64,
+        work_dir: job.budget.work_dir.clone(),
+    };
     let run = batch::Run {
         options: &job.options,
         decoding: &job.decoding,
+        budget: &budget,
         jobs: job.jobs,
         skip_existing: job.skip_existing,
     };

@@ -228,9 +228,13 @@ fn encode_buffer(asset: &PointAsset<'_>) -> Result<(Vec<u8>, Vec<ViewInfo>), IoE
 /// (and 12 for bent normals), one after the other.
 fn buffer_layout(asset: &PointAsset<'_>) -> Result<Vec<ViewInfo>, IoError> {
     check_asset(asset)?;
-    let n = asset.positions.len();
+    layout_of(asset.positions.len(), asset.bent_normals.is_some())
+}
+
+/// The buffer's views for `n` points: [`buffer_layout`] without the asset.
+fn layout_of(n: usize, bent: bool) -> Result<Vec<ViewInfo>, IoError> {
     let mut widths = vec![12, 12, 16, 4];
-    if asset.bent_normals.is_some() {
+    if bent {
         widths.push(12);
     }
     let bytes = n
@@ -330,8 +334,32 @@ fn document(
     buffer_len: usize,
     uri: Option<String>,
 ) -> Result<Value, IoError> {
-    let n = asset.positions.len();
-    let (lo, hi) = bounds(asset.positions);
+    let shape = Shape {
+        points: asset.positions.len(),
+        bounds: bounds(asset.positions),
+        origin: asset.origin,
+        extras: asset.extras,
+    };
+    document_of(&shape, views, buffer_len, uri)
+}
+
+/// What the document says of the points besides their buffer: their count, the positions'
+/// bounds (as stored), the origin and the report.
+struct Shape<'a> {
+    points: usize,
+    bounds: (Vec3, Vec3),
+    origin: glam::DVec3,
+    extras: &'a Value,
+}
+
+fn document_of(
+    shape: &Shape<'_>,
+    views: &[ViewInfo],
+    buffer_len: usize,
+    uri: Option<String>,
+) -> Result<Value, IoError> {
+    let n = shape.points;
+    let (lo, hi) = shape.bounds;
     let f = |x: f32| Value::from(f64::from(x));
     let buffer_views: Vec<Value> = views
         .iter()
@@ -376,7 +404,7 @@ fn document(
     if let Some(uri) = uri {
         buffer["uri"] = Value::String(uri);
     }
-    let o = asset.origin;
+    let o = shape.origin;
     let mut node = json!({ "mesh": 0 });
     if o.x != 0.0 || o.y != 0.0 || o.z != 0.0 {
         node["translation"] = json!([o.x, o.y, o.z]);
@@ -396,13 +424,135 @@ fn document(
                 "material": 0,
                 "mode": POINTS,
             }],
-            "extras": { "aobake": asset.extras.clone() },
+            "extras": { "aobake": shape.extras.clone() },
         }],
         "materials": [unlit_material()],
         "accessors": accessors,
         "bufferViews": buffer_views,
         "buffers": [buffer],
     }))
+}
+
+/// A `.glb` written a chunk of points at a time (an out-of-core bake's output, whose points
+/// come back in order and are never all in memory): each chunk's attributes go to their place
+/// in each section of the buffer, held in a file (`bin`); [`GlbChunks::finish`] then writes
+/// the header, the JSON (with the report, known only at the end) and copies the buffer after
+/// it.
+pub struct GlbChunks {
+    total: usize,
+    views: Vec<ViewInfo>,
+    bounds: (Vec3, Vec3),
+    origin: glam::DVec3,
+    written: usize,
+}
+
+impl GlbChunks {
+    /// A buffer for `total` points whose stored positions lie in `bounds`.
+    pub fn new(
+        total: usize,
+        bounds: (Vec3, Vec3),
+        origin: glam::DVec3,
+    ) -> Result<GlbChunks, IoError> {
+        let views = layout_of(total, false)?;
+        let bin_len = views.last().map_or(0, |v| v.offset + v.length);
+        // The JSON takes well under a megabyte: the whole file must fit in 4 GiB.
+        if bin_len + (1 << 20) > u32::MAX as usize {
+            return Err(bad(format!(
+                "{total} points is too many for a GLB (limit 4 GiB)"
+            )));
+        }
+        Ok(GlbChunks {
+            total,
+            views,
+            bounds,
+            origin,
+            written: 0,
+        })
+    }
+
+    /// Writes the next points' attributes into `bin`, checked as [`Glb::new`] checks an asset.
+    pub fn write(&mut self, asset: &PointAsset<'_>, bin: &std::fs::File) -> Result<(), IoError> {
+        use std::os::unix::fs::FileExt;
+        check_asset(asset)?;
+        let n = asset.positions.len();
+        if asset.bent_normals.is_some() || self.written + n > self.total {
+            return Err(bad("a chunk does not fit the buffer"));
+        }
+        let v3 = |v: Vec3| v.to_array();
+        let sections: [(usize, Vec<f32>); 4] = [
+            (12, asset.positions.iter().flat_map(|p| v3(*p)).collect()),
+            (
+                12,
+                asset
+                    .normals
+                    .iter()
+                    .flat_map(|n| v3(super::unit_normal(*n)))
+                    .collect(),
+            ),
+            (
+                16,
+                asset
+                    .colors
+                    .iter()
+                    .flat_map(|c| c.clamp(Vec4::ZERO, Vec4::ONE).to_array())
+                    .collect(),
+            ),
+            (4, asset.ao.iter().map(|a| a.clamp(0.0, 1.0)).collect()),
+        ];
+        let mut bytes = Vec::new();
+        for ((width, values), view) in sections.iter().zip(&self.views) {
+            bytes.clear();
+            put(&mut bytes, values);
+            let at = (view.offset + self.written * width) as u64;
+            bin.write_all_at(&bytes, at)
+                .map_err(|e| bad(format!("writing the buffer: {e}")))?;
+        }
+        self.written += n;
+        Ok(())
+    }
+
+    /// Writes the whole `.glb` to `w`: the header, the JSON with `extras`, then the buffer
+    /// copied from `bin`.
+    pub fn finish(
+        self,
+        extras: &Value,
+        bin: &mut std::fs::File,
+        w: &mut impl Write,
+    ) -> Result<(), IoError> {
+        if self.written != self.total {
+            return Err(bad(format!(
+                "{} of {} points written",
+                self.written, self.total
+            )));
+        }
+        let bin_len = self.views.last().map_or(0, |v| v.offset + v.length);
+        let shape = Shape {
+            points: self.total,
+            bounds: self.bounds,
+            origin: self.origin,
+            extras,
+        };
+        let json = json_chunk(&document_of(&shape, &self.views, bin_len, None)?)?;
+        let total = 12 + 8 + json.len() + 8 + bin_len;
+        u32::try_from(total).map_err(|_| {
+            bad(format!(
+                "{total} bytes is too large for a GLB (limit 4 GiB)"
+            ))
+        })?;
+        let io = |e: std::io::Error| bad(format!("writing the file: {e}"));
+        w.write_all(&glb_header(total, json.len())).map_err(io)?;
+        w.write_all(&json).map_err(io)?;
+        w.write_all(&(bin_len as u32).to_le_bytes()).map_err(io)?;
+        w.write_all(b"BIN\0").map_err(io)?;
+        use std::io::Seek;
+        bin.seek(std::io::SeekFrom::Start(0)).map_err(io)?;
+        let copied =
+            std::io::copy(&mut std::io::Read::take(&mut *bin, bin_len as u64), w).map_err(io)?;
+        if copied != bin_len as u64 {
+            return Err(bad(format!("the buffer holds {copied} of {bin_len} bytes")));
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]

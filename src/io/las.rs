@@ -21,6 +21,7 @@ use std::io::Cursor;
 
 use glam::{DVec3, Vec4};
 
+use super::stream::{PointChunk, PointStream};
 use super::{DecodeLimits, IoError, BYTES_PER_DECODED_POINT};
 use crate::scene::{srgb_to_linear, LasSource, LasVlr, Scene, SceneError, UpAxis};
 
@@ -101,12 +102,52 @@ fn u32_at(b: &[u8], at: usize) -> u32 {
     u32::from_le_bytes([b[at], b[at + 1], b[at + 2], b[at + 3]])
 }
 
+/// A LAS file's bytes at given offsets: the file held in memory, or one open on disk (an
+/// out-of-core bake streams it), so that [`prescan`] reads only the fields it checks.
+trait At {
+    fn len(&self) -> u64;
+    /// The `n` bytes at `at`, or `None` where they run past the end.
+    fn bytes(&self, at: u64, n: usize) -> Option<Vec<u8>>;
+}
+
+/// A file held in memory.
+struct InMemory<'b>(&'b [u8]);
+
+impl At for InMemory<'_> {
+    fn len(&self) -> u64 {
+        self.0.len() as u64
+    }
+
+    fn bytes(&self, at: u64, n: usize) -> Option<Vec<u8>> {
+        let at = usize::try_from(at).ok()?;
+        self.0.get(at..at.checked_add(n)?).map(<[u8]>::to_vec)
+    }
+}
+
+/// A file and its length.
+struct OnDisk<'f>(&'f std::fs::File, u64);
+
+impl At for OnDisk<'_> {
+    fn len(&self) -> u64 {
+        self.1
+    }
+
+    fn bytes(&self, at: u64, n: usize) -> Option<Vec<u8>> {
+        use std::os::unix::fs::FileExt;
+        if at.checked_add(n as u64)? > self.1 {
+            return None;
+        }
+        let mut b = vec![0u8; n];
+        self.0.read_exact_at(&mut b, at).ok()?;
+        Some(b)
+    }
+}
+
 /// The 8 bytes at `at` as a little-endian u64, or `None` past the end.
-fn u64_at(b: &[u8], at: u64) -> Option<u64> {
-    let at = usize::try_from(at).ok()?;
-    let s = b.get(at..at.checked_add(8)?)?;
+fn u64_at(src: &dyn At, at: u64) -> Option<u64> {
+    let b = src.bytes(at, 8)?;
     let mut a = [0u8; 8];
-    a.copy_from_slice(s);
+    a.copy_from_slice(&b);
     Some(u64::from_le_bytes(a))
 }
 
@@ -131,12 +172,23 @@ const LASZIP_POINTWISE: u16 = 1;
 /// chunk table claiming more chunks than the compressed data has bytes, or a first EVLR longer
 /// than the rest of the file. Field offsets are those of the LAS 1.0-1.4 specifications.
 pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
+    prescan_at(&InMemory(bytes))
+}
+
+/// [`prescan`] of a file on disk: only the fields it checks are read.
+pub fn prescan_file(file: &std::fs::File) -> Result<Prescan, LasError> {
+    let len = file.metadata().map_err(read_err)?.len();
+    prescan_at(&OnDisk(file, len))
+}
+
+fn prescan_at(src: &dyn At) -> Result<Prescan, LasError> {
+    let len = src.len();
+    let bytes = &src.bytes(0, len.min(375) as usize).unwrap_or_default();
     if bytes.len() < 227 || &bytes[..4] != b"LASF" {
         return Err(LasError::Read(
             "not a LAS file (no LASF signature and 227-byte header)".into(),
         ));
     }
-    let len = bytes.len() as u64;
     let minor = bytes[25];
     let header_size = u64::from(u16_at(bytes, 94));
     let offset = u64::from(u32_at(bytes, 96));
@@ -149,7 +201,7 @@ pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
     // header size field says (a fuzz input with a header size of 0 had an EVLR of 30 GB).
     let v14 = minor >= 4 && bytes.len() >= 375;
     let declared = if v14 {
-        u64_at(bytes, 247).unwrap_or(legacy)
+        u64_at(&InMemory(bytes), 247).unwrap_or(legacy)
     } else {
         legacy
     };
@@ -158,7 +210,7 @@ pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
     // overflow checks and a wrapped size without. The 64-bit count is the one that can.
     let record = u64::from(u16_at(bytes, 105));
     let large = if v14 {
-        u64_at(bytes, 247).unwrap_or(0)
+        u64_at(&InMemory(bytes), 247).unwrap_or(0)
     } else {
         0
     };
@@ -176,7 +228,7 @@ pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
         }
     }
     if v14 {
-        let start = u64_at(bytes, 235).unwrap_or(0);
+        let start = u64_at(&InMemory(bytes), 235).unwrap_or(0);
         let count = u32_at(bytes, 243);
         // Every EVLR, not only the first: the crate reads them all, each with a buffer resized
         // to its declared length. Each takes at least 60 bytes, so the walk ends at the file's
@@ -184,7 +236,7 @@ pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
         let mut start = start;
         for i in 0..if start > 0 { count } else { 0 } {
             // An EVLR header is 60 bytes; its data length is the u64 at +20.
-            let declared = u64_at(bytes, start.saturating_add(20)).ok_or(LasError::OutOfFile {
+            let declared = u64_at(src, start.saturating_add(20)).ok_or(LasError::OutOfFile {
                 what: if i == 0 { "the first EVLR" } else { "an EVLR" },
                 at: start,
                 len,
@@ -201,7 +253,7 @@ pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
         }
     }
     if compressed {
-        check_chunk_table(bytes, header_size, vlr_count, offset)?;
+        check_chunk_table(src, header_size, vlr_count, offset)?;
     }
     Ok(Prescan {
         declared,
@@ -214,28 +266,25 @@ pub fn prescan(bytes: &[u8]) -> Result<Prescan, LasError> {
 /// the point data's start and the table, the way the `laz` crate locates the table: the i64 at
 /// the start of the point data, or the file's last 8 bytes when that one was never updated.
 fn check_chunk_table(
-    bytes: &[u8],
+    src: &dyn At,
     header_size: u64,
     vlr_count: u32,
     offset: u64,
 ) -> Result<(), LasError> {
-    let len = bytes.len() as u64;
+    let len = src.len();
     let mut at = header_size;
     let mut laszip = None;
     for _ in 0..vlr_count {
         // A VLR header is 54 bytes: reserved, user id [16], record id at +18, length at +20.
-        let Some(h) = usize::try_from(at)
-            .ok()
-            .and_then(|a| bytes.get(a..a.checked_add(54)?))
-        else {
+        let Some(h) = src.bytes(at, 54) else {
             return Err(LasError::OutOfFile {
                 what: "a VLR",
                 at,
                 len,
             });
         };
-        let data_len = u64::from(u16_at(h, 20));
-        if h[2..18].starts_with(LASZIP_USER_ID) && u16_at(h, 18) == LASZIP_RECORD_ID {
+        let data_len = u64::from(u16_at(&h, 20));
+        if h[2..18].starts_with(LASZIP_USER_ID) && u16_at(&h, 18) == LASZIP_RECORD_ID {
             laszip = Some((at + 54, data_len));
             break;
         }
@@ -247,32 +296,29 @@ fn check_chunk_table(
         ));
     };
     // The compressor is the first u16 of the VLR's data.
-    let Some(data) = usize::try_from(vlr)
-        .ok()
-        .and_then(|v| bytes.get(v..v.checked_add(2)?))
-    else {
+    let Some(data) = src.bytes(vlr, 2) else {
         return Err(LasError::OutOfFile {
             what: "the laszip VLR",
             at: vlr,
             len,
         });
     };
-    if vlr_len < 2 || u16_at(data, 0) == LASZIP_POINTWISE {
+    if vlr_len < 2 || u16_at(&data, 0) == LASZIP_POINTWISE {
         return Ok(()); // one chunk: the crate reads no table
     }
-    let mut table = u64_at(bytes, offset).ok_or(LasError::OutOfFile {
+    let mut table = u64_at(src, offset).ok_or(LasError::OutOfFile {
         what: "the chunk table offset",
         at: offset,
         len,
     })?;
     if table as i64 <= offset as i64 {
-        table = u64_at(bytes, len.saturating_sub(8)).unwrap_or(0);
+        table = u64_at(src, len.saturating_sub(8)).unwrap_or(0);
         if table as i64 <= offset as i64 {
             return Ok(()); // no table: the crate reports it missing
         }
     }
     // The table: a u32 version, then the u32 chunk count.
-    let chunks = u64_at(bytes, table).ok_or(LasError::OutOfFile {
+    let chunks = u64_at(src, table).ok_or(LasError::OutOfFile {
         what: "the chunk table",
         at: table,
         len,
@@ -471,6 +517,161 @@ fn source(bytes: &[u8], header: &las::Header, records: Vec<u8>) -> Result<LasSou
     })
 }
 
+/// A LAS or LAZ file read from disk in batches ([`PointStream`]): what an out-of-core bake
+/// streams. The header is checked by [`prescan_file`] and the point count against the file as
+/// [`read_limited`] checks them, and the crates run under [`guarded`]. Each point is what the
+/// in-memory reader gives it; the colours come from the second pass on, since whether a file's
+/// colours are 8-bit is known only once every point has been read.
+pub struct LasPoints {
+    reader: las::Reader,
+    declared: u64,
+    read: u64,
+    batch: las::PointData,
+    has_color: bool,
+    /// The largest colour channel of the points read so far, while the first pass runs.
+    largest_channel: u16,
+    /// The colours' scale, once a whole pass has been read.
+    scale: Option<f64>,
+}
+
+impl LasPoints {
+    pub fn open(path: &std::path::Path) -> Result<LasPoints, IoError> {
+        let file = std::fs::File::open(path).map_err(|source| IoError::File {
+            path: path.display().to_string(),
+            source,
+        })?;
+        let pre = prescan_file(&file)?;
+        let len = file.metadata().map_err(read_err)?.len();
+        if pre.compressed {
+            let limit = len.saturating_mul(MAX_LAZ_POINTS_PER_BYTE);
+            if pre.declared > limit {
+                return Err(LasError::ImplausibleCount {
+                    declared: pre.declared,
+                    limit,
+                    bytes: len,
+                }
+                .into());
+            }
+        } else {
+            let head = OnDisk(&file, len).bytes(96, 4).unwrap_or_default();
+            let offset = head.get(..4).map_or(0, |_| u64::from(u32_at(&head, 0)));
+            let available = len.saturating_sub(offset);
+            let fits = available.checked_div(pre.record).unwrap_or(0);
+            if pre.declared > fits {
+                return Err(LasError::CountMismatch {
+                    declared: pre.declared,
+                    record: pre.record,
+                    available,
+                    fits,
+                }
+                .into());
+            }
+        }
+        let reader = guarded(|| las::Reader::from_path(path).map_err(read_err))?;
+        let header = reader.header().clone();
+        Ok(LasPoints {
+            declared: header.number_of_points(),
+            read: 0,
+            batch: las::PointDataBuilder::new().for_header(&header).build(),
+            has_color: header.point_format().has_color,
+            largest_channel: 0,
+            scale: None,
+            reader,
+        })
+    }
+
+    /// Up to `want` more points, a batch at a time.
+    fn read_points(&mut self, want: u64, chunk: &mut PointChunk) -> Result<(), LasError> {
+        let mut left = want;
+        while left > 0 {
+            let (reader, batch) = (&mut self.reader, &mut self.batch);
+            let n = BATCH.min(left);
+            let got =
+                guarded(|| reader.fill_points(n, batch).map_err(read_err)).map_err(
+                    |e| match e {
+                        LasError::CratePanic { .. } => e,
+                        _ => LasError::Truncated {
+                            declared: self.declared,
+                            read: self.read,
+                        },
+                    },
+                )?;
+            if got == 0 {
+                return Err(LasError::Truncated {
+                    declared: self.declared,
+                    read: self.read,
+                });
+            }
+            for p in self.batch.points() {
+                let p = p.map_err(read_err)?;
+                chunk.positions.push(DVec3::new(p.x, p.y, p.z));
+                if self.has_color {
+                    let c = p.color.unwrap_or(las::Color {
+                        red: u16::MAX,
+                        green: u16::MAX,
+                        blue: u16::MAX,
+                    });
+                    let rgb = [c.red, c.green, c.blue];
+                    self.largest_channel = rgb.into_iter().fold(self.largest_channel, u16::max);
+                    if let (Some(scale), Some(colors)) = (self.scale, chunk.colors.as_mut()) {
+                        let ch = |v: u16| srgb_to_linear((f64::from(v) / scale) as f32);
+                        colors.push(Vec4::new(ch(rgb[0]), ch(rgb[1]), ch(rgb[2]), 1.0));
+                    }
+                }
+            }
+            self.read += got;
+            left = left.saturating_sub(got);
+        }
+        Ok(())
+    }
+}
+
+impl PointStream for LasPoints {
+    fn count_hint(&self) -> u64 {
+        self.declared
+    }
+
+    fn has_normals(&self) -> bool {
+        false
+    }
+
+    fn rewind(&mut self) -> Result<(), IoError> {
+        if self.read == self.declared && self.scale.is_none() {
+            // As the in-memory reader: 8-bit values when every channel is at most 255.
+            self.scale = Some(if self.largest_channel <= 255 {
+                255.0
+            } else {
+                65535.0
+            });
+        }
+        let reader = &mut self.reader;
+        guarded(|| reader.seek(0).map_err(read_err))?;
+        self.read = 0;
+        Ok(())
+    }
+
+    fn next_chunk(&mut self, max: usize) -> Result<Option<PointChunk>, IoError> {
+        let want = (max as u64).min(self.declared - self.read);
+        if want == 0 {
+            return Ok(None);
+        }
+        let mut chunk = PointChunk {
+            colors: (self.has_color && self.scale.is_some()).then(Vec::new),
+            ..PointChunk::default()
+        };
+        self.read_points(want, &mut chunk)?;
+        Ok(Some(chunk))
+    }
+
+    fn up(&self) -> Option<UpAxis> {
+        Some(UpAxis::Z)
+    }
+
+    fn meters_per_unit(&self) -> Option<f64> {
+        Some(1.0)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -553,7 +754,7 @@ mod tests {
         w.write_point(las::Point::default()).unwrap();
         let mut b = w.into_inner().unwrap().into_inner();
         assert!(read(&b).is_ok());
-        let start = usize::try_from(u64_at(&b, 235).unwrap()).unwrap();
+        let start = usize::try_from(u64_at(&InMemory(&b), 235).unwrap()).unwrap();
         b[start + 20..start + 28].copy_from_slice(&(1u64 << 40).to_le_bytes());
         let e = read(&b).unwrap_err();
         assert!(

@@ -21,7 +21,7 @@ pub struct PointChunk {
 }
 
 /// A point file read in chunks.
-pub trait PointStream: Send {
+pub trait PointStream {
     /// The points the file holds, or an upper estimate where the format does not say (XYZ).
     fn count_hint(&self) -> u64;
     fn has_normals(&self) -> bool;
@@ -39,12 +39,14 @@ pub trait PointStream: Send {
     }
 }
 
-/// The stream of `path` when its format can be streamed (binary PLY of points, XYZ); `None`
+/// The stream of `path` when its format can be streamed (binary PLY of points, XYZ, LAS and
+/// LAZ); `None`
 /// for every other input, which is read whole.
 pub fn open_stream(path: &Path) -> Result<Option<Box<dyn PointStream>>, IoError> {
     Ok(match InputFormat::from_path(path)? {
         InputFormat::Ply => Some(Box::new(super::ply::PlyPoints::open(path)?)),
         InputFormat::Xyz => Some(Box::new(XyzPoints::open(path)?)),
+        InputFormat::Las => Some(Box::new(super::las::LasPoints::open(path)?)),
         _ => None,
     })
 }

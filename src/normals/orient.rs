@@ -31,7 +31,7 @@ pub const GRAPH_K: usize = 6;
 const BUCKETS: usize = 1024;
 
 /// A normal this close to the up axis (the cosine) is "decisively" up or down.
-const UP_DECISIVE: f32 = 0.5;
+pub const UP_DECISIVE: f32 = 0.5;
 
 /// Orients `normals` in place. `neighbours` holds `k` slots per point (`u32::MAX` unused).
 pub fn orient_normals(

@@ -39,9 +39,11 @@ use crate::ao::{self, Method};
 use crate::backend::Placement;
 use crate::index::pyramid::{SceneLattice, SceneReps};
 use crate::index::spacing;
+use crate::io::gltf_out::GlbChunks;
 use crate::io::ply_out::PlyChunks;
 use crate::io::stream::{open_stream, PointChunk, PointStream};
 use crate::io::{self, OutputFormat, PointAsset};
+use crate::normals::orient::UP_DECISIVE;
 use crate::normals::NormalsMode;
 use crate::options::{BakeOptions, RadiusSpec};
 use crate::progress::Observer;
@@ -115,7 +117,7 @@ pub struct MemoryBudget {
 }
 
 /// Whether `input` should be baked out of core under `budget`: a file that can be streamed
-/// (binary PLY of points, XYZ) whose in-core bake would need more. Anything else (or a file
+/// (binary PLY of points, XYZ, LAS, LAZ) whose in-core bake would need more. Anything else (or a file
 /// that cannot be opened) is the in-core bake's, which reports its own errors.
 pub fn needs_tiles(input: &Path, budget: &MemoryBudget) -> bool {
     matches!(open_stream(input), Ok(Some(s))
@@ -155,11 +157,12 @@ pub fn bake_file_tiled(
     Ok(run.report)
 }
 
-/// What an out-of-core bake takes: horizon, `.ply` output, AO alone, normals given or PCA.
+/// What an out-of-core bake takes: horizon, `.ply` or `.glb` output, AO alone, normals given
+/// or PCA.
 fn check_supported(output: &Path, opts: &BakeOptions) -> Result<(), OutOfCoreError> {
     let format = io::OutputFormat::from_path(output)?;
-    let why = if format != OutputFormat::Ply {
-        Some(format!("writes .ply (not .{})", format.name()))
+    let why = if !matches!(format, OutputFormat::Ply | OutputFormat::Glb) {
+        Some(format!("writes .ply or .glb (not .{})", format.name()))
     } else if opts.method != Method::Horizon {
         Some(format!(
             "runs --method horizon (not {})",
@@ -228,7 +231,8 @@ impl Tiled<'_> {
         self.observer.stage(StageName::Decode);
         let mut points = open_stream(input)?.ok_or_else(|| {
             OutOfCoreError::Unsupported(
-                "streams binary PLY or XYZ; raise --memory-budget to bake in memory".into(),
+                "streams binary PLY, XYZ, LAS and LAZ; raise --memory-budget to bake in memory"
+                    .into(),
             )
         })?;
         let points = points.as_mut();
@@ -320,10 +324,6 @@ impl Tiled<'_> {
             }),
             seconds: seconds.ao,
         });
-        let t0 = Instant::now();
-        self.observer.stage(StageName::Encode);
-        let bytes = self.encode(points, &scan, &results, output)?;
-        self.push(Stage::Encode(EncodeReport { bytes }), t0);
         self.report.points = scan.count as usize;
         self.report.params = params(self.opts, radius, Some(spacing));
         if let Some(p) = self.report.params.as_object_mut() {
@@ -338,6 +338,10 @@ impl Tiled<'_> {
                 }),
             );
         }
+        let t0 = Instant::now();
+        self.observer.stage(StageName::Encode);
+        let bytes = self.encode(points, (&scan, spilled.bounds), &results, output)?;
+        self.push(Stage::Encode(EncodeReport { bytes }), t0);
         Ok(())
     }
 
@@ -503,7 +507,9 @@ impl Tiled<'_> {
         let job = NormalsJob {
             k: self.opts.normals_k,
             fill: source == NormalSource::FillMissing,
-            up: up.map(crate::scene::UpAxis::vector),
+            // The up axis decides the whole set's side at the end, as for one component in
+            // memory: a tile's piece of a closed surface says nothing about up.
+            up: None,
             spacing_stride: spacing::query_stride(count as usize) as u64,
             halo: layout.halo(),
         };
@@ -528,9 +534,25 @@ impl Tiled<'_> {
             self.observer
                 .progress((t + 1) as f32 / layout.tiles.len() as f32);
         }
-        let decides = source == NormalSource::Pca && job.up.is_none();
+        if source != NormalSource::Pca {
+            return Ok(false);
+        }
         let outward = far.position - spilled.centroid;
-        Ok(decides && far_normal.is_some_and(|n| n.dot(outward) < 0.0))
+        let turn = far_normal.is_some_and(|n| n.dot(outward) < 0.0);
+        let Some(up) = up else {
+            return Ok(turn);
+        };
+        // In memory, a component whose decisively vertical normals face down more than twice
+        // as often as up is turned over (src/normals/orient.rs).
+        let (mut facing_up, mut facing_down) = (0u64, 0u64);
+        for (t, tile) in layout.tiles.iter().enumerate() {
+            for n in files::read_normals(&self.path("normals", t), tile.core as usize)? {
+                let c = n.dot(up.vector()) * if turn { -1.0 } else { 1.0 };
+                facing_up += (c > UP_DECISIVE) as u64;
+                facing_down += (c < -UP_DECISIVE) as u64;
+            }
+        }
+        Ok(turn != (facing_down > 2 * facing_up))
     }
 
     /// The median spacing from the tiles' queries, the ones no tile could answer measured
@@ -614,26 +636,36 @@ impl Tiled<'_> {
         Ok(results)
     }
 
-    /// The input a last time, merged with the results into the `.ply`, written to a temporary
-    /// file renamed into place. Returns the bytes written.
+    /// The input a last time, merged with the results into the output (`.ply` rows, or a
+    /// `.glb`'s sections in a buffer file), written to a temporary file renamed into place.
+    /// Returns the bytes written.
     fn encode(
         &self,
         points: &mut dyn PointStream,
-        scan: &Scan,
+        (scan, bounds): (&Scan, (Vec3, Vec3)),
         results: &[PathBuf],
         output: &Path,
     ) -> Result<usize, OutOfCoreError> {
         let tmp = io::temp_file_beside(output).map_err(|e| OutOfCoreError::work(output, e))?;
-        let mut w = std::io::BufWriter::with_capacity(1 << 20, tmp.as_file());
         let write_err = |e: std::io::Error| OutOfCoreError::work(output, e);
-        let mut ply = PlyChunks::start(scan.count, self.opts.write.color_depth, false, &mut w)
-            .map_err(write_err)?;
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, tmp.as_file());
+        let mut out = match io::OutputFormat::from_path(output)? {
+            OutputFormat::Glb => {
+                let bin = tempfile::tempfile_in(&self.work).map_err(write_err)?;
+                let total = usize::try_from(scan.count).unwrap_or(usize::MAX);
+                Output::Glb(GlbChunks::new(total, bounds, scan.origin)?, bin)
+            }
+            _ => Output::Ply(
+                PlyChunks::start(scan.count, self.opts.write.color_depth, false, &mut w)
+                    .map_err(write_err)?,
+            ),
+        };
         let mut merged = Merged::open(results)?;
         points.rewind()?;
         let mut next = 0u64;
+        let extras = serde_json::Value::Null;
         while let Some(chunk) = points.next_chunk(CHUNK)? {
             let shaded = self.shade(&chunk, scan.origin, &mut merged, &mut next)?;
-            let extras = serde_json::Value::Null;
             let asset = PointAsset {
                 origin: scan.origin,
                 positions: &shaded.positions,
@@ -645,9 +677,20 @@ impl Tiled<'_> {
                 extras: &extras,
                 write: self.opts.write,
             };
-            ply.write(&asset, &mut w)?;
+            match &mut out {
+                Output::Ply(ply) => ply.write(&asset, &mut w)?,
+                Output::Glb(glb, bin) => glb.write(&asset, bin)?,
+            }
         }
-        ply.finish()?;
+        match out {
+            Output::Ply(ply) => ply.finish()?,
+            Output::Glb(glb, mut bin) => {
+                // The report so far, as an in-memory bake embeds it (its stages up to `ao`).
+                let report = serde_json::to_value(&self.report)
+                    .map_err(|e| OutOfCoreError::Internal(e.to_string()))?;
+                glb.finish(&report, &mut bin, &mut w)?;
+            }
+        }
         std::io::Write::flush(&mut w).map_err(write_err)?;
         drop(w);
         let bytes = tmp.as_file().metadata().map_err(write_err)?.len() as usize;
@@ -691,6 +734,13 @@ impl Tiled<'_> {
         }
         Ok(out)
     }
+}
+
+/// The output being written.
+enum Output {
+    Ply(PlyChunks),
+    /// The `.glb`'s layout and its buffer's file.
+    Glb(GlbChunks, std::fs::File),
 }
 
 struct Shaded {
