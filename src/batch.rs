@@ -235,7 +235,7 @@ fn bake_one(item: &Item, run: &Run<'_>) -> Outcome {
         }
     }
     let start = Instant::now();
-    let result = if plan::needs_tiles(&item.input, run.budget) {
+    let result = if plan::needs_tiles(&item.input, &item.output, run.options, run.budget) {
         plan::bake_file_tiled(&item.input, &item.output, run.options, run.budget, &Silent)
     } else {
         plan::bake_file(

@@ -401,3 +401,30 @@ fn a_glb_in_tiles_is_the_in_memory_glb() {
         assert!(warnings.is_empty(), "validator warnings: {warnings:?}");
     }
 }
+
+/// Normals given at most points and missing (zero) at some: the missing ones are estimated and
+/// oriented to the given ones, as in memory, and the AO follows.
+#[test]
+fn missing_normals_are_filled_in_tiles_as_in_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let mesh = aobake::io::read_path(&repo("assets/bunny.ply")).unwrap();
+    let s = aobake::geometry::sampling::sample_mesh(&mesh, 300_000, 9).unwrap();
+    let normals: Vec<glam::Vec3> = s
+        .normals
+        .iter()
+        .enumerate()
+        .map(|(i, n)| if i % 20 == 0 { glam::Vec3::ZERO } else { *n })
+        .collect();
+    let input = dir.path().join("some-normals.ply");
+    std::fs::write(&input, write_points(mesh.origin, &s.positions, Some(&normals))).unwrap();
+    let (core, tiled, report) = both(dir.path(), &input, 60_000);
+    assert!(tiles(&report) >= 4, "{} tiles", tiles(&report));
+    let n = core.ao.len();
+    let differ = (0..n).filter(|&i| core.normals[i] != tiled.normals[i]).count();
+    assert!(differ * 1_000 <= n, "{differ} normals of {n} differ");
+    let worst = (0..n)
+        .filter(|&i| core.normals[i] == tiled.normals[i])
+        .map(|i| (core.ao[i] - tiled.ao[i]).abs())
+        .fold(0.0, f32::max);
+    assert!(worst <= 1e-4, "largest AO difference where the normals agree {worst}");
+}

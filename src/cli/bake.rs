@@ -80,7 +80,7 @@ fn one(job: &BakeJob, output: &Path) -> anyhow::Result<ExitCode> {
         None => &Silent,
     };
     let start = Instant::now();
-    let result = if plan::needs_tiles(input, &job.budget) {
+    let result = if plan::needs_tiles(input, output, &job.options, &job.budget) {
         plan::bake_file_tiled(input, output, &job.options, &job.budget, observer)
     } else {
         plan::bake_file(input, output, &job.options, &job.decoding, observer)

@@ -40,7 +40,7 @@ use rayon::prelude::*;
 use crate::index::{Grid, GridError, GridFrame};
 
 mod part;
-pub use part::{SceneLattice, SceneReps};
+pub use part::{SceneLattice, SceneReps, SCENE_CELL_BYTES};
 
 /// Shell radius in cells of its level (see the module documentation).
 pub const RATIO: f32 = 3.0;

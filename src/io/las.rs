@@ -569,8 +569,16 @@ impl LasPoints {
         }
         let reader = guarded(|| las::Reader::from_path(path).map_err(read_err))?;
         let header = reader.header().clone();
+        if header.number_of_points() != pre.declared {
+            return Err(LasError::Read(format!(
+                "the header's point counts disagree ({} and {})",
+                header.number_of_points(),
+                pre.declared
+            ))
+            .into());
+        }
         Ok(LasPoints {
-            declared: header.number_of_points(),
+            declared: pre.declared,
             read: 0,
             batch: las::PointDataBuilder::new().for_header(&header).build(),
             has_color: header.point_format().has_color,
@@ -651,7 +659,7 @@ impl PointStream for LasPoints {
     }
 
     fn next_chunk(&mut self, max: usize) -> Result<Option<PointChunk>, IoError> {
-        let want = (max as u64).min(self.declared - self.read);
+        let want = (max as u64).min(self.declared.saturating_sub(self.read));
         if want == 0 {
             return Ok(None);
         }

@@ -4,7 +4,7 @@
 //! [`crate::scene::Scene::from_world`].
 
 use std::fs::File;
-use std::io::{BufRead, BufReader, Seek, SeekFrom};
+use std::io::{BufRead, BufReader, Read, Seek, SeekFrom};
 use std::path::Path;
 
 use glam::{DVec3, Vec3, Vec4};
@@ -22,8 +22,13 @@ pub struct PointChunk {
 
 /// A point file read in chunks.
 pub trait PointStream {
-    /// The points the file holds, or an upper estimate where the format does not say (XYZ).
+    /// The points the file holds, or an estimate where the format does not say (XYZ: from the
+    /// length of its first lines).
     fn count_hint(&self) -> u64;
+    /// Whether [`PointStream::count_hint`] is the file's own count.
+    fn count_is_exact(&self) -> bool {
+        true
+    }
     fn has_normals(&self) -> bool;
     /// Back to the first point.
     fn rewind(&mut self) -> Result<(), IoError>;
@@ -58,18 +63,20 @@ fn read_error(path: &Path, source: std::io::Error) -> IoError {
     }
 }
 
-/// Bytes of the shortest XYZ line a point can take ("0 0 0\n"): the upper estimate of the
-/// points of a file of a given length.
-const SHORTEST_XYZ_LINE: u64 = 6;
+/// The longest XYZ line read.
+const MAX_XYZ_LINE: usize = 1 << 16;
+/// Bytes of the start of an XYZ file whose lines estimate its point count.
+const XYZ_SAMPLE: u64 = 1 << 20;
 
 /// An XYZ list read a line at a time ([`super::xyz`]'s rules).
 pub struct XyzPoints {
     path: std::path::PathBuf,
     file: BufReader<File>,
-    len: u64,
     columns: Option<usize>,
     line: usize,
     buffer: Vec<u8>,
+    /// Points estimated from the first [`XYZ_SAMPLE`] bytes' lines.
+    estimate: u64,
 }
 
 impl XyzPoints {
@@ -80,25 +87,40 @@ impl XyzPoints {
         let mut points = XyzPoints {
             path: path.to_path_buf(),
             file: BufReader::with_capacity(1 << 20, file),
-            len,
             columns: None,
             line: 0,
             buffer: Vec::new(),
+            estimate: 0,
         };
-        // The first data row, for its columns.
+        // The first data row, for its columns; the first lines, for the count.
         points.next_values()?;
+        points.rewind()?;
+        let (mut bytes, mut rows) = (0u64, 0u64);
+        while bytes < XYZ_SAMPLE && points.line_read()? {
+            bytes += points.buffer.len() as u64;
+            rows += 1;
+        }
+        points.estimate = len.saturating_mul(rows) / bytes.max(1);
         points.rewind()?;
         Ok(points)
     }
 
-    /// Reads the next line; `false` at the end of the file.
+    /// Reads the next line; `false` at the end of the file. A line longer than
+    /// [`MAX_XYZ_LINE`] is an error (no point list has one; a file without newlines would
+    /// otherwise be read whole).
     fn line_read(&mut self) -> Result<bool, IoError> {
         self.buffer.clear();
-        let n = self
-            .file
+        let n = (&mut self.file)
+            .take(MAX_XYZ_LINE as u64 + 1)
             .read_until(b'\n', &mut self.buffer)
             .map_err(|e| read_error(&self.path, e))?;
         self.line += 1;
+        if n > MAX_XYZ_LINE {
+            return Err(IoError::malformed(
+                "XYZ",
+                format!("line {} is longer than {MAX_XYZ_LINE} bytes", self.line),
+            ));
+        }
         Ok(n > 0)
     }
 
@@ -120,7 +142,11 @@ impl XyzPoints {
 
 impl PointStream for XyzPoints {
     fn count_hint(&self) -> u64 {
-        self.len / SHORTEST_XYZ_LINE
+        self.estimate
+    }
+
+    fn count_is_exact(&self) -> bool {
+        false
     }
 
     fn has_normals(&self) -> bool {

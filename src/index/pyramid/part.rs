@@ -27,6 +27,10 @@ use super::{
 };
 use crate::index::{Grid, GridError, GridFrame};
 
+/// Bytes a scene level's cell takes while the points stream through: its sums (72 bytes) and
+/// key in a hash map of at most 7/8 load, with its control bytes.
+pub const SCENE_CELL_BYTES: usize = 96;
+
 /// Relative margin kept between what a part needs and its halo, against rounding.
 const HALO_MARGIN: f32 = 1e-3;
 
@@ -96,6 +100,12 @@ impl SceneLattice {
         (self.plans.len(), self.local)
     }
 
+    /// The finest scene level's cell (made by [`SceneReps`], not by the parts), if any: what
+    /// bounds the scene levels' cells in memory.
+    pub fn finest_scene_cell(&self) -> Option<f32> {
+        self.plans.get(self.local).map(|p| p.cell)
+    }
+
     /// The accumulators of the scene's own levels, to be given every point in input order
     /// once per pass ([`SceneReps::PASSES`]).
     pub fn scene_reps(&self) -> SceneReps {
@@ -139,7 +149,19 @@ impl SceneLattice {
             }
             _ => vec![(Vec::new(), Vec::new()); local.len()],
         };
-        built.extend(scene.iter().cloned());
+        // Of the scene's levels, only the representatives some point of the loaded box can
+        // take (within a shell's reach of it): the rest weigh nothing for the part's points.
+        for (plan, (reps, strengths)) in self.plans[self.local..].iter().zip(scene) {
+            let reach = Vec3::splat(plan.outer * (1.0 + HALO_MARGIN));
+            let (lo, hi) = (loaded.0 - reach, loaded.1 + reach);
+            built.push(
+                reps.iter()
+                    .zip(strengths)
+                    .filter(|(q, _)| q.cmpge(lo).all() && q.cmple(hi).all())
+                    .map(|(q, w)| (*q, *w))
+                    .unzip(),
+            );
+        }
         let levels = levels_of(&self.plans, built, self.near_radius)?;
         Ok(Pyramid {
             near_columns: Columns::of(near.sorted_positions()),
@@ -194,6 +216,11 @@ pub struct SceneReps {
 impl SceneReps {
     /// Passes over every point that [`SceneReps::finish`] needs.
     pub const PASSES: usize = 3;
+
+    /// Cells held so far, over every scene level (each about [`SCENE_CELL_BYTES`]).
+    pub fn cells(&self) -> usize {
+        self.levels.iter().map(|l| l.cells.len()).sum()
+    }
 
     /// Whether there are levels to make at all (else the passes may be skipped).
     pub fn is_empty(&self) -> bool {

@@ -269,6 +269,40 @@ pub(super) fn write_results(path: &Path, results: &[PointResult]) -> Result<(), 
     write().map_err(|e| OutOfCoreError::work(path, e))
 }
 
+/// Merges results files until at most `max` are left (each pass merges `max` at a time into
+/// one file of the same layout), so that the final merge keeps at most `max` files open.
+pub(super) fn merge_down(
+    mut paths: Vec<PathBuf>,
+    max: usize,
+    dir: &Path,
+) -> Result<Vec<PathBuf>, OutOfCoreError> {
+    let mut round = 0;
+    while paths.len() > max.max(2) {
+        let mut merged_paths = Vec::new();
+        for (g, group) in paths.chunks(max.max(2)).enumerate() {
+            let path = dir.join(format!("merged-{round}-{g}.bin"));
+            let mut w = create(&path)?;
+            let mut merged = Merged::open(group)?;
+            let mut write = |r: PointResult| -> std::io::Result<()> {
+                w.write_all(&r.index.to_le_bytes())?;
+                put_vec3(&mut w, r.normal)?;
+                w.write_all(&r.ao.to_le_bytes())
+            };
+            while let Some(r) = merged.next()? {
+                write(r).map_err(|e| OutOfCoreError::work(&path, e))?;
+            }
+            w.flush().map_err(|e| OutOfCoreError::work(&path, e))?;
+            for p in group {
+                let _ = std::fs::remove_file(p);
+            }
+            merged_paths.push(path);
+        }
+        paths = merged_paths;
+        round += 1;
+    }
+    Ok(paths)
+}
+
 /// The tiles' results merged into input order: each tile's file is in input order, and every
 /// point is in exactly one, so the next point is the smallest head (a heap of the heads).
 pub(super) struct Merged {
@@ -315,5 +349,40 @@ impl Merged {
         let out = self.heads[t];
         self.advance(t)?;
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Results spread over many files come back in input order, merged a few at a time.
+    #[test]
+    fn many_results_files_merge_into_input_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let files = 11;
+        let paths: Vec<PathBuf> = (0..files)
+            .map(|f| {
+                let path = dir.path().join(format!("results-{f}.bin"));
+                let mine: Vec<PointResult> = (0..500u64)
+                    .filter(|i| (i * 7 + i / 3) % files as u64 == f as u64)
+                    .map(|i| PointResult {
+                        index: i,
+                        normal: Vec3::new(i as f32, 0.0, 1.0),
+                        ao: i as f32 / 500.0,
+                    })
+                    .collect();
+                write_results(&path, &mine).unwrap();
+                path
+            })
+            .collect();
+        let left = merge_down(paths, 3, dir.path()).unwrap();
+        assert!(left.len() <= 3, "{} files left", left.len());
+        let mut merged = Merged::open(&left).unwrap();
+        for i in 0..500u64 {
+            let r = merged.next().unwrap().unwrap();
+            assert_eq!((r.index, r.ao), (i, i as f32 / 500.0));
+        }
+        assert!(merged.next().unwrap().is_none());
     }
 }

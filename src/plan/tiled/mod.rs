@@ -31,13 +31,14 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use glam::{DVec3, Vec3, Vec4};
+use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 use super::report::*;
 use super::{BakeError, NormalSource};
 use crate::ao::{self, Method};
 use crate::backend::Placement;
-use crate::index::pyramid::{SceneLattice, SceneReps};
+use crate::index::pyramid::{SceneLattice, SceneReps, SCENE_CELL_BYTES};
 use crate::index::spacing;
 use crate::io::gltf_out::GlbChunks;
 use crate::io::ply_out::PlyChunks;
@@ -63,6 +64,11 @@ pub const RESERVED_BYTES: u64 = 160 << 20;
 /// Bytes a point of an in-core bake costs at its peak, the decode included (docs/benchmarks.md,
 /// "Memory per point"): an input whose points cost more than the budget is baked in tiles.
 pub const IN_CORE_BYTES_PER_POINT: u64 = 80;
+/// The share of [`RESERVED_BYTES`] the scene's coarse levels may take.
+const SCENE_LEVELS_BYTES: u64 = 64 << 20;
+/// Spacing queries a tile may leave open (their nearest point beyond the halo), each then
+/// measured against every point: a few outliers, not a cloud of them.
+const MAX_OPEN_QUERIES: usize = 1024;
 /// Points read or handled at once in every streamed pass.
 const CHUNK: usize = 1 << 20;
 /// Oriented normals kept for the tiles' agreement, at most (about 20 bytes each).
@@ -72,6 +78,9 @@ const AGREEMENT_SAMPLES: u64 = 1 << 20;
 const FIRST_BRICK: f32 = 1.0 / 64.0;
 /// Halvings of the brick tried before the budget is called too small.
 const MAX_HALVINGS: u32 = 6;
+/// Tile files written at once: the binning reads the spill once per this many tiles, so that
+/// a scan of thousands of tiles stays under the usual limit of 1024 open files.
+const OPEN_TILE_FILES: usize = 256;
 
 #[derive(Debug, thiserror::Error)]
 pub enum OutOfCoreError {
@@ -116,12 +125,17 @@ pub struct MemoryBudget {
     pub work_dir: Option<PathBuf>,
 }
 
-/// Whether `input` should be baked out of core under `budget`: a file that can be streamed
-/// (binary PLY of points, XYZ, LAS, LAZ) whose in-core bake would need more. Anything else (or a file
-/// that cannot be opened) is the in-core bake's, which reports its own errors.
-pub fn needs_tiles(input: &Path, budget: &MemoryBudget) -> bool {
-    matches!(open_stream(input), Ok(Some(s))
-        if s.count_hint().saturating_mul(IN_CORE_BYTES_PER_POINT) > budget.bytes)
+/// Whether `input` should be baked out of core into `output` under `budget`: a file that can
+/// be streamed (binary PLY of points, XYZ, LAS, LAZ) whose in-core bake would need more. A
+/// file whose count is only estimated (XYZ) goes to tiles only when the tiled bake takes the
+/// request, so that an estimate never turns a bake that fits into an error. Anything else (or a
+/// file that cannot be opened) is the in-core bake's, which reports its own errors.
+pub fn needs_tiles(input: &Path, output: &Path, opts: &BakeOptions, budget: &MemoryBudget) -> bool {
+    let Ok(Some(stream)) = open_stream(input) else {
+        return false;
+    };
+    let over = stream.count_hint().saturating_mul(IN_CORE_BYTES_PER_POINT) > budget.bytes;
+    over && (stream.count_is_exact() || check_supported(output, opts).is_ok())
 }
 
 /// The bake of `input` into `output` in tiles, within `budget` (module documentation).
@@ -284,7 +298,8 @@ impl Tiled<'_> {
         };
         let lattice = SceneLattice::new(spilled.bounds, spacing, radius, layout.halo())
             .map_err(|e| self.too_small(e.to_string()))?;
-        let scene_levels = scene_levels(&lattice, &spilled.spill)?;
+        let (scene_levels, scene_cells) =
+            scene_levels(&lattice, &spilled.spill, SCENE_LEVELS_BYTES)?;
         let spacing_seconds = t0.elapsed().as_secs_f64();
         let mut seconds = Seconds {
             index: spacing_seconds,
@@ -298,7 +313,6 @@ impl Tiled<'_> {
             AoJob {
                 lattice: &lattice,
                 scene_levels: &scene_levels,
-                loaded_box: (Vec3::ZERO, Vec3::ZERO),
                 radius,
                 sectors: self.opts.sectors,
             },
@@ -333,8 +347,10 @@ impl Tiled<'_> {
                     "count": layout.tiles.len(),
                     "halo": layout.halo(),
                     "largest_loaded": layout.tiles.iter().map(|t| t.loaded).max(),
+                    "loaded": layout.tiles.iter().map(|t| t.loaded).sum::<u64>(),
                     "memory_budget": self.budget,
                     "local_levels": lattice.levels().1,
+                    "scene_cells": scene_cells,
                 }),
             );
         }
@@ -412,7 +428,8 @@ impl Tiled<'_> {
                 "it is below the {RESERVED_BYTES} bytes every tiled bake holds"
             ))
         })?;
-        let max_loaded = room / TILE_BYTES_PER_POINT;
+        // A tile's grids index its points with u32.
+        let max_loaded = (room / TILE_BYTES_PER_POINT).min(u64::from(u32::MAX / 2));
         let diag = (spilled.bounds.1 - spilled.bounds.0).length();
         let mut brick = (diag * FIRST_BRICK).max(f32::MIN_POSITIVE);
         for _ in 0..=MAX_HALVINGS {
@@ -438,18 +455,35 @@ impl Tiled<'_> {
         )))
     }
 
-    /// The spill once more: each point into the file of every tile that loads it. Returns the
-    /// point farthest from the centroid.
+    /// The spill once more (once per [`OPEN_TILE_FILES`] tiles): each point into the file of
+    /// every tile that loads it. Returns the point farthest from the centroid.
     fn bin(&self, spilled: &Spilled, layout: &Layout) -> Result<Farthest, OutOfCoreError> {
-        let normals = spilled.spill.normals;
-        let mut writers: Vec<TileWriter> = (0..layout.tiles.len())
-            .map(|t| TileWriter::create(&self.path("tile", t), normals))
-            .collect::<Result<_, _>>()?;
         let mut far = Farthest {
             index: 0,
             position: Vec3::ZERO,
             d2: -1.0,
         };
+        let count = layout.tiles.len();
+        for group in (0..count).step_by(OPEN_TILE_FILES) {
+            let tiles = group..(group + OPEN_TILE_FILES).min(count);
+            self.bin_group(spilled, layout, tiles, &mut far)?;
+        }
+        Ok(far)
+    }
+
+    /// [`Tiled::bin`] for the tiles `tiles`.
+    fn bin_group(
+        &self,
+        spilled: &Spilled,
+        layout: &Layout,
+        tiles: std::ops::Range<usize>,
+        far: &mut Farthest,
+    ) -> Result<(), OutOfCoreError> {
+        let normals = spilled.spill.normals;
+        let mut writers: Vec<TileWriter> = tiles
+            .clone()
+            .map(|t| TileWriter::create(&self.path("tile", t), normals))
+            .collect::<Result<_, _>>()?;
         let work = &self.work;
         spilled
             .spill
@@ -458,7 +492,7 @@ impl Tiled<'_> {
                     let index = first + i as u64;
                     let d2 = (*p - spilled.centroid).length_squared();
                     if d2 > far.d2 {
-                        far = Farthest {
+                        *far = Farthest {
                             index,
                             position: *p,
                             d2,
@@ -467,8 +501,13 @@ impl Tiled<'_> {
                     let core = layout.core_of(*p);
                     let n = given.get(i).copied().unwrap_or(Vec3::ZERO);
                     for &t in layout.loaded_by(*p) {
-                        writers[t as usize]
-                            .push(index, core == Some(t), *p, n)
+                        let Some(w) = (t as usize)
+                            .checked_sub(tiles.start)
+                            .and_then(|k| writers.get_mut(k))
+                        else {
+                            continue;
+                        };
+                        w.push(index, core == Some(t), *p, n)
                             .map_err(|e| OutOfCoreError::work(work, e))?;
                     }
                 }
@@ -477,7 +516,7 @@ impl Tiled<'_> {
         for w in writers {
             w.finish().map_err(|e| OutOfCoreError::work(work, e))?;
         }
-        Ok(far)
+        Ok(())
     }
 
     fn load(
@@ -562,17 +601,26 @@ impl Tiled<'_> {
         mut queries: SpacingQueries,
         spilled: &Spilled,
     ) -> Result<f32, OutOfCoreError> {
+        if queries.open.len() > MAX_OPEN_QUERIES {
+            return Err(self.too_small(format!(
+                "{} of the spacing's query points have no neighbour within a tile's halo (a \
+                 cloud this sparse needs tiles with wider halos)",
+                queries.open.len()
+            )));
+        }
         if !queries.open.is_empty() {
             let mut best = vec![f32::INFINITY; queries.open.len()];
             spilled.spill.for_each_chunk(CHUNK, |_, positions, _| {
-                for (b, (_, q)) in best.iter_mut().zip(&queries.open) {
-                    for p in positions {
-                        let d2 = (*p - *q).length_squared();
-                        if d2 > 0.0 && d2 < *b {
-                            *b = d2;
+                best.par_iter_mut()
+                    .zip(&queries.open)
+                    .for_each(|(b, (_, q))| {
+                        for p in positions {
+                            let d2 = (*p - *q).length_squared();
+                            if d2 > 0.0 && d2 < *b {
+                                *b = d2;
+                            }
                         }
-                    }
-                }
+                    });
                 Ok(())
             })?;
             queries
@@ -594,13 +642,15 @@ impl Tiled<'_> {
         seconds: &mut Seconds,
     ) -> Result<Vec<PathBuf>, OutOfCoreError> {
         let given = source == NormalSource::Given;
+        // The tile files hold the input's normals whenever the bake keeps any of them.
+        let with_normals = source != NormalSource::Pca;
         let mut results = Vec::with_capacity(layout.tiles.len());
         for t in 0..layout.tiles.len() {
             if self.observer.cancelled() {
                 return Err(ao::AoError::Cancelled.into());
             }
             let t0 = Instant::now();
-            let tile = self.load(layout, t, given)?;
+            let tile = self.load(layout, t, with_normals)?;
             let own: Vec<Vec3> = if given {
                 tile.normals
                     .iter()
@@ -618,14 +668,13 @@ impl Tiled<'_> {
                 }
             };
             let (lo, hi) = layout.loaded_box(t);
-            let margin = Vec3::splat(layout.halo() * 1e-4);
-            let job = AoJob {
-                loaded_box: (lo + margin, hi - margin),
-                ..job
-            };
+            // Inside by more than the rounding of a point's brick (relative to the halo, and
+            // to the coordinates' own f32 resolution).
+            let scale = lo.abs().max(hi.abs()).max_element();
+            let margin = Vec3::splat((layout.halo() * 1e-4).max(scale * 1e-6));
             seconds.index += t0.elapsed().as_secs_f64();
             let t0 = Instant::now();
-            let baked = tile::bake_ao(tile, &own, &job)?;
+            let baked = tile::bake_ao(tile, &own, (lo + margin, hi - margin), &job)?;
             let path = self.path("results", t);
             files::write_results(&path, &baked)?;
             results.push(path);
@@ -660,7 +709,8 @@ impl Tiled<'_> {
                     .map_err(write_err)?,
             ),
         };
-        let mut merged = Merged::open(results)?;
+        let results = files::merge_down(results.to_vec(), OPEN_TILE_FILES, &self.work)?;
+        let mut merged = Merged::open(&results)?;
         points.rewind()?;
         let mut next = 0u64;
         let extras = serde_json::Value::Null;
@@ -795,20 +845,32 @@ fn scan(points: &mut dyn PointStream) -> Result<Scan, OutOfCoreError> {
     })
 }
 
-/// The scene's coarse levels: every point through [`SceneReps`], pass after pass.
+/// The scene's coarse levels: every point through [`SceneReps`], pass after pass. Their cells
+/// live beside every tile's bake, so they must fit in `limit` bytes (a share of
+/// [`RESERVED_BYTES`]); counted as the first pass makes them.
 fn scene_levels(
     lattice: &SceneLattice,
     spill: &Spill,
-) -> Result<Vec<crate::index::pyramid::Reps>, OutOfCoreError> {
+    limit: u64,
+) -> Result<(Vec<crate::index::pyramid::Reps>, usize), OutOfCoreError> {
     let mut reps = lattice.scene_reps();
     if !reps.is_empty() {
         for _ in 0..SceneReps::PASSES {
             spill.for_each_chunk(CHUNK, |_, positions, _| {
                 reps.add(positions);
+                let bytes = (reps.cells() * SCENE_CELL_BYTES) as u64;
+                if bytes > limit {
+                    return Err(OutOfCoreError::Unsupported(format!(
+                        "needs more than {limit} bytes for the scene's coarse levels ({} cells \
+                         so far): give it a larger --memory-budget, whose tiles have wider halos",
+                        reps.cells()
+                    )));
+                }
                 Ok(())
             })?;
             reps.next_pass();
         }
     }
-    Ok(reps.finish())
+    let cells = reps.cells();
+    Ok((reps.finish(), cells))
 }

@@ -193,11 +193,10 @@ pub(super) fn spacing_only(
     Ok(())
 }
 
-/// What pass two needs besides the tile.
+/// What pass two needs besides the tile and its loaded box.
 pub(super) struct AoJob<'a> {
     pub lattice: &'a SceneLattice,
     pub scene_levels: &'a [Reps],
-    pub loaded_box: (Vec3, Vec3),
     pub radius: f32,
     pub sectors: usize,
 }
@@ -209,6 +208,7 @@ pub(super) struct AoJob<'a> {
 pub(super) fn bake_ao(
     tile: TilePoints,
     own_normals: &[Vec3],
+    loaded_box: (Vec3, Vec3),
     job: &AoJob,
 ) -> Result<Vec<PointResult>, OutOfCoreError> {
     let mut normals = vec![Vec3::ZERO; tile.index.len()];
@@ -222,7 +222,7 @@ pub(super) fn bake_ao(
     }
     let pyramid = job
         .lattice
-        .build_part(tile.positions, job.loaded_box, job.scene_levels)?;
+        .build_part(tile.positions, loaded_box, job.scene_levels)?;
     let ao = horizon_ao_of(
         &pyramid,
         &normals,
