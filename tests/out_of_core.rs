@@ -416,15 +416,24 @@ fn missing_normals_are_filled_in_tiles_as_in_memory() {
         .map(|(i, n)| if i % 20 == 0 { glam::Vec3::ZERO } else { *n })
         .collect();
     let input = dir.path().join("some-normals.ply");
-    std::fs::write(&input, write_points(mesh.origin, &s.positions, Some(&normals))).unwrap();
+    std::fs::write(
+        &input,
+        write_points(mesh.origin, &s.positions, Some(&normals)),
+    )
+    .unwrap();
     let (core, tiled, report) = both(dir.path(), &input, 60_000);
     assert!(tiles(&report) >= 4, "{} tiles", tiles(&report));
     let n = core.ao.len();
-    let differ = (0..n).filter(|&i| core.normals[i] != tiled.normals[i]).count();
+    let differ = (0..n)
+        .filter(|&i| core.normals[i] != tiled.normals[i])
+        .count();
     assert!(differ * 1_000 <= n, "{differ} normals of {n} differ");
     let worst = (0..n)
         .filter(|&i| core.normals[i] == tiled.normals[i])
         .map(|i| (core.ao[i] - tiled.ao[i]).abs())
         .fold(0.0, f32::max);
-    assert!(worst <= 1e-4, "largest AO difference where the normals agree {worst}");
+    assert!(
+        worst <= 1e-4,
+        "largest AO difference where the normals agree {worst}"
+    );
 }

@@ -223,6 +223,25 @@ struct Farthest {
     d2: f32,
 }
 
+/// What the decode stage leaves.
+struct Decoded {
+    scan: Scan,
+    source: NormalSource,
+    spilled: Spilled,
+    layout: Layout,
+    farthest: Farthest,
+}
+
+/// What the index stage's shared part leaves.
+struct Index {
+    spacing: f32,
+    radius: f32,
+    lattice: SceneLattice,
+    scene_levels: Vec<crate::index::pyramid::Reps>,
+    scene_cells: usize,
+    spacing_seconds: f64,
+}
+
 /// One out-of-core bake's state.
 struct Tiled<'a> {
     opts: &'a BakeOptions,
@@ -241,8 +260,6 @@ struct Seconds {
 
 impl Tiled<'_> {
     fn bake(&mut self, input: &Path, output: &Path) -> Result<(), BakeError> {
-        let t0 = Instant::now();
-        self.observer.stage(StageName::Decode);
         let mut points = open_stream(input)?.ok_or_else(|| {
             OutOfCoreError::Unsupported(
                 "streams binary PLY, XYZ, LAS and LAZ; raise --memory-budget to bake in memory"
@@ -250,14 +267,43 @@ impl Tiled<'_> {
             )
         })?;
         let points = points.as_mut();
+        let decoded = self.decode(points)?;
+        let (queries, turn_all) = self.normals_stage(&decoded)?;
+        let t0 = Instant::now();
+        self.observer.stage(StageName::Index);
+        let index = self.index(&decoded, queries)?;
+        let mut seconds = Seconds {
+            index: t0.elapsed().as_secs_f64(),
+            ao: 0.0,
+        };
+        self.observer.stage(StageName::Ao);
+        let job = AoJob {
+            lattice: &index.lattice,
+            scene_levels: &index.scene_levels,
+            radius: index.radius,
+            sectors: self.opts.sectors,
+        };
+        let results = self.ao(&decoded, turn_all, job, &mut seconds)?;
+        self.report_index_and_ao(&decoded, &index, seconds);
+        let t0 = Instant::now();
+        self.observer.stage(StageName::Encode);
+        let scan = (&decoded.scan, decoded.spilled.bounds);
+        let bytes = self.encode(points, scan, &results, output)?;
+        self.push(Stage::Encode(EncodeReport { bytes }), t0);
+        Ok(())
+    }
+
+    /// The decode stage: the input's two passes, the tiles planned and binned.
+    fn decode(&mut self, points: &mut dyn PointStream) -> Result<Decoded, OutOfCoreError> {
+        let t0 = Instant::now();
+        self.observer.stage(StageName::Decode);
         let scan = scan(points)?;
         let source = match (self.opts.normals, scan.normals) {
             (NormalsMode::Auto | NormalsMode::Keep, Some(true)) => NormalSource::Given,
             (NormalsMode::Auto | NormalsMode::Keep, Some(false)) => NormalSource::FillMissing,
             _ => NormalSource::Pca,
         };
-        let keep_normals = source != NormalSource::Pca;
-        let spilled = self.spill(points, &scan, keep_normals)?;
+        let spilled = self.spill(points, &scan, source != NormalSource::Pca)?;
         let layout = self.plan_tiles(&spilled, scan.count)?;
         let farthest = self.bin(&spilled, &layout)?;
         self.push(
@@ -268,62 +314,75 @@ impl Tiled<'_> {
             }),
             t0,
         );
+        Ok(Decoded {
+            scan,
+            source,
+            spilled,
+            layout,
+            farthest,
+        })
+    }
+
+    /// The normals stage where normals are estimated (else only the spacing's queries, which
+    /// the index stage's time does not include then): the queries, and whether every normal
+    /// is to be turned over.
+    fn normals_stage(&mut self, d: &Decoded) -> Result<(SpacingQueries, bool), OutOfCoreError> {
         let t0 = Instant::now();
-        let stride = spacing::query_stride(scan.count as usize) as u64;
         let mut queries = SpacingQueries::default();
-        let turn_all = if source == NormalSource::Given {
-            for t in 0..layout.tiles.len() {
-                let tile = self.load(&layout, t, keep_normals)?;
-                tile::spacing_only(&tile, stride, layout.halo(), &mut queries)?;
+        if d.source == NormalSource::Given {
+            let stride = spacing::query_stride(d.scan.count as usize) as u64;
+            for t in 0..d.layout.tiles.len() {
+                let tile = self.load(&d.layout, t, true)?;
+                tile::spacing_only(&tile, stride, d.layout.halo(), &mut queries)?;
             }
-            false
-        } else {
-            self.observer.stage(StageName::Normals);
-            let up = self.opts.up.or(scan.up);
-            let turn = self.normals(&layout, source, up, (&farthest, &spilled), &mut queries)?;
-            let mut report = NormalsReport::new(NormalEstimator::Pca);
-            report.k = Some(self.opts.normals_k);
-            report.placement = Some(cpu());
-            self.push(Stage::Normals(report), t0);
-            turn
-        };
+            return Ok((queries, false));
+        }
+        self.observer.stage(StageName::Normals);
+        let up = self.opts.up.or(d.scan.up);
+        let turn = self.normals(d, up, &mut queries)?;
+        let mut report = NormalsReport::new(NormalEstimator::Pca);
+        report.k = Some(self.opts.normals_k);
+        report.placement = Some(cpu());
+        self.push(Stage::Normals(report), t0);
+        Ok((queries, turn))
+    }
+
+    /// The index stage's shared part: the spacing, the radius (the in-memory defaults), the
+    /// lattice and the scene's coarse levels.
+    fn index(&self, d: &Decoded, queries: SpacingQueries) -> Result<Index, OutOfCoreError> {
         let t0 = Instant::now();
-        self.observer.stage(StageName::Index);
-        let spacing = self.spacing(queries, &spilled)?;
-        let diag = (spilled.bounds.1 - spilled.bounds.0).length();
+        let spacing = self.spacing(queries, &d.spilled)?;
+        let bounds = d.spilled.bounds;
         let radius = match self.opts.radius {
             Some(RadiusSpec::Absolute(r)) => r,
             Some(RadiusSpec::Scale(s)) => s * spacing,
-            None => super::stages::scene_radius(diag, scan.meters_per_unit),
+            None => {
+                super::stages::scene_radius((bounds.1 - bounds.0).length(), d.scan.meters_per_unit)
+            }
         };
-        let lattice = SceneLattice::new(spilled.bounds, spacing, radius, layout.halo())
+        let lattice = SceneLattice::new(bounds, spacing, radius, d.layout.halo())
             .map_err(|e| self.too_small(e.to_string()))?;
         let (scene_levels, scene_cells) =
-            scene_levels(&lattice, &spilled.spill, SCENE_LEVELS_BYTES)?;
-        let spacing_seconds = t0.elapsed().as_secs_f64();
-        let mut seconds = Seconds {
-            index: spacing_seconds,
-            ao: 0.0,
-        };
-        self.observer.stage(StageName::Ao);
-        let results = self.ao(
-            &layout,
-            source,
-            turn_all,
-            AoJob {
-                lattice: &lattice,
-                scene_levels: &scene_levels,
-                radius,
-                sectors: self.opts.sectors,
-            },
-            &mut seconds,
-        )?;
-        let (levels, _) = lattice.levels();
+            scene_levels(&lattice, &d.spilled.spill, SCENE_LEVELS_BYTES)?;
+        Ok(Index {
+            spacing,
+            radius,
+            lattice,
+            scene_levels,
+            scene_cells,
+            spacing_seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// The index and ao stages' reports (their times summed over the tiles) and the params,
+    /// with the tiles'.
+    fn report_index_and_ao(&mut self, d: &Decoded, index: &Index, seconds: Seconds) {
+        let (levels, local_levels) = index.lattice.levels();
         self.report.stages.push(StageReport {
             stage: Stage::Index(IndexReport {
-                radius,
-                spacing: Some(spacing),
-                spacing_seconds,
+                radius: index.radius,
+                spacing: Some(index.spacing),
+                spacing_seconds: index.spacing_seconds,
                 kind: IndexKind::Pyramid { levels },
             }),
             seconds: seconds.index,
@@ -338,27 +397,23 @@ impl Tiled<'_> {
             }),
             seconds: seconds.ao,
         });
-        self.report.points = scan.count as usize;
-        self.report.params = params(self.opts, radius, Some(spacing));
+        self.report.points = d.scan.count as usize;
+        self.report.params = params(self.opts, index.radius, Some(index.spacing));
+        let tiles = &d.layout.tiles;
         if let Some(p) = self.report.params.as_object_mut() {
             p.insert(
                 "tiles".into(),
                 serde_json::json!({
-                    "count": layout.tiles.len(),
-                    "halo": layout.halo(),
-                    "largest_loaded": layout.tiles.iter().map(|t| t.loaded).max(),
-                    "loaded": layout.tiles.iter().map(|t| t.loaded).sum::<u64>(),
+                    "count": tiles.len(),
+                    "halo": d.layout.halo(),
+                    "largest_loaded": tiles.iter().map(|t| t.loaded).max(),
+                    "loaded": tiles.iter().map(|t| t.loaded).sum::<u64>(),
                     "memory_budget": self.budget,
-                    "local_levels": lattice.levels().1,
-                    "scene_cells": scene_cells,
+                    "local_levels": local_levels,
+                    "scene_cells": index.scene_cells,
                 }),
             );
         }
-        let t0 = Instant::now();
-        self.observer.stage(StageName::Encode);
-        let bytes = self.encode(points, (&scan, spilled.bounds), &results, output)?;
-        self.push(Stage::Encode(EncodeReport { bytes }), t0);
-        Ok(())
     }
 
     fn push(&mut self, stage: Stage, t0: Instant) {
@@ -532,12 +587,12 @@ impl Tiled<'_> {
     /// whole set must be turned over (its farthest point faces in).
     fn normals(
         &self,
-        layout: &Layout,
-        source: NormalSource,
+        d: &Decoded,
         up: Option<crate::scene::UpAxis>,
-        (far, spilled): (&Farthest, &Spilled),
         queries: &mut SpacingQueries,
     ) -> Result<bool, OutOfCoreError> {
+        let (layout, source) = (&d.layout, d.source);
+        let (far, spilled) = (&d.farthest, &d.spilled);
         let count: u64 = layout.tiles.iter().map(|t| t.core).sum();
         let mut agreement = Agreement {
             stride: count.div_ceil(AGREEMENT_SAMPLES).max(1),
@@ -635,12 +690,12 @@ impl Tiled<'_> {
     /// Pass two over the tiles: each tile's AO, into its results file.
     fn ao(
         &self,
-        layout: &Layout,
-        source: NormalSource,
+        d: &Decoded,
         turn_all: bool,
         job: AoJob,
         seconds: &mut Seconds,
     ) -> Result<Vec<PathBuf>, OutOfCoreError> {
+        let (layout, source) = (&d.layout, d.source);
         let given = source == NormalSource::Given;
         // The tile files hold the input's normals whenever the bake keeps any of them.
         let with_normals = source != NormalSource::Pca;
