@@ -351,15 +351,7 @@ pub fn horizon_ao(
     want_bent: bool,
     observer: &dyn Observer,
 ) -> Result<HorizonAo, AoError> {
-    let job = CellJob {
-        pyramid,
-        normals,
-        radius,
-        sectors,
-        want_bent,
-        wanted: None,
-    };
-    job.run(Level::new(), observer)
+    CellJob::all(pyramid, normals, (radius, sectors, want_bent)).run(Level::new(), observer)
 }
 
 /// [`horizon_ao`] of only the points `wanted` marks (by input index; the others keep AO 1 and
@@ -379,15 +371,11 @@ pub fn horizon_ao_of(
             pyramid.near.len()
         )));
     }
-    let job = CellJob {
-        pyramid,
-        normals,
-        radius,
-        sectors,
-        want_bent,
+    CellJob {
         wanted: Some(wanted),
-    };
-    job.run(Level::new(), observer)
+        ..CellJob::all(pyramid, normals, (radius, sectors, want_bent))
+    }
+    .run(Level::new(), observer)
 }
 
 /// What every near cell's loop reads.
@@ -399,6 +387,24 @@ struct CellJob<'a> {
     want_bent: bool,
     /// The points to estimate, by input index (all when `None`).
     wanted: Option<&'a [bool]>,
+}
+
+impl<'a> CellJob<'a> {
+    /// The job of every point.
+    fn all(
+        pyramid: &'a Pyramid,
+        normals: &'a [Vec3],
+        (radius, sectors, want_bent): (f32, usize, bool),
+    ) -> CellJob<'a> {
+        CellJob {
+            pyramid,
+            normals,
+            radius,
+            sectors,
+            want_bent,
+            wanted: None,
+        }
+    }
 }
 
 /// The near cells in groups of neighbours (the cells of one block of `2^GROUP_SHIFT` near
@@ -730,14 +736,7 @@ mod tests {
         let radius = 0.9;
         let pyr = Pyramid::build(&pts, 0.01, radius).unwrap();
         assert!(pyr.levels.len() >= 2, "levels {}", pyr.levels.len());
-        let job = CellJob {
-            pyramid: &pyr,
-            normals: &normals,
-            radius,
-            sectors: 8,
-            want_bent: true,
-            wanted: None,
-        };
+        let job = CellJob::all(&pyr, &normals, (radius, 8, true));
         let levels = simd_levels();
         // On an x86-64 CPU with AVX2 and a build without it in the baseline, the AVX2 kernel
         // (packing by permutation) and the SSE ones (the scalar loop) both run here.

@@ -92,6 +92,19 @@ enum NormalSource {
     Paper,
 }
 
+impl NormalSource {
+    /// The source for `mode`, when the input has normals (`given`) and all of them are
+    /// usable (`complete`).
+    fn of(mode: NormalsMode, given: bool, complete: bool) -> NormalSource {
+        match mode {
+            NormalsMode::Auto | NormalsMode::Keep if given && complete => NormalSource::Given,
+            NormalsMode::Auto | NormalsMode::Keep if given => NormalSource::FillMissing,
+            NormalsMode::Keep | NormalsMode::Auto | NormalsMode::Pca => NormalSource::Pca,
+            NormalsMode::Paper => NormalSource::Paper,
+        }
+    }
+}
+
 /// The stages [`bake`] will run for this input, in order (without decode and encode).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Plan {
@@ -110,12 +123,7 @@ impl Plan {
                 .normals
                 .as_ref()
                 .is_some_and(|ns| ns.iter().all(|n| n.length_squared() > 0.0));
-        let normal_source = match opts.normals {
-            NormalsMode::Auto | NormalsMode::Keep if given && complete => NormalSource::Given,
-            NormalsMode::Auto | NormalsMode::Keep if given => NormalSource::FillMissing,
-            NormalsMode::Keep | NormalsMode::Auto | NormalsMode::Pca => NormalSource::Pca,
-            NormalsMode::Paper => NormalSource::Paper,
-        };
+        let normal_source = NormalSource::of(opts.normals, given, complete);
         let mut stages = Vec::new();
         if mesh {
             stages.push(StageName::Sample);

@@ -704,10 +704,7 @@ impl<'a> Bake<'a> {
                         let b = per_channel[i].map(|x| ao::brightness(x, value));
                         Vec4::new(base.x * b.x, base.y * b.y, base.z * b.z, 1.0)
                     }
-                    None => {
-                        let b = ao::brightness(a, value);
-                        Vec4::new(base.x * b, base.y * b, base.z * b, 1.0)
-                    }
+                    None => shade(base, a, value),
                 }
             })
             .collect();
@@ -732,6 +729,13 @@ impl<'a> Bake<'a> {
             report,
         }
     }
+}
+
+/// The baked colour of a point of colour `base` (linear RGBA) and AO `ao`: each channel times
+/// the brightness, opaque.
+pub(super) fn shade(base: Vec4, ao: f32, value: f32) -> Vec4 {
+    let b = ao::brightness(ao, value);
+    Vec4::new(base.x * b, base.y * b, base.z * b, 1.0)
 }
 
 impl AoReport {
@@ -780,14 +784,25 @@ fn resolve_radius(
         scale * 1e-3
     });
     let diag = crate::geometry::diagonal(positions);
-    let radius = match (opts.radius, method) {
+    let radius = radius_of(opts.radius, method, unit, (diag, meters_per_unit));
+    Ok((radius, spacing))
+}
+
+/// The radius `spec` asks for, or `method`'s default: `unit` is the spacing (or its stand-in),
+/// `diag` the scene's diagonal and `meters_per_unit` the unit the input declared.
+pub(super) fn radius_of(
+    spec: Option<RadiusSpec>,
+    method: Method,
+    unit: f32,
+    (diag, meters_per_unit): (f32, Option<f64>),
+) -> f32 {
+    match (spec, method) {
         (Some(RadiusSpec::Absolute(r)), _) => r,
         (Some(RadiusSpec::Scale(s)), _) => s * unit,
         (None, Method::Paper) => DEFAULT_PAPER_RADIUS_SCALE * unit,
         (None, _) if diag > 0.0 => scene_radius(diag, meters_per_unit),
         (None, _) => unit,
-    };
-    Ok((radius, spacing))
+    }
 }
 
 /// Whether the index stage needs the median spacing: horizon for its finest level whatever
@@ -800,7 +815,7 @@ fn needs_spacing(opts: &BakeOptions, method: Method) -> bool {
 }
 
 /// The default radius of horizon and raycast for a scene of diagonal `diag`.
-pub(super) fn scene_radius(diag: f32, meters_per_unit: Option<f64>) -> f32 {
+fn scene_radius(diag: f32, meters_per_unit: Option<f64>) -> f32 {
     let scene = DEFAULT_SCENE_RADIUS * diag;
     match meters_per_unit {
         Some(m) if m.is_finite() && m > 0.0 => {

@@ -46,7 +46,7 @@ use crate::io::stream::{open_stream, PointChunk, PointStream};
 use crate::io::{self, OutputFormat, PointAsset};
 use crate::normals::orient::UP_DECISIVE;
 use crate::normals::NormalsMode;
-use crate::options::{BakeOptions, RadiusSpec};
+use crate::options::BakeOptions;
 use crate::progress::Observer;
 use crate::scene::{clean_color, clean_normal, Scene};
 use files::{Merged, Spill, TileWriter};
@@ -242,6 +242,20 @@ struct Index {
     spacing_seconds: f64,
 }
 
+impl Farthest {
+    /// Keeps `p` (point `index`) when it lies farther from `centroid` than the point kept.
+    fn offer(&mut self, index: u64, p: Vec3, centroid: Vec3) {
+        let d2 = (p - centroid).length_squared();
+        if d2 > self.d2 {
+            *self = Farthest {
+                index,
+                position: p,
+                d2,
+            };
+        }
+    }
+}
+
 /// One out-of-core bake's state.
 struct Tiled<'a> {
     opts: &'a BakeOptions,
@@ -298,11 +312,9 @@ impl Tiled<'_> {
         let t0 = Instant::now();
         self.observer.stage(StageName::Decode);
         let scan = scan(points)?;
-        let source = match (self.opts.normals, scan.normals) {
-            (NormalsMode::Auto | NormalsMode::Keep, Some(true)) => NormalSource::Given,
-            (NormalsMode::Auto | NormalsMode::Keep, Some(false)) => NormalSource::FillMissing,
-            _ => NormalSource::Pca,
-        };
+        // The in-memory rule; the paper's normals were refused before (`check_supported`).
+        let complete = scan.normals == Some(true);
+        let source = NormalSource::of(self.opts.normals, scan.normals.is_some(), complete);
         let spilled = self.spill(points, &scan, source != NormalSource::Pca)?;
         let layout = self.plan_tiles(&spilled, scan.count)?;
         let farthest = self.bin(&spilled, &layout)?;
@@ -353,13 +365,13 @@ impl Tiled<'_> {
         let t0 = Instant::now();
         let spacing = self.spacing(queries, &d.spilled)?;
         let bounds = d.spilled.bounds;
-        let radius = match self.opts.radius {
-            Some(RadiusSpec::Absolute(r)) => r,
-            Some(RadiusSpec::Scale(s)) => s * spacing,
-            None => {
-                super::stages::scene_radius((bounds.1 - bounds.0).length(), d.scan.meters_per_unit)
-            }
-        };
+        let diag = (bounds.1 - bounds.0).length();
+        let radius = super::stages::radius_of(
+            self.opts.radius,
+            self.opts.method,
+            spacing,
+            (diag, d.scan.meters_per_unit),
+        );
         let lattice = SceneLattice::new(bounds, spacing, radius, d.layout.halo())
             .map_err(|e| self.too_small(e.to_string()))?;
         let (scene_levels, scene_cells) =
@@ -545,13 +557,8 @@ impl Tiled<'_> {
             .for_each_chunk(CHUNK, |first, positions, given| {
                 for (i, p) in positions.iter().enumerate() {
                     let index = first + i as u64;
-                    let d2 = (*p - spilled.centroid).length_squared();
-                    if d2 > far.d2 {
-                        *far = Farthest {
-                            index,
-                            position: *p,
-                            d2,
-                        };
+                    if tiles.start == 0 {
+                        far.offer(index, *p, spilled.centroid);
                     }
                     let core = layout.core_of(*p);
                     let n = given.get(i).copied().unwrap_or(Vec3::ZERO);
