@@ -61,6 +61,19 @@ fn read_baked(path: &Path) -> Baked {
     out
 }
 
+/// How far a tiled bake is from the in-memory one when normals may be turned: the points
+/// whose normals differ, and the largest AO difference where they agree.
+fn agreement(core: &Baked, tiled: &Baked) -> (usize, f32) {
+    let same = |i: usize| core.normals[i] == tiled.normals[i];
+    let n = core.ao.len();
+    let differ = (0..n).filter(|&i| !same(i)).count();
+    let worst = (0..n)
+        .filter(|&i| same(i))
+        .map(|i| (core.ao[i] - tiled.ao[i]).abs())
+        .fold(0.0, f32::max);
+    (differ, worst)
+}
+
 /// A budget that loads at most `points` a tile.
 fn budget(points: u64) -> MemoryBudget {
     MemoryBudget {
@@ -126,18 +139,8 @@ fn a_bare_cloud_in_tiles_gets_the_in_memory_normals() {
     let (core, tiled, report) = both(dir.path(), &input, 150_000);
     assert!(tiles(&report) >= 8, "{} tiles", tiles(&report));
     let n = core.ao.len();
-    let same_normal: Vec<bool> = core
-        .normals
-        .iter()
-        .zip(&tiled.normals)
-        .map(|(a, b)| a == b)
-        .collect();
-    let differ = same_normal.iter().filter(|s| !**s).count();
+    let (differ, worst) = agreement(&core, &tiled);
     assert!(differ * 10_000 <= n, "{differ} normals of {n} differ");
-    let worst = (0..n)
-        .filter(|&i| same_normal[i])
-        .map(|i| (core.ao[i] - tiled.ao[i]).abs())
-        .fold(0.0, f32::max);
     assert!(
         worst <= 1e-4,
         "largest AO difference where the normals agree {worst}"
@@ -179,15 +182,21 @@ fn the_cli_bakes_out_of_core_under_a_budget() {
     let input = bunny_cloud(dir.path(), 3_000_000, false);
     let out = dir.path().join("out.ply");
     let report = dir.path().join("report.json");
-    let status = std::process::Command::new(env!("CARGO_BIN_EXE_aobake"))
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_aobake"))
         .args(["bake", "-q", "--memory-budget", "200M", "--report"])
         .arg(&report)
         .arg(&input)
         .arg("-o")
         .arg(&out)
-        .status()
+        .spawn()
         .unwrap();
-    assert!(status.success());
+    // The acceptance point: the bake's peak RSS within its budget.
+    let (code, peak) = wait_with_peak_rss(child);
+    assert_eq!(code, 0);
+    assert!(
+        peak <= 200 << 20,
+        "peak RSS {peak} bytes over the 200 MiB budget"
+    );
     let report: Report = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     assert!(tiles(&report) >= 2, "{} tiles", tiles(&report));
     assert_eq!(read_baked(&out).ao.len(), 3_000_000);
@@ -274,16 +283,11 @@ fn las_and_laz_bake_in_tiles_as_in_memory() {
         assert!(tiles(&report) >= 4, "{} tiles", tiles(&report));
         assert_eq!(core.positions, tiled.positions);
         let n = core.ao.len();
-        let same: Vec<bool> = (0..n)
-            .map(|i| core.normals[i] == tiled.normals[i])
-            .collect();
-        let differ = same.iter().filter(|s| !**s).count();
-        eprintln!("laz {laz}: {differ} of {n} normals differ");
-        assert!(differ * 1_000 <= n, "{differ} normals of {n} differ");
-        let worst = (0..n)
-            .filter(|&i| same[i])
-            .map(|i| (core.ao[i] - tiled.ao[i]).abs())
-            .fold(0.0, f32::max);
+        let (differ, worst) = agreement(&core, &tiled);
+        assert!(
+            differ * 1_000 <= n,
+            "laz {laz}: {differ} normals of {n} differ"
+        );
         assert!(
             worst <= 1e-4,
             "largest AO difference where the normals agree {worst}"
@@ -424,16 +428,30 @@ fn missing_normals_are_filled_in_tiles_as_in_memory() {
     let (core, tiled, report) = both(dir.path(), &input, 60_000);
     assert!(tiles(&report) >= 4, "{} tiles", tiles(&report));
     let n = core.ao.len();
-    let differ = (0..n)
-        .filter(|&i| core.normals[i] != tiled.normals[i])
-        .count();
+    let (differ, worst) = agreement(&core, &tiled);
     assert!(differ * 1_000 <= n, "{differ} normals of {n} differ");
-    let worst = (0..n)
-        .filter(|&i| core.normals[i] == tiled.normals[i])
-        .map(|i| (core.ao[i] - tiled.ao[i]).abs())
-        .fold(0.0, f32::max);
     assert!(
         worst <= 1e-4,
         "largest AO difference where the normals agree {worst}"
     );
+}
+
+/// Waits for `child`: its exit code and its peak RSS in bytes (`wait4`'s, which counts the
+/// child itself, not the other children of this test process).
+fn wait_with_peak_rss(child: std::process::Child) -> (i32, u64) {
+    let pid = child.id() as libc::pid_t;
+    let mut status = 0;
+    // SAFETY: wait4 only writes the status and the struct it is given, for our own child,
+    // which nothing else waits for (the handle is forgotten, not dropped into a wait).
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::wait4(pid, &mut status, 0, &mut usage) };
+    std::mem::forget(child);
+    assert_eq!(rc, pid);
+    let code = if libc::WIFEXITED(status) {
+        libc::WEXITSTATUS(status)
+    } else {
+        -1
+    };
+    // Linux gives kilobytes.
+    (code, usage.ru_maxrss as u64 * 1024)
 }
