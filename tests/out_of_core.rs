@@ -190,9 +190,10 @@ fn the_cli_bakes_out_of_core_under_a_budget() {
         .arg(&out)
         .spawn()
         .unwrap();
-    // The acceptance point: the bake's peak RSS within its budget.
+    // The acceptance point: the bake's peak RSS within its budget (and a real reading).
     let (code, peak) = wait_with_peak_rss(child);
     assert_eq!(code, 0);
+    assert!(peak > 0, "no VmHWM read");
     assert!(
         peak <= 200 << 20,
         "peak RSS {peak} bytes over the 200 MiB budget"
@@ -436,22 +437,25 @@ fn missing_normals_are_filled_in_tiles_as_in_memory() {
     );
 }
 
-/// Waits for `child`: its exit code and its peak RSS in bytes (`wait4`'s, which counts the
-/// child itself, not the other children of this test process).
-fn wait_with_peak_rss(child: std::process::Child) -> (i32, u64) {
-    let pid = child.id() as libc::pid_t;
-    let mut status = 0;
-    // SAFETY: wait4 only writes the status and the struct it is given, for our own child,
-    // which nothing else waits for (the handle is forgotten, not dropped into a wait).
-    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
-    let rc = unsafe { libc::wait4(pid, &mut status, 0, &mut usage) };
-    std::mem::forget(child);
-    assert_eq!(rc, pid);
-    let code = if libc::WIFEXITED(status) {
-        libc::WEXITSTATUS(status)
-    } else {
-        -1
-    };
-    // Linux gives kilobytes.
-    (code, usage.ru_maxrss as u64 * 1024)
+/// Waits for `child`: its exit code and its peak RSS in bytes, the largest `VmHWM` of
+/// /proc/PID/status read every 10 ms while it runs (the high-water mark of its own memory
+/// since its exec). Not `wait4`'s `ru_maxrss`: a child spawned with vfork records this test
+/// process's own peak as its own at exec (measured: 615 MB while the 5-million-point test ran
+/// beside it).
+fn wait_with_peak_rss(mut child: std::process::Child) -> (i32, u64) {
+    let status_path = format!("/proc/{}/status", child.id());
+    let mut peak = 0u64;
+    loop {
+        if let Ok(text) = std::fs::read_to_string(&status_path) {
+            let hwm = text
+                .lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok());
+            peak = peak.max(hwm.unwrap_or(0) * 1024);
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            return (status.code().unwrap_or(-1), peak);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
 }
