@@ -51,6 +51,8 @@ enum Command {
     /// Internal: decodes one model under limits for an isolated decoder (src/sandbox).
     #[command(name = aobake::sandbox::child::COMMAND, hide = true)]
     DecodeChild(aobake::sandbox::child::ChildArgs),
+    #[command(name = aobake::service::big::COMMAND, hide = true)]
+    TilesChild(aobake::service::big::ChildArgs),
     /// Internal: prints whether the preferred GPU adapter is hardware (src/gpu/probe.rs).
     #[command(name = aobake::gpu::probe::COMMAND, hide = true)]
     GpuProbe,
@@ -96,6 +98,15 @@ struct ServeArgs {
     /// Most bytes of inputs of queued and running jobs together; more gets 429.
     #[arg(long, default_value_t = 512 << 20)]
     max_queued_bytes: usize,
+    /// Memory (bytes, or with a K/M/G/T suffix) one bake may use: a binary PLY of points, an
+    /// XYZ list or a LAS/LAZ file whose bake in memory would need more is baked out of core
+    /// within it (docs/out-of-core.md) [default: --decode-memory, 1 GiB]
+    #[arg(long, value_parser = parse_bytes)]
+    memory_budget: Option<u64>,
+    /// Folder for big jobs' work files (their input, tiles and result) [default: the system's
+    /// temporary folder]
+    #[arg(long)]
+    work_dir: Option<PathBuf>,
     /// Most bytes of results kept; past it the oldest finished jobs go before their TTL.
     #[arg(long, default_value_t = 1 << 30)]
     max_result_bytes: usize,
@@ -482,6 +493,7 @@ fn main() -> ExitCode {
         Command::Render(args) => run_render(*args).map(|()| ExitCode::SUCCESS),
         Command::Bake(args) => run_bake(*args),
         Command::DecodeChild(args) => return aobake::sandbox::child::run(args),
+        Command::TilesChild(args) => return aobake::service::big::child_main(args),
         Command::GpuProbe => {
             println!("{}", aobake::gpu::probe::answer().word());
             return ExitCode::SUCCESS;
@@ -573,6 +585,8 @@ fn run_serve(args: ServeArgs, role: Role) -> anyhow::Result<()> {
         max_body: args.max_body,
         max_points: args.max_points,
         max_queued_bytes: args.max_queued_bytes,
+        memory_budget: args.memory_budget,
+        work_dir: args.work_dir,
         max_result_bytes: args.max_result_bytes,
         result_ttl: Duration::from_secs(args.result_ttl),
         shutdown_grace: Duration::from_secs(args.shutdown_grace),

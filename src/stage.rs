@@ -29,6 +29,25 @@ impl StageName {
     }
 }
 
+impl StageName {
+    /// The stage of [`StageName::as_str`]'s name.
+    pub fn from_name(name: &str) -> Option<StageName> {
+        let fixed = [
+            StageName::Decode,
+            StageName::Sample,
+            StageName::Normals,
+            StageName::Index,
+            StageName::Ao,
+            StageName::Encode,
+        ];
+        let effects = Effect::ALL.map(StageName::Effect);
+        fixed
+            .into_iter()
+            .chain(effects)
+            .find(|s| s.as_str() == name)
+    }
+}
+
 impl std::fmt::Display for StageName {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.as_str())

@@ -413,6 +413,29 @@ fn blobs_round_trip_through_an_s3_compatible_server_whole_and_in_parts() {
             back == big[..],
             "the parts came back in another order or changed"
         );
+        // A big job's input copied into a file, its result uploaded from one in parts, and
+        // sent to a client as it arrives.
+        let dir = tempfile::tempdir().unwrap();
+        let (down, up) = (dir.path().join("input.ply"), dir.path().join("result.glb"));
+        assert_eq!(blobs.len("inputs/b").await.unwrap(), big.len() as u64);
+        assert_eq!(
+            blobs.download("inputs/b", &down).await.unwrap(),
+            big.len() as u64
+        );
+        assert!(std::fs::read(&down).unwrap() == big);
+        let result: Vec<u8> = big.iter().rev().copied().collect();
+        std::fs::write(&up, &result).unwrap();
+        assert_eq!(
+            blobs.upload("results/b/1", &up).await.unwrap(),
+            result.len() as u64
+        );
+        let (len, mut chunks) = blobs.stream("results/b/1").await.unwrap();
+        assert_eq!(len, result.len() as u64);
+        let mut streamed = Vec::new();
+        while let Some(chunk) = futures_util::StreamExt::next(&mut chunks).await {
+            streamed.extend_from_slice(&chunk.unwrap());
+        }
+        assert!(streamed == result, "the result came back changed");
         blobs.copy("results/a/1", "results/c/0").await.unwrap();
         assert_eq!(
             blobs.get("results/c/0").await.unwrap(),

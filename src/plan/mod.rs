@@ -37,8 +37,8 @@ pub use report::{
 pub use run::{bake_bytes, bake_file, Decoding};
 pub use stages::Baked;
 pub use tiled::{
-    bake_file_tiled, needs_tiles, MemoryBudget, OutOfCoreError, IN_CORE_BYTES_PER_POINT,
-    RESERVED_BYTES, TILE_BYTES_PER_POINT,
+    bake_file_tiled, needs_tiles, tiled_points, MemoryBudget, OutOfCoreError,
+    IN_CORE_BYTES_PER_POINT, RESERVED_BYTES, TILE_BYTES_PER_POINT,
 };
 
 #[derive(Debug, thiserror::Error)]

@@ -45,14 +45,19 @@ pub enum TestHook {
     /// removed GPU would: the job must fall back to the CPU, and the next job open a fresh
     /// device.
     LoseGpu,
+    /// An out-of-core bake's child process aborts as its ao stage starts (a reader that
+    /// crashed): the job fails with a 500, the node and its other jobs go on. A bake in
+    /// memory ignores it.
+    AbortChild,
 }
 
 impl TestHook {
-    pub const NAMES: [(&'static str, TestHook); 4] = [
+    pub const NAMES: [(&'static str, TestHook); 5] = [
         ("panic", TestHook::Panic),
         ("hold", TestHook::Hold),
         ("pause", TestHook::Pause),
         ("lose-gpu", TestHook::LoseGpu),
+        ("abort-child", TestHook::AbortChild),
     ];
 
     pub fn from_name(name: &str) -> Option<TestHook> {
@@ -161,10 +166,20 @@ impl JobView {
     }
 }
 
+/// A succeeded bake's asset: in memory, or in a file of its work folder (a big job's).
+pub enum Baked {
+    Bytes(Vec<u8>),
+    File {
+        /// Holds the file; removed once the result is stored.
+        spool: super::big::Spool,
+        path: std::path::PathBuf,
+    },
+}
+
 /// A finished attempt's outcome, as the worker hands it over.
 pub enum Outcome {
     Succeeded {
-        result: Vec<u8>,
+        result: Baked,
         report: crate::plan::Report,
     },
     Failed(ApiError),

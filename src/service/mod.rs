@@ -13,6 +13,7 @@
 //! - [`conn`]: the accept loop, with the connections' timeouts, cap and bounded shutdown.
 
 pub mod auth;
+pub mod big;
 pub mod conn;
 pub mod jobs;
 pub mod metrics;
@@ -65,6 +66,13 @@ pub struct ServiceConfig {
     /// How models are decoded: `aobake serve` isolates each in a child process with limits
     /// ([`Decoder::Isolated`]); the default, for embedding, decodes in this process.
     pub decoder: Decoder,
+    /// Memory one bake may use: a streamed input (binary PLY, XYZ, LAS, LAZ) whose in-memory
+    /// bake would need more is baked out of core within it. `None`: the decoder's memory
+    /// (1 GiB under `aobake serve`).
+    pub memory_budget: Option<u64>,
+    /// Where big jobs' work folders go (their input, work files and result); `None`: the
+    /// system's temporary folder.
+    pub work_dir: Option<PathBuf>,
     /// Most bytes of inputs of queued and running jobs together; more is a 429.
     pub max_queued_bytes: usize,
     /// Most bytes of finished jobs' results kept; past it the oldest go before their TTL.
@@ -115,6 +123,8 @@ impl Default for ServiceConfig {
             max_body: 64 << 20,
             max_points: 5_000_000,
             decoder: Decoder::InProcess,
+            memory_budget: None,
+            work_dir: None,
             max_queued_bytes: 512 << 20,
             max_result_bytes: 1 << 30,
             result_ttl: Duration::from_secs(600),
@@ -132,6 +142,32 @@ impl Default for ServiceConfig {
             test_hooks: false,
         }
     }
+}
+
+/// How the workers bake jobs too big for memory: in a child like the decoder's when decoding
+/// is isolated, within the memory budget (by default the decoder's own memory). A budget
+/// given below what a tiled bake holds beside its tiles is a configuration error; a default
+/// that small turns tiles off (each job is then the decoder's to refuse).
+fn big_jobs(config: &ServiceConfig) -> Result<big::BigJobs, ServiceError> {
+    let (runner, memory) = match &config.decoder {
+        Decoder::Isolated(iso) => (big::Runner::Child(iso.program.clone()), iso.memory_bytes),
+        Decoder::InProcess => (big::Runner::InProcess, 1 << 30),
+    };
+    let least = crate::plan::RESERVED_BYTES + big::LEAST_TILE_BYTES;
+    let budget = match config.memory_budget {
+        Some(b) if b < least => {
+            return Err(ServiceError::Config(format!(
+                "a memory budget of {b} bytes is below the {least} an out-of-core bake needs"
+            )))
+        }
+        Some(b) => Some(b),
+        None => (memory >= least).then_some(memory),
+    };
+    Ok(big::BigJobs {
+        budget,
+        work_dir: config.work_dir.clone(),
+        runner,
+    })
 }
 
 /// What a node does.
@@ -369,6 +405,7 @@ async fn build(config: &ServiceConfig) -> Result<Built, ServiceError> {
                     ..DecodeLimits::default()
                 },
             },
+            big: big_jobs(config)?,
         },
         metrics.clone(),
         store,

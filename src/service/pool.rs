@@ -23,11 +23,13 @@ use tokio::sync::{broadcast, watch};
 use utoipa::ToSchema;
 use uuid::Uuid;
 
-use super::jobs::{lock, JobObserver, Outcome, RunningJob, StoredSpec};
+use super::big::{BigJobs, Spool, TiledFailure};
+use super::jobs::{lock, Baked, JobObserver, Outcome, RunningJob, StoredSpec};
 use super::metrics::{JobOutcome, Metrics};
 use super::problem::ApiError;
 use crate::ao::AoError;
 use crate::gpu::{self, AdapterSummary, GpuAccess};
+use crate::io::InputFormat;
 use crate::options::{BakeOptions, DeviceChoice};
 use crate::plan::{self, BakeError};
 use crate::sandbox::DecodeError;
@@ -152,6 +154,14 @@ pub struct PoolConfig {
     /// How each job's model is decoded (isolated in a child, in production) and within which
     /// limits (the point limit among them).
     pub decoding: plan::Decoding,
+    /// How jobs too big to bake in memory are baked.
+    pub big: BigJobs,
+}
+
+/// A claimed job's input ([`Inner::fetch_input`]).
+enum JobInput {
+    Bytes(Bytes),
+    Spooled(Spool),
 }
 
 /// A device in `/readyz`.
@@ -740,11 +750,8 @@ impl Inner {
             .runtime
             .spawn(heartbeat(self.store.clone(), job.clone()));
         guard.heartbeat = Some(heartbeat.abort_handle());
-        let input = match self
-            .runtime
-            .block_on(self.store.blobs.get(&claim.input_key))
-        {
-            Ok(bytes) => bytes,
+        let input = match self.fetch_input(&claim, job.spec.input_format) {
+            Ok(input) => input,
             Err(e) => {
                 heartbeat.abort();
                 guard.heartbeat = None;
@@ -755,13 +762,96 @@ impl Inner {
             }
         };
         let start = Instant::now();
-        let outcome = self.bake(&job, input, pool, device);
+        let outcome = match input {
+            JobInput::Spooled(spool) => self.bake_spooled(&job, &claim.spec, spool, pool, device),
+            JobInput::Bytes(bytes) => self.bake(&job, bytes, pool, device),
+        };
         let seconds = start.elapsed().as_secs_f64();
         self.settle(&job, outcome, device, seconds);
         heartbeat.abort();
         guard.heartbeat = None;
         guard.job = None;
         self.job_done(&job, Some(seconds));
+    }
+
+    /// A claimed job's input: in memory, or copied into a work folder when it is a streamed
+    /// format large enough that it may not fit the memory budget.
+    fn fetch_input(&self, claim: &Claim, format: InputFormat) -> Result<JobInput, StoreError> {
+        let blobs = &self.store.blobs;
+        let big = &self.config.big;
+        if BigJobs::streams(format) {
+            let len = self.runtime.block_on(blobs.len(&claim.input_key))?;
+            if big.may_need_tiles(format, len) {
+                let spool = big.spool(format).map_err(StoreError::Spool)?;
+                self.runtime
+                    .block_on(blobs.download(&claim.input_key, &spool.input))?;
+                return Ok(JobInput::Spooled(spool));
+            }
+        }
+        Ok(JobInput::Bytes(
+            self.runtime.block_on(blobs.get(&claim.input_key))?,
+        ))
+    }
+
+    /// A spooled input: baked in tiles when its in-memory bake would need more than the
+    /// budget, else read back and baked in memory.
+    fn bake_spooled(
+        &self,
+        job: &RunningJob,
+        stored: &str,
+        spool: Spool,
+        pool: &rayon::ThreadPool,
+        device: &Device,
+    ) -> Outcome {
+        let spec = &job.spec;
+        let big = &self.config.big;
+        let Some(points) = big.tiled_points(&spool, spec.output_format, &spec.options) else {
+            return match std::fs::read(&spool.input) {
+                Ok(bytes) => self.bake(job, Bytes::from(bytes), pool, device),
+                Err(e) => Outcome::Failed(ApiError::Internal(format!(
+                    "cannot read the job's input back from its work folder: {e}"
+                ))),
+            };
+        };
+        let limit = self.config.decoding.limits.max_points;
+        if points > limit as u64 {
+            self.metrics
+                .decode_failure(spec.input_format.name(), "too_large");
+            return Outcome::Failed(ApiError::from(BakeError::TooManyPoints {
+                points: usize::try_from(points).unwrap_or(usize::MAX),
+                limit,
+            }));
+        }
+        tracing::info!(job = %job.id, points, budget = ?big.budget, "the job is baked out of core");
+        let observer = JobObserver::new(job, device.gpu_access());
+        let threads = pool.current_num_threads();
+        let baked = pool.install(|| {
+            big.bake(
+                spool,
+                stored,
+                spec.output_format,
+                threads,
+                &observer,
+                &self.runtime,
+            )
+        });
+        match baked {
+            Ok(r) => Outcome::Succeeded {
+                result: Baked::File {
+                    spool: r.spool,
+                    path: r.path,
+                },
+                report: r.report,
+            },
+            Err(TiledFailure::Cancelled) => Outcome::Cancelled(None),
+            Err(TiledFailure::Failed(e, reason)) => {
+                if let Some(reason) = reason {
+                    self.metrics
+                        .decode_failure(spec.input_format.name(), reason);
+                }
+                Outcome::Failed(e)
+            }
+        }
     }
 
     /// A claim that cannot even start (an unreadable spec, a missing input) fails at once.
@@ -822,7 +912,7 @@ impl Inner {
         drop(input);
         match result {
             Ok((bytes, report)) => Outcome::Succeeded {
-                result: bytes,
+                result: Baked::Bytes(bytes),
                 report,
             },
             Err(BakeError::Ao(AoError::Cancelled)) => Outcome::Cancelled(None),
@@ -920,14 +1010,26 @@ impl Inner {
                     .job_duration(job.spec.options.method.name(), &ran_on, seconds);
                 self.metrics.points(report.points);
                 let key = Blobs::result_key(job.id, job.attempt);
-                let len = result.len() as u64;
-                if let Err(e) = self
-                    .runtime
-                    .block_on(self.store.blobs.put(&key, Bytes::from(result)))
-                {
-                    tracing::error!(job = %job.id, error = %e, "cannot store the result; the lease will expire and the job runs again");
-                    return None;
-                }
+                let blobs = &self.store.blobs;
+                let stored = match result {
+                    Baked::Bytes(bytes) => {
+                        let len = bytes.len() as u64;
+                        let put = blobs.put(&key, Bytes::from(bytes));
+                        self.runtime.block_on(put).map(|()| len)
+                    }
+                    // The spool (and the file in it) goes once the upload ends.
+                    Baked::File {
+                        spool: _spool,
+                        path,
+                    } => self.runtime.block_on(blobs.upload(&key, &path)),
+                };
+                let len = match stored {
+                    Ok(len) => len,
+                    Err(e) => {
+                        tracing::error!(job = %job.id, error = %e, "cannot store the result; the lease will expire and the job runs again");
+                        return None;
+                    }
+                };
                 let report = serde_json::to_string(&report).unwrap_or_else(|_| "{}".into());
                 (
                     Finish::Succeeded {
@@ -986,10 +1088,14 @@ async fn heartbeat(store: JobStore, job: Arc<RunningJob>) {
 }
 
 /// The `reason` of a failed decode, when the bake failed there.
-fn decode_failure(e: &BakeError) -> Option<&'static str> {
+pub(super) fn decode_failure(e: &BakeError) -> Option<&'static str> {
     match e {
         BakeError::Decode(d) => Some(d.reason()),
-        BakeError::Io(io) => Some(DecodeError::reason_of(io)),
+        BakeError::Io(io) | BakeError::OutOfCore(plan::OutOfCoreError::Io(io)) => {
+            Some(DecodeError::reason_of(io))
+        }
+        // The tiled bake's first pass refuses what the in-memory readers refuse (a NaN).
+        BakeError::OutOfCore(plan::OutOfCoreError::Scene(_)) => Some("invalid"),
         BakeError::TooManyPoints { .. } => Some("too_large"),
         _ => None,
     }

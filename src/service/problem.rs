@@ -9,7 +9,7 @@ use utoipa::ToSchema;
 
 use crate::ao::AoError;
 use crate::io::IoError;
-use crate::plan::BakeError;
+use crate::plan::{BakeError, OutOfCoreError};
 use crate::sandbox::{refusal_class, DecodeError, RefusalClass};
 
 /// The media type of every error body.
@@ -171,9 +171,24 @@ impl From<BakeError> for ApiError {
                 RefusalClass::TooLarge => ApiError::TooLarge(detail),
                 RefusalClass::Invalid => ApiError::Unprocessable(detail),
             },
-            BakeError::Sampling(_) | BakeError::Grid(_) | BakeError::OutOfCore(_) => {
-                ApiError::Unprocessable(detail)
-            }
+            BakeError::Sampling(_) | BakeError::Grid(_) => ApiError::Unprocessable(detail),
+            BakeError::OutOfCore(ref o) => match o {
+                // Too big for this node's memory budget with these options (or at all).
+                OutOfCoreError::Unsupported(_) | OutOfCoreError::Budget { .. } => {
+                    ApiError::TooLarge(detail)
+                }
+                OutOfCoreError::Io(io) => match refusal_class(io) {
+                    RefusalClass::TooLarge => ApiError::TooLarge(detail),
+                    RefusalClass::Invalid => ApiError::Unprocessable(detail),
+                },
+                // The work files (a full disk) or an invariant: ours.
+                OutOfCoreError::Work { .. }
+                | OutOfCoreError::Internal(_)
+                | OutOfCoreError::Backend(_) => ApiError::Internal(detail),
+                OutOfCoreError::Scene(_) | OutOfCoreError::Grid(_) | OutOfCoreError::Ao(_) => {
+                    ApiError::Unprocessable(detail)
+                }
+            },
             // Ours, never the client's: an invariant broke, or the CPU reported a device error.
             BakeError::Internal(_) | BakeError::Device(_) => ApiError::Internal(detail),
             BakeError::Decode(ref d) => match d {

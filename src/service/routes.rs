@@ -2,7 +2,7 @@
 //! (`#[utoipa::path]`); the router is built from the same annotations (utoipa-axum), so the
 //! served document cannot list a route the server lacks or miss one it has.
 
-use axum::body::{Body, Bytes};
+use axum::body::Body;
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode, Uri};
@@ -409,11 +409,11 @@ async fn result_of(
         return Err(ApiError::NotDone(row.status.as_str()));
     };
     let spec = StoredSpec::resolve(&row.spec)?;
-    let bytes = state
+    let (len, chunks) = state
         .pool
         .store()
         .blobs
-        .get(key)
+        .stream(key)
         .await
         .map_err(|e| match e {
             StoreError::Blob(object_store::Error::NotFound { .. }) => {
@@ -421,7 +421,17 @@ async fn result_of(
             }
             other => store_error(other),
         })?;
-    Ok(asset_response(headers, bytes, spec.output_format))
+    Ok((
+        [
+            (
+                header::CONTENT_TYPE,
+                asset_type(headers, spec.output_format).to_string(),
+            ),
+            (header::CONTENT_LENGTH, len.to_string()),
+        ],
+        Body::from_stream(chunks),
+    )
+        .into_response())
 }
 
 /// The media type an asset is sent with: its format's, unless the request's `Accept` names
@@ -449,10 +459,6 @@ fn asset_type(headers: &HeaderMap, format: OutputFormat) -> &'static str {
     } else {
         own
     }
-}
-
-fn asset_response(headers: &HeaderMap, bytes: Bytes, format: OutputFormat) -> Response {
-    ([(header::CONTENT_TYPE, asset_type(headers, format))], bytes).into_response()
 }
 
 /// Submit a bake job.

@@ -7,11 +7,13 @@ use std::path::Path as FsPath;
 use std::sync::Arc;
 
 use bytes::Bytes;
+use futures_util::stream::{BoxStream, StreamExt, TryStreamExt};
 use object_store::aws::{AmazonS3Builder, AmazonS3ConfigKey};
 use object_store::local::LocalFileSystem;
 use object_store::memory::InMemory;
 use object_store::path::Path;
 use object_store::{ObjectStore, ObjectStoreExt, PutPayload, WriteMultipart};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use uuid::Uuid;
 
 use super::StoreError;
@@ -123,6 +125,62 @@ impl Blobs {
 
     pub async fn get(&self, key: &str) -> Result<Bytes, StoreError> {
         Ok(self.store.get(&self.path(key)).await?.bytes().await?)
+    }
+
+    /// A blob's size in bytes.
+    pub async fn len(&self, key: &str) -> Result<u64, StoreError> {
+        Ok(self.store.head(&self.path(key)).await?.size)
+    }
+
+    /// A blob as it arrives from the store, with its size: a large result is sent to its
+    /// client without being held whole in memory.
+    pub async fn stream(
+        &self,
+        key: &str,
+    ) -> Result<(u64, BoxStream<'static, Result<Bytes, StoreError>>), StoreError> {
+        let got = self.store.get(&self.path(key)).await?;
+        let size = got.meta.size;
+        Ok((size, got.into_stream().map_err(StoreError::from).boxed()))
+    }
+
+    /// Writes a blob into the file `to` as it arrives (a big job's input, for the streamed
+    /// readers).
+    pub async fn download(&self, key: &str, to: &FsPath) -> Result<u64, StoreError> {
+        let mut chunks = self.store.get(&self.path(key)).await?.into_stream();
+        let mut file = tokio::fs::File::create(to)
+            .await
+            .map_err(StoreError::Spool)?;
+        let mut written = 0;
+        while let Some(chunk) = chunks.try_next().await? {
+            file.write_all(&chunk).await.map_err(StoreError::Spool)?;
+            written += chunk.len() as u64;
+        }
+        file.flush().await.map_err(StoreError::Spool)?;
+        Ok(written)
+    }
+
+    /// Uploads the file `from` in parts (a big job's result): it is never whole in memory.
+    pub async fn upload(&self, key: &str, from: &FsPath) -> Result<u64, StoreError> {
+        let mut file = tokio::fs::File::open(from)
+            .await
+            .map_err(StoreError::Spool)?;
+        let mut writer = self.writer(key).await?;
+        let mut buffer = vec![0u8; 4 << 20];
+        let mut sent = 0;
+        loop {
+            let n = match file.read(&mut buffer).await {
+                Ok(0) => break,
+                Ok(n) => n,
+                Err(e) => {
+                    writer.abort().await;
+                    return Err(StoreError::Spool(e));
+                }
+            };
+            writer.write(&buffer[..n]).await?;
+            sent += n as u64;
+        }
+        writer.finish().await?;
+        Ok(sent)
     }
 
     pub async fn copy(&self, from: &str, to: &str) -> Result<(), StoreError> {

@@ -37,6 +37,9 @@ pub enum StoreError {
     Blob(#[from] object_store::Error),
     #[error("{0}")]
     Config(String),
+    /// A blob's local copy (a big job's input or result file) could not be read or written.
+    #[error("a blob's local file: {0}")]
+    Spool(std::io::Error),
     #[error("job store: a row that cannot be read: {0}")]
     Corrupt(String),
 }

@@ -131,11 +131,22 @@ pub struct MemoryBudget {
 /// request, so that an estimate never turns a bake that fits into an error. Anything else (or a
 /// file that cannot be opened) is the in-core bake's, which reports its own errors.
 pub fn needs_tiles(input: &Path, output: &Path, opts: &BakeOptions, budget: &MemoryBudget) -> bool {
+    tiled_points(input, output, opts, budget).is_some()
+}
+
+/// [`needs_tiles`], with the input's point count (estimated for XYZ) when it does.
+pub fn tiled_points(
+    input: &Path,
+    output: &Path,
+    opts: &BakeOptions,
+    budget: &MemoryBudget,
+) -> Option<u64> {
     let Ok(Some(stream)) = open_stream(input) else {
-        return false;
+        return None;
     };
-    let over = stream.count_hint().saturating_mul(IN_CORE_BYTES_PER_POINT) > budget.bytes;
-    over && (stream.count_is_exact() || check_supported(output, opts).is_ok())
+    let count = stream.count_hint();
+    let over = count.saturating_mul(IN_CORE_BYTES_PER_POINT) > budget.bytes;
+    (over && (stream.count_is_exact() || check_supported(output, opts).is_ok())).then_some(count)
 }
 
 /// The bake of `input` into `output` in tiles, within `budget` (module documentation).

@@ -1,0 +1,470 @@
+//! Jobs too big to bake in memory (docs/out-of-core.md, "In the service"): the worker copies
+//! the input blob into a work folder, bakes it out of core ([`plan::bake_file_tiled`]) and
+//! uploads the result from its file, so that neither the input, the bake nor the result is
+//! ever whole in memory.
+//!
+//! The tiled bake reads the client's bytes with the streamed readers. Under `aobake serve` it
+//! runs in a child process of aobake's own binary (the hidden `tiles-child` command), as every
+//! decode does ([`crate::sandbox`]): a crash or a runaway ends the child, never the node with
+//! its other jobs. The child limits its address space, open files and core dumps before it
+//! reads a byte, writes its progress on stdout as JSON lines (`{"stage": "ao"}`,
+//! `{"progress": 0.5}`) and ends with one line holding its report or its problem. The parent
+//! passes the progress on to the job (it moves tile by tile) and kills the child when the job
+//! is cancelled; the work folder is the parent's, removed whatever the child did.
+
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{ExitCode, Stdio};
+use std::sync::Mutex;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
+
+use super::jobs::{StoredSpec, TestHook};
+use super::problem::{ApiError, Problem};
+use crate::io::{InputFormat, OutputFormat};
+use crate::options::BakeOptions;
+use crate::plan::{self, BakeError, MemoryBudget, Report, IN_CORE_BYTES_PER_POINT};
+use crate::progress::Observer;
+use crate::stage::StageName;
+
+/// The hidden subcommand that runs a tiled bake's child.
+pub const COMMAND: &str = "tiles-child";
+
+/// Points a byte of input may hold at most, per streamed format: binary PLY takes 12 bytes a
+/// point and XYZ 6 (`0 0 0\n`), so one a byte bounds both; LAZ is refused beyond 64 a byte
+/// (`io::las`). LAS takes 20 bytes a point, LAZ fewer: both are read as `Las`.
+fn max_points_per_byte(format: InputFormat) -> Option<u64> {
+    match format {
+        InputFormat::Ply | InputFormat::Xyz => Some(1),
+        InputFormat::Las => Some(64),
+        _ => None,
+    }
+}
+
+/// The smallest tile a budget must hold beside [`plan::RESERVED_BYTES`]: 2^16 loaded points.
+pub const LEAST_TILE_BYTES: u64 = (1 << 16) * plan::TILE_BYTES_PER_POINT;
+
+/// Stderr kept from a child: the runtime's last words.
+const STDERR_KEPT: u64 = 16 << 10;
+/// How often a waiting parent looks at the job's cancel flag.
+const CANCEL_POLL: Duration = Duration::from_millis(25);
+/// Open files of a child: 256 tile files while binning, 256 results files while merging, the
+/// input, the spill and the output.
+const OPEN_FILES: u64 = 1024;
+/// Address space of a child beside its budget: the binary, the threads' stacks, the
+/// allocator's arenas (a 10^7-point tiled bake under 450 MiB peaks at 511 MiB of address
+/// space and 336 MiB resident). Generous on purpose: the limit stops a runaway, the tiles keep
+/// the budget.
+const BASE_ADDRESS_SPACE: u64 = 1 << 30;
+/// Address space a child may reserve per thread (glibc's arena of 64 MiB, a stack).
+const THREAD_ADDRESS_SPACE: u64 = 128 << 20;
+
+/// How this node bakes the jobs that do not fit in memory.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BigJobs {
+    /// Memory one bake may use: a streamed input whose in-memory bake would need more is baked
+    /// out of core within it. `None`: every job is baked in memory.
+    pub budget: Option<u64>,
+    /// Where the jobs' work folders go; `None`: the system's temporary folder.
+    pub work_dir: Option<PathBuf>,
+    /// Where the tiled bake runs.
+    pub runner: Runner,
+}
+
+/// Where a tiled bake runs.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Runner {
+    /// In the worker's process (embedding, and services that decode in process).
+    InProcess,
+    /// In a child of aobake's own binary, with limits.
+    Child(PathBuf),
+}
+
+/// A job's work folder, with its input copied in (named for its format, as the streamed
+/// readers expect); removed with everything in it when dropped.
+#[derive(Debug)]
+pub struct Spool {
+    dir: tempfile::TempDir,
+    pub input: PathBuf,
+}
+
+impl Spool {
+    /// Where the result of `format` goes.
+    pub fn output(&self, format: OutputFormat) -> PathBuf {
+        self.dir.path().join(format!("result.{}", format.name()))
+    }
+}
+
+/// What a tiled bake left: the result file in the spool, and its report.
+#[derive(Debug)]
+pub struct TiledResult {
+    pub spool: Spool,
+    pub path: PathBuf,
+    pub report: Report,
+}
+
+/// How a tiled bake ended other than with a result.
+#[derive(Debug)]
+pub enum TiledFailure {
+    /// The job's problem, and the `reason` of a decode failure when the input was at fault.
+    Failed(ApiError, Option<&'static str>),
+    Cancelled,
+}
+
+impl BigJobs {
+    /// Whether the tiled bake can read `format`.
+    pub fn streams(format: InputFormat) -> bool {
+        max_points_per_byte(format).is_some()
+    }
+
+    /// Whether an input blob of `len` bytes is to be copied into a file first: a format the
+    /// tiled bake streams, large enough that its points might not fit the budget in memory.
+    pub fn may_need_tiles(&self, format: InputFormat, len: u64) -> bool {
+        let (Some(budget), Some(per_byte)) = (self.budget, max_points_per_byte(format)) else {
+            return false;
+        };
+        len.saturating_mul(per_byte)
+            .saturating_mul(IN_CORE_BYTES_PER_POINT)
+            > budget
+    }
+
+    /// A fresh work folder for a job's input of `format`.
+    pub fn spool(&self, format: InputFormat) -> std::io::Result<Spool> {
+        let mut builder = tempfile::Builder::new();
+        builder.prefix("aobake-job-");
+        let dir = match &self.work_dir {
+            Some(d) => builder.tempdir_in(d)?,
+            None => builder.tempdir()?,
+        };
+        let input = dir.path().join(format!("input.{}", format.name()));
+        Ok(Spool { dir, input })
+    }
+
+    /// The budget as the tiled bake takes it, its work files in the spool.
+    fn memory(&self, spool: &Spool) -> MemoryBudget {
+        MemoryBudget {
+            bytes: self.budget.unwrap_or(u64::MAX),
+            work_dir: Some(spool.dir.path().to_path_buf()),
+        }
+    }
+
+    /// The input's point count when the job is to be baked in tiles.
+    pub fn tiled_points(
+        &self,
+        spool: &Spool,
+        output: OutputFormat,
+        opts: &BakeOptions,
+    ) -> Option<u64> {
+        plan::tiled_points(
+            &spool.input,
+            &spool.output(output),
+            opts,
+            &self.memory(spool),
+        )
+    }
+
+    /// Bakes the spooled input in tiles: `stored` is the job's spec as its row holds it (the
+    /// child resolves it again), `threads` the worker's share of the cores.
+    pub fn bake(
+        &self,
+        spool: Spool,
+        stored: &str,
+        output: OutputFormat,
+        threads: usize,
+        observer: &dyn Observer,
+        runtime: &tokio::runtime::Handle,
+    ) -> Result<TiledResult, TiledFailure> {
+        let path = spool.output(output);
+        let job = ChildJob {
+            input: spool.input.clone(),
+            output: path.clone(),
+            work_dir: spool.dir.path().to_path_buf(),
+            budget: self.budget.unwrap_or(u64::MAX),
+            spec: stored.to_string(),
+        };
+        let report = match &self.runner {
+            Runner::InProcess => job.run(observer)?,
+            Runner::Child(program) => {
+                runtime.block_on(run_child(program, &job, threads, observer))?
+            }
+        };
+        Ok(TiledResult {
+            spool,
+            path,
+            report,
+        })
+    }
+}
+
+/// One tiled bake, as the parent hands it to the child on its stdin.
+#[derive(Debug, Serialize, Deserialize)]
+struct ChildJob {
+    input: PathBuf,
+    output: PathBuf,
+    work_dir: PathBuf,
+    budget: u64,
+    /// The job's [`StoredSpec`] JSON.
+    spec: String,
+}
+
+/// A line of the child's stdout.
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum Line {
+    Stage(String),
+    Progress(f32),
+    Report(Box<Report>),
+    Failed {
+        problem: Problem,
+        reason: Option<String>,
+    },
+}
+
+impl ChildJob {
+    /// The bake itself: its report, or how it failed.
+    fn run(&self, observer: &dyn Observer) -> Result<Report, TiledFailure> {
+        let spec = StoredSpec::resolve(&self.spec).map_err(|e| TiledFailure::Failed(e, None))?;
+        let budget = MemoryBudget {
+            bytes: self.budget,
+            work_dir: Some(self.work_dir.clone()),
+        };
+        plan::bake_file_tiled(&self.input, &self.output, &spec.options, &budget, observer).map_err(
+            |e| match e {
+                BakeError::Ao(crate::ao::AoError::Cancelled) => TiledFailure::Cancelled,
+                e => {
+                    let reason = super::pool::decode_failure(&e);
+                    TiledFailure::Failed(ApiError::from(e), reason)
+                }
+            },
+        )
+    }
+}
+
+/// The child's command line: the limits it puts on itself. The job comes on stdin.
+#[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
+pub struct ChildArgs {
+    /// RLIMIT_AS in bytes.
+    #[arg(long)]
+    pub address_space: u64,
+    /// RLIMIT_NOFILE.
+    #[arg(long)]
+    pub open_files: u64,
+}
+
+/// Writes the child's lines on stdout, one JSON object a line.
+struct LineObserver {
+    out: Mutex<std::io::Stdout>,
+    hook: TestHook,
+}
+
+impl LineObserver {
+    fn send(&self, line: &Line) {
+        if let Ok(text) = serde_json::to_string(line) {
+            let mut out = self.out.lock().unwrap_or_else(|e| e.into_inner());
+            // A parent that stopped reading has killed this child, or is about to.
+            let _ = writeln!(out, "{text}").and_then(|()| out.flush());
+        }
+    }
+}
+
+impl Observer for LineObserver {
+    fn stage(&self, name: StageName) {
+        if self.hook == TestHook::AbortChild && name == StageName::Ao {
+            std::process::abort();
+        }
+        self.send(&Line::Stage(name.as_str().to_string()));
+    }
+
+    fn progress(&self, fraction: f32) {
+        self.send(&Line::Progress(fraction));
+    }
+}
+
+/// Runs the child: exit 0 when its last line (a report or a problem) was written.
+pub fn child_main(args: ChildArgs) -> ExitCode {
+    if let Err(e) = limit_self(&args) {
+        eprintln!("aobake {COMMAND}: cannot set the {e}");
+        return ExitCode::from(3);
+    }
+    let mut text = String::new();
+    if let Err(e) = std::io::stdin()
+        .lock()
+        .take(1 << 20)
+        .read_to_string(&mut text)
+    {
+        eprintln!("aobake {COMMAND}: cannot read the job: {e}");
+        return ExitCode::from(3);
+    }
+    let job: ChildJob = match serde_json::from_str(&text) {
+        Ok(j) => j,
+        Err(e) => {
+            eprintln!("aobake {COMMAND}: a job that cannot be read: {e}");
+            return ExitCode::from(3);
+        }
+    };
+    let observer = LineObserver {
+        out: Mutex::new(std::io::stdout()),
+        // The parent only lets hooks into a spec when the service runs with test hooks.
+        hook: StoredSpec::resolve(&job.spec).map_or(TestHook::None, |s| s.hook),
+    };
+    let last = match job.run(&observer) {
+        Ok(report) => Line::Report(Box::new(report)),
+        Err(TiledFailure::Failed(e, reason)) => Line::Failed {
+            problem: e.problem(),
+            reason: reason.map(str::to_string),
+        },
+        // Nothing cancels a child but its parent, which kills it.
+        Err(TiledFailure::Cancelled) => Line::Failed {
+            problem: ApiError::ShuttingDown.problem(),
+            reason: None,
+        },
+    };
+    observer.send(&last);
+    ExitCode::SUCCESS
+}
+
+/// The child's limits, set before the input is opened; hard limits equal the soft ones, so
+/// they cannot be raised again.
+fn limit_self(args: &ChildArgs) -> Result<(), String> {
+    let set = |name: &str, resource: libc::__rlimit_resource_t, value: u64| {
+        let lim = libc::rlimit {
+            rlim_cur: value as libc::rlim_t,
+            rlim_max: value as libc::rlim_t,
+        };
+        // SAFETY: setrlimit reads the struct we pass and changes only this process's limits.
+        let rc = unsafe { libc::setrlimit(resource, &lim) };
+        match rc {
+            0 => Ok(()),
+            _ => Err(format!("{name} limit: {}", std::io::Error::last_os_error())),
+        }
+    };
+    set("core", libc::RLIMIT_CORE, 0)?;
+    set("open files", libc::RLIMIT_NOFILE, args.open_files)?;
+    set("address space", libc::RLIMIT_AS, args.address_space)
+}
+
+/// The parent's side: the child started, fed its job, its lines passed on to `observer`, and
+/// killed when the job is cancelled.
+async fn run_child(
+    program: &Path,
+    job: &ChildJob,
+    threads: usize,
+    observer: &dyn Observer,
+) -> Result<Report, TiledFailure> {
+    let internal = |why: String| TiledFailure::Failed(ApiError::Internal(why), None);
+    let address_space = job
+        .budget
+        .saturating_add(BASE_ADDRESS_SPACE)
+        .saturating_add(THREAD_ADDRESS_SPACE.saturating_mul(threads as u64));
+    let mut child = tokio::process::Command::new(program)
+        .arg(COMMAND)
+        .arg(format!("--address-space={address_space}"))
+        .arg(format!("--open-files={OPEN_FILES}"))
+        .env_clear()
+        .env("RAYON_NUM_THREADS", threads.max(1).to_string())
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .map_err(|e| internal(format!("cannot run {}: {e}", program.display())))?;
+    let (Some(mut stdin), Some(stdout), Some(stderr)) =
+        (child.stdin.take(), child.stdout.take(), child.stderr.take())
+    else {
+        return Err(internal("no pipes to the tiled bake".into()));
+    };
+    let text = serde_json::to_vec(job).map_err(|e| internal(e.to_string()))?;
+    let feed = async move {
+        // A child that died early closes the pipe; its exit status says why.
+        let _ = stdin.write_all(&text).await;
+        drop(stdin);
+    };
+    let follow = async {
+        let mut lines = BufReader::new(stdout).lines();
+        let mut last = None;
+        while let Ok(Some(line)) = lines.next_line().await {
+            match serde_json::from_str::<Line>(&line) {
+                Ok(Line::Stage(name)) => {
+                    if let Some(stage) = StageName::from_name(&name) {
+                        observer.stage(stage);
+                    }
+                }
+                Ok(Line::Progress(f)) => observer.progress(f),
+                Ok(end) => last = Some(end),
+                Err(_) => {}
+            }
+        }
+        last
+    };
+    let read_stderr = async {
+        let mut err = Vec::new();
+        let _ = stderr.take(STDERR_KEPT).read_to_end(&mut err).await;
+        err
+    };
+    let exchange = async {
+        let ((), last, err) = tokio::join!(feed, follow, read_stderr);
+        (last, err, child.wait().await)
+    };
+    let cancelled = async {
+        let mut tick = tokio::time::interval(CANCEL_POLL);
+        loop {
+            tick.tick().await;
+            if observer.cancelled() {
+                return;
+            }
+        }
+    };
+    let stopped = tokio::select! {
+        done = exchange => Some(done),
+        () = cancelled => None,
+    };
+    let Some((last, err, status)) = stopped else {
+        // Killed and reaped before the work folder goes.
+        let _ = child.kill().await;
+        return Err(TiledFailure::Cancelled);
+    };
+    match last {
+        Some(Line::Report(report)) => Ok(*report),
+        Some(Line::Failed { problem, reason }) => {
+            let reason = reason.as_deref().and_then(known_reason);
+            Err(TiledFailure::Failed(ApiError::Recorded(problem), reason))
+        }
+        _ => Err(internal(death(
+            status,
+            &String::from_utf8_lossy(&err),
+            job.budget,
+        ))),
+    }
+}
+
+/// The decode-failure reasons a child may name, as the metrics label them.
+fn known_reason(reason: &str) -> Option<&'static str> {
+    ["invalid", "too_large"].into_iter().find(|r| *r == reason)
+}
+
+/// Why a child died without its last line: the address-space limit, or a crash. Either is
+/// ours (the tiles keep the budget), so the job fails with a 500 that says which.
+fn death(status: std::io::Result<std::process::ExitStatus>, stderr: &str, budget: u64) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    if stderr.contains("memory allocation of") || stderr.contains("out of memory") {
+        return format!(
+            "the out-of-core bake ran out of its address space (a budget of {} MiB)",
+            budget >> 20
+        );
+    }
+    let last = stderr
+        .lines()
+        .rev()
+        .find(|l| !l.trim().is_empty())
+        .unwrap_or("");
+    tracing::warn!(stderr = last, "the out-of-core bake died");
+    match status {
+        Ok(s) => match s.signal() {
+            Some(sig) => format!("the out-of-core bake crashed (signal {sig})"),
+            None => format!("the out-of-core bake crashed ({s})"),
+        },
+        Err(e) => format!("the out-of-core bake could not be waited for: {e}"),
+    }
+}
