@@ -99,7 +99,7 @@ struct ServeArgs {
     #[arg(long, default_value_t = 512 << 20)]
     max_queued_bytes: usize,
     /// Memory (bytes, or with a K/M/G/T suffix) one bake may use: a binary PLY of points, an
-    /// XYZ list or a LAS/LAZ file whose bake in memory would need more is baked out of core
+    /// XYZ list, a LAS/LAZ or an E57 file whose bake in memory would need more is baked out of core
     /// within it (docs/out-of-core.md) [default: --decode-memory, 1 GiB]
     #[arg(long, value_parser = parse_bytes)]
     memory_budget: Option<u64>,
@@ -315,7 +315,7 @@ struct BakeArgs {
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
     /// Memory the bake may use (bytes, or with a K, M, G or T suffix: 8G). A binary PLY of
-    /// points, an XYZ list or a LAS/LAZ file whose bake in memory would need more is baked out
+    /// points, an XYZ list, a LAS/LAZ or an E57 file whose bake in memory would need more is baked out
     /// of core, in tiles, through work files beside the output (docs/out-of-core.md) [default: three
     /// quarters of the machine's memory]
     #[arg(long, value_parser = parse_bytes)]

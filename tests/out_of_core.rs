@@ -302,9 +302,139 @@ fn las_and_laz_bake_in_tiles_as_in_memory() {
     }
 }
 
+/// The bunny as an E57 of three scans: the half with x below the centre seen by a scanner on
+/// its left (a translation), the other half by one on its right (a half turn about Z and a
+/// translation), and every tenth point as a scan with no pose, whose scanner is unknown. 8-bit
+/// colours. Z up, far from the origin.
+fn bunny_e57(dir: &Path, count: usize) -> PathBuf {
+    use e57::{Quaternion, Record, RecordValue, Transform, Translation};
+    let mesh = aobake::io::read_path(&repo("assets/bunny.ply")).unwrap();
+    let s = aobake::geometry::sampling::sample_mesh(&mesh, count, 9).unwrap();
+    let world: Vec<glam::DVec3> = s
+        .positions
+        .iter()
+        .map(|p| {
+            let w = mesh.origin + p.as_dvec3();
+            glam::DVec3::new(3.0e5 + w.x, 5.0e6 - w.z, 50.0 + w.y)
+        })
+        .collect();
+    let centre = world.iter().copied().sum::<glam::DVec3>() / world.len() as f64;
+    let unit = Quaternion {
+        w: 1.0,
+        x: 0.0,
+        y: 0.0,
+        z: 0.0,
+    };
+    let half_turn = Quaternion {
+        w: 0.0,
+        x: 0.0,
+        y: 0.0,
+        z: 1.0,
+    };
+    let scans = [
+        (Some((unit, centre - glam::DVec3::X * 0.5)), 0),
+        (Some((half_turn, centre + glam::DVec3::X * 0.5)), 1),
+        (None, 2),
+    ];
+    let path = dir.join("bunny.e57");
+    let mut w = e57::E57Writer::from_file(&path, "aobake-out-of-core").unwrap();
+    for (pose, which) in scans {
+        let prototype = vec![
+            Record::CARTESIAN_X_F64,
+            Record::CARTESIAN_Y_F64,
+            Record::CARTESIAN_Z_F64,
+            Record::COLOR_RED_U8,
+            Record::COLOR_GREEN_U8,
+            Record::COLOR_BLUE_U8,
+        ];
+        let mut pc = w
+            .add_pointcloud(&format!("scan-{which}"), prototype)
+            .unwrap();
+        let translation = pose.as_ref().map_or(glam::DVec3::ZERO, |p| p.1);
+        if let Some((rotation, t)) = &pose {
+            pc.set_transform(Some(Transform {
+                rotation: rotation.clone(),
+                translation: Translation {
+                    x: t.x,
+                    y: t.y,
+                    z: t.z,
+                },
+            }));
+        }
+        for (i, p) in world.iter().enumerate() {
+            let scan = match i % 10 {
+                0 => 2,
+                _ if p.x < centre.x => 0,
+                _ => 1,
+            };
+            if scan != which {
+                continue;
+            }
+            // The scan's own coordinates: its pose undone (the half turn negates x and y).
+            let mut local = *p - translation;
+            if which == 1 {
+                local = glam::DVec3::new(-local.x, -local.y, local.z);
+            }
+            let c = (i % 256) as i64;
+            pc.add_point(vec![
+                RecordValue::Double(local.x),
+                RecordValue::Double(local.y),
+                RecordValue::Double(local.z),
+                RecordValue::Integer(c),
+                RecordValue::Integer(255 - c),
+                RecordValue::Integer(128),
+            ])
+            .unwrap();
+        }
+        pc.finalize().unwrap();
+    }
+    w.finalize().unwrap();
+    path
+}
+
+/// An E57 streams scan by scan: the positions, colours and normals (turned toward each scan's
+/// scanner where it is known, oriented per tile where it is not) are the in-memory bake's, and
+/// so is the AO wherever the normals are.
+#[test]
+fn an_e57_bakes_in_tiles_as_in_memory() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = bunny_e57(dir.path(), 300_000);
+    let (core, tiled, report) = both(dir.path(), &input, 60_000);
+    assert!(tiles(&report) >= 4, "{} tiles", tiles(&report));
+    assert_eq!(core.positions.len(), 300_000);
+    assert_eq!(core.positions, tiled.positions);
+    let n = core.ao.len();
+    let (differ, worst) = agreement(&core, &tiled);
+    assert!(differ * 1_000 <= n, "{differ} normals of {n} differ");
+    assert!(
+        worst <= 1e-4,
+        "largest AO difference where the normals agree {worst}"
+    );
+    let shade_differs = (0..n)
+        .filter(|&i| core.ao[i] == tiled.ao[i] && core.colors[i] != tiled.colors[i])
+        .count();
+    assert_eq!(shade_differs, 0);
+    // The scanners decided the side: most normals of the two posed halves face their scanner.
+    let scene = aobake::io::read_path(&input).unwrap();
+    let vp = scene
+        .viewpoints
+        .as_ref()
+        .expect("the posed scans know their scanners");
+    let facing = (0..n)
+        .filter(|&i| vp[i].is_finite())
+        .filter(|&i| glam::Vec3::from(tiled.normals[i]).dot(vp[i] - scene.positions[i]) >= 0.0)
+        .count();
+    let posed = vp.iter().filter(|v| v.is_finite()).count();
+    assert!(posed > n / 2, "{posed} posed points");
+    assert_eq!(
+        facing, posed,
+        "every posed point's normal faces its scanner"
+    );
+}
+
 /// Hostile files are one clear error each, with no output and no work files left: a header
 /// that claims more points than the file holds, a NaN coordinate, a bad line deep in an XYZ
-/// list, a LAS cut short.
+/// list, a LAS cut short, E57 records of no bits and an E57 page that fails its checksum.
 #[test]
 fn hostile_streamed_inputs_are_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
@@ -343,6 +473,18 @@ fn hostile_streamed_inputs_are_clear_errors() {
     let whole = std::fs::read(&las).unwrap();
     std::fs::write(&las, &whole[..whole.len() / 2]).unwrap();
     assert!(bake(&las).contains("LAS"), "{}", bake(&las));
+    // An E57 whose records take no bits (refused when opened), and one with a byte flipped
+    // deep in its points (refused by the page's checksum while the scan streams).
+    let (zero_bits, _, _) = common::hostile::e57_zero_bit_fields();
+    let zero = dir.path().join("zero.e57");
+    std::fs::write(&zero, zero_bits).unwrap();
+    assert!(bake(&zero).contains("0 bits"), "{}", bake(&zero));
+    let e57 = bunny_e57(dir.path(), 20_000);
+    let mut bytes = std::fs::read(&e57).unwrap();
+    let at = bytes.len() / 2;
+    bytes[at] ^= 0x5a;
+    std::fs::write(&e57, bytes).unwrap();
+    assert!(bake(&e57).contains("E57"), "{}", bake(&e57));
     let left: Vec<_> = std::fs::read_dir(dir.path())
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())

@@ -1,5 +1,5 @@
 //! The streamed readers of an out-of-core bake (src/io/stream.rs): the first byte picks the
-//! format (binary PLY, XYZ, LAS), the rest is the file, written to a temporary file and read
+//! format (binary PLY, XYZ, LAS, E57), the rest is the file, written to a temporary file and read
 //! to its end in small chunks, twice. Any input may be an error, never a panic or an abort.
 //!
 //! As the las target, the `las` and `laz` crates' caught panics are silenced.
@@ -16,7 +16,7 @@ fuzz_target!(
         let Some((&pick, file)) = data.split_first() else {
             return;
         };
-        let ext = ["ply", "xyz", "las"][usize::from(pick % 3)];
+        let ext = ["ply", "xyz", "las", "e57"][usize::from(pick % 4)];
         let path = std::env::temp_dir().join(format!("aobake-fuzz-stream-{}.{ext}", std::process::id()));
         if std::fs::write(&path, file).is_err() {
             return;

@@ -20,6 +20,14 @@ pub struct PointChunk {
     pub colors: Option<Vec<Vec4>>,
 }
 
+/// A run of points in file order seen from one scanner: the first point's index and the
+/// scanner's position in the file's coordinates (NaN where the scan does not know it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScanRun {
+    pub first: u64,
+    pub scanner: DVec3,
+}
+
 /// A point file read in chunks.
 pub trait PointStream {
     /// The points the file holds, or an estimate where the format does not say (XYZ: from the
@@ -42,16 +50,22 @@ pub trait PointStream {
     fn meters_per_unit(&self) -> Option<f64> {
         None
     }
+    /// Where the points' scanners stood, for a format that records them (E57), once a whole
+    /// pass has been read: runs of points in file order. Estimated normals are turned toward
+    /// them, as in memory.
+    fn scanners(&self) -> Option<&[ScanRun]> {
+        None
+    }
 }
 
-/// The stream of `path` when its format can be streamed (binary PLY of points, XYZ, LAS and
-/// LAZ); `None`
-/// for every other input, which is read whole.
+/// The stream of `path` when its format can be streamed (binary PLY of points, XYZ, LAS, LAZ
+/// and E57); `None` for every other input, which is read whole.
 pub fn open_stream(path: &Path) -> Result<Option<Box<dyn PointStream>>, IoError> {
     Ok(match InputFormat::from_path(path)? {
         InputFormat::Ply => Some(Box::new(super::ply::PlyPoints::open(path)?)),
         InputFormat::Xyz => Some(Box::new(XyzPoints::open(path)?)),
         InputFormat::Las => Some(Box::new(super::las::LasPoints::open(path)?)),
+        InputFormat::E57 => Some(Box::new(super::e57::E57Points::open(path)?)),
         _ => None,
     })
 }

@@ -39,6 +39,8 @@ fn max_points_per_byte(format: InputFormat) -> Option<u64> {
     match format {
         InputFormat::Ply | InputFormat::Xyz => Some(1),
         InputFormat::Las => Some(64),
+        // A record takes at least a bit a field (`io::e57`).
+        InputFormat::E57 => Some(8),
         _ => None,
     }
 }

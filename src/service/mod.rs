@@ -66,7 +66,7 @@ pub struct ServiceConfig {
     /// How models are decoded: `aobake serve` isolates each in a child process with limits
     /// ([`Decoder::Isolated`]); the default, for embedding, decodes in this process.
     pub decoder: Decoder,
-    /// Memory one bake may use: a streamed input (binary PLY, XYZ, LAS, LAZ) whose in-memory
+    /// Memory one bake may use: a streamed input (binary PLY, XYZ, LAS, LAZ, E57) whose in-memory
     /// bake would need more is baked out of core within it. `None`: the decoder's memory
     /// (1 GiB under `aobake serve`).
     pub memory_budget: Option<u64>,

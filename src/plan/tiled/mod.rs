@@ -126,7 +126,7 @@ pub struct MemoryBudget {
 }
 
 /// Whether `input` should be baked out of core into `output` under `budget`: a file that can
-/// be streamed (binary PLY of points, XYZ, LAS, LAZ) whose in-core bake would need more. A
+/// be streamed (binary PLY of points, XYZ, LAS, LAZ, E57) whose in-core bake would need more. A
 /// file whose count is only estimated (XYZ) goes to tiles only when the tiled bake takes the
 /// request, so that an estimate never turns a bake that fits into an error. Anything else (or a
 /// file that cannot be opened) is the in-core bake's, which reports its own errors.
@@ -217,6 +217,9 @@ struct Scan {
     /// The up axis the user or the format names (estimated normals face it).
     up: Option<crate::scene::UpAxis>,
     meters_per_unit: Option<f64>,
+    /// Runs of points (first input index, scanner position recentred; NaN where unknown) for an
+    /// input that records its scanners (E57).
+    scanners: Option<Vec<(u64, Vec3)>>,
 }
 
 /// What the spill pass learns: the f32 bounds and the centroid of the recentred points.
@@ -287,7 +290,7 @@ impl Tiled<'_> {
     fn bake(&mut self, input: &Path, output: &Path) -> Result<(), BakeError> {
         let mut points = open_stream(input)?.ok_or_else(|| {
             OutOfCoreError::Unsupported(
-                "streams binary PLY, XYZ, LAS and LAZ; raise --memory-budget to bake in memory"
+                "streams binary PLY, XYZ, LAS, LAZ and E57; raise --memory-budget to bake in memory"
                     .into(),
             )
         })?;
@@ -734,11 +737,20 @@ impl Tiled<'_> {
             } else {
                 let n =
                     files::read_normals(&self.path("normals", t), layout.tiles[t].core as usize)?;
-                if turn_all {
+                let mut n: Vec<Vec3> = if turn_all {
                     n.into_iter().map(|v| -v).collect()
                 } else {
                     n
+                };
+                if let Some(runs) = d
+                    .scan
+                    .scanners
+                    .as_deref()
+                    .filter(|_| source == NormalSource::Pca)
+                {
+                    turn_toward_scanners(&mut n, &tile, runs);
                 }
+                n
             };
             let (lo, hi) = layout.loaded_box(t);
             // Inside by more than the rounding of a point's brick (relative to the halo, and
@@ -909,13 +921,39 @@ fn scan(points: &mut dyn PointStream) -> Result<Scan, OutOfCoreError> {
     if count == 0 {
         return Err(crate::scene::SceneError::Empty.into());
     }
+    let origin = Scene::origin_of(lo, hi)?;
+    // Recentred as in memory (`io::e57`), so that a point's way to its scanner is the same f32.
+    let scanners = points.scanners().map(|runs| {
+        runs.iter()
+            .map(|r| (r.first, (r.scanner - origin).as_vec3()))
+            .collect()
+    });
     Ok(Scan {
         count,
-        origin: Scene::origin_of(lo, hi)?,
+        origin,
         normals: points.has_normals().then_some(complete),
         up: points.up(),
         meters_per_unit: points.meters_per_unit(),
+        scanners,
     })
+}
+
+/// Turns a tile's estimated normals of its own points toward the scanner that saw each, as an
+/// in-memory bake does after orienting them (`plan::stages`): where the scanner is known,
+/// the side is the scanner's, whatever the orientation chose.
+fn turn_toward_scanners(own: &mut [Vec3], tile: &files::TilePoints, runs: &[(u64, Vec3)]) {
+    let points = tile.index.iter().zip(&tile.positions).zip(&tile.core);
+    let own_points = points.filter(|(_, &core)| core).map(|(ip, _)| ip);
+    for (n, (&index, &p)) in own.iter_mut().zip(own_points) {
+        let run = runs.partition_point(|(first, _)| *first <= index);
+        let Some(&(_, scanner)) = run.checked_sub(1).and_then(|r| runs.get(r)) else {
+            continue;
+        };
+        let to_scanner = scanner - p;
+        if to_scanner.is_finite() && n.dot(to_scanner) < 0.0 {
+            *n = -*n;
+        }
+    }
 }
 
 /// The scene's coarse levels: every point through [`SceneReps`], pass after pass. Their cells
