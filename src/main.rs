@@ -738,6 +738,7 @@ fn run_bake(args: BakeArgs) -> anyhow::Result<ExitCode> {
     let budget = MemoryBudget {
         bytes: args.memory_budget.unwrap_or_else(cli_decode_memory),
         work_dir: args.work_dir,
+        max_points: None,
     };
     cli::bake::run(BakeJob {
         budget,

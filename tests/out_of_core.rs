@@ -79,6 +79,7 @@ fn budget(points: u64) -> MemoryBudget {
     MemoryBudget {
         bytes: RESERVED_BYTES + points * TILE_BYTES_PER_POINT,
         work_dir: None,
+        max_points: None,
     }
 }
 
@@ -157,6 +158,7 @@ fn what_tiles_cannot_bake_is_a_clear_error() {
     let small = MemoryBudget {
         bytes: RESERVED_BYTES / 2,
         work_dir: None,
+        max_points: None,
     };
     let err = plan::bake_file_tiled(&input, &out, &opts, &small, &Silent).unwrap_err();
     assert!(err.to_string().contains("memory budget"), "{err}");

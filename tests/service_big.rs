@@ -18,6 +18,33 @@ use common::{glb, validator};
 use serde_json::Value;
 
 const PLY: &str = "application/x-ply";
+
+/// One test at a time: the cancel test counts this process's `tiles-child` children.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// This process's children running `aobake tiles-child`.
+fn tiles_children() -> Vec<u32> {
+    let me = std::process::id();
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+        // `pid (comm) state ppid ...`: the fields after the last ')'.
+        let after = stat.rsplit_once(')').map_or("", |(_, a)| a);
+        let ppid: Option<u32> = after.split_whitespace().nth(1).and_then(|p| p.parse().ok());
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        if ppid == Some(me) && String::from_utf8_lossy(&cmdline).contains("tiles-child") {
+            found.push(pid);
+        }
+    }
+    found
+}
 /// Points of the big cloud: past what the smallest budget bakes in memory (80 bytes a point).
 const BIG: usize = 3_000_000;
 /// The budget: the reserve and tiles of at most this many loaded points, so the cloud takes
@@ -144,6 +171,7 @@ fn in_memory(dir: &Path, input: &Path) -> glb::BakedPoints {
 /// tiles, and no work file is left.
 #[test]
 fn a_big_job_is_baked_in_tiles_and_equals_the_in_memory_bake() {
+    let _one = one_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let work = dir.path().join("work");
     std::fs::create_dir(&work).unwrap();
@@ -213,6 +241,7 @@ fn sheet_with_nan(count: usize, nan: usize) -> Vec<u8> {
 
 #[test]
 fn hostile_and_unsupported_big_jobs_fail_clearly_and_the_worker_goes_on() {
+    let _one = one_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let work = dir.path().join("work");
     std::fs::create_dir(&work).unwrap();
@@ -237,6 +266,20 @@ fn hostile_and_unsupported_big_jobs_fail_clearly_and_the_worker_goes_on() {
     assert_eq!(v["error"]["status"], 413, "{v}");
     let detail = v["error"]["detail"].as_str().unwrap();
     assert!(detail.contains("--method horizon"), "{detail}");
+
+    // A header that lies about its count: the child finds the file unreadable as a stream
+    // and hands it back, and the isolated decoder refuses it as it refuses any upload.
+    let mut lying = sheet_with_nan(BIG / 4, usize::MAX);
+    let at = lying.windows(7).position(|w| w == b"vertex ").unwrap() + 7;
+    lying.splice(
+        at..at + (BIG / 4).to_string().len(),
+        b"4000000000".iter().copied(),
+    );
+    let id = submit(&s, "", &lying);
+    let (v, _) = wait(&s, &id);
+    assert_eq!(v["status"], "failed", "{v}");
+    let status = v["error"]["status"].as_u64().unwrap();
+    assert!(status == 413 || status == 422, "{v}");
 
     // More points than the service takes: 413 before any bake.
     let small = Server::start(ServiceConfig {
@@ -275,13 +318,9 @@ fn hostile_and_unsupported_big_jobs_fail_clearly_and_the_worker_goes_on() {
     );
 }
 
-#[test]
-fn a_cancelled_big_job_stops_its_child_and_leaves_no_files() {
-    let dir = tempfile::tempdir().unwrap();
-    let work = dir.path().join("work");
-    std::fs::create_dir(&work).unwrap();
-    let s = server(&work);
-    let id = submit(&s, "", &sheet_with_nan(BIG, usize::MAX));
+/// Cancels a big job once its bake has moved, on `s`; its folder in `work` must go.
+fn cancel_while_running(s: &Server, work: &Path) {
+    let id = submit(s, "", &sheet_with_nan(BIG, usize::MAX));
     let url = s.url(&format!("/v1/jobs/{id}"));
     // Cancelled once the bake has moved (the child is running).
     let until = Instant::now() + Duration::from_secs(120);
@@ -295,12 +334,51 @@ fn a_cancelled_big_job_stops_its_child_and_leaves_no_files() {
     }
     let (status, _) = read(agent().delete(&url).call());
     assert!(status == 200 || status == 202, "cancel: {status}");
-    let (v, _) = wait(&s, &id);
+    let (v, _) = wait(s, &id);
     assert_eq!(v["status"], "cancelled", "{v}");
     // The spool goes once the child has been killed and reaped.
     let until = Instant::now() + Duration::from_secs(30);
-    while !left_in(&work).is_empty() {
-        assert!(Instant::now() < until, "left: {:?}", left_in(&work));
+    while !left_in(work).is_empty() {
+        assert!(Instant::now() < until, "left: {:?}", left_in(work));
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+#[test]
+fn a_cancelled_big_job_stops_its_child_and_leaves_no_files() {
+    let _one = one_at_a_time();
+    let dir = tempfile::tempdir().unwrap();
+    let work = dir.path().join("work");
+    std::fs::create_dir(&work).unwrap();
+    let s = server(&work);
+    cancel_while_running(&s, &work);
+    assert_eq!(
+        tiles_children(),
+        Vec::<u32>::new(),
+        "the child outlived its job"
+    );
+}
+
+/// A service that decodes in process bakes big jobs in process too, and cancels them as a
+/// cancel, not a failure.
+#[test]
+fn a_big_job_in_process_is_cancelled_as_a_cancel() {
+    let _one = one_at_a_time();
+    let dir = tempfile::tempdir().unwrap();
+    let work = dir.path().join("work");
+    std::fs::create_dir(&work).unwrap();
+    let s = Server::start(ServiceConfig {
+        decoder: Decoder::InProcess,
+        ..server_config(&work)
+    })
+    .unwrap();
+    cancel_while_running(&s, &work);
+    assert_eq!(tiles_children(), Vec::<u32>::new());
+    let id = submit(&s, "", &sheet_with_nan(BIG, usize::MAX));
+    let (v, _) = wait(&s, &id);
+    assert_eq!(v["status"], "succeeded", "{v}");
+    assert!(
+        v["report"]["params"]["tiles"]["count"].as_u64().unwrap() >= 2,
+        "{v}"
+    );
 }

@@ -128,7 +128,7 @@ fn many(job: &BakeJob, items: &[Item]) -> anyhow::Result<ExitCode> {
     // Each model's share of the budget, as each model's decoder has its share of the memory.
     let budget = MemoryBudget {
         bytes: job.budget.bytes / job.jobs.max(1) as u64,
-        work_dir: job.budget.work_dir.clone(),
+        ..job.budget.clone()
     };
     let run = batch::Run {
         options: &job.options,

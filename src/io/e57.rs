@@ -346,6 +346,8 @@ pub struct E57Points {
     /// The scan of the last chunk handed out.
     last_scan: Option<usize>,
     pass: Option<std::sync::mpsc::Receiver<Chunk>>,
+    /// The pass has handed out its last chunk.
+    ended: bool,
     /// Points of a chunk beyond what the caller asked for, handed out next.
     pending: Option<ScanChunk>,
 }
@@ -400,6 +402,7 @@ impl E57Points {
             given: 0,
             last_scan: None,
             pass: None,
+            ended: false,
             pending: None,
         })
     }
@@ -421,10 +424,11 @@ impl E57Points {
     }
 
     /// A thread reading every scan in order into chunks.
-    fn start_pass(&self) -> std::sync::mpsc::Receiver<Chunk> {
+    fn start_pass(&self) -> Result<std::sync::mpsc::Receiver<Chunk>, IoError> {
         let (send, receive) = std::sync::mpsc::sync_channel(STREAM_AHEAD);
         let (path, clouds) = (self.path.clone(), self.clouds.clone());
-        std::thread::spawn(move || {
+        let reading = std::thread::Builder::new().name("aobake-e57".into());
+        let spawned = reading.spawn(move || {
             let mut reader = match open_reader(&path) {
                 Ok(r) => r,
                 Err(e) => {
@@ -460,7 +464,8 @@ impl E57Points {
             }
             let _ = send.send(Ok(None));
         });
-        receive
+        spawned.map_err(|e| file_error(&self.path, e))?;
+        Ok(receive)
     }
 
     /// The next chunk of the pass (from one scan), `None` at its end.
@@ -468,11 +473,18 @@ impl E57Points {
         if let Some(p) = self.pending.take() {
             return Ok(Some(p));
         }
+        if self.ended {
+            return Ok(None);
+        }
         let pass = match &self.pass {
             Some(p) => p,
-            None => self.pass.insert(self.start_pass()),
+            None => self.pass.insert(self.start_pass()?),
         };
         match pass.recv() {
+            Ok(Ok(None)) => {
+                self.ended = true;
+                Ok(None)
+            }
             Ok(chunk) => chunk,
             // The thread ended without saying the pass was over: it panicked.
             Err(_) => {
@@ -494,6 +506,7 @@ impl super::stream::PointStream for E57Points {
     fn rewind(&mut self) -> Result<(), IoError> {
         // Dropping the receiver ends the thread at its next send.
         self.pass = None;
+        self.ended = false;
         self.pending = None;
         self.given = 0;
         self.last_scan = None;

@@ -34,7 +34,7 @@ pub use report::{
     MultibounceReport, NormalEstimator, NormalsReport, Occluders, Report, SampleReport, Stage,
     StageName, StageReport,
 };
-pub use run::{bake_bytes, bake_file, Decoding};
+pub use run::{bake_bytes, bake_file, bake_to_bytes, Decoding};
 pub use stages::Baked;
 pub use tiled::{
     bake_file_tiled, needs_tiles, tiled_points, MemoryBudget, OutOfCoreError,

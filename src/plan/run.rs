@@ -44,8 +44,25 @@ pub fn bake_bytes(
     decoding: &Decoding,
     observer: &dyn Observer,
 ) -> Result<(Vec<u8>, Report), BakeError> {
+    let input = Input::Bytes(bytes);
+    bake_to_bytes(
+        input, in_format, base_dir, out_format, opts, decoding, observer,
+    )
+}
+
+/// [`bake_bytes`] for bytes in memory or in a file (which an isolated decoder opens itself,
+/// so that this process never holds them).
+pub fn bake_to_bytes(
+    input: Input<'_>,
+    in_format: io::InputFormat,
+    base_dir: Option<&Path>,
+    out_format: io::OutputFormat,
+    opts: &BakeOptions,
+    decoding: &Decoding,
+    observer: &dyn Observer,
+) -> Result<(Vec<u8>, Report), BakeError> {
     let job = DecodeJob {
-        input: Input::Bytes(bytes),
+        input,
         format: in_format,
         base_dir,
         limits: decoding.limits,

@@ -3,14 +3,17 @@
 //! uploads the result from its file, so that neither the input, the bake nor the result is
 //! ever whole in memory.
 //!
-//! The tiled bake reads the client's bytes with the streamed readers. Under `aobake serve` it
-//! runs in a child process of aobake's own binary (the hidden `tiles-child` command), as every
-//! decode does ([`crate::sandbox`]): a crash or a runaway ends the child, never the node with
+//! The worker never parses the copied file itself. Under `aobake serve` a child process of
+//! aobake's own binary (the hidden `tiles-child` command) reads its header, decides whether the
+//! bake fits in memory after all, and if not bakes it with the streamed readers; as every
+//! decode does ([`crate::sandbox`]), a crash or a runaway ends the child, never the node with
 //! its other jobs. The child limits its address space, open files and core dumps before it
-//! reads a byte, writes its progress on stdout as JSON lines (`{"stage": "ao"}`,
-//! `{"progress": 0.5}`) and ends with one line holding its report or its problem. The parent
-//! passes the progress on to the job (it moves tile by tile) and kills the child when the job
-//! is cancelled; the work folder is the parent's, removed whatever the child did.
+//! reads a byte, and dies with the worker thread that started it. It writes its progress on
+//! stdout as JSON lines (`{"stage": "ao"}`, `{"progress": 0.5}`) and ends with one line: its
+//! report, its problem, or that the bake fits in memory (the worker then bakes the file in
+//! memory, through the isolated decoder, which opens the file itself). The parent passes the
+//! progress on to the job (it moves tile by tile) and kills the child when the job is
+//! cancelled; the work folder is the parent's, removed whatever the child did.
 
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
@@ -24,7 +27,6 @@ use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use super::jobs::{StoredSpec, TestHook};
 use super::problem::{ApiError, Problem};
 use crate::io::{InputFormat, OutputFormat};
-use crate::options::BakeOptions;
 use crate::plan::{self, BakeError, MemoryBudget, Report, IN_CORE_BYTES_PER_POINT};
 use crate::progress::Observer;
 use crate::stage::StageName;
@@ -39,7 +41,8 @@ fn max_points_per_byte(format: InputFormat) -> Option<u64> {
     match format {
         InputFormat::Ply | InputFormat::Xyz => Some(1),
         InputFormat::Las => Some(64),
-        // A record takes at least a bit a field (`io::e57`).
+        // A scan may declare at most 8 records a byte (`io::e57`). Several scans may declare
+        // more in all; such a file stays in memory, where the decoder's limits refuse it.
         InputFormat::E57 => Some(8),
         _ => None,
     }
@@ -48,8 +51,10 @@ fn max_points_per_byte(format: InputFormat) -> Option<u64> {
 /// The smallest tile a budget must hold beside [`plan::RESERVED_BYTES`]: 2^16 loaded points.
 pub const LEAST_TILE_BYTES: u64 = (1 << 16) * plan::TILE_BYTES_PER_POINT;
 
-/// Stderr kept from a child: the runtime's last words.
-const STDERR_KEPT: u64 = 16 << 10;
+/// Stderr kept from a child: the last bytes, the runtime's last words.
+const STDERR_KEPT: usize = 16 << 10;
+/// The longest line a child may write (a report is a few KB).
+const MAX_LINE: u64 = 1 << 20;
 /// How often a waiting parent looks at the job's cancel flag.
 const CANCEL_POLL: Duration = Duration::from_millis(25);
 /// Open files of a child: 256 tile files while binning, 256 results files while merging, the
@@ -62,6 +67,11 @@ const OPEN_FILES: u64 = 1024;
 const BASE_ADDRESS_SPACE: u64 = 1 << 30;
 /// Address space a child may reserve per thread (glibc's arena of 64 MiB, a stack).
 const THREAD_ADDRESS_SPACE: u64 = 128 << 20;
+/// The child's wall-clock time: a minute, and 8 s a MiB of input (a 1.2 GB PLY of 10^8
+/// points baked in 295 s on two cores; LAZ holds up to ten times the points a byte). A guard
+/// against a runaway, far above any bake's time.
+const WALL_TIME_BASE: Duration = Duration::from_secs(60);
+const WALL_TIME_PER_MIB: Duration = Duration::from_secs(8);
 
 /// How this node bakes the jobs that do not fit in memory.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -107,6 +117,14 @@ pub struct TiledResult {
     pub report: Report,
 }
 
+/// How a big job's bake ended.
+#[derive(Debug)]
+pub enum Tiled {
+    Baked(TiledResult),
+    /// The input fits the budget in memory after all: the spool goes back to the worker.
+    Fits(Spool),
+}
+
 /// How a tiled bake ended other than with a result.
 #[derive(Debug)]
 pub enum TiledFailure {
@@ -144,58 +162,40 @@ impl BigJobs {
         Ok(Spool { dir, input })
     }
 
-    /// The budget as the tiled bake takes it, its work files in the spool.
-    fn memory(&self, spool: &Spool) -> MemoryBudget {
-        MemoryBudget {
-            bytes: self.budget.unwrap_or(u64::MAX),
-            work_dir: Some(spool.dir.path().to_path_buf()),
-        }
-    }
-
-    /// The input's point count when the job is to be baked in tiles.
-    pub fn tiled_points(
-        &self,
-        spool: &Spool,
-        output: OutputFormat,
-        opts: &BakeOptions,
-    ) -> Option<u64> {
-        plan::tiled_points(
-            &spool.input,
-            &spool.output(output),
-            opts,
-            &self.memory(spool),
-        )
-    }
-
-    /// Bakes the spooled input in tiles: `stored` is the job's spec as its row holds it (the
-    /// child resolves it again), `threads` the worker's share of the cores.
+    /// Bakes the spooled input in tiles when it needs them: `stored` is the job's spec as its
+    /// row holds it (the child resolves it again), `threads` the worker's share of the cores,
+    /// `max_points` the service's limit.
     pub fn bake(
         &self,
         spool: Spool,
         stored: &str,
-        output: OutputFormat,
+        (output, max_points): (OutputFormat, usize),
         threads: usize,
         observer: &dyn Observer,
         runtime: &tokio::runtime::Handle,
-    ) -> Result<TiledResult, TiledFailure> {
+    ) -> Result<Tiled, TiledFailure> {
         let path = spool.output(output);
         let job = ChildJob {
             input: spool.input.clone(),
             output: path.clone(),
             work_dir: spool.dir.path().to_path_buf(),
             budget: self.budget.unwrap_or(u64::MAX),
+            max_points: max_points as u64,
             spec: stored.to_string(),
         };
-        let report = match &self.runner {
+        let end = match &self.runner {
             Runner::InProcess => job.run(observer)?,
             Runner::Child(program) => {
                 runtime.block_on(run_child(program, &job, threads, observer))?
             }
         };
-        Ok(TiledResult {
-            spool,
-            path,
-            report,
+        Ok(match end {
+            End::Fits => Tiled::Fits(spool),
+            End::Baked(report) => Tiled::Baked(TiledResult {
+                spool,
+                path,
+                report,
+            }),
         })
     }
 }
@@ -207,8 +207,15 @@ struct ChildJob {
     output: PathBuf,
     work_dir: PathBuf,
     budget: u64,
+    max_points: u64,
     /// The job's [`StoredSpec`] JSON.
     spec: String,
+}
+
+/// How a child's job ended well.
+enum End {
+    Baked(Report),
+    Fits,
 }
 
 /// A line of the child's stdout.
@@ -218,6 +225,8 @@ enum Line {
     Stage(String),
     Progress(f32),
     Report(Box<Report>),
+    /// The bake fits in memory: nothing was baked.
+    Fits,
     Failed {
         problem: Problem,
         reason: Option<String>,
@@ -225,22 +234,26 @@ enum Line {
 }
 
 impl ChildJob {
-    /// The bake itself: its report, or how it failed.
-    fn run(&self, observer: &dyn Observer) -> Result<Report, TiledFailure> {
+    /// The bake itself, when it needs tiles: its report, or how it failed.
+    fn run(&self, observer: &dyn Observer) -> Result<End, TiledFailure> {
         let spec = StoredSpec::resolve(&self.spec).map_err(|e| TiledFailure::Failed(e, None))?;
         let budget = MemoryBudget {
             bytes: self.budget,
             work_dir: Some(self.work_dir.clone()),
+            max_points: Some(self.max_points),
         };
-        plan::bake_file_tiled(&self.input, &self.output, &spec.options, &budget, observer).map_err(
-            |e| match e {
-                BakeError::Ao(crate::ao::AoError::Cancelled) => TiledFailure::Cancelled,
-                e => {
-                    let reason = super::pool::decode_failure(&e);
-                    TiledFailure::Failed(ApiError::from(e), reason)
-                }
-            },
-        )
+        let opts = &spec.options;
+        if plan::tiled_points(&self.input, &self.output, opts, &budget).is_none() {
+            return Ok(End::Fits);
+        }
+        match plan::bake_file_tiled(&self.input, &self.output, opts, &budget, observer) {
+            Ok(report) => Ok(End::Baked(report)),
+            Err(BakeError::Ao(crate::ao::AoError::Cancelled)) => Err(TiledFailure::Cancelled),
+            Err(e) => {
+                let reason = super::pool::decode_failure(&e);
+                Err(TiledFailure::Failed(ApiError::from(e), reason))
+            }
+        }
     }
 }
 
@@ -284,8 +297,10 @@ impl Observer for LineObserver {
     }
 }
 
-/// Runs the child: exit 0 when its last line (a report or a problem) was written.
+/// Runs the child: exit 0 when its last line (a report, a problem, or that the bake fits)
+/// was written.
 pub fn child_main(args: ChildArgs) -> ExitCode {
+    die_with_parent();
     if let Err(e) = limit_self(&args) {
         eprintln!("aobake {COMMAND}: cannot set the {e}");
         return ExitCode::from(3);
@@ -312,7 +327,8 @@ pub fn child_main(args: ChildArgs) -> ExitCode {
         hook: StoredSpec::resolve(&job.spec).map_or(TestHook::None, |s| s.hook),
     };
     let last = match job.run(&observer) {
-        Ok(report) => Line::Report(Box::new(report)),
+        Ok(End::Baked(report)) => Line::Report(Box::new(report)),
+        Ok(End::Fits) => Line::Fits,
         Err(TiledFailure::Failed(e, reason)) => Line::Failed {
             problem: e.problem(),
             reason: reason.map(str::to_string),
@@ -325,6 +341,17 @@ pub fn child_main(args: ChildArgs) -> ExitCode {
     };
     observer.send(&last);
     ExitCode::SUCCESS
+}
+
+/// A child outlives no worker: if the thread that started it ends (its process killed), the
+/// kernel kills the child, so that no bake goes on for a job another node has taken.
+fn die_with_parent() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: prctl(PR_SET_PDEATHSIG) only sets the signal this process gets at its parent's
+    // death.
+    unsafe {
+        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+    }
 }
 
 /// The child's limits, set before the input is opened; hard limits equal the soft ones, so
@@ -348,34 +375,18 @@ fn limit_self(args: &ChildArgs) -> Result<(), String> {
 }
 
 /// The parent's side: the child started, fed its job, its lines passed on to `observer`, and
-/// killed when the job is cancelled.
+/// killed (and reaped) when the job is cancelled.
 async fn run_child(
     program: &Path,
     job: &ChildJob,
     threads: usize,
     observer: &dyn Observer,
-) -> Result<Report, TiledFailure> {
-    let internal = |why: String| TiledFailure::Failed(ApiError::Internal(why), None);
-    let address_space = job
-        .budget
-        .saturating_add(BASE_ADDRESS_SPACE)
-        .saturating_add(THREAD_ADDRESS_SPACE.saturating_mul(threads as u64));
-    let mut child = tokio::process::Command::new(program)
-        .arg(COMMAND)
-        .arg(format!("--address-space={address_space}"))
-        .arg(format!("--open-files={OPEN_FILES}"))
-        .env_clear()
-        .env("RAYON_NUM_THREADS", threads.max(1).to_string())
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .kill_on_drop(true)
-        .spawn()
-        .map_err(|e| internal(format!("cannot run {}: {e}", program.display())))?;
+) -> Result<End, TiledFailure> {
+    let mut child = spawn_child(program, job.budget, threads)?;
     let (Some(mut stdin), Some(stdout), Some(stderr)) =
         (child.stdin.take(), child.stdout.take(), child.stderr.take())
     else {
-        return Err(internal("no pipes to the tiled bake".into()));
+        return Err(internal("no pipes to the out-of-core bake".into()));
     };
     let text = serde_json::to_vec(job).map_err(|e| internal(e.to_string()))?;
     let feed = async move {
@@ -383,52 +394,33 @@ async fn run_child(
         let _ = stdin.write_all(&text).await;
         drop(stdin);
     };
-    let follow = async {
-        let mut lines = BufReader::new(stdout).lines();
-        let mut last = None;
-        while let Ok(Some(line)) = lines.next_line().await {
-            match serde_json::from_str::<Line>(&line) {
-                Ok(Line::Stage(name)) => {
-                    if let Some(stage) = StageName::from_name(&name) {
-                        observer.stage(stage);
-                    }
-                }
-                Ok(Line::Progress(f)) => observer.progress(f),
-                Ok(end) => last = Some(end),
-                Err(_) => {}
-            }
-        }
-        last
-    };
-    let read_stderr = async {
-        let mut err = Vec::new();
-        let _ = stderr.take(STDERR_KEPT).read_to_end(&mut err).await;
-        err
-    };
     let exchange = async {
-        let ((), last, err) = tokio::join!(feed, follow, read_stderr);
+        let ((), last, err) = tokio::join!(feed, follow(stdout, observer), tail(stderr));
         (last, err, child.wait().await)
     };
-    let cancelled = async {
-        let mut tick = tokio::time::interval(CANCEL_POLL);
-        loop {
-            tick.tick().await;
-            if observer.cancelled() {
-                return;
-            }
+    let limit = wall_time(&job.input);
+    let stopped = tokio::select! {
+        done = exchange => Ok(done),
+        () = cancel_asked(observer) => Err(TiledFailure::Cancelled),
+        () = tokio::time::sleep(limit) => Err(TiledFailure::Failed(
+            ApiError::Unprocessable(format!(
+                "the out-of-core bake exceeded its time limit of {} s",
+                limit.as_secs()
+            )),
+            Some("wall_time"),
+        )),
+    };
+    let (last, err, status) = match stopped {
+        Ok(done) => done,
+        Err(e) => {
+            // Killed and reaped before the work folder goes.
+            let _ = child.kill().await;
+            return Err(e);
         }
     };
-    let stopped = tokio::select! {
-        done = exchange => Some(done),
-        () = cancelled => None,
-    };
-    let Some((last, err, status)) = stopped else {
-        // Killed and reaped before the work folder goes.
-        let _ = child.kill().await;
-        return Err(TiledFailure::Cancelled);
-    };
     match last {
-        Some(Line::Report(report)) => Ok(*report),
+        Some(Line::Report(report)) => Ok(End::Baked(*report)),
+        Some(Line::Fits) => Ok(End::Fits),
         Some(Line::Failed { problem, reason }) => {
             let reason = reason.as_deref().and_then(known_reason);
             Err(TiledFailure::Failed(ApiError::Recorded(problem), reason))
@@ -441,9 +433,103 @@ async fn run_child(
     }
 }
 
+/// [`WALL_TIME_BASE`] and [`WALL_TIME_PER_MIB`] for the file `input`.
+fn wall_time(input: &Path) -> Duration {
+    let mib = std::fs::metadata(input).map_or(0, |m| m.len() >> 20);
+    WALL_TIME_BASE
+        .saturating_add(WALL_TIME_PER_MIB.saturating_mul(u32::try_from(mib).unwrap_or(u32::MAX)))
+}
+
+fn internal(why: String) -> TiledFailure {
+    TiledFailure::Failed(ApiError::Internal(why), None)
+}
+
+/// The child, with its limits on its command line and the worker's share of the cores.
+fn spawn_child(
+    program: &Path,
+    budget: u64,
+    threads: usize,
+) -> Result<tokio::process::Child, TiledFailure> {
+    let address_space = budget
+        .saturating_add(BASE_ADDRESS_SPACE)
+        .saturating_add(THREAD_ADDRESS_SPACE.saturating_mul(threads as u64));
+    tokio::process::Command::new(program)
+        .arg(COMMAND)
+        .arg(format!("--address-space={address_space}"))
+        .arg(format!("--open-files={OPEN_FILES}"))
+        .env_clear()
+        .env("RAYON_NUM_THREADS", threads.max(1).to_string())
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .map_err(|e| internal(format!("cannot run {}: {e}", program.display())))
+}
+
+/// The child's lines: progress passed on to `observer`; the last other line. A line longer
+/// than [`MAX_LINE`] ends the reading (a child that writes one is broken).
+async fn follow(stdout: tokio::process::ChildStdout, observer: &dyn Observer) -> Option<Line> {
+    let mut reader = BufReader::new(stdout);
+    let mut last = None;
+    let mut buffer = Vec::new();
+    loop {
+        buffer.clear();
+        let read = (&mut reader)
+            .take(MAX_LINE)
+            .read_until(b'\n', &mut buffer)
+            .await;
+        match read {
+            Ok(0) | Err(_) => return last,
+            Ok(_) if buffer.last() != Some(&b'\n') && buffer.len() as u64 == MAX_LINE => {
+                return None
+            }
+            Ok(_) => {}
+        }
+        match serde_json::from_slice::<Line>(&buffer) {
+            Ok(Line::Stage(name)) => {
+                if let Some(stage) = StageName::from_name(&name) {
+                    observer.stage(stage);
+                }
+            }
+            Ok(Line::Progress(f)) => observer.progress(f),
+            Ok(end) => last = Some(end),
+            Err(_) => {}
+        }
+    }
+}
+
+/// The last [`STDERR_KEPT`] bytes of the child's stderr, read to its end (so that the child
+/// never writes into a closed pipe).
+async fn tail(mut stderr: tokio::process::ChildStderr) -> Vec<u8> {
+    let mut kept = Vec::new();
+    let mut chunk = vec![0u8; 4096];
+    while let Ok(n @ 1..) = stderr.read(&mut chunk).await {
+        kept.extend_from_slice(&chunk[..n]);
+        if kept.len() > 2 * STDERR_KEPT {
+            kept.drain(..kept.len() - STDERR_KEPT);
+        }
+    }
+    let from = kept.len().saturating_sub(STDERR_KEPT);
+    kept.split_off(from)
+}
+
+/// Returns once the job's cancel flag is up.
+async fn cancel_asked(observer: &dyn Observer) {
+    let mut tick = tokio::time::interval(CANCEL_POLL);
+    loop {
+        tick.tick().await;
+        if observer.cancelled() {
+            return;
+        }
+    }
+}
+
 /// The decode-failure reasons a child may name, as the metrics label them.
 fn known_reason(reason: &str) -> Option<&'static str> {
-    ["invalid", "too_large"].into_iter().find(|r| *r == reason)
+    ["invalid", "too_large", "wall_time"]
+        .into_iter()
+        .find(|r| *r == reason)
 }
 
 /// Why a child died without its last line: the address-space limit, or a crash. Either is
@@ -463,6 +549,7 @@ fn death(status: std::io::Result<std::process::ExitStatus>, stderr: &str, budget
         .unwrap_or("");
     tracing::warn!(stderr = last, "the out-of-core bake died");
     match status {
+        Ok(s) if s.success() => "the out-of-core bake ended without an answer".into(),
         Ok(s) => match s.signal() {
             Some(sig) => format!("the out-of-core bake crashed (signal {sig})"),
             None => format!("the out-of-core bake crashed ({s})"),

@@ -23,7 +23,7 @@ use tokio::sync::{broadcast, watch};
 use utoipa::ToSchema;
 use uuid::Uuid;
 
-use super::big::{BigJobs, Spool, TiledFailure};
+use super::big::{BigJobs, Spool, Tiled, TiledFailure};
 use super::jobs::{lock, Baked, JobObserver, Outcome, RunningJob, StoredSpec};
 use super::metrics::{JobOutcome, Metrics};
 use super::problem::ApiError;
@@ -32,7 +32,7 @@ use crate::gpu::{self, AdapterSummary, GpuAccess};
 use crate::io::InputFormat;
 use crate::options::{BakeOptions, DeviceChoice};
 use crate::plan::{self, BakeError};
-use crate::sandbox::DecodeError;
+use crate::sandbox::{DecodeError, Input};
 use crate::store::{
     Blobs, Cancelled, Claim, Created, Finish, JobStore, Lease, NewJob, Reaped, StoreError,
 };
@@ -764,7 +764,7 @@ impl Inner {
         let start = Instant::now();
         let outcome = match input {
             JobInput::Spooled(spool) => self.bake_spooled(&job, &claim.spec, spool, pool, device),
-            JobInput::Bytes(bytes) => self.bake(&job, bytes, pool, device),
+            JobInput::Bytes(bytes) => self.bake(&job, Input::Bytes(&bytes), pool, device),
         };
         let seconds = start.elapsed().as_secs_f64();
         self.settle(&job, outcome, device, seconds);
@@ -794,7 +794,7 @@ impl Inner {
     }
 
     /// A spooled input: baked in tiles when its in-memory bake would need more than the
-    /// budget, else read back and baked in memory.
+    /// budget (the child decides, from the file's header), else in memory from the file.
     fn bake_spooled(
         &self,
         job: &RunningJob,
@@ -804,45 +804,22 @@ impl Inner {
         device: &Device,
     ) -> Outcome {
         let spec = &job.spec;
-        let big = &self.config.big;
-        let Some(points) = big.tiled_points(&spool, spec.output_format, &spec.options) else {
-            return match std::fs::read(&spool.input) {
-                Ok(bytes) => self.bake(job, Bytes::from(bytes), pool, device),
-                Err(e) => Outcome::Failed(ApiError::Internal(format!(
-                    "cannot read the job's input back from its work folder: {e}"
-                ))),
-            };
-        };
-        let limit = self.config.decoding.limits.max_points;
-        if points > limit as u64 {
-            self.metrics
-                .decode_failure(spec.input_format.name(), "too_large");
-            return Outcome::Failed(ApiError::from(BakeError::TooManyPoints {
-                points: usize::try_from(points).unwrap_or(usize::MAX),
-                limit,
-            }));
-        }
-        tracing::info!(job = %job.id, points, budget = ?big.budget, "the job is baked out of core");
         let observer = JobObserver::new(job, device.gpu_access());
         let threads = pool.current_num_threads();
+        let limits = (spec.output_format, self.config.decoding.limits.max_points);
         let baked = pool.install(|| {
-            big.bake(
-                spool,
-                stored,
-                spec.output_format,
-                threads,
-                &observer,
-                &self.runtime,
-            )
+            let big = &self.config.big;
+            big.bake(spool, stored, limits, threads, &observer, &self.runtime)
         });
         match baked {
-            Ok(r) => Outcome::Succeeded {
+            Ok(Tiled::Baked(r)) => Outcome::Succeeded {
                 result: Baked::File {
                     spool: r.spool,
                     path: r.path,
                 },
                 report: r.report,
             },
+            Ok(Tiled::Fits(spool)) => self.bake(job, Input::File(&spool.input), pool, device),
             Err(TiledFailure::Cancelled) => Outcome::Cancelled(None),
             Err(TiledFailure::Failed(e, reason)) => {
                 if let Some(reason) = reason {
@@ -869,25 +846,28 @@ impl Inner {
         }
     }
 
-    /// The input blob is gone (the job fails) or the store did not answer (nothing is
-    /// committed: the lease expires and the job runs again, spending an attempt).
+    /// The input blob is gone or cannot be copied into a work folder (the job fails), or the
+    /// store did not answer (nothing is committed: the lease expires and the job runs again,
+    /// spending an attempt).
     fn input_unreadable(&self, claim: &Claim, e: StoreError) {
         tracing::error!(job = %claim.id, error = %e, "cannot read the job's input");
-        if let StoreError::Blob(object_store::Error::NotFound { .. }) = e {
-            self.commit_failure(
-                claim,
-                ApiError::Internal(format!(
-                    "the job's input is missing from the blob store: {e}"
-                )),
-            );
-        }
+        let why = match e {
+            StoreError::Blob(object_store::Error::NotFound { .. }) => {
+                format!("the job's input is missing from the blob store: {e}")
+            }
+            // The work folder (a full disk, a --work-dir that cannot be written): another
+            // attempt on this node would fail the same way.
+            StoreError::Spool(_) => format!("cannot copy the job's input into a work folder: {e}"),
+            _ => return,
+        };
+        self.commit_failure(claim, ApiError::Internal(why));
     }
 
     /// The bake itself, on this worker's rayon pool: the CLI's plan, with the point limit.
     fn bake(
         &self,
         job: &RunningJob,
-        input: Bytes,
+        input: Input<'_>,
         pool: &rayon::ThreadPool,
         device: &Device,
     ) -> Outcome {
@@ -898,8 +878,8 @@ impl Inner {
             ..spec.options.clone()
         };
         let result = pool.install(|| {
-            plan::bake_bytes(
-                &input,
+            plan::bake_to_bytes(
+                input,
                 spec.input_format,
                 // A request is one file: external buffers of a .gltf are refused.
                 None,
@@ -909,7 +889,6 @@ impl Inner {
                 &observer,
             )
         });
-        drop(input);
         match result {
             Ok((bytes, report)) => Outcome::Succeeded {
                 result: Baked::Bytes(bytes),

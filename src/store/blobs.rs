@@ -176,7 +176,10 @@ impl Blobs {
                     return Err(StoreError::Spool(e));
                 }
             };
-            writer.write(&buffer[..n]).await?;
+            if let Err(e) = writer.write(&buffer[..n]).await {
+                writer.abort().await;
+                return Err(e);
+            }
             sent += n as u64;
         }
         writer.finish().await?;

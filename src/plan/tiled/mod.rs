@@ -123,6 +123,9 @@ pub struct MemoryBudget {
     pub bytes: u64,
     /// The work files' folder (default: the output's).
     pub work_dir: Option<PathBuf>,
+    /// Most points the bake takes (the service's `--max-points`), counted in the first pass;
+    /// `None`: any number.
+    pub max_points: Option<u64>,
 }
 
 /// Whether `input` should be baked out of core into `output` under `budget`: a file that can
@@ -174,12 +177,19 @@ pub fn bake_file_tiled(
     let mut run = Tiled {
         opts,
         budget: budget.bytes,
+        max_points: budget.max_points,
         work: work.path().to_path_buf(),
         observer,
         report: Report::new(opts),
     };
-    run.bake(input, output)?;
-    Ok(run.report)
+    match run.bake(input, output) {
+        Ok(()) => Ok(run.report),
+        // A cancel reads as an in-memory bake's, whichever pass it stopped.
+        Err(BakeError::OutOfCore(OutOfCoreError::Ao(ao::AoError::Cancelled))) => {
+            Err(BakeError::Ao(ao::AoError::Cancelled))
+        }
+        Err(e) => Err(e),
+    }
 }
 
 /// What an out-of-core bake takes: horizon, `.ply` or `.glb` output, AO alone, normals given
@@ -274,6 +284,7 @@ impl Farthest {
 struct Tiled<'a> {
     opts: &'a BakeOptions,
     budget: u64,
+    max_points: Option<u64>,
     work: PathBuf,
     observer: &'a dyn Observer,
     report: Report,
@@ -322,10 +333,16 @@ impl Tiled<'_> {
     }
 
     /// The decode stage: the input's two passes, the tiles planned and binned.
-    fn decode(&mut self, points: &mut dyn PointStream) -> Result<Decoded, OutOfCoreError> {
+    fn decode(&mut self, points: &mut dyn PointStream) -> Result<Decoded, BakeError> {
         let t0 = Instant::now();
         self.observer.stage(StageName::Decode);
         let scan = scan(points)?;
+        if let Some(limit) = self.max_points.filter(|&m| scan.count > m) {
+            return Err(BakeError::TooManyPoints {
+                points: usize::try_from(scan.count).unwrap_or(usize::MAX),
+                limit: usize::try_from(limit).unwrap_or(usize::MAX),
+            });
+        }
         // The in-memory rule; the paper's normals were refused before (`check_supported`).
         let complete = scan.normals == Some(true);
         let source = NormalSource::of(self.opts.normals, scan.normals.is_some(), complete);
