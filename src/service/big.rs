@@ -425,11 +425,7 @@ async fn run_child(
             let reason = reason.as_deref().and_then(known_reason);
             Err(TiledFailure::Failed(ApiError::Recorded(problem), reason))
         }
-        _ => Err(internal(death(
-            status,
-            &String::from_utf8_lossy(&err),
-            job.budget,
-        ))),
+        _ => Err(death(status, &String::from_utf8_lossy(&err), job.budget)),
     }
 }
 
@@ -532,15 +528,20 @@ fn known_reason(reason: &str) -> Option<&'static str> {
         .find(|r| *r == reason)
 }
 
-/// Why a child died without its last line: the address-space limit, or a crash. Either is
-/// ours (the tiles keep the budget), so the job fails with a 500 that says which.
-fn death(status: std::io::Result<std::process::ExitStatus>, stderr: &str, budget: u64) -> String {
+/// Why a child died without its last line: its memory limit (a `422` saying so, as a
+/// decoder's), or a crash (ours: a `500`).
+fn death(
+    status: std::io::Result<std::process::ExitStatus>,
+    stderr: &str,
+    budget: u64,
+) -> TiledFailure {
     use std::os::unix::process::ExitStatusExt;
     if stderr.contains("memory allocation of") || stderr.contains("out of memory") {
-        return format!(
-            "the out-of-core bake ran out of its address space (a budget of {} MiB)",
+        let why = format!(
+            "the out-of-core bake exceeded its memory limit (a budget of {} MiB)",
             budget >> 20
         );
+        return TiledFailure::Failed(ApiError::Unprocessable(why), Some("memory"));
     }
     let last = stderr
         .lines()
@@ -548,12 +549,12 @@ fn death(status: std::io::Result<std::process::ExitStatus>, stderr: &str, budget
         .find(|l| !l.trim().is_empty())
         .unwrap_or("");
     tracing::warn!(stderr = last, "the out-of-core bake died");
-    match status {
+    internal(match status {
         Ok(s) if s.success() => "the out-of-core bake ended without an answer".into(),
         Ok(s) => match s.signal() {
             Some(sig) => format!("the out-of-core bake crashed (signal {sig})"),
             None => format!("the out-of-core bake crashed ({s})"),
         },
         Err(e) => format!("the out-of-core bake could not be waited for: {e}"),
-    }
+    })
 }
