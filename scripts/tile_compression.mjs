@@ -34,7 +34,10 @@ for (const t of tiles) {
     // Lossy: normals octahedral 8-bit (stride 4), colours 16-bit unorm (stride 8), AO kept as float.
     let lossy = data;
     let lstride = stride;
-    if (name === 'NORMAL') {
+    // Only views still in f32 (an older layout); quantized ones are encoded as they are.
+    if (a.componentType !== 5126) {
+      // nothing to quantize
+    } else if (name === 'NORMAL') {
       const f = new Float32Array(data.buffer.slice(data.byteOffset, data.byteOffset + data.length));
       const f4 = new Float32Array(a.count * 4);
       for (let k = 0; k < a.count; k++) { f4[4*k] = f[3*k]; f4[4*k+1] = f[3*k+1]; f4[4*k+2] = f[3*k+2]; }
@@ -65,9 +68,9 @@ for (const t of fs.readdirSync(dir).filter(f => f.endsWith('.glb'))) {
   j.accessors.forEach((a, i) => {
     const v = j.bufferViews[a.bufferView];
     let data = Buffer.from(b.subarray(binStart + (v.byteOffset || 0), binStart + (v.byteOffset || 0) + v.byteLength));
-    if (i === 1) { const f = new Float32Array(data.buffer.slice(data.byteOffset, data.byteOffset + data.length)); const q = new Int8Array(a.count * 4);
+    if (a.componentType !== 5126) { /* already quantized */ } else if (i === 1) { const f = new Float32Array(data.buffer.slice(data.byteOffset, data.byteOffset + data.length)); const q = new Int8Array(a.count * 4);
       for (let k = 0; k < a.count; k++) for (let c = 0; c < 3; c++) q[4*k+c] = Math.round(f[3*k+c] * 127); data = Buffer.from(q.buffer); }
-    if (i === 2) { const f = new Float32Array(data.buffer.slice(data.byteOffset, data.byteOffset + data.length)); const q = new Uint16Array(f.length);
+    if (a.componentType !== 5126) { /* already quantized */ } else if (i === 2) { const f = new Float32Array(data.buffer.slice(data.byteOffset, data.byteOffset + data.length)); const q = new Uint16Array(f.length);
       for (let k = 0; k < f.length; k++) q[k] = Math.round(Math.min(1, Math.max(0, f[k])) * 65535); data = Buffer.from(q.buffer); }
     raw += data.length; gz += zlib.gzipSync(data, { level: 9 }).length; br += zlib.brotliCompressSync(data).length;
   });

@@ -162,13 +162,17 @@ impl Glb {
         let (size, read): (usize, fn(&[u8]) -> f64) = match a["componentType"].as_u64().unwrap() {
             5126 => (4, |c| f64::from(f32::from_le_bytes(c.try_into().unwrap()))),
             5123 => (2, |c| f64::from(u16::from_le_bytes(c.try_into().unwrap()))),
+            5120 => (1, |c| f64::from(c[0] as i8)),
             t => panic!("component type {t}"),
         };
-        let norm = if a["normalized"] == true && size == 2 {
-            65535.0
-        } else {
-            1.0
+        let normalized = a["normalized"] == true;
+        let norm = match (normalized, a["componentType"].as_u64().unwrap()) {
+            (true, 5123) => 65535.0,
+            (true, 5120) => 127.0,
+            _ => 1.0,
         };
+        // glTF 2.0, 3.11: a normalized signed value is max(c / 127, -1).
+        let floor = if normalized { -1.0 } else { f64::NEG_INFINITY };
         let stride = view["byteStride"]
             .as_u64()
             .map_or(size * comps, |s| s as usize);
@@ -179,7 +183,7 @@ impl Glb {
                 (0..comps)
                     .map(|c| {
                         let at = start + i * stride + c * size;
-                        read(&self.bin[at..at + size]) / norm
+                        (read(&self.bin[at..at + size]) / norm).max(floor)
                     })
                     .collect()
             })
@@ -439,7 +443,9 @@ fn validate_tiles(path: &Path) {
 }
 
 /// Asserts that `got` holds exactly the points of `want`, each once: position within the
-/// tile's quantization step, the same AO and colour (both stored as f32), the same normal.
+/// tile's quantization step, the same AO (stored as f32), the colour within half a 16-bit
+/// step, the normal within its 8-bit components' rounding (half of 1/127 each: under 0.4
+/// degrees).
 fn assert_same_points(got: &Points, want: &Points) {
     assert_eq!(got.world.len(), want.world.len(), "point count");
     let cell = got.tolerance.iter().cloned().fold(0.0, f64::max) * 2.0;
@@ -461,11 +467,12 @@ fn assert_same_points(got: &Points, want: &Points) {
         let i = found
             .unwrap_or_else(|| panic!("baked point {j} at {w} (AO {}) is in no tile", want.ao[j]));
         used[i] = true;
-        assert!(
-            got.normals[i].dot(want.normals[j]) > 1.0 - 1e-6,
-            "normal of point {j}"
-        );
-        assert_eq!(got.colors[i], want.colors[j], "colour of point {j}");
+        let cos = got.normals[i].dot(want.normals[j].normalize());
+        assert!(cos > 0.99997, "normal of point {j}: cos {cos}");
+        for c in 0..4 {
+            let d = (got.colors[i][c] - want.colors[j][c]).abs();
+            assert!(d <= 0.5 / 65535.0 + 1e-7, "colour of point {j}: {d}");
+        }
     }
 }
 

@@ -23,8 +23,9 @@
 //!
 //! **Tiles.** Each tile is a `.glb` with one `POINTS` primitive: `POSITION` quantized to 16 bits
 //! over the tile's own points (`KHR_mesh_quantization`: normalized unsigned short, dequantized
-//! by the node's translation and uniform scale, so normals need no correction), `NORMAL`,
-//! `COLOR_0` (VEC4 float, as the `.glb` writer), `_AO` (float) and, with `bent_normals`,
+//! by the node's translation and uniform scale, so normals need no correction), `NORMAL`
+//! (normalized signed bytes, also `KHR_mesh_quantization`), `COLOR_0` (VEC4 normalized
+//! unsigned short), `_AO` (float, as the `.glb` writer) and, with `bent_normals`,
 //! `_BENT_NORMAL`, with the unlit material. The report goes once into the tileset's
 //! `asset.extras.aobake`, not into every tile.
 //!
@@ -62,6 +63,9 @@ const MAX_DEPTH: usize = 21;
 const Q: f64 = 65535.0;
 
 const UNSIGNED_SHORT: u32 = 5123;
+const BYTE: u32 = 5120;
+/// Largest value of a normalized signed byte.
+const I8_MAX: f32 = 127.0;
 const QUANTIZATION: &str = "KHR_mesh_quantization";
 
 /// The prefix of a tiles folder's name; 8 lowercase hex digits follow it.
@@ -510,16 +514,8 @@ fn tile_glb(asset: &PointAsset<'_>, up: UpAxis, indices: &[u32]) -> Result<Vec<u
     let direction = |v: Vec3| to_gltf(super::unit_normal(v), up);
     let mut buf = Buffer::default();
     buf.positions(&q);
-    buf.floats(
-        indices
-            .iter()
-            .map(|i| direction(asset.normals[at(i)]).to_array()),
-    );
-    buf.floats(
-        indices
-            .iter()
-            .map(|i| asset.colors[at(i)].clamp(Vec4::ZERO, Vec4::ONE).to_array()),
-    );
+    buf.normals(indices.iter().map(|i| direction(asset.normals[at(i)])));
+    buf.colors(indices.iter().map(|i| asset.colors[at(i)]));
     buf.floats(indices.iter().map(|i| [asset.ao[at(i)].clamp(0.0, 1.0)]));
     if let Some(bent) = asset.bent_normals {
         buf.floats(indices.iter().map(|i| direction(bent[at(i)]).to_array()));
@@ -547,6 +543,34 @@ impl Buffer {
             }
         }
         self.views.push((offset, self.bin.len() - offset, Some(8)));
+    }
+
+    /// Unit normals as normalized signed bytes (`KHR_mesh_quantization`): 3 bytes and 1 of
+    /// padding per point, within half a step of 1/127 per component. A quarter of the f32
+    /// bytes, and 38-41% less to send once gzip or brotli has had its share (docs/formats.md).
+    fn normals(&mut self, values: impl Iterator<Item = Vec3>) {
+        let offset = self.bin.len();
+        for n in values {
+            for v in n.to_array() {
+                let q = (v.clamp(-1.0, 1.0) * I8_MAX).round() as i8;
+                self.bin.push(q.to_le_bytes()[0]);
+            }
+            self.bin.push(0);
+        }
+        self.views.push((offset, self.bin.len() - offset, Some(4)));
+    }
+
+    /// Linear RGBA as normalized unsigned shorts (glTF core): never 8-bit, which would band
+    /// dark tones (SPEC section 5).
+    fn colors(&mut self, values: impl Iterator<Item = Vec4>) {
+        let offset = self.bin.len();
+        for c in values {
+            for v in c.clamp(Vec4::ZERO, Vec4::ONE).to_array() {
+                let q = (f64::from(v) * Q).round() as u16;
+                self.bin.extend_from_slice(&q.to_le_bytes());
+            }
+        }
+        self.views.push((offset, self.bin.len() - offset, None));
     }
 
     /// A tightly packed float attribute.
@@ -588,8 +612,13 @@ fn tile_document(buf: &Buffer, q: &[[u16; 3]], quant: &Quantization) -> Value {
             "bufferView": 0, "componentType": UNSIGNED_SHORT, "normalized": true,
             "count": n, "type": "VEC3", "min": lo, "max": hi,
         }),
-        float(1, "VEC3"),
-        float(2, "VEC4"),
+        json!({
+            "bufferView": 1, "componentType": BYTE, "normalized": true, "count": n, "type": "VEC3",
+        }),
+        json!({
+            "bufferView": 2, "componentType": UNSIGNED_SHORT, "normalized": true, "count": n,
+            "type": "VEC4",
+        }),
         float(3, "SCALAR"),
     ];
     let mut attributes = json!({ "POSITION": 0, "NORMAL": 1, "COLOR_0": 2, "_AO": 3 });
