@@ -189,11 +189,11 @@ fn a_big_job_is_baked_in_tiles_and_equals_the_in_memory_bake() {
         .map(|st| st["name"].as_str().unwrap())
         .collect();
     assert_eq!(stages, ["decode", "index", "ao", "encode"], "{v}");
-    // The normals pass is skipped (the input has normals); the spacing queries and the AO
-    // pass report after each tile.
+    // The normals pass is skipped (the input has normals); the AO pass reports after each
+    // tile. Two values at least, even where the bake takes only a few heartbeats.
     let running: Vec<&f64> = progress.iter().filter(|&&p| p > 0.0 && p < 1.0).collect();
     assert!(
-        running.len() >= 3,
+        running.len() >= 2,
         "progress seen while running: {progress:?}"
     );
 
