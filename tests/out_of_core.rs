@@ -283,25 +283,30 @@ fn las_and_laz_bake_in_tiles_as_in_memory() {
     for laz in [false, true] {
         let input = bunny_las(dir.path(), 300_000, laz);
         let (core, tiled, report) = both(dir.path(), &input, 60_000);
-        assert!(tiles(&report) >= 4, "{} tiles", tiles(&report));
-        assert_eq!(core.positions, tiled.positions);
-        let n = core.ao.len();
-        let (differ, worst) = agreement(&core, &tiled);
-        assert!(
-            differ * 1_000 <= n,
-            "laz {laz}: {differ} normals of {n} differ"
-        );
-        assert!(
-            worst <= 1e-4,
-            "largest AO difference where the normals agree {worst}"
-        );
-        // The colours' scale is known after the first pass: the shades match wherever the AO
-        // does.
-        let shade_differs = (0..n)
-            .filter(|&i| core.ao[i] == tiled.ao[i] && core.colors[i] != tiled.colors[i])
-            .count();
-        assert_eq!(shade_differs, 0);
+        assert_scan_agrees(&core, &tiled, &report, &format!("laz {laz}"));
     }
+}
+
+/// A scan baked in 4 tiles or more against the in-memory bake: the same positions, at most
+/// 0.1% of the normals apart, the AO within 1e-4 where they agree, and the colours' shade the
+/// same wherever the AO is (a LAS's colour scale is known after the first pass).
+fn assert_scan_agrees(core: &Baked, tiled: &Baked, report: &Report, what: &str) {
+    assert!(tiles(report) >= 4, "{what}: {} tiles", tiles(report));
+    assert_eq!(core.positions, tiled.positions, "{what}");
+    let n = core.ao.len();
+    let (differ, worst) = agreement(core, tiled);
+    assert!(
+        differ * 1_000 <= n,
+        "{what}: {differ} normals of {n} differ"
+    );
+    assert!(
+        worst <= 1e-4,
+        "{what}: largest AO difference where the normals agree {worst}"
+    );
+    let shade_differs = (0..n)
+        .filter(|&i| core.ao[i] == tiled.ao[i] && core.colors[i] != tiled.colors[i])
+        .count();
+    assert_eq!(shade_differs, 0, "{what}");
 }
 
 /// The bunny as an E57 of three scans: the half with x below the centre seen by a scanner on
@@ -402,20 +407,9 @@ fn an_e57_bakes_in_tiles_as_in_memory() {
     let dir = tempfile::tempdir().unwrap();
     let input = bunny_e57(dir.path(), 300_000);
     let (core, tiled, report) = both(dir.path(), &input, 60_000);
-    assert!(tiles(&report) >= 4, "{} tiles", tiles(&report));
     assert_eq!(core.positions.len(), 300_000);
-    assert_eq!(core.positions, tiled.positions);
+    assert_scan_agrees(&core, &tiled, &report, "e57");
     let n = core.ao.len();
-    let (differ, worst) = agreement(&core, &tiled);
-    assert!(differ * 1_000 <= n, "{differ} normals of {n} differ");
-    assert!(
-        worst <= 1e-4,
-        "largest AO difference where the normals agree {worst}"
-    );
-    let shade_differs = (0..n)
-        .filter(|&i| core.ao[i] == tiled.ao[i] && core.colors[i] != tiled.colors[i])
-        .count();
-    assert_eq!(shade_differs, 0);
     // The scanners decided the side: most normals of the two posed halves face their scanner.
     let scene = aobake::io::read_path(&input).unwrap();
     let vp = scene
