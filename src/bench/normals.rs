@@ -74,7 +74,7 @@ pub fn run(params: &NormalsParams, out: Writers<'_>) -> Result<(), BenchError> {
             let grid = spacing::knn_grid(&points, k)?;
             let mut pca = crate::normals::pca::pca_normals(&grid, k);
             pca_cpu.push(t.elapsed().as_secs_f64());
-            // The orientation (a serial minimum spanning tree) after the CPU's PCA, as a bake
+            // The orientation (a minimum spanning tree, grown in blocks and stitched) after the CPU's PCA, as a bake
             // runs it after either device's.
             let t = Instant::now();
             crate::normals::orient::orient_normals(

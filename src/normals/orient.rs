@@ -16,6 +16,21 @@
 //! whose decisively vertical normals face down more than twice as often as up is flipped
 //! whole (a closed object, whose top and bottom balance, keeps the centroid's outward side).
 //!
+//! The tree is grown in parallel, in two levels:
+//! 1. The points (in the k-nearest grid's cell order, so a run of them is a slab of space)
+//!    are cut into blocks of [`BLOCK`]. Each block grows its own trees by Prim, through the
+//!    edges inside it that are light (normals within 20 degrees: [`LOCAL_CAP`]), and flips
+//!    its normals along them.
+//! 2. The stitch joins those trees by Kruskal over every other edge (heavy ones, and those
+//!    between blocks), lightest first, keeping each tree's side relative to its root.
+//!
+//! Every decision across a heavy edge is then the one a single tree over the whole graph makes:
+//! Kruskal over the whole graph, once it has taken the light edges, has the components of the
+//! light subgraph, which the blocks' trees and the light edges between them also make; from
+//! there both take the same heavy edges in the same order. Only the light edges taken may
+//! differ, where neighbours agree within 20 degrees and any tree decides alike. The blocks are
+//! a count of points, not of threads, so the answer does not depend on the machine.
+//!
 //! Prim's queue is a bucket queue over quantised weights rather than a binary heap: the tree is
 //! then minimal up to the quantum (0.1 degree), which no orientation decision depends on, and
 //! each push and pop is O(1) (a heap made this stage 20 times slower than the AO scan).
@@ -23,6 +38,8 @@
 use std::ops::Range;
 
 use glam::Vec3;
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU8, Ordering::Relaxed};
 
 /// Nearest neighbours per point that make edges of the graph (before symmetrisation).
 pub const GRAPH_K: usize = 6;
@@ -72,132 +89,464 @@ pub fn orient_on_graph(
 
 /// [`orient_on_graph`] over any rows (the tests hold the graph to rows with every copy).
 fn orient_rows(
-    graph: &impl Rows,
+    graph: &(impl Rows + Sync),
     positions: &[Vec3],
     normals: &mut [Vec3],
     fixed: Option<&[bool]>,
     up: Option<Vec3>,
 ) -> usize {
-    if positions.is_empty() {
-        return 0;
-    }
-    orient_on(graph, positions, normals, fixed);
-    match up {
-        Some(up) => face_up(graph, normals, fixed, up),
-        None => 0,
-    }
+    orient_split(graph, positions, normals, fixed, up, SPLIT)
 }
 
-/// The propagation itself, over the symmetric graph.
-fn orient_on(graph: &impl Rows, positions: &[Vec3], normals: &mut [Vec3], fixed: Option<&[bool]>) {
-    orient_marked(
-        graph,
-        positions,
-        normals,
-        fixed,
-        Marks::new(positions.len()),
-    );
+/// How the growth is split into blocks (module docs); the tests vary it.
+#[derive(Clone, Copy, Debug)]
+struct Split {
+    /// Points per block, at most 2^16: a block numbers its trees in a `u16`.
+    block: usize,
+    /// The heaviest bucket a block grows through; heavier edges are left to the stitch.
+    cap: u16,
+    /// Whether entries that cannot win are left out of a block's queue (always, but in a
+    /// test's reference).
+    filter: bool,
 }
 
-/// [`orient_on`] with the marks given (the tests give marks that queue every entry).
-fn orient_marked(
-    graph: &impl Rows,
+/// Points per block: enough blocks for every core from a few hundred thousand points on, few
+/// enough that the stitch is small (measured: docs/benchmarks.md).
+const BLOCK: usize = 1 << 14;
+const _: () = assert!(BLOCK <= 1 << 16);
+/// `bucket_of(1 - cos 20 degrees)`: an edge whose normals lie further apart is a crease (or
+/// noise), where the stitch decides in the order of one tree over the whole graph.
+const LOCAL_CAP: u16 = 251;
+
+const SPLIT: Split = Split {
+    block: BLOCK,
+    cap: LOCAL_CAP,
+    filter: true,
+};
+
+/// The propagation over the symmetric graph, then each component turned by its seed's rule
+/// (or by `up`, module docs); returns the points `up` turned.
+fn orient_split(
+    graph: &(impl Rows + Sync),
     positions: &[Vec3],
     normals: &mut [Vec3],
     fixed: Option<&[bool]>,
-    mut visited: Marks,
-) {
+    up: Option<Vec3>,
+    split: Split,
+) -> usize {
     let n = positions.len();
-    let mut heap = BucketQueue::new();
-
-    if let Some(fixed) = fixed {
-        for i in (0..n).filter(|&i| fixed[i]) {
-            visited.visit(i);
-            push_edges(graph, normals, &mut visited, i, &mut heap);
-        }
-        grow(graph, normals, &mut visited, &mut heap);
+    if n == 0 {
+        return 0;
     }
-
-    let centroid = positions.iter().copied().sum::<Vec3>() / n as f32;
-    // Seeds farthest first; ties by index. Non-negative floats order like their bit patterns.
-    let seed_key = |i: usize| {
-        let d2 = (positions[i] - centroid).length_squared();
-        (std::cmp::Reverse(d2.to_bits()), i as u32)
-    };
-    let mut seed_from = |seed: usize, visited: &mut Marks, heap: &mut BucketQueue| {
-        let outward = positions[seed] - centroid;
-        let along = normals[seed].dot(outward);
-        if along < -1e-4 * outward.length()
-            || (along.abs() <= 1e-4 * outward.length() && !canonical(normals[seed]))
-        {
-            normals[seed] = -normals[seed];
-        }
-        visited.visit(seed);
-        push_edges(graph, normals, visited, seed, heap);
-        grow(graph, normals, visited, heap);
-    };
-    // The farthest point usually reaches every other: only the points it leaves unvisited (a
-    // cloud in pieces) are sorted for the next seeds, which is the order a sort of all points
-    // would give them (measured: the sort of all 300 000 was a tenth of this stage).
-    if let Some(first) = (0..n)
-        .filter(|&i| !visited.visited(i))
-        .min_by_key(|&i| seed_key(i))
-    {
-        seed_from(first, &mut visited, &mut heap);
-    }
-    let mut rest: Vec<_> = (0..n)
-        .filter(|&i| !visited.visited(i))
-        .map(seed_key)
+    // 1. Each block grows its own trees through its light edges, in parallel.
+    let mut labels = vec![0u16; n];
+    let grown: Vec<Grown> = normals
+        .par_chunks_mut(split.block)
+        .zip(labels.par_chunks_mut(split.block))
+        .enumerate()
+        .map(|(b, (normals, labels))| {
+            grow_block(graph, b * split.block, normals, labels, fixed, split)
+        })
         .collect();
-    rest.sort_unstable();
-    for (_, seed) in rest {
-        if !visited.visited(seed as usize) {
-            seed_from(seed as usize, &mut visited, &mut heap);
+    let trees = Trees::number(&grown, labels, split.block);
+    // 2. What each tree holds, and the lightest edge between each pair of trees.
+    let centroid = positions.iter().copied().sum::<Vec3>() / n as f32;
+    let surveyed: Vec<(Vec<Tree>, Vec<Bridge>)> = (0..grown.len())
+        .into_par_iter()
+        .map(|b| survey_block(graph, positions, normals, &trees, b, centroid, up))
+        .collect();
+    let (tree_list, bridges): (Vec<Vec<Tree>>, Vec<Vec<Bridge>>) = surveyed.into_iter().unzip();
+    let tree_list: Vec<Tree> = tree_list.into_iter().flatten().collect();
+    let mut bridges: Vec<Bridge> = bridges.into_iter().flatten().collect();
+    // 3. The stitch: Kruskal over the bridges, lightest first, every tree that holds a fixed
+    //    normal joined to one anchor beforehand (as a growth from all of them at once).
+    let anchor = tree_list.len() as u32;
+    let mut forest = Forest::new(tree_list.len() + 1);
+    for (b, g) in grown.iter().enumerate() {
+        if g.pinned {
+            forest.union(trees.base[b], anchor, false);
         }
+    }
+    bridges.sort_unstable();
+    for e in &bridges {
+        forest.union(e.a, e.b, e.flip);
+    }
+    drop(bridges);
+    // 4. Each component's side, then every point turned with its tree.
+    let (flips, turned) = decide_sides(&mut forest, &tree_list, normals, positions, centroid, up);
+    normals
+        .par_chunks_mut(split.block)
+        .zip(trees.labels.par_chunks(split.block))
+        .enumerate()
+        .for_each(|(b, (normals, labels))| {
+            let base = trees.base[b] as usize;
+            for (n, &t) in normals.iter_mut().zip(labels) {
+                if flips[base + t as usize] {
+                    *n = -*n;
+                }
+            }
+        });
+    turned
+}
+
+/// What a block's growth leaves besides its labels.
+struct Grown {
+    /// Trees grown in the block (up to 2^16).
+    trees: u32,
+    /// Whether tree 0 grew from the block's fixed normals.
+    pinned: bool,
+}
+
+/// Every point's tree: a block's trees are numbered from `base[block]`.
+struct Trees {
+    base: Vec<u32>,
+    labels: Vec<u16>,
+    block: usize,
+}
+
+impl Trees {
+    fn number(grown: &[Grown], labels: Vec<u16>, block: usize) -> Trees {
+        let mut base = Vec::with_capacity(grown.len() + 1);
+        let mut total = 0u32;
+        for g in grown {
+            base.push(total);
+            total += g.trees;
+        }
+        base.push(total);
+        Trees {
+            base,
+            labels,
+            block,
+        }
+    }
+
+    fn of(&self, i: usize) -> u32 {
+        self.base[i / self.block] + self.labels[i] as u32
     }
 }
 
-/// Flips every connected component (of the orientation graph) that faces down and holds no
-/// fixed normal; returns the points flipped.
-fn face_up(graph: &impl Rows, normals: &mut [Vec3], fixed: Option<&[bool]>, up: Vec3) -> usize {
-    let n = normals.len();
-    let mut component = vec![u32::MAX; n];
-    let mut members = Vec::new();
-    let mut turned = 0;
-    for start in 0..n {
-        if component[start] != u32::MAX {
-            continue;
+/// One tree of a block's growth.
+#[derive(Clone, Copy)]
+struct Tree {
+    /// Its point farthest from the centroid (the lowest index of a tie), the squared
+    /// distance's bits (non-negative floats order like their bits).
+    seed: u32,
+    seed_d2: u32,
+    size: u32,
+    /// Its normals decisively up and down (along `up`), as the growth left them.
+    up: u32,
+    down: u32,
+}
+
+/// The lightest edge found between two trees `a < b`, and whether their normals disagree
+/// across it. Ordered lightest first, then by the trees, so the stitch is deterministic.
+#[derive(Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+struct Bridge {
+    bucket: u16,
+    a: u32,
+    b: u32,
+    flip: bool,
+}
+
+/// Grows the trees of the block starting at `lo` through its edges of at most `split.cap`,
+/// flipping its normals to agree along them and labelling each point with its tree. The
+/// growth from the block's fixed normals comes first, as tree 0.
+fn grow_block(
+    graph: &impl Rows,
+    lo: usize,
+    normals: &mut [Vec3],
+    labels: &mut [u16],
+    fixed: Option<&[bool]>,
+    split: Split,
+) -> Grown {
+    let len = normals.len();
+    let mut block = Block {
+        graph,
+        lo,
+        cap: split.cap,
+        marks: Marks::new(len, split.filter),
+        normals,
+        labels,
+        queue: BucketQueue::new(),
+    };
+    let pinned: Vec<usize> =
+        fixed.map_or(Vec::new(), |f| (0..len).filter(|&i| f[lo + i]).collect());
+    let mut trees = 0u32;
+    if !pinned.is_empty() {
+        for &i in &pinned {
+            block.reach(i, 0);
         }
-        component[start] = start as u32;
-        members.clear();
-        members.push(start as u32);
-        let mut next = 0;
-        while next < members.len() {
-            let i = members[next] as usize;
-            next += 1;
-            graph.for_each_in_row(i, |j| {
-                if component[j as usize] == u32::MAX {
-                    component[j as usize] = start as u32;
-                    members.push(j);
-                }
-            });
-        }
-        let pinned = fixed.is_some_and(|f| members.iter().any(|&i| f[i as usize]));
-        let (facing_up, facing_down) = members.iter().fold((0usize, 0usize), |(u, d), &i| {
-            let c = normals[i as usize].dot(up);
-            (
-                u + (c > UP_DECISIVE) as usize,
-                d + (c < -UP_DECISIVE) as usize,
-            )
-        });
-        if !pinned && facing_down > 2 * facing_up {
-            for &i in &members {
-                normals[i as usize] = -normals[i as usize];
-            }
-            turned += members.len();
+        block.grow(0);
+        trees = 1;
+    }
+    for i in 0..len {
+        if !block.marks.visited(i) {
+            // At most `len` trees, and `len` is at most 2^16.
+            let tree = trees as u16;
+            block.reach(i, tree);
+            block.grow(tree);
+            trees += 1;
         }
     }
-    turned
+    Grown {
+        trees,
+        pinned: !pinned.is_empty(),
+    }
+}
+
+/// A block's growth: lazy Prim over the block's light edges, in local indices.
+struct Block<'a, G> {
+    graph: &'a G,
+    lo: usize,
+    cap: u16,
+    normals: &'a mut [Vec3],
+    labels: &'a mut [u16],
+    marks: Marks,
+    queue: BucketQueue,
+}
+
+impl<G: Rows> Block<'_, G> {
+    /// Pops the lightest edge to an unvisited point and orients it from its parent.
+    fn grow(&mut self, tree: u16) {
+        while let Some(entry) = self.queue.pop() {
+            let node = (entry & NODE_MASK) as usize;
+            if self.marks.visited(node) {
+                continue;
+            }
+            if entry & FLIP != 0 {
+                self.normals[node] = -self.normals[node];
+            }
+            self.reach(node, tree);
+        }
+    }
+
+    fn reach(&mut self, node: usize, tree: u16) {
+        self.marks.visit(node);
+        self.labels[node] = tree;
+        self.push_edges(node);
+    }
+
+    /// Queues the light edges from `from` to its unvisited neighbours in the block. The
+    /// weight is computed here, at the push, not for every adjacency entry up front: it
+    /// ignores the normals' signs (which the growth flips), and a pass over all entries took
+    /// as long as the pushes' own dot products and roots, which reach only the entries whose
+    /// far end is still unvisited (measured: docs/benchmarks.md). The flip is decided here
+    /// too: `from` is final, and `to`'s normal changes only when `to` is visited, so the sign
+    /// of their dot product at the pop is the sign now.
+    fn push_edges(&mut self, from: usize) {
+        let Block {
+            graph,
+            lo,
+            cap,
+            normals,
+            marks,
+            queue,
+            ..
+        } = self;
+        let (lo, cap, len) = (*lo, *cap, normals.len());
+        let nf = normals[from];
+        graph.for_each_in_row(lo + from, |to| {
+            let Some(to) = (to as usize).checked_sub(lo).filter(|&t| t < len) else {
+                return;
+            };
+            if !marks.visited(to) {
+                let cos = nf.dot(normals[to]);
+                let bucket = bucket_of(1.0 - cos.abs().min(1.0));
+                if bucket <= cap && marks.offer(to, bucket) {
+                    queue.push(bucket, to as u32 | if cos < 0.0 { FLIP } else { 0 });
+                }
+            }
+        });
+    }
+}
+
+/// Block `b`'s trees, and the lightest edge from each of them to each other tree it touches,
+/// each edge seen from its lower end.
+fn survey_block(
+    graph: &impl Rows,
+    positions: &[Vec3],
+    normals: &[Vec3],
+    trees: &Trees,
+    b: usize,
+    centroid: Vec3,
+    up: Option<Vec3>,
+) -> (Vec<Tree>, Vec<Bridge>) {
+    let lo = b * trees.block;
+    let hi = (lo + trees.block).min(positions.len());
+    let base = trees.base[b];
+    let empty = Tree {
+        seed: 0,
+        seed_d2: 0,
+        size: 0,
+        up: 0,
+        down: 0,
+    };
+    let mut local = vec![empty; (trees.base[b + 1] - base) as usize];
+    let mut bridges = Vec::new();
+    for x in lo..hi {
+        let t = trees.labels[x] as usize;
+        let tree = &mut local[t];
+        let d2 = (positions[x] - centroid).length_squared().to_bits();
+        if tree.size == 0 || d2 > tree.seed_d2 {
+            (tree.seed, tree.seed_d2) = (x as u32, d2);
+        }
+        tree.size += 1;
+        if let Some(up) = up {
+            let c = normals[x].dot(up);
+            tree.up += (c > UP_DECISIVE) as u32;
+            tree.down += (c < -UP_DECISIVE) as u32;
+        }
+        let gx = base + t as u32;
+        graph.for_each_in_row(x, |y| {
+            if y as usize <= x {
+                return;
+            }
+            let gy = trees.of(y as usize);
+            if gy != gx {
+                let cos = normals[x].dot(normals[y as usize]);
+                bridges.push(Bridge {
+                    bucket: bucket_of(1.0 - cos.abs().min(1.0)),
+                    a: gx.min(gy),
+                    b: gx.max(gy),
+                    flip: cos < 0.0,
+                });
+            }
+        });
+    }
+    // Only the lightest edge between two trees can join them in a minimum tree.
+    bridges.sort_unstable_by_key(|e| (e.a, e.b, e.bucket, e.flip));
+    bridges.dedup_by_key(|e| (e.a, e.b));
+    (local, bridges)
+}
+
+/// Whether each tree's normals turn, and the points `up` turned: each component (a root of
+/// the stitched forest without a fixed normal) takes its side from its farthest point, as the
+/// module docs say, then from `up`.
+fn decide_sides(
+    forest: &mut Forest,
+    trees: &[Tree],
+    normals: &[Vec3],
+    positions: &[Vec3],
+    centroid: Vec3,
+    up: Option<Vec3>,
+) -> (Vec<bool>, usize) {
+    let anchor = trees.len();
+    let resolved: Vec<(u32, bool)> = (0..trees.len() as u32).map(|t| forest.find(t)).collect();
+    let anchor_root = forest.find(anchor as u32).0 as usize;
+    // Each root's seed: the farthest point of its trees, the lowest index of a tie.
+    let mut seed_of: Vec<Option<usize>> = vec![None; trees.len() + 1];
+    for (t, &(root, _)) in resolved.iter().enumerate() {
+        let slot = &mut seed_of[root as usize];
+        let better = slot.is_none_or(|s| {
+            let (best, this) = (&trees[s], &trees[t]);
+            (this.seed_d2, std::cmp::Reverse(this.seed))
+                > (best.seed_d2, std::cmp::Reverse(best.seed))
+        });
+        if better {
+            *slot = Some(t);
+        }
+    }
+    let mut root_flip = vec![false; trees.len() + 1];
+    for (root, seed) in seed_of.iter().enumerate() {
+        let Some(t) = *seed else { continue };
+        if root == anchor_root {
+            continue;
+        }
+        let p = trees[t].seed as usize;
+        let n = if resolved[t].1 {
+            -normals[p]
+        } else {
+            normals[p]
+        };
+        let outward = positions[p] - centroid;
+        let along = n.dot(outward);
+        root_flip[root] = along < -1e-4 * outward.length()
+            || (along.abs() <= 1e-4 * outward.length() && !canonical(n));
+    }
+    let mut turned = 0;
+    if up.is_some() {
+        // Up and down per root, with each tree's turn so far.
+        let mut votes = vec![(0usize, 0usize, 0usize); trees.len() + 1];
+        for (tree, &(root, parity)) in trees.iter().zip(&resolved) {
+            let (u, d) = if parity ^ root_flip[root as usize] {
+                (tree.down, tree.up)
+            } else {
+                (tree.up, tree.down)
+            };
+            let v = &mut votes[root as usize];
+            *v = (v.0 + u as usize, v.1 + d as usize, v.2 + tree.size as usize);
+        }
+        for (root, &(u, d, size)) in votes.iter().enumerate() {
+            if root != anchor_root && size > 0 && d > 2 * u {
+                root_flip[root] = !root_flip[root];
+                turned += size;
+            }
+        }
+    }
+    let flips = resolved
+        .iter()
+        .map(|&(root, parity)| parity ^ root_flip[root as usize])
+        .collect();
+    (flips, turned)
+}
+
+/// A union-find over trees that keeps, for each, whether its normals disagree with its
+/// parent's: joining two trees across an edge fixes their relative side.
+struct Forest {
+    parent: Vec<u32>,
+    /// Whether a tree's side is the opposite of its parent's.
+    parity: Vec<bool>,
+    rank: Vec<u8>,
+}
+
+impl Forest {
+    fn new(n: usize) -> Forest {
+        Forest {
+            parent: (0..n as u32).collect(),
+            parity: vec![false; n],
+            rank: vec![0; n],
+        }
+    }
+
+    /// The root of `x`, and whether `x`'s side is the opposite of the root's (paths halved to
+    /// point at the root).
+    fn find(&mut self, x: u32) -> (u32, bool) {
+        let mut root = x;
+        let mut parity = false;
+        while self.parent[root as usize] != root {
+            parity ^= self.parity[root as usize];
+            root = self.parent[root as usize];
+        }
+        // Point the path at the root, each node with its parity to it.
+        let (mut node, mut to_root) = (x, parity);
+        while node != root && self.parent[node as usize] != root {
+            let next = self.parent[node as usize];
+            let next_parity = to_root ^ self.parity[node as usize];
+            self.parent[node as usize] = root;
+            self.parity[node as usize] = to_root;
+            (node, to_root) = (next, next_parity);
+        }
+        (root, parity)
+    }
+
+    /// Joins the sets of `a` and `b`, whose sides differ by `flip`; false when joined already.
+    fn union(&mut self, a: u32, b: u32, flip: bool) -> bool {
+        let ((ra, pa), (rb, pb)) = (self.find(a), self.find(b));
+        if ra == rb {
+            return false;
+        }
+        let (low, high) = if self.rank[ra as usize] < self.rank[rb as usize] {
+            (ra, rb)
+        } else {
+            (rb, ra)
+        };
+        self.parent[low as usize] = high;
+        self.parity[low as usize] = pa ^ pb ^ flip;
+        if self.rank[ra as usize] == self.rank[rb as usize] {
+            self.rank[high as usize] += 1;
+        }
+        true
+    }
 }
 
 /// True when the largest component of `n` is positive: a sign rule for normals that no
@@ -211,47 +560,6 @@ pub fn canonical(n: Vec3) -> bool {
     } else {
         n.z >= 0.0
     }
-}
-
-/// Lazy Prim: pop the lightest edge to an unvisited point, orient it from its parent.
-fn grow(graph: &impl Rows, normals: &mut [Vec3], visited: &mut Marks, heap: &mut BucketQueue) {
-    while let Some(entry) = heap.pop() {
-        let node = (entry & NODE_MASK) as usize;
-        if visited.visited(node) {
-            continue;
-        }
-        visited.visit(node);
-        if entry & FLIP != 0 {
-            normals[node] = -normals[node];
-        }
-        push_edges(graph, normals, visited, node, heap);
-    }
-}
-
-/// Queues the edges from `from` to its unvisited neighbours. The weight is computed here, at
-/// the push, not for every adjacency entry up front: it ignores the normals' signs (which the
-/// growth flips), and a parallel pass over all 3.6 million entries of a 300 000-point cloud
-/// (with its 7 MB array) took as long as the pushes' own dot products and roots, which reach
-/// only the entries whose far end is still unvisited (measured: docs/benchmarks.md).
-/// The flip is decided here too: `from` is final, and `to`'s normal changes only when `to`
-/// is visited, so the sign of their dot product at the pop is the sign now.
-fn push_edges(
-    adjacency: &impl Rows,
-    normals: &[Vec3],
-    visited: &mut Marks,
-    from: usize,
-    heap: &mut BucketQueue,
-) {
-    let nf = normals[from];
-    adjacency.for_each_in_row(from, |to| {
-        if !visited.visited(to as usize) {
-            let cos = nf.dot(normals[to as usize]);
-            let bucket = bucket_of(1.0 - cos.abs().min(1.0));
-            if visited.offer(to as usize, bucket) {
-                heap.push(bucket, to | if cos < 0.0 { FLIP } else { 0 });
-            }
-        }
-    });
 }
 
 /// Per point, one byte: visited, or the lowest bucket (coarsened by [`MARK_SHIFT`]) of the
@@ -277,10 +585,10 @@ const UNQUEUED: u8 = (BUCKETS >> MARK_SHIFT) as u8;
 const _: () = assert!(BUCKETS >> MARK_SHIFT < VISITED as usize);
 
 impl Marks {
-    fn new(n: usize) -> Marks {
+    fn new(n: usize, filter: bool) -> Marks {
         Marks {
             marks: vec![UNQUEUED; n],
-            filter: true,
+            filter,
         }
     }
 
@@ -417,52 +725,64 @@ impl NeighbourGraph {
         let row = |i: usize| &forward[i * used..(i + 1) * used];
         let lists = |j: u32, i: usize| row(j as usize).contains(&(i as u32));
         let mut mutual = vec![0u8; n];
-        for (i, bits) in mutual.iter_mut().enumerate() {
-            for (c, &j) in row(i).iter().enumerate().filter(|(_, &j)| j != u32::MAX) {
-                if lists(j, i) {
-                    *bits |= 1 << c;
-                }
-            }
-        }
-        // Every non-mutual edge (i lists j, j does not list i), in ascending i.
-        let non_mutual = |f: &mut dyn FnMut(usize, u32)| {
-            for (i, &bits) in mutual.iter().enumerate() {
+        mutual
+            .par_iter_mut()
+            .enumerate()
+            .with_min_len(PAR_POINTS)
+            .for_each(|(i, bits)| {
                 for (c, &j) in row(i).iter().enumerate().filter(|(_, &j)| j != u32::MAX) {
-                    if bits & (1 << c) == 0 {
-                        f(j as usize, i as u32);
+                    if lists(j, i) {
+                        *bits |= 1 << c;
                     }
                 }
-            }
+            });
+        // Every non-mutual edge (i lists j, j does not list i), in parallel.
+        let non_mutual = |f: &(dyn Fn(usize, u32) + Sync)| {
+            mutual
+                .par_iter()
+                .enumerate()
+                .with_min_len(PAR_POINTS)
+                .for_each(|(i, &bits)| {
+                    for (c, &j) in row(i).iter().enumerate().filter(|(_, &j)| j != u32::MAX) {
+                        if bits & (1 << c) == 0 {
+                            f(j as usize, i as u32);
+                        }
+                    }
+                });
         };
         let (reverse_starts, reverse) = ReverseStarts::fill(n, non_mutual);
         // Each row's forward part in the order it is visited: the slots kept where they are,
         // then the mutual ones after the point, ascending (merged with the later reverse
         // edges), flagged [`LATER`].
-        for (i, bits) in mutual.iter().enumerate() {
-            let row = &mut forward[i * used..(i + 1) * used];
-            let (mut kept, mut later) = ([u32::MAX; GRAPH_K], [u32::MAX; GRAPH_K]);
-            let (mut nk, mut nl) = (0, 0);
-            for (c, &y) in row.iter().enumerate().filter(|(_, &y)| y != u32::MAX) {
-                if *bits & (1 << c) != 0 && y as usize > i {
-                    later[nl] = y;
-                    nl += 1;
-                } else {
-                    kept[nk] = y;
-                    nk += 1;
+        forward
+            .par_chunks_mut(used.max(1))
+            .zip(mutual.par_iter())
+            .enumerate()
+            .with_min_len(PAR_POINTS)
+            .for_each(|(i, (row, bits))| {
+                let (mut kept, mut later) = ([u32::MAX; GRAPH_K], [u32::MAX; GRAPH_K]);
+                let (mut nk, mut nl) = (0, 0);
+                for (c, &y) in row.iter().enumerate().filter(|(_, &y)| y != u32::MAX) {
+                    if *bits & (1 << c) != 0 && y as usize > i {
+                        later[nl] = y;
+                        nl += 1;
+                    } else {
+                        kept[nk] = y;
+                        nk += 1;
+                    }
                 }
-            }
-            later[..nl].sort_unstable();
-            let ordered = kept[..nk]
-                .iter()
-                .copied()
-                .chain(later[..nl].iter().map(|&y| y | LATER));
-            for (slot, y) in row
-                .iter_mut()
-                .zip(ordered.chain(std::iter::repeat(u32::MAX)))
-            {
-                *slot = y;
-            }
-        }
+                later[..nl].sort_unstable();
+                let ordered = kept[..nk]
+                    .iter()
+                    .copied()
+                    .chain(later[..nl].iter().map(|&y| y | LATER));
+                for (slot, y) in row
+                    .iter_mut()
+                    .zip(ordered.chain(std::iter::repeat(u32::MAX)))
+                {
+                    *slot = y;
+                }
+            });
         NeighbourGraph {
             used,
             forward,
@@ -476,6 +796,14 @@ impl NeighbourGraph {
         let forward = self.forward.iter().filter(|&&q| q != u32::MAX).count();
         forward + self.reverse.len()
     }
+}
+
+/// Points per task of the graph's parallel passes.
+const PAR_POINTS: usize = 4096;
+
+/// `n` atomics at zero.
+fn atomics<A: Default>(n: usize) -> Vec<A> {
+    (0..n).map(|_| A::default()).collect()
 }
 
 /// Points per block of [`ReverseStarts::Blocked`].
@@ -493,49 +821,69 @@ enum ReverseStarts {
 
 impl ReverseStarts {
     /// The starts of the runs that `each(f)` hands edge by edge, `f(j, i)` for i in j's run,
-    /// and the runs filled in the order handed (`each` is called twice, or three times where
-    /// the blocked starts do not fit).
-    fn fill(n: usize, each: impl Fn(&mut dyn FnMut(usize, u32))) -> (ReverseStarts, Vec<u32>) {
+    /// from several threads at once, and the runs filled, each sorted ascending (`each` is
+    /// called twice, or three times where the blocked starts do not fit).
+    fn fill(n: usize, each: impl Fn(&(dyn Fn(usize, u32) + Sync))) -> (ReverseStarts, Vec<u32>) {
         let starts = ReverseStarts::blocked(n, &each).unwrap_or_else(|| {
-            let mut starts = vec![0u32; n + 1];
-            each(&mut |j, _| starts[j + 1] += 1);
-            for x in 0..n {
-                starts[x + 1] += starts[x];
+            let counts: Vec<AtomicU32> = atomics(n);
+            each(&|j, _| {
+                counts[j].fetch_add(1, Relaxed);
+            });
+            let mut starts = Vec::with_capacity(n + 1);
+            let mut total = 0u32;
+            starts.push(total);
+            for c in counts {
+                total += c.into_inner();
+                starts.push(total);
             }
             ReverseStarts::Plain(starts)
         });
-        let mut reverse = vec![0u32; starts.start(n)];
+        let reverse: Vec<AtomicU32> = atomics(starts.start(n));
+        let place = |j: usize, at: usize, i: u32| reverse[starts.start(j) + at].store(i, Relaxed);
         match &starts {
             ReverseStarts::Blocked { .. } => {
                 // A run is at most 255 long here: a byte a point counts its filling.
-                let mut filled = vec![0u8; n];
-                each(&mut |j, i| {
-                    reverse[starts.start(j) + filled[j] as usize] = i;
-                    filled[j] += 1;
-                });
+                let filled: Vec<AtomicU8> = atomics(n);
+                each(&|j, i| place(j, filled[j].fetch_add(1, Relaxed) as usize, i));
             }
             ReverseStarts::Plain(_) => {
-                let mut filled = vec![0u32; n];
-                each(&mut |j, i| {
-                    reverse[starts.start(j) + filled[j] as usize] = i;
-                    filled[j] += 1;
-                });
+                let filled: Vec<AtomicU32> = atomics(n);
+                each(&|j, i| place(j, filled[j].fetch_add(1, Relaxed) as usize, i));
             }
         }
+        let mut reverse: Vec<u32> = reverse.into_iter().map(AtomicU32::into_inner).collect();
+        // The threads filled each run in any order.
+        let mut chunks = Vec::with_capacity(n.div_ceil(PAR_POINTS));
+        let mut rest = &mut reverse[..];
+        for first in (0..n).step_by(PAR_POINTS) {
+            let end = (first + PAR_POINTS).min(n);
+            let (chunk, tail) = rest.split_at_mut(starts.start(end) - starts.start(first));
+            chunks.push((first..end, chunk));
+            rest = tail;
+        }
+        chunks.into_par_iter().for_each(|(points, chunk)| {
+            let base = starts.start(points.start);
+            for x in points {
+                let run = starts.range(x);
+                chunk[run.start - base..run.end - base].sort_unstable();
+            }
+        });
         (starts, reverse)
     }
 
     /// The blocked starts, or `None` where a run or a block's offsets do not fit a byte.
-    fn blocked(n: usize, each: &impl Fn(&mut dyn FnMut(usize, u32))) -> Option<ReverseStarts> {
-        let mut offsets = vec![0u8; n];
-        let mut fits = true;
-        each(&mut |j, _| match offsets[j].checked_add(1) {
-            Some(c) => offsets[j] = c,
-            None => fits = false,
+    fn blocked(n: usize, each: &impl Fn(&(dyn Fn(usize, u32) + Sync))) -> Option<ReverseStarts> {
+        let counts: Vec<AtomicU8> = atomics(n);
+        let overflow = AtomicBool::new(false);
+        each(&|j, _| {
+            if counts[j].fetch_add(1, Relaxed) == u8::MAX {
+                overflow.store(true, Relaxed);
+            }
         });
-        if !fits {
+        if overflow.into_inner() {
             return None;
         }
+        let mut offsets: Vec<u8> = counts.into_iter().map(AtomicU8::into_inner).collect();
         let mut blocks = Vec::with_capacity(n.div_ceil(REVERSE_BLOCK) + 1);
         let mut total = 0u32;
         for (x, slot) in offsets.iter_mut().enumerate() {
@@ -795,23 +1143,145 @@ mod tests {
                 v.normalize_or(Vec3::Z)
             })
             .collect();
-        for (start, fixed) in [
-            (&pca.normals, None),
-            (&pca.normals, Some(&fixed[..])),
-            (&random, None),
-        ] {
-            let (mut a, mut b) = (start.clone(), start.clone());
-            let positions = grid.sorted_positions();
-            orient_on(&graph, positions, &mut a, fixed);
-            let every = Marks {
-                filter: false,
-                ..Marks::new(n)
-            };
-            orient_marked(&graph, positions, &mut b, fixed, every);
-            assert!(bits(&a) == bits(&b));
-            // Not a vacuous check: the growth flipped some normals.
-            assert!(a.iter().zip(start).any(|(x, y)| x != y));
+        // One block without a cap is one growth over the whole graph; the default split has
+        // fewer entries queued in each block.
+        let whole = Split {
+            block: n.next_power_of_two().min(1 << 16),
+            cap: BUCKETS as u16 - 1,
+            filter: true,
+        };
+        for split in [whole, SPLIT] {
+            for (start, fixed) in [
+                (&pca.normals, None),
+                (&pca.normals, Some(&fixed[..])),
+                (&random, None),
+            ] {
+                let (mut a, mut b) = (start.clone(), start.clone());
+                let positions = grid.sorted_positions();
+                orient_split(&graph, positions, &mut a, fixed, None, split);
+                let every = Split {
+                    filter: false,
+                    ..split
+                };
+                orient_split(&graph, positions, &mut b, fixed, None, every);
+                assert!(bits(&a) == bits(&b));
+                // Not a vacuous check: the growth flipped some normals.
+                assert!(a.iter().zip(start).any(|(x, y)| x != y));
+            }
         }
+    }
+
+    /// A noisy sphere beside a wavy, creased sheet, and its unoriented PCA normals.
+    fn creased_scene(seed: u64) -> (Grid, Vec<Vec3>, NeighbourGraph) {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut pts = fibonacci_sphere(6000, 2.0);
+        for i in 0..80 {
+            for j in 0..80 {
+                let (x, z) = (i as f32 * 0.09 - 3.6, j as f32 * 0.09 - 3.6);
+                pts.push(Vec3::new(x, -2.5 + 0.3 * (x * 2.0).sin().abs(), z));
+            }
+        }
+        for p in &mut pts {
+            *p += Vec3::new(rng.random(), rng.random(), rng.random()) * 0.02;
+        }
+        let grid = Grid::build(&pts, 0.25).unwrap();
+        let pca = pca_normals(&grid, 12);
+        let graph = NeighbourGraph::from_lists(pts.len(), &pca.neighbours, pca.k);
+        (grid, pca.normals, graph)
+    }
+
+    /// The blocks grow in parallel, but their number is the points' and not the threads':
+    /// one thread and four give the same normals, bit for bit.
+    #[test]
+    fn the_orientation_does_not_depend_on_the_threads() {
+        let (grid, normals, graph) = creased_scene(3);
+        let split = Split {
+            block: 700,
+            ..SPLIT
+        };
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut out = normals.clone();
+            let positions = grid.sorted_positions();
+            pool.install(|| orient_split(&graph, positions, &mut out, None, Some(Vec3::Y), split));
+            out
+        };
+        let one = run(1);
+        assert!(bits(&one) == bits(&run(4)));
+        assert!(one.iter().zip(&normals).any(|(a, b)| a != b));
+    }
+
+    /// Blocks of a few hundred points, stitched, orient as one growth over the whole graph:
+    /// every decision across a heavy edge is the whole tree's, and the light ones agree.
+    #[test]
+    fn small_blocks_orient_as_one_growth_over_the_whole_graph() {
+        let (grid, normals, graph) = creased_scene(5);
+        let n = normals.len();
+        let positions = grid.sorted_positions();
+        let whole = Split {
+            block: n.next_power_of_two(),
+            cap: BUCKETS as u16 - 1,
+            filter: true,
+        };
+        let mut reference = normals.clone();
+        orient_split(&graph, positions, &mut reference, None, None, whole);
+        for block in [64, 300, BLOCK] {
+            let mut split = normals.clone();
+            orient_split(
+                &graph,
+                positions,
+                &mut split,
+                None,
+                None,
+                Split { block, ..SPLIT },
+            );
+            let differ = split
+                .iter()
+                .zip(&reference)
+                .filter(|(a, b)| a.dot(**b) < 0.0)
+                .count();
+            assert_eq!(
+                differ, 0,
+                "blocks of {block}: {differ} of {n} normals differ"
+            );
+        }
+    }
+
+    /// The forest's parities against the sides they were made from: random sides, joined
+    /// across random pairs, give every pair of one set the relation of its sides.
+    #[test]
+    fn the_stitch_keeps_every_relative_side() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let n = 300;
+        let sides: Vec<bool> = (0..n).map(|_| rng.random()).collect();
+        let mut forest = Forest::new(n);
+        let mut joined = 0;
+        for _ in 0..250 {
+            let (a, b) = (rng.random_range(0..n), rng.random_range(0..n));
+            joined += forest.union(a as u32, b as u32, sides[a] ^ sides[b]) as usize;
+        }
+        assert!(joined > 100);
+        let found: Vec<(u32, bool)> = (0..n as u32).map(|x| forest.find(x)).collect();
+        let mut pairs = 0;
+        for a in 0..n {
+            for b in 0..n {
+                if found[a].0 == found[b].0 {
+                    assert_eq!(found[a].1 ^ found[b].1, sides[a] ^ sides[b], "{a} {b}");
+                    pairs += 1;
+                }
+            }
+        }
+        assert!(pairs > 2 * n);
+    }
+
+    #[test]
+    fn the_cap_is_twenty_degrees() {
+        assert_eq!(bucket_of(1.0 - 20f32.to_radians().cos()), LOCAL_CAP);
     }
 
     #[test]
