@@ -140,24 +140,57 @@ fn orient_split(
     }
     // 1. Each block grows its own trees through its light edges, in parallel.
     let mut labels = vec![0u16; n];
+    // The scratch of a block's growth is reused by the blocks after it: allocated per block in
+    // the worker threads, their arenas kept about 8 bytes a point of the later stages resident
+    // at 10^7 points (measured: docs/benchmarks.md).
     let grown: Vec<Grown> = normals
         .par_chunks_mut(split.block)
         .zip(labels.par_chunks_mut(split.block))
         .enumerate()
-        .map(|(b, (normals, labels))| {
-            grow_block(graph, b * split.block, normals, labels, fixed, split)
-        })
+        .map_init(
+            || (Marks::new(0, split.filter), BucketQueue::new()),
+            |(marks, queue), (b, (normals, labels))| {
+                marks.reset(normals.len());
+                let scratch = (marks, queue);
+                grow_block(graph, b * split.block, normals, labels, fixed, split, scratch)
+            },
+        )
         .collect();
     let trees = Trees::number(&grown, labels, split.block);
     // 2. What each tree holds, and the lightest edge between each pair of trees.
     let centroid = positions.iter().copied().sum::<Vec3>() / n as f32;
-    let surveyed: Vec<(Vec<Tree>, Vec<Bridge>)> = (0..grown.len())
+    // Into buffers of this thread, and each worker's bridges into one list of its own.
+    let empty = Tree {
+        seed: 0,
+        seed_d2: 0,
+        size: 0,
+        up: 0,
+        down: 0,
+    };
+    let mut tree_list = vec![empty; *trees.base.last().unwrap_or(&0) as usize];
+    let mut per_block = Vec::with_capacity(grown.len());
+    let mut rest = &mut tree_list[..];
+    for b in 0..grown.len() {
+        let (head, tail) = rest.split_at_mut((trees.base[b + 1] - trees.base[b]) as usize);
+        per_block.push((b, head));
+        rest = tail;
+    }
+    let mut bridges: Vec<Bridge> = per_block
         .into_par_iter()
-        .map(|b| survey_block(graph, positions, normals, &trees, b, centroid, up))
-        .collect();
-    let (tree_list, bridges): (Vec<Vec<Tree>>, Vec<Vec<Bridge>>) = surveyed.into_iter().unzip();
-    let tree_list: Vec<Tree> = tree_list.into_iter().flatten().collect();
-    let mut bridges: Vec<Bridge> = bridges.into_iter().flatten().collect();
+        .fold(
+            || (Vec::new(), Vec::new()),
+            |(mut found, mut kept), (b, local)| {
+                found.clear();
+                survey_block(graph, positions, normals, &trees, b, local, &mut found, centroid, up);
+                kept.extend_from_slice(&found);
+                (found, kept)
+            },
+        )
+        .map(|(_, kept)| kept)
+        .reduce(Vec::new, |mut a, b| {
+            a.extend(b);
+            a
+        });
     // 3. The stitch: Kruskal over the bridges, lightest first, every tree that holds a fixed
     //    normal joined to one anchor beforehand (as a growth from all of them at once).
     let anchor = tree_list.len() as u32;
@@ -258,16 +291,17 @@ fn grow_block(
     labels: &mut [u16],
     fixed: Option<&[bool]>,
     split: Split,
+    (marks, queue): (&mut Marks, &mut BucketQueue),
 ) -> Grown {
     let len = normals.len();
     let mut block = Block {
         graph,
         lo,
         cap: split.cap,
-        marks: Marks::new(len, split.filter),
+        marks,
         normals,
         labels,
-        queue: BucketQueue::new(),
+        queue,
     };
     let pinned: Vec<usize> =
         fixed.map_or(Vec::new(), |f| (0..len).filter(|&i| f[lo + i]).collect());
@@ -301,8 +335,8 @@ struct Block<'a, G> {
     cap: u16,
     normals: &'a mut [Vec3],
     labels: &'a mut [u16],
-    marks: Marks,
-    queue: BucketQueue,
+    marks: &'a mut Marks,
+    queue: &'a mut BucketQueue,
 }
 
 impl<G: Rows> Block<'_, G> {
@@ -360,29 +394,23 @@ impl<G: Rows> Block<'_, G> {
     }
 }
 
-/// Block `b`'s trees, and the lightest edge from each of them to each other tree it touches,
-/// each edge seen from its lower end.
+/// Block `b`'s trees into `local`, and into `bridges` the lightest edge from each of them to
+/// each other tree it touches, each edge seen from its lower end.
+#[allow(clippy::too_many_arguments)]
 fn survey_block(
     graph: &impl Rows,
     positions: &[Vec3],
     normals: &[Vec3],
     trees: &Trees,
     b: usize,
+    local: &mut [Tree],
+    bridges: &mut Vec<Bridge>,
     centroid: Vec3,
     up: Option<Vec3>,
-) -> (Vec<Tree>, Vec<Bridge>) {
+) {
     let lo = b * trees.block;
     let hi = (lo + trees.block).min(positions.len());
     let base = trees.base[b];
-    let empty = Tree {
-        seed: 0,
-        seed_d2: 0,
-        size: 0,
-        up: 0,
-        down: 0,
-    };
-    let mut local = vec![empty; (trees.base[b + 1] - base) as usize];
-    let mut bridges = Vec::new();
     for x in lo..hi {
         let t = trees.labels[x] as usize;
         let tree = &mut local[t];
@@ -416,7 +444,6 @@ fn survey_block(
     // Only the lightest edge between two trees can join them in a minimum tree.
     bridges.sort_unstable_by_key(|e| (e.a, e.b, e.bucket, e.flip));
     bridges.dedup_by_key(|e| (e.a, e.b));
-    (local, bridges)
 }
 
 /// Whether each tree's normals turn, and the points `up` turned: each component (a root of
@@ -590,6 +617,12 @@ impl Marks {
             marks: vec![UNQUEUED; n],
             filter,
         }
+    }
+
+    /// Marks for `n` points, none queued.
+    fn reset(&mut self, n: usize) {
+        self.marks.clear();
+        self.marks.resize(n, UNQUEUED);
     }
 
     fn visited(&self, i: usize) -> bool {
