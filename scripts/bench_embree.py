@@ -1,5 +1,8 @@
 #!/usr/bin/env python3
-"""Raycast throughput of aobake against Embree, side by side in one run.
+"""Raycast throughput of aobake against Embree through its Python wrapper `embreex`.
+
+The wrapper makes Embree look about half as fast as it is: the comparison of record is
+native, tools/bench-embree (docs/benchmarks.md, "Raycast against native Embree").
 
 Same mesh (PLY), same number of points and rays per point, same ray length; occlusion
 queries only; both BVHs are built before the clock starts. Embree runs through the PyPI

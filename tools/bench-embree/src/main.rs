@@ -1,0 +1,352 @@
+//! aobake's raycast against native Embree 3 on the same occlusion rays: the comparison issue 22
+//! asks for, in place of the Python wrapper `embreex` (docs/benchmarks.md, "Raycast against
+//! native Embree").
+//!
+//! The rays are those of examples/bench_bvh_crates.rs: the mesh sampled uniformly by area
+//! (aobake's sampler, seed 1), each point casting K cosine-weighted rays (aobake's ray set,
+//! rotated per point) from `p + 1e-5 diag n`, up to a quarter of the diagonal, points in grid
+//! order. They are generated before the clock starts; both BVHs are built before it too.
+//! Rayon runs tasks of 256 points over all cores (`RAYON_NUM_THREADS=1` for one). Tracers:
+//!
+//! - `aobake cut+pairs`: the estimator's path (each point's cut of the tree, then its rays two
+//!   at a time, `RayScene::origin_cut` and `RayScene::occluded_n`);
+//! - `aobake per ray`: each ray alone from the root (`RayScene::occluded`), the reference;
+//! - `embree occluded1M`: `rtcOccluded1M` over the rays of `--points-per-call` points a call,
+//!   with the incoherent flag (the stream API Embree recommends for secondary rays), for each
+//!   `--quality` of its BVH build.
+//!
+//! Each prints its build time, the best of `--runs` trace times, rays per second, the fraction
+//! occluded, and on how many rays it differs from the reference (rays that graze an edge).
+//!
+//!     cargo run --release --manifest-path tools/bench-embree/Cargo.toml -- \
+//!         [--model assets/bunny.ply] [--points 100000] [--rays 64] [--runs 3]
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, ensure, Context};
+use aobake::ao::raycast::{rotation, Ignore, RayScene, RaySet, Turn};
+use aobake::geometry::tangent_basis;
+use aobake::index::bvh4::OriginCut;
+use aobake::index::Grid;
+use clap::Parser;
+use embree3::sys;
+use glam::Vec3;
+use rayon::prelude::*;
+
+#[derive(Parser)]
+struct Args {
+    #[arg(long, default_value = "assets/bunny.ply")]
+    model: PathBuf,
+    #[arg(long, default_value_t = 100_000)]
+    points: usize,
+    #[arg(long, default_value_t = 64)]
+    rays: usize,
+    /// Ray length as a fraction of the bounding-box diagonal.
+    #[arg(long, default_value_t = 0.25)]
+    radius: f32,
+    /// Trace runs per tracer (the best is reported).
+    #[arg(long, default_value_t = 3)]
+    runs: usize,
+    /// Points whose rays go to Embree in one `rtcOccluded1M` call.
+    #[arg(long, default_value_t = 16)]
+    points_per_call: usize,
+    /// Run only one side (to profile it alone, e.g. under `perf stat`); the reference
+    /// (`aobake per ray`) runs always.
+    #[arg(long, value_enum)]
+    only: Option<Side>,
+}
+
+#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
+enum Side {
+    Aobake,
+    Embree,
+}
+
+/// Points per parallel task.
+const POINTS_PER_TASK: usize = 256;
+
+/// The rays every tracer reads: per point an origin, per point `per_point` directions.
+struct Rays {
+    origins: Vec<Vec3>,
+    dirs: Vec<Vec3>,
+    per_point: usize,
+    t_max: f32,
+}
+
+impl Rays {
+    /// Per ray whether it is occluded, traced by `trace(first point, out)` over runs of up to
+    /// `group` points (their rays' slots in `out`), and the best time of `runs`.
+    fn trace(
+        &self,
+        runs: usize,
+        group: usize,
+        trace: impl Fn(usize, &mut [bool]) + Sync,
+    ) -> (Vec<bool>, Duration) {
+        let mut hits = vec![false; self.dirs.len()];
+        let mut best = Duration::MAX;
+        let k = self.per_point;
+        for _ in 0..runs.max(1) {
+            let start = Instant::now();
+            hits.par_chunks_mut(POINTS_PER_TASK * k)
+                .enumerate()
+                .for_each(|(task, out)| {
+                    for (g, out) in out.chunks_mut(group * k).enumerate() {
+                        trace(task * POINTS_PER_TASK + g * group, out);
+                    }
+                });
+            best = best.min(start.elapsed());
+        }
+        (hits, best)
+    }
+}
+
+/// An Embree device and its committed scene of one triangle mesh.
+struct Embree {
+    device: sys::RTCDevice,
+    scene: sys::RTCScene,
+}
+
+// SAFETY: a committed Embree scene may be queried from any number of threads at once (Embree's
+// API documentation, rtcIntersect/rtcOccluded); it is released once, in Drop.
+unsafe impl Send for Embree {}
+unsafe impl Sync for Embree {}
+
+impl Embree {
+    fn build(
+        positions: &[Vec3],
+        triangles: &[[u32; 3]],
+        quality: sys::RTCBuildQuality,
+    ) -> anyhow::Result<Embree> {
+        // SAFETY: plain Embree calls in the order its tutorials make them; the buffers Embree
+        // allocates are written within their item counts (it pads the vertex buffer itself).
+        unsafe {
+            let device = sys::rtcNewDevice(c"verbose=0".as_ptr());
+            ensure!(!device.is_null(), "rtcNewDevice failed");
+            let scene = sys::rtcNewScene(device);
+            sys::rtcSetSceneBuildQuality(scene, quality);
+            let geometry = sys::rtcNewGeometry(device, sys::RTCGeometryType::TRIANGLE);
+            sys::rtcSetGeometryBuildQuality(geometry, quality);
+            let vertices = sys::rtcSetNewGeometryBuffer(
+                geometry,
+                sys::RTCBufferType::VERTEX,
+                0,
+                sys::RTCFormat::FLOAT3,
+                12,
+                positions.len(),
+            ) as *mut [f32; 3];
+            let indices = sys::rtcSetNewGeometryBuffer(
+                geometry,
+                sys::RTCBufferType::INDEX,
+                0,
+                sys::RTCFormat::UINT3,
+                12,
+                triangles.len(),
+            ) as *mut [u32; 3];
+            ensure!(
+                !vertices.is_null() && !indices.is_null(),
+                "rtcSetNewGeometryBuffer failed"
+            );
+            for (i, p) in positions.iter().enumerate() {
+                vertices.add(i).write(p.to_array());
+            }
+            for (i, t) in triangles.iter().enumerate() {
+                indices.add(i).write(*t);
+            }
+            sys::rtcCommitGeometry(geometry);
+            sys::rtcAttachGeometry(scene, geometry);
+            sys::rtcReleaseGeometry(geometry);
+            sys::rtcCommitScene(scene);
+            Ok(Embree { device, scene })
+        }
+    }
+
+    /// Whether each of `rays`' rays of `points` points from `first` on is occluded, by one
+    /// `rtcOccluded1M` call.
+    fn occluded(&self, rays: &Rays, first: usize, out: &mut [bool], stream: &mut Vec<sys::RTCRay>) {
+        let k = rays.per_point;
+        stream.clear();
+        for (slot, _) in out.iter().enumerate() {
+            let (o, d) = (rays.origins[first + slot / k], rays.dirs[first * k + slot]);
+            stream.push(sys::RTCRay {
+                org_x: o.x,
+                org_y: o.y,
+                org_z: o.z,
+                tnear: 0.0,
+                dir_x: d.x,
+                dir_y: d.y,
+                dir_z: d.z,
+                time: 0.0,
+                tfar: rays.t_max,
+                mask: u32::MAX,
+                id: slot as u32,
+                flags: 0,
+            });
+        }
+        let mut context = sys::RTCIntersectContext {
+            flags: sys::RTCIntersectContextFlags::INCOHERENT,
+            filter: None,
+            instID: [u32::MAX],
+        };
+        // SAFETY: `stream` holds `len` initialised rays with the stride of `RTCRay`; the
+        // scene is committed and lives as long as `self`.
+        unsafe {
+            sys::rtcOccluded1M(
+                self.scene,
+                &mut context,
+                stream.as_mut_ptr(),
+                stream.len() as u32,
+                std::mem::size_of::<sys::RTCRay>(),
+            );
+        }
+        // An occluded ray's tfar is set to -inf.
+        for (hit, ray) in out.iter_mut().zip(stream.iter()) {
+            *hit = ray.tfar == f32::NEG_INFINITY;
+        }
+    }
+}
+
+impl Drop for Embree {
+    fn drop(&mut self) {
+        // SAFETY: each handle was made by `build` and is released once.
+        unsafe {
+            sys::rtcReleaseScene(self.scene);
+            sys::rtcReleaseDevice(self.device);
+        }
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let scene = aobake::io::read_path(&args.model)?;
+    if !scene.is_mesh() {
+        bail!("{}: the bench needs a mesh", args.model.display());
+    }
+    ensure!(
+        args.points_per_call > 0,
+        "--points-per-call must be positive"
+    );
+    let samples = aobake::geometry::sampling::sample_mesh(&scene, args.points, 1)?;
+    let diag = aobake::geometry::diagonal(&scene.positions);
+    let rays = make_rays(&samples.positions, &samples.normals, diag, &args)?;
+    let total = rays.dirs.len();
+    println!(
+        "{}: {} triangles, {} points x {} rays, length {:.4} ({} threads)",
+        args.model.display(),
+        scene.triangles.len(),
+        rays.origins.len(),
+        rays.per_point,
+        rays.t_max,
+        rayon::current_num_threads()
+    );
+    println!(
+        "| tracer | build (s) | trace (s) | M rays/s | occluded | differ from `aobake per ray` |"
+    );
+    println!("|---|---:|---:|---:|---:|---:|");
+    let report = |name: &str,
+                  build: Duration,
+                  (hits, time): (Vec<bool>, Duration),
+                  reference: Option<&[bool]>| {
+        let occluded = hits.iter().filter(|h| **h).count();
+        let differ = reference.map_or(0, |r| r.iter().zip(&hits).filter(|(a, b)| a != b).count());
+        println!(
+            "| {name} | {:.3} | {:.3} | {:.2} | {:.4} | {differ} |",
+            build.as_secs_f64(),
+            time.as_secs_f64(),
+            total as f64 / time.as_secs_f64() / 1e6,
+            occluded as f64 / total as f64,
+        );
+        hits
+    };
+
+    let start = Instant::now();
+    let ours = RayScene::triangles(&scene.positions, &scene.triangles)?;
+    let ours_build = start.elapsed();
+    let (k, t_max) = (rays.per_point, rays.t_max);
+    let per_ray = rays.trace(args.runs, 1, |i, out| {
+        for (j, hit) in out.iter_mut().enumerate() {
+            *hit = ours.occluded(
+                rays.origins[i],
+                rays.dirs[i * k + j],
+                t_max,
+                &Ignore::NOTHING,
+            );
+        }
+    });
+    let reference = report("aobake per ray", ours_build, per_ray, None);
+    if args.only != Some(Side::Embree) {
+        let cut_pairs = rays.trace(args.runs, 1, |i, out| {
+            let dirs = &rays.dirs[i * k..i * k + out.len()];
+            let mut cut = OriginCut::default();
+            ours.origin_cut(rays.origins[i], t_max, &mut cut);
+            let mut pairs = dirs.chunks_exact(2);
+            let mut at = 0;
+            for pair in pairs.by_ref() {
+                let [a, b] = ours.occluded_n(&cut, [pair[0], pair[1]], &Ignore::NOTHING);
+                (out[at], out[at + 1]) = (a, b);
+                at += 2;
+            }
+            for d in pairs.remainder() {
+                [out[at]] = ours.occluded_n(&cut, [*d], &Ignore::NOTHING);
+            }
+        });
+        report("aobake cut+pairs", ours_build, cut_pairs, Some(&reference));
+    }
+    if args.only == Some(Side::Aobake) {
+        return Ok(());
+    }
+
+    for (name, quality) in [
+        ("medium", sys::RTCBuildQuality::MEDIUM),
+        ("high", sys::RTCBuildQuality::HIGH),
+    ] {
+        let start = Instant::now();
+        let embree = Embree::build(&scene.positions, &scene.triangles, quality)
+            .context("building the Embree scene")?;
+        let build = start.elapsed();
+        let traced = rays.trace(args.runs, args.points_per_call, |first, out| {
+            STREAM.with_borrow_mut(|stream| embree.occluded(&rays, first, out, stream));
+        });
+        report(
+            &format!(
+                "embree occluded1M, {name} build, {} points a call",
+                args.points_per_call
+            ),
+            build,
+            traced,
+            Some(&reference),
+        );
+    }
+    Ok(())
+}
+
+thread_local! {
+    /// Each thread's ray stream, reused from call to call.
+    static STREAM: std::cell::RefCell<Vec<sys::RTCRay>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// The points in grid order (a 64th of the diagonal, as the estimator orders them), and their
+/// rays: aobake's cosine-weighted set, rotated per point (seed 1), as
+/// examples/bench_bvh_crates.rs makes them.
+fn make_rays(points: &[Vec3], normals: &[Vec3], diag: f32, args: &Args) -> anyhow::Result<Rays> {
+    let order = Grid::build(points, diag / 64.0)
+        .context("ordering the points")?
+        .order()
+        .to_vec();
+    let set = RaySet::new(args.rays);
+    let mut origins = Vec::with_capacity(points.len());
+    let mut dirs = Vec::with_capacity(points.len() * args.rays);
+    for (k, &i) in order.iter().enumerate() {
+        let (p, n) = (points[i as usize], normals[i as usize]);
+        let (t1, t2) = tangent_basis(n);
+        origins.push(p + n * (1e-5 * diag));
+        let turn = Turn::of(rotation(1, k));
+        dirs.extend((0..args.rays).map(|j| set.direction((n, t1, t2), j, turn)));
+    }
+    Ok(Rays {
+        origins,
+        dirs,
+        per_point: args.rays,
+        t_max: args.radius * diag,
+    })
+}
