@@ -19,17 +19,21 @@
 //! The tree is grown in parallel, in two levels:
 //! 1. The points (in the k-nearest grid's cell order, so a run of them is a slab of space)
 //!    are cut into blocks of [`BLOCK`]. Each block grows its own trees by Prim, through the
-//!    edges inside it that are light (normals within 20 degrees: [`LOCAL_CAP`]), and flips
-//!    its normals along them.
+//!    edges inside it that are light (normal lines within 20 degrees: [`LOCAL_CAP`]), and
+//!    flips its normals along them.
 //! 2. The stitch joins those trees by Kruskal over every other edge (heavy ones, and those
 //!    between blocks), lightest first, keeping each tree's side relative to its root.
 //!
-//! Every decision across a heavy edge is then the one a single tree over the whole graph makes:
-//! Kruskal over the whole graph, once it has taken the light edges, has the components of the
-//! light subgraph, which the blocks' trees and the light edges between them also make; from
-//! there both take the same heavy edges in the same order. Only the light edges taken may
-//! differ, where neighbours agree within 20 degrees and any tree decides alike. The blocks are
-//! a count of points, not of threads, so the answer does not depend on the machine.
+//! The heavy edges taken are then those of one minimum tree over the whole graph (up to the
+//! order of ties within a bucket): Kruskal over the whole graph, once it has taken the light
+//! edges, has the components of the light subgraph, which the blocks' trees and the light
+//! edges between them also make (a block's tree is a component of its light subgraph, so
+//! every bridge inside a block is heavy); from there both take the same heavy edges in the
+//! same order. Only the light edges taken may differ. The sides they give agree as long as
+//! the light subgraph has no cycle that flips a normal going round it, which needs normals
+//! turning by 180 degrees in steps of under 20: noise of a few spacings, where no tree
+//! orients well (docs/benchmarks.md measures where the two differ). The blocks are a count of
+//! points, not of threads, so the answer does not depend on the machine.
 //!
 //! Prim's queue is a bucket queue over quantised weights rather than a binary heap: the tree is
 //! then minimal up to the quantum (0.1 degree), which no orientation decision depends on, and
@@ -134,15 +138,31 @@ fn orient_split(
     up: Option<Vec3>,
     split: Split,
 ) -> usize {
-    let n = positions.len();
-    if n == 0 {
+    debug_assert!((1..=1 << 16).contains(&split.block), "{split:?}");
+    if positions.is_empty() {
         return 0;
     }
-    // 1. Each block grows its own trees through its light edges, in parallel.
-    let mut labels = vec![0u16; n];
-    // The scratch of a block's growth is reused by the blocks after it: allocated per block in
-    // the worker threads, their arenas kept about 8 bytes a point of the later stages resident
-    // at 10^7 points (measured: docs/benchmarks.md).
+    let centroid = positions.iter().copied().sum::<Vec3>() / positions.len() as f32;
+    let (trees, pinned) = grow_blocks(graph, normals, fixed, split);
+    let (tree_list, bridges) = survey(graph, positions, normals, &trees, centroid, up);
+    let mut forest = stitch(&trees, &pinned, bridges);
+    let (flips, turned) = decide_sides(&mut forest, &tree_list, normals, positions, centroid, up);
+    turn_trees(normals, &trees, &flips);
+    turned
+}
+
+/// Step 1: each block grows its own trees through its light edges, in parallel. Returns the
+/// trees, and whether each block's tree 0 grew from fixed normals.
+fn grow_blocks(
+    graph: &(impl Rows + Sync),
+    normals: &mut [Vec3],
+    fixed: Option<&[bool]>,
+    split: Split,
+) -> (Trees, Vec<bool>) {
+    let mut labels = vec![0u16; normals.len()];
+    // Each worker reuses one scratch from block to block: allocated per block, the workers'
+    // arenas kept about 8 bytes a point of the later stages resident at 10^7 points
+    // (measured: docs/benchmarks.md).
     let grown: Vec<Grown> = normals
         .par_chunks_mut(split.block)
         .zip(labels.par_chunks_mut(split.block))
@@ -152,14 +172,33 @@ fn orient_split(
             |(marks, queue), (b, (normals, labels))| {
                 marks.reset(normals.len());
                 let scratch = (marks, queue);
-                grow_block(graph, b * split.block, normals, labels, fixed, split, scratch)
+                grow_block(
+                    graph,
+                    b * split.block,
+                    normals,
+                    labels,
+                    fixed,
+                    split,
+                    scratch,
+                )
             },
         )
         .collect();
-    let trees = Trees::number(&grown, labels, split.block);
-    // 2. What each tree holds, and the lightest edge between each pair of trees.
-    let centroid = positions.iter().copied().sum::<Vec3>() / n as f32;
-    // Into buffers of this thread, and each worker's bridges into one list of its own.
+    let pinned = grown.iter().map(|g| g.pinned).collect();
+    (Trees::number(&grown, labels, split.block), pinned)
+}
+
+/// Step 2: what each tree holds, and the lightest edge between each pair of trees. The trees
+/// are written into one array made here, and each worker gathers its blocks' bridges in one
+/// list (allocations per block in the workers kept memory resident, as in step 1).
+fn survey(
+    graph: &(impl Rows + Sync),
+    positions: &[Vec3],
+    normals: &[Vec3],
+    trees: &Trees,
+    centroid: Vec3,
+    up: Option<Vec3>,
+) -> (Vec<Tree>, Vec<Bridge>) {
     let empty = Tree {
         seed: 0,
         seed_d2: 0,
@@ -167,49 +206,64 @@ fn orient_split(
         up: 0,
         down: 0,
     };
-    let mut tree_list = vec![empty; *trees.base.last().unwrap_or(&0) as usize];
-    let mut per_block = Vec::with_capacity(grown.len());
+    let blocks = trees.base.len() - 1;
+    let mut tree_list = vec![empty; trees.base[blocks] as usize];
+    let mut per_block = Vec::with_capacity(blocks);
     let mut rest = &mut tree_list[..];
-    for b in 0..grown.len() {
+    for b in 0..blocks {
         let (head, tail) = rest.split_at_mut((trees.base[b + 1] - trees.base[b]) as usize);
         per_block.push((b, head));
         rest = tail;
     }
-    let mut bridges: Vec<Bridge> = per_block
+    let reader = Survey {
+        graph,
+        positions,
+        normals,
+        trees,
+        centroid,
+        up,
+    };
+    let bridges = per_block
         .into_par_iter()
         .fold(
             || (Vec::new(), Vec::new()),
-            |(mut found, mut kept), (b, local)| {
-                found.clear();
-                survey_block(graph, positions, normals, &trees, b, local, &mut found, centroid, up);
-                kept.extend_from_slice(&found);
-                (found, kept)
+            |(mut block_bridges, mut all), (b, local)| {
+                block_bridges.clear();
+                reader.block(b, local, &mut block_bridges);
+                all.extend_from_slice(&block_bridges);
+                (block_bridges, all)
             },
         )
-        .map(|(_, kept)| kept)
+        .map(|(_, all)| all)
         .reduce(Vec::new, |mut a, b| {
             a.extend(b);
             a
         });
-    // 3. The stitch: Kruskal over the bridges, lightest first, every tree that holds a fixed
-    //    normal joined to one anchor beforehand (as a growth from all of them at once).
-    let anchor = tree_list.len() as u32;
-    let mut forest = Forest::new(tree_list.len() + 1);
-    for (b, g) in grown.iter().enumerate() {
-        if g.pinned {
-            forest.union(trees.base[b], anchor, false);
-        }
+    (tree_list, bridges)
+}
+
+/// Step 3: Kruskal over the bridges, lightest first (ties by the trees' numbers), every tree
+/// that holds a fixed normal joined to one anchor beforehand (as a growth from all of them at
+/// once). The anchor is the last node of the forest.
+fn stitch(trees: &Trees, pinned: &[bool], mut bridges: Vec<Bridge>) -> Forest {
+    let count = *trees.base.last().unwrap_or(&0);
+    let anchor = count;
+    let mut forest = Forest::new(count as usize + 1);
+    for (b, _) in pinned.iter().enumerate().filter(|(_, p)| **p) {
+        forest.union(trees.base[b], anchor, false);
     }
-    bridges.sort_unstable();
+    bridges.par_sort_unstable();
     for e in &bridges {
         forest.union(e.a, e.b, e.flip);
     }
-    drop(bridges);
-    // 4. Each component's side, then every point turned with its tree.
-    let (flips, turned) = decide_sides(&mut forest, &tree_list, normals, positions, centroid, up);
+    forest
+}
+
+/// Step 4: every point turned with its tree.
+fn turn_trees(normals: &mut [Vec3], trees: &Trees, flips: &[bool]) {
     normals
-        .par_chunks_mut(split.block)
-        .zip(trees.labels.par_chunks(split.block))
+        .par_chunks_mut(trees.block)
+        .zip(trees.labels.par_chunks(trees.block))
         .enumerate()
         .for_each(|(b, (normals, labels))| {
             let base = trees.base[b] as usize;
@@ -219,7 +273,6 @@ fn orient_split(
                 }
             }
         });
-    turned
 }
 
 /// What a block's growth leaves besides its labels.
@@ -394,61 +447,70 @@ impl<G: Rows> Block<'_, G> {
     }
 }
 
-/// Block `b`'s trees into `local`, and into `bridges` the lightest edge from each of them to
-/// each other tree it touches, each edge seen from its lower end.
-#[allow(clippy::too_many_arguments)]
-fn survey_block(
-    graph: &impl Rows,
-    positions: &[Vec3],
-    normals: &[Vec3],
-    trees: &Trees,
-    b: usize,
-    local: &mut [Tree],
-    bridges: &mut Vec<Bridge>,
+/// What [`survey`] reads.
+struct Survey<'a, G> {
+    graph: &'a G,
+    positions: &'a [Vec3],
+    normals: &'a [Vec3],
+    trees: &'a Trees,
     centroid: Vec3,
     up: Option<Vec3>,
-) {
-    let lo = b * trees.block;
-    let hi = (lo + trees.block).min(positions.len());
-    let base = trees.base[b];
-    for x in lo..hi {
-        let t = trees.labels[x] as usize;
-        let tree = &mut local[t];
-        let d2 = (positions[x] - centroid).length_squared().to_bits();
-        if tree.size == 0 || d2 > tree.seed_d2 {
-            (tree.seed, tree.seed_d2) = (x as u32, d2);
-        }
-        tree.size += 1;
-        if let Some(up) = up {
-            let c = normals[x].dot(up);
-            tree.up += (c > UP_DECISIVE) as u32;
-            tree.down += (c < -UP_DECISIVE) as u32;
-        }
-        let gx = base + t as u32;
-        graph.for_each_in_row(x, |y| {
-            if y as usize <= x {
-                return;
+}
+
+impl<G: Rows> Survey<'_, G> {
+    /// Block `b`'s trees into `local`, and into `bridges` the lightest edge from each of them
+    /// to each other tree it touches, each edge seen from its lower end.
+    fn block(&self, b: usize, local: &mut [Tree], bridges: &mut Vec<Bridge>) {
+        let Survey {
+            graph,
+            positions,
+            normals,
+            trees,
+            centroid,
+            up,
+        } = *self;
+        let lo = b * trees.block;
+        let hi = (lo + trees.block).min(positions.len());
+        let base = trees.base[b];
+        for x in lo..hi {
+            let t = trees.labels[x] as usize;
+            let tree = &mut local[t];
+            let d2 = (positions[x] - centroid).length_squared().to_bits();
+            if tree.size == 0 || d2 > tree.seed_d2 {
+                (tree.seed, tree.seed_d2) = (x as u32, d2);
             }
-            let gy = trees.of(y as usize);
-            if gy != gx {
-                let cos = normals[x].dot(normals[y as usize]);
-                bridges.push(Bridge {
-                    bucket: bucket_of(1.0 - cos.abs().min(1.0)),
-                    a: gx.min(gy),
-                    b: gx.max(gy),
-                    flip: cos < 0.0,
-                });
+            tree.size += 1;
+            if let Some(up) = up {
+                let c = normals[x].dot(up);
+                tree.up += (c > UP_DECISIVE) as u32;
+                tree.down += (c < -UP_DECISIVE) as u32;
             }
-        });
+            let gx = base + t as u32;
+            graph.for_each_in_row(x, |y| {
+                if y as usize <= x {
+                    return;
+                }
+                let gy = trees.of(y as usize);
+                if gy != gx {
+                    let cos = normals[x].dot(normals[y as usize]);
+                    bridges.push(Bridge {
+                        bucket: bucket_of(1.0 - cos.abs().min(1.0)),
+                        a: gx.min(gy),
+                        b: gx.max(gy),
+                        flip: cos < 0.0,
+                    });
+                }
+            });
+        }
+        // Only the lightest edge between two trees can join them in a minimum tree.
+        bridges.sort_unstable_by_key(|e| (e.a, e.b, e.bucket, e.flip));
+        bridges.dedup_by_key(|e| (e.a, e.b));
     }
-    // Only the lightest edge between two trees can join them in a minimum tree.
-    bridges.sort_unstable_by_key(|e| (e.a, e.b, e.bucket, e.flip));
-    bridges.dedup_by_key(|e| (e.a, e.b));
 }
 
 /// Whether each tree's normals turn, and the points `up` turned: each component (a root of
 /// the stitched forest without a fixed normal) takes its side from its farthest point, as the
-/// module docs say, then from `up`.
+/// module docs say, then from `up`. The component of fixed normals keeps the anchor's side.
 fn decide_sides(
     forest: &mut Forest,
     trees: &[Tree],
@@ -457,64 +519,85 @@ fn decide_sides(
     centroid: Vec3,
     up: Option<Vec3>,
 ) -> (Vec<bool>, usize) {
-    let anchor = trees.len();
-    let resolved: Vec<(u32, bool)> = (0..trees.len() as u32).map(|t| forest.find(t)).collect();
-    let anchor_root = forest.find(anchor as u32).0 as usize;
-    // Each root's seed: the farthest point of its trees, the lowest index of a tie.
-    let mut seed_of: Vec<Option<usize>> = vec![None; trees.len() + 1];
-    for (t, &(root, _)) in resolved.iter().enumerate() {
-        let slot = &mut seed_of[root as usize];
-        let better = slot.is_none_or(|s| {
-            let (best, this) = (&trees[s], &trees[t]);
-            (this.seed_d2, std::cmp::Reverse(this.seed))
-                > (best.seed_d2, std::cmp::Reverse(best.seed))
-        });
-        if better {
-            *slot = Some(t);
-        }
-    }
-    let mut root_flip = vec![false; trees.len() + 1];
-    for (root, seed) in seed_of.iter().enumerate() {
-        let Some(t) = *seed else { continue };
-        if root == anchor_root {
-            continue;
-        }
-        let p = trees[t].seed as usize;
-        let n = if resolved[t].1 {
-            -normals[p]
-        } else {
-            normals[p]
-        };
-        let outward = positions[p] - centroid;
-        let along = n.dot(outward);
-        root_flip[root] = along < -1e-4 * outward.length()
-            || (along.abs() <= 1e-4 * outward.length() && !canonical(n));
-    }
-    let mut turned = 0;
-    if up.is_some() {
-        // Up and down per root, with each tree's turn so far.
-        let mut votes = vec![(0usize, 0usize, 0usize); trees.len() + 1];
-        for (tree, &(root, parity)) in trees.iter().zip(&resolved) {
-            let (u, d) = if parity ^ root_flip[root as usize] {
-                (tree.down, tree.up)
-            } else {
-                (tree.up, tree.down)
-            };
-            let v = &mut votes[root as usize];
-            *v = (v.0 + u as usize, v.1 + d as usize, v.2 + tree.size as usize);
-        }
-        for (root, &(u, d, size)) in votes.iter().enumerate() {
-            if root != anchor_root && size > 0 && d > 2 * u {
-                root_flip[root] = !root_flip[root];
-                turned += size;
-            }
-        }
-    }
-    let flips = resolved
+    let anchor = trees.len() as u32;
+    let to_root: Vec<(u32, bool)> = (0..anchor).map(|t| forest.find(t)).collect();
+    let (anchor_root, anchor_parity) = forest.find(anchor);
+    let mut root_flip = seed_sides(trees, &to_root, normals, positions, centroid);
+    // The anchor need not have stayed a root: its component turns so that it keeps its side.
+    root_flip[anchor_root as usize] = anchor_parity;
+    let turned = up.map_or(0, |_| face_up(trees, &to_root, anchor_root, &mut root_flip));
+    let flips = to_root
         .iter()
         .map(|&(root, parity)| parity ^ root_flip[root as usize])
         .collect();
     (flips, turned)
+}
+
+/// Per root (indexed as the forest), whether its component turns by the seed rule: its
+/// farthest point from the centroid (the lowest index of a tie) faces away from it.
+fn seed_sides(
+    trees: &[Tree],
+    to_root: &[(u32, bool)],
+    normals: &[Vec3],
+    positions: &[Vec3],
+    centroid: Vec3,
+) -> Vec<bool> {
+    const NONE: u32 = u32::MAX;
+    let mut seed_tree = vec![NONE; trees.len() + 1];
+    for (t, &(root, _)) in to_root.iter().enumerate() {
+        let slot = &mut seed_tree[root as usize];
+        let key = |t: usize| (trees[t].seed_d2, std::cmp::Reverse(trees[t].seed));
+        if *slot == NONE || key(t) > key(*slot as usize) {
+            *slot = t as u32;
+        }
+    }
+    seed_tree
+        .iter()
+        .map(|&t| {
+            if t == NONE {
+                return false;
+            }
+            let p = trees[t as usize].seed as usize;
+            let n = if to_root[t as usize].1 {
+                -normals[p]
+            } else {
+                normals[p]
+            };
+            let outward = positions[p] - centroid;
+            let along = n.dot(outward);
+            along < -1e-4 * outward.length()
+                || (along.abs() <= 1e-4 * outward.length() && !canonical(n))
+        })
+        .collect()
+}
+
+/// Turns each component but the anchor's whose decisively vertical normals (with the turns so
+/// far) face down more than twice as often as up; returns the points so turned.
+fn face_up(
+    trees: &[Tree],
+    to_root: &[(u32, bool)],
+    anchor_root: u32,
+    root_flip: &mut [bool],
+) -> usize {
+    // Per root: normals up, normals down, points.
+    let mut votes = vec![[0u32; 3]; root_flip.len()];
+    for (tree, &(root, parity)) in trees.iter().zip(to_root) {
+        let (u, d) = if parity ^ root_flip[root as usize] {
+            (tree.down, tree.up)
+        } else {
+            (tree.up, tree.down)
+        };
+        let v = &mut votes[root as usize];
+        *v = [v[0] + u, v[1] + d, v[2] + tree.size];
+    }
+    let mut turned = 0;
+    for (root, &[u, d, size]) in votes.iter().enumerate() {
+        if root as u32 != anchor_root && size > 0 && d > 2 * u {
+            root_flip[root] = !root_flip[root];
+            turned += size as usize;
+        }
+    }
+    turned
 }
 
 /// A union-find over trees that keeps, for each, whether its normals disagree with its
@@ -535,8 +618,8 @@ impl Forest {
         }
     }
 
-    /// The root of `x`, and whether `x`'s side is the opposite of the root's (paths halved to
-    /// point at the root).
+    /// The root of `x`, and whether `x`'s side is the opposite of the root's (the path is then
+    /// pointed at the root).
     fn find(&mut self, x: u32) -> (u32, bool) {
         let mut root = x;
         let mut parity = false;
@@ -710,7 +793,7 @@ impl BucketQueue {
 /// A point's row is, in order: the points before it that list it, its own nearest, the points
 /// after it that list it. A mutual pair (each among the other's nearest) would appear twice in
 /// each of its rows; only the later of the two copies is kept. Both copies are pushed by one
-/// [`push_edges`] with one weight, and the queue pops the later first (LIFO), which leaves the
+/// [`Block::push_edges`] with one weight, and the queue pops the later first (LIFO), which leaves the
 /// earlier stale: dropping it changes no orientation.
 ///
 /// Stored without a second copy of the lists: the lists themselves (the forward edges, each
@@ -884,6 +967,8 @@ impl ReverseStarts {
                 each(&|j, i| place(j, filled[j].fetch_add(1, Relaxed) as usize, i));
             }
         }
+        // The same layout: std collects this in place (no second array), though it does not
+        // promise to.
         let mut reverse: Vec<u32> = reverse.into_iter().map(AtomicU32::into_inner).collect();
         // The threads filled each run in any order.
         let mut chunks = Vec::with_capacity(n.div_ceil(PAR_POINTS));
@@ -1178,12 +1263,7 @@ mod tests {
             .collect();
         // One block without a cap is one growth over the whole graph; the default split has
         // fewer entries queued in each block.
-        let whole = Split {
-            block: n.next_power_of_two().min(1 << 16),
-            cap: BUCKETS as u16 - 1,
-            filter: true,
-        };
-        for split in [whole, SPLIT] {
+        for split in [whole_graph_split(n), SPLIT] {
             for (start, fixed) in [
                 (&pca.normals, None),
                 (&pca.normals, Some(&fixed[..])),
@@ -1228,7 +1308,8 @@ mod tests {
     /// one thread and four give the same normals, bit for bit.
     #[test]
     fn the_orientation_does_not_depend_on_the_threads() {
-        let (grid, normals, graph) = creased_scene(3);
+        let (grid, normals, _) = creased_scene(3);
+        let pca = pca_normals(&grid, 12);
         let split = Split {
             block: 700,
             ..SPLIT
@@ -1240,7 +1321,11 @@ mod tests {
                 .unwrap();
             let mut out = normals.clone();
             let positions = grid.sorted_positions();
-            pool.install(|| orient_split(&graph, positions, &mut out, None, Some(Vec3::Y), split));
+            pool.install(|| {
+                // The graph's parallel build too.
+                let graph = NeighbourGraph::from_lists(positions.len(), &pca.neighbours, pca.k);
+                orient_split(&graph, positions, &mut out, None, Some(Vec3::Y), split)
+            });
             out
         };
         let one = run(1);
@@ -1253,34 +1338,66 @@ mod tests {
     #[test]
     fn small_blocks_orient_as_one_growth_over_the_whole_graph() {
         let (grid, normals, graph) = creased_scene(5);
-        let n = normals.len();
         let positions = grid.sorted_positions();
-        let whole = Split {
-            block: n.next_power_of_two(),
+        let whole = whole_graph_split(normals.len());
+        for up in [None, Some(Vec3::Y)] {
+            let mut reference = normals.clone();
+            let turned = orient_split(&graph, positions, &mut reference, None, up, whole);
+            for block in [64, 300, BLOCK] {
+                let mut blocks = normals.clone();
+                let split = Split { block, ..SPLIT };
+                let blocks_turned = orient_split(&graph, positions, &mut blocks, None, up, split);
+                assert!(
+                    bits(&blocks) == bits(&reference),
+                    "blocks of {block}, up {up:?}"
+                );
+                assert_eq!(blocks_turned, turned);
+            }
+        }
+    }
+
+    /// One block without a cap: a single growth over the whole graph, as before the blocks.
+    fn whole_graph_split(n: usize) -> Split {
+        Split {
+            block: n.next_power_of_two().min(1 << 16),
             cap: BUCKETS as u16 - 1,
             filter: true,
-        };
-        let mut reference = normals.clone();
-        orient_split(&graph, positions, &mut reference, None, None, whole);
-        for block in [64, 300, BLOCK] {
-            let mut split = normals.clone();
+        }
+    }
+
+    /// Fixed normals scattered over many blocks keep their sides, and decide every other:
+    /// given the opposite of what the centroid rule chooses, they turn the whole scene.
+    #[test]
+    fn fixed_normals_in_many_blocks_keep_their_side() {
+        let (grid, normals, graph) = creased_scene(13);
+        let positions = grid.sorted_positions();
+        let n = normals.len();
+        let mut free = normals.clone();
+        orient_split(
+            &graph,
+            positions,
+            &mut free,
+            None,
+            None,
+            whole_graph_split(n),
+        );
+        let fixed: Vec<bool> = (0..n).map(|i| i % 97 == 0).collect();
+        let mut given = normals.clone();
+        for i in (0..n).filter(|&i| fixed[i]) {
+            given[i] = -free[i];
+        }
+        let opposite: Vec<Vec3> = free.iter().map(|v| -*v).collect();
+        for split in [whole_graph_split(n), Split { block: 64, ..SPLIT }, SPLIT] {
+            let mut out = given.clone();
             orient_split(
                 &graph,
                 positions,
-                &mut split,
-                None,
-                None,
-                Split { block, ..SPLIT },
+                &mut out,
+                Some(&fixed),
+                Some(Vec3::Y),
+                split,
             );
-            let differ = split
-                .iter()
-                .zip(&reference)
-                .filter(|(a, b)| a.dot(**b) < 0.0)
-                .count();
-            assert_eq!(
-                differ, 0,
-                "blocks of {block}: {differ} of {n} normals differ"
-            );
+            assert!(bits(&out) == bits(&opposite), "{split:?}");
         }
     }
 
