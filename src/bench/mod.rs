@@ -153,6 +153,39 @@ mod tests {
         assert_eq!(lines.len(), 6);
     }
 
+    /// The tracer comparisons' ray set: the estimator's path answers as each ray from the root,
+    /// and a trace in groups hands every point to its closure once, at its rays' slots.
+    #[test]
+    fn tracer_rays_cut_pairs_answer_as_rays_from_the_root() {
+        let scene = read_mesh(&bunny(), "a mesh").unwrap();
+        let rays = rays::TracerRays::on_mesh(&scene, 700, 9, 0.25).unwrap();
+        assert_eq!(rays.dirs.len(), 700 * 9);
+        let ours =
+            crate::ao::raycast::RayScene::triangles(&scene.positions, &scene.triangles).unwrap();
+        let (from_root, _) = rays.trace_per_ray(&ours, 1);
+        let (cut_pairs, _) = rays.trace_cut_pairs(&ours, 1);
+        assert!(from_root == cut_pairs);
+        assert!(from_root.iter().any(|h| *h) && from_root.iter().any(|h| !*h));
+        let seen: Vec<std::sync::atomic::AtomicU32> =
+            (0..700).map(|_| Default::default()).collect();
+        let (_, _) = rays.trace(1, 16, |first, out| {
+            assert_eq!(out.len() % 9, 0);
+            for count in &seen[first..first + out.len() / 9] {
+                count.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+        });
+        assert!(seen
+            .iter()
+            .all(|c| c.load(std::sync::atomic::Ordering::Relaxed) == 1));
+        let row = rays.row(
+            "x",
+            std::time::Duration::ZERO,
+            &(cut_pairs, std::time::Duration::from_secs(1)),
+            Some(&from_root),
+        );
+        assert!(row.ends_with("| 0 |"), "{row}");
+    }
+
     #[test]
     fn rays_writes_one_json_line() {
         let params = rays::RaysParams {

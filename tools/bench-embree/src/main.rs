@@ -22,17 +22,14 @@
 //!         [--model assets/bunny.ply] [--points 100000] [--rays 64] [--runs 3]
 
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{bail, ensure, Context};
-use aobake::ao::raycast::{rotation, Ignore, RayScene, RaySet, Turn};
-use aobake::geometry::tangent_basis;
-use aobake::index::bvh4::OriginCut;
-use aobake::index::Grid;
+use aobake::ao::raycast::RayScene;
+use aobake::bench::rays::TracerRays;
 use clap::Parser;
 use embree3::sys;
 use glam::Vec3;
-use rayon::prelude::*;
 
 #[derive(Parser)]
 struct Args {
@@ -61,44 +58,6 @@ struct Args {
 enum Side {
     Aobake,
     Embree,
-}
-
-/// Points per parallel task.
-const POINTS_PER_TASK: usize = 256;
-
-/// The rays every tracer reads: per point an origin, per point `per_point` directions.
-struct Rays {
-    origins: Vec<Vec3>,
-    dirs: Vec<Vec3>,
-    per_point: usize,
-    t_max: f32,
-}
-
-impl Rays {
-    /// Per ray whether it is occluded, traced by `trace(first point, out)` over runs of up to
-    /// `group` points (their rays' slots in `out`), and the best time of `runs`.
-    fn trace(
-        &self,
-        runs: usize,
-        group: usize,
-        trace: impl Fn(usize, &mut [bool]) + Sync,
-    ) -> (Vec<bool>, Duration) {
-        let mut hits = vec![false; self.dirs.len()];
-        let mut best = Duration::MAX;
-        let k = self.per_point;
-        for _ in 0..runs.max(1) {
-            let start = Instant::now();
-            hits.par_chunks_mut(POINTS_PER_TASK * k)
-                .enumerate()
-                .for_each(|(task, out)| {
-                    for (g, out) in out.chunks_mut(group * k).enumerate() {
-                        trace(task * POINTS_PER_TASK + g * group, out);
-                    }
-                });
-            best = best.min(start.elapsed());
-        }
-        (hits, best)
-    }
 }
 
 /// An Embree device and its committed scene of one triangle mesh.
@@ -163,7 +122,13 @@ impl Embree {
 
     /// Whether each of `rays`' rays of `points` points from `first` on is occluded, by one
     /// `rtcOccluded1M` call.
-    fn occluded(&self, rays: &Rays, first: usize, out: &mut [bool], stream: &mut Vec<sys::RTCRay>) {
+    fn occluded(
+        &self,
+        rays: &TracerRays,
+        first: usize,
+        out: &mut [bool],
+        stream: &mut Vec<sys::RTCRay>,
+    ) {
         let k = rays.per_point;
         stream.clear();
         for (slot, _) in out.iter().enumerate() {
@@ -226,10 +191,7 @@ fn main() -> anyhow::Result<()> {
         args.points_per_call > 0,
         "--points-per-call must be positive"
     );
-    let samples = aobake::geometry::sampling::sample_mesh(&scene, args.points, 1)?;
-    let diag = aobake::geometry::diagonal(&scene.positions);
-    let rays = make_rays(&samples.positions, &samples.normals, diag, &args)?;
-    let total = rays.dirs.len();
+    let rays = TracerRays::on_mesh(&scene, args.points, args.rays, args.radius)?;
     println!(
         "{}: {} triangles, {} points x {} rays, length {:.4} ({} threads)",
         args.model.display(),
@@ -239,63 +201,22 @@ fn main() -> anyhow::Result<()> {
         rays.t_max,
         rayon::current_num_threads()
     );
-    println!(
-        "| tracer | build (s) | trace (s) | M rays/s | occluded | differ from `aobake per ray` |"
-    );
-    println!("|---|---:|---:|---:|---:|---:|");
-    let report = |name: &str,
-                  build: Duration,
-                  (hits, time): (Vec<bool>, Duration),
-                  reference: Option<&[bool]>| {
-        let occluded = hits.iter().filter(|h| **h).count();
-        let differ = reference.map_or(0, |r| r.iter().zip(&hits).filter(|(a, b)| a != b).count());
-        println!(
-            "| {name} | {:.3} | {:.3} | {:.2} | {:.4} | {differ} |",
-            build.as_secs_f64(),
-            time.as_secs_f64(),
-            total as f64 / time.as_secs_f64() / 1e6,
-            occluded as f64 / total as f64,
-        );
-        hits
-    };
+    println!("{}", TracerRays::HEADER);
 
     let start = Instant::now();
     let ours = RayScene::triangles(&scene.positions, &scene.triangles)?;
     let ours_build = start.elapsed();
-    let (k, t_max) = (rays.per_point, rays.t_max);
-    let per_ray = rays.trace(args.runs, 1, |i, out| {
-        for (j, hit) in out.iter_mut().enumerate() {
-            *hit = ours.occluded(
-                rays.origins[i],
-                rays.dirs[i * k + j],
-                t_max,
-                &Ignore::NOTHING,
-            );
-        }
-    });
-    let reference = report("aobake per ray", ours_build, per_ray, None);
+    let per_ray = rays.trace_per_ray(&ours, args.runs);
+    println!("{}", rays.row("aobake per ray", ours_build, &per_ray, None));
+    let reference = per_ray.0;
     if args.only != Some(Side::Embree) {
-        let cut_pairs = rays.trace(args.runs, 1, |i, out| {
-            let dirs = &rays.dirs[i * k..i * k + out.len()];
-            let mut cut = OriginCut::default();
-            ours.origin_cut(rays.origins[i], t_max, &mut cut);
-            let mut pairs = dirs.chunks_exact(2);
-            let mut at = 0;
-            for pair in pairs.by_ref() {
-                let [a, b] = ours.occluded_n(&cut, [pair[0], pair[1]], &Ignore::NOTHING);
-                (out[at], out[at + 1]) = (a, b);
-                at += 2;
-            }
-            for d in pairs.remainder() {
-                [out[at]] = ours.occluded_n(&cut, [*d], &Ignore::NOTHING);
-            }
-        });
-        report("aobake cut+pairs", ours_build, cut_pairs, Some(&reference));
+        let cut_pairs = rays.trace_cut_pairs(&ours, args.runs);
+        let row = rays.row("aobake cut+pairs", ours_build, &cut_pairs, Some(&reference));
+        println!("{row}");
     }
     if args.only == Some(Side::Aobake) {
         return Ok(());
     }
-
     for (name, quality) in [
         ("medium", sys::RTCBuildQuality::MEDIUM),
         ("high", sys::RTCBuildQuality::HIGH),
@@ -307,15 +228,11 @@ fn main() -> anyhow::Result<()> {
         let traced = rays.trace(args.runs, args.points_per_call, |first, out| {
             STREAM.with_borrow_mut(|stream| embree.occluded(&rays, first, out, stream));
         });
-        report(
-            &format!(
-                "embree occluded1M, {name} build, {} points a call",
-                args.points_per_call
-            ),
-            build,
-            traced,
-            Some(&reference),
+        let tracer = format!(
+            "embree occluded1M, {name} build, {} points a call",
+            args.points_per_call
         );
+        println!("{}", rays.row(&tracer, build, &traced, Some(&reference)));
     }
     Ok(())
 }
@@ -323,30 +240,4 @@ fn main() -> anyhow::Result<()> {
 thread_local! {
     /// Each thread's ray stream, reused from call to call.
     static STREAM: std::cell::RefCell<Vec<sys::RTCRay>> = const { std::cell::RefCell::new(Vec::new()) };
-}
-
-/// The points in grid order (a 64th of the diagonal, as the estimator orders them), and their
-/// rays: aobake's cosine-weighted set, rotated per point (seed 1), as
-/// examples/bench_bvh_crates.rs makes them.
-fn make_rays(points: &[Vec3], normals: &[Vec3], diag: f32, args: &Args) -> anyhow::Result<Rays> {
-    let order = Grid::build(points, diag / 64.0)
-        .context("ordering the points")?
-        .order()
-        .to_vec();
-    let set = RaySet::new(args.rays);
-    let mut origins = Vec::with_capacity(points.len());
-    let mut dirs = Vec::with_capacity(points.len() * args.rays);
-    for (k, &i) in order.iter().enumerate() {
-        let (p, n) = (points[i as usize], normals[i as usize]);
-        let (t1, t2) = tangent_basis(n);
-        origins.push(p + n * (1e-5 * diag));
-        let turn = Turn::of(rotation(1, k));
-        dirs.extend((0..args.rays).map(|j| set.direction((n, t1, t2), j, turn)));
-    }
-    Ok(Rays {
-        origins,
-        dirs,
-        per_point: args.rays,
-        t_max: args.radius * diag,
-    })
 }
