@@ -2,10 +2,10 @@
 //! asks for, in place of the Python wrapper `embreex` (docs/benchmarks.md, "Raycast against
 //! native Embree").
 //!
-//! The rays are those of examples/bench_bvh_crates.rs: the mesh sampled uniformly by area
-//! (aobake's sampler, seed 1), each point casting K cosine-weighted rays (aobake's ray set,
-//! rotated per point) from `p + 1e-5 diag n`, up to a quarter of the diagonal, points in grid
-//! order. They are generated before the clock starts; both BVHs are built before it too.
+//! The rays are `aobake::bench::rays::TracerRays`, as examples/bench_bvh_crates.rs traces
+//! them: the mesh sampled uniformly by area (seed 1), each point casting K of aobake's
+//! cosine-weighted rays from `p + 1e-5 diag n`, up to a quarter of the diagonal, points in grid
+//! order, all made before the clock starts; both BVHs are built before it too.
 //! Rayon runs tasks of 256 points over all cores (`RAYON_NUM_THREADS=1` for one). Tracers:
 //!
 //! - `aobake cut+pairs`: the estimator's path (each point's cut of the tree, then its rays two
