@@ -12,8 +12,8 @@
 //!   at a time, `RayScene::origin_cut` and `RayScene::occluded_n`);
 //! - `aobake per ray`: each ray alone from the root (`RayScene::occluded`), the reference;
 //! - `embree occluded1M`: `rtcOccluded1M` over the rays of `--points-per-call` points a call,
-//!   with the incoherent flag (the stream API Embree recommends for secondary rays), for each
-//!   `--quality` of its BVH build.
+//!   with the incoherent flag (the stream API Embree recommends for secondary rays), with its
+//!   BVH built at medium quality and at high.
 //!
 //! Each prints its build time, the best of `--runs` trace times, rays per second, the fraction
 //! occluded, and on how many rays it differs from the reference (rays that graze an edge).
