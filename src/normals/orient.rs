@@ -1235,21 +1235,9 @@ mod tests {
     #[test]
     fn leaving_out_entries_that_cannot_win_changes_no_normal() {
         use rand::{Rng, SeedableRng};
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let mut pts = fibonacci_sphere(3000, 2.0);
-        for i in 0..50 {
-            for j in 0..50 {
-                let (x, z) = (i as f32 * 0.12 - 3.0, j as f32 * 0.12 - 3.0);
-                pts.push(Vec3::new(x, -2.5 + 0.3 * (x * 2.0).sin().abs(), z));
-            }
-        }
-        for p in &mut pts {
-            *p += Vec3::new(rng.random(), rng.random(), rng.random()) * 0.03;
-        }
-        let grid = Grid::build(&pts, 0.25).unwrap();
-        let pca = pca_normals(&grid, 12);
-        let n = pts.len();
-        let graph = NeighbourGraph::from_lists(n, &pca.neighbours, pca.k);
+        let (grid, estimated, graph) = creased(11, 3000, 50, 0.12, 0.03);
+        let n = estimated.len();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
         let mut fixed = vec![false; n];
         fixed[5] = true;
         fixed[n - 7] = true;
@@ -1265,8 +1253,8 @@ mod tests {
         // fewer entries queued in each block.
         for split in [whole_graph_split(n), SPLIT] {
             for (start, fixed) in [
-                (&pca.normals, None),
-                (&pca.normals, Some(&fixed[..])),
+                (&estimated, None),
+                (&estimated, Some(&fixed[..])),
                 (&random, None),
             ] {
                 let (mut a, mut b) = (start.clone(), start.clone());
@@ -1286,17 +1274,31 @@ mod tests {
 
     /// A noisy sphere beside a wavy, creased sheet, and its unoriented PCA normals.
     fn creased_scene(seed: u64) -> (Grid, Vec<Vec3>, NeighbourGraph) {
+        creased(seed, 6000, 80, 0.09, 0.02)
+    }
+
+    /// A Fibonacci sphere of `sphere` points (radius 2) beside a `side` x `side` sheet at
+    /// `step`, creased by `|sin|`, all moved by uniform noise of `noise`; the points' grid, their
+    /// unoriented PCA normals and the graph.
+    fn creased(
+        seed: u64,
+        sphere: usize,
+        side: usize,
+        step: f32,
+        noise: f32,
+    ) -> (Grid, Vec<Vec3>, NeighbourGraph) {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let mut pts = fibonacci_sphere(6000, 2.0);
-        for i in 0..80 {
-            for j in 0..80 {
-                let (x, z) = (i as f32 * 0.09 - 3.6, j as f32 * 0.09 - 3.6);
+        let mut pts = fibonacci_sphere(sphere, 2.0);
+        let half = side as f32 * step / 2.0;
+        for i in 0..side {
+            for j in 0..side {
+                let (x, z) = (i as f32 * step - half, j as f32 * step - half);
                 pts.push(Vec3::new(x, -2.5 + 0.3 * (x * 2.0).sin().abs(), z));
             }
         }
         for p in &mut pts {
-            *p += Vec3::new(rng.random(), rng.random(), rng.random()) * 0.02;
+            *p += Vec3::new(rng.random(), rng.random(), rng.random()) * noise;
         }
         let grid = Grid::build(&pts, 0.25).unwrap();
         let pca = pca_normals(&grid, 12);
