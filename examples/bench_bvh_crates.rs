@@ -22,12 +22,10 @@
 //!     cargo run --release --example bench_bvh_crates -- [--model assets/bunny.ply]
 //!         [--points 100000] [--rays 64] [--runs 3]
 
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::bail;
 use aobake::ao::raycast::RayScene;
-use aobake::bench::rays::TracerRays;
+use aobake::bench::rays::{TracerArgs, TracerRays};
 use clap::Parser;
 use glam::Vec3A;
 use obvhs::cwbvh::builder::build_cwbvh_from_tris;
@@ -38,36 +36,14 @@ use obvhs::BvhBuildParams;
 
 #[derive(Parser)]
 struct Args {
-    #[arg(long, default_value = "assets/bunny.ply")]
-    model: PathBuf,
-    #[arg(long, default_value_t = 100_000)]
-    points: usize,
-    #[arg(long, default_value_t = 64)]
-    rays: usize,
-    /// Ray length as a fraction of the bounding-box diagonal.
-    #[arg(long, default_value_t = 0.25)]
-    radius: f32,
-    /// Trace runs per tracer (the best is reported).
-    #[arg(long, default_value_t = 3)]
-    runs: usize,
+    #[command(flatten)]
+    tracer: TracerArgs,
 }
 
 fn main() -> anyhow::Result<()> {
-    let args = Args::parse();
-    let scene = aobake::io::read_path(&args.model)?;
-    if !scene.is_mesh() {
-        bail!("{}: the bench needs a mesh", args.model.display());
-    }
-    let rays = TracerRays::on_mesh(&scene, args.points, args.rays, args.radius)?;
-    println!(
-        "{}: {} triangles, {} points x {} rays, length {:.4} ({} threads)",
-        args.model.display(),
-        scene.triangles.len(),
-        rays.origins.len(),
-        rays.per_point,
-        rays.t_max,
-        rayon::current_num_threads()
-    );
+    let args = Args::parse().tracer;
+    let (scene, rays) = args.load()?;
+    println!("{}", args.describe(&scene, &rays));
     println!("{}", TracerRays::HEADER);
     let report =
         |name: &str, build: Duration, traced: (Vec<bool>, Duration), reference: Option<&[bool]>| {

@@ -94,6 +94,48 @@ pub fn run(params: &RaysParams, out: Writers<'_>) -> Result<(), BenchError> {
     Ok(())
 }
 
+/// The tracer comparisons' options, flattened into each program's parser.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TracerArgs {
+    /// The mesh to sample and to trace against.
+    #[arg(long, default_value = "assets/bunny.ply")]
+    pub model: PathBuf,
+    /// Points sampled on the mesh.
+    #[arg(long, default_value_t = 100_000)]
+    pub points: usize,
+    /// Rays per point.
+    #[arg(long, default_value_t = 64)]
+    pub rays: usize,
+    /// Ray length as a fraction of the bounding-box diagonal.
+    #[arg(long, default_value_t = 0.25)]
+    pub radius: f32,
+    /// Trace runs per tracer (the best is reported).
+    #[arg(long, default_value_t = 3)]
+    pub runs: usize,
+}
+
+impl TracerArgs {
+    /// The mesh, and its rays as [`TracerRays::on_mesh`] makes them.
+    pub fn load(&self) -> Result<(Scene, TracerRays), BenchError> {
+        let scene = read_mesh(&self.model, "the tracers need triangles to trace against")?;
+        let rays = TracerRays::on_mesh(&scene, self.points, self.rays, self.radius)?;
+        Ok((scene, rays))
+    }
+
+    /// The line that heads a comparison's table: the mesh, the rays and the threads.
+    pub fn describe(&self, scene: &Scene, rays: &TracerRays) -> String {
+        format!(
+            "{}: {} triangles, {} points x {} rays, length {:.4} ({} threads)",
+            self.model.display(),
+            scene.triangles.len(),
+            rays.origins.len(),
+            rays.per_point,
+            rays.t_max,
+            rayon::current_num_threads()
+        )
+    }
+}
+
 /// Points per parallel task of [`TracerRays::trace`].
 const POINTS_PER_TASK: usize = 256;
 

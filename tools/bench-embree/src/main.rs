@@ -21,30 +21,19 @@
 //!     cargo run --release --manifest-path tools/bench-embree/Cargo.toml -- \
 //!         [--model assets/bunny.ply] [--points 100000] [--rays 64] [--runs 3]
 
-use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, ensure, Context};
+use anyhow::{ensure, Context};
 use aobake::ao::raycast::RayScene;
-use aobake::bench::rays::TracerRays;
+use aobake::bench::rays::{TracerArgs, TracerRays};
 use clap::Parser;
 use embree3::sys;
 use glam::Vec3;
 
 #[derive(Parser)]
 struct Args {
-    #[arg(long, default_value = "assets/bunny.ply")]
-    model: PathBuf,
-    #[arg(long, default_value_t = 100_000)]
-    points: usize,
-    #[arg(long, default_value_t = 64)]
-    rays: usize,
-    /// Ray length as a fraction of the bounding-box diagonal.
-    #[arg(long, default_value_t = 0.25)]
-    radius: f32,
-    /// Trace runs per tracer (the best is reported).
-    #[arg(long, default_value_t = 3)]
-    runs: usize,
+    #[command(flatten)]
+    tracer: TracerArgs,
     /// Points whose rays go to Embree in one `rtcOccluded1M` call.
     #[arg(long, default_value_t = 16)]
     points_per_call: usize,
@@ -183,34 +172,22 @@ impl Drop for Embree {
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let scene = aobake::io::read_path(&args.model)?;
-    if !scene.is_mesh() {
-        bail!("{}: the bench needs a mesh", args.model.display());
-    }
     ensure!(
         args.points_per_call > 0,
         "--points-per-call must be positive"
     );
-    let rays = TracerRays::on_mesh(&scene, args.points, args.rays, args.radius)?;
-    println!(
-        "{}: {} triangles, {} points x {} rays, length {:.4} ({} threads)",
-        args.model.display(),
-        scene.triangles.len(),
-        rays.origins.len(),
-        rays.per_point,
-        rays.t_max,
-        rayon::current_num_threads()
-    );
+    let (scene, rays) = args.tracer.load()?;
+    println!("{}", args.tracer.describe(&scene, &rays));
     println!("{}", TracerRays::HEADER);
 
     let start = Instant::now();
     let ours = RayScene::triangles(&scene.positions, &scene.triangles)?;
     let ours_build = start.elapsed();
-    let per_ray = rays.trace_per_ray(&ours, args.runs);
+    let per_ray = rays.trace_per_ray(&ours, args.tracer.runs);
     println!("{}", rays.row("aobake per ray", ours_build, &per_ray, None));
     let reference = per_ray.0;
     if args.only != Some(Side::Embree) {
-        let cut_pairs = rays.trace_cut_pairs(&ours, args.runs);
+        let cut_pairs = rays.trace_cut_pairs(&ours, args.tracer.runs);
         let row = rays.row("aobake cut+pairs", ours_build, &cut_pairs, Some(&reference));
         println!("{row}");
     }
@@ -225,7 +202,7 @@ fn main() -> anyhow::Result<()> {
         let embree = Embree::build(&scene.positions, &scene.triangles, quality)
             .context("building the Embree scene")?;
         let build = start.elapsed();
-        let traced = rays.trace(args.runs, args.points_per_call, |first, out| {
+        let traced = rays.trace(args.tracer.runs, args.points_per_call, |first, out| {
             STREAM.with_borrow_mut(|stream| embree.occluded(&rays, first, out, stream));
         });
         let tracer = format!(
