@@ -356,11 +356,12 @@ fn grow_block(
         labels,
         queue,
     };
-    let pinned: Vec<usize> =
-        fixed.map_or(Vec::new(), |f| (0..len).filter(|&i| f[lo + i]).collect());
+    // No list of the fixed points: a list per block was an allocation in a worker thread.
+    let is_fixed = |i: usize| fixed.is_some_and(|f| f[lo + i]);
+    let pinned = (0..len).any(is_fixed);
     let mut trees = 0u32;
-    if !pinned.is_empty() {
-        for &i in &pinned {
+    if pinned {
+        for i in (0..len).filter(|&i| is_fixed(i)) {
             block.reach(i, 0);
         }
         block.grow(0);
@@ -375,10 +376,7 @@ fn grow_block(
             trees += 1;
         }
     }
-    Grown {
-        trees,
-        pinned: !pinned.is_empty(),
-    }
+    Grown { trees, pinned }
 }
 
 /// A block's growth: lazy Prim over the block's light edges, in local indices.
@@ -461,32 +459,27 @@ impl<G: Rows> Survey<'_, G> {
     /// Block `b`'s trees into `local`, and into `bridges` the lightest edge from each of them
     /// to each other tree it touches, each edge seen from its lower end.
     fn block(&self, b: usize, local: &mut [Tree], bridges: &mut Vec<Bridge>) {
-        let Survey {
-            graph,
-            positions,
-            normals,
-            trees,
-            centroid,
-            up,
-        } = *self;
+        let (trees, normals) = (self.trees, self.normals);
         let lo = b * trees.block;
-        let hi = (lo + trees.block).min(positions.len());
+        let hi = (lo + trees.block).min(self.positions.len());
         let base = trees.base[b];
         for x in lo..hi {
             let t = trees.labels[x] as usize;
             let tree = &mut local[t];
-            let d2 = (positions[x] - centroid).length_squared().to_bits();
+            let d2 = (self.positions[x] - self.centroid)
+                .length_squared()
+                .to_bits();
             if tree.size == 0 || d2 > tree.seed_d2 {
                 (tree.seed, tree.seed_d2) = (x as u32, d2);
             }
             tree.size += 1;
-            if let Some(up) = up {
+            if let Some(up) = self.up {
                 let c = normals[x].dot(up);
                 tree.up += (c > UP_DECISIVE) as u32;
                 tree.down += (c < -UP_DECISIVE) as u32;
             }
             let gx = base + t as u32;
-            graph.for_each_in_row(x, |y| {
+            self.graph.for_each_in_row(x, |y| {
                 if y as usize <= x {
                     return;
                 }
